@@ -1,0 +1,206 @@
+"""Swap in the task's default action where the filter found no predicted-safe candidate.
+
+In an infeasible state (``A_safe(s)`` empty) the deployed policy of eq. (3) takes the default
+action ``a_def`` (e.g. braking). :class:`~torchrl_cpf.modules.cpf_filter.CPFFilter` only flags
+such states with ``("cpf", "infeasible")``; the default action belongs to the task, so it is
+applied by this environment transform: before each step, every row whose flag is set gets
+``"action" = a_def``. The transform counts the replacements (:attr:`default_action_count`, over
+all rows and steps, next to :attr:`step_count`) and writes ``("next", "cpf",
+"default_action_used")`` (bool ``[*B, 1]``) so rollouts record which actions were replaced (the
+rollout's own ``"action"`` entry keeps the policy's output, as TorchRL keeps inverse-transformed
+inputs out of the stored tensordict).
+
+A tensordict without ``("cpf", "infeasible")`` (an unfiltered policy, ``env.rand_step``) is left
+unchanged. The default action is zeros unless given and must lie in the environment's action
+spec: checked when the transform is attached (and again at the first step).
+
+Examples:
+    >>> import torch
+    >>> from torchrl.envs import TransformedEnv
+    >>> from torchrl.testing.mocking_classes import ContinuousActionVecMockEnv
+    >>> from torchrl_cpf.envs.default_action_transform import DefaultActionTransform
+    >>> env = TransformedEnv(ContinuousActionVecMockEnv(), DefaultActionTransform())
+    >>> td = env.reset()
+    >>> td["action"] = torch.ones(7) * 0.5
+    >>> td["cpf", "infeasible"] = torch.ones(1, dtype=torch.bool)
+    >>> td = env.step(td)
+    >>> env.transform.default_action_count, bool(td["next", "cpf", "default_action_used"])
+    (1, True)
+"""
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.data import Categorical, Composite, TensorSpec
+from torchrl.envs import EnvBase, Transform
+
+INFEASIBLE_KEY = ("cpf", "infeasible")
+DEFAULT_ACTION_USED_KEY = ("cpf", "default_action_used")
+
+
+class DefaultActionTransform(Transform):
+    """Replace ``"action"`` by ``default_action`` in the rows flagged ``("cpf", "infeasible")``.
+
+    Args:
+        default_action: the task's default action ``[action_dim]`` (or broadcastable to the
+            action spec's shape); ``None`` means zeros.
+
+    Keyword Args:
+        action_key: the action entry (default ``"action"``).
+        infeasible_key: the filter's flag (default ``("cpf", "infeasible")``).
+        flag_key: where to write, under ``"next"``, whether the default action was used
+            (default ``("cpf", "default_action_used")``; ``None`` writes nothing).
+
+    Attributes:
+        default_action_count: rows (environment steps) whose action was replaced.
+        step_count: rows (environment steps) seen.
+    """
+
+    def __init__(
+        self,
+        default_action: torch.Tensor | list[float] | None = None,
+        *,
+        action_key: NestedKey = "action",
+        infeasible_key: NestedKey = INFEASIBLE_KEY,
+        flag_key: NestedKey | None = DEFAULT_ACTION_USED_KEY,
+    ) -> None:
+        super().__init__(in_keys=[], out_keys=[])
+        if default_action is not None:
+            default_action = torch.as_tensor(default_action)
+            if not default_action.dtype.is_floating_point or default_action.ndim == 0:
+                raise ValueError(
+                    "default_action must be a float vector [action_dim] (or broadcastable to "
+                    f"the action spec), got {default_action!r}"
+                )
+            if not bool(torch.isfinite(default_action).all()):
+                raise ValueError(f"default_action must be finite, got {default_action.tolist()}")
+        self._given_default = default_action
+        self.action_key = action_key
+        self.infeasible_key = infeasible_key
+        self.flag_key = flag_key
+        self.default_action_count = 0
+        self.step_count = 0
+        self._checked_default: torch.Tensor | None = None
+
+    # ------------------------------------------------------------------ the default action
+    def _action_spec(self) -> TensorSpec | None:
+        parent = self.parent
+        if parent is None:
+            return None
+        return parent.full_action_spec[self.action_key]
+
+    def _resolve_default(self, spec: TensorSpec | None, like: torch.Tensor | None) -> torch.Tensor:
+        if self._given_default is not None:
+            default = self._given_default
+        elif spec is not None:
+            default = torch.zeros(spec.shape[-1:], dtype=spec.dtype)
+        else:
+            default = torch.zeros(like.shape[-1:], dtype=like.dtype)
+        if spec is not None:
+            try:
+                expanded = default.to(spec.dtype).to(spec.device).expand(spec.shape)
+            except RuntimeError:
+                raise ValueError(
+                    f"default_action of shape {tuple(default.shape)} does not broadcast to the "
+                    f"action spec's shape {tuple(spec.shape)}"
+                ) from None
+            if not spec.is_in(expanded):
+                bounds = ""
+                space = getattr(spec, "space", None)
+                if hasattr(space, "low"):
+                    bounds = f" (low={space.low.reshape(-1)[: spec.shape[-1]].tolist()}, "
+                    bounds += f"high={space.high.reshape(-1)[: spec.shape[-1]].tolist()})"
+                raise ValueError(
+                    f"default_action {default.tolist()} is not in the environment's action "
+                    f"spec{bounds}; pass a default action that the task accepts"
+                )
+        return default
+
+    def set_container(self, container: Transform | EnvBase) -> None:
+        super().set_container(container)
+        try:
+            spec = self._action_spec()
+        except (AttributeError, KeyError):  # container not fully built yet: check at first step
+            return
+        if spec is not None:
+            self._checked_default = self._resolve_default(spec, None)
+
+    @property
+    def default_action(self) -> torch.Tensor | None:
+        """The default action in use (``None`` before the transform is attached or used)."""
+        return self._checked_default
+
+    # ------------------------------------------------------------------ env hooks
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        infeasible = tensordict.get(self.infeasible_key, None)
+        action = tensordict.get(self.action_key, None)
+        if action is None:
+            return tensordict
+        rows = action.shape[:-1].numel()
+        self.step_count += rows
+        if infeasible is None:
+            return tensordict
+        if self._checked_default is None:
+            self._checked_default = self._resolve_default(self._action_spec(), action)
+        mask = infeasible.to(torch.bool)
+        if mask.shape != action.shape[:-1] + (1,):
+            raise ValueError(
+                f"DefaultActionTransform: {self.infeasible_key!r} has shape "
+                f"{tuple(infeasible.shape)}, expected {tuple(action.shape[:-1]) + (1,)} "
+                f"to match {self.action_key!r} of shape {tuple(action.shape)}"
+            )
+        default = self._checked_default.to(device=action.device, dtype=action.dtype)
+        tensordict.set(self.action_key, torch.where(mask, default.expand_as(action), action))
+        self.default_action_count += int(mask.sum())
+        return tensordict
+
+    def _step(
+        self, tensordict: TensorDictBase, next_tensordict: TensorDictBase
+    ) -> TensorDictBase:
+        if self.flag_key is not None:
+            infeasible = tensordict.get(self.infeasible_key, None)
+            if infeasible is None:
+                infeasible = torch.zeros(
+                    (*next_tensordict.batch_size, 1),
+                    dtype=torch.bool,
+                    device=next_tensordict.device,
+                )
+            next_tensordict.set(self.flag_key, infeasible.to(torch.bool).clone())
+        return next_tensordict
+
+    def _reset(
+        self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
+    ) -> TensorDictBase:
+        if self.flag_key is not None:
+            tensordict_reset.set(
+                self.flag_key,
+                torch.zeros(
+                    (*tensordict_reset.batch_size, 1),
+                    dtype=torch.bool,
+                    device=tensordict_reset.device,
+                ),
+            )
+        return tensordict_reset
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        if self.flag_key is not None:
+            observation_spec[self.flag_key] = Categorical(
+                2,
+                shape=(*observation_spec.shape, 1),
+                dtype=torch.bool,
+                device=observation_spec.device,
+            )
+        return observation_spec
+
+    def reset_counters(self) -> None:
+        """Set :attr:`default_action_count` and :attr:`step_count` back to 0."""
+        self.default_action_count = 0
+        self.step_count = 0
+
+    def __repr__(self) -> str:
+        default = None if self._checked_default is None else self._checked_default.tolist()
+        return (
+            f"{type(self).__name__}(default_action={default}, "
+            f"default_action_count={self.default_action_count}, step_count={self.step_count})"
+        )
