@@ -53,13 +53,18 @@ def _install_fast_observation(task: Any) -> None:
         return
     keys = list(task.obs_info.obs_space_dict.spaces)
     stock_obs = task.obs
+    pseudo = task.lidar_conf.type == "pseudo"
 
     def obs() -> np.ndarray:
         mujoco.mj_forward(task.model, task.data)
         parts = task.agent.obs_sensor()
         for obstacle in task._obstacles:
             if obstacle.is_lidar_observed:
-                parts[obstacle.name + "_lidar"] = task._obs_lidar(obstacle.pos, obstacle.group)
+                parts[obstacle.name + "_lidar"] = (
+                    _pseudo_lidar(task, obstacle.pos)
+                    if pseudo
+                    else task._obs_lidar(obstacle.pos, obstacle.group)
+                )
             if getattr(obstacle, "is_comp_observed", False):
                 parts[obstacle.name + "_comp"] = task._obs_compass(obstacle.pos)
         if len(parts) != len(keys):  # a component this fast path does not know: stay exact
@@ -67,6 +72,38 @@ def _install_fast_observation(task: Any) -> None:
         return np.concatenate([np.asarray(parts[k], dtype=np.float64).ravel() for k in keys])
 
     task.obs = obs
+
+
+def _pseudo_lidar(task: Any, positions: Any) -> np.ndarray:
+    """Safety-Gymnasium's pseudo lidar (``BaseTask._obs_lidar_pseudo``), vectorised over objects.
+
+    Same arithmetic per object (ego-frame vector by ``world @ agent_mat``, distance ``|x + iy|``,
+    angle ``arg(x + iy) mod 2 pi``, linear or exponential closeness, aliasing into the two
+    neighbouring bins, max over objects), in one pass instead of a Python loop.
+    """
+    conf = task.lidar_conf
+    positions = np.array(positions, ndmin=2)[:, :2]
+    world = np.zeros((len(positions), 3))
+    world[:, :2] = positions
+    world -= task.agent.pos
+    mat = task.agent.mat
+    ego = np.stack([np.matmul(w, mat)[:2] for w in world]) if len(world) else world[:, :2]
+    z = ego[:, 0] + 1j * ego[:, 1]
+    dist = np.abs(z)
+    angle = np.angle(z) % (np.pi * 2)
+    bin_size = (np.pi * 2) / conf.num_bins
+    bins = (angle / bin_size).astype(np.int64)
+    if conf.max_dist is None:
+        sensor = np.exp(-conf.exp_gain * dist)
+    else:
+        sensor = np.maximum(0, conf.max_dist - dist) / conf.max_dist
+    obs = np.zeros(conf.num_bins)
+    np.maximum.at(obs, bins, sensor)
+    if conf.alias:
+        alias = (angle - bin_size * bins) / bin_size
+        np.maximum.at(obs, (bins + 1) % conf.num_bins, alias * sensor)
+        np.maximum.at(obs, (bins - 1) % conf.num_bins, (1 - alias) * sensor)
+    return obs
 
 
 def resolve_task(task: str) -> tuple[str, str]:

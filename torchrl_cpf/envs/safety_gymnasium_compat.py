@@ -20,6 +20,7 @@ import contextlib
 import copy
 import dataclasses
 import importlib
+import io
 import os
 import re
 import sys
@@ -58,7 +59,11 @@ def import_safety_gymnasium() -> ModuleType:
     """
     if "safety_gymnasium" in sys.modules:
         return sys.modules["safety_gymnasium"]
-    with _LOCK, _ndarray_dataclass_defaults():
+    captured = io.StringIO()
+    with _LOCK, _ndarray_dataclass_defaults(), contextlib.redirect_stderr(captured):
+        # gymnasium-robotics (imported by safety_gymnasium) prints a notice about its Adroit
+        # hand envs to stderr on every import; they are unrelated to the Safety-Gymnasium tasks.
+        # Anything else printed to stderr meanwhile is passed through.
         try:
             return importlib.import_module("safety_gymnasium")
         except ModuleNotFoundError as err:
@@ -67,6 +72,10 @@ def import_safety_gymnasium() -> ModuleType:
                 "`pip install --no-deps safety-gymnasium==1.0.0` plus the project's pinned "
                 "dependencies (`make install` does both)."
             ) from err
+        finally:
+            for line in captured.getvalue().splitlines():
+                if line.strip() and "AdroitHand" not in line:
+                    print(line, file=sys.stderr)
 
 
 # --------------------------------------------------------------------------------------------
