@@ -51,7 +51,7 @@ def main(cfg: DictConfig) -> None:
     info["file"] = str(path)
     png = plot_reward_cost_scatter(
         summary.episode_rewards, summary.episode_costs, path.with_suffix(".png"),
-        title=f"{cfg.task}: {summary.n_episodes} scripted episodes (seed {cfg.seed})",
+        title=f"{cfg.task}: scripted behaviour, seed {cfg.seed}",
     )
     info["scatter_png"] = str(png)
     path.with_suffix(".json").write_text(json.dumps(info, indent=1, default=float))

@@ -634,6 +634,7 @@ def write_dsrl_hdf5(
                     raise TypeError(
                         f"{path}: attribute {attr_name!r}={value!r} cannot be stored in HDF5: {err}"
                     ) from err
+        os.chmod(tmp_name, 0o644)  # mkstemp creates 0600; a dataset/report is for everyone
         os.replace(tmp_name, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):

@@ -1,0 +1,92 @@
+"""Tests of :mod:`torchrl_cpf.evaluation.plots`: valid PNGs, atomic writes, clear errors."""
+from __future__ import annotations
+
+import os
+import struct
+
+import matplotlib
+import pytest
+import torch
+
+from torchrl_cpf.evaluation.plots import (
+    plot_reward_cost_scatter,
+    plot_reward_vs_cost,
+    plot_sensitivity,
+)
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+def assert_png(path) -> tuple[int, int]:
+    data = path.read_bytes()
+    assert data[:8] == PNG_MAGIC
+    assert data[12:16] == b"IHDR" and data[-8:-4] == b"IEND"
+    width, height = struct.unpack(">II", data[16:24])
+    assert width > 100 and height > 100
+    assert sorted(os.listdir(path.parent)) == [path.name]  # no temporary file left
+    return width, height
+
+
+def test_backend_is_agg():
+    assert matplotlib.get_backend().lower() == "agg"
+
+
+def test_scatter_writes_png(tmp_path):
+    path = tmp_path / "new" / "dataset.png"
+    rewards = torch.linspace(0.0, 30.0, 50)
+    out = plot_reward_cost_scatter(rewards, torch.arange(50.0), path, title="PointGoal1",
+                                   cost_limits=[20.0, 40.0])
+    assert out == path
+    assert_png(path)
+
+
+def test_reward_vs_cost_writes_png(tmp_path):
+    pts = [("early", 4.0, 1.0, 12.0, 3.0), ("early", 6.0, 1.0, 25.0, 4.0),
+           ("best", 8.0, 0.5, 18.0, 2.0)]
+    path = plot_reward_vs_cost(pts, 20.0, tmp_path / "fig2.png", markers={"best": "*"})
+    assert_png(path)
+
+
+def test_sensitivity_writes_png_and_overwrites(tmp_path):
+    eps = [0.0, 0.009, 0.018]
+    mean = [[0.2, 0.3, 0.4], [0.1, 0.2, 0.3]]
+    std = [[0.01] * 3, [0.02] * 3]
+    path = tmp_path / "fig3.png"
+    path.write_bytes(b"old")
+    plot_sensitivity(eps, [0.10, 0.15], mean, std, mean, std, path, highlight=0.15)
+    w, h = assert_png(path)
+    assert w > h  # two panels side by side
+
+
+def test_bad_inputs(tmp_path):
+    png = tmp_path / "x.png"
+    with pytest.raises(ValueError, match="episode_rewards is empty"):
+        plot_reward_cost_scatter([], [], png)
+    with pytest.raises(ValueError, match="episode_rewards has 2 entries but episode_costs has 3"):
+        plot_reward_cost_scatter([1.0, 2.0], [0.0, 1.0, 2.0], png)
+    with pytest.raises(ValueError, match="episode_costs has non-finite entries"):
+        plot_reward_cost_scatter([1.0], [float("nan")], png)
+    with pytest.raises(TypeError, match="episode_rewards must be a sequence of numbers"):
+        plot_reward_cost_scatter(["a"], [1.0], png)
+    with pytest.raises(ValueError, match="must end in .png, got .*x.jpg"):
+        plot_reward_cost_scatter([1.0], [1.0], tmp_path / "x.jpg")
+    with pytest.raises(ValueError, match="points must be a non-empty sequence"):
+        plot_reward_vs_cost([], 20.0, png)
+    with pytest.raises(ValueError, match=r"points\[0\] must be \(label"):
+        plot_reward_vs_cost([("a", 1.0, 0.0, 2.0)], 20.0, png)
+    with pytest.raises(TypeError, match=r"points\[0\] label must be a string, got 3"):
+        plot_reward_vs_cost([(3, 1.0, 0.0, 2.0, 0.0)], 20.0, png)
+    with pytest.raises(ValueError, match=r"points\[0\] has a negative std"):
+        plot_reward_vs_cost([("a", 1.0, -1.0, 2.0, 0.0)], 20.0, png)
+    with pytest.raises(ValueError, match="cost_limit must be a finite number, got inf"):
+        plot_reward_vs_cost([("a", 1.0, 0.0, 2.0, 0.0)], float("inf"), png)
+    good = [[0.1, 0.2]]
+    with pytest.raises(ValueError, match="epsilons is empty"):
+        plot_sensitivity([], [0.1], good, good, good, good, png)
+    with pytest.raises(ValueError, match=r"cost_std has shape \(1, 1\), expected \(1, 2\)"):
+        plot_sensitivity([0.0, 0.018], [0.1], good, good, good, [[0.1]], png)
+    with pytest.raises(ValueError, match="reward_std has negative entries"):
+        plot_sensitivity([0.0, 0.018], [0.1], good, [[-0.1, 0.1]], good, good, png)
+    with pytest.raises(ValueError, match="highlight=0.2 is not one of"):
+        plot_sensitivity([0.0, 0.018], [0.1], good, good, good, good, png, highlight=0.2)
+    assert not png.exists()
