@@ -1,0 +1,12 @@
+# BEARL: BEAR with a PID Lagrangian on a cost critic (OSRL).
+name: bearl
+lagrangian: true          # cost critic + PID Lagrangian
+cost_limit: 20.0          # episode cost limit (BEARL only), converted to a per-step threshold
+hidden_sizes: [256, 256]  # actor and critic MLPs
+vae_hidden_size: 400      # behaviour VAE width (latent 2 x action_dim)
+num_qvalue_nets: 4        # critic ensemble size
+gamma: 0.99               # discount
+tau: 0.005                # target soft-update rate
+lr: 1.0e-3                # Adam learning rate (all networks)
+batch_size: 512           # transitions per gradient step
+pid_gains: [0.1, 0.003, 0.001]  # PID Lagrangian (Kp, Ki, Kd), BEARL only

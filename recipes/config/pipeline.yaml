@@ -1,0 +1,52 @@
+# Shared configuration of the pipeline recipes (train_base, train_estimator, calibrate, evaluate,
+# demo). Every stage caches its artefact under artifacts/<stage>/<config hash>/ and skips work
+# already done, so a killed run resumes where it stopped.
+defaults:
+  - base: bear            # bcq | bear | bcql | bearl
+  - profile: cpu          # budgets: demo | cpu | paper
+  - _self_
+
+task: PointGoal1          # PointGoal1 | PointGoal2 | CarGoal1 | CarGoal2
+seed: 0                   # training seed (networks, sampling); datasets have their own seed
+artifacts: artifacts      # root directory of cached stage outputs
+device: cpu               # torch device for training
+threads: 2                # torch intra-op threads
+
+dataset:
+  episodes: 200           # scripted episodes of 1000 steps
+  seed: 0                 # dataset seed
+  workers: 2              # generation processes
+  max_steps: null         # cut episodes shorter (demo); null = 1000
+  path: null              # an existing DSRL HDF5 file to use instead (e.g. DSRL's own)
+  dir: data               # where generated datasets are written
+
+estimator:
+  hidden_sizes: [256, 256]  # MLP of the safety-margin estimator
+  margin: null            # m_h; null = the hazard-entry closeness (3 - 0.2) / 3 of the lidar
+  alpha_bce: 1.0          # alpha_L, weight of the BCE term of L = L_reg + alpha_L L_bce
+  lr: 1.0e-3              # Adam learning rate
+  batch_size: 512         # transitions per gradient step
+  checkpoint_every: 2000  # steps between checkpoints (each evaluated when eval_checkpoints)
+
+calibration:
+  deltas: [0.02, 0.04, 0.08]  # thresholds of the chance constraint
+  epsilon: null           # default-action risk; null = task default (0.018 Point, 0 Car)
+  w_bar_numerator: null   # W_bar = numerator / P_Doff[c=1]; null = task default (0.10 / 0.15)
+  xi: 0.1                 # radius of the conservative ball in logit space
+  chunk_size: 65536       # transitions per chunk when computing margins over the dataset
+
+evaluation:
+  episodes: 20            # evaluation episodes
+  num_envs: 2             # environments stepped together (SerialEnv)
+  exploration: random     # random (sample the filtered policy, as the paper) | deterministic
+  fast_filter: true       # exact fast path of the filter (same distribution as the full grid)
+  seed: 1000              # evaluation seed (env layouts and sampling)
+
+hydra:
+  run:
+    dir: outputs/${hydra:job.name}/${task}/${now:%Y-%m-%d_%H-%M-%S}
+  sweep:
+    dir: multirun/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${hydra:job.num}
+  job:
+    chdir: false

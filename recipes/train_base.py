@@ -1,0 +1,73 @@
+"""Train the base offline policy: BCQ, BEAR, or their Lagrangian versions BCQL, BEARL.
+
+    python recipes/train_base.py base=bear task=PointGoal1 profile=cpu
+    python recipes/train_base.py -m base=bcq,bear,bcql,bearl seed=0,10,20   # a sweep
+
+Resumes from the last checkpoint of the same configuration after a kill; the checkpoint with
+the highest evaluation reward (the paper's rule) is kept as ``best.pt``.
+"""
+from __future__ import annotations
+
+import hydra
+import torch
+from omegaconf import DictConfig
+from torch.utils.tensorboard import SummaryWriter
+from torchrl.objectives import SoftUpdate
+from tqdm.auto import trange
+
+from utils import EXPLORATION, base_spec, ensure_dataset, load_replay_buffer, log_scalars, make_base_loss, make_eval_env, stage_dir
+from torchrl_cpf.envs.task_defaults import task_defaults
+from torchrl_cpf.evaluation.evaluate_policy import evaluate_policy
+from torchrl_cpf.utils.checkpoint_manager import CheckpointManager
+
+
+@hydra.main(config_path="config", config_name="pipeline", version_base="1.3")
+def main(cfg: DictConfig) -> float:
+    torch.manual_seed(cfg.seed)
+    torch.set_num_threads(cfg.threads)
+    defaults = task_defaults(cfg.task)
+    out = stage_dir(cfg, "base", base_spec(cfg))
+    manager = CheckpointManager(out / "checkpoints")
+    buffer = load_replay_buffer(ensure_dataset(cfg), cfg.task, cfg.base.batch_size)
+    loss = make_base_loss(cfg, defaults.obs_dim, defaults.action_dim)
+    optimizer = torch.optim.Adam(loss.parameters(), lr=cfg.base.lr)
+    updater = SoftUpdate(loss, tau=cfg.base.tau)
+    start = 0
+    if (last := manager.latest()) is not None:  # resume after a kill
+        loss.load_state_dict(last["state"]["loss"])
+        optimizer.load_state_dict(last["state"]["optimizer"])
+        torch.set_rng_state(last["state"]["rng"])
+        start = last["step"]
+    writer = SummaryWriter(out / "tensorboard")
+    eval_env = make_eval_env(cfg)
+    for step in trange(start, cfg.profile.base_steps, desc=f"{cfg.base.name} {cfg.task}",
+                       initial=start, total=cfg.profile.base_steps):
+        losses = loss(buffer.sample())
+        total = sum(v for k, v in losses.items() if k.startswith("loss_"))
+        optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        optimizer.step()
+        updater.step()
+        if cfg.base.lagrangian:
+            loss.update_lagrangian(losses["cost_value_estimate"])
+        if step % 100 == 0:
+            log_scalars(writer, "train", dict(losses.items()), step)
+        if (step + 1) % cfg.profile.base_eval_every == 0 or step + 1 == cfg.profile.base_steps:
+            results = evaluate_policy(eval_env, loss.actor, cfg.profile.base_eval_episodes,
+                                      seed=cfg.evaluation.seed, progress=False,
+                                      exploration_type=EXPLORATION[cfg.evaluation.exploration])
+            summary = results.summary(task=cfg.task)
+            log_scalars(writer, "eval", summary, step + 1)
+            state = {"loss": loss.state_dict(), "optimizer": optimizer.state_dict(),
+                     "rng": torch.get_rng_state(), "eval": summary}
+            manager.save(step + 1, state, metric=summary["reward_return"])
+            print(f"step {step + 1}: reward {summary['reward_return']:.2f} "
+                  f"cost {summary['cost_return']:.1f}")
+    eval_env.close()
+    best = manager.best()
+    print(f"best checkpoint: step {best['step']} reward {best['metric']:.2f} ({out})")
+    return float(best["metric"])
+
+
+if __name__ == "__main__":
+    main()
