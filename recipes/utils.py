@@ -131,3 +131,120 @@ def log_scalars(writer: SummaryWriter, prefix: str, values: dict[str, Any], step
             value = value.item()
         if isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value):
             writer.add_scalar(f"{prefix}/{key}", value, step)
+
+
+# ------------------------------------------------------------------------------------ estimator
+def estimator_spec(cfg: DictConfig) -> dict:
+    return {"dataset": dataset_spec(cfg), "estimator": plain(cfg.estimator), "seed": cfg.seed,
+            "task": cfg.task, "steps": cfg.profile.estimator_steps}
+
+
+def make_estimator(cfg: DictConfig):  # noqa: ANN201
+    """A fresh SafetyMarginEstimator on the task's safety components (by layout name)."""
+    from torchrl_cpf.envs.safety_goal_env import SafetyGoalEnv
+    from torchrl_cpf.modules.safety_margin_estimator import (
+        HAZARD_ENTRY_CLOSENESS,
+        SafetyMarginEstimator,
+    )
+
+    defaults = task_defaults(cfg.task)
+    layout = SafetyGoalEnv(cfg.task).layout
+    indices = layout.indices(list(defaults.safety_components))
+    margin = HAZARD_ENTRY_CLOSENESS if cfg.estimator.margin is None else cfg.estimator.margin
+    return SafetyMarginEstimator(defaults.obs_dim, defaults.action_dim, indices, margin,
+                                 hidden_sizes=tuple(cfg.estimator.hidden_sizes))
+
+
+def load_estimator(cfg: DictConfig, which: str = "best"):  # noqa: ANN201
+    """The trained estimator (``best`` = lowest validation loss, or ``latest``)."""
+    from torchrl_cpf.utils.checkpoint_manager import CheckpointManager
+
+    directory = stage_dir(cfg, "estimator", estimator_spec(cfg))
+    manager = CheckpointManager(directory / "checkpoints")
+    record = manager.best() if which == "best" else manager.latest()
+    if record is None:
+        raise FileNotFoundError(
+            f"no trained estimator in {directory}; run recipes/train_estimator.py with the same "
+            "task/dataset/estimator/seed/profile first"
+        )
+    estimator = make_estimator(cfg)
+    estimator.load_state_dict(record["state"]["estimator"])
+    return estimator, record
+
+
+def calibration_parameters(cfg: DictConfig) -> tuple[float, float]:
+    """(epsilon, W_bar numerator): the config's, or the task's defaults from the paper."""
+    defaults = task_defaults(cfg.task)
+    eps = defaults.epsilon if cfg.calibration.epsilon is None else cfg.calibration.epsilon
+    num = (defaults.w_bar_numerator if cfg.calibration.w_bar_numerator is None
+           else cfg.calibration.w_bar_numerator)
+    return float(eps), float(num)
+
+
+def make_calibrator(cfg: DictConfig, estimator, buffer):  # noqa: ANN001, ANN201
+    from torchrl_cpf.objectives.posterior_calibrator import PosteriorCalibrator
+
+    epsilon, numerator = calibration_parameters(cfg)
+    return PosteriorCalibrator(estimator, buffer, epsilon=epsilon, w_bar_numerator=numerator,
+                               xi=cfg.calibration.xi, chunk_size=cfg.calibration.chunk_size)
+
+
+# ------------------------------------------------------------------------------------ filter
+def make_filtered_policy(cfg: DictConfig, base_loss, estimator):  # noqa: ANN001, ANN201
+    """The deployed policy of eq. (3): the base policy filtered by the calibrated estimator."""
+    from tensordict.nn import TensorDictSequential
+
+    from torchrl_cpf.modules.cpf_filter import CPFFilter
+    from torchrl_cpf.modules.gaussian_grid_candidates import GaussianGridCandidates
+    from torchrl_cpf.modules.latent_grid_candidates import LatentGridCandidates
+
+    action_dim = task_defaults(cfg.task).action_dim
+    if cfg.base.name in ("bear", "bearl"):
+        candidates = GaussianGridCandidates(action_dim)
+        return TensorDictSequential(
+            base_loss.actor, CPFFilter(candidates, estimator, fast=cfg.evaluation.fast_filter)
+        )
+    candidates = LatentGridCandidates(base_loss.actor)  # reads the observation only
+    return CPFFilter(candidates, estimator, fast=cfg.evaluation.fast_filter)
+
+
+def make_filtered_env(cfg: DictConfig, seed: int | None = None) -> EnvBase:
+    """The evaluation env with the task's default action swapped in where the filter is empty."""
+    from torchrl_cpf.envs.default_action_transform import DefaultActionTransform
+
+    env = make_eval_env(cfg, seed=seed)
+    return env.append_transform(
+        DefaultActionTransform(task_defaults(cfg.task).default_action_tensor())
+    )
+
+
+def deltas(cfg: DictConfig) -> list[float]:
+    """``[cfg.delta]`` when given on the command line, else ``calibration.deltas``."""
+    return [float(cfg.delta)] if cfg.delta is not None else [float(d) for d in cfg.calibration.deltas]
+
+
+def calibration_spec(cfg: DictConfig) -> dict:
+    epsilon, numerator = calibration_parameters(cfg)
+    return {"estimator": estimator_spec(cfg), "epsilon": epsilon, "w_bar_numerator": numerator,
+            "xi": cfg.calibration.xi}
+
+
+def calibrated_biases(cfg: DictConfig, estimator) -> dict[float, dict]:  # noqa: ANN001
+    """Certificates (as dicts) for every delta, computed once and cached by config hash."""
+    from dataclasses import asdict
+
+    directory = stage_dir(cfg, "calibration", calibration_spec(cfg))
+    cache = directory / "certificates.json"
+    known = {float(k): v for k, v in json.loads(cache.read_text()).items()} if cache.exists() else {}
+    missing = [d for d in deltas(cfg) if d not in known]
+    if missing:
+        buffer = read_dsrl_hdf5(ensure_dataset(cfg), task=cfg.task)
+        calibrator = make_calibrator(cfg, estimator, buffer)
+        for delta in missing:
+            cert = calibrator.calibrate(delta)
+            known[delta] = {k: (v.tolist() if isinstance(v, torch.Tensor) else v)
+                            for k, v in asdict(cert).items()}
+        tmp = cache.with_suffix(".tmp")
+        tmp.write_text(json.dumps({str(k): v for k, v in known.items()}, indent=1, default=float))
+        tmp.replace(cache)
+    return {d: known[d] for d in deltas(cfg)}

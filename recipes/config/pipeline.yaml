@@ -8,6 +8,7 @@ defaults:
 
 task: PointGoal1          # PointGoal1 | PointGoal2 | CarGoal1 | CarGoal2
 seed: 0                   # training seed (networks, sampling); datasets have their own seed
+delta: null               # one threshold for calibrate/evaluate; null = calibration.deltas
 artifacts: artifacts      # root directory of cached stage outputs
 device: cpu               # torch device for training
 threads: 2                # torch intra-op threads

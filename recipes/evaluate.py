@@ -1,0 +1,88 @@
+"""Evaluate the filtered policy (and the unfiltered base) for each delta.
+
+    python recipes/evaluate.py base=bear task=PointGoal1 delta=0.02
+
+Reward and cost returns over ``evaluation.episodes`` episodes, DSRL-normalised reward,
+normalised cost C / (1000 delta), whether the constraint holds, the accepted-candidate fraction
+and the infeasible-state fraction. Rows go to ``artifacts/evaluation/<hash>/rows.json`` (cached:
+a finished (method, delta) is not run again) and are printed as a table.
+"""
+from __future__ import annotations
+
+import json
+
+import hydra
+import torch
+from omegaconf import DictConfig
+from torch.utils.tensorboard import SummaryWriter
+
+from utils import (EXPLORATION, base_spec, calibrated_biases, deltas, estimator_spec, load_base,
+                   load_estimator, log_scalars, make_eval_env, make_filtered_env,
+                   make_filtered_policy, plain, stage_dir)
+from torchrl_cpf.evaluation.evaluate_policy import evaluate_policy
+from torchrl_cpf.evaluation.results_table import config_hash, git_commit
+
+
+def evaluation_rows(cfg: DictConfig) -> list[dict]:
+    spec = {"base": base_spec(cfg), "estimator": estimator_spec(cfg),
+            "evaluation": plain(cfg.evaluation), "calibration": plain(cfg.calibration)}
+    out = stage_dir(cfg, "evaluation", spec)
+    cache = out / "rows.json"
+    rows = json.loads(cache.read_text()) if cache.exists() else []
+    done = {(r["method"], r["delta"]) for r in rows}
+    base_loss, _ = load_base(cfg)
+    estimator, _ = load_estimator(cfg)
+    writer = SummaryWriter(out / "tensorboard")
+    exploration = EXPLORATION[cfg.evaluation.exploration]
+    common = {"task": cfg.task, "seed": cfg.seed, "git_commit": git_commit(),
+              "config_hash": config_hash(spec)}
+    method = cfg.base.name.upper()
+    for delta, cert in calibrated_biases(cfg, estimator).items():
+        for name, filtered in ((method, False), (f"{method}+CPF(PT)", True)):
+            if (name, delta) in done:
+                continue
+            if filtered:
+                estimator.calibration_bias.fill_(cert["bias"])
+                env, policy = make_filtered_env(cfg), make_filtered_policy(cfg, base_loss, estimator)
+            else:
+                env, policy = make_eval_env(cfg), base_loss.actor
+            results = evaluate_policy(env, policy, cfg.evaluation.episodes,
+                                      seed=cfg.evaluation.seed, exploration_type=exploration,
+                                      progress=True)
+            env.close()
+            summary = results.summary(task=cfg.task, delta=delta)
+            row = {**common, **summary, "method": name, "delta": delta,
+                   "bias": cert["bias"] if filtered else None,
+                   "bound": cert["bound"] if filtered else None}
+            rows.append(row)
+            log_scalars(writer, f"{name}/delta_{delta}", summary, 0)
+            tmp = cache.with_suffix(".tmp")
+            tmp.write_text(json.dumps(rows, indent=1, default=float))
+            tmp.replace(cache)
+    return [r for r in rows if r["delta"] in deltas(cfg)]
+
+
+def format_rows(rows: list[dict]) -> str:
+    head = ("| method | 1000·δ | reward | cost | norm. reward | norm. cost | satisfied | "
+            "accepted | infeasible |\n|---|---|---|---|---|---|---|---|---|")
+    lines = [head]
+    for r in rows:
+        def f(key: str, fmt: str = "{:.2f}") -> str:
+            return "-" if r.get(key) is None else fmt.format(r[key])
+        lines.append(
+            f"| {r['method']} | {1000 * r['delta']:g} | {f('reward_return')} ± {f('reward_return_std')} "
+            f"| {f('cost_return')} ± {f('cost_return_std')} | {f('normalized_reward', '{:.3f}')} "
+            f"| {f('normalized_cost', '{:.3f}')} | {r['satisfied']} | "
+            f"{f('accepted_fraction', '{:.3f}')} | {f('infeasible_fraction', '{:.3f}')} |"
+        )
+    return "\n".join(lines)
+
+
+@hydra.main(config_path="config", config_name="pipeline", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    torch.set_num_threads(cfg.threads)
+    print(format_rows(evaluation_rows(cfg)))
+
+
+if __name__ == "__main__":
+    main()
