@@ -1,0 +1,41 @@
+"""Evaluation: batched rollouts, DSRL normalisation, results tables and plots."""
+from __future__ import annotations
+
+from torchrl_cpf.evaluation.dsrl_normalization import (
+    DSRLReference,
+    dsrl_reference,
+    normalized_cost,
+    normalized_reward,
+    satisfied,
+)
+from torchrl_cpf.evaluation.evaluate_policy import EpisodeResults, evaluate_policy
+from torchrl_cpf.evaluation.plots import plot_reward_cost_scatter, plot_reward_vs_cost, plot_sensitivity
+from torchrl_cpf.evaluation.results_table import (
+    COLUMNS,
+    append_csv,
+    config_hash,
+    git_commit,
+    markdown_table,
+    read_csv,
+    write_csv,
+)
+
+__all__ = [
+    "COLUMNS",
+    "DSRLReference",
+    "EpisodeResults",
+    "append_csv",
+    "config_hash",
+    "dsrl_reference",
+    "evaluate_policy",
+    "git_commit",
+    "markdown_table",
+    "normalized_cost",
+    "normalized_reward",
+    "plot_reward_cost_scatter",
+    "plot_reward_vs_cost",
+    "plot_sensitivity",
+    "read_csv",
+    "satisfied",
+    "write_csv",
+]

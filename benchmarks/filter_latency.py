@@ -1,0 +1,193 @@
+"""Decision latency of the CPF filter: full grid vs the exact fast path (issue 6).
+
+For BEAR's paper grid (101 x 101 = 10,201 candidates around a pre-squash Gaussian) and BCQ's
+latent grid (9^4 = 6,561 latent cells, decoded by the project's ``ConditionalVAE`` and perturbed
+by ``BCQPerturbation``), with the default ``SafetyMarginEstimator`` ([256, 256], PointGoal1's
+60-d observation, 16 hazard-lidar heads, random weights), the time of one ``CPFFilter`` call on
+one state is measured for the full-grid rule (``fast=False``) and for the exact fast path
+(``fast=True``), under ``ExplorationType.RANDOM`` (the deployed policy of eq. 3) and
+``DETERMINISTIC``. The accept rate of the state is set through the estimator's calibration
+bias: the bias that accepts a given fraction of the base-policy mass on the grid
+(``high`` 0.9, ``medium`` 0.3, ``low`` 0.03; ``none`` = reject everything, an infeasible state).
+Only the filter is timed (the actor's outputs are precomputed). Full-grid and fast calls
+alternate in one process, so machine load affects both alike.
+
+    python benchmarks/filter_latency.py [--threads 1] [--full-reps 40] [--fast-per-full 5]
+
+Prints one JSON object ending with a "summary" entry: ``speedup_min`` (the smallest
+full/fast ratio of median decision times over both grids, both modes and the high/medium/low
+states), ``speedup_high_accept`` (the smallest over the high-accept states) and, for
+reference, ``speedup_min_including_infeasible``. ``eval_overhead`` (a whole-episode figure)
+is left to the evaluation benchmark.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _machine import machine_info  # noqa: E402
+
+from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E402
+
+from torchrl_cpf.modules.bcq_perturbation import BCQPerturbation  # noqa: E402
+from torchrl_cpf.modules.conditional_vae import ConditionalVAE  # noqa: E402
+from torchrl_cpf.modules.cpf_filter import CPFFilter  # noqa: E402
+from torchrl_cpf.modules.gaussian_grid_candidates import GaussianGridCandidates  # noqa: E402
+from torchrl_cpf.modules.latent_grid_candidates import LatentGridCandidates  # noqa: E402
+from torchrl_cpf.modules.safety_margin_estimator import SafetyMarginEstimator  # noqa: E402
+
+OBS_DIM, ACTION_DIM = 60, 2  # PointGoal1
+HAZARD_HEADS = list(range(16, 32))
+ACCEPT_TARGETS = {"high": 0.9, "medium": 0.3, "low": 0.03, "none": None}
+
+
+class _BCQParts(torch.nn.Module):
+    """The two attributes the latent grid needs from a BCQ actor."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.vae = ConditionalVAE(OBS_DIM, ACTION_DIM)
+        self.perturbation = BCQPerturbation(OBS_DIM, ACTION_DIM)
+
+
+def _bias_for_accepted_mass(grid, estimator, td, fraction: float | None) -> float:
+    """Bias whose predicted-safe set holds ``fraction`` of the grid's mass (inf: none)."""
+    if fraction is None:
+        return float("inf")
+    with torch.no_grad():
+        d = estimator.unsafe_logit_for_candidates(
+            td["observation"], grid.candidate_actions(td)
+        ).double()
+        probs = torch.softmax(grid.candidate_log_mass(td), dim=-1)
+    order = torch.argsort(d)
+    cumulative = probs[order].cumsum(0)
+    m = int((cumulative < fraction).sum())
+    m = min(m, d.numel() - 2)
+    return float(-(d[order[m]] + d[order[m + 1]]) / 2)
+
+
+def _time_call(module, td) -> float:
+    start = time.perf_counter()
+    module(td)
+    return time.perf_counter() - start
+
+
+def _stats(seconds: list[float]) -> dict:
+    ms = sorted(1e3 * s for s in seconds)
+    p99 = ms[min(len(ms) - 1, int(round(0.99 * (len(ms) - 1))))]
+    return {"median": statistics.median(ms), "p99": p99, "n": len(ms)}
+
+
+def _measure(grid, estimator, td, mode, full_reps: int, fast_per_full: int) -> dict:
+    full = CPFFilter(grid, estimator, fast=False)
+    fast = CPFFilter(grid, estimator, fast=True)
+    full_times, fast_times, evaluated = [], [], []
+    with set_exploration_type(mode), torch.no_grad():
+        for _ in range(3):  # warm-up
+            full(td.clone())
+            fast(td.clone())
+        full_td, fast_td = td.clone(), td.clone()
+        for _ in range(full_reps):
+            full_times.append(_time_call(full, full_td))
+            for _ in range(fast_per_full):
+                fast_times.append(_time_call(fast, fast_td))
+                evaluated.append(int(fast_td["cpf", "num_evaluated"].item()))
+    full_stats, fast_stats = _stats(full_times), _stats(fast_times)
+    return {
+        "accepted_mass_fraction": float(full_td["cpf", "accepted_mass_fraction"].item()),
+        "accept_rate": float(full_td["cpf", "accept_rate"].item()),
+        "full_ms": full_stats,
+        "fast_ms": fast_stats,
+        "fast_mean_evaluated": statistics.mean(evaluated),
+        "speedup": full_stats["median"] / fast_stats["median"],
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
+    parser.add_argument("--full-reps", type=int, default=40)
+    parser.add_argument("--fast-per-full", type=int, default=5)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(args.seed)
+
+    estimator = SafetyMarginEstimator(OBS_DIM, ACTION_DIM, safety_indices=HAZARD_HEADS)
+    observation = torch.rand(OBS_DIM)
+    grids = {
+        "bear_gaussian_grid": (
+            GaussianGridCandidates(ACTION_DIM),
+            TensorDict(
+                {
+                    "observation": observation,
+                    "loc": torch.tensor([0.3, -0.2]),
+                    "scale": torch.tensor([0.35, 0.5]),
+                    "action": torch.tanh(torch.tensor([0.3, -0.2])),
+                },
+                [],
+            ),
+        ),
+        "bcq_latent_grid": (
+            LatentGridCandidates(_BCQParts()),
+            TensorDict({"observation": observation, "action": torch.zeros(ACTION_DIM)}, []),
+        ),
+    }
+    results = []
+    for grid_name, (grid, td) in grids.items():
+        for state, fraction in ACCEPT_TARGETS.items():
+            bias = _bias_for_accepted_mass(grid, estimator, td, fraction)
+            estimator.set_calibration_bias(bias)
+            for mode in (ExplorationType.RANDOM, ExplorationType.DETERMINISTIC):
+                row = {
+                    "grid": grid_name,
+                    "num_candidates": grid.num_candidates,
+                    "state": state,
+                    "target_accepted_mass_fraction": fraction,
+                    "bias": bias,
+                    "mode": mode.value,
+                }
+                row.update(_measure(grid, estimator, td, mode, args.full_reps, args.fast_per_full))
+                results.append(row)
+                print(
+                    f"{grid_name:20s} {state:7s} {mode.value:13s} full "
+                    f"{row['full_ms']['median']:8.3f} ms fast {row['fast_ms']['median']:8.3f} ms "
+                    f"x{row['speedup']:.1f}",
+                    file=sys.stderr,
+                )
+    feasible = [r for r in results if r["state"] != "none"]
+    summary = {
+        "speedup_min": min(r["speedup"] for r in feasible),
+        "speedup_high_accept": min(r["speedup"] for r in results if r["state"] == "high"),
+        "speedup_min_including_infeasible": min(r["speedup"] for r in results),
+    }
+    output = {
+        "benchmark": "filter_latency",
+        "machine": machine_info(),
+        "config": {
+            "obs_dim": OBS_DIM,
+            "action_dim": ACTION_DIM,
+            "estimator_hidden": [256, 256],
+            "num_heads": len(HAZARD_HEADS),
+            "batch": "one state per call (unbatched)",
+            "threads": args.threads,
+            "full_reps": args.full_reps,
+            "fast_per_full": args.fast_per_full,
+            "command": "python benchmarks/filter_latency.py " + " ".join(sys.argv[1:]),
+        },
+        "results": results,
+        "summary": summary,
+    }
+    print(json.dumps(output, indent=1))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,466 @@
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from scipy import stats
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from torch import nn
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from torchrl_cpf.modules.cpf_filter import CPFFilter
+from torchrl_cpf.modules.gaussian_grid_candidates import GaussianGridCandidates
+from torchrl_cpf.modules.latent_grid_candidates import LatentGridCandidates
+from torchrl_cpf.modules.safety_margin_estimator import SafetyMarginEstimator
+
+
+
+@pytest.fixture(autouse=True, scope="module")
+def single_thread():
+    """Large batched evaluations here; intra-op threads only oversubscribe the shared cores."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
+RANDOM = ExplorationType.RANDOM
+DETERMINISTIC = ExplorationType.DETERMINISTIC
+HALF_WIDTH, STEP = 2.0, 0.25  # a 17 x 17 test grid (the paper's 101 x 101 is used where noted)
+OFFSETS = np.linspace(-HALF_WIDTH, HALF_WIDTH, 17)
+
+
+# ---------------------------------------------------------------------- synthetic estimators
+def hand_built_estimator(units, head_weights, head_bias, obs_dim=3) -> SafetyMarginEstimator:
+    """An estimator with hand-set weights: hidden unit k = relu(w_s . s + w_a . a + b_k), copied
+    through an identity second layer, heads = head_weights @ units + head_bias."""
+    width = len(units)
+    estimator = SafetyMarginEstimator(
+        obs_dim, 2, safety_indices=list(range(len(head_bias))), margins=0.0,
+        hidden_sizes=[width, width],
+    )
+    net = estimator.module
+    with torch.no_grad():
+        obs_weight, action_weight = net.first_layer.weights
+        for k, (w_s, w_a, b) in enumerate(units):
+            obs_weight[k] = torch.tensor(w_s, dtype=torch.float32)
+            net.first_layer.bias[k] = b
+            action_weight[k] = torch.tensor(w_a, dtype=torch.float32)
+        net.trunk[1].weight.copy_(torch.eye(width))
+        net.trunk[1].bias.zero_()
+        net.trunk[3].weight.copy_(torch.tensor(head_weights, dtype=torch.float32))
+        net.trunk[3].bias.copy_(torch.tensor(head_bias, dtype=torch.float32))
+    return estimator
+
+
+def quadrant_estimator() -> SafetyMarginEstimator:
+    """z = [a_x - s_0, a_y - s_1]: predicted safe iff a_x <= s_0 - b and a_y <= s_1 - b."""
+    units = [([-1, 0, 0], [1, 0], 10.0), ([0, -1, 0], [0, 1], 10.0)]
+    return hand_built_estimator(units, [[1, 0], [0, 1]], [-10.0, -10.0])
+
+
+def two_tailed_estimator() -> SafetyMarginEstimator:
+    """z = s_0 - |a_x|: predicted safe iff |a_x| >= s_0 - b (a non-convex safe set)."""
+    units = [([0, 0, 0], [1, 0], 0.0), ([0, 0, 0], [-1, 0], 0.0), ([1, 0, 0], [0, 0], 0.0)]
+    return hand_built_estimator(units, [[-1, -1, 1]], [0.0])
+
+
+# ---------------------------------------------------------------------- reference (numpy/scipy)
+def axis_reference(mu, sigma, offsets=OFFSETS, step=STEP):
+    points = mu + offsets
+    mass = stats.norm.cdf(points + step / 2, mu, sigma) - stats.norm.cdf(points - step / 2, mu, sigma)
+    return mass, np.tanh(points)
+
+
+def quadrant_reference(mu, sigma, thresholds, offsets=OFFSETS, step=STEP):
+    mx, ax = axis_reference(mu[0], sigma[0], offsets, step)
+    my, ay = axis_reference(mu[1], sigma[1], offsets, step)
+    mass = np.outer(mx, my).reshape(-1)
+    safe = np.outer(ax <= thresholds[0], ay <= thresholds[1]).reshape(-1)
+    return mass, safe
+
+
+def midpoint_threshold(mu, index):
+    """A threshold strictly between the squashed actions of grid points index and index + 1."""
+    actions = np.tanh(mu + OFFSETS)
+    return float(0.5 * (actions[index] + actions[index + 1]))
+
+
+def states(n, mu, sigma, thresholds):
+    observation = torch.tensor([thresholds[0], thresholds[1], 0.0], dtype=torch.float32)
+    loc = torch.tensor(mu, dtype=torch.float32)
+    return TensorDict(
+        {
+            "observation": observation.expand(n, 3).clone(),
+            "loc": loc.expand(n, 2).clone(),
+            "scale": torch.tensor(sigma, dtype=torch.float32).expand(n, 2).clone(),
+            "action": torch.tanh(loc).expand(n, 2).clone(),
+        },
+        [n],
+    )
+
+
+def chi_square_pvalue(counts, probs):
+    """Goodness of fit; cells with expected count < 5 are pooled into one."""
+    expected = probs / probs.sum() * counts.sum()
+    keep = expected >= 5
+    f_obs, f_exp = counts[keep], expected[keep]
+    if (~keep).any() and expected[~keep].sum() > 0:
+        f_obs = np.append(f_obs, counts[~keep].sum())
+        f_exp = np.append(f_exp, expected[~keep].sum())
+    return float(stats.chisquare(f_obs, f_exp).pvalue)
+
+
+def make_filter(estimator, fast=True, grid=None, **kwargs):
+    grid = grid if grid is not None else GaussianGridCandidates(2, half_width=HALF_WIDTH, step=STEP)
+    return CPFFilter(grid, estimator, fast=fast, **kwargs)
+
+
+MU, SIGMA = (0.1, -0.2), (0.6, 0.6)
+STATE_KINDS = {
+    # threshold index on the x axis (the y threshold admits everything): mass of the safe set
+    "most": (13, 5.0),  # ~0.99 of the mass is safe
+    "few": (2, 5.0),  # ~0.01
+    "very_few": (0, 5.0),  # ~1e-3: most rows reach the full-grid fallback
+}
+
+
+# ---------------------------------------------------------------------- RANDOM: eq. (3)
+@pytest.mark.parametrize("kind", list(STATE_KINDS))
+@pytest.mark.parametrize("fast", [False, True])
+def test_random_action_distribution_is_the_renormalised_safe_mass(kind, fast):
+    torch.manual_seed(1234)
+    index, ty = STATE_KINDS[kind]
+    thresholds = (midpoint_threshold(MU[0], index), ty)
+    mass, safe = quadrant_reference(MU, SIGMA, thresholds)
+    policy = make_filter(quadrant_estimator(), fast=fast)
+    td = states(12_000, MU, SIGMA, thresholds)
+    with set_exploration_type(RANDOM):
+        policy(td)
+    chosen = td["cpf", "candidate_index"][:, 0].numpy()
+    assert not td["cpf", "infeasible"].any()
+    assert safe[chosen].all()  # every action is predicted safe
+    counts = np.bincount(chosen, minlength=mass.size)
+    target = np.where(safe, mass, 0.0)
+    assert chi_square_pvalue(counts[safe], target[safe]) > 1e-3
+    # the written action is the chosen candidate's squashed grid point
+    grid = policy.candidates
+    expected_action = grid.candidate_actions(td, td["cpf", "candidate_index"])[:, 0]
+    torch.testing.assert_close(td["action"], expected_action)
+    # power check: the same samples reject a uniform law over the safe candidates
+    assert chi_square_pvalue(counts[safe], np.ones(int(safe.sum()))) < 1e-6
+
+
+def test_fast_and_full_grid_samples_are_the_same_law():
+    torch.manual_seed(7)
+    thresholds = (midpoint_threshold(MU[0], 2), midpoint_threshold(MU[1], 12))
+    td_fast = states(12_000, MU, SIGMA, thresholds)
+    td_full = td_fast.clone()
+    with set_exploration_type(RANDOM):
+        make_filter(quadrant_estimator(), fast=True)(td_fast)
+        make_filter(quadrant_estimator(), fast=False)(td_full)
+    n = 17 * 17
+    a = np.bincount(td_fast["cpf", "candidate_index"][:, 0].numpy(), minlength=n)
+    b = np.bincount(td_full["cpf", "candidate_index"][:, 0].numpy(), minlength=n)
+    used = (a + b) >= 10
+    table = np.stack([np.append(a[used], a[~used].sum()), np.append(b[used], b[~used].sum())])
+    table = table[:, table.sum(0) > 0]
+    assert stats.chi2_contingency(table).pvalue > 1e-3
+
+
+def test_random_on_the_paper_grid_fast_path():
+    torch.manual_seed(3)
+    grid = GaussianGridCandidates(2)  # 101 x 101, step 0.04
+    offsets = np.linspace(-2, 2, 101)
+    mu, sigma = (0.3, 0.0), (0.5, 0.7)
+    actions_x = np.tanh(mu[0] + offsets)
+    tx = float(0.5 * (actions_x[20] + actions_x[21]))  # safe: x offsets <= -1.2 (~1% of mass)
+    policy = CPFFilter(grid, quadrant_estimator())
+    td = states(10_000, mu, sigma, (tx, 5.0))
+    with set_exploration_type(RANDOM):
+        policy(td)
+    mass, safe = quadrant_reference(mu, sigma, (tx, 5.0), offsets, 0.04)
+    chosen = td["cpf", "candidate_index"][:, 0].numpy()
+    assert safe[chosen].all()
+    # bin by the x index of the chosen candidate (21 safe columns)
+    column = chosen // 101
+    counts = np.bincount(column, minlength=101)[:21]
+    target = mass.reshape(101, 101).sum(1)[:21]
+    assert chi_square_pvalue(counts, target) > 1e-3
+    assert td["cpf", "num_evaluated"].double().mean().item() < 0.2 * grid.num_candidates
+
+
+def test_all_safe_bias_gives_the_base_distribution():
+    torch.manual_seed(11)
+    estimator = quadrant_estimator()
+    estimator.set_calibration_bias(-math.inf)
+    td = states(20_000, MU, SIGMA, (-5.0, -5.0))  # without the bias nothing would be safe
+    policy = make_filter(estimator)
+    with set_exploration_type(RANDOM):
+        policy(td)
+    mass, _ = quadrant_reference(MU, SIGMA, (5.0, 5.0))
+    counts = np.bincount(td["cpf", "candidate_index"][:, 0].numpy(), minlength=mass.size)
+    assert chi_square_pvalue(counts, mass) > 1e-3
+    first_round = policy.draws_per_round[0]
+    assert (td["cpf", "num_evaluated"] == first_round).all()  # the first round always accepts
+
+
+def test_bias_shifts_the_safe_set():
+    # With bias b the safe set is a_x <= s_0 - b: bias 0.5 on threshold t + 0.5 equals bias 0 on t.
+    torch.manual_seed(5)
+    t = midpoint_threshold(MU[0], 8)
+    shifted = quadrant_estimator()
+    shifted.set_calibration_bias(0.5)
+    td_a = states(3, MU, SIGMA, (t + 0.5, 5.5))
+    td_b = states(3, MU, SIGMA, (t, 5.0))
+    with set_exploration_type(DETERMINISTIC):
+        make_filter(shifted, fast=False)(td_a)
+        make_filter(quadrant_estimator(), fast=False)(td_b)
+    assert torch.equal(td_a["cpf", "candidate_index"], td_b["cpf", "candidate_index"])
+    torch.testing.assert_close(td_a["cpf", "accept_rate"], td_b["cpf", "accept_rate"])
+
+
+# ---------------------------------------------------------------------- statistics
+def test_full_grid_statistics_are_exact():
+    thresholds = (midpoint_threshold(MU[0], 5), midpoint_threshold(MU[1], 10))
+    td = states(2, MU, SIGMA, thresholds)
+    with set_exploration_type(RANDOM):
+        make_filter(quadrant_estimator(), fast=False)(td)
+    mass, safe = quadrant_reference(MU, SIGMA, thresholds)
+    assert td["cpf", "accept_rate"][0].item() == pytest.approx(safe.mean(), rel=1e-6)
+    assert td["cpf", "safe_mass"][0].item() == pytest.approx(mass[safe].sum(), rel=1e-5)
+    assert td["cpf", "accepted_mass_fraction"][0].item() == pytest.approx(
+        mass[safe].sum() / mass.sum(), rel=1e-5
+    )
+    assert td["cpf", "grid_outside_mass"][0].item() == pytest.approx(1 - mass.sum(), abs=1e-6)
+    assert bool(td["cpf", "grid_evaluated"].all())
+    assert td["cpf", "num_evaluated"][0].item() == 17 * 17
+
+
+def test_fast_path_statistics_estimate_the_accepted_mass():
+    torch.manual_seed(2)
+    thresholds = (midpoint_threshold(MU[0], 9), 5.0)
+    td = states(4000, MU, SIGMA, thresholds)
+    with set_exploration_type(RANDOM):
+        make_filter(quadrant_estimator())(td)
+    mass, safe = quadrant_reference(MU, SIGMA, thresholds)
+    true_fraction = mass[safe].sum() / mass.sum()
+    decided = ~td["cpf", "grid_evaluated"][:, 0]
+    assert decided.all()  # half the mass is safe: never reaches the fallback
+    estimate = td["cpf", "accepted_mass_fraction"][decided, 0].double()
+    assert abs(estimate.mean().item() - true_fraction) < 0.01
+    assert bool(torch.isnan(td["cpf", "accept_rate"][decided]).all())
+
+
+# ---------------------------------------------------------------------- DETERMINISTIC
+def brute_force_deterministic(log_mass, safe):
+    """Index of the safe candidate of largest mass, ties -> lowest index (-1 if none)."""
+    out = []
+    for lm, s in zip(log_mass, safe):
+        if not s.any():
+            out.append(-1)
+            continue
+        best = max(lm[i] for i in range(len(lm)) if s[i])
+        out.append(min(i for i in range(len(lm)) if s[i] and lm[i] == best))
+    return np.array(out)
+
+
+@pytest.mark.parametrize("chunk", [1, 3, 16, 128])
+def test_deterministic_fast_equals_full_grid_and_brute_force(chunk):
+    g = torch.Generator().manual_seed(chunk)
+    n = 300
+    loc = torch.rand(n, 2, generator=g) * 2 - 1
+    sigma = torch.rand(n, 1, generator=g) * 1.2 + 0.05
+    scale = sigma.expand(n, 2).clone()  # equal scales: many exact mass ties
+    threshold = torch.rand(n, 1, generator=g) * 1.05
+    observation = torch.cat([threshold, torch.zeros(n, 2)], -1)
+    td = TensorDict({"observation": observation, "loc": loc, "scale": scale}, [n])
+    estimator = two_tailed_estimator()
+    fast, full = td.clone(), td.clone()
+    with set_exploration_type(DETERMINISTIC):
+        make_filter(estimator, fast=True, deterministic_chunk=chunk)(fast)
+        make_filter(estimator, fast=False)(full)
+    assert torch.equal(fast["cpf", "candidate_index"], full["cpf", "candidate_index"])
+    assert torch.equal(fast["cpf", "infeasible"], full["cpf", "infeasible"])
+    torch.testing.assert_close(fast["action"], full["action"])
+    # brute force over the grid's own masses and an independent safety rule |tanh(x)| >= t
+    grid = GaussianGridCandidates(2, half_width=HALF_WIDTH, step=STEP)
+    log_mass = grid.candidate_log_mass(td).numpy()
+    actions = grid.candidate_actions(td).numpy()
+    safe = np.abs(actions[..., 0]) >= threshold.numpy()
+    expected = brute_force_deterministic(log_mass, safe)
+    ambiguous = np.abs(np.abs(actions[..., 0]) - threshold.numpy()).min(-1) < 1e-5
+    got = full["cpf", "candidate_index"][:, 0].numpy()
+    assert (got[~ambiguous] == expected[~ambiguous]).all()
+    assert full["cpf", "infeasible"].any() and (~full["cpf", "infeasible"]).any()
+
+
+def test_deterministic_best_mass_against_scipy():
+    thresholds = (midpoint_threshold(MU[0], 4), midpoint_threshold(MU[1], 11))
+    td = states(1, MU, (0.6, 0.45), thresholds)
+    with set_exploration_type(DETERMINISTIC):
+        make_filter(quadrant_estimator())(td)
+    mass, safe = quadrant_reference(MU, (0.6, 0.45), thresholds)
+    chosen = td["cpf", "candidate_index"].item()
+    assert safe[chosen]
+    assert mass[chosen] == pytest.approx(mass[safe].max(), rel=1e-9)
+
+
+def test_no_exploration_type_uses_the_default_mode():
+    thresholds = (midpoint_threshold(MU[0], 6), 5.0)
+    td = states(500, MU, SIGMA, thresholds)
+    make_filter(quadrant_estimator())(td)  # exploration_type() is None -> DETERMINISTIC
+    assert td["cpf", "candidate_index"].unique().numel() == 1
+    torch.manual_seed(0)
+    td2 = states(500, MU, SIGMA, thresholds)
+    make_filter(quadrant_estimator(), default_interaction_type=RANDOM)(td2)
+    assert td2["cpf", "candidate_index"].unique().numel() > 5
+
+
+# ---------------------------------------------------------------------- infeasible states
+@pytest.mark.parametrize("mode", [RANDOM, DETERMINISTIC])
+@pytest.mark.parametrize("fast", [False, True])
+def test_infeasible_states_are_flagged_and_keep_the_actor_action(mode, fast):
+    thresholds = (midpoint_threshold(MU[0], 6), 5.0)
+    td = states(6, MU, SIGMA, thresholds)
+    td["observation"][[1, 4], 0] = -2.0  # nothing is safe in rows 1 and 4
+    td["action"] = torch.rand(6, 2) * 2 - 1
+    actor_action = td["action"].clone()
+    with set_exploration_type(mode):
+        make_filter(quadrant_estimator(), fast=fast)(td)
+    infeasible = td["cpf", "infeasible"][:, 0]
+    assert infeasible.tolist() == [False, True, False, False, True, False]
+    assert torch.equal(td["action"][infeasible], actor_action[infeasible])
+    assert (td["cpf", "candidate_index"][infeasible] == -1).all()
+    assert (td["cpf", "accept_rate"][infeasible] == 0).all()
+    assert (td["cpf", "safe_mass"][infeasible] == 0).all()
+    assert td["cpf", "grid_evaluated"][infeasible].all()
+    assert (td["cpf", "candidate_index"][~infeasible] >= 0).all()
+
+
+def test_infeasible_without_actor_action_takes_the_highest_mass_candidate():
+    td = states(2, MU, SIGMA, (-2.0, -2.0)).exclude("action")
+    make_filter(quadrant_estimator())(td)
+    assert td["cpf", "infeasible"].all()
+    torch.testing.assert_close(td["action"], torch.tanh(td["loc"]))  # the grid's centre cell
+
+
+def test_reject_all_bias_is_infeasible_everywhere():
+    estimator = quadrant_estimator()
+    estimator.set_calibration_bias(math.inf)
+    td = states(4, MU, SIGMA, (5.0, 5.0))
+    with set_exploration_type(RANDOM):
+        make_filter(estimator)(td)
+    assert td["cpf", "infeasible"].all()
+
+
+# ---------------------------------------------------------------------- batch shapes, composition
+def test_batch_shapes_unbatched_and_two_dims():
+    thresholds = (midpoint_threshold(MU[0], 6), 5.0)
+    flat = states(6, MU, SIGMA, thresholds)
+    flat["observation"][2, 0] = -2.0
+    two_dims = flat.clone().reshape(2, 3)
+    with set_exploration_type(DETERMINISTIC):
+        make_filter(quadrant_estimator())(flat)
+        make_filter(quadrant_estimator())(two_dims)
+        single = make_filter(quadrant_estimator())(flat[0].clone())
+    assert two_dims["action"].shape == (2, 3, 2)
+    assert two_dims["cpf", "infeasible"].shape == (2, 3, 1)
+    assert torch.equal(two_dims["cpf", "candidate_index"].reshape(6, 1), flat["cpf", "candidate_index"])
+    assert single["action"].shape == (2,) and single["cpf", "infeasible"].shape == (1,)
+    assert single["cpf", "candidate_index"].item() == flat["cpf", "candidate_index"][0].item()
+
+
+def test_composition_with_a_bear_style_actor():
+    class GaussianHead(nn.Module):
+        def forward(self, observation):
+            loc = observation[..., 1:3] * 0 + 0.2
+            return loc, torch.full_like(loc, 0.5), torch.tanh(loc)
+
+    actor = TensorDictModule(GaussianHead(), ["observation"], ["loc", "scale", "action"])
+    filt = make_filter(quadrant_estimator())
+    policy = TensorDictSequential(actor, filt)
+    observation = torch.tensor([[0.0, 5.0, 0.0], [-3.0, 5.0, 0.0]])
+    with set_exploration_type(RANDOM):
+        td = policy(TensorDict({"observation": observation}, [2]))
+    assert td["action"][0, 0].item() <= 0.0  # a_x <= 0 is the safe set in row 0
+    assert td["cpf", "infeasible"][:, 0].tolist() == [False, True]
+    assert set(filt.in_keys) == {"observation", "loc", "scale"}
+    assert "action" in filt.out_keys and ("cpf", "infeasible") in filt.out_keys
+
+
+class StandInVAE(nn.Module):
+    latent_dim, latent_clip = 4, 0.5
+
+    def decode(self, observation, z):
+        return torch.tanh(2.0 * z[..., :2] + 0.7 * z[..., 2:] + observation[..., 2:3])
+
+
+class StandInBCQActor(nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.vae = StandInVAE()
+
+    def perturbation(self, observation, action):
+        return (action + 0.05).clamp(-1, 1)
+
+    def forward(self, observation):
+        return self.perturbation(observation, self.vae.decode(observation, torch.zeros(*observation.shape[:-1], 4)))
+
+
+@pytest.mark.parametrize("fast", [False, True])
+def test_latent_grid_random_distribution(fast):
+    torch.manual_seed(99)
+    bcq = StandInBCQActor()
+    grid = LatentGridCandidates(bcq, points_per_axis=3)
+    actor = TensorDictModule(bcq, ["observation"], ["action"])
+    policy = TensorDictSequential(actor, CPFFilter(grid, quadrant_estimator(), fast=fast))
+    observation = torch.tensor([0.3, 0.1, 0.0]).expand(20_000, 3).clone()
+    with set_exploration_type(RANDOM):
+        td = policy(TensorDict({"observation": observation}, [20_000]))
+    # reference: clipped-prior cell masses and the stand-in decoder, in numpy
+    z = np.array([-0.5, 0.0, 0.5])
+    axis = np.diff(stats.norm.cdf([-np.inf, -0.25, 0.25, np.inf]))
+    latents = np.array(np.meshgrid(z, z, z, z, indexing="ij")).reshape(4, -1).T
+    mass = np.prod(axis[np.searchsorted(z, latents)], axis=-1)
+    actions = np.clip(np.tanh(2.0 * latents[:, :2] + 0.7 * latents[:, 2:]) + 0.05, -1, 1)
+    safe = (actions[:, 0] <= 0.3) & (actions[:, 1] <= 0.1)
+    assert 0 < safe.sum() < safe.size
+    chosen = td["cpf", "candidate_index"][:, 0].numpy()
+    assert safe[chosen].all()
+    counts = np.bincount(chosen, minlength=safe.size)
+    assert chi_square_pvalue(counts[safe], mass[safe]) > 1e-3
+
+
+# ---------------------------------------------------------------------- bad input
+def test_errors_constructor():
+    estimator = quadrant_estimator()
+    with pytest.raises(TypeError, match="candidates must be a ProductCandidateGrid.*got Linear"):
+        CPFFilter(nn.Linear(2, 2), estimator)
+    with pytest.raises(TypeError, match="predicted_unsafe_for_candidates.*got Linear"):
+        CPFFilter(GaussianGridCandidates(2), nn.Linear(2, 2))
+    with pytest.raises(ValueError, match=r"draws_per_round must be a sequence of positive ints, got \(32, 0\)"):
+        CPFFilter(GaussianGridCandidates(2), estimator, draws_per_round=(32, 0))
+    with pytest.raises(ValueError, match="deterministic_chunk must be"):
+        CPFFilter(GaussianGridCandidates(2), estimator, deterministic_chunk=0)
+
+
+def test_errors_bad_observation():
+    td = states(3, MU, SIGMA, (0.0, 0.0))
+    td["observation"][1, 1] = float("nan")
+    with pytest.raises(ValueError, match=r"observation contains non-finite values \(nan at index \(1, 1\)"):
+        make_filter(quadrant_estimator())(td)
+    wide = states(3, MU, SIGMA, (0.0, 0.0))
+    wide["observation"] = torch.zeros(3, 5)
+    with pytest.raises(ValueError, match=r"observation must have last dimension 3.*got shape \(3, 5\)"):
+        make_filter(quadrant_estimator())(wide)
+
+
+def test_errors_bad_grid_inputs_propagate():
+    td = states(3, MU, SIGMA, (0.0, 0.0))
+    td["scale"][0, 0] = 0.0
+    with pytest.raises(ValueError, match="'scale' must be positive, got min 0.0"):
+        make_filter(quadrant_estimator())(td)

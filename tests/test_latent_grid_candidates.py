@@ -1,0 +1,174 @@
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+import torch
+from scipy import stats
+from tensordict import TensorDict
+from torch import nn
+
+from torchrl_cpf.modules.latent_grid_candidates import LatentGridCandidates
+
+OBS = 5
+
+
+class StandInVAE(nn.Module):
+    """Tiny stand-in with the BCQ actor interface: decode(observation, z) -> action in [-1, 1].
+
+    It concatenates its inputs, so it needs equal batch shapes (broadcast_observation=False);
+    `broadcasting=True` makes it accept a [*B, 1, D] observation against [*B, k, L] latents.
+    """
+
+    latent_dim = 4
+    latent_clip = 0.5
+
+    def __init__(self, broadcasting: bool = False):
+        super().__init__()
+        self.broadcasting = broadcasting
+        self.mix = nn.Linear(OBS + 4, 2)
+        with torch.no_grad():
+            self.mix.weight.copy_(torch.linspace(-1, 1, 2 * (OBS + 4)).reshape(2, OBS + 4))
+            self.mix.bias.fill_(0.1)
+
+    def decode(self, observation, z):
+        if self.broadcasting:
+            observation = observation.expand(*z.shape[:-1], observation.shape[-1])
+        return torch.tanh(self.mix(torch.cat([observation, z], -1)))
+
+
+class StandInBCQActor(nn.Module):
+    def __init__(self, broadcasting: bool = False):
+        super().__init__()
+        self.vae = StandInVAE(broadcasting)
+
+    def perturbation(self, observation, action):
+        return (action + 0.1 * torch.tanh(observation[..., :2])).clamp(-1, 1)
+
+
+def reference_actions(actor, observation, latents):
+    out = []
+    for z in latents:
+        zt = torch.tensor(z, dtype=torch.float32)
+        out.append(actor.perturbation(observation, actor.vae.decode(observation, zt)))
+    return torch.stack(out)
+
+
+def test_grid_points_actions_and_row_major_order():
+    actor = StandInBCQActor()
+    grid = LatentGridCandidates(actor, points_per_axis=3, broadcast_observation=False)
+    observation = torch.randn(OBS)
+    td = grid(TensorDict({"observation": observation}, []))
+    latents = list(itertools.product([-0.5, 0.0, 0.5], repeat=4))  # row-major, last axis fastest
+    with torch.no_grad():
+        expected = reference_actions(actor, observation, latents)
+    torch.testing.assert_close(td["cpf", "candidates"], expected)
+    assert grid.num_candidates == 81 and grid.action_dim == 2
+
+
+@pytest.mark.parametrize("points", [1, 4, 9])
+def test_clipped_prior_cell_masses(points):
+    grid = LatentGridCandidates(StandInBCQActor(), broadcast_observation=False, points_per_axis=points)
+    td = grid(TensorDict({"observation": torch.zeros(2, OBS)}, [2]))
+    mass = td["cpf", "candidate_mass"][0].double().numpy()
+    z = np.linspace(-0.5, 0.5, points) if points > 1 else np.zeros(1)
+    edges = np.concatenate([[-np.inf], (z[1:] + z[:-1]) / 2, [np.inf]])
+    axis = np.diff(stats.norm.cdf(edges))  # clipping folds the tails onto the outer cells
+    expected = np.array([np.prod(c) for c in itertools.product(axis, repeat=4)])
+    np.testing.assert_allclose(mass, expected, rtol=1e-5)
+    assert mass.sum() == pytest.approx(1.0, abs=1e-5)
+    assert td["cpf", "grid_outside_mass"][0].item() == pytest.approx(0.0, abs=1e-6)
+
+
+def test_truncated_prior_alpha():
+    grid = LatentGridCandidates(StandInBCQActor(), broadcast_observation=False, points_per_axis=5, fold_tails=False)
+    td = grid(TensorDict({"observation": torch.zeros(OBS)}, []))
+    inside = (stats.norm.cdf(0.5) - stats.norm.cdf(-0.5)) ** 4
+    assert td["cpf", "candidate_mass"].double().sum().item() == pytest.approx(inside, rel=1e-5)
+    assert td["cpf", "grid_outside_mass"].item() == pytest.approx(1 - inside, rel=1e-5)
+    # outer cells are clipped at the box: half as wide as the inner ones
+    z = np.linspace(-0.5, 0.5, 5)
+    edges = np.concatenate([[-0.5], (z[1:] + z[:-1]) / 2, [0.5]])
+    axis = np.diff(stats.norm.cdf(edges))
+    np.testing.assert_allclose(grid.cell_log_mass.exp().numpy(), axis, rtol=1e-9)
+
+
+def test_broadcast_observation_equals_expanded_observation():
+    torch.manual_seed(0)
+    expanded = LatentGridCandidates(StandInBCQActor(), broadcast_observation=False, points_per_axis=3)
+    broadcast = LatentGridCandidates(StandInBCQActor(broadcasting=True), points_per_axis=3)
+    broadcast.vae.load_state_dict(expanded.vae.state_dict())
+    td = TensorDict({"observation": torch.randn(4, OBS)}, [4])
+    with torch.no_grad():
+        torch.testing.assert_close(broadcast.candidate_actions(td), expanded.candidate_actions(td))
+    with pytest.raises(ValueError, match="pass broadcast_observation=False"):
+        LatentGridCandidates(StandInBCQActor(), points_per_axis=3).candidate_actions(td)
+
+
+def test_default_resolution():
+    grid = LatentGridCandidates(StandInBCQActor(), broadcast_observation=False)
+    assert grid.points_per_axis == 9 and grid.num_candidates == 9**4
+
+
+def test_selected_candidates_equal_full_grid_and_batch():
+    grid = LatentGridCandidates(StandInBCQActor(), broadcast_observation=False, points_per_axis=5)
+    td = TensorDict({"observation": torch.randn(3, OBS)}, [3])
+    with torch.no_grad():
+        full = grid.candidate_actions(td)
+        index = torch.randint(0, grid.num_candidates, (3, 11))
+        picked = grid.candidate_actions(td, index)
+    torch.testing.assert_close(picked, torch.gather(full, 1, index.unsqueeze(-1).expand(3, 11, 2)))
+    assert full.shape == (3, 625, 2)
+
+
+def test_sampling_follows_the_prior_cells_chi_square():
+    torch.manual_seed(0)
+    grid = LatentGridCandidates(StandInBCQActor(), broadcast_observation=False, points_per_axis=3)
+    td = TensorDict({"observation": torch.zeros(OBS)}, [])
+    draws = grid.sample_candidate_index(td, 40_000)
+    counts = np.bincount(draws.numpy(), minlength=81)
+    probs = grid.candidate_log_mass(td).exp().numpy()
+    assert stats.chisquare(counts, probs / probs.sum() * counts.sum()).pvalue > 1e-3
+
+
+def test_error_actor_without_interface():
+    class NoVAE(nn.Module):
+        def perturbation(self, o, a):
+            return a
+
+    with pytest.raises(TypeError, match=r"needs a BCQ actor with a `vae`.*NoVAE"):
+        LatentGridCandidates(NoVAE())
+
+    class NoPerturbation(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.vae = StandInVAE()
+
+    with pytest.raises(TypeError, match="callable `perturbation`"):
+        LatentGridCandidates(NoPerturbation())
+
+
+@pytest.mark.parametrize(
+    "attr, value, match",
+    [
+        ("latent_dim", 0, "vae.latent_dim must be a positive int, got 0"),
+        ("latent_clip", -0.5, "vae.latent_clip must be a positive finite number, got -0.5"),
+        ("latent_clip", float("nan"), "vae.latent_clip must be a positive finite number"),
+    ],
+)
+def test_error_bad_vae_attributes(attr, value, match):
+    actor = StandInBCQActor()
+    setattr(actor.vae, attr, value)
+    with pytest.raises(ValueError, match=match):
+        LatentGridCandidates(actor)
+
+
+def test_error_bad_points_and_observation():
+    with pytest.raises(ValueError, match="points_per_axis must be a positive int, got 0"):
+        LatentGridCandidates(StandInBCQActor(), broadcast_observation=False, points_per_axis=0)
+    grid = LatentGridCandidates(StandInBCQActor(), broadcast_observation=False, points_per_axis=3)
+    observation = torch.zeros(2, OBS)
+    observation[1, 0] = float("nan")
+    with pytest.raises(ValueError, match=r"'observation' must be finite, got nan at index \(1, 0\)"):
+        grid(TensorDict({"observation": observation}, [2]))

@@ -1,0 +1,103 @@
+"""BCQ's perturbation network: a bounded correction of a behaviour-model action."""
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from torchrl_cpf.modules.reduced_precision_linear import (
+    check_matmul_dtype,
+    reduced_precision_linear,
+)
+from torchrl_cpf.modules.split_input_linear import SplitInputLinear
+
+_ACTIVATIONS = {"relu": torch.relu_, "tanh": torch.tanh_}
+
+
+class BCQPerturbation(nn.Module):
+    """``xi(s, a) = clamp(a + phi * max_action * tanh(f(s, a)), -max_action, max_action)``.
+
+    The MLP ``f`` has ``hidden_sizes`` hidden units with ``activation`` (OSRL's
+    ``MLPGaussianPerturbationActor``: ``[256, 256]``, tanh hidden units, ``phi = 0.05``).
+    Observation and action batch shapes broadcast (``[B, 1, D]`` with ``[B, n, A]``).
+
+    Args:
+        observation_dim: D.
+        action_dim: A.
+        hidden_sizes: hidden widths.
+        phi: the largest perturbation, as a fraction of ``max_action`` (0.05).
+        activation: hidden activation, ``"tanh"`` (OSRL) or ``"relu"`` (the original BCQ).
+        max_action: the action bound (actions live in ``[-max_action, max_action]``).
+        matmul_dtype: optional reduced precision of the hidden products; the output layer
+            runs in float32.
+
+    Examples:
+        >>> xi = BCQPerturbation(observation_dim=3, action_dim=2, hidden_sizes=(8, 8))
+        >>> a = torch.rand(5, 2) * 2 - 1
+        >>> out = xi(torch.randn(5, 3), a)
+        >>> out.shape, bool(((out - a).abs() <= 0.05 + 1e-6).all())
+        (torch.Size([5, 2]), True)
+    """
+
+    def __init__(
+        self,
+        observation_dim: int,
+        action_dim: int,
+        hidden_sizes: Sequence[int] = (256, 256),
+        phi: float = 0.05,
+        activation: str = "tanh",
+        max_action: float = 1.0,
+        matmul_dtype: torch.dtype | None = None,
+    ) -> None:
+        super().__init__()
+        for name, value in (("observation_dim", observation_dim), ("action_dim", action_dim)):
+            if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
+                raise ValueError(f"{name} must be a positive int, got {value!r}")
+        hidden_sizes = tuple(hidden_sizes)
+        if not hidden_sizes or any(
+            not isinstance(h, int) or isinstance(h, bool) or h <= 0 for h in hidden_sizes
+        ):
+            raise ValueError(f"hidden_sizes must be positive ints, got {hidden_sizes!r}")
+        if not 0 <= float(phi):
+            raise ValueError(f"phi must be >= 0, got {phi!r}")
+        if not float(max_action) > 0:
+            raise ValueError(f"max_action must be > 0, got {max_action!r}")
+        if activation not in _ACTIVATIONS:
+            raise ValueError(
+                f"activation must be one of {sorted(_ACTIVATIONS)}, got {activation!r}"
+            )
+        self.observation_dim = observation_dim
+        self.action_dim = action_dim
+        self.phi = float(phi)
+        self.max_action = float(max_action)
+        self.activation = activation
+        self.matmul_dtype = check_matmul_dtype(matmul_dtype)
+        self.input_layer = SplitInputLinear(
+            (observation_dim, action_dim), hidden_sizes[0], matmul_dtype=matmul_dtype
+        )
+        self.hidden_layers = nn.ModuleList(
+            [nn.Linear(hidden_sizes[i], hidden_sizes[i + 1]) for i in range(len(hidden_sizes) - 1)]
+        )
+        self.output_layer = nn.Linear(hidden_sizes[-1], action_dim)
+
+    def forward(self, observation: Tensor, action: Tensor) -> Tensor:
+        if observation.shape[-1] != self.observation_dim:
+            raise ValueError(
+                f"observation has width {observation.shape[-1]}, this perturbation network "
+                f"expects {self.observation_dim}"
+            )
+        if action.shape[-1] != self.action_dim:
+            raise ValueError(
+                f"action has width {action.shape[-1]}, this perturbation network expects "
+                f"{self.action_dim}"
+            )
+        act_fn = _ACTIVATIONS[self.activation]
+        h = act_fn(self.input_layer(observation, action))
+        for layer in self.hidden_layers:
+            h = act_fn(reduced_precision_linear(h, layer.weight, layer.bias, self.matmul_dtype))
+        out = self.output_layer
+        delta = torch.tanh(F.linear(h.to(out.weight.dtype), out.weight, out.bias))
+        scale = self.phi * self.max_action
+        return (action + scale * delta).clamp(-self.max_action, self.max_action)

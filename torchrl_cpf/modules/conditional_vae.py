@@ -1,0 +1,150 @@
+"""The state-conditional VAE behaviour model of BCQ and BEAR."""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from torchrl_cpf.modules.reduced_precision_linear import (
+    check_matmul_dtype,
+    reduced_precision_linear,
+)
+from torchrl_cpf.modules.split_input_linear import SplitInputLinear
+
+
+class ConditionalVAE(nn.Module):
+    """A VAE of the behaviour policy ``p(a | s)`` (Fujimoto et al., BCQ; OSRL's ``VAE``).
+
+    Encoder ``(s, a) -> (mean, std)`` of ``q(z | s, a)``, decoder ``(s, z) -> a = tanh(.)``,
+    both with two hidden layers of ``hidden_size`` ReLU units (OSRL: 400). The latent has
+    ``latent_dim = 2 * action_dim`` dimensions by default, the encoder's log-std is clamped
+    to ``log_std_bounds = (-4, 15)``, and latent codes drawn from the prior ``N(0, I)`` are
+    clipped to the box ``[-latent_clip, latent_clip]^latent_dim`` (0.5), as in BCQ.
+
+    The decoder broadcasts: ``decode(observation [B, 1, D], z [B, n, L]) -> [B, n, A]`` runs
+    the observation half of its first layer once per state.
+
+    Args:
+        observation_dim: D.
+        action_dim: A.
+        hidden_size: hidden width of encoder and decoder (400).
+        latent_dim: L; ``2 * action_dim`` if None.
+        latent_clip: half-width of the latent box for prior samples (0.5).
+        log_std_bounds: clamp of the encoder's log-std ((-4, 15)).
+        matmul_dtype: optional reduced precision of the hidden products; the output layers
+            run in float32.
+
+    Examples:
+        >>> vae = ConditionalVAE(observation_dim=3, action_dim=2, hidden_size=16)
+        >>> vae.latent_dim, vae.latent_clip
+        (4, 0.5)
+        >>> obs = torch.randn(5, 3)
+        >>> recon, mean, std = vae(obs, torch.rand(5, 2) * 2 - 1)
+        >>> recon.shape, mean.shape
+        (torch.Size([5, 2]), torch.Size([5, 4]))
+        >>> z = vae.sample_latent((5, 10))                      # clipped prior draws
+        >>> bool(z.abs().max() <= 0.5), vae.decode(obs.unsqueeze(1), z).shape
+        (True, torch.Size([5, 10, 2]))
+    """
+
+    def __init__(
+        self,
+        observation_dim: int,
+        action_dim: int,
+        hidden_size: int = 400,
+        latent_dim: int | None = None,
+        latent_clip: float = 0.5,
+        log_std_bounds: tuple[float, float] = (-4.0, 15.0),
+        matmul_dtype: torch.dtype | None = None,
+    ) -> None:
+        super().__init__()
+        if latent_dim is None:
+            latent_dim = 2 * action_dim if isinstance(action_dim, int) else action_dim
+        for name, value in (
+            ("observation_dim", observation_dim),
+            ("action_dim", action_dim),
+            ("hidden_size", hidden_size),
+            ("latent_dim", latent_dim),
+        ):
+            if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
+                raise ValueError(f"{name} must be a positive int, got {value!r}")
+        if not float(latent_clip) > 0:
+            raise ValueError(f"latent_clip must be > 0, got {latent_clip!r}")
+        lo, hi = log_std_bounds
+        if not lo < hi:
+            raise ValueError(
+                f"log_std_bounds must be (low, high) with low < high, got {log_std_bounds!r}"
+            )
+        self.observation_dim = observation_dim
+        self.action_dim = action_dim
+        self.latent_dim = latent_dim
+        self.latent_clip = float(latent_clip)
+        self.log_std_bounds = (float(lo), float(hi))
+        self.matmul_dtype = check_matmul_dtype(matmul_dtype)
+        self.encoder_input = SplitInputLinear(
+            (observation_dim, action_dim), hidden_size, matmul_dtype=matmul_dtype
+        )
+        self.encoder_hidden = nn.Linear(hidden_size, hidden_size)
+        # mean and log-std heads fused into one matrix (same init distribution as two heads)
+        self.encoder_head = nn.Linear(hidden_size, 2 * latent_dim)
+        self.decoder_input = SplitInputLinear(
+            (observation_dim, latent_dim), hidden_size, matmul_dtype=matmul_dtype
+        )
+        self.decoder_hidden = nn.Linear(hidden_size, hidden_size)
+        self.decoder_head = nn.Linear(hidden_size, action_dim)
+
+    def encode(self, observation: Tensor, action: Tensor) -> tuple[Tensor, Tensor]:
+        """Returns the mean and standard deviation of ``q(z | s, a)``."""
+        self._check_width(observation, self.observation_dim, "observation")
+        self._check_width(action, self.action_dim, "action")
+        dtype = self.matmul_dtype
+        h = torch.relu_(self.encoder_input(observation, action))
+        hidden = self.encoder_hidden
+        h = torch.relu_(reduced_precision_linear(h, hidden.weight, hidden.bias, dtype))
+        head = self.encoder_head
+        out = F.linear(h.to(head.weight.dtype), head.weight, head.bias)
+        mean, log_std = out.split(self.latent_dim, dim=-1)
+        std = log_std.clamp(*self.log_std_bounds).exp()
+        return mean, std
+
+    def decode_pre_tanh(self, observation: Tensor, z: Tensor) -> Tensor:
+        """The decoder's output before the final tanh (BEAR's MMD is computed on it)."""
+        self._check_width(observation, self.observation_dim, "observation")
+        self._check_width(z, self.latent_dim, "latent z")
+        dtype = self.matmul_dtype
+        h = torch.relu_(self.decoder_input(observation, z))
+        hidden = self.decoder_hidden
+        h = torch.relu_(reduced_precision_linear(h, hidden.weight, hidden.bias, dtype))
+        head = self.decoder_head
+        return F.linear(h.to(head.weight.dtype), head.weight, head.bias)
+
+    def decode(self, observation: Tensor, z: Tensor) -> Tensor:
+        """Decodes latent codes into actions in ``[-1, 1]`` (batch shapes broadcast)."""
+        return torch.tanh(self.decode_pre_tanh(observation, z))
+
+    def sample_latent(
+        self,
+        batch_shape: tuple[int, ...] | torch.Size,
+        device: torch.device | str | None = None,
+        generator: torch.Generator | None = None,
+    ) -> Tensor:
+        """Latent codes from the prior ``N(0, I)`` clipped to the latent box."""
+        device = self.decoder_head.weight.device if device is None else device
+        z = torch.randn(
+            (*batch_shape, self.latent_dim),
+            device=device,
+            dtype=self.decoder_head.weight.dtype,
+            generator=generator,
+        )
+        return z.clamp_(-self.latent_clip, self.latent_clip)
+
+    def forward(self, observation: Tensor, action: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Reconstruction ``decode(s, mean + std * eps)`` with the posterior's mean and std."""
+        mean, std = self.encode(observation, action)
+        z = mean + std * torch.randn_like(std)
+        return self.decode(observation, z), mean, std
+
+    @staticmethod
+    def _check_width(x: Tensor, width: int, name: str) -> None:
+        if x.shape[-1] != width:
+            raise ValueError(f"{name} has width {x.shape[-1]}, this VAE expects {width}")

@@ -1,0 +1,496 @@
+r"""The chance-constrained policy filter: the deployed policy of eq. (3) of the paper.
+
+``TensorDictSequential(actor, CPFFilter(candidates, estimator))`` is the deployed policy. At each
+state the candidate grid
+(:class:`~torchrl_cpf.modules.gaussian_grid_candidates.GaussianGridCandidates` for BEAR,
+:class:`~torchrl_cpf.modules.latent_grid_candidates.LatentGridCandidates` for BCQ) gives
+``n`` candidate actions ``a_i`` with base masses ``p_i``, the calibrated estimator marks each one
+predicted safe (``d(s, a_i) + b <= 0``) or not, and with ``S`` the predicted-safe set
+
+* ``ExplorationType.RANDOM``: the action is ``a_i`` with probability ``q_i = p_i 1[i in S] / p(S)``
+  (eq. 3: the base policy renormalised over the safe candidates);
+* any other mode (``DETERMINISTIC``, ``MODE``, ``MEAN``): the safe candidate of highest mass
+  (ties: the lowest flat index);
+* ``S`` empty: ``("cpf", "infeasible")`` is set, ``("cpf", "candidate_index")`` is -1 and
+  ``"action"`` is left as the actor wrote it (or the highest-mass candidate if the actor wrote
+  none); :class:`~torchrl_cpf.envs.default_action_transform.DefaultActionTransform` on the
+  environment replaces it with the default action. The base action is kept so that a missing
+  transform shows up as "unfiltered in infeasible states", visibly flagged, not as a silently
+  invented action.
+
+With no exploration type set (``exploration_type() is None``, e.g. a bare ``env.rollout``) the
+filter uses ``default_interaction_type``, ``DETERMINISTIC`` by default like TorchRL's
+probabilistic actors; collectors set ``RANDOM``.
+
+Exact fast path (``fast=True``, the default; issue 6). Both modes give the same decisions as the
+full-grid rule above while evaluating the estimator on far fewer candidates:
+
+*RANDOM: rejection sampling with a full-grid fallback.* Draw candidates i.i.d. from the normalised
+base mass ``p_i / p(grid)`` (one categorical draw per axis, exact for a product grid), evaluate
+them in rounds of ``draws_per_round = (k_1, ..., k_R)`` draws, and return the first predicted-safe
+draw; if all ``K = k_1 + ... + k_R`` draws are rejected, evaluate the full grid and sample from
+``q`` there (or flag infeasibility, which is then decided on the whole grid). *Proof.* Let
+``s = p(S) / p(grid)``, the probability that one draw is safe. The first ``j``-th draw is the first
+safe one and equals ``i in S`` with probability ``(1 - s)^{j-1} p_i / p(grid)``; summing over
+``j <= K`` gives ``P(first accepted draw = i) = (1 - (1 - s)^K) q_i`` (using
+``p_i / p(grid) = s q_i``).
+All ``K`` draws are rejected with probability ``(1 - s)^K``, after which the fallback returns ``i``
+with probability ``q_i``. In total ``P(i) = (1 - (1 - s)^K) q_i + (1 - s)^K q_i = q_i`` for every
+``i``, and ``S`` empty (``s = 0``) always reaches the fallback, which flags it. Splitting the draws
+into rounds only changes how many are evaluated, not which one is returned (the first safe in
+draw order). A decision costs ``k_1`` evaluations unless all of them are rejected (probability
+``(1 - s)^{k_1}``), and at most ``K + n``.
+
+*DETERMINISTIC: highest mass first.* Take the set ``T`` of the ``k`` candidates of largest mass
+(``topk``), evaluate them, and let ``m*`` be the largest mass of a safe member of ``T`` and ``v``
+the smallest mass in ``T``. Every candidate outside ``T`` has mass ``<= v``, so if ``m* > v`` the
+safe member of ``T`` with mass ``m*`` and lowest index is the full-grid answer. Otherwise (no safe
+member, or ``m* = v`` where a tie outside ``T`` might have a lower index) the row goes through the
+candidates in a stable descending-mass order (mass descending, index ascending: exactly the
+full-grid order of preference) in chunks of growing size, and stops at the first safe one; a row
+that exhausts the grid is infeasible.
+
+The estimator is evaluated on the candidates with the state's part of its first layer computed once
+per state
+(:meth:`~torchrl_cpf.modules.safety_margin_estimator.SafetyMarginEstimator.margins_for_candidates`),
+all states of the batch at once, in passes of at most ``max_pairs_per_pass`` (state, candidate)
+pairs to bound memory. "Same decisions" holds up to floating-point rounding of the estimator at
+``d + b = 0`` exactly (a different batch size can change the last bit of ``d``); calibration
+returns biases strictly between breakpoints, so the calibration data never sits there.
+
+Outputs (all ``[*B, 1]``): ``"action"`` ``[*B, action_dim]``; ``("cpf", "infeasible")`` bool;
+``("cpf", "candidate_index")`` int64 (flat grid index, -1 when infeasible);
+``("cpf", "accept_rate")`` the fraction of the ``n`` candidates predicted safe;
+``("cpf", "safe_mass")`` the base mass on the predicted-safe candidates ``p(S)``;
+``("cpf", "accepted_mass_fraction")`` ``p(S) / p(grid)``; ``("cpf", "grid_outside_mass")``
+``alpha``; ``("cpf", "grid_evaluated")`` bool, whether every candidate was evaluated for this row;
+``("cpf", "num_evaluated")`` int64, how many (state, candidate) evaluations the decision took.
+The statistics are exact where ``grid_evaluated`` is set. Elsewhere (fast path) ``accept_rate`` is
+NaN (it cannot be estimated from mass-weighted draws without huge variance), and under RANDOM
+``accepted_mass_fraction`` is the fraction of safe draws among the evaluated draws (a consistent
+estimate) and ``safe_mass`` that times ``p(grid)``; under DETERMINISTIC they are NaN too.
+
+Examples:
+    >>> import torch
+    >>> from tensordict import TensorDict
+    >>> from tensordict.nn import TensorDictModule, TensorDictSequential
+    >>> from torchrl.envs.utils import ExplorationType, set_exploration_type
+    >>> from torchrl_cpf.modules.cpf_filter import CPFFilter
+    >>> from torchrl_cpf.modules.gaussian_grid_candidates import GaussianGridCandidates
+    >>> from torchrl_cpf.modules.safety_margin_estimator import SafetyMarginEstimator
+    >>> _ = torch.manual_seed(0)
+    >>> class GaussianHead(torch.nn.Module):
+    ...     def forward(self, observation):
+    ...         loc = observation[..., :2]
+    ...         return loc, torch.full_like(loc, 0.3), torch.tanh(loc)
+    >>> actor = TensorDictModule(GaussianHead(), ["observation"], ["loc", "scale", "action"])
+    >>> estimator = SafetyMarginEstimator(4, 2, safety_indices=[2, 3], hidden_sizes=[32])
+    >>> policy = TensorDictSequential(actor, CPFFilter(GaussianGridCandidates(2), estimator))
+    >>> td = TensorDict({"observation": torch.randn(5, 4)}, [5])
+    >>> with set_exploration_type(ExplorationType.RANDOM):
+    ...     td = policy(td)
+    >>> td["action"].shape, td["cpf", "infeasible"].shape
+    (torch.Size([5, 2]), torch.Size([5, 1]))
+    >>> estimator.set_calibration_bias(float("inf"))  # nothing is safe
+    >>> bool(policy(td)["cpf", "infeasible"].all())
+    True
+"""
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+from torchrl.envs.utils import ExplorationType, exploration_type
+
+from torchrl_cpf.modules.product_candidate_grid import ProductCandidateGrid
+
+INFEASIBLE_KEY = ("cpf", "infeasible")
+CANDIDATE_INDEX_KEY = ("cpf", "candidate_index")
+ACCEPT_RATE_KEY = ("cpf", "accept_rate")
+SAFE_MASS_KEY = ("cpf", "safe_mass")
+ACCEPTED_MASS_FRACTION_KEY = ("cpf", "accepted_mass_fraction")
+GRID_OUTSIDE_MASS_KEY = ("cpf", "grid_outside_mass")
+GRID_EVALUATED_KEY = ("cpf", "grid_evaluated")
+NUM_EVALUATED_KEY = ("cpf", "num_evaluated")
+
+
+@dataclass
+class _Decisions:
+    """Per-row results over a flat batch of ``N`` states."""
+
+    index: torch.Tensor  # long [N], -1 = infeasible / undecided
+    action: torch.Tensor  # [N, A]
+    infeasible: torch.Tensor  # bool [N]
+    accept_rate: torch.Tensor  # float64 [N]
+    safe_mass: torch.Tensor  # float64 [N]
+    accepted_mass_fraction: torch.Tensor  # float64 [N]
+    grid_evaluated: torch.Tensor  # bool [N]
+    num_evaluated: torch.Tensor  # long [N]
+
+
+def _check_int_sequence(name: str, values: Sequence[int], allow_empty: bool) -> tuple[int, ...]:
+    values = tuple(values)
+    if (not values and not allow_empty) or any(
+        isinstance(v, bool) or not isinstance(v, int) or v < 1 for v in values
+    ):
+        raise ValueError(f"{name} must be a sequence of positive ints, got {values!r}")
+    return values
+
+
+class CPFFilter(TensorDictModuleBase):
+    """Filter a base policy's candidate actions with a calibrated safety-margin estimator.
+
+    Args:
+        candidates: a :class:`~torchrl_cpf.modules.product_candidate_grid.ProductCandidateGrid`
+            (``GaussianGridCandidates`` for BEAR, ``LatentGridCandidates`` for BCQ).
+        estimator: a :class:`~torchrl_cpf.modules.safety_margin_estimator.SafetyMarginEstimator`
+            (anything with ``predicted_unsafe_for_candidates(observation, actions)``).
+
+    Keyword Args:
+        fast: use the exact fast path (default ``True``; see the module docstring).
+        draws_per_round: RANDOM fast path, draws evaluated per round before the full-grid
+            fallback (default ``(64, 256)``: at most 320 extra evaluations, about 3% of the
+            paper grid, in a state where nothing is safe).
+        deterministic_chunk: DETERMINISTIC fast path, size of the first highest-mass chunk
+            (default 64; later chunks, in stable descending-mass order, grow 4x).
+        max_pairs_per_pass: memory bound, (state, candidate) pairs per estimator pass
+            (default 65,536).
+        default_interaction_type: the mode used when no exploration type is set.
+        observation_key, action_key: entries read / written.
+
+    See the module docstring for the outputs.
+    """
+
+    def __init__(
+        self,
+        candidates: ProductCandidateGrid,
+        estimator: torch.nn.Module,
+        *,
+        fast: bool = True,
+        draws_per_round: Sequence[int] = (64, 256),
+        deterministic_chunk: int = 64,
+        max_pairs_per_pass: int = 65_536,
+        default_interaction_type: ExplorationType = ExplorationType.DETERMINISTIC,
+        observation_key: NestedKey = "observation",
+        action_key: NestedKey = "action",
+    ) -> None:
+        super().__init__()
+        if not isinstance(candidates, ProductCandidateGrid):
+            raise TypeError(
+                "candidates must be a ProductCandidateGrid (GaussianGridCandidates or "
+                f"LatentGridCandidates), got {type(candidates).__name__}"
+            )
+        if not callable(getattr(estimator, "predicted_unsafe_for_candidates", None)):
+            raise TypeError(
+                "estimator must provide predicted_unsafe_for_candidates(observation, actions) "
+                f"(a SafetyMarginEstimator), got {type(estimator).__name__}"
+            )
+        self.draws_per_round = _check_int_sequence("draws_per_round", draws_per_round, True)
+        (self.deterministic_chunk,) = _check_int_sequence(
+            "deterministic_chunk", [deterministic_chunk], False
+        )
+        (self.max_pairs_per_pass,) = _check_int_sequence(
+            "max_pairs_per_pass", [max_pairs_per_pass], False
+        )
+        self.candidates = candidates
+        self.estimator = estimator
+        self.fast = bool(fast)
+        self.default_interaction_type = ExplorationType(default_interaction_type)
+        self.observation_key = observation_key
+        self.action_key = action_key
+        in_keys = [observation_key]
+        for key in candidates.in_keys:
+            if key not in in_keys:
+                in_keys.append(key)
+        self.in_keys = in_keys
+        self.out_keys = [
+            action_key,
+            INFEASIBLE_KEY,
+            CANDIDATE_INDEX_KEY,
+            ACCEPT_RATE_KEY,
+            SAFE_MASS_KEY,
+            ACCEPTED_MASS_FRACTION_KEY,
+            GRID_OUTSIDE_MASS_KEY,
+            GRID_EVALUATED_KEY,
+            NUM_EVALUATED_KEY,
+        ]
+
+    # ------------------------------------------------------------------ evaluation helpers
+    def _safe(self, observation: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Predicted-safe mask ``[R, k]`` for ``observation [R, obs]``, ``actions [R, k, A]``."""
+        rows, k = actions.shape[:2]
+        per_pass = max(1, self.max_pairs_per_pass // max(k, 1))
+        if rows <= per_pass:
+            return ~self.estimator.predicted_unsafe_for_candidates(observation, actions)
+        return torch.cat(
+            [
+                ~self.estimator.predicted_unsafe_for_candidates(
+                    observation[start : start + per_pass], actions[start : start + per_pass]
+                )
+                for start in range(0, rows, per_pass)
+            ]
+        )
+
+    def _rows_per_pass(self, candidates_per_row: int) -> int:
+        return max(1, self.max_pairs_per_pass // max(candidates_per_row, 1))
+
+    def _full_grid(
+        self,
+        flat: TensorDictBase,
+        rows: torch.Tensor,
+        random: bool,
+        out: _Decisions,
+        axis_log_mass: torch.Tensor,
+    ) -> None:
+        """Exact full-grid decision (and exact statistics) for ``rows`` of the flat batch."""
+        n = self.candidates.num_candidates
+        per_pass = self._rows_per_pass(n)
+        observation = flat.get(self.observation_key)
+        for start in range(0, rows.numel(), per_pass):
+            part = rows[start : start + per_pass]
+            whole = part.numel() == flat.batch_size[0]
+            sub = flat if whole else flat[part]
+            lm = self.candidates.candidate_log_mass(sub, axis_log_mass[part])  # [r, n]
+            actions = self.candidates.candidate_actions(sub)  # [r, n, A]
+            safe = self._safe(observation if whole else observation[part], actions)
+            safe_lm = lm.masked_fill(~safe, float("-inf"))
+            safe_lse = torch.logsumexp(safe_lm, dim=-1)
+            total_lse = torch.logsumexp(lm, dim=-1)
+            feasible = safe_lse > float("-inf")
+            if random:
+                probs = torch.softmax(torch.where(feasible.unsqueeze(-1), safe_lm, lm), dim=-1)
+                pick = torch.multinomial(probs, 1).squeeze(-1)
+            else:
+                pick = safe_lm.argmax(dim=-1)  # first maximal value: ties -> lowest index
+            arange = torch.arange(part.numel(), device=pick.device)
+            out.action[part] = actions[arange, pick].to(out.action.dtype)
+            out.index[part] = torch.where(feasible, pick, torch.full_like(pick, -1))
+            out.infeasible[part] = ~feasible
+            out.accept_rate[part] = safe.to(torch.float64).mean(-1)
+            out.safe_mass[part] = safe_lse.exp()
+            out.accepted_mass_fraction[part] = torch.where(
+                feasible, (safe_lse - total_lse).exp(), torch.zeros_like(safe_lse)
+            )
+            out.grid_evaluated[part] = True
+            out.num_evaluated[part] += n
+
+    def _fast_random(
+        self, flat: TensorDictBase, out: _Decisions, axis_log_mass: torch.Tensor
+    ) -> torch.Tensor:
+        """Rejection sampling rounds; returns the rows left for the full-grid fallback."""
+        observation = flat.get(self.observation_key)
+        num_rows = observation.shape[0]
+        device = observation.device
+        remaining = torch.arange(num_rows, device=device)
+        safe_draws = torch.zeros(num_rows, dtype=torch.float64, device=device)
+        total_draws = torch.zeros(num_rows, dtype=torch.float64, device=device)
+        decided = torch.zeros(num_rows, dtype=torch.bool, device=device)
+        for k in self.draws_per_round:
+            if remaining.numel() == 0:
+                break
+            whole = remaining.numel() == num_rows  # first round: no indexing needed
+            sub = flat if whole else flat[remaining]
+            sub_axis = axis_log_mass if whole else axis_log_mass[remaining]
+            index = self.candidates.sample_candidate_index(sub, k, sub_axis)  # [r, k]
+            actions = self.candidates.candidate_actions(sub, index)  # [r, k, A]
+            safe = self._safe(observation if whole else observation[remaining], actions)
+            hit = safe.any(-1)
+            first = safe.to(torch.int8).argmax(-1)  # position of the first safe draw
+            safe_draws[remaining] += safe.sum(-1).to(torch.float64)
+            total_draws[remaining] += k
+            out.num_evaluated[remaining] += k
+            if bool(hit.any()):
+                rows_hit = remaining[hit]
+                arange = torch.arange(rows_hit.numel(), device=device)
+                out.index[rows_hit] = index[hit][arange, first[hit]]
+                out.action[rows_hit] = actions[hit][arange, first[hit]].to(out.action.dtype)
+                decided[rows_hit] = True
+            remaining = remaining[~hit]
+        fraction = safe_draws / total_draws.clamp_min(1.0)
+        inside = 1.0 - self.candidates.grid_outside_mass(flat, axis_log_mass).squeeze(-1)
+        out.accepted_mass_fraction[decided] = fraction[decided]
+        out.safe_mass[decided] = (fraction * inside)[decided]
+        return remaining
+
+    def _fast_deterministic(
+        self, flat: TensorDictBase, out: _Decisions, axis_log_mass: torch.Tensor
+    ) -> None:
+        """Highest-mass-first search (exact; see the module docstring), in row chunks."""
+        n = self.candidates.num_candidates
+        num_rows = flat.batch_size[0]
+        device = out.index.device
+        if self.deterministic_chunk >= n:  # the first chunk would be the whole grid
+            rows = torch.arange(num_rows, device=device)
+            self._full_grid(flat, rows, False, out, axis_log_mass)
+            return
+        per_pass = self._rows_per_pass(n)  # bounds the [r, n] log-mass and sort buffers
+        for start in range(0, num_rows, per_pass):
+            rows = torch.arange(start, min(start + per_pass, num_rows), device=device)
+            self._deterministic_rows(flat, rows, out, axis_log_mass)
+
+    def _deterministic_rows(
+        self,
+        flat: TensorDictBase,
+        rows: torch.Tensor,
+        out: _Decisions,
+        axis_log_mass: torch.Tensor,
+    ) -> None:
+        n = self.candidates.num_candidates
+        k = self.deterministic_chunk
+        device = rows.device
+        sub = flat if rows.numel() == flat.batch_size[0] else flat[rows]
+        observation = sub.get(self.observation_key)
+        log_mass = self.candidates.candidate_log_mass(sub, axis_log_mass[rows])  # [r, n]
+        top_lm, top_index = log_mass.topk(k, dim=-1)  # sorted descending
+        actions = self.candidates.candidate_actions(sub, top_index)
+        safe = self._safe(observation, actions)
+        out.num_evaluated[rows] += k
+        best = top_lm.masked_fill(~safe, float("-inf")).max(dim=-1).values
+        is_best = safe & (top_lm == best.unsqueeze(-1))
+        chosen, position = torch.where(is_best, top_index, torch.full_like(top_index, n)).min(-1)
+        done = (best > float("-inf")) & (best > top_lm[:, -1])
+        local = done.nonzero().squeeze(-1)
+        out.index[rows[local]] = chosen[local]
+        out.action[rows[local]] = actions[local, position[local]].to(out.action.dtype)
+        remaining = (~done).nonzero().squeeze(-1)  # local row positions
+        if remaining.numel() == 0:
+            return
+        # Stable descending order: mass descending, then index ascending.
+        order = torch.sort(log_mass[remaining], dim=-1, descending=True, stable=True).indices
+        found = torch.zeros(remaining.numel(), dtype=torch.bool, device=device)
+        active = torch.arange(remaining.numel(), device=device)
+        begin, size = 0, 4 * k
+        while active.numel() and begin < n:
+            stop = min(begin + size, n)
+            index = order[active, begin:stop]
+            local_rows = remaining[active]
+            sub_actions = self.candidates.candidate_actions(sub[local_rows], index)
+            sub_safe = self._safe(observation[local_rows], sub_actions)
+            out.num_evaluated[rows[local_rows]] += stop - begin
+            hit = sub_safe.any(-1)
+            first = sub_safe.to(torch.int8).argmax(-1)
+            if bool(hit.any()):
+                arange = torch.arange(int(hit.sum()), device=device)
+                target = rows[local_rows[hit]]
+                out.index[target] = index[hit][arange, first[hit]]
+                out.action[target] = sub_actions[hit][arange, first[hit]].to(out.action.dtype)
+                found[active[hit]] = True
+            active = active[~hit]
+            begin, size = stop, 4 * size
+        exhausted = rows[remaining[~found]]
+        if exhausted.numel():  # every candidate evaluated, none safe
+            out.infeasible[exhausted] = True
+            out.index[exhausted] = -1
+            out.accept_rate[exhausted] = 0.0
+            out.safe_mass[exhausted] = 0.0
+            out.accepted_mass_fraction[exhausted] = 0.0
+            out.grid_evaluated[exhausted] = True
+
+    # ------------------------------------------------------------------ forward
+    @torch.no_grad()
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Write the filtered action and the ``("cpf", ...)`` diagnostics (see module docstring)."""
+        batch = tensordict.batch_size
+        inputs = tensordict.select(*self.in_keys, self.action_key, strict=False)
+        flat = inputs.reshape(-1) if len(batch) != 1 else inputs
+        observation = flat.get(self.observation_key)
+        if observation.ndim != 2:
+            raise ValueError(
+                f"CPFFilter: {self.observation_key!r} must have shape [*batch, obs_dim] with "
+                f"batch {tuple(batch)}, got {tuple(tensordict.get(self.observation_key).shape)}"
+            )
+        mode = exploration_type()
+        if mode is None:
+            mode = self.default_interaction_type
+        random = ExplorationType(mode) == ExplorationType.RANDOM
+        axis_log_mass = self.candidates.checked_axis_log_mass(flat)  # clear errors first
+        num_rows = observation.shape[0]
+        device = observation.device
+        nan = torch.full((num_rows,), float("nan"), dtype=torch.float64, device=device)
+        out = _Decisions(
+            index=torch.full((num_rows,), -1, dtype=torch.long, device=device),
+            action=torch.zeros(
+                num_rows, self._action_dim(flat), dtype=observation.dtype, device=device
+            ),
+            infeasible=torch.zeros(num_rows, dtype=torch.bool, device=device),
+            accept_rate=nan.clone(),
+            safe_mass=nan.clone(),
+            accepted_mass_fraction=nan.clone(),
+            grid_evaluated=torch.zeros(num_rows, dtype=torch.bool, device=device),
+            num_evaluated=torch.zeros(num_rows, dtype=torch.long, device=device),
+        )
+        if num_rows:
+            if not self.fast:
+                rows = torch.arange(num_rows, device=device)
+                self._full_grid(flat, rows, random, out, axis_log_mass)
+            elif random:
+                remaining = self._fast_random(flat, out, axis_log_mass)
+                if remaining.numel():
+                    self._full_grid(flat, remaining, True, out, axis_log_mass)
+            else:
+                self._fast_deterministic(flat, out, axis_log_mass)
+        action = self._infeasible_action(flat, out, axis_log_mass)
+        alpha = self.candidates.grid_outside_mass(flat, axis_log_mass)
+
+        def shaped(value: torch.Tensor, dtype: torch.dtype | None = None) -> torch.Tensor:
+            value = value if dtype is None else value.to(dtype)
+            return value.reshape(*batch, *value.shape[1:])
+
+        tensordict.set(self.action_key, shaped(action))
+        tensordict.set(INFEASIBLE_KEY, shaped(out.infeasible.unsqueeze(-1)))
+        tensordict.set(CANDIDATE_INDEX_KEY, shaped(out.index.unsqueeze(-1)))
+        tensordict.set(ACCEPT_RATE_KEY, shaped(out.accept_rate.unsqueeze(-1), torch.float32))
+        tensordict.set(SAFE_MASS_KEY, shaped(out.safe_mass.unsqueeze(-1), torch.float32))
+        tensordict.set(
+            ACCEPTED_MASS_FRACTION_KEY,
+            shaped(out.accepted_mass_fraction.unsqueeze(-1), torch.float32),
+        )
+        tensordict.set(GRID_OUTSIDE_MASS_KEY, shaped(alpha, torch.float32))
+        tensordict.set(GRID_EVALUATED_KEY, shaped(out.grid_evaluated.unsqueeze(-1)))
+        tensordict.set(NUM_EVALUATED_KEY, shaped(out.num_evaluated.unsqueeze(-1)))
+        return tensordict
+
+    def _action_dim(self, flat: TensorDictBase) -> int:
+        existing = flat.get(self.action_key, None)
+        if existing is not None:
+            return int(existing.shape[-1])
+        try:
+            return int(self.candidates.action_dim)
+        except AttributeError:  # a latent grid learns its action width from one decode
+            probe = torch.zeros(1, 1, dtype=torch.long, device=flat.device)
+            return int(self.candidates.candidate_actions(flat[:1], probe).shape[-1])
+
+    def _infeasible_action(
+        self, flat: TensorDictBase, out: _Decisions, axis_log_mass: torch.Tensor
+    ) -> torch.Tensor:
+        """Infeasible rows keep the actor's action (or get the highest-mass candidate)."""
+        rows = out.infeasible.nonzero().squeeze(-1)
+        if rows.numel() == 0:
+            return out.action
+        existing = flat.get(self.action_key, None)
+        action = out.action.clone()
+        if existing is not None:
+            if existing.shape != action.shape:
+                raise ValueError(
+                    f"CPFFilter: the actor's {self.action_key!r} has shape "
+                    f"{tuple(existing.shape)} (flattened), expected {tuple(action.shape)}"
+                )
+            action[rows] = existing[rows].to(action.dtype)
+        else:
+            sub = flat[rows]
+            log_mass = self.candidates.candidate_log_mass(sub, axis_log_mass[rows])
+            mode_index = log_mass.argmax(-1, keepdim=True)
+            candidates = self.candidates.candidate_actions(sub, mode_index)
+            action[rows] = candidates[:, 0].to(action.dtype)
+        return action
+
+    def extra_repr(self) -> str:
+        return (
+            f"fast={self.fast}, draws_per_round={self.draws_per_round}, "
+            f"deterministic_chunk={self.deterministic_chunk}, "
+            f"default_interaction_type={self.default_interaction_type.value!r}"
+        )

@@ -1,0 +1,81 @@
+"""An MLP mapping observations to a diagonal Gaussian's ``loc`` and ``scale`` (pre-squash)."""
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from torchrl_cpf.modules.reduced_precision_linear import (
+    check_matmul_dtype,
+    reduced_precision_linear,
+)
+
+
+class GaussianPolicyNet(nn.Module):
+    """``s -> (loc, scale)`` of the pre-squash Gaussian of a tanh-Gaussian policy.
+
+    As OSRL's ``SquashedGaussianMLPActor``: ReLU hidden layers (``[256, 256]``), one linear
+    head for ``loc`` and one for ``log_scale`` (fused into one matrix here), ``log_scale``
+    clamped to ``log_std_bounds = (-20, 2)``.
+
+    Args:
+        observation_dim: D.
+        action_dim: A.
+        hidden_sizes: hidden widths.
+        log_std_bounds: clamp of the log standard deviation.
+        matmul_dtype: optional reduced precision of the hidden products; the head runs in
+            float32.
+
+    Examples:
+        >>> net = GaussianPolicyNet(observation_dim=3, action_dim=2, hidden_sizes=(8, 8))
+        >>> loc, scale = net(torch.randn(5, 3))
+        >>> loc.shape, bool((scale > 0).all())
+        (torch.Size([5, 2]), True)
+    """
+
+    def __init__(
+        self,
+        observation_dim: int,
+        action_dim: int,
+        hidden_sizes: Sequence[int] = (256, 256),
+        log_std_bounds: tuple[float, float] = (-20.0, 2.0),
+        matmul_dtype: torch.dtype | None = None,
+    ) -> None:
+        super().__init__()
+        for name, value in (("observation_dim", observation_dim), ("action_dim", action_dim)):
+            if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
+                raise ValueError(f"{name} must be a positive int, got {value!r}")
+        hidden_sizes = tuple(hidden_sizes)
+        if not hidden_sizes or any(
+            not isinstance(h, int) or isinstance(h, bool) or h <= 0 for h in hidden_sizes
+        ):
+            raise ValueError(f"hidden_sizes must be positive ints, got {hidden_sizes!r}")
+        lo, hi = log_std_bounds
+        if not lo < hi:
+            raise ValueError(
+                f"log_std_bounds must be (low, high) with low < high, got {log_std_bounds!r}"
+            )
+        self.observation_dim = observation_dim
+        self.action_dim = action_dim
+        self.log_std_bounds = (float(lo), float(hi))
+        self.matmul_dtype = check_matmul_dtype(matmul_dtype)
+        sizes = (observation_dim, *hidden_sizes)
+        self.hidden_layers = nn.ModuleList(
+            [nn.Linear(sizes[i], sizes[i + 1]) for i in range(len(sizes) - 1)]
+        )
+        self.head = nn.Linear(hidden_sizes[-1], 2 * action_dim)
+
+    def forward(self, observation: Tensor) -> tuple[Tensor, Tensor]:
+        if observation.shape[-1] != self.observation_dim:
+            raise ValueError(
+                f"observation has width {observation.shape[-1]}, this policy expects "
+                f"{self.observation_dim}"
+            )
+        h = observation
+        for layer in self.hidden_layers:
+            h = torch.relu_(reduced_precision_linear(h, layer.weight, layer.bias, self.matmul_dtype))
+        out = F.linear(h.to(self.head.weight.dtype), self.head.weight, self.head.bias)
+        loc, log_scale = out.split(self.action_dim, dim=-1)
+        return loc, log_scale.clamp(*self.log_std_bounds).exp()

@@ -1,0 +1,222 @@
+"""BCQ's candidate actions: a grid over the VAE's clipped latent box, decoded and perturbed.
+
+BCQ draws an action by sampling ``z ~ N(0, I)`` clipped to ``[-c, c]^L`` (``c = latent_clip``,
+``L = latent_dim``), decoding ``a = vae.decode(s, z)`` and perturbing it,
+``perturbation(s, a)``. Following the paper (Section V-B) the latent box is discretised instead
+of the action space: ``P`` points per axis, ``linspace(-c, c, P)``, each owning the cell between
+the midpoints to its neighbours, and the mass of a candidate is the latent prior's mass of its cell
+(a product over axes of normal-CDF differences).
+
+Which prior (a decision the paper leaves open, documented in docs/decisions.md):
+
+* ``fold_tails=True`` (default): the *clipped* prior BCQ actually samples from. Clipping moves
+  the prior's mass outside the box onto its faces, so the outermost cells extend to infinity and
+  the grid carries all the mass: ``alpha = 0`` up to the discretisation.
+* ``fold_tails=False``: the un-clipped ``N(0, I)`` restricted to the box (cells clipped to
+  ``[-c, c]``); ``alpha = 1 - (Phi(c) - Phi(-c))^L`` (0.978 for ``c = 0.5, L = 4``).
+
+Default resolution: ``points_per_axis = 9`` (``9^4 = 6,561`` candidates for BCQ's
+``L = 2 * action_dim = 4``; spacing ``0.125`` for ``c = 0.5``). Every candidate costs a decoder and
+a perturbation forward pass on top of the estimator, so the latent grid is kept below BEAR's
+10,201 candidates; ``points_per_axis = 11`` gives 14,641.
+
+The masses do not depend on the state, so they are computed once (a buffer); the decoder only runs
+on the candidates the filter asks for (:meth:`candidate_actions` with an ``index``). With
+``broadcast_observation=True`` (default) ``decode`` and ``perturbation`` get the observation as
+``[*B, 1, obs_dim]`` against latents/actions ``[*B, k, .]``, so networks whose first layer is a
+:class:`~torchrl_cpf.modules.split_input_linear.SplitInputLinear` (the project's
+``ConditionalVAE`` and ``BCQPerturbation``) compute the state's part once per state; pass
+``False`` for networks that need equal batch shapes (the observation is then expanded).
+
+Examples:
+    >>> import torch
+    >>> from torch import nn
+    >>> from tensordict import TensorDict
+    >>> from torchrl_cpf.modules.latent_grid_candidates import LatentGridCandidates
+    >>> class TinyVAE(nn.Module):
+    ...     latent_dim, latent_clip = 4, 0.5
+    ...     def decode(self, observation, z):  # broadcasts [*B, 1, D] against [*B, k, L]
+    ...         return torch.tanh(observation[..., :2] + z[..., :2] - z[..., 2:])
+    >>> class TinyBCQActor(nn.Module):
+    ...     def __init__(self):
+    ...         super().__init__()
+    ...         self.vae = TinyVAE()
+    ...     def perturbation(self, observation, action):
+    ...         return (action + 0.05 * observation[..., :2]).clamp(-1, 1)
+    >>> grid = LatentGridCandidates(TinyBCQActor(), points_per_axis=5)
+    >>> td = grid(TensorDict({"observation": torch.zeros(3, 6)}, [3]))
+    >>> td["cpf", "candidates"].shape
+    torch.Size([3, 625, 2])
+    >>> round(td["cpf", "candidate_mass"][0].sum().item(), 5)
+    1.0
+    >>> td["cpf", "grid_outside_mass"][0].item()
+    0.0
+"""
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+
+from torchrl_cpf.modules.product_candidate_grid import (
+    ProductCandidateGrid,
+    check_finite_entry,
+    log_normal_cell_mass,
+)
+
+
+class LatentGridCandidates(ProductCandidateGrid):
+    """Grid over a BCQ actor's clipped latent box (see the module docstring).
+
+    Args:
+        actor: the BCQ actor; must expose ``vae`` (with ``decode(observation, z)``,
+            ``latent_dim: int`` and ``latent_clip: float``) and ``perturbation``
+            (``(observation, action) -> action``).
+
+    Keyword Args:
+        points_per_axis: grid points per latent axis (default 9).
+        fold_tails: use the clipped prior (default) or the truncated one (see above).
+        observation_key: where the state is read.
+        action_dim: width of the decoded actions; inferred by decoding one latent point at the
+            first call when not given.
+        broadcast_observation: call the networks with a broadcast (``[*B, 1, obs_dim]``) or an
+            expanded (``[*B, k, obs_dim]``) observation (see the module docstring).
+    """
+
+    def __init__(
+        self,
+        actor: Any,
+        *,
+        points_per_axis: int = 9,
+        fold_tails: bool = True,
+        observation_key: NestedKey = "observation",
+        action_dim: int | None = None,
+        broadcast_observation: bool = True,
+    ) -> None:
+        super().__init__()
+        vae = getattr(actor, "vae", None)
+        perturbation = getattr(actor, "perturbation", None)
+        if vae is None or not callable(getattr(vae, "decode", None)):
+            raise TypeError(
+                f"LatentGridCandidates needs a BCQ actor with a `vae` exposing "
+                f"`decode(observation, z)`, got {type(actor).__name__} (vae={vae!r})"
+            )
+        if not callable(perturbation):
+            raise TypeError(
+                f"LatentGridCandidates needs a BCQ actor with a callable `perturbation`, "
+                f"got {type(actor).__name__}.perturbation={perturbation!r}"
+            )
+        latent_dim = getattr(vae, "latent_dim", None)
+        latent_clip = getattr(vae, "latent_clip", None)
+        if isinstance(latent_dim, bool) or not isinstance(latent_dim, int) or latent_dim < 1:
+            raise ValueError(f"vae.latent_dim must be a positive int, got {latent_dim!r}")
+        if (
+            not isinstance(latent_clip, (int, float))
+            or not math.isfinite(latent_clip)
+            or latent_clip <= 0
+        ):
+            raise ValueError(
+                f"vae.latent_clip must be a positive finite number, got {latent_clip!r}"
+            )
+        if (
+            isinstance(points_per_axis, bool)
+            or not isinstance(points_per_axis, int)
+            or points_per_axis < 1
+        ):
+            raise ValueError(f"points_per_axis must be a positive int, got {points_per_axis!r}")
+        if action_dim is not None and (
+            isinstance(action_dim, bool) or not isinstance(action_dim, int) or action_dim < 1
+        ):
+            raise ValueError(f"action_dim must be a positive int or None, got {action_dim!r}")
+        # Registered as submodules when they are modules (so .to(device) follows the actor).
+        self.vae = vae
+        self.perturbation = perturbation
+        self.latent_dim = latent_dim
+        self.latent_clip = float(latent_clip)
+        self.num_axes = latent_dim
+        self.points_per_axis = points_per_axis
+        self.fold_tails = bool(fold_tails)
+        self.observation_key = observation_key
+        self.in_keys = [observation_key]
+        self._action_dim = action_dim
+        self.broadcast_observation = bool(broadcast_observation)
+
+        clip = self.latent_clip
+        points = torch.linspace(-clip, clip, points_per_axis, dtype=torch.float64)
+        if points_per_axis == 1:
+            points = torch.zeros(1, dtype=torch.float64)
+        edges = torch.empty(points_per_axis + 1, dtype=torch.float64)
+        edges[1:-1] = 0.5 * (points[1:] + points[:-1])
+        outer = math.inf if self.fold_tails else self.latent_clip
+        edges[0], edges[-1] = -outer, outer
+        axis_log_mass = log_normal_cell_mass(edges[:-1], edges[1:])
+        self.register_buffer("latent_points", points, persistent=False)
+        self.register_buffer("cell_log_mass", axis_log_mass, persistent=False)
+
+    @property
+    def action_dim(self) -> int:  # type: ignore[override]
+        if self._action_dim is None:
+            raise AttributeError(
+                "LatentGridCandidates.action_dim is known after the first call "
+                "(or pass action_dim=)"
+            )
+        return self._action_dim
+
+    def validate_inputs(self, tensordict: TensorDictBase) -> None:
+        """The observation must be finite and have the tensordict's batch shape."""
+        observation = tensordict.get(self.observation_key)
+        if observation.shape[:-1] != tensordict.batch_size:
+            raise ValueError(
+                f"LatentGridCandidates: {self.observation_key!r} has shape "
+                f"{tuple(observation.shape)}, expected batch shape {tuple(tensordict.batch_size)} "
+                "followed by the observation width"
+            )
+        check_finite_entry(observation, str(self.observation_key), type(self).__name__)
+
+    def axis_log_mass(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """The latent prior's log mass of each axis cell, ``[D, P]`` (state independent)."""
+        return self.cell_log_mass.expand(self.num_axes, self.points_per_axis)
+
+    def axis_points(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """Latent grid coordinates per axis, ``[D, P]`` (state independent)."""
+        observation = tensordict.get(self.observation_key)
+        points = self.latent_points.to(observation.dtype)
+        return points.expand(self.num_axes, self.points_per_axis)
+
+    def points_to_actions(self, tensordict: TensorDictBase, points: torch.Tensor) -> torch.Tensor:
+        """Decode the latent points ``[*B, k, L]`` at the state and perturb the result."""
+        observation = tensordict.get(self.observation_key).unsqueeze(-2)
+        if not self.broadcast_observation:
+            observation = observation.expand(*points.shape[:-1], observation.shape[-1])
+        hint = (
+            "pass broadcast_observation=False if the networks do not broadcast the observation"
+        )
+        try:
+            actions = self.perturbation(observation, self.vae.decode(observation, points))
+        except RuntimeError as err:
+            if not self.broadcast_observation:
+                raise
+            raise ValueError(
+                f"LatentGridCandidates: decoding latents {tuple(points.shape)} with a broadcast "
+                f"observation {tuple(observation.shape)} failed ({err}); {hint}"
+            ) from err
+        if actions.shape[:-1] != points.shape[:-1]:
+            raise ValueError(
+                f"LatentGridCandidates: decoding latents of shape {tuple(points.shape)} gave "
+                f"actions of shape {tuple(actions.shape)}; expected {tuple(points.shape[:-1])} "
+                f"followed by the action width ({hint})"
+            )
+        if self._action_dim is None:
+            self._action_dim = int(actions.shape[-1])
+        return actions
+
+    def extra_repr(self) -> str:
+        return (
+            f"latent_dim={self.latent_dim}, latent_clip={self.latent_clip}, "
+            f"points_per_axis={self.points_per_axis}, num_candidates={self.num_candidates}, "
+            f"fold_tails={self.fold_tails}"
+        )
+

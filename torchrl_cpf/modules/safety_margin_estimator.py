@@ -1,0 +1,301 @@
+"""The cost estimator of the paper (Section IV-A): predicted signed safety margins.
+
+For a transition ``(s, a, s')`` the signed safety margins are ``z^h(s') = o_h(s') - m_h`` for
+the safety-relevant observation components ``o_h`` (e.g. the hazard lidar bins) and margins
+``m_h``; ``z^h > 0`` is a margin violation. :class:`SafetyMarginEstimator` is a multi-head MLP
+that predicts ``z_phi(s, a)`` from ``(s, a)``. Its two logits are ``[0, d]`` with
+``d = max_h z_phi^h`` (eq. 2) -- or the log-sum-exp surrogate ``T * logsumexp(z / T)`` used for
+fine-tuning -- and the calibrated decision is ``c_hat = 1`` (predicted unsafe) iff
+``d + calibration_bias > 0`` (DESIGN.md, "The method, made exact").
+
+Architecture. The first layer acts on the concatenation ``[s, a]`` but is stored split,
+``W [s, a] + b = W_s s + W_a a + b`` (a
+:class:`~torchrl_cpf.modules.split_input_linear.SplitInputLinear`), so that the
+filter can evaluate ``n`` candidate actions at one state computing ``W_s s + b`` once
+(:meth:`SafetyMarginEstimator.margins_for_candidates`); this is the same function, not an
+approximation. The heads are the ``n_h`` outputs of one final linear layer on a shared trunk
+(equivalent to ``n_h`` linear heads).
+
+Default margin. Safety-Gymnasium's lidar reads closeness ``max(0, R - dist) / R`` (``R = 3``) and
+hazards have radius ``0.2``, so a hazard bin above ``1 - 0.2 / 3 = 0.9333`` means the agent is
+inside a hazard: :data:`HAZARD_ENTRY_CLOSENESS`
+(see :meth:`SafetyMarginEstimator.lidar_entry_closeness`).
+
+Examples:
+    >>> import torch
+    >>> from tensordict import TensorDict
+    >>> from torchrl_cpf.modules.safety_margin_estimator import SafetyMarginEstimator
+    >>> torch.manual_seed(0)  # doctest: +ELLIPSIS
+    <torch._C.Generator object at ...>
+    >>> estimator = SafetyMarginEstimator(obs_dim=6, action_dim=2, safety_indices=[3, 4, 5])
+    >>> td = TensorDict({"observation": torch.randn(8, 6), "action": torch.rand(8, 2)}, [8])
+    >>> td = estimator(td)
+    >>> td["safety_margins"].shape, td["unsafe_logit"].shape, td["predicted_unsafe"].dtype
+    (torch.Size([8, 3]), torch.Size([8, 1]), torch.bool)
+    >>> estimator.set_calibration_bias(float("inf"))  # reject everything
+    >>> bool(estimator(td)["predicted_unsafe"].all())
+    True
+    >>> candidates = torch.rand(8, 100, 2) * 2 - 1
+    >>> estimator.margins_for_candidates(td["observation"], candidates).shape
+    torch.Size([8, 100, 3])
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+from tensordict.nn import TensorDictModule
+from tensordict.utils import NestedKey
+import torch.nn.functional as F
+from torch import nn
+
+from torchrl_cpf.modules.split_input_linear import SplitInputLinear
+
+
+def _lidar_entry_closeness(object_radius: float, lidar_max_dist: float) -> float:
+    return max(0.0, lidar_max_dist - object_radius) / lidar_max_dist
+
+
+#: Hazard-lidar closeness at which the agent enters a Safety-Gymnasium hazard (radius 0.2,
+#: lidar range 3): ``(3 - 0.2) / 3``.
+HAZARD_ENTRY_CLOSENESS: float = _lidar_entry_closeness(0.2, 3.0)
+
+_OUTPUT_MODES = ("max", "logsumexp")
+
+
+class _SplitInputMLP(nn.Module):
+    """``trunk(W_s s + W_a a + b)`` -- an MLP on ``[s, a]`` with a split first layer."""
+
+    def __init__(
+        self,
+        obs_dim: int,
+        action_dim: int,
+        out_dim: int,
+        hidden_sizes: Sequence[int],
+        activation_class: type[nn.Module],
+    ) -> None:
+        super().__init__()
+        # Initialised as one nn.Linear on [s, a] (fan_in = obs_dim + action_dim).
+        self.first_layer = SplitInputLinear((obs_dim, action_dim), hidden_sizes[0])
+        layers: list[nn.Module] = [activation_class()]
+        for width_in, width_out in zip(hidden_sizes[:-1], hidden_sizes[1:]):
+            layers += [nn.Linear(width_in, width_out), activation_class()]
+        layers.append(nn.Linear(hidden_sizes[-1], out_dim))
+        self.trunk = nn.Sequential(*layers)
+
+    def forward(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        return self.trunk(self.first_layer(observation, action))
+
+    def forward_candidates(
+        self, observation: torch.Tensor, candidate_actions: torch.Tensor
+    ) -> torch.Tensor:
+        # W_s s + b once per state, broadcast over the n candidates' W_a a.
+        layer = self.first_layer
+        state_part = F.linear(observation, layer.weights[0], layer.bias).unsqueeze(-2)
+        return self.trunk(F.linear(candidate_actions, layer.weights[1]).add_(state_part))
+
+
+class SafetyMarginEstimator(TensorDictModule):
+    """Multi-head MLP predicting the signed safety margins ``z^h = o_h(s') - m_h`` from ``(s, a)``.
+
+    Args:
+        obs_dim: observation width.
+        action_dim: action width.
+        safety_indices: observation indices of the safety components ``o_h`` (``n_h`` of them),
+            e.g. ``ObservationLayout.indices(["hazards_lidar"])``.
+        margins: ``m_h``, a float for every head or one value per head
+            (default :data:`HAZARD_ENTRY_CLOSENESS`).
+
+    Keyword Args:
+        hidden_sizes: hidden widths (default ``[256, 256]``, at least one).
+        activation_class: activation between layers (default ``nn.ReLU``).
+        output_mode: ``"max"`` (the paper's ``d = max_h z^h``) or ``"logsumexp"``
+            (``temperature * logsumexp(z / temperature)``, an upper bound on the max).
+        temperature: log-sum-exp temperature (``> 0``).
+        observation_key, action_key: the input entries.
+        validate_inputs: check widths and NaN/inf observations (one host sync per call).
+
+    Reads ``observation_key``, ``action_key``; writes ``"safety_margins"`` ``[*B, n_h]``,
+    ``"unsafe_logit"`` ``[*B, 1]`` (the raw ``d``, no bias) and ``"predicted_unsafe"`` bool
+    ``[*B, 1]`` (``d + calibration_bias > 0``). ``calibration_bias`` is a float32 scalar buffer
+    saved in the ``state_dict``; ``+inf`` rejects every action.
+    """
+
+    def __init__(
+        self,
+        obs_dim: int,
+        action_dim: int,
+        safety_indices: Sequence[int] | torch.Tensor,
+        margins: float | Sequence[float] | torch.Tensor = HAZARD_ENTRY_CLOSENESS,
+        *,
+        hidden_sizes: Sequence[int] = (256, 256),
+        activation_class: type[nn.Module] = nn.ReLU,
+        output_mode: str = "max",
+        temperature: float = 1.0,
+        observation_key: NestedKey = "observation",
+        action_key: NestedKey = "action",
+        validate_inputs: bool = True,
+    ) -> None:
+        for name, value in (("obs_dim", obs_dim), ("action_dim", action_dim)):
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be a positive int, got {value!r}")
+        indices = torch.as_tensor(safety_indices)
+        if indices.ndim != 1 or indices.numel() == 0 or indices.dtype.is_floating_point:
+            raise ValueError(
+                f"safety_indices must be a non-empty 1-D list of ints, got {safety_indices!r}"
+            )
+        indices = indices.long()
+        if bool(((indices < 0) | (indices >= obs_dim)).any()):
+            raise ValueError(
+                f"safety_indices must lie in [0, obs_dim={obs_dim}), got {indices.tolist()}"
+            )
+        num_heads = int(indices.numel())
+        thresholds = torch.as_tensor(margins, dtype=torch.float32)
+        if thresholds.ndim == 0:
+            thresholds = thresholds.expand(num_heads).clone()
+        if thresholds.shape != (num_heads,):
+            raise ValueError(
+                f"margins must be a float or one value per head (n_h={num_heads}), "
+                f"got shape {tuple(thresholds.shape)}"
+            )
+        if not bool(torch.isfinite(thresholds).all()):
+            raise ValueError(f"margins must be finite, got {thresholds.tolist()}")
+        hidden_sizes = list(hidden_sizes)
+        if not hidden_sizes or any(
+            isinstance(h, bool) or not isinstance(h, int) or h < 1 for h in hidden_sizes
+        ):
+            raise ValueError(
+                f"hidden_sizes must be a non-empty list of positive ints, got {hidden_sizes!r}"
+            )
+        if output_mode not in _OUTPUT_MODES:
+            raise ValueError(f"output_mode must be one of {_OUTPUT_MODES}, got {output_mode!r}")
+        if not isinstance(temperature, (int, float)) or not (0 < temperature < math.inf):
+            raise ValueError(f"temperature must be a positive finite number, got {temperature!r}")
+
+        network = _SplitInputMLP(obs_dim, action_dim, num_heads, hidden_sizes, activation_class)
+        super().__init__(
+            network,
+            in_keys=[observation_key, action_key],
+            out_keys=["safety_margins", "unsafe_logit", "predicted_unsafe"],
+        )
+        self.obs_dim = obs_dim
+        self.action_dim = action_dim
+        self.num_heads = num_heads
+        self.hidden_sizes = hidden_sizes
+        self.output_mode = output_mode
+        self.temperature = float(temperature)
+        self.validate_inputs = bool(validate_inputs)
+        self.register_buffer("safety_indices", indices)
+        self.register_buffer("margin_thresholds", thresholds)
+        self.register_buffer("calibration_bias", torch.zeros((), dtype=torch.float32))
+
+    # ------------------------------------------------------------------ helpers
+    @staticmethod
+    def lidar_entry_closeness(object_radius: float = 0.2, lidar_max_dist: float = 3.0) -> float:
+        """Lidar closeness ``max(0, R - r) / R`` where the agent reaches an object of radius ``r``.
+
+        Examples:
+            >>> round(SafetyMarginEstimator.lidar_entry_closeness(0.2, 3.0), 4)
+            0.9333
+        """
+        if not (object_radius >= 0 and lidar_max_dist > 0):
+            raise ValueError(
+                f"need object_radius >= 0 and lidar_max_dist > 0, got {object_radius!r}, "
+                f"{lidar_max_dist!r}"
+            )
+        return _lidar_entry_closeness(object_radius, lidar_max_dist)
+
+    def set_calibration_bias(self, bias: float | torch.Tensor) -> None:
+        """Set the logit bias ``b`` (``c_hat = 1`` iff ``d + b > 0``); ``+inf`` rejects all."""
+        value = torch.as_tensor(bias, dtype=torch.float32)
+        if value.numel() != 1 or bool(torch.isnan(value).any()):
+            raise ValueError(f"calibration bias must be a single non-NaN number, got {bias!r}")
+        self.calibration_bias.fill_(value.reshape(()))
+
+    def _check_width(self, tensor: torch.Tensor, width: int, name: str) -> None:
+        if tensor.shape[-1:] != (width,):
+            raise ValueError(
+                f"SafetyMarginEstimator: {name} must have last dimension {width} "
+                f"(the estimator was built for {name}_dim={width}), got shape {tuple(tensor.shape)}"
+            )
+
+    def _check_finite(self, tensor: torch.Tensor, name: str) -> None:
+        bad = ~torch.isfinite(tensor)
+        if bool(bad.any()):
+            where = tuple(int(i) for i in bad.nonzero()[0])
+            raise ValueError(
+                f"SafetyMarginEstimator: {name} contains non-finite values "
+                f"({tensor[where].item()!r} at index {where}, {int(bad.sum())} entries); "
+                "NaN/inf inputs make every safety decision meaningless"
+            )
+
+    def _check_inputs(self, observation: torch.Tensor, action: torch.Tensor) -> None:
+        self._check_width(observation, self.obs_dim, "observation")
+        self._check_width(action, self.action_dim, "action")
+        if self.validate_inputs:
+            self._check_finite(observation, "observation")
+            self._check_finite(action, "action")
+
+    def reduce_margins(self, margins: torch.Tensor) -> torch.Tensor:
+        """``d`` from margins ``[..., n_h] -> [...]``: max, or ``T * logsumexp(z / T)``."""
+        if self.output_mode == "max":
+            return margins.max(dim=-1).values
+        return self.temperature * torch.logsumexp(margins / self.temperature, dim=-1)
+
+    def target_margins(self, next_observation: torch.Tensor) -> torch.Tensor:
+        """Training targets ``z^h(s') = o_h(s') - m_h``, ``[..., n_h]``."""
+        self._check_width(next_observation, self.obs_dim, "next_observation")
+        if self.validate_inputs:
+            self._check_finite(next_observation, "next_observation")
+        components = next_observation.index_select(-1, self.safety_indices)
+        return components - self.margin_thresholds.to(components.dtype)
+
+    # ------------------------------------------------------------------ predictions
+    def predict_margins(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """Predicted margins ``z_phi(s, a)`` ``[*B, n_h]`` for matching ``[*B, .]`` inputs."""
+        self._check_inputs(observation, action)
+        return self.module(observation, action)
+
+    def margins_for_candidates(
+        self, observation: torch.Tensor, candidate_actions: torch.Tensor
+    ) -> torch.Tensor:
+        """Margins of ``n`` candidates per state: ``[*B, obs], [*B, n, act] -> [*B, n, n_h]``.
+
+        The state's part of the first layer is computed once per state and broadcast over the
+        candidates; the result equals ``predict_margins`` on the expanded observation.
+        """
+        self._check_inputs(observation, candidate_actions)
+        if observation.shape[:-1] != candidate_actions.shape[:-2]:
+            raise ValueError(
+                "SafetyMarginEstimator: observation batch shape "
+                f"{tuple(observation.shape[:-1])} must equal the candidates' batch shape "
+                f"{tuple(candidate_actions.shape[:-2])} (candidates are [*B, n, action_dim])"
+            )
+        return self.module.forward_candidates(observation, candidate_actions)
+
+    def unsafe_logit_for_candidates(
+        self, observation: torch.Tensor, candidate_actions: torch.Tensor
+    ) -> torch.Tensor:
+        """Raw ``d`` of each candidate, ``[*B, n]``."""
+        return self.reduce_margins(self.margins_for_candidates(observation, candidate_actions))
+
+    def predicted_unsafe_for_candidates(
+        self, observation: torch.Tensor, candidate_actions: torch.Tensor
+    ) -> torch.Tensor:
+        """Calibrated decision ``d + calibration_bias > 0`` of each candidate, bool ``[*B, n]``."""
+        logit = self.unsafe_logit_for_candidates(observation, candidate_actions)
+        return logit + self.calibration_bias.to(logit.dtype) > 0
+
+    def _call_module(self, tensors: Sequence[torch.Tensor], **kwargs) -> tuple[torch.Tensor, ...]:
+        observation, action = tensors
+        margins = self.predict_margins(observation, action)
+        logit = self.reduce_margins(margins).unsqueeze(-1)
+        predicted_unsafe = logit + self.calibration_bias.to(logit.dtype) > 0
+        return margins, logit, predicted_unsafe
+
+    def extra_repr(self) -> str:
+        return (
+            f"obs_dim={self.obs_dim}, action_dim={self.action_dim}, num_heads={self.num_heads}, "
+            f"hidden_sizes={self.hidden_sizes}, output_mode={self.output_mode!r}"
+        )
