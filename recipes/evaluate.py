@@ -37,6 +37,7 @@ def evaluation_rows(cfg: DictConfig) -> list[dict]:
     common = {"task": cfg.task, "seed": cfg.seed, "git_commit": git_commit(),
               "config_hash": config_hash(spec)}
     method = cfg.base.name.upper()
+    unfiltered = None  # the base policy does not depend on delta: run it once
     for delta, cert in calibrated_biases(cfg, estimator).items():
         for name, filtered in ((method, False), (f"{method}+CPF(PT)", True)):
             if (name, delta) in done:
@@ -44,12 +45,17 @@ def evaluation_rows(cfg: DictConfig) -> list[dict]:
             if filtered:
                 estimator.calibration_bias.fill_(cert["bias"])
                 env, policy = make_filtered_env(cfg), make_filtered_policy(cfg, base_loss, estimator)
-            else:
+            elif unfiltered is None:
                 env, policy = make_eval_env(cfg), base_loss.actor
-            results = evaluate_policy(env, policy, cfg.evaluation.episodes,
-                                      seed=cfg.evaluation.seed, exploration_type=exploration,
-                                      progress=True)
-            env.close()
+            if filtered or unfiltered is None:
+                results = evaluate_policy(env, policy, cfg.evaluation.episodes,
+                                          seed=cfg.evaluation.seed, exploration_type=exploration,
+                                          progress=True)
+                env.close()
+                if not filtered:
+                    unfiltered = results
+            else:
+                results = unfiltered
             summary = results.summary(task=cfg.task, delta=delta)
             row = {**common, **summary, "method": name, "delta": delta,
                    "bias": cert["bias"] if filtered else None,

@@ -21,8 +21,8 @@ from torchrl_cpf.evaluation.evaluate_policy import evaluate_policy
 from torchrl_cpf.utils.checkpoint_manager import CheckpointManager
 
 
-@hydra.main(config_path="config", config_name="pipeline", version_base="1.3")
-def main(cfg: DictConfig) -> float:
+def train_base(cfg: DictConfig) -> float:
+    """Train (or resume, or skip if finished) the base policy; returns the best eval reward."""
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.threads)
     defaults = task_defaults(cfg.task)
@@ -67,6 +67,11 @@ def main(cfg: DictConfig) -> float:
     best = manager.best()
     print(f"best checkpoint: step {best['step']} reward {best['metric']:.2f} ({out})")
     return float(best["metric"])
+
+
+@hydra.main(config_path="config", config_name="pipeline", version_base="1.3")
+def main(cfg: DictConfig) -> float:
+    return train_base(cfg)
 
 
 if __name__ == "__main__":

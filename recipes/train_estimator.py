@@ -21,8 +21,8 @@ from torchrl_cpf.objectives.safety_margin_loss import SafetyMarginLoss
 from torchrl_cpf.utils.checkpoint_manager import CheckpointManager
 
 
-@hydra.main(config_path="config", config_name="pipeline", version_base="1.3")
-def main(cfg: DictConfig) -> float:
+def train_estimator(cfg: DictConfig) -> float:
+    """Train (or resume, or skip if finished) the estimator; returns -best validation loss."""
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.threads)
     out = stage_dir(cfg, "estimator", estimator_spec(cfg))
@@ -66,6 +66,11 @@ def main(cfg: DictConfig) -> float:
     best = manager.best()
     print(f"best estimator: step {best['step']} ({out})")
     return float(best["metric"])
+
+
+@hydra.main(config_path="config", config_name="pipeline", version_base="1.3")
+def main(cfg: DictConfig) -> float:
+    return train_estimator(cfg)
 
 
 if __name__ == "__main__":

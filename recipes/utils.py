@@ -42,6 +42,12 @@ def dataset_spec(cfg: DictConfig) -> dict:
             "max_steps": cfg.dataset.max_steps}
 
 
+def dataset_file(directory: str, task: str, episodes: int, seed: int, max_steps: int | None) -> Path:
+    """Where a generated dataset lives (shared by make_dataset.py and the pipeline)."""
+    suffix = "" if max_steps is None else f"_{max_steps}steps"
+    return Path(directory) / f"{task}_{episodes}ep_seed{seed}{suffix}.hdf5"
+
+
 def ensure_dataset(cfg: DictConfig) -> Path:
     """The dataset file: ``dataset.path`` if given, else generated once and cached in ``dir``."""
     if cfg.dataset.path:
@@ -49,15 +55,38 @@ def ensure_dataset(cfg: DictConfig) -> Path:
         if not path.exists():
             raise FileNotFoundError(f"dataset.path={path} does not exist")
         return path
-    suffix = "" if cfg.dataset.max_steps is None else f"_{cfg.dataset.max_steps}steps"
-    path = Path(cfg.dataset.dir) / f"{cfg.task}_{cfg.dataset.episodes}ep_seed{cfg.dataset.seed}{suffix}.hdf5"
+    d = cfg.dataset
+    path = dataset_file(d.dir, cfg.task, d.episodes, d.seed, d.max_steps)
     if not path.exists():
         path.parent.mkdir(parents=True, exist_ok=True)
         data = generate_dataset(cfg.task, cfg.dataset.episodes, cfg.dataset.seed,
                                 workers=cfg.dataset.workers, max_steps=cfg.dataset.max_steps)
         write_dsrl_hdf5(path, data, attrs={"task": cfg.task, "seed": cfg.dataset.seed},
                         compression="gzip")
+        dataset_report(data, path, f"{cfg.task}: scripted behaviour, seed {cfg.dataset.seed}")
     return path
+
+
+def dataset_report(data: TensorDictBase, path: Path, title: str) -> dict:
+    """Summary JSON and reward-cost scatter PNG next to the dataset file; returns the summary."""
+    from torchrl_cpf.data.dataset_summary import dataset_summary
+    from torchrl_cpf.evaluation.plots import plot_reward_cost_scatter
+
+    summary = dataset_summary(data)
+    info = summary.as_dict()
+    rewards = summary.episode_rewards.sort(descending=True).values
+    info["reward_top10pct_mean"] = float(rewards[: max(1, len(rewards) // 10)].mean())
+    costs = summary.episode_costs
+    info["cost_quantiles_10_50_90"] = [float(costs.quantile(q)) for q in (0.1, 0.5, 0.9)]
+    info["episodes_cost_zero"] = int((costs == 0).sum())
+    info["episodes_cost_ge_100"] = int((costs >= 100).sum())
+    info["step_cost_rate"] = float(data["next", "cost"].mean())
+    info["file"] = str(path)
+    png = plot_reward_cost_scatter(summary.episode_rewards, costs, path.with_suffix(".png"),
+                                   title=title)
+    info["scatter_png"] = str(png)
+    path.with_suffix(".json").write_text(json.dumps(info, indent=1, default=float))
+    return info
 
 
 def load_replay_buffer(path: Path, task: str, batch_size: int) -> TensorDictReplayBuffer:

@@ -1,0 +1,10 @@
+# make demo: the whole pipeline on PointGoal1 with small budgets (see recipes/demo.py).
+defaults:
+  - pipeline
+  - override profile: demo
+  - _self_
+
+dataset:
+  episodes: 40            # scripted episodes (the full 200-episode dataset: recipes/make_dataset.py)
+evaluation:
+  episodes: 10            # per method and delta (20 in the cpu profile)
