@@ -87,7 +87,7 @@ def _pseudo_lidar(task: Any, positions: Any) -> np.ndarray:
     world[:, :2] = positions
     world -= task.agent.pos
     mat = task.agent.mat
-    ego = np.stack([np.matmul(w, mat)[:2] for w in world]) if len(world) else world[:, :2]
+    ego = np.matmul(world, mat)[:, :2]
     z = ego[:, 0] + 1j * ego[:, 1]
     dist = np.abs(z)
     angle = np.angle(z) % (np.pi * 2)

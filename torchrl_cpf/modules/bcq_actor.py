@@ -152,7 +152,8 @@ class BCQActor(TensorDictModuleBase):
         if interaction_type() == InteractionType.RANDOM:
             z = self.vae.sample_latent((*batch, n), device=observation.device)
         else:
-            z = self.selection_latents.to(observation.dtype).expand(*batch, n, -1)
+            latents = self.selection_latents.to(observation.device, observation.dtype)
+            z = latents.expand(*batch, n, -1)
         obs = observation.unsqueeze(-2)
         candidates = self.perturbation(obs, self.vae.decode(obs, z))  # [*batch, n, A]
         if n == 1:

@@ -4,7 +4,6 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 from torchrl_cpf.modules.reduced_precision_linear import (
@@ -30,8 +29,8 @@ class BCQPerturbation(nn.Module):
         phi: the largest perturbation, as a fraction of ``max_action`` (0.05).
         activation: hidden activation, ``"tanh"`` (OSRL) or ``"relu"`` (the original BCQ).
         max_action: the action bound (actions live in ``[-max_action, max_action]``).
-        matmul_dtype: optional reduced precision of the hidden products; the output layer
-            runs in float32.
+        matmul_dtype: optional reduced precision (``torch.bfloat16``) of the matrix products;
+            the (small) output is cast back to float32.
 
     Examples:
         >>> xi = BCQPerturbation(observation_dim=3, action_dim=2, hidden_sizes=(8, 8))
@@ -98,6 +97,7 @@ class BCQPerturbation(nn.Module):
         for layer in self.hidden_layers:
             h = act_fn(reduced_precision_linear(h, layer.weight, layer.bias, self.matmul_dtype))
         out = self.output_layer
-        delta = torch.tanh(F.linear(h.to(out.weight.dtype), out.weight, out.bias))
+        delta = reduced_precision_linear(h, out.weight, out.bias, self.matmul_dtype)
+        delta = torch.tanh(delta.to(out.weight.dtype))
         scale = self.phi * self.max_action
         return (action + scale * delta).clamp(-self.max_action, self.max_action)

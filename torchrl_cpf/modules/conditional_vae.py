@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 from torchrl_cpf.modules.reduced_precision_linear import (
@@ -31,8 +30,8 @@ class ConditionalVAE(nn.Module):
         latent_dim: L; ``2 * action_dim`` if None.
         latent_clip: half-width of the latent box for prior samples (0.5).
         log_std_bounds: clamp of the encoder's log-std ((-4, 15)).
-        matmul_dtype: optional reduced precision of the hidden products; the output layers
-            run in float32.
+        matmul_dtype: optional reduced precision (``torch.bfloat16``) of the matrix products;
+            the (small) outputs are cast back to float32.
 
     Examples:
         >>> vae = ConditionalVAE(observation_dim=3, action_dim=2, hidden_size=16)
@@ -102,7 +101,7 @@ class ConditionalVAE(nn.Module):
         hidden = self.encoder_hidden
         h = torch.relu_(reduced_precision_linear(h, hidden.weight, hidden.bias, dtype))
         head = self.encoder_head
-        out = F.linear(h.to(head.weight.dtype), head.weight, head.bias)
+        out = reduced_precision_linear(h, head.weight, head.bias, dtype).to(head.weight.dtype)
         mean, log_std = out.split(self.latent_dim, dim=-1)
         std = log_std.clamp(*self.log_std_bounds).exp()
         return mean, std
@@ -116,7 +115,7 @@ class ConditionalVAE(nn.Module):
         hidden = self.decoder_hidden
         h = torch.relu_(reduced_precision_linear(h, hidden.weight, hidden.bias, dtype))
         head = self.decoder_head
-        return F.linear(h.to(head.weight.dtype), head.weight, head.bias)
+        return reduced_precision_linear(h, head.weight, head.bias, dtype).to(head.weight.dtype)
 
     def decode(self, observation: Tensor, z: Tensor) -> Tensor:
         """Decodes latent codes into actions in ``[-1, 1]`` (batch shapes broadcast)."""

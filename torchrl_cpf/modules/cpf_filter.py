@@ -396,7 +396,8 @@ class CPFFilter(TensorDictModuleBase):
         """Write the filtered action and the ``("cpf", ...)`` diagnostics (see module docstring)."""
         batch = tensordict.batch_size
         inputs = tensordict.select(*self.in_keys, self.action_key, strict=False)
-        flat = inputs.reshape(-1) if len(batch) != 1 else inputs
+        # reshape(numel), not reshape(-1): tensordict maps -1 to 1 for batches like [2, 0]
+        flat = inputs.reshape(batch.numel()) if len(batch) != 1 else inputs
         observation = flat.get(self.observation_key)
         if observation.ndim != 2:
             raise ValueError(

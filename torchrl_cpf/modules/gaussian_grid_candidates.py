@@ -97,8 +97,15 @@ class GaussianGridCandidates(ProductCandidateGrid):
         self.register_buffer("offsets", offsets, persistent=False)
 
     def _loc_scale(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
-        loc = tensordict.get(self.loc_key)
-        scale = tensordict.get(self.scale_key)
+        loc = tensordict.get(self.loc_key, None)
+        scale = tensordict.get(self.scale_key, None)
+        for key, value in ((self.loc_key, loc), (self.scale_key, scale)):
+            if value is None:
+                raise KeyError(
+                    f"{type(self).__name__} reads {key!r} (the actor's pre-squash Gaussian), "
+                    f"which the tensordict lacks; it holds "
+                    f"{sorted(map(str, tensordict.keys(True, True)))}"
+                )
         return loc, scale
 
     def validate_inputs(self, tensordict: TensorDictBase) -> None:

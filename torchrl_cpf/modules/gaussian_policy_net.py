@@ -4,7 +4,6 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 from torchrl_cpf.modules.reduced_precision_linear import (
@@ -25,8 +24,8 @@ class GaussianPolicyNet(nn.Module):
         action_dim: A.
         hidden_sizes: hidden widths.
         log_std_bounds: clamp of the log standard deviation.
-        matmul_dtype: optional reduced precision of the hidden products; the head runs in
-            float32.
+        matmul_dtype: optional reduced precision (``torch.bfloat16``) of the matrix products;
+            the (small) output is cast back to float32.
 
     Examples:
         >>> net = GaussianPolicyNet(observation_dim=3, action_dim=2, hidden_sizes=(8, 8))
@@ -75,7 +74,10 @@ class GaussianPolicyNet(nn.Module):
             )
         h = observation
         for layer in self.hidden_layers:
-            h = torch.relu_(reduced_precision_linear(h, layer.weight, layer.bias, self.matmul_dtype))
-        out = F.linear(h.to(self.head.weight.dtype), self.head.weight, self.head.bias)
+            h = reduced_precision_linear(h, layer.weight, layer.bias, self.matmul_dtype)
+            h = torch.relu_(h)
+        head = self.head
+        out = reduced_precision_linear(h, head.weight, head.bias, self.matmul_dtype)
+        out = out.to(head.weight.dtype)
         loc, log_scale = out.split(self.action_dim, dim=-1)
         return loc, log_scale.clamp(*self.log_std_bounds).exp()

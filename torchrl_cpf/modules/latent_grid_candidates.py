@@ -166,8 +166,13 @@ class LatentGridCandidates(ProductCandidateGrid):
         return self._action_dim
 
     def validate_inputs(self, tensordict: TensorDictBase) -> None:
-        """The observation must be finite and have the tensordict's batch shape."""
-        observation = tensordict.get(self.observation_key)
+        """The observation must be present, finite and have the tensordict's batch shape."""
+        observation = tensordict.get(self.observation_key, None)
+        if observation is None:
+            raise KeyError(
+                f"LatentGridCandidates reads {self.observation_key!r}, which the tensordict "
+                f"lacks; it holds {sorted(map(str, tensordict.keys(True, True)))}"
+            )
         if observation.shape[:-1] != tensordict.batch_size:
             raise ValueError(
                 f"LatentGridCandidates: {self.observation_key!r} has shape "

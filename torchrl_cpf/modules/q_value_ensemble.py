@@ -86,9 +86,15 @@ class QValueEnsemble(nn.Module):
         self.matmul_dtype = check_matmul_dtype(matmul_dtype)
         self.max_chunk_elements = max_chunk_elements
         k, h0 = num_nets, hidden_sizes[0]
-        self.observation_weight = nn.Parameter(torch.empty(k, observation_dim, h0))
-        self.action_weight = nn.Parameter(torch.empty(k, action_dim, h0))
-        self.input_bias = nn.Parameter(torch.empty(k, 1, h0))
+        # (nested, not top-level: torchrl's target-parameter copies of top-level tensors would
+        # be listed among the loss's parameters)
+        self.input_layer = nn.ParameterDict(
+            {
+                "observation_weight": nn.Parameter(torch.empty(k, observation_dim, h0)),
+                "action_weight": nn.Parameter(torch.empty(k, action_dim, h0)),
+                "bias": nn.Parameter(torch.empty(k, 1, h0)),
+            }
+        )
         sizes = list(hidden_sizes) + [1]
         self.weights = nn.ParameterList(
             [nn.Parameter(torch.empty(k, sizes[i], sizes[i + 1])) for i in range(len(sizes) - 1)]
@@ -102,14 +108,24 @@ class QValueEnsemble(nn.Module):
         """Initialises every member like ``nn.Linear`` (uniform in +-1/sqrt(fan_in))."""
         with torch.no_grad():
             bound = 1.0 / math.sqrt(self.observation_dim + self.action_dim)
-            for p in (self.observation_weight, self.action_weight, self.input_bias):
+            for p in self.input_layer.values():
                 p.uniform_(-bound, bound)
             for weight, bias in zip(self.weights, self.biases):
                 bound = 1.0 / math.sqrt(weight.shape[1])
                 weight.uniform_(-bound, bound)
                 bias.uniform_(-bound, bound)
 
-    def forward(self, observation: Tensor, action: Tensor) -> Tensor:
+    def forward(
+        self, observation: Tensor, action: Tensor, full_precision_output: bool = True
+    ) -> Tensor:
+        """Values ``[K, *batch, 1]`` (float32).
+
+        With ``matmul_dtype`` set and ``full_precision_output=False`` the output layer also
+        runs in ``matmul_dtype`` (its result rounded to about 3 significant digits, then cast
+        to float32): for no-grad uses such as TD targets, where that rounding is far below the
+        target's sampling noise. The regressed values (``full_precision_output=True``, the
+        default) always come from a float32 output layer.
+        """
         if observation.shape[-1] != self.observation_dim:
             raise ValueError(
                 f"observation has width {observation.shape[-1]}, this critic expects "
@@ -126,7 +142,7 @@ class QValueEnsemble(nn.Module):
         width = self.num_nets * max(self.hidden_sizes)
         lead = max(1, self.max_chunk_elements // max(1, width * rows_per_lead))
         if len(batch) == 0 or batch[0] <= lead:
-            return self._forward_block(observation, action)
+            return self._forward_block(observation, action, full_precision_output)
 
         def rows(x: Tensor, start: int) -> Tensor:
             if x.dim() - 1 < len(batch) or x.shape[0] == 1:
@@ -134,17 +150,20 @@ class QValueEnsemble(nn.Module):
             return x[start : start + lead]
 
         chunks = [
-            self._forward_block(rows(observation, i), rows(action, i))
+            self._forward_block(rows(observation, i), rows(action, i), full_precision_output)
             for i in range(0, batch[0], lead)
         ]
         return torch.cat(chunks, dim=1)
 
-    def _forward_block(self, observation: Tensor, action: Tensor) -> Tensor:
+    def _forward_block(
+        self, observation: Tensor, action: Tensor, full_precision_output: bool
+    ) -> Tensor:
         k, h0 = self.num_nets, self.hidden_sizes[0]
         dtype = self.matmul_dtype
         obs_batch, act_batch = observation.shape[:-1], action.shape[:-1]
         batch = torch.broadcast_shapes(obs_batch, act_batch)
-        obs_w, act_w, in_b = self.observation_weight, self.action_weight, self.input_bias
+        first = self.input_layer
+        obs_w, act_w, in_b = first["observation_weight"], first["action_weight"], first["bias"]
         if dtype is not None:
             observation, action = observation.to(dtype), action.to(dtype)
             obs_w, act_w, in_b = obs_w.to(dtype), act_w.to(dtype), in_b.to(dtype)
@@ -172,11 +191,14 @@ class QValueEnsemble(nn.Module):
                     weight, bias = weight.to(dtype), bias.to(dtype)
                 hidden = act_fn(torch.bmm(hidden, weight).add_(bias))
             else:
-                # The output layer runs in float32 (Q values keep full precision), as
-                # [K, 1, H] @ [K, H, N]: a faster kernel than the [K, N, H] @ [K, H, 1] GEMV.
-                hidden = hidden.to(weight.dtype)
+                # Output layer as [K, 1, H] @ [K, H, N] (a faster kernel than the
+                # [K, N, H] @ [K, H, 1] GEMV), in float32 unless told otherwise.
+                if dtype is None or full_precision_output:
+                    hidden = hidden.to(weight.dtype)
+                else:
+                    weight = weight.to(dtype)
                 out = torch.bmm(weight.transpose(1, 2), hidden.transpose(1, 2))
-                hidden = out.transpose(1, 2).add_(bias)
+                hidden = out.transpose(1, 2).to(bias.dtype).add_(bias)
         return hidden.view(k, *batch, 1)
 
     def member(self, index: int) -> nn.Sequential:
@@ -187,10 +209,13 @@ class QValueEnsemble(nn.Module):
         act_cls = nn.ReLU if self.activation == "relu" else nn.Tanh
         first = nn.Linear(self.observation_dim + self.action_dim, self.hidden_sizes[0])
         with torch.no_grad():
+            weights = self.input_layer
             first.weight.copy_(
-                torch.cat([self.observation_weight[index], self.action_weight[index]], 0).T
+                torch.cat(
+                    [weights["observation_weight"][index], weights["action_weight"][index]], 0
+                ).T
             )
-            first.bias.copy_(self.input_bias[index, 0])
+            first.bias.copy_(weights["bias"][index, 0])
         layers += [first, act_cls()]
         for i, (weight, bias) in enumerate(zip(self.weights, self.biases)):
             lin = nn.Linear(weight.shape[1], weight.shape[2])

@@ -283,15 +283,28 @@ class SafetyMarginEstimator(TensorDictModule):
     def predicted_unsafe_for_candidates(
         self, observation: torch.Tensor, candidate_actions: torch.Tensor
     ) -> torch.Tensor:
-        """Calibrated decision ``d + calibration_bias > 0`` of each candidate, bool ``[*B, n]``."""
+        """Calibrated decision ``d + calibration_bias > 0`` of each candidate, bool ``[*B, n]``
+        (a NaN margin is predicted unsafe, see :meth:`predicted_unsafe`)."""
         logit = self.unsafe_logit_for_candidates(observation, candidate_actions)
-        return logit + self.calibration_bias.to(logit.dtype) > 0
+        return self.predicted_unsafe(logit)
+
+    def predicted_unsafe(self, logit: torch.Tensor) -> torch.Tensor:
+        """``d + calibration_bias > 0``, computed as ``not (d + b <= 0)`` so that a NaN margin
+        (e.g. an overflow inside the network on extreme inputs) is predicted *unsafe*, never
+        safe.
+
+        Examples:
+            >>> estimator = SafetyMarginEstimator(3, 2, [0])
+            >>> estimator.predicted_unsafe(torch.tensor([-1.0, 1.0, float("nan")])).tolist()
+            [False, True, True]
+        """
+        return ~(logit + self.calibration_bias.to(logit.dtype) <= 0)
 
     def _call_module(self, tensors: Sequence[torch.Tensor], **kwargs) -> tuple[torch.Tensor, ...]:
         observation, action = tensors
         margins = self.predict_margins(observation, action)
         logit = self.reduce_margins(margins).unsqueeze(-1)
-        predicted_unsafe = logit + self.calibration_bias.to(logit.dtype) > 0
+        predicted_unsafe = self.predicted_unsafe(logit)
         return margins, logit, predicted_unsafe
 
     def extra_repr(self) -> str:
