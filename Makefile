@@ -22,7 +22,7 @@ demo: $(STAMP)
 	$(PY) recipes/demo.py
 
 test: $(STAMP)
-	$(PY) -m pytest -q -m "not slow"
+	$(PY) -m pytest -q -m "not slow" tests torchrl_cpf --doctest-modules
 
 test-slow: $(STAMP)
 	$(PY) -m pytest -q -m slow
