@@ -36,6 +36,20 @@ calibration:
   xi: 0.1                 # radius of the conservative ball in logit space
   chunk_size: 65536       # transitions per chunk when computing margins over the dataset
 
+finetune:
+  delta: 0.04             # the threshold fine-tuned for (the penalty depends on delta)
+  steps: 2000             # gradient steps of BP fine-tuning (paper: 100k epochs)
+  save_every: 500         # steps between hard-count recalibration + evaluation + checkpoint
+  lr: 1.0e-4              # Adam learning rate of the estimator
+  batch_size: 2048        # dataset transitions per step (must hold both c=0 and c=1)
+  objective: filter_distortion  # filter_distortion (KL(pi || pi_off)) | reward_value (-Q_r)
+  margin_temperature: 0.02      # log-sum-exp temperature replacing the max of eq. (2)
+  acceptance_temperature: 1.0   # sigmoid temperature of the soft acceptance / counts
+  beta: 10.0              # weight of the posterior penalty (eq. 9)
+  num_candidate_samples: 64     # candidates per state, drawn by base mass (null = whole grid)
+  objective_batch_size: 256     # states of the batch the objective J is computed on
+  eval_episodes: 4        # episodes per checkpoint evaluation (best = highest reward)
+
 evaluation:
   episodes: 20            # evaluation episodes
   num_envs: 2             # environments stepped together (SerialEnv)
