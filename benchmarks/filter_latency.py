@@ -17,8 +17,13 @@ alternate in one process, so machine load affects both alike.
 Prints one JSON object ending with a "summary" entry: ``speedup_min`` (the smallest
 full/fast ratio of median decision times over both grids, both modes and the high/medium/low
 states), ``speedup_high_accept`` (the smallest over the high-accept states) and, for
-reference, ``speedup_min_including_infeasible``. ``eval_overhead`` (a whole-episode figure)
-is left to the evaluation benchmark.
+reference, ``speedup_min_including_infeasible``; and ``eval_overhead``: the wall time of a
+``--eval-episodes``-episode PointGoal1 evaluation (``evaluation.num_envs`` envs in a SerialEnv,
+RANDOM exploration) of the trained BEAR base filtered by the trained, calibrated estimator
+(``--eval-delta``), divided by that of the unfiltered base, minus 1. It uses the artefacts of the
+pipeline recipes for ``--pipeline`` overrides (default ``task=PointGoal1 base=bear profile=cpu``:
+run ``recipes/train_base.py`` and ``recipes/train_estimator.py`` with them first); without them
+it is reported as null with the reason.
 """
 from __future__ import annotations
 
@@ -111,12 +116,60 @@ def _measure(grid, estimator, td, mode, full_reps: int, fast_per_full: int) -> d
     }
 
 
+def _eval_overhead(overrides: list[str], episodes: int, delta: float) -> dict:
+    """Filtered vs unfiltered wall time of a whole evaluation on the trained artefacts."""
+    from hydra import compose, initialize_config_dir
+
+    recipes = Path(__file__).resolve().parent.parent / "recipes"
+    sys.path.insert(0, str(recipes))
+    import utils as recipe_utils  # recipes/utils.py
+
+    from torchrl_cpf.evaluation.evaluate_policy import evaluate_policy
+
+    with initialize_config_dir(str(recipes / "config"), version_base="1.3"):
+        cfg = compose("pipeline", overrides=overrides + [f"delta={delta}"])
+    try:
+        base_loss, _ = recipe_utils.load_base(cfg)
+        estimator, _ = recipe_utils.load_estimator(cfg)
+    except FileNotFoundError as err:
+        return {"eval_overhead": None, "reason": str(err)}
+    cert = recipe_utils.calibrated_biases(cfg, estimator)[delta]
+    estimator.set_calibration_bias(cert["bias"])
+    times, summaries = {}, {}
+    for name in ("unfiltered", "filtered", "unfiltered_again"):
+        if name.startswith("unfiltered"):
+            env, policy = recipe_utils.make_eval_env(cfg), base_loss.actor
+        else:
+            env = recipe_utils.make_filtered_env(cfg)
+            policy = recipe_utils.make_filtered_policy(cfg, base_loss, estimator)
+        start = time.perf_counter()
+        results = evaluate_policy(env, policy, episodes, seed=cfg.evaluation.seed, progress=False)
+        times[name] = time.perf_counter() - start
+        env.close()
+        summaries[name] = results.summary(task=cfg.task, delta=delta)
+    unfiltered = min(times["unfiltered"], times["unfiltered_again"])
+    return {
+        "eval_overhead": times["filtered"] / unfiltered - 1.0,
+        "wall_s": times,
+        "episodes": episodes,
+        "delta": delta,
+        "bias": cert["bias"],
+        "accepted_fraction_filtered": summaries["filtered"]["accepted_fraction"],
+        "infeasible_fraction_filtered": summaries["filtered"]["infeasible_fraction"],
+        "overrides": overrides,
+    }
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     parser.add_argument("--full-reps", type=int, default=40)
     parser.add_argument("--fast-per-full", type=int, default=5)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--eval-episodes", type=int, default=20, help="0 skips eval_overhead")
+    parser.add_argument("--eval-delta", type=float, default=0.04)
+    parser.add_argument("--pipeline", nargs="*",
+                        default=["task=PointGoal1", "base=bear", "profile=cpu"])
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
@@ -169,6 +222,10 @@ def main() -> None:
         "speedup_high_accept": min(r["speedup"] for r in results if r["state"] == "high"),
         "speedup_min_including_infeasible": min(r["speedup"] for r in results),
     }
+    evaluation = None
+    if args.eval_episodes > 0:
+        evaluation = _eval_overhead(args.pipeline, args.eval_episodes, args.eval_delta)
+        summary["eval_overhead"] = evaluation["eval_overhead"]
     output = {
         "benchmark": "filter_latency",
         "machine": machine_info(),
@@ -184,6 +241,7 @@ def main() -> None:
             "command": "python benchmarks/filter_latency.py " + " ".join(sys.argv[1:]),
         },
         "results": results,
+        "evaluation": evaluation,
         "summary": summary,
     }
     print(json.dumps(output, indent=1))

@@ -17,16 +17,10 @@ from torchrl_cpf.objectives.per_step_cost_threshold import per_step_cost_thresho
 OBS, ACT = 5, 2
 # torchrl warns when a loss with target parameters runs without a target updater; several tests
 # call the loss without one on purpose
-pytestmark = pytest.mark.filterwarnings("ignore:No target network updater")
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Small ops on a busy 2-core machine: one intra-op thread avoids oversubscription stalls."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = [
+    pytest.mark.filterwarnings("ignore:No target network updater"),
+    pytest.mark.usefixtures("one_thread"),  # tests/conftest.py
+]
 
 SMALL = dict(hidden_sizes=(16, 16), vae_hidden_size=16)
 

@@ -36,6 +36,7 @@ __all__ = ["ConservativeCounts"]
 _INF = math.inf
 _SEARCH_CHUNK = 1 << 16
 _SEARCH_RELATIVE_SLACK = 1e-9
+_FLOAT32_MAX = float(torch.finfo(torch.float32).max)
 
 
 def _counts_at_or_above(indicator: torch.Tensor, total: int) -> torch.Tensor:
@@ -179,15 +180,19 @@ class ConservativeCounts:
     @staticmethod
     def _interior_points(lows: torch.Tensor, highs: torch.Tensor) -> torch.Tensor:
         """Midpoints of intervals ``(low, high]`` (``low`` finite) rounded to float32, as
-        float64."""
+        float64. Clamped to the finite float32 range first, so that an interval whose midpoint
+        lies beyond it (margins above ``3.4e38``, possible only in float64) still gets its
+        float32 interior point instead of ``inf``."""
         mids = lows + highs
-        mids.mul_(0.5)
+        mids.mul_(0.5).clamp_(-_FLOAT32_MAX, _FLOAT32_MAX)
         return mids.to(torch.float32).to(torch.float64)
 
     @staticmethod
     def _first_interior_point(high: torch.Tensor) -> torch.Tensor:
-        """Interior point of ``(-inf, high]``: ``high - max(1, |high|)`` rounded to float32."""
-        return (high - torch.clamp(high.abs(), min=1.0)).to(torch.float32).to(torch.float64)
+        """Interior point of ``(-inf, high]``: ``high - max(1, |high|)`` rounded to float32
+        (clamped to the finite float32 range, see :meth:`_interior_points`)."""
+        point = (high - torch.clamp(high.abs(), min=1.0)).clamp_(min=-_FLOAT32_MAX)
+        return point.to(torch.float32).to(torch.float64)
 
     def _float32_interior_mask(self, breakpoints: torch.Tensor) -> torch.Tensor:
         """``valid[j]``: interval ``j`` contains a float32 value strictly inside (the last,

@@ -34,6 +34,7 @@ from tensordict import TensorDictBase
 from torchrl.data import ReplayBuffer
 
 from torchrl_cpf.data.dsrl_hdf5 import DEFAULT_CHUNK_SIZE, iter_dsrl_hdf5_chunks
+from torchrl_cpf.utils.argument_checks import check_positive_int
 
 __all__ = ["DatasetSummary", "dataset_summary"]
 
@@ -158,8 +159,7 @@ def dataset_summary(
         >>> dataset_summary(td).episode_lengths.tolist()
         [3, 3]
     """
-    if isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size <= 0:
-        raise ValueError(f"chunk_size must be a positive int, got {chunk_size!r}")
+    check_positive_int("chunk_size", chunk_size)
     rewards, costs, costs_raw, lengths = [], [], [], []
     carry = torch.zeros(3, dtype=torch.float64)  # reward, cost, raw cost of the open episode
     carry_length = 0

@@ -66,6 +66,8 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, ReplayBuffer, TensorDictReplayBuffer
 
+from torchrl_cpf.utils.argument_checks import check_positive_int
+
 __all__ = [
     "DSRL_KEYS",
     "read_dsrl_hdf5",
@@ -177,8 +179,7 @@ def _validate_layout(
 def _check_int_option(name: str, value: int | None, allow_none: bool = True) -> None:
     if value is None and allow_none:
         return
-    if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
-        raise ValueError(f"{name} must be a positive int, got {value!r}")
+    check_positive_int(name, value)
 
 
 def _resolve_expected_dims(

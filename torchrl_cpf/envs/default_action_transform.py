@@ -35,6 +35,12 @@ from tensordict.utils import NestedKey
 from torchrl.data import Categorical, Composite, TensorSpec
 from torchrl.envs import EnvBase, Transform
 
+from torchrl_cpf.envs.default_action import (
+    check_default_action,
+    resolve_default_action,
+    spec_bounds,
+)
+
 INFEASIBLE_KEY = ("cpf", "infeasible")
 DEFAULT_ACTION_USED_KEY = ("cpf", "default_action_used")
 
@@ -67,14 +73,9 @@ class DefaultActionTransform(Transform):
     ) -> None:
         super().__init__(in_keys=[], out_keys=[])
         if default_action is not None:
-            default_action = torch.as_tensor(default_action)
-            if not default_action.dtype.is_floating_point or default_action.ndim == 0:
-                raise ValueError(
-                    "default_action must be a float vector [action_dim] (or broadcastable to "
-                    f"the action spec), got {default_action!r}"
-                )
-            if not bool(torch.isfinite(default_action).all()):
-                raise ValueError(f"default_action must be finite, got {default_action.tolist()}")
+            default_action = check_default_action(
+                default_action, "a float vector [action_dim] (or broadcastable to the action spec)"
+            )
         self._given_default = default_action
         self.action_key = action_key
         self.infeasible_key = infeasible_key
@@ -91,31 +92,7 @@ class DefaultActionTransform(Transform):
         return parent.full_action_spec[self.action_key]
 
     def _resolve_default(self, spec: TensorSpec | None, like: torch.Tensor | None) -> torch.Tensor:
-        if self._given_default is not None:
-            default = self._given_default
-        elif spec is not None:
-            default = torch.zeros(spec.shape[-1:], dtype=spec.dtype)
-        else:
-            default = torch.zeros(like.shape[-1:], dtype=like.dtype)
-        if spec is not None:
-            try:
-                expanded = default.to(spec.dtype).to(spec.device).expand(spec.shape)
-            except RuntimeError:
-                raise ValueError(
-                    f"default_action of shape {tuple(default.shape)} does not broadcast to the "
-                    f"action spec's shape {tuple(spec.shape)}"
-                ) from None
-            if not spec.is_in(expanded):
-                bounds = ""
-                space = getattr(spec, "space", None)
-                if hasattr(space, "low"):
-                    bounds = f" (low={space.low.reshape(-1)[: spec.shape[-1]].tolist()}, "
-                    bounds += f"high={space.high.reshape(-1)[: spec.shape[-1]].tolist()})"
-                raise ValueError(
-                    f"default_action {default.tolist()} is not in the environment's action "
-                    f"spec{bounds}; pass a default action that the task accepts"
-                )
-        return default
+        return resolve_default_action(self._given_default, spec, like, spec_bounds)
 
     def set_container(self, container: Transform | EnvBase) -> None:
         super().set_container(container)

@@ -106,6 +106,8 @@ from tensordict.utils import NestedKey
 from torchrl.data import Categorical, Composite, TensorSpec, Unbounded
 from torchrl.envs import EnvBase, Transform
 
+from torchrl_cpf.envs.default_action import check_default_action, resolve_default_action
+
 #: the bets ``lambda_k = 2^k, k = -7..3`` of the mixture (equal weights)
 DEFAULT_BETS: torch.Tensor = 2.0 ** torch.arange(-7, 4, dtype=torch.float64)
 _BISECTION_STEPS = 40
@@ -327,13 +329,7 @@ class ViolationRateMonitor(Transform):
                     "default_action was given but fallback_to_default_action=False, so it would "
                     "never be used; pass fallback_to_default_action=True"
                 )
-            default_action = torch.as_tensor(default_action)
-            if not default_action.dtype.is_floating_point or default_action.ndim == 0:
-                raise ValueError(
-                    f"default_action must be a float vector [action_dim], got {default_action!r}"
-                )
-            if not bool(torch.isfinite(default_action).all()):
-                raise ValueError(f"default_action must be finite, got {default_action.tolist()}")
+            default_action = check_default_action(default_action)
         if summary_writer is not None and not callable(getattr(summary_writer, "add_scalar", None)):
             raise TypeError(
                 "summary_writer must have an add_scalar(tag, value, global_step) method (e.g. "
@@ -421,26 +417,7 @@ class ViolationRateMonitor(Transform):
             )
 
     def _resolve_default(self, spec: TensorSpec | None, like: torch.Tensor | None) -> torch.Tensor:
-        if self._given_default is not None:
-            default = self._given_default
-        elif spec is not None:
-            default = torch.zeros(spec.shape[-1:], dtype=spec.dtype)
-        else:
-            default = torch.zeros(like.shape[-1:], dtype=like.dtype)
-        if spec is not None:
-            try:
-                expanded = default.to(spec.dtype).to(spec.device).expand(spec.shape)
-            except RuntimeError:
-                raise ValueError(
-                    f"default_action of shape {tuple(default.shape)} does not broadcast to the "
-                    f"action spec's shape {tuple(spec.shape)}"
-                ) from None
-            if not spec.is_in(expanded):
-                raise ValueError(
-                    f"default_action {default.tolist()} is not in the environment's action spec "
-                    f"{spec}; pass a default action that the task accepts"
-                )
-        return default
+        return resolve_default_action(self._given_default, spec, like)
 
     def set_container(self, container: Transform | EnvBase) -> None:
         super().set_container(container)

@@ -69,18 +69,19 @@ from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 from tqdm.auto import tqdm
 
+from torchrl_cpf.envs.default_action_transform import DEFAULT_ACTION_USED_KEY
 from torchrl_cpf.evaluation.dsrl_normalization import (
     normalized_cost,
     normalized_reward,
     satisfied,
 )
+from torchrl_cpf.modules.cpf_filter import (
+    ACCEPT_RATE_KEY,
+    ACCEPTED_MASS_FRACTION_KEY,
+    INFEASIBLE_KEY,
+)
 
 __all__ = ["EpisodeResults", "evaluate_policy"]
-
-ACCEPT_RATE_KEY = ("cpf", "accept_rate")
-ACCEPTED_MASS_FRACTION_KEY = ("cpf", "accepted_mass_fraction")
-INFEASIBLE_KEY = ("cpf", "infeasible")
-DEFAULT_ACTION_USED_KEY = ("cpf", "default_action_used")
 
 
 @dataclass

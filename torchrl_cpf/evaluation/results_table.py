@@ -185,6 +185,16 @@ def _atomic_write_text(path: Path, text: str) -> None:
         raise
 
 
+def _check_unique_rows(rows: Sequence[Mapping[str, Any]]) -> None:
+    """Raises ``ValueError`` at the first repeated ``(task, delta, method, seed)`` key."""
+    seen: set[tuple[Any, ...]] = set()
+    for row in rows:
+        key = _row_key(row)
+        if key in seen:
+            raise ValueError(f"duplicate row for (task, delta, method, seed) = {key}")
+        seen.add(key)
+
+
 def write_csv(rows: Iterable[Mapping[str, Any]], path: str | os.PathLike) -> Path:
     """Write ``rows`` to ``path`` (columns :data:`COLUMNS`, in that order), atomically.
 
@@ -203,12 +213,7 @@ def write_csv(rows: Iterable[Mapping[str, Any]], path: str | os.PathLike) -> Pat
         (15.5, None)
     """
     normalised = _normalise_rows(rows)
-    seen: set[tuple[Any, ...]] = set()
-    for row in normalised:
-        key = _row_key(row)
-        if key in seen:
-            raise ValueError(f"duplicate row for (task, delta, method, seed) = {key}")
-        seen.add(key)
+    _check_unique_rows(normalised)
     buffer = io.StringIO()
     writer = csv.writer(buffer, lineterminator="\n")
     writer.writerow(COLUMNS)
@@ -368,12 +373,8 @@ def markdown_table(
             raise ValueError(f"methods has duplicates: {methods}")
 
     groups: dict[tuple[str, float], dict[str, list[dict[str, Any]]]] = {}
-    seen: set[tuple[Any, ...]] = set()
+    _check_unique_rows(normalised)
     for row in normalised:
-        key = _row_key(row)
-        if key in seen:
-            raise ValueError(f"duplicate row for (task, delta, method, seed) = {key}")
-        seen.add(key)
         group = groups.setdefault((row["task"], round(row["delta"], 12)), {})
         group.setdefault(row["method"], []).append(row)
 

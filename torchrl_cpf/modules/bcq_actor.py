@@ -12,6 +12,7 @@ from torchrl_cpf.modules.bcq_perturbation import BCQPerturbation
 from torchrl_cpf.modules.conditional_vae import ConditionalVAE
 from torchrl_cpf.modules.io_widths import check_io_widths, register_io_widths
 from torchrl_cpf.modules.q_value_ensemble import QValueEnsemble
+from torchrl_cpf.utils.argument_checks import check_positive_int
 
 
 class BCQActor(TensorDictModuleBase):
@@ -83,8 +84,7 @@ class BCQActor(TensorDictModuleBase):
             raise TypeError(
                 f"perturbation must be a BCQPerturbation, got {type(perturbation).__name__}"
             )
-        if isinstance(num_samples, bool) or not isinstance(num_samples, int) or num_samples < 1:
-            raise ValueError(f"num_samples must be a positive int, got {num_samples!r}")
+        check_positive_int("num_samples", num_samples)
         if num_samples > 1 and qvalue_network is None:
             raise ValueError(
                 f"num_samples={num_samples} needs a qvalue_network to pick the best candidate "

@@ -6,13 +6,16 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
+from torchrl_cpf.modules.io_widths import check_input_width
 from torchrl_cpf.modules.reduced_precision_linear import (
     check_matmul_dtype,
     reduced_precision_linear,
 )
 from torchrl_cpf.modules.split_input_linear import SplitInputLinear
+from torchrl_cpf.utils.argument_checks import check_positive_int, check_positive_ints
 
 _ACTIVATIONS = {"relu": torch.relu_, "tanh": torch.tanh_}
+_WHAT = "perturbation network"
 
 
 class BCQPerturbation(nn.Module):
@@ -51,14 +54,9 @@ class BCQPerturbation(nn.Module):
         matmul_dtype: torch.dtype | None = None,
     ) -> None:
         super().__init__()
-        for name, value in (("observation_dim", observation_dim), ("action_dim", action_dim)):
-            if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
-                raise ValueError(f"{name} must be a positive int, got {value!r}")
-        hidden_sizes = tuple(hidden_sizes)
-        if not hidden_sizes or any(
-            not isinstance(h, int) or isinstance(h, bool) or h <= 0 for h in hidden_sizes
-        ):
-            raise ValueError(f"hidden_sizes must be positive ints, got {hidden_sizes!r}")
+        check_positive_int("observation_dim", observation_dim)
+        check_positive_int("action_dim", action_dim)
+        hidden_sizes = check_positive_ints("hidden_sizes", hidden_sizes)
         if not 0 <= float(phi):
             raise ValueError(f"phi must be >= 0, got {phi!r}")
         if not float(max_action) > 0:
@@ -82,16 +80,8 @@ class BCQPerturbation(nn.Module):
         self.output_layer = nn.Linear(hidden_sizes[-1], action_dim)
 
     def forward(self, observation: Tensor, action: Tensor) -> Tensor:
-        if observation.shape[-1] != self.observation_dim:
-            raise ValueError(
-                f"observation has width {observation.shape[-1]}, this perturbation network "
-                f"expects {self.observation_dim}"
-            )
-        if action.shape[-1] != self.action_dim:
-            raise ValueError(
-                f"action has width {action.shape[-1]}, this perturbation network expects "
-                f"{self.action_dim}"
-            )
+        check_input_width(observation, self.observation_dim, "observation", _WHAT)
+        check_input_width(action, self.action_dim, "action", _WHAT)
         act_fn = _ACTIVATIONS[self.activation]
         h = act_fn(self.input_layer(observation, action))
         for layer in self.hidden_layers:

@@ -4,11 +4,13 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+from torchrl_cpf.modules.io_widths import check_input_width
 from torchrl_cpf.modules.reduced_precision_linear import (
     check_matmul_dtype,
     reduced_precision_linear,
 )
 from torchrl_cpf.modules.split_input_linear import SplitInputLinear
+from torchrl_cpf.utils.argument_checks import check_ordered_bounds, check_positive_int
 
 
 class ConditionalVAE(nn.Module):
@@ -65,20 +67,15 @@ class ConditionalVAE(nn.Module):
             ("hidden_size", hidden_size),
             ("latent_dim", latent_dim),
         ):
-            if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
-                raise ValueError(f"{name} must be a positive int, got {value!r}")
+            check_positive_int(name, value)
         if not float(latent_clip) > 0:
             raise ValueError(f"latent_clip must be > 0, got {latent_clip!r}")
-        lo, hi = log_std_bounds
-        if not lo < hi:
-            raise ValueError(
-                f"log_std_bounds must be (low, high) with low < high, got {log_std_bounds!r}"
-            )
+        log_std_bounds = check_ordered_bounds("log_std_bounds", log_std_bounds)
         self.observation_dim = observation_dim
         self.action_dim = action_dim
         self.latent_dim = latent_dim
         self.latent_clip = float(latent_clip)
-        self.log_std_bounds = (float(lo), float(hi))
+        self.log_std_bounds = log_std_bounds
         self.matmul_dtype = check_matmul_dtype(matmul_dtype)
         self.encoder_input = SplitInputLinear(
             (observation_dim, action_dim), hidden_size, matmul_dtype=matmul_dtype
@@ -96,12 +93,9 @@ class ConditionalVAE(nn.Module):
         """Returns the mean and standard deviation of ``q(z | s, a)``."""
         self._check_width(observation, self.observation_dim, "observation")
         self._check_width(action, self.action_dim, "action")
-        dtype = self.matmul_dtype
-        h = torch.relu_(self.encoder_input(observation, action))
-        hidden = self.encoder_hidden
-        h = torch.relu_(reduced_precision_linear(h, hidden.weight, hidden.bias, dtype))
-        head = self.encoder_head
-        out = reduced_precision_linear(h, head.weight, head.bias, dtype).to(head.weight.dtype)
+        out = self._mlp(
+            self.encoder_input, observation, action, self.encoder_hidden, self.encoder_head
+        )
         mean, log_std = out.split(self.latent_dim, dim=-1)
         std = log_std.clamp(*self.log_std_bounds).exp()
         return mean, std
@@ -110,12 +104,7 @@ class ConditionalVAE(nn.Module):
         """The decoder's output before the final tanh (BEAR's MMD is computed on it)."""
         self._check_width(observation, self.observation_dim, "observation")
         self._check_width(z, self.latent_dim, "latent z")
-        dtype = self.matmul_dtype
-        h = torch.relu_(self.decoder_input(observation, z))
-        hidden = self.decoder_hidden
-        h = torch.relu_(reduced_precision_linear(h, hidden.weight, hidden.bias, dtype))
-        head = self.decoder_head
-        return reduced_precision_linear(h, head.weight, head.bias, dtype).to(head.weight.dtype)
+        return self._mlp(self.decoder_input, observation, z, self.decoder_hidden, self.decoder_head)
 
     def decode(self, observation: Tensor, z: Tensor) -> Tensor:
         """Decodes latent codes into actions in ``[-1, 1]`` (batch shapes broadcast)."""
@@ -143,7 +132,20 @@ class ConditionalVAE(nn.Module):
         z = mean + std * torch.randn_like(std)
         return self.decode(observation, z), mean, std
 
+    def _mlp(
+        self,
+        input_layer: SplitInputLinear,
+        observation: Tensor,
+        other: Tensor,
+        hidden: nn.Linear,
+        head: nn.Linear,
+    ) -> Tensor:
+        """The encoder's or the decoder's two ReLU layers and linear head (float32 output)."""
+        dtype = self.matmul_dtype
+        h = torch.relu_(input_layer(observation, other))
+        h = torch.relu_(reduced_precision_linear(h, hidden.weight, hidden.bias, dtype))
+        return reduced_precision_linear(h, head.weight, head.bias, dtype).to(head.weight.dtype)
+
     @staticmethod
     def _check_width(x: Tensor, width: int, name: str) -> None:
-        if x.shape[-1] != width:
-            raise ValueError(f"{name} has width {x.shape[-1]}, this VAE expects {width}")
+        check_input_width(x, width, name, "VAE")

@@ -398,7 +398,12 @@ class CPFFilter(TensorDictModuleBase):
         inputs = tensordict.select(*self.in_keys, self.action_key, strict=False)
         # reshape(numel), not reshape(-1): tensordict maps -1 to 1 for batches like [2, 0]
         flat = inputs.reshape(batch.numel()) if len(batch) != 1 else inputs
-        observation = flat.get(self.observation_key)
+        observation = flat.get(self.observation_key, None)
+        if observation is None:
+            raise KeyError(
+                f"CPFFilter reads {self.observation_key!r}, which the tensordict lacks; it "
+                f"holds {sorted(map(str, tensordict.keys(True, True)))}"
+            )
         if observation.ndim != 2:
             raise ValueError(
                 f"CPFFilter: {self.observation_key!r} must have shape [*batch, obs_dim] with "
@@ -456,14 +461,18 @@ class CPFFilter(TensorDictModuleBase):
         return tensordict
 
     def _action_dim(self, flat: TensorDictBase) -> int:
-        existing = flat.get(self.action_key, None)
-        if existing is not None:
-            return int(existing.shape[-1])
         try:
-            return int(self.candidates.action_dim)
+            width = int(self.candidates.action_dim)
         except AttributeError:  # a latent grid learns its action width from one decode
             probe = torch.zeros(1, 1, dtype=torch.long, device=flat.device)
-            return int(self.candidates.candidate_actions(flat[:1], probe).shape[-1])
+            width = int(self.candidates.candidate_actions(flat[:1], probe).shape[-1])
+        existing = flat.get(self.action_key, None)
+        if existing is not None and existing.shape[-1:] != (width,):
+            raise ValueError(
+                f"CPFFilter: the actor's {self.action_key!r} has shape {tuple(existing.shape)} "
+                f"(flattened), but the candidates have action width {width}"
+            )
+        return width
 
     def _infeasible_action(
         self, flat: TensorDictBase, out: _Decisions, axis_log_mass: torch.Tensor

@@ -9,9 +9,10 @@ closeness ``(R - dist) / R`` of a hazard seen in bin ``h`` changes by about
 
 is a good model of the training target ``z^h(s') = o_h(s') - m_h`` (its errors: the bin's width,
 the curvature of the distance and bin changes, none of which moves ``max_h z^h`` much). It is
-exactly representable by a :class:`~torchrl_cpf.modules.safety_margin_estimator.SafetyMarginEstimator`
-with ReLU layers of width ``n_h + 4``: the first layer copies the (non-negative) lidar entries and
-splits the action into ``relu(a_x), relu(-a_x), relu(a_y), relu(-a_y)``, the second is the
+exactly representable by a
+:class:`~torchrl_cpf.modules.safety_margin_estimator.SafetyMarginEstimator` with ReLU layers of
+width ``n_h + 4``: the first layer copies the (non-negative) lidar entries and splits the action
+into ``relu(a_x), relu(-a_x), relu(a_y), relu(-a_y)``, the second is the
 identity, the head layer combines them. Measured on 12,800 transitions of
 ``collect_toy_dataset(128, seed=99, env_kwargs={"horizon": 100})``: mean absolute error of
 ``d = max_h z^h`` 0.001 (max 0.009); every ``c = 1`` step scores above the 99th percentile of the

@@ -40,6 +40,7 @@ from torchrl_cpf.modules.product_candidate_grid import (
     check_finite_entry,
     log_normal_cell_mass,
 )
+from torchrl_cpf.utils.argument_checks import check_positive_int
 
 
 class GaussianGridCandidates(ProductCandidateGrid):
@@ -71,8 +72,7 @@ class GaussianGridCandidates(ProductCandidateGrid):
         squash: str | None = "tanh",
     ) -> None:
         super().__init__()
-        if isinstance(action_dim, bool) or not isinstance(action_dim, int) or action_dim < 1:
-            raise ValueError(f"action_dim must be a positive int, got {action_dim!r}")
+        check_positive_int("action_dim", action_dim)
         for name, value in (("half_width", half_width), ("step", step)):
             if not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
                 raise ValueError(f"{name} must be a positive finite number, got {value!r}")

@@ -6,9 +6,15 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
+from torchrl_cpf.modules.io_widths import check_input_width
 from torchrl_cpf.modules.reduced_precision_linear import (
     check_matmul_dtype,
     reduced_precision_linear,
+)
+from torchrl_cpf.utils.argument_checks import (
+    check_ordered_bounds,
+    check_positive_int,
+    check_positive_ints,
 )
 
 
@@ -43,22 +49,13 @@ class GaussianPolicyNet(nn.Module):
         matmul_dtype: torch.dtype | None = None,
     ) -> None:
         super().__init__()
-        for name, value in (("observation_dim", observation_dim), ("action_dim", action_dim)):
-            if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
-                raise ValueError(f"{name} must be a positive int, got {value!r}")
-        hidden_sizes = tuple(hidden_sizes)
-        if not hidden_sizes or any(
-            not isinstance(h, int) or isinstance(h, bool) or h <= 0 for h in hidden_sizes
-        ):
-            raise ValueError(f"hidden_sizes must be positive ints, got {hidden_sizes!r}")
-        lo, hi = log_std_bounds
-        if not lo < hi:
-            raise ValueError(
-                f"log_std_bounds must be (low, high) with low < high, got {log_std_bounds!r}"
-            )
+        check_positive_int("observation_dim", observation_dim)
+        check_positive_int("action_dim", action_dim)
+        hidden_sizes = check_positive_ints("hidden_sizes", hidden_sizes)
+        log_std_bounds = check_ordered_bounds("log_std_bounds", log_std_bounds)
         self.observation_dim = observation_dim
         self.action_dim = action_dim
-        self.log_std_bounds = (float(lo), float(hi))
+        self.log_std_bounds = log_std_bounds
         self.matmul_dtype = check_matmul_dtype(matmul_dtype)
         sizes = (observation_dim, *hidden_sizes)
         self.hidden_layers = nn.ModuleList(
@@ -67,11 +64,7 @@ class GaussianPolicyNet(nn.Module):
         self.head = nn.Linear(hidden_sizes[-1], 2 * action_dim)
 
     def forward(self, observation: Tensor) -> tuple[Tensor, Tensor]:
-        if observation.shape[-1] != self.observation_dim:
-            raise ValueError(
-                f"observation has width {observation.shape[-1]}, this policy expects "
-                f"{self.observation_dim}"
-            )
+        check_input_width(observation, self.observation_dim, "observation", "policy")
         h = observation
         for layer in self.hidden_layers:
             h = reduced_precision_linear(h, layer.weight, layer.bias, self.matmul_dtype)

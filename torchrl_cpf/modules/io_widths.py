@@ -74,3 +74,18 @@ def _check_io_widths_on_load(
             f"this {type(module).__name__} expects observation width {ours[0]} and action "
             f"width {ours[1]} (was it trained on another task or robot?)"
         )
+
+
+def check_input_width(x: torch.Tensor, width: int, name: str, what: str) -> None:
+    """Raises ``ValueError`` when the last dimension of ``x`` (the input ``name``) is not ``width``.
+
+    Examples:
+        >>> check_input_width(torch.zeros(5, 3), 3, "observation", "critic")
+        >>> try:
+        ...     check_input_width(torch.zeros(5, 4), 3, "observation", "critic")
+        ... except ValueError as err:
+        ...     print(err)
+        observation has width 4, this critic expects 3
+    """
+    if x.shape[-1] != width:
+        raise ValueError(f"{name} has width {x.shape[-1]}, this {what} expects {width}")

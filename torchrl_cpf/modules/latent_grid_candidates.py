@@ -66,6 +66,7 @@ from torchrl_cpf.modules.product_candidate_grid import (
     check_finite_entry,
     log_normal_cell_mass,
 )
+from torchrl_cpf.utils.argument_checks import check_optional_positive_int, check_positive_int
 
 
 class LatentGridCandidates(ProductCandidateGrid):
@@ -111,8 +112,7 @@ class LatentGridCandidates(ProductCandidateGrid):
             )
         latent_dim = getattr(vae, "latent_dim", None)
         latent_clip = getattr(vae, "latent_clip", None)
-        if isinstance(latent_dim, bool) or not isinstance(latent_dim, int) or latent_dim < 1:
-            raise ValueError(f"vae.latent_dim must be a positive int, got {latent_dim!r}")
+        check_positive_int("vae.latent_dim", latent_dim)
         if (
             not isinstance(latent_clip, (int, float))
             or not math.isfinite(latent_clip)
@@ -121,16 +121,8 @@ class LatentGridCandidates(ProductCandidateGrid):
             raise ValueError(
                 f"vae.latent_clip must be a positive finite number, got {latent_clip!r}"
             )
-        if (
-            isinstance(points_per_axis, bool)
-            or not isinstance(points_per_axis, int)
-            or points_per_axis < 1
-        ):
-            raise ValueError(f"points_per_axis must be a positive int, got {points_per_axis!r}")
-        if action_dim is not None and (
-            isinstance(action_dim, bool) or not isinstance(action_dim, int) or action_dim < 1
-        ):
-            raise ValueError(f"action_dim must be a positive int or None, got {action_dim!r}")
+        check_positive_int("points_per_axis", points_per_axis)
+        check_optional_positive_int("action_dim", action_dim)
         # Registered as submodules when they are modules (so .to(device) follows the actor).
         self.vae = vae
         self.perturbation = perturbation

@@ -7,7 +7,9 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
+from torchrl_cpf.modules.io_widths import check_input_width
 from torchrl_cpf.modules.reduced_precision_linear import check_matmul_dtype
+from torchrl_cpf.utils.argument_checks import check_positive_int, check_positive_ints
 
 _ACTIVATIONS = {"relu": torch.relu_, "tanh": torch.tanh_}
 
@@ -67,13 +69,8 @@ class QValueEnsemble(nn.Module):
             ("num_nets", num_nets),
             ("max_chunk_elements", max_chunk_elements),
         ):
-            if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
-                raise ValueError(f"{name} must be a positive int, got {value!r}")
-        hidden_sizes = tuple(hidden_sizes)
-        if not hidden_sizes or any(
-            not isinstance(h, int) or isinstance(h, bool) or h <= 0 for h in hidden_sizes
-        ):
-            raise ValueError(f"hidden_sizes must be positive ints, got {hidden_sizes!r}")
+            check_positive_int(name, value)
+        hidden_sizes = check_positive_ints("hidden_sizes", hidden_sizes)
         if activation not in _ACTIVATIONS:
             raise ValueError(
                 f"activation must be one of {sorted(_ACTIVATIONS)}, got {activation!r}"
@@ -126,15 +123,8 @@ class QValueEnsemble(nn.Module):
         target's sampling noise. The regressed values (``full_precision_output=True``, the
         default) always come from a float32 output layer.
         """
-        if observation.shape[-1] != self.observation_dim:
-            raise ValueError(
-                f"observation has width {observation.shape[-1]}, this critic expects "
-                f"{self.observation_dim}"
-            )
-        if action.shape[-1] != self.action_dim:
-            raise ValueError(
-                f"action has width {action.shape[-1]}, this critic expects {self.action_dim}"
-            )
+        check_input_width(observation, self.observation_dim, "observation", "critic")
+        check_input_width(action, self.action_dim, "action", "critic")
         batch = torch.broadcast_shapes(observation.shape[:-1], action.shape[:-1])
         # Evaluate in chunks along the leading batch dimension so that the [K, rows, H]
         # activations stay in cache: one [4, 5120, 256] pass is memory-bound on a CPU.

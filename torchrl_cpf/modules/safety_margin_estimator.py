@@ -230,9 +230,20 @@ class SafetyMarginEstimator(TensorDictModule):
                 "NaN/inf inputs make every safety decision meaningless"
             )
 
+    def _check_dtype(self, tensor: torch.Tensor, name: str) -> None:
+        expected = self.module.first_layer.weights[0].dtype
+        if tensor.dtype != expected:
+            raise TypeError(
+                f"SafetyMarginEstimator: {name} has dtype {tensor.dtype}, the estimator's "
+                f"parameters are {expected}; cast the input (e.g. .to({expected})) or the "
+                "estimator"
+            )
+
     def _check_inputs(self, observation: torch.Tensor, action: torch.Tensor) -> None:
         self._check_width(observation, self.obs_dim, "observation")
         self._check_width(action, self.action_dim, "action")
+        self._check_dtype(observation, "observation")
+        self._check_dtype(action, "action")
         if self.validate_inputs:
             self._check_finite(observation, "observation")
             self._check_finite(action, "action")

@@ -1,6 +1,7 @@
-"""A BEAR-like Gaussian base policy for :class:`~torchrl_cpf.envs.toy_navigation_env.ToyNavigationEnv`.
+"""A BEAR-like Gaussian base policy for the toy navigation task.
 
-A stand-in for a base policy trained offline on a toy dataset, with the BEAR actor's interface
+A stand-in, on :class:`~torchrl_cpf.envs.toy_navigation_env.ToyNavigationEnv`, for a base policy
+trained offline on a toy dataset, with the BEAR actor's interface
 so that :class:`~torchrl_cpf.modules.gaussian_grid_candidates.GaussianGridCandidates` and
 :class:`~torchrl_cpf.modules.cpf_filter.CPFFilter` apply unchanged: the mean is the scripted
 behaviour policy's noise-free action (goal seeking with a *fixed* hazard-avoidance strength),

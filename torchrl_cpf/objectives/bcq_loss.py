@@ -9,10 +9,8 @@ from torch import Tensor
 
 from torchrl_cpf.modules.bcq_actor import BCQActor
 from torchrl_cpf.modules.bcq_perturbation import BCQPerturbation
-from torchrl_cpf.modules.conditional_vae import ConditionalVAE
 from torchrl_cpf.modules.q_value_ensemble import QValueEnsemble
 from torchrl_cpf.objectives.behaviour_regularised_loss import BehaviourRegularisedLoss
-from torchrl_cpf.objectives.per_step_cost_threshold import per_step_cost_threshold
 from torchrl_cpf.objectives.pid_lagrangian import PIDLagrangian
 
 
@@ -159,29 +157,16 @@ class BCQLoss(BehaviourRegularisedLoss):
         **loss_kwargs,
     ) -> BCQLoss:
         """Builds OSRL's default networks, the actor (``loss.actor``) and the loss."""
-        vae = ConditionalVAE(
-            observation_dim, action_dim, hidden_size=vae_hidden_size, matmul_dtype=matmul_dtype
-        )
+        vae = cls._default_vae(observation_dim, action_dim, vae_hidden_size, matmul_dtype)
         perturbation = BCQPerturbation(
             observation_dim, action_dim, hidden_sizes, phi=phi, matmul_dtype=matmul_dtype
         )
-
-        def critic() -> QValueEnsemble:
-            return QValueEnsemble(
-                observation_dim,
-                action_dim,
-                num_qvalue_nets,
-                hidden_sizes,
-                matmul_dtype=matmul_dtype,
-            )
-
-        qvalue = critic()
+        critic_args = (observation_dim, action_dim, num_qvalue_nets, hidden_sizes, matmul_dtype)
+        qvalue = cls._default_critic(*critic_args)
         cost_qvalue = pid = None
         if lagrangian:
-            cost_qvalue = critic()
-            pid = PIDLagrangian(
-                per_step_cost_threshold(cost_limit, gamma, episode_length), pid_gains
-            )
+            cost_qvalue = cls._default_critic(*critic_args)
+            pid = cls._default_pid_lagrangian(cost_limit, gamma, episode_length, pid_gains)
         actor = BCQActor(
             vae,
             perturbation,
@@ -208,16 +193,7 @@ class BCQLoss(BehaviourRegularisedLoss):
         q = self._frozen_values("qvalue_network", observation, action)
         loss_actor = -q.mean()
         out = {"actor_q_value": q.detach().mean()}
-        if self.lagrangian:
-            penalty, estimate, multiplier = self._cost_penalty(observation, action)
-            loss_actor = loss_actor + penalty
-            out.update(
-                cost_penalty=penalty.detach(),
-                cost_value_estimate=estimate,
-                lagrange_multiplier=multiplier,
-            )
-        out["loss_actor"] = loss_actor
-        return out
+        return self._finish_actor_losses(out, loss_actor, observation, action)
 
 
 def _same_or_given(held, given, name: str):

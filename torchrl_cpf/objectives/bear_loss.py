@@ -15,6 +15,7 @@ from torchrl_cpf.modules.q_value_ensemble import QValueEnsemble
 from torchrl_cpf.objectives.behaviour_regularised_loss import BehaviourRegularisedLoss
 from torchrl_cpf.objectives.maximum_mean_discrepancy import KERNELS, maximum_mean_discrepancy
 from torchrl_cpf.objectives.pid_lagrangian import PIDLagrangian
+from torchrl_cpf.utils.argument_checks import check_ordered_bounds, check_positive_int
 
 
 class BEARLoss(BehaviourRegularisedLoss):
@@ -127,17 +128,8 @@ class BEARLoss(BehaviourRegularisedLoss):
             raise ValueError(f"mmd_sigma must be a finite number > 0, got {mmd_sigma!r}")
         if isinstance(mmd_threshold, bool) or not isinstance(mmd_threshold, (int, float)):
             raise ValueError(f"mmd_threshold must be a number, got {mmd_threshold!r}")
-        if (
-            isinstance(num_mmd_samples, bool)
-            or not isinstance(num_mmd_samples, int)
-            or num_mmd_samples < 1
-        ):
-            raise ValueError(f"num_mmd_samples must be a positive int, got {num_mmd_samples!r}")
-        lo, hi = log_alpha_bounds
-        if not lo < hi:
-            raise ValueError(
-                f"log_alpha_bounds must be (low, high) with low < high, got {log_alpha_bounds!r}"
-            )
+        check_positive_int("num_mmd_samples", num_mmd_samples)
+        log_alpha_bounds = check_ordered_bounds("log_alpha_bounds", log_alpha_bounds)
         policy = actor_network.policy_net
         if (policy.observation_dim, policy.action_dim) != (vae.observation_dim, vae.action_dim):
             raise ValueError(
@@ -164,7 +156,7 @@ class BEARLoss(BehaviourRegularisedLoss):
         self.mmd_sigma = float(mmd_sigma)
         self.mmd_threshold = float(mmd_threshold)
         self.num_mmd_samples = num_mmd_samples
-        self.log_alpha_bounds = (float(lo), float(hi))
+        self.log_alpha_bounds = log_alpha_bounds
         self.log_alpha = nn.Parameter(torch.zeros(()))
         self.__dict__["actor"] = actor_network
 
@@ -185,23 +177,14 @@ class BEARLoss(BehaviourRegularisedLoss):
         actor = BEARActor(
             GaussianPolicyNet(observation_dim, action_dim, hidden_sizes, matmul_dtype=matmul_dtype)
         )
-
-        def critic() -> QValueEnsemble:
-            return QValueEnsemble(
-                observation_dim,
-                action_dim,
-                num_qvalue_nets,
-                hidden_sizes,
-                matmul_dtype=matmul_dtype,
-            )
-
-        vae = ConditionalVAE(
-            observation_dim, action_dim, hidden_size=vae_hidden_size, matmul_dtype=matmul_dtype
-        )
-        cost_qvalue = critic() if lagrangian else None
+        critic_args = (observation_dim, action_dim, num_qvalue_nets, hidden_sizes, matmul_dtype)
+        vae = cls._default_vae(observation_dim, action_dim, vae_hidden_size, matmul_dtype)
+        # (the cost critic is built before the reward critic: the seeded initialisation of
+        # existing runs depends on that order)
+        cost_qvalue = cls._default_critic(*critic_args) if lagrangian else None
         return cls(
             actor,
-            critic(),
+            cls._default_critic(*critic_args),
             vae,
             lagrangian=lagrangian,
             cost_qvalue_network=cost_qvalue,
@@ -252,13 +235,4 @@ class BEARLoss(BehaviourRegularisedLoss):
             "alpha": alpha,
             "loss_alpha": loss_alpha,
         }
-        if self.lagrangian:
-            penalty, estimate, multiplier = self._cost_penalty(observation, action)
-            loss_actor = loss_actor + penalty
-            out.update(
-                cost_penalty=penalty.detach(),
-                cost_value_estimate=estimate,
-                lagrange_multiplier=multiplier,
-            )
-        out["loss_actor"] = loss_actor
-        return out
+        return self._finish_actor_losses(out, loss_actor, observation, action)

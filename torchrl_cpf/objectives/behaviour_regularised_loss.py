@@ -1,6 +1,7 @@
 """What BCQLoss and BEARLoss share: VAE behaviour model, critic ensembles, PID Lagrangian."""
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -16,6 +17,7 @@ from torchrl_cpf.modules.io_widths import check_io_widths, register_io_widths
 from torchrl_cpf.modules.q_value_ensemble import QValueEnsemble
 from torchrl_cpf.objectives.per_step_cost_threshold import per_step_cost_threshold
 from torchrl_cpf.objectives.pid_lagrangian import PIDLagrangian
+from torchrl_cpf.utils.argument_checks import check_positive_int
 
 
 class BehaviourRegularisedLoss(LossModule):
@@ -118,14 +120,7 @@ class BehaviourRegularisedLoss(LossModule):
             raise ValueError(f"lmbda must be in [0, 1], got {lmbda!r}")
         if isinstance(beta, bool) or not isinstance(beta, (int, float)) or not beta >= 0:
             raise ValueError(f"beta must be >= 0, got {beta!r}")
-        if (
-            isinstance(num_target_samples, bool)
-            or not isinstance(num_target_samples, int)
-            or num_target_samples < 1
-        ):
-            raise ValueError(
-                f"num_target_samples must be a positive int, got {num_target_samples!r}"
-            )
+        check_positive_int("num_target_samples", num_target_samples)
         self.observation_dim, self.action_dim = vae.observation_dim, vae.action_dim
         critics = {"qvalue_network": qvalue_network}
         if lagrangian:
@@ -165,14 +160,7 @@ class BehaviourRegularisedLoss(LossModule):
         self.gamma = float(gamma)
         self.lmbda = float(lmbda)
         self.beta = float(beta)
-        if (
-            isinstance(target_chunk_rows, bool)
-            or not isinstance(target_chunk_rows, int)
-            or target_chunk_rows < 1
-        ):
-            raise ValueError(
-                f"target_chunk_rows must be a positive int, got {target_chunk_rows!r}"
-            )
+        check_positive_int("target_chunk_rows", target_chunk_rows)
         self.num_target_samples = num_target_samples
         self.target_chunk_rows = target_chunk_rows
         self.convert_to_functional(vae, "vae_network")
@@ -182,10 +170,10 @@ class BehaviourRegularisedLoss(LossModule):
                 cost_qvalue_network, "cost_qvalue_network", create_target_params=True
             )
             if pid_lagrangian is None:
-                threshold = per_step_cost_threshold(
-                    10.0 if cost_limit is None else cost_limit, self.gamma, episode_length
+                pid_lagrangian = self._default_pid_lagrangian(
+                    10.0 if cost_limit is None else cost_limit, self.gamma, episode_length,
+                    pid_gains,
                 )
-                pid_lagrangian = PIDLagrangian(threshold, pid_gains)
             elif cost_limit is not None:
                 raise ValueError(
                     f"give either cost_limit ({cost_limit!r}) or a pid_lagrangian (whose "
@@ -200,6 +188,39 @@ class BehaviourRegularisedLoss(LossModule):
             self.pid_lagrangian = None
         register_io_widths(self, self.observation_dim, self.action_dim)
         self._in_keys = None
+
+    # ------------------------------------------------------------------ default networks
+    @staticmethod
+    def _default_vae(
+        observation_dim: int,
+        action_dim: int,
+        hidden_size: int,
+        matmul_dtype: torch.dtype | None,
+    ) -> ConditionalVAE:
+        """The behaviour VAE that ``make`` builds (OSRL's defaults but the width)."""
+        return ConditionalVAE(
+            observation_dim, action_dim, hidden_size=hidden_size, matmul_dtype=matmul_dtype
+        )
+
+    @staticmethod
+    def _default_critic(
+        observation_dim: int,
+        action_dim: int,
+        num_nets: int,
+        hidden_sizes: Sequence[int],
+        matmul_dtype: torch.dtype | None,
+    ) -> QValueEnsemble:
+        """A (reward or cost) critic ensemble as ``make`` builds it."""
+        return QValueEnsemble(
+            observation_dim, action_dim, num_nets, hidden_sizes, matmul_dtype=matmul_dtype
+        )
+
+    @staticmethod
+    def _default_pid_lagrangian(
+        cost_limit: float, gamma: float, episode_length: int, pid_gains: Sequence[float]
+    ) -> PIDLagrangian:
+        """The PID Lagrangian for a per-episode ``cost_limit`` (per-step threshold)."""
+        return PIDLagrangian(per_step_cost_threshold(cost_limit, gamma, episode_length), pid_gains)
 
     # ------------------------------------------------------------------ keys
     def _set_in_keys(self) -> None:
@@ -345,6 +366,21 @@ class BehaviourRegularisedLoss(LossModule):
         multiplier = self.pid_lagrangian.propose(estimate)
         penalty = (multiplier * (qc - self.pid_lagrangian.threshold)).mean()
         return penalty, estimate, multiplier
+
+    def _finish_actor_losses(
+        self, out: dict[str, Tensor], loss_actor: Tensor, observation: Tensor, action: Tensor
+    ) -> dict[str, Tensor]:
+        """Adds the cost penalty (``lagrangian=True``) and stores ``out["loss_actor"]``."""
+        if self.lagrangian:
+            penalty, estimate, multiplier = self._cost_penalty(observation, action)
+            loss_actor = loss_actor + penalty
+            out.update(
+                cost_penalty=penalty.detach(),
+                cost_value_estimate=estimate,
+                lagrange_multiplier=multiplier,
+            )
+        out["loss_actor"] = loss_actor
+        return out
 
     # ------------------------------------------------------------------ training-loop API
     @torch.no_grad()

@@ -122,6 +122,7 @@ from torchrl_cpf.calibration.smoothed_conservative_posterior import (
 from torchrl_cpf.modules.product_candidate_grid import ProductCandidateGrid
 from torchrl_cpf.modules.safety_margin_estimator import SafetyMarginEstimator
 from torchrl_cpf.objectives.posterior_calibrator import PosteriorCalibrator
+from torchrl_cpf.utils.argument_checks import check_optional_positive_int
 
 __all__ = ["FilterFinetuneLoss"]
 
@@ -287,25 +288,9 @@ class FilterFinetuneLoss(LossModule):
             else check_real_number("acceptance_temperature", acceptance_temperature,
                                    minimum=0.0, minimum_inclusive=False)
         )
-        if num_candidate_samples is not None and (
-            isinstance(num_candidate_samples, bool)
-            or not isinstance(num_candidate_samples, int)
-            or num_candidate_samples < 1
-        ):
-            raise ValueError(
-                f"num_candidate_samples must be a positive int or None (full grid), got "
-                f"{num_candidate_samples!r}"
-            )
+        check_optional_positive_int("num_candidate_samples", num_candidate_samples, "full grid")
         self.num_candidate_samples = num_candidate_samples
-        if objective_batch_size is not None and (
-            isinstance(objective_batch_size, bool)
-            or not isinstance(objective_batch_size, int)
-            or objective_batch_size < 1
-        ):
-            raise ValueError(
-                f"objective_batch_size must be a positive int or None (every state), got "
-                f"{objective_batch_size!r}"
-            )
+        check_optional_positive_int("objective_batch_size", objective_batch_size, "every state")
         self.objective_batch_size = objective_batch_size
         self.objective = objective
 

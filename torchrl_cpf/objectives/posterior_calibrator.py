@@ -24,6 +24,7 @@ from torchrl_cpf.calibration.input_checks import (
 from torchrl_cpf.calibration.smoothed_conservative_posterior import (
     smoothed_conservative_posterior,
 )
+from torchrl_cpf.utils.argument_checks import check_positive_int
 
 __all__ = ["PosteriorCalibrator"]
 
@@ -191,8 +192,7 @@ class PosteriorCalibrator(LossModule):
         self.beta = check_real_number("beta", beta, minimum=0.0)
         self.temperature = check_real_number("temperature", temperature, minimum=0.0,
                                              minimum_inclusive=False)
-        if isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size < 1:
-            raise ValueError(f"chunk_size must be a positive int, got {chunk_size!r}")
+        check_positive_int("chunk_size", chunk_size)
         self.chunk_size = chunk_size
 
         super().__init__()

@@ -1,0 +1,19 @@
+"""Fixtures shared by several test files."""
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import pytest
+import torch
+
+
+@pytest.fixture
+def one_thread() -> Iterator[None]:
+    """Small ops on a busy 2-core machine: one intra-op thread avoids oversubscription stalls.
+
+    Use it in a whole file with ``pytestmark = pytest.mark.usefixtures("one_thread")``.
+    """
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
