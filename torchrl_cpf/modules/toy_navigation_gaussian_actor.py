@@ -60,6 +60,16 @@ class ToyNavigationGaussianActor(TensorDictModuleBase):
 
     Reads ``"observation"``; writes ``"loc"``, ``"scale"`` ``[*B, 2]`` and ``"action"``.
     Randomness: ``torch``'s global generator (``torch.manual_seed`` reproduces it).
+
+    Examples:
+        >>> from torchrl.envs.utils import ExplorationType, set_exploration_type
+        >>> from torchrl_cpf.envs.toy_navigation_env import ToyNavigationEnv
+        >>> env = ToyNavigationEnv(num_envs=2, seed=1)
+        >>> actor = ToyNavigationGaussianActor(env, scale=0.3)
+        >>> with set_exploration_type(ExplorationType.DETERMINISTIC):
+        ...     td = actor(env.reset())
+        >>> bool(torch.allclose(td["action"], torch.tanh(td["loc"])))
+        True
     """
 
     def __init__(
