@@ -25,7 +25,8 @@ from torchrl_cpf.evaluation.results_table import config_hash, git_commit
 
 def evaluation_rows(cfg: DictConfig) -> list[dict]:
     spec = {"base": base_spec(cfg), "estimator": estimator_spec(cfg),
-            "evaluation": plain(cfg.evaluation), "calibration": plain(cfg.calibration)}
+            "evaluation": plain(cfg.evaluation), "calibration": plain(cfg.calibration),
+            "filter": plain(cfg.filter)}
     out = stage_dir(cfg, "evaluation", spec)
     cache = out / "rows.json"
     rows = json.loads(cache.read_text()) if cache.exists() else []

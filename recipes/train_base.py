@@ -38,6 +38,7 @@ def train_base(cfg: DictConfig) -> float:
         optimizer.load_state_dict(last["state"]["optimizer"])
         torch.set_rng_state(last["state"]["rng"])
         start = last["step"]
+        print(f"resuming from checkpoint step {start} ({manager.directory})", flush=True)
     writer = SummaryWriter(out / "tensorboard")
     eval_env = make_eval_env(cfg)
     for step in trange(start, cfg.profile.base_steps, desc=f"{cfg.base.name} {cfg.task}",

@@ -43,6 +43,7 @@ def train_estimator(cfg: DictConfig) -> float:
         optimizer.load_state_dict(last["state"]["optimizer"])
         torch.set_rng_state(last["state"]["rng"])
         start = last["step"]
+        print(f"resuming from checkpoint step {start} ({manager.directory})", flush=True)
     writer = SummaryWriter(out / "tensorboard")
     steps, every = cfg.profile.estimator_steps, cfg.estimator.checkpoint_every
     for step in trange(start, steps, desc=f"estimator {cfg.task}", initial=start, total=steps):

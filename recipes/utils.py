@@ -229,11 +229,14 @@ def make_filtered_policy(cfg: DictConfig, base_loss, estimator):  # noqa: ANN001
 
     action_dim = task_defaults(cfg.task).action_dim
     if cfg.base.name in ("bear", "bearl"):
-        candidates = GaussianGridCandidates(action_dim)
+        candidates = GaussianGridCandidates(action_dim, half_width=cfg.filter.gaussian_half_width,
+                                            step=cfg.filter.gaussian_step)
         return TensorDictSequential(
             base_loss.actor, CPFFilter(candidates, estimator, fast=cfg.evaluation.fast_filter)
         )
-    candidates = LatentGridCandidates(base_loss.actor)  # reads the observation only
+    # reads the observation only
+    candidates = LatentGridCandidates(base_loss.actor,
+                                      points_per_axis=cfg.filter.latent_points_per_axis)
     return CPFFilter(candidates, estimator, fast=cfg.evaluation.fast_filter)
 
 

@@ -36,6 +36,11 @@ calibration:
   xi: 0.1                 # radius of the conservative ball in logit space
   chunk_size: 65536       # transitions per chunk when computing margins over the dataset
 
+filter:
+  gaussian_half_width: 2.0      # BEAR candidates: [mu - w, mu + w]^2 in pre-squash space (paper: 2)
+  gaussian_step: 0.04           # grid step (paper: 0.04, i.e. 101 x 101 = 10,201 candidates)
+  latent_points_per_axis: 9     # BCQ candidates: points per latent axis (9^4 = 6,561)
+
 finetune:
   delta: 0.04             # the threshold fine-tuned for (the penalty depends on delta)
   steps: 2000             # gradient steps of BP fine-tuning (paper: 100k epochs)

@@ -9,6 +9,14 @@ from torchrl_cpf.evaluation.dsrl_normalization import (
     satisfied,
 )
 from torchrl_cpf.evaluation.evaluate_policy import EpisodeResults, evaluate_policy
+from torchrl_cpf.evaluation.guarantee_harness import (
+    GuaranteeCase,
+    GuaranteeResult,
+    run_guarantee_case,
+    run_guarantee_sweep,
+    summarize_guarantee_results,
+)
+from torchrl_cpf.evaluation.violation_rate_interval import ViolationRateInterval, violation_rate_interval
 from torchrl_cpf.evaluation.plots import plot_reward_cost_scatter, plot_reward_vs_cost, plot_sensitivity
 from torchrl_cpf.evaluation.results_table import (
     COLUMNS,
@@ -24,6 +32,9 @@ __all__ = [
     "COLUMNS",
     "DSRLReference",
     "EpisodeResults",
+    "GuaranteeCase",
+    "GuaranteeResult",
+    "ViolationRateInterval",
     "append_csv",
     "config_hash",
     "dsrl_reference",
@@ -36,6 +47,10 @@ __all__ = [
     "plot_reward_vs_cost",
     "plot_sensitivity",
     "read_csv",
+    "run_guarantee_case",
+    "run_guarantee_sweep",
+    "summarize_guarantee_results",
+    "violation_rate_interval",
     "satisfied",
     "write_csv",
 ]
