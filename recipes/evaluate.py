@@ -4,8 +4,9 @@
 
 Reward and cost returns over ``evaluation.episodes`` episodes, DSRL-normalised reward,
 normalised cost C / (1000 delta), whether the constraint holds, the accepted-candidate fraction
-and the infeasible-state fraction. Rows go to ``artifacts/evaluation/<hash>/rows.json`` (cached:
-a finished (method, delta) is not run again) and are printed as a table.
+and the infeasible-state fraction. Rows go to ``artifacts/evaluation/<hash>/rows/`` (cached:
+a finished (method, delta) is not run again; one file per row, so runs for different deltas may
+go side by side) and are printed as a table.
 """
 from __future__ import annotations
 
@@ -28,8 +29,9 @@ def evaluation_rows(cfg: DictConfig) -> list[dict]:
             "evaluation": plain(cfg.evaluation), "calibration": plain(cfg.calibration),
             "filter": plain(cfg.filter)}
     out = stage_dir(cfg, "evaluation", spec)
-    cache = out / "rows.json"
-    rows = json.loads(cache.read_text()) if cache.exists() else []
+    row_dir = out / "rows"  # one file per (method, delta): concurrent runs of other deltas are safe
+    row_dir.mkdir(exist_ok=True)
+    rows = [json.loads(p.read_text()) for p in sorted(row_dir.glob("*.json"))]
     done = {(r["method"], r["delta"]) for r in rows}
     base_loss, _ = load_base(cfg)
     estimator, _ = load_estimator(cfg)
@@ -63,9 +65,10 @@ def evaluation_rows(cfg: DictConfig) -> list[dict]:
                    "bound": cert["bound"] if filtered else None}
             rows.append(row)
             log_scalars(writer, f"{name}/delta_{delta}", summary, 0)
-            tmp = cache.with_suffix(".tmp")
-            tmp.write_text(json.dumps(rows, indent=1, default=float))
-            tmp.replace(cache)
+            path = row_dir / f"{name}_{delta}.json"
+            tmp = path.with_suffix(".tmp")
+            tmp.write_text(json.dumps(row, indent=1, default=float))
+            tmp.replace(path)
     return [r for r in rows if r["delta"] in deltas(cfg)]
 
 
