@@ -7,6 +7,6 @@ defaults:
 dataset:
   episodes: 40            # scripted episodes (the full 200-episode dataset: recipes/make_dataset.py)
 evaluation:
-  episodes: 4             # per method and delta (20 in the cpu profile)
+  episodes: 2             # per method and delta (20 in the cpu profile); one round of 2 envs
 filter:
   gaussian_step: 0.08     # 51 x 51 candidates instead of the paper's 101 x 101, for speed
