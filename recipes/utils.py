@@ -104,6 +104,18 @@ def stage_dir(cfg: DictConfig, stage: str, spec: dict) -> Path:
     return directory
 
 
+def stage_checkpoint(cfg: DictConfig, stage: str, spec: dict, which: str, hint: str) -> dict:
+    """The ``best`` (or ``latest``) checkpoint record of a stage, or a clear error with ``hint``."""
+    from torchrl_cpf.utils.checkpoint_manager import CheckpointManager
+
+    directory = stage_dir(cfg, stage, spec)
+    manager = CheckpointManager(directory / "checkpoints")
+    record = manager.best() if which == "best" else manager.latest()
+    if record is None:
+        raise FileNotFoundError(f"no trained {stage} in {directory}; {hint}")
+    return record
+
+
 def base_spec(cfg: DictConfig) -> dict:
     return {"dataset": dataset_spec(cfg), "base": plain(cfg.base), "seed": cfg.seed,
             "steps": cfg.profile.base_steps, "eval_every": cfg.profile.base_eval_every,
@@ -127,16 +139,9 @@ def make_base_loss(cfg: DictConfig, observation_dim: int, action_dim: int):  # n
 
 def load_base(cfg: DictConfig, which: str = "best"):  # noqa: ANN201
     """The trained base loss (networks inside) from the base stage's checkpoint."""
-    from torchrl_cpf.utils.checkpoint_manager import CheckpointManager
-
-    directory = stage_dir(cfg, "base", base_spec(cfg))
-    manager = CheckpointManager(directory / "checkpoints")
-    record = manager.best() if which == "best" else manager.latest()
-    if record is None:
-        raise FileNotFoundError(
-            f"no trained base policy in {directory}; run recipes/train_base.py with the same "
-            "task/base/dataset/seed/profile first"
-        )
+    record = stage_checkpoint(cfg, "base", base_spec(cfg), which,
+                              "run recipes/train_base.py with the same "
+                              "task/base/dataset/seed/profile first")
     defaults = task_defaults(cfg.task)
     loss = make_base_loss(cfg, defaults.obs_dim, defaults.action_dim)
     loss.load_state_dict(record["state"]["loss"])
@@ -186,16 +191,9 @@ def make_estimator(cfg: DictConfig):  # noqa: ANN201
 
 def load_estimator(cfg: DictConfig, which: str = "best"):  # noqa: ANN201
     """The trained estimator (``best`` = lowest validation loss, or ``latest``)."""
-    from torchrl_cpf.utils.checkpoint_manager import CheckpointManager
-
-    directory = stage_dir(cfg, "estimator", estimator_spec(cfg))
-    manager = CheckpointManager(directory / "checkpoints")
-    record = manager.best() if which == "best" else manager.latest()
-    if record is None:
-        raise FileNotFoundError(
-            f"no trained estimator in {directory}; run recipes/train_estimator.py with the same "
-            "task/dataset/estimator/seed/profile first"
-        )
+    record = stage_checkpoint(cfg, "estimator", estimator_spec(cfg), which,
+                              "run recipes/train_estimator.py with the same "
+                              "task/dataset/estimator/seed/profile first")
     estimator = make_estimator(cfg)
     estimator.load_state_dict(record["state"]["estimator"])
     return estimator, record
