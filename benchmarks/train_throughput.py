@@ -49,7 +49,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import statistics
 import subprocess
 import sys
@@ -67,6 +66,9 @@ if str(REPO) not in sys.path:
 
 from tensordict import TensorDict  # noqa: E402
 from torchrl.objectives import SoftUpdate  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _machine import machine_info  # noqa: E402
 
 from torchrl_cpf.objectives.bcq_loss import BCQLoss  # noqa: E402
 from torchrl_cpf.objectives.bear_loss import BEARLoss  # noqa: E402
@@ -261,26 +263,6 @@ class OurStep:
         for _ in range(steps):
             self()
         return (time.perf_counter() - t0) / steps * 1e3
-
-
-def machine_info() -> dict[str, Any]:
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return {
-        "cpu": cpu,
-        "logical_cores": os.cpu_count(),
-        "platform": platform.platform(),
-        "python": platform.python_version(),
-        "torch": torch.__version__,
-        "load_average_start": None,
-        "load_average_end": None,
-    }
 
 
 def summarise(blocks: list[float]) -> dict[str, float]:
