@@ -91,8 +91,7 @@ def dataset_report(data: TensorDictBase, path: Path, title: str) -> dict:
 
 def load_replay_buffer(path: Path, task: str, batch_size: int) -> TensorDictReplayBuffer:
     """The offline dataset as a replay buffer sampling ``batch_size`` transitions."""
-    buffer = read_dsrl_hdf5(path, task=task, sampler=RandomSampler(), batch_size=batch_size)
-    return buffer
+    return read_dsrl_hdf5(path, task=task, sampler=RandomSampler(), batch_size=batch_size)
 
 
 # ------------------------------------------------------------------------------------ stages

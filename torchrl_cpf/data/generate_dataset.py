@@ -16,7 +16,7 @@ Examples:
 from __future__ import annotations
 
 import multiprocessing as mp
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 
 import numpy as np
 import torch
@@ -130,15 +130,9 @@ def generate_dataset(
         chunks = [list(range(i, min(i + 4, num_episodes))) for i in range(0, num_episodes, 4)]
         with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
             futures = {pool.submit(_generate_many, task, seed, c, max_steps): c for c in chunks}
-            for future in _as_completed(futures):
+            for future in as_completed(futures):
                 for i, ep in zip(futures[future], future.result()):
                     results[i] = ep
                 bar.update(len(futures[future]))
     bar.close()
     return episodes_to_tensordict([results[i] for i in range(num_episodes)])
-
-
-def _as_completed(futures):  # noqa: ANN001, ANN202
-    from concurrent.futures import as_completed
-
-    return as_completed(futures)
