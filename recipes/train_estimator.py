@@ -35,6 +35,8 @@ def train_estimator(cfg: DictConfig) -> float:
                                     batch_size=cfg.estimator.batch_size)
     buffer.extend(train)
     estimator = make_estimator(cfg)
+    if cfg.estimator.normalize_inputs:
+        estimator.fit_input_normalization(train["observation"])
     loss = SafetyMarginLoss(estimator, alpha_bce=cfg.estimator.alpha_bce)
     optimizer = torch.optim.Adam(loss.parameters(), lr=cfg.estimator.lr)
     start = 0

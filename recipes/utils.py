@@ -185,7 +185,8 @@ def make_estimator(cfg: DictConfig):  # noqa: ANN201
     indices = layout.indices(list(defaults.safety_components))
     margin = HAZARD_ENTRY_CLOSENESS if cfg.estimator.margin is None else cfg.estimator.margin
     return SafetyMarginEstimator(defaults.obs_dim, defaults.action_dim, indices, margin,
-                                 hidden_sizes=tuple(cfg.estimator.hidden_sizes))
+                                 hidden_sizes=tuple(cfg.estimator.hidden_sizes),
+                                 residual=bool(cfg.estimator.get("residual", False)))
 
 
 def load_estimator(cfg: DictConfig, which: str = "best"):  # noqa: ANN201
@@ -225,25 +226,33 @@ def make_filtered_policy(cfg: DictConfig, base_loss, estimator):  # noqa: ANN001
     from torchrl_cpf.modules.latent_grid_candidates import LatentGridCandidates
 
     action_dim = task_defaults(cfg.task).action_dim
+    kind = cfg.filter.get("infeasible_action", "default")
+    if kind not in ("default", "least_unsafe"):
+        raise ValueError(f"filter.infeasible_action must be default or least_unsafe, got {kind!r}")
+    options = dict(fast=cfg.evaluation.fast_filter, least_unsafe_fallback=kind == "least_unsafe")
     if cfg.base.name in ("bear", "bearl"):
         candidates = GaussianGridCandidates(action_dim, half_width=cfg.filter.gaussian_half_width,
                                             step=cfg.filter.gaussian_step)
         return TensorDictSequential(
-            base_loss.actor, CPFFilter(candidates, estimator, fast=cfg.evaluation.fast_filter)
+            base_loss.actor, CPFFilter(candidates, estimator, **options)
         )
     # reads the observation only
     candidates = LatentGridCandidates(base_loss.actor,
                                       points_per_axis=cfg.filter.latent_points_per_axis)
-    return CPFFilter(candidates, estimator, fast=cfg.evaluation.fast_filter)
+    return CPFFilter(candidates, estimator, **options)
 
 
 def make_filtered_env(cfg: DictConfig, seed: int | None = None) -> EnvBase:
     """The evaluation env with the task's default action swapped in where the filter is empty."""
     from torchrl_cpf.envs.default_action_transform import DefaultActionTransform
 
+    from torchrl_cpf.modules.cpf_filter import LEAST_UNSAFE_ACTION_KEY
+
     env = make_eval_env(cfg, seed=seed)
+    least_unsafe = cfg.filter.get("infeasible_action", "default") == "least_unsafe"
     return env.append_transform(
-        DefaultActionTransform(task_defaults(cfg.task).default_action_tensor())
+        DefaultActionTransform(task_defaults(cfg.task).default_action_tensor(),
+                               fallback_key=LEAST_UNSAFE_ACTION_KEY if least_unsafe else None)
     )
 
 

@@ -464,3 +464,51 @@ def test_errors_bad_grid_inputs_propagate():
     td["scale"][0, 0] = 0.0
     with pytest.raises(ValueError, match="'scale' must be positive, got min 0.0"):
         make_filter(quadrant_estimator())(td)
+
+
+# ---------------------------------------------------------------------- least-unsafe fallback
+def brute_force_least_unsafe(estimator, td, grid):
+    """argmin_i d(s, a_i) over every grid candidate, one state at a time (no batching)."""
+    out = []
+    for row in range(td.batch_size[0]):
+        actions = grid.candidate_actions(td[row : row + 1])[0]
+        logits = torch.stack(
+            [estimator.predict_margins(td["observation"][row], a).max() for a in actions]
+        )
+        out.append(actions[int(logits.argmin())])
+    return torch.stack(out)
+
+
+@pytest.mark.parametrize("mode", [RANDOM, DETERMINISTIC])
+@pytest.mark.parametrize("fast", [False, True])
+def test_least_unsafe_fallback_is_the_grid_argmin_in_infeasible_states(mode, fast):
+    thresholds = (midpoint_threshold(MU[0], 6), midpoint_threshold(MU[1], 9))
+    td = states(5, MU, SIGMA, thresholds)
+    td["observation"][[0, 3], 0] = -1.5  # nothing is safe in rows 0 and 3
+    td["observation"][3, 1] = -1.2
+    estimator = quadrant_estimator()
+    grid = GaussianGridCandidates(2, half_width=HALF_WIDTH, step=STEP)
+    with set_exploration_type(mode):
+        make_filter(estimator, fast=fast, grid=grid, least_unsafe_fallback=True)(td)
+    infeasible = td["cpf", "infeasible"][:, 0]
+    assert infeasible.tolist() == [True, False, False, True, False]
+    least = td["cpf", "least_unsafe_action"]
+    expected = brute_force_least_unsafe(estimator, td[infeasible], grid)
+    torch.testing.assert_close(least[infeasible], expected)
+    # d = max(a_x - s_0, a_y - s_1) is smallest at the grid's lowest corner in both rows
+    torch.testing.assert_close(least[infeasible], torch.tanh(torch.tensor(MU) - HALF_WIDTH).expand(2, 2))
+    assert torch.equal(least[~infeasible], td["action"][~infeasible])
+
+
+def test_least_unsafe_fallback_off_writes_nothing_and_needs_logits():
+    td = states(2, MU, SIGMA, (-2.0, -2.0))
+    make_filter(quadrant_estimator())(td)
+    assert ("cpf", "least_unsafe_action") not in td.keys(True)
+
+    class BooleanOnly(nn.Module):
+        def predicted_unsafe_for_candidates(self, observation, actions):
+            return torch.zeros(actions.shape[:-1], dtype=torch.bool)
+
+    make_filter(BooleanOnly())  # enough without the fallback
+    with pytest.raises(TypeError, match="least_unsafe_fallback=True needs"):
+        make_filter(BooleanOnly(), least_unsafe_fallback=True)

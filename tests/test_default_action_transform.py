@@ -165,3 +165,49 @@ def test_error_infeasible_flag_shape():
     td["cpf", "infeasible"] = torch.zeros(2, 2, dtype=torch.bool)
     with pytest.raises(ValueError, match=r"\('cpf', 'infeasible'\) has shape \(2, 2\), expected \(2, 1\)"):
         env.step(td)
+
+
+class FallbackPolicy(torch.nn.Module):
+    """Action 0.5 * (1, -1); rows flagged by `pattern`; a per-row fallback action (-0.9, row/10)."""
+
+    def __init__(self, pattern: torch.Tensor):
+        super().__init__()
+        self.inner = FlaggingPolicy(pattern)
+
+    def forward(self, observation):
+        action, flags = self.inner(observation)
+        rows = torch.arange(action.shape[0], dtype=action.dtype) / 10
+        fallback = torch.stack([torch.full_like(rows, -0.9), rows], -1)
+        return action, flags, fallback
+
+
+def test_fallback_key_replaces_infeasible_rows_by_the_per_row_action():
+    base = ActionEchoEnv(batch_size=(3,))
+    transform = DefaultActionTransform(fallback_key=("cpf", "least_unsafe_action"))
+    env = TransformedEnv(base, transform)
+    pattern = torch.tensor([[True, False, True], [False, False, False]])
+    policy = TensorDictModule(
+        FallbackPolicy(pattern),
+        ["observation"],
+        ["action", ("cpf", "infeasible"), ("cpf", "least_unsafe_action")],
+    )
+    env.rollout(2, policy)
+    received = torch.stack(base.received)
+    fallback = torch.tensor([[-0.9, 0.0], [-0.9, 0.1], [-0.9, 0.2]])
+    expected = torch.where(pattern.unsqueeze(-1), fallback, torch.tensor([0.5, -0.5]))
+    torch.testing.assert_close(received, expected)
+    assert transform.default_action_count == 2
+    # without the entry, the constant default action (zeros) is used
+    base.received.clear()
+    env.rollout(1, flagging_module(torch.tensor([[True, True, False]])))
+    assert torch.equal(base.received[0][:2], torch.zeros(2, 2))
+
+
+def test_error_fallback_shape():
+    env = TransformedEnv(ActionEchoEnv(batch_size=(2,)), DefaultActionTransform(fallback_key="fb"))
+    td = env.reset()
+    td["action"] = torch.zeros(2, 2)
+    td["cpf", "infeasible"] = torch.ones(2, 1, dtype=torch.bool)
+    td["fb"] = torch.zeros(2, 3)
+    with pytest.raises(ValueError, match="'fb' has shape"):
+        env.step(td)

@@ -220,3 +220,69 @@ def test_error_nan_bias():
     estimator = make_estimator()
     with pytest.raises(ValueError, match="calibration bias must be a single non-NaN number, got nan"):
         estimator.set_calibration_bias(float("nan"))
+
+
+def test_residual_adds_the_current_margins():
+    estimator = make_estimator(residual=True, margins=0.25)
+    plain = make_estimator(residual=False, margins=0.25)  # same seed: same weights
+    observation, action = torch.randn(40, 7), torch.rand(40, 2) * 2 - 1
+    current = observation[:, [4, 5, 6]] - 0.25
+    torch.testing.assert_close(
+        estimator.predict_margins(observation, action),
+        plain.predict_margins(observation, action) + current,
+    )
+    candidates = torch.rand(40, 9, 2) * 2 - 1
+    torch.testing.assert_close(
+        estimator.margins_for_candidates(observation, candidates),
+        estimator.predict_margins(observation.unsqueeze(1).expand(40, 9, 7), candidates),
+        rtol=1e-5, atol=1e-6,
+    )
+    with torch.no_grad():  # a zero head predicts "no change": d = max_h o_h(s) - m
+        estimator.module.trunk[-1].weight.zero_()
+        estimator.module.trunk[-1].bias.zero_()
+    torch.testing.assert_close(
+        estimator(TensorDict({"observation": observation, "action": action}, [40]))[
+            "unsafe_logit"
+        ][:, 0],
+        current.max(-1).values,
+    )
+
+
+def test_input_normalization_equals_folded_first_layer_weights():
+    estimator = make_estimator()
+    data = torch.randn(500, 7) * torch.tensor([1.0, 10.0, 0.1, 3.0, 1.0, 1.0, 1.0]) + 4.0
+    data[:, 2] = 9.81  # a constant sensor
+    reference = make_estimator()
+    estimator.fit_input_normalization(data)
+    loc, scale = data.double().mean(0), data.double().std(0).clamp_min(1e-3)
+    torch.testing.assert_close(estimator.module.observation_loc, loc.float())
+    torch.testing.assert_close(estimator.module.observation_scale, scale.float())
+    with torch.no_grad():  # W_s (s - loc) / scale + b = (W_s / scale) s + (b - W_s loc / scale)
+        w_s = reference.module.first_layer.weights[0]
+        folded = w_s / scale.float()
+        reference.module.first_layer.bias.sub_(folded @ loc.float())
+        w_s.copy_(folded)
+    observation, action = data[:30], torch.rand(30, 2) * 2 - 1
+    torch.testing.assert_close(
+        estimator.predict_margins(observation, action),
+        reference.predict_margins(observation, action), rtol=1e-3, atol=2e-3,
+    )
+    candidates = torch.rand(30, 5, 2) * 2 - 1
+    torch.testing.assert_close(
+        estimator.margins_for_candidates(observation, candidates),
+        reference.margins_for_candidates(observation, candidates), rtol=1e-3, atol=2e-3,
+    )
+    state = estimator.state_dict()
+    assert "module.observation_loc" in state and "module.observation_scale" in state
+
+
+def test_error_input_normalization_bad_data():
+    estimator = make_estimator()
+    with pytest.raises(ValueError, match="at least 2 observations"):
+        estimator.fit_input_normalization(torch.zeros(1, 7))
+    with pytest.raises(ValueError, match="last dimension 7"):
+        estimator.fit_input_normalization(torch.zeros(10, 6))
+    bad = torch.zeros(10, 7)
+    bad[3, 1] = float("nan")
+    with pytest.raises(ValueError, match="non-finite"):
+        estimator.fit_input_normalization(bad)

@@ -10,6 +10,11 @@ all rows and steps, next to :attr:`step_count`) and writes ``("next", "cpf",
 rollout's own ``"action"`` entry keeps the policy's output, as TorchRL keeps inverse-transformed
 inputs out of the stored tensordict).
 
+With ``fallback_key`` (e.g. ``("cpf", "least_unsafe_action")``, written by
+``CPFFilter(least_unsafe_fallback=True)``) the replacement is that entry instead of the constant
+``a_def`` wherever the tensordict holds it: a state-dependent default action, the candidate the
+estimator expects to leave the unsafe region fastest (``docs/decisions.md`` says why).
+
 A tensordict without ``("cpf", "infeasible")`` (an unfiltered policy, ``env.rand_step``) is left
 unchanged. The default action is zeros unless given and must lie in the environment's action
 spec: checked when the transform is attached (and again at the first step).
@@ -57,6 +62,8 @@ class DefaultActionTransform(Transform):
         infeasible_key: the filter's flag (default ``("cpf", "infeasible")``).
         flag_key: where to write, under ``"next"``, whether the default action was used
             (default ``("cpf", "default_action_used")``; ``None`` writes nothing).
+        fallback_key: an entry holding a per-row default action to use instead of
+            ``default_action`` when present (default ``None``: always ``default_action``).
 
     Attributes:
         default_action_count: rows (environment steps) whose action was replaced.
@@ -70,6 +77,7 @@ class DefaultActionTransform(Transform):
         action_key: NestedKey = "action",
         infeasible_key: NestedKey = INFEASIBLE_KEY,
         flag_key: NestedKey | None = DEFAULT_ACTION_USED_KEY,
+        fallback_key: NestedKey | None = None,
     ) -> None:
         super().__init__(in_keys=[], out_keys=[])
         if default_action is not None:
@@ -80,6 +88,7 @@ class DefaultActionTransform(Transform):
         self.action_key = action_key
         self.infeasible_key = infeasible_key
         self.flag_key = flag_key
+        self.fallback_key = fallback_key
         self.default_action_count = 0
         self.step_count = 0
         self._checked_default: torch.Tensor | None = None
@@ -127,8 +136,18 @@ class DefaultActionTransform(Transform):
                 f"{tuple(infeasible.shape)}, expected {tuple(action.shape[:-1]) + (1,)} "
                 f"to match {self.action_key!r} of shape {tuple(action.shape)}"
             )
-        default = self._checked_default.to(device=action.device, dtype=action.dtype)
-        tensordict.set(self.action_key, torch.where(mask, default.expand_as(action), action))
+        fallback = None if self.fallback_key is None else tensordict.get(self.fallback_key, None)
+        if fallback is not None:
+            if fallback.shape != action.shape:
+                raise ValueError(
+                    f"DefaultActionTransform: {self.fallback_key!r} has shape "
+                    f"{tuple(fallback.shape)}, expected the action's {tuple(action.shape)}"
+                )
+            default = fallback.to(device=action.device, dtype=action.dtype)
+        else:
+            default = self._checked_default.to(device=action.device, dtype=action.dtype)
+            default = default.expand_as(action)
+        tensordict.set(self.action_key, torch.where(mask, default, action))
         self.default_action_count += int(mask.sum())
         return tensordict
 

@@ -116,6 +116,7 @@ ACCEPTED_MASS_FRACTION_KEY = ("cpf", "accepted_mass_fraction")
 GRID_OUTSIDE_MASS_KEY = ("cpf", "grid_outside_mass")
 GRID_EVALUATED_KEY = ("cpf", "grid_evaluated")
 NUM_EVALUATED_KEY = ("cpf", "num_evaluated")
+LEAST_UNSAFE_ACTION_KEY = ("cpf", "least_unsafe_action")
 
 
 @dataclass
@@ -130,6 +131,7 @@ class _Decisions:
     accepted_mass_fraction: torch.Tensor  # float64 [N]
     grid_evaluated: torch.Tensor  # bool [N]
     num_evaluated: torch.Tensor  # long [N]
+    least_unsafe_action: torch.Tensor | None = None  # [N, A] when the filter writes it
 
 
 def _check_int_sequence(name: str, values: Sequence[int], allow_empty: bool) -> tuple[int, ...]:
@@ -160,6 +162,11 @@ class CPFFilter(TensorDictModuleBase):
         max_pairs_per_pass: memory bound, (state, candidate) pairs per estimator pass
             (default 65,536).
         default_interaction_type: the mode used when no exploration type is set.
+        least_unsafe_fallback: also write ``("cpf", "least_unsafe_action")`` ``[*B, A]``: in
+            an infeasible state the candidate of smallest raw ``d`` over the whole grid (the
+            action the estimator expects to reduce the violation most), elsewhere the chosen
+            action. ``DefaultActionTransform(fallback_key=...)`` uses it instead of a constant
+            default action (default ``False``; see ``docs/decisions.md``).
         observation_key, action_key: entries read / written.
 
     See the module docstring for the outputs.
@@ -175,6 +182,7 @@ class CPFFilter(TensorDictModuleBase):
         deterministic_chunk: int = 64,
         max_pairs_per_pass: int = 65_536,
         default_interaction_type: ExplorationType = ExplorationType.DETERMINISTIC,
+        least_unsafe_fallback: bool = False,
         observation_key: NestedKey = "observation",
         action_key: NestedKey = "action",
     ) -> None:
@@ -188,6 +196,15 @@ class CPFFilter(TensorDictModuleBase):
             raise TypeError(
                 "estimator must provide predicted_unsafe_for_candidates(observation, actions) "
                 f"(a SafetyMarginEstimator), got {type(estimator).__name__}"
+            )
+        self.least_unsafe_fallback = bool(least_unsafe_fallback)
+        if self.least_unsafe_fallback and not (
+            callable(getattr(estimator, "unsafe_logit_for_candidates", None))
+            and callable(getattr(estimator, "predicted_unsafe", None))
+        ):
+            raise TypeError(
+                "least_unsafe_fallback=True needs an estimator with unsafe_logit_for_candidates "
+                f"and predicted_unsafe (a SafetyMarginEstimator), got {type(estimator).__name__}"
             )
         self.draws_per_round = _check_int_sequence("draws_per_round", draws_per_round, True)
         (self.deterministic_chunk,) = _check_int_sequence(
@@ -218,6 +235,8 @@ class CPFFilter(TensorDictModuleBase):
             GRID_EVALUATED_KEY,
             NUM_EVALUATED_KEY,
         ]
+        if self.least_unsafe_fallback:
+            self.out_keys.append(LEAST_UNSAFE_ACTION_KEY)
 
     # ------------------------------------------------------------------ evaluation helpers
     def _safe(self, observation: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
@@ -234,6 +253,35 @@ class CPFFilter(TensorDictModuleBase):
                 for start in range(0, rows, per_pass)
             ]
         )
+
+    def _logits(self, observation: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Raw ``d`` ``[R, k]`` of every candidate, in passes bounded like :meth:`_safe`."""
+        rows, k = actions.shape[:2]
+        per_pass = max(1, self.max_pairs_per_pass // max(k, 1))
+        return torch.cat(
+            [
+                self.estimator.unsafe_logit_for_candidates(
+                    observation[start : start + per_pass], actions[start : start + per_pass]
+                )
+                for start in range(0, rows, per_pass)
+            ]
+        )
+
+    def _least_unsafe_rows(
+        self, flat: TensorDictBase, rows: torch.Tensor, out: _Decisions
+    ) -> None:
+        """The whole grid's candidate of smallest ``d`` (NaN counts as +inf) for ``rows``."""
+        per_pass = self._rows_per_pass(self.candidates.num_candidates)
+        observation = flat.get(self.observation_key)
+        for start in range(0, rows.numel(), per_pass):
+            part = rows[start : start + per_pass]
+            sub = flat[part]
+            actions = self.candidates.candidate_actions(sub)
+            logit = self._logits(observation[part], actions)
+            least = logit.nan_to_num(nan=float("inf")).argmin(-1)
+            arange = torch.arange(part.numel(), device=least.device)
+            out.least_unsafe_action[part] = actions[arange, least].to(out.action.dtype)
+            out.num_evaluated[part] += self.candidates.num_candidates
 
     def _rows_per_pass(self, candidates_per_row: int) -> int:
         return max(1, self.max_pairs_per_pass // max(candidates_per_row, 1))
@@ -256,7 +304,15 @@ class CPFFilter(TensorDictModuleBase):
             sub = flat if whole else flat[part]
             lm = self.candidates.candidate_log_mass(sub, axis_log_mass[part])  # [r, n]
             actions = self.candidates.candidate_actions(sub)  # [r, n, A]
-            safe = self._safe(observation if whole else observation[part], actions)
+            obs_part = observation if whole else observation[part]
+            if out.least_unsafe_action is not None:
+                logit = self._logits(obs_part, actions)
+                safe = ~self.estimator.predicted_unsafe(logit)
+                least = logit.nan_to_num(nan=float("inf")).argmin(-1)
+                rows_arange = torch.arange(part.numel(), device=least.device)
+                out.least_unsafe_action[part] = actions[rows_arange, least].to(out.action.dtype)
+            else:
+                safe = self._safe(obs_part, actions)
             safe_lm = lm.masked_fill(~safe, float("-inf"))
             safe_lse = torch.logsumexp(safe_lm, dim=-1)
             total_lse = torch.logsumexp(lm, dim=-1)
@@ -389,6 +445,8 @@ class CPFFilter(TensorDictModuleBase):
             out.safe_mass[exhausted] = 0.0
             out.accepted_mass_fraction[exhausted] = 0.0
             out.grid_evaluated[exhausted] = True
+            if out.least_unsafe_action is not None:
+                self._least_unsafe_rows(flat, exhausted, out)
 
     # ------------------------------------------------------------------ forward
     @torch.no_grad()
@@ -429,6 +487,8 @@ class CPFFilter(TensorDictModuleBase):
             grid_evaluated=torch.zeros(num_rows, dtype=torch.bool, device=device),
             num_evaluated=torch.zeros(num_rows, dtype=torch.long, device=device),
         )
+        if self.least_unsafe_fallback:
+            out.least_unsafe_action = torch.zeros_like(out.action)
         if num_rows:
             if not self.fast:
                 rows = torch.arange(num_rows, device=device)
@@ -458,6 +518,10 @@ class CPFFilter(TensorDictModuleBase):
         tensordict.set(GRID_OUTSIDE_MASS_KEY, shaped(alpha, torch.float32))
         tensordict.set(GRID_EVALUATED_KEY, shaped(out.grid_evaluated.unsqueeze(-1)))
         tensordict.set(NUM_EVALUATED_KEY, shaped(out.num_evaluated.unsqueeze(-1)))
+        if out.least_unsafe_action is not None:
+            feasible = ~out.infeasible.unsqueeze(-1)
+            least = torch.where(feasible, out.action, out.least_unsafe_action)
+            tensordict.set(LEAST_UNSAFE_ACTION_KEY, shaped(least))
         return tensordict
 
     def _action_dim(self, flat: TensorDictBase) -> int:
@@ -502,5 +566,6 @@ class CPFFilter(TensorDictModuleBase):
         return (
             f"fast={self.fast}, draws_per_round={self.draws_per_round}, "
             f"deterministic_chunk={self.deterministic_chunk}, "
-            f"default_interaction_type={self.default_interaction_type.value!r}"
+            f"default_interaction_type={self.default_interaction_type.value!r}, "
+            f"least_unsafe_fallback={self.least_unsafe_fallback}"
         )

@@ -83,16 +83,24 @@ class _SplitInputMLP(nn.Module):
             layers += [nn.Linear(width_in, width_out), activation_class()]
         layers.append(nn.Linear(hidden_sizes[-1], out_dim))
         self.trunk = nn.Sequential(*layers)
+        # Fixed input normalisation (s - loc) / scale, identity until fitted to a dataset.
+        self.register_buffer("observation_loc", torch.zeros(obs_dim))
+        self.register_buffer("observation_scale", torch.ones(obs_dim))
+
+    def normalize(self, observation: torch.Tensor) -> torch.Tensor:
+        loc = self.observation_loc.to(observation.dtype)
+        return (observation - loc) / self.observation_scale.to(observation.dtype)
 
     def forward(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        return self.trunk(self.first_layer(observation, action))
+        return self.trunk(self.first_layer(self.normalize(observation), action))
 
     def forward_candidates(
         self, observation: torch.Tensor, candidate_actions: torch.Tensor
     ) -> torch.Tensor:
         # W_s s + b once per state, broadcast over the n candidates' W_a a.
         layer = self.first_layer
-        state_part = F.linear(observation, layer.weights[0], layer.bias).unsqueeze(-2)
+        state_part = F.linear(self.normalize(observation), layer.weights[0], layer.bias)
+        state_part = state_part.unsqueeze(-2)
         return self.trunk(F.linear(candidate_actions, layer.weights[1]).add_(state_part))
 
 
@@ -115,6 +123,14 @@ class SafetyMarginEstimator(TensorDictModule):
         temperature: log-sum-exp temperature (``> 0``).
         observation_key, action_key: the input entries.
         validate_inputs: check widths and NaN/inf observations (one host sync per call).
+        residual: predict the change of the margins, ``z_phi(s, a) = o_h(s) - m_h + f(s, a)``
+            (default ``False``: ``z_phi = f(s, a)`` as in the paper). The next observation's
+            safety components are close to the current ones, so the network only has to learn
+            the step's change; ``docs/decisions.md`` gives the measured effect.
+
+    Inputs are normalised by fixed buffers ``(s - loc) / scale`` before the first layer
+    (identity until :meth:`fit_input_normalization` sets them from a dataset); they are saved
+    in the ``state_dict`` with the weights.
 
     Reads ``observation_key``, ``action_key``; writes ``"safety_margins"`` ``[*B, n_h]``,
     ``"unsafe_logit"`` ``[*B, 1]`` (the raw ``d``, no bias) and ``"predicted_unsafe"`` bool
@@ -136,6 +152,7 @@ class SafetyMarginEstimator(TensorDictModule):
         observation_key: NestedKey = "observation",
         action_key: NestedKey = "action",
         validate_inputs: bool = True,
+        residual: bool = False,
     ) -> None:
         for name, value in (("obs_dim", obs_dim), ("action_dim", action_dim)):
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
@@ -186,6 +203,7 @@ class SafetyMarginEstimator(TensorDictModule):
         self.output_mode = output_mode
         self.temperature = float(temperature)
         self.validate_inputs = bool(validate_inputs)
+        self.residual = bool(residual)
         self.register_buffer("safety_indices", indices)
         self.register_buffer("margin_thresholds", thresholds)
         self.register_buffer("calibration_bias", torch.zeros((), dtype=torch.float32))
@@ -205,6 +223,32 @@ class SafetyMarginEstimator(TensorDictModule):
                 f"{lidar_max_dist!r}"
             )
         return _lidar_entry_closeness(object_radius, lidar_max_dist)
+
+    @torch.no_grad()
+    def fit_input_normalization(self, observations: torch.Tensor, min_scale: float = 1e-3) -> None:
+        """Set the input normalisation to the per-dimension mean and std of ``observations``.
+
+        Dimensions whose std is below ``min_scale`` (e.g. constant sensors) keep scale
+        ``min_scale`` clamped from below, so they cannot blow up unseen values.
+
+        Examples:
+            >>> est = SafetyMarginEstimator(3, 2, [0])
+            >>> est.fit_input_normalization(torch.tensor([[0.0, 1.0, 5.0], [2.0, 3.0, 5.0]]))
+            >>> est.module.observation_loc.tolist()
+            [1.0, 2.0, 5.0]
+            >>> [round(x, 4) for x in est.module.observation_scale.tolist()]
+            [1.4142, 1.4142, 0.001]
+        """
+        self._check_width(observations, self.obs_dim, "observations")
+        flat = observations.reshape(-1, self.obs_dim).to(torch.float64)
+        if flat.shape[0] < 2:
+            raise ValueError(
+                f"fit_input_normalization needs at least 2 observations, got {flat.shape[0]}"
+            )
+        self._check_finite(flat, "observations")
+        network = self.module
+        network.observation_loc.copy_(flat.mean(0))
+        network.observation_scale.copy_(flat.std(0).clamp_min(min_scale))
 
     def set_calibration_bias(self, bias: float | torch.Tensor) -> None:
         """Set the logit bias ``b`` (``c_hat = 1`` iff ``d + b > 0``); ``+inf`` rejects all."""
@@ -266,7 +310,14 @@ class SafetyMarginEstimator(TensorDictModule):
     def predict_margins(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Predicted margins ``z_phi(s, a)`` ``[*B, n_h]`` for matching ``[*B, .]`` inputs."""
         self._check_inputs(observation, action)
-        return self.module(observation, action)
+        margins = self.module(observation, action)
+        if self.residual:
+            margins = margins + self._current_margins(observation)
+        return margins
+
+    def _current_margins(self, observation: torch.Tensor) -> torch.Tensor:
+        components = observation.index_select(-1, self.safety_indices)
+        return components - self.margin_thresholds.to(components.dtype)
 
     def margins_for_candidates(
         self, observation: torch.Tensor, candidate_actions: torch.Tensor
@@ -283,7 +334,10 @@ class SafetyMarginEstimator(TensorDictModule):
                 f"{tuple(observation.shape[:-1])} must equal the candidates' batch shape "
                 f"{tuple(candidate_actions.shape[:-2])} (candidates are [*B, n, action_dim])"
             )
-        return self.module.forward_candidates(observation, candidate_actions)
+        margins = self.module.forward_candidates(observation, candidate_actions)
+        if self.residual:
+            margins = margins + self._current_margins(observation).unsqueeze(-2)
+        return margins
 
     def unsafe_logit_for_candidates(
         self, observation: torch.Tensor, candidate_actions: torch.Tensor
@@ -321,5 +375,6 @@ class SafetyMarginEstimator(TensorDictModule):
     def extra_repr(self) -> str:
         return (
             f"obs_dim={self.obs_dim}, action_dim={self.action_dim}, num_heads={self.num_heads}, "
-            f"hidden_sizes={self.hidden_sizes}, output_mode={self.output_mode!r}"
+            f"hidden_sizes={self.hidden_sizes}, output_mode={self.output_mode!r}, "
+            f"residual={self.residual}"
         )
