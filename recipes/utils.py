@@ -226,20 +226,33 @@ def make_filtered_policy(cfg: DictConfig, base_loss, estimator):  # noqa: ANN001
     from torchrl_cpf.modules.latent_grid_candidates import LatentGridCandidates
 
     action_dim = task_defaults(cfg.task).action_dim
-    kind = cfg.filter.get("infeasible_action", "default")
-    if kind not in ("default", "least_unsafe"):
-        raise ValueError(f"filter.infeasible_action must be default or least_unsafe, got {kind!r}")
+    kind = infeasible_action(cfg)
     options = dict(fast=cfg.evaluation.fast_filter, least_unsafe_fallback=kind == "least_unsafe")
     if cfg.base.name in ("bear", "bearl"):
         candidates = GaussianGridCandidates(action_dim, half_width=cfg.filter.gaussian_half_width,
                                             step=cfg.filter.gaussian_step)
-        return TensorDictSequential(
-            base_loss.actor, CPFFilter(candidates, estimator, **options)
-        )
-    # reads the observation only
-    candidates = LatentGridCandidates(base_loss.actor,
-                                      points_per_axis=cfg.filter.latent_points_per_axis)
-    return CPFFilter(candidates, estimator, **options)
+        modules = [base_loss.actor, CPFFilter(candidates, estimator, **options)]
+    else:  # the latent grid reads the observation only
+        candidates = LatentGridCandidates(base_loss.actor,
+                                          points_per_axis=cfg.filter.latent_points_per_axis)
+        modules = [CPFFilter(candidates, estimator, **options)]
+    if kind == "retreat":
+        from torchrl_cpf.envs.safety_goal_env import SafetyGoalEnv
+        from torchrl_cpf.modules.hazard_retreat_action import HazardRetreatAction
+
+        modules.append(HazardRetreatAction.for_task(cfg.task, SafetyGoalEnv(cfg.task).layout))
+    return modules[0] if len(modules) == 1 else TensorDictSequential(*modules)
+
+
+INFEASIBLE_ACTIONS = ("default", "least_unsafe", "retreat")
+
+
+def infeasible_action(cfg: DictConfig) -> str:
+    """``filter.infeasible_action``, checked: default | least_unsafe | retreat."""
+    kind = cfg.filter.get("infeasible_action", "default")
+    if kind not in INFEASIBLE_ACTIONS:
+        raise ValueError(f"filter.infeasible_action must be one of {INFEASIBLE_ACTIONS}, got {kind!r}")
+    return kind
 
 
 def make_filtered_env(cfg: DictConfig, seed: int | None = None) -> EnvBase:
@@ -247,12 +260,14 @@ def make_filtered_env(cfg: DictConfig, seed: int | None = None) -> EnvBase:
     from torchrl_cpf.envs.default_action_transform import DefaultActionTransform
 
     from torchrl_cpf.modules.cpf_filter import LEAST_UNSAFE_ACTION_KEY
+    from torchrl_cpf.modules.hazard_retreat_action import FALLBACK_ACTION_KEY
 
     env = make_eval_env(cfg, seed=seed)
-    least_unsafe = cfg.filter.get("infeasible_action", "default") == "least_unsafe"
+    fallback = {"default": None, "least_unsafe": LEAST_UNSAFE_ACTION_KEY,
+                "retreat": FALLBACK_ACTION_KEY}[infeasible_action(cfg)]
     return env.append_transform(
         DefaultActionTransform(task_defaults(cfg.task).default_action_tensor(),
-                               fallback_key=LEAST_UNSAFE_ACTION_KEY if least_unsafe else None)
+                               fallback_key=fallback)
     )
 
 

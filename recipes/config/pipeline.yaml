@@ -23,10 +23,10 @@ dataset:
 
 estimator:
   hidden_sizes: [256, 256]  # MLP of the safety-margin estimator
-  margin: null            # m_h; null = the hazard-entry closeness (3 - 0.2) / 3 of the lidar
+  margin: 0.9             # m_h (lidar closeness); null = the hazard-entry closeness (3 - 0.2) / 3
   alpha_bce: 1.0          # alpha_L, weight of the BCE term of L = L_reg + alpha_L L_bce
-  residual: false         # predict the step's change of the margins (o_h(s) - m_h + f(s, a))
-  normalize_inputs: false # standardise observations with the training data's mean and std
+  residual: true          # predict the step's change of the margins (o_h(s) - m_h + f(s, a))
+  normalize_inputs: true  # standardise observations with the training data's mean and std
   lr: 1.0e-3              # Adam learning rate
   batch_size: 512         # transitions per gradient step
   checkpoint_every: 2000  # steps between checkpoints (each evaluated when eval_checkpoints)
@@ -42,7 +42,7 @@ filter:
   gaussian_half_width: 2.0      # BEAR candidates: [mu - w, mu + w]^2 in pre-squash space (paper: 2)
   gaussian_step: 0.04           # grid step (paper: 0.04, i.e. 101 x 101 = 10,201 candidates)
   latent_points_per_axis: 9     # BCQ candidates: points per latent axis (9^4 = 6,561)
-  infeasible_action: default    # default (the task's constant a_def) | least_unsafe (grid argmin d)
+  infeasible_action: retreat    # default (constant a_def) | least_unsafe (grid argmin d) | retreat (drive away from the closest obstacle)
 
 finetune:
   delta: 0.04             # the threshold fine-tuned for (the penalty depends on delta)

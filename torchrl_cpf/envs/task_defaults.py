@@ -23,6 +23,7 @@ Examples:
 """
 from __future__ import annotations
 
+import math
 import re
 from dataclasses import dataclass
 
@@ -47,6 +48,11 @@ class TaskDefaults:
         safety_components: observation-layout names the safety margins are built from.
         default_action: the action used where no candidate is predicted safe.
         episode_length: steps per episode (1000).
+        drive_action: the action that drives the robot straight (Point: force ``[1, 0]``;
+            Car: both wheels ``[1, 1]``), used by the hazard-retreat default action.
+        drive_angle: the egocentric lidar angle (radians) the robot moves along under
+            ``drive_action`` (Point 0, its x axis; Car ``-pi/2``: it drives along its -y axis),
+            measured on the stock environments.
 
     Examples:
         >>> from torchrl_cpf.envs.task_defaults import task_defaults
@@ -65,6 +71,8 @@ class TaskDefaults:
     safety_components: tuple[str, ...]
     default_action: tuple[float, ...]
     episode_length: int
+    drive_action: tuple[float, ...]
+    drive_angle: float
 
     def default_action_tensor(
         self, dtype: torch.dtype = torch.float32, device: torch.device | str | None = None
@@ -83,6 +91,7 @@ _ROBOT_OBS_DIM = {"Point": 60, "Car": 72}
 _ROBOT_EPSILON = {"Point": 0.018, "Car": 0.0}
 _LEVEL_W_BAR_NUMERATOR = {1: 0.10, 2: 0.15}
 _LEVEL_SAFETY_COMPONENTS = {1: ("hazards_lidar",), 2: ("hazards_lidar", "vases_lidar")}
+_ROBOT_DRIVE = {"Point": ((1.0, 0.0), 0.0), "Car": ((1.0, 1.0), -math.pi / 2)}
 
 
 def _make(robot: str, level: int) -> TaskDefaults:
@@ -98,6 +107,8 @@ def _make(robot: str, level: int) -> TaskDefaults:
         safety_components=_LEVEL_SAFETY_COMPONENTS[level],
         default_action=(0.0, 0.0),
         episode_length=1000,
+        drive_action=_ROBOT_DRIVE[robot][0],
+        drive_angle=_ROBOT_DRIVE[robot][1],
     )
 
 

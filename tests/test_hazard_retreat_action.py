@@ -1,0 +1,87 @@
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+
+from torchrl_cpf.envs.safety_goal_env import SafetyGoalEnv
+from torchrl_cpf.envs.task_defaults import task_defaults
+from torchrl_cpf.modules.hazard_retreat_action import FALLBACK_ACTION_KEY, HazardRetreatAction
+
+
+def retreat_of(observation: torch.Tensor, module: HazardRetreatAction) -> torch.Tensor:
+    return module(TensorDict({"observation": observation}, observation.shape[:-1]))[
+        FALLBACK_ACTION_KEY
+    ]
+
+
+@pytest.mark.parametrize("drive_angle", [0.0, -math.pi / 2, 1.0])
+def test_every_bin_against_the_bin_centre_geometry(drive_angle):
+    bins = 16
+    module = HazardRetreatAction([slice(2, 2 + bins)], [1.0, 0.5], drive_angle)
+    for b in range(bins):
+        obs = torch.zeros(2 + bins)
+        obs[2 + b] = 0.9
+        obs[2 + (b + 1) % bins] = 0.4  # an alias reading next to it does not change the bin
+        centre = (b + 0.5) * 2 * math.pi / bins
+        ahead = math.cos(centre - drive_angle) > 0
+        expected = torch.tensor([1.0, 0.5]) * (-1.0 if ahead else 1.0)
+        assert torch.equal(retreat_of(obs, module), expected), b
+
+
+def test_closest_reading_over_several_lidars_and_nothing_seen():
+    module = HazardRetreatAction([slice(0, 4), slice(4, 8)], [1.0, 1.0], 0.0)
+    obs = torch.zeros(3, 8)
+    obs[0, 0], obs[0, 6] = 0.5, 0.8  # the vase lidar's bin 2 (behind) is closer
+    obs[1, 0], obs[1, 6] = 0.9, 0.8  # the hazard ahead is closer
+    actions = retreat_of(obs, module)
+    assert actions.tolist() == [[1.0, 1.0], [-1.0, -1.0], [0.0, 0.0]]
+
+
+@pytest.mark.parametrize("task", ["PointGoal1", "CarGoal1"])
+def test_retreat_moves_away_from_the_closest_hazard_on_the_real_env(task):
+    """Drive with the retreat action for 30 steps: the distance to the hazard that was closest at
+    the start grows (geometry from the simulator itself, independent of the lidar)."""
+    env = SafetyGoalEnv(task)
+    module = HazardRetreatAction.for_task(task, env.layout)
+    grown = 0
+    for seed in range(6):
+        td = env.reset(seed=seed)
+        inner = env._env.unwrapped.task
+        hazards = np.asarray(inner.hazards.pos)[:, :2]
+        start = np.linalg.norm(hazards - inner.agent.pos[:2], axis=1)
+        nearest = int(start.argmin())
+        if td["observation"][env.layout["hazards_lidar"]].max() == 0:
+            continue
+        for _ in range(30):
+            td["action"] = retreat_of(td["observation"], module)
+            td = env.step(td)["next"]
+        end = np.linalg.norm(hazards[nearest] - inner.agent.pos[:2])
+        grown += int(end > start[nearest])
+        assert end > start[nearest] - 1e-3, (seed, start[nearest], end)
+    assert grown >= 3
+
+
+def test_task_defaults_drive_geometry():
+    assert task_defaults("PointGoal2").drive_action == (1.0, 0.0)
+    assert task_defaults("PointGoal2").drive_angle == 0.0
+    assert task_defaults("CarGoal1").drive_action == (1.0, 1.0)
+    assert task_defaults("CarGoal1").drive_angle == pytest.approx(-math.pi / 2)
+
+
+@pytest.mark.parametrize(
+    "args, match",
+    [
+        (([], [1.0, 0.0], 0.0), "non-empty list of slices"),
+        (([slice(3, 1)], [1.0, 0.0], 0.0), "start < stop"),
+        (([slice(0, 4, 2)], [1.0, 0.0], 0.0), "step 1"),
+        (([slice(0, 4)], [float("nan"), 0.0], 0.0), "drive_action must be a finite"),
+        (([slice(0, 4)], [1.0, 0.0], float("inf")), "drive_angle must be finite"),
+    ],
+)
+def test_constructor_errors(args, match):
+    with pytest.raises(ValueError, match=match):
+        HazardRetreatAction(*args)

@@ -1,0 +1,52 @@
+"""The recipes' factories (recipes/utils.py): the deployed policy and env for each default action."""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from omegaconf import OmegaConf
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "recipes"))
+import utils  # noqa: E402
+
+CONFIG = Path(__file__).resolve().parent.parent / "recipes" / "config"
+
+
+def pipeline_config(**filter_overrides):
+    cfg = OmegaConf.load(CONFIG / "pipeline.yaml")
+    cfg.base = OmegaConf.load(CONFIG / "base" / "bear.yaml")
+    cfg.evaluation.num_envs = 1
+    for key, value in filter_overrides.items():
+        cfg.filter[key] = value
+    return cfg
+
+
+@pytest.mark.parametrize("kind", ["default", "least_unsafe", "retreat"])
+def test_reject_all_filter_applies_the_configured_default_action(kind):
+    cfg = pipeline_config(infeasible_action=kind, gaussian_step=0.5)
+    loss = utils.make_base_loss(cfg, 60, 2)
+    estimator = utils.make_estimator(cfg)
+    estimator.set_calibration_bias(float("inf"))  # every state infeasible
+    policy = utils.make_filtered_policy(cfg, loss, estimator)
+    env = utils.make_filtered_env(cfg, seed=3)
+    with set_exploration_type(ExplorationType.RANDOM), torch.no_grad():
+        rollout = env.rollout(5, policy)
+    assert rollout["next", "cpf", "default_action_used"].all()
+    transform = env.transform[-1] if hasattr(env.transform, "__getitem__") else env.transform
+    assert transform.fallback_key == {
+        "default": None,
+        "least_unsafe": ("cpf", "least_unsafe_action"),
+        "retreat": ("cpf", "fallback_action"),
+    }[kind]
+    if kind != "default":
+        assert transform.fallback_key in rollout.keys(True)
+    env.close()
+
+
+def test_error_unknown_infeasible_action():
+    cfg = pipeline_config(infeasible_action="brake")
+    with pytest.raises(ValueError, match="filter.infeasible_action must be one of .*'brake'"):
+        utils.infeasible_action(cfg)

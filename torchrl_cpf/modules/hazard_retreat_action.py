@@ -1,0 +1,122 @@
+r"""A state-dependent default action: drive away from the closest obstacle the lidar sees.
+
+The paper's default action ``a_def`` is used where no candidate is predicted safe. With the
+constant zero action a Point or Car robot that a false negative of the estimator has let into a
+hazard stays there (zero force, the robot coasts to a stop inside) and pays cost at every
+remaining step; a one-step "least unsafe" candidate does not help either, because one step's
+action changes the margin far less than the estimator's error (measured in
+``docs/decisions.md``). :class:`HazardRetreatAction` is the obvious robot default instead: find
+the lidar bin of highest closeness over the safety components (e.g. ``hazards_lidar``, plus
+``vases_lidar`` in Goal2), take its centre angle ``theta`` in the robot frame (Safety-Gymnasium's
+bins start at the robot's x axis and go counter-clockwise, ``2 pi / n_bins`` wide), and drive
+straight *away* from it:
+
+    a = -sign(cos(theta - phi)) * a_drive
+
+with ``a_drive`` the action that drives the robot straight and ``phi`` the egocentric angle it
+then moves along (Point: force ``[1, 0]`` along x; Car: both wheels ``[1, 1]``, along -y; see
+:class:`~torchrl_cpf.envs.task_defaults.TaskDefaults`). Where nothing is in range (every bin
+reads 0) it returns zeros. It writes ``("cpf", "fallback_action")``;
+:class:`~torchrl_cpf.envs.default_action_transform.DefaultActionTransform` with
+``fallback_key=("cpf", "fallback_action")`` applies it in the infeasible states only.
+
+Examples:
+    >>> import torch
+    >>> from tensordict import TensorDict
+    >>> from torchrl_cpf.modules.hazard_retreat_action import HazardRetreatAction
+    >>> retreat = HazardRetreatAction([slice(0, 4)], drive_action=[1.0, 0.0], drive_angle=0.0)
+    >>> obs = torch.tensor([[0.95, 0.2, 0.0, 0.1],   # closest in bin 0 (ahead): back off
+    ...                     [0.0, 0.0, 0.9, 0.3],    # bin 2 (behind): drive forward
+    ...                     [0.0, 0.0, 0.0, 0.0]])   # nothing in range: zeros
+    >>> retreat(TensorDict({"observation": obs}, [3]))["cpf", "fallback_action"].tolist()
+    [[-1.0, -0.0], [1.0, 0.0], [0.0, 0.0]]
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+from tensordict.nn import TensorDictModule
+from tensordict.utils import NestedKey
+from torch import nn
+
+FALLBACK_ACTION_KEY = ("cpf", "fallback_action")
+
+
+class _Retreat(nn.Module):
+    def __init__(self, indices: torch.Tensor, cos_bins: torch.Tensor, drive: torch.Tensor) -> None:
+        super().__init__()
+        self.register_buffer("indices", indices)  # [n_components * n_bins]
+        self.register_buffer("cos_bins", cos_bins)  # [n_components * n_bins]
+        self.register_buffer("drive", drive)  # [action_dim]
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        readings = observation.index_select(-1, self.indices)
+        closest = readings.argmax(-1)
+        seen = readings.amax(-1, keepdim=True) > 0
+        ahead = self.cos_bins[closest].unsqueeze(-1).to(observation.dtype)  # cos(theta - phi)
+        direction = torch.where(ahead > 0, -1.0, 1.0).to(observation.dtype)
+        action = direction * self.drive.to(observation.dtype)
+        return torch.where(seen, action, torch.zeros_like(action))
+
+
+class HazardRetreatAction(TensorDictModule):
+    """Write a default action that drives away from the closest lidar-seen obstacle.
+
+    Args:
+        lidar_slices: the observation slices of the safety lidars (``ObservationLayout``
+            entries such as ``layout["hazards_lidar"]``), each one full circle of bins.
+        drive_action: the action that drives the robot straight ``[action_dim]``.
+        drive_angle: the egocentric angle (radians) the robot moves along under
+            ``drive_action``.
+
+    Keyword Args:
+        observation_key: read (default ``"observation"``).
+        out_key: written (default ``("cpf", "fallback_action")``).
+    """
+
+    def __init__(
+        self,
+        lidar_slices: Sequence[slice],
+        drive_action: Sequence[float] | torch.Tensor,
+        drive_angle: float,
+        *,
+        observation_key: NestedKey = "observation",
+        out_key: NestedKey = FALLBACK_ACTION_KEY,
+    ) -> None:
+        slices = list(lidar_slices)
+        if not slices or not all(isinstance(s, slice) for s in slices):
+            raise ValueError(f"lidar_slices must be a non-empty list of slices, got {lidar_slices!r}")
+        indices, cosines = [], []
+        for s in slices:
+            if s.start is None or s.stop is None or s.step not in (None, 1) or s.stop <= s.start:
+                raise ValueError(f"each lidar slice needs start < stop and step 1, got {s!r}")
+            bins = s.stop - s.start
+            centre = (torch.arange(bins, dtype=torch.float64) + 0.5) * (2 * math.pi / bins)
+            indices.append(torch.arange(s.start, s.stop))
+            cosines.append(torch.cos(centre - float(drive_angle)).to(torch.float32))
+        drive = torch.as_tensor(drive_action, dtype=torch.float32)
+        if drive.ndim != 1 or drive.numel() == 0 or not bool(torch.isfinite(drive).all()):
+            raise ValueError(f"drive_action must be a finite 1-D action, got {drive_action!r}")
+        if not math.isfinite(float(drive_angle)):
+            raise ValueError(f"drive_angle must be finite, got {drive_angle!r}")
+        module = _Retreat(torch.cat(indices), torch.cat(cosines), drive)
+        super().__init__(module, in_keys=[observation_key], out_keys=[out_key])
+        self.drive_angle = float(drive_angle)
+
+    @classmethod
+    def for_task(cls, task: str, layout) -> HazardRetreatAction:  # noqa: ANN001
+        """The retreat action of a Goal task, on its safety components of ``layout``.
+
+        Examples:
+            >>> from torchrl_cpf.envs.safety_goal_env import SafetyGoalEnv
+            >>> env = SafetyGoalEnv("PointGoal2")
+            >>> HazardRetreatAction.for_task("PointGoal2", env.layout).module.indices.numel()
+            32
+        """
+        from torchrl_cpf.envs.task_defaults import task_defaults
+
+        defaults = task_defaults(task)
+        slices = [layout[name] for name in defaults.safety_components]
+        return cls(slices, defaults.drive_action, defaults.drive_angle)
