@@ -37,7 +37,8 @@ import math
 from collections.abc import Sequence
 
 import torch
-from tensordict.nn import TensorDictModule
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import nn
 
@@ -61,7 +62,7 @@ class _Retreat(nn.Module):
         return torch.where(seen, action, torch.zeros_like(action))
 
 
-class HazardRetreatAction(TensorDictModule):
+class HazardRetreatAction(TensorDictModuleBase):
     """Write a default action that drives away from the closest lidar-seen obstacle.
 
     Args:
@@ -101,9 +102,17 @@ class HazardRetreatAction(TensorDictModule):
             raise ValueError(f"drive_action must be a finite 1-D action, got {drive_action!r}")
         if not math.isfinite(float(drive_angle)):
             raise ValueError(f"drive_angle must be finite, got {drive_angle!r}")
-        module = _Retreat(torch.cat(indices), torch.cat(cosines), drive)
-        super().__init__(module, in_keys=[observation_key], out_keys=[out_key])
+        super().__init__()
+        self.module = _Retreat(torch.cat(indices), torch.cat(cosines), drive)
+        self.in_keys = [observation_key]
+        self.out_keys = [out_key]
         self.drive_angle = float(drive_angle)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Write the retreat action for every row (a direct write: this runs at every step)."""
+        observation = tensordict.get(self.in_keys[0])
+        tensordict.set(self.out_keys[0], self.module(observation))
+        return tensordict
 
     @classmethod
     def for_task(cls, task: str, layout) -> HazardRetreatAction:  # noqa: ANN001
