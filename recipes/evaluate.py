@@ -25,8 +25,10 @@ from torchrl_cpf.evaluation.results_table import config_hash, git_commit
 
 
 def evaluation_rows(cfg: DictConfig) -> list[dict]:
+    # how the envs are run (serial or parallel) does not change the results: not in the spec
+    evaluation = {k: v for k, v in plain(cfg.evaluation).items() if k != "parallel"}
     spec = {"base": base_spec(cfg), "estimator": estimator_spec(cfg),
-            "evaluation": plain(cfg.evaluation), "calibration": plain(cfg.calibration),
+            "evaluation": evaluation, "calibration": plain(cfg.calibration),
             "filter": plain(cfg.filter)}
     out = stage_dir(cfg, "evaluation", spec)
     row_dir = out / "rows"  # one file per (method, delta): concurrent runs of other deltas are safe

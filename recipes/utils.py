@@ -149,8 +149,9 @@ def load_base(cfg: DictConfig, which: str = "best"):  # noqa: ANN201
 
 # ------------------------------------------------------------------------------------ envs
 def make_eval_env(cfg: DictConfig, seed: int | None = None) -> EnvBase:
-    """``evaluation.num_envs`` copies of the task in a SerialEnv (or the env itself)."""
-    return make_env(cfg.task, seed=seed, num_envs=cfg.evaluation.num_envs)
+    """``evaluation.num_envs`` copies of the task in a SerialEnv / ParallelEnv (or the env)."""
+    return make_env(cfg.task, seed=seed, num_envs=cfg.evaluation.num_envs,
+                    parallel=bool(cfg.evaluation.get("parallel", False)))
 
 
 def log_scalars(writer: SummaryWriter, prefix: str, values: dict[str, Any], step: int) -> None:
