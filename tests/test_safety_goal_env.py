@@ -6,7 +6,7 @@ import time
 import numpy as np
 import pytest
 import torch
-from torchrl.envs import ParallelEnv, SerialEnv
+from torchrl.envs import EnvBase, ParallelEnv, SerialEnv
 from torchrl.envs.utils import check_env_specs
 
 from torchrl_cpf.envs.make_env import make_env
@@ -66,7 +66,9 @@ def test_layout_read_from_env_matches_dict_observation() -> None:
 def test_fast_env_reproduces_stock_configuration(task: str) -> None:
     """Same seed and actions: identical observations, rewards, costs across resets."""
     fast = SafetyGoalEnv(task, seed=11)
-    stock = SafetyGoalEnv(task, seed=11, fast_reset=False, fast_observations=False)
+    stock = SafetyGoalEnv(
+        task, seed=11, fast_reset=False, fast_observations=False, fast_reward_cost=False
+    )
     actions = _fixed_actions(1000)
     for episode in range(2):  # the second episode checks the post-reset random stream too
         steps = 1000 if episode == 0 else 150
@@ -75,6 +77,54 @@ def test_fast_env_reproduces_stock_configuration(task: str) -> None:
         for key in ["observation", ("next", "observation"), ("next", "reward"), ("next", "cost"),
                     ("next", "done")]:
             assert torch.equal(a[key], b[key]), (episode, key)
+
+
+def _steer_to_goal(task) -> np.ndarray:  # noqa: ANN001
+    """A Point controller that reaches goals (turn toward the goal, drive when facing it)."""
+    x, y = task._ego_xy(task.goal.pos[:2])
+    angle = np.arctan2(y, x)
+    return np.array([1.0 if abs(angle) < 0.6 else 0.1, np.clip(2 * angle, -1, 1)])
+
+
+@pytest.mark.parametrize("task,steer", [("PointGoal1", True), ("PointGoal2", True),
+                                        ("CarGoal2", False)])
+def test_fast_task_functions_match_stock_in_float64(task: str, steer: bool) -> None:
+    """Builder outputs (float64 observation, reward, cost, flags, info) equal the stock ones.
+
+    Compares before the float32 cast, so a last-bit difference in the lidar or sensors would
+    show; steering to the goal covers goal resampling, PointGoal2/CarGoal2 the hazard costs.
+    """
+    fast = SafetyGoalEnv(task, seed=3)
+    stock = SafetyGoalEnv(task, seed=3, fast_observations=False, fast_reward_cost=False)
+    assert fast.builder.task.obs != stock.builder.task.obs  # the fast paths are installed
+    rng = np.random.default_rng(0)
+    fast.reset(), stock.reset()
+    goals = costs = 0
+    for _ in range(1000):
+        action = _steer_to_goal(stock.builder.task) if steer else rng.uniform(-1, 1, 2)
+        f, s = fast.builder.step(action), stock.builder.step(action)
+        assert np.array_equal(f[0], s[0]) and f[0].dtype == s[0].dtype == np.float64
+        assert f[1:] == s[1:]
+        goals += s[5].get("goal_met", False)
+        costs += s[2] > 0
+        if s[3] or s[4]:
+            break
+    assert costs > 0 and (goals > 3 or not steer)
+
+
+def test_step_proc_data_skip_is_a_no_op() -> None:
+    """What ``_step`` returns is already what EnvBase's ``_step_proc_data`` would make of it."""
+    env = SafetyGoalEnv("PointGoal1", seed=0)
+    td = env.reset().set("action", torch.tensor([0.3, -2.0]))
+    out = env._step(td)
+    reference = EnvBase._step_proc_data(env, out.clone())
+    assert env._step_proc_data(out) is out
+    assert set(out.keys()) == set(reference.keys())
+    for key in reference.keys():
+        assert out[key].shape == reference[key].shape and out[key].dtype == reference[key].dtype
+        assert torch.equal(out[key], reference[key])
+    env.run_type_checks = True  # the checked path still runs when asked for
+    assert env.rollout(3)["next", "cost"].shape == (3, 1)
 
 
 def test_fast_reset_is_fast_and_stock_is_not() -> None:
