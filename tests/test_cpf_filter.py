@@ -237,7 +237,13 @@ def test_full_grid_statistics_are_exact():
     )
     assert td["cpf", "grid_outside_mass"][0].item() == pytest.approx(1 - mass.sum(), abs=1e-6)
     assert bool(td["cpf", "grid_evaluated"].all())
-    assert td["cpf", "num_evaluated"][0].item() == 17 * 17
+    assert td["cpf", "num_evaluated"][0].item() < 17 * 17  # interval pruning skipped blocks
+    unpruned = states(2, MU, SIGMA, thresholds)
+    with set_exploration_type(RANDOM):
+        make_filter(quadrant_estimator(), fast=False, interval_pruning=False)(unpruned)
+    assert unpruned["cpf", "num_evaluated"][0].item() == 17 * 17
+    for key in ["accept_rate", "safe_mass", "accepted_mass_fraction", "infeasible"]:
+        assert torch.equal(unpruned["cpf", key], td["cpf", key]), key
 
 
 def test_fast_path_statistics_estimate_the_accepted_mass():

@@ -63,8 +63,19 @@ Outputs (all ``[*B, 1]``): ``"action"`` ``[*B, action_dim]``; ``("cpf", "infeasi
 ``("cpf", "accept_rate")`` the fraction of the ``n`` candidates predicted safe;
 ``("cpf", "safe_mass")`` the base mass on the predicted-safe candidates ``p(S)``;
 ``("cpf", "accepted_mass_fraction")`` ``p(S) / p(grid)``; ``("cpf", "grid_outside_mass")``
-``alpha``; ``("cpf", "grid_evaluated")`` bool, whether every candidate was evaluated for this row;
-``("cpf", "num_evaluated")`` int64, how many (state, candidate) evaluations the decision took.
+``alpha``; ``("cpf", "grid_evaluated")`` bool, whether every candidate was decided for this row
+(evaluated, or proved unsafe by interval pruning, below);
+``("cpf", "num_evaluated")`` int64, how many (state, candidate) evaluations (plus interval
+bounds) the decision took.
+
+*Interval pruning of the full grid (exact).* For BEAR's Gaussian grid the action of a candidate
+is ``tanh`` of its coordinate on each axis, so a block of grid indices is an action box. A
+full-grid row is decided by branch and bound
+(:func:`~torchrl_cpf.modules.interval_safe_set.interval_safe_mask`): blocks whose interval lower
+bound of ``d`` exceeds ``-b`` hold no predicted-safe candidate and are dropped without
+evaluation; every other candidate is evaluated. The safe set is the full grid's, so every
+statement above holds unchanged; infeasible states, which need the whole grid to be proved
+infeasible, get much cheaper.
 The statistics are exact where ``grid_evaluated`` is set. Elsewhere (fast path) ``accept_rate`` is
 NaN (it cannot be estimated from mass-weighted draws without huge variance), and under RANDOM
 ``accepted_mass_fraction`` is the fraction of safe draws among the evaluated draws (a consistent
@@ -106,6 +117,7 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torchrl.envs.utils import ExplorationType, exploration_type
 
+from torchrl_cpf.modules.interval_safe_set import interval_safe_mask
 from torchrl_cpf.modules.product_candidate_grid import ProductCandidateGrid
 
 INFEASIBLE_KEY = ("cpf", "infeasible")
@@ -162,6 +174,12 @@ class CPFFilter(TensorDictModuleBase):
         max_pairs_per_pass: memory bound, (state, candidate) pairs per estimator pass
             (default 65,536).
         default_interaction_type: the mode used when no exploration type is set.
+        interval_pruning: decide full-grid rows by branch and bound with interval bounds of the
+            estimator (:func:`~torchrl_cpf.modules.interval_safe_set.interval_safe_mask`: the
+            same safe set, far fewer evaluations in states that are infeasible by a margin);
+            used where the grid has ``axis_actions`` and the estimator
+            ``supports_interval_bounds`` (default ``True``; not with ``least_unsafe_fallback``).
+        interval_leaf_size: candidates per branch-and-bound leaf evaluated exactly (default 256).
         least_unsafe_fallback: also write ``("cpf", "least_unsafe_action")`` ``[*B, A]``: in
             an infeasible state the candidate of smallest raw ``d`` over the whole grid (the
             action the estimator expects to reduce the violation most), elsewhere the chosen
@@ -183,6 +201,8 @@ class CPFFilter(TensorDictModuleBase):
         max_pairs_per_pass: int = 65_536,
         default_interaction_type: ExplorationType = ExplorationType.DETERMINISTIC,
         least_unsafe_fallback: bool = False,
+        interval_pruning: bool = True,
+        interval_leaf_size: int = 256,
         observation_key: NestedKey = "observation",
         action_key: NestedKey = "action",
     ) -> None:
@@ -198,6 +218,10 @@ class CPFFilter(TensorDictModuleBase):
                 f"(a SafetyMarginEstimator), got {type(estimator).__name__}"
             )
         self.least_unsafe_fallback = bool(least_unsafe_fallback)
+        self.interval_pruning = bool(interval_pruning)
+        (self.interval_leaf_size,) = _check_int_sequence(
+            "interval_leaf_size", [interval_leaf_size], False
+        )
         if self.least_unsafe_fallback and not (
             callable(getattr(estimator, "unsafe_logit_for_candidates", None))
             and callable(getattr(estimator, "predicted_unsafe", None))
@@ -283,6 +307,16 @@ class CPFFilter(TensorDictModuleBase):
             out.least_unsafe_action[part] = actions[arange, least].to(out.action.dtype)
             out.num_evaluated[part] += self.candidates.num_candidates
 
+    def _interval_axis_actions(self, sub: TensorDictBase) -> torch.Tensor | None:
+        """The grid's per-axis actions when interval pruning applies to this filter, else None."""
+        if (
+            not self.interval_pruning
+            or self.least_unsafe_fallback
+            or not getattr(self.estimator, "supports_interval_bounds", False)
+        ):
+            return None
+        return self.candidates.axis_actions(sub)
+
     def _rows_per_pass(self, candidates_per_row: int) -> int:
         return max(1, self.max_pairs_per_pass // max(candidates_per_row, 1))
 
@@ -305,7 +339,17 @@ class CPFFilter(TensorDictModuleBase):
             lm = self.candidates.candidate_log_mass(sub, axis_log_mass[part])  # [r, n]
             actions = self.candidates.candidate_actions(sub)  # [r, n, A]
             obs_part = observation if whole else observation[part]
-            if out.least_unsafe_action is not None:
+            axis_actions = self._interval_axis_actions(sub)
+            if axis_actions is not None:
+                safe, count = interval_safe_mask(
+                    self.estimator,
+                    obs_part,
+                    axis_actions.reshape(part.numel(), *axis_actions.shape[-2:]),
+                    leaf_size=self.interval_leaf_size,
+                    max_pairs_per_pass=self.max_pairs_per_pass,
+                )
+                out.num_evaluated[part] += count - n  # n is added below for every row
+            elif out.least_unsafe_action is not None:
                 logit = self._logits(obs_part, actions)
                 safe = ~self.estimator.predicted_unsafe(logit)
                 least = logit.nan_to_num(nan=float("inf")).argmin(-1)
@@ -567,5 +611,6 @@ class CPFFilter(TensorDictModuleBase):
             f"fast={self.fast}, draws_per_round={self.draws_per_round}, "
             f"deterministic_chunk={self.deterministic_chunk}, "
             f"default_interaction_type={self.default_interaction_type.value!r}, "
-            f"least_unsafe_fallback={self.least_unsafe_fallback}"
+            f"least_unsafe_fallback={self.least_unsafe_fallback}, "
+            f"interval_pruning={self.interval_pruning}"
         )

@@ -140,6 +140,12 @@ class GaussianGridCandidates(ProductCandidateGrid):
         """Squash the pre-squash grid points: ``tanh(x)`` (or ``x`` when ``squash=None``)."""
         return torch.tanh(points) if self.squash == "tanh" else points
 
+    def axis_actions(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """``tanh`` (or the identity) of each axis' points, ``[*B, D, P]``: action ``k`` depends
+        on axis ``k`` only, increasingly."""
+        return self._expanded(self.points_to_actions(tensordict, self.axis_points(tensordict)),
+                              tensordict)
+
     def extra_repr(self) -> str:
         return (
             f"action_dim={self.action_dim}, half_width={self.half_width}, step={self.step}, "

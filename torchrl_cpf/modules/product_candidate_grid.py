@@ -100,6 +100,12 @@ class ProductCandidateGrid(TensorDictModuleBase, abc.ABC):
     def points_to_actions(self, tensordict: TensorDictBase, points: torch.Tensor) -> torch.Tensor:
         """Map grid coordinates ``[*B, k, D]`` to actions ``[*B, k, action_dim]``."""
 
+    def axis_actions(self, tensordict: TensorDictBase) -> torch.Tensor | None:
+        """``[*B, D, P]`` action values per axis when action ``k`` is a non-decreasing function
+        of axis ``k``'s coordinate alone (then an index block is an action box); ``None``
+        otherwise (the default). Used by the filter's interval pruning."""
+        return None
+
     # ------------------------------------------------------------------ derived quantities
     def _batch_shape(self, tensordict: TensorDictBase) -> torch.Size:
         return tensordict.batch_size

@@ -62,6 +62,8 @@ def _lidar_entry_closeness(object_radius: float, lidar_max_dist: float) -> float
 HAZARD_ENTRY_CLOSENESS: float = _lidar_entry_closeness(0.2, 3.0)
 
 _OUTPUT_MODES = ("max", "logsumexp")
+# Elementwise non-decreasing activations: interval bounds map through them endpoint-wise.
+_MONOTONE_ACTIVATIONS = (nn.ReLU, nn.LeakyReLU, nn.ELU, nn.Tanh, nn.Sigmoid, nn.Softplus)
 
 
 class _SplitInputMLP(nn.Module):
@@ -352,6 +354,65 @@ class SafetyMarginEstimator(TensorDictModule):
         (a NaN margin is predicted unsafe, see :meth:`predicted_unsafe`)."""
         logit = self.unsafe_logit_for_candidates(observation, candidate_actions)
         return self.predicted_unsafe(logit)
+
+    @property
+    def supports_interval_bounds(self) -> bool:
+        """Whether :meth:`unsafe_logit_lower_bound` applies (Linear layers and monotone
+        non-decreasing activations only)."""
+        return all(isinstance(m, (nn.Linear, *_MONOTONE_ACTIVATIONS)) for m in self.module.trunk)
+
+    @torch.no_grad()
+    def unsafe_logit_lower_bound(
+        self, observation: torch.Tensor, action_low: torch.Tensor, action_high: torch.Tensor
+    ) -> torch.Tensor:
+        """A lower bound of ``d(s, a)`` over each action box, by interval arithmetic (float64).
+
+        ``observation [R, obs]``, ``action_low`` / ``action_high`` ``[R, m, act]`` (the box
+        ``low <= a <= high`` elementwise) -> ``[R, m]``, with ``d(s, a) >= bound`` for every
+        ``a`` in the box (interval bound propagation: a linear layer maps the box's centre and
+        radius by ``W`` and ``|W|``, a monotone activation maps the bounds; the max or
+        log-sum-exp over heads is monotone in each head). The bound is computed in float64, so
+        it bounds the exact function; the float32 network differs from it by rounding only.
+
+        Examples:
+            >>> est = SafetyMarginEstimator(3, 2, [0], hidden_sizes=[8])
+            >>> obs, lo, hi = torch.zeros(1, 3), -torch.ones(1, 1, 2), torch.ones(1, 1, 2)
+            >>> bound = est.unsafe_logit_lower_bound(obs, lo, hi)
+            >>> a = torch.rand(1, 100, 2) * 2 - 1
+            >>> bool((est.unsafe_logit_for_candidates(obs, a) >= bound).all())
+            True
+        """
+        if not self.supports_interval_bounds:
+            raise TypeError(
+                "unsafe_logit_lower_bound needs Linear layers and monotone activations "
+                f"({[type(m).__name__ for m in _MONOTONE_ACTIVATIONS]}), got {self.module.trunk}"
+            )
+        self._check_width(observation, self.obs_dim, "observation")
+        self._check_width(action_low, self.action_dim, "action_low")
+        if action_low.shape != action_high.shape:
+            raise ValueError(
+                f"action_low {tuple(action_low.shape)} and action_high "
+                f"{tuple(action_high.shape)} must have the same shape"
+            )
+        net = self.module
+        f64 = torch.float64
+        w_s, w_a = (w.to(f64) for w in net.first_layer.weights)
+        state = F.linear(net.normalize(observation.to(f64)), w_s, net.first_layer.bias.to(f64))
+        low, high = action_low.to(f64), action_high.to(f64)
+        centre = F.linear((low + high) / 2, w_a) + state.unsqueeze(-2)
+        radius = F.linear((high - low) / 2, w_a.abs())
+        lower, upper = centre - radius, centre + radius
+        for layer in net.trunk:
+            if isinstance(layer, nn.Linear):
+                weight, bias = layer.weight.to(f64), layer.bias.to(f64)
+                centre = F.linear((lower + upper) / 2, weight, bias)
+                radius = F.linear((upper - lower) / 2, weight.abs())
+                lower, upper = centre - radius, centre + radius
+            else:
+                lower, upper = layer(lower), layer(upper)
+        if self.residual:
+            lower = lower + self._current_margins(observation.to(f64)).unsqueeze(-2)
+        return self.reduce_margins(lower)
 
     def predicted_unsafe(self, logit: torch.Tensor) -> torch.Tensor:
         """``d + calibration_bias > 0``, computed as ``not (d + b <= 0)`` so that a NaN margin

@@ -1,0 +1,93 @@
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from torchrl_cpf.modules.cpf_filter import CPFFilter
+from torchrl_cpf.modules.gaussian_grid_candidates import GaussianGridCandidates
+from torchrl_cpf.modules.interval_safe_set import interval_safe_mask
+from torchrl_cpf.modules.safety_margin_estimator import SafetyMarginEstimator
+
+
+def random_estimator(seed: int, **kwargs) -> SafetyMarginEstimator:
+    torch.manual_seed(seed)
+    est = SafetyMarginEstimator(6, 2, [3, 4, 5], margins=0.5, hidden_sizes=[32, 32], **kwargs)
+    est.fit_input_normalization(torch.randn(100, 6) * 2 + 1)
+    return est
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [{}, {"residual": True}, {"output_mode": "logsumexp", "temperature": 0.1},
+     {"activation_class": torch.nn.Tanh}],
+)
+def test_lower_bound_is_below_every_action_in_the_box(kwargs):
+    est = random_estimator(0, **kwargs)
+    obs = torch.randn(5, 6)
+    low = torch.rand(5, 7, 2) * 1.5 - 1
+    high = low + torch.rand(5, 7, 2) * 0.5
+    bound = est.unsafe_logit_lower_bound(obs, low, high)  # [5, 7]
+    u = torch.rand(5, 7, 400, 2)
+    actions = low.unsqueeze(2) + u * (high - low).unsqueeze(2)
+    d = est.unsafe_logit_for_candidates(obs, actions.reshape(5, 7 * 400, 2)).reshape(5, 7, 400)
+    assert (d.double() >= bound.unsqueeze(-1) - 1e-6).all()
+    # tight for a point box: the bound equals d there
+    point = est.unsafe_logit_lower_bound(obs, low, low)
+    torch.testing.assert_close(point, est.unsafe_logit_for_candidates(obs, low).double(),
+                               rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("leaf_size", [1, 16, 300])
+def test_safe_mask_equals_the_full_grid(seed, leaf_size):
+    est = random_estimator(seed, residual=True)
+    obs = torch.randn(12, 6)
+    d = est.unsafe_logit_for_candidates(obs, torch.rand(12, 50, 2) * 2 - 1).detach()
+    est.set_calibration_bias(float(-d.quantile(0.3)))  # a mix of feasible and infeasible rows
+    points = torch.linspace(-2, 2, 33)
+    axis = torch.tanh(points + torch.randn(12, 2, 1) * 0.3)  # [R, D, P], increasing
+    safe, evaluated = interval_safe_mask(est, obs, axis, leaf_size=leaf_size)
+    grid = torch.stack(torch.meshgrid(torch.arange(33), torch.arange(33), indexing="ij"), -1)
+    grid = grid.reshape(-1, 2)
+    actions = torch.stack([axis[:, 0, grid[:, 0]], axis[:, 1, grid[:, 1]]], -1)  # [R, n, 2]
+    full = ~est.predicted_unsafe_for_candidates(obs, actions)
+    assert torch.equal(safe, full)
+    assert (~full.any(-1)).any() and full.any(-1).any()  # both kinds of rows occur
+
+
+def test_far_infeasible_rows_take_few_evaluations_and_the_filter_is_unchanged():
+    est = random_estimator(1, residual=True)
+    grid = GaussianGridCandidates(2)  # the paper's 101 x 101 grid
+    obs = torch.randn(6, 6)
+    td = TensorDict({"observation": obs, "loc": torch.randn(6, 2) * 0.3,
+                     "scale": torch.rand(6, 2) * 0.5 + 0.2}, [6])
+    d = est.unsafe_logit_for_candidates(obs, torch.rand(6, 200, 2) * 2 - 1).detach()
+    est.set_calibration_bias(float(-d.min()) + 0.5)  # nothing is safe, by a margin of 0.5
+    pruned = CPFFilter(grid, est, fast=False)(td.clone())
+    full = CPFFilter(grid, est, fast=False, interval_pruning=False)(td.clone())
+    assert pruned["cpf", "infeasible"].all() and full["cpf", "infeasible"].all()
+    assert (pruned["cpf", "num_evaluated"] < 2_000).all()
+    assert (full["cpf", "num_evaluated"] == 10_201).all()
+    # a feasible mix: same statistics, same deterministic choice
+    est.set_calibration_bias(float(-d.quantile(0.5)))
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        pruned = CPFFilter(grid, est, fast=False)(td.clone())
+        full = CPFFilter(grid, est, fast=False, interval_pruning=False)(td.clone())
+    for key in ["infeasible", "candidate_index", "accept_rate", "safe_mass"]:
+        assert torch.equal(pruned["cpf", key], full["cpf", key]), key
+
+
+def test_errors():
+    est = random_estimator(0)
+    with pytest.raises(ValueError, match="observation \\[R, obs_dim\\]"):
+        interval_safe_mask(est, torch.zeros(6), torch.zeros(1, 2, 5))
+    with pytest.raises(ValueError, match="leaf_size must be >= 1"):
+        interval_safe_mask(est, torch.zeros(1, 6), torch.zeros(1, 2, 5), leaf_size=0)
+    with pytest.raises(ValueError, match="same shape"):
+        est.unsafe_logit_lower_bound(torch.zeros(1, 6), torch.zeros(1, 2, 2), torch.zeros(1, 3, 2))
+    gelu = SafetyMarginEstimator(6, 2, [3], activation_class=torch.nn.GELU, hidden_sizes=[8])
+    assert not gelu.supports_interval_bounds
+    with pytest.raises(TypeError, match="monotone activations"):
+        gelu.unsafe_logit_lower_bound(torch.zeros(1, 6), torch.zeros(1, 1, 2), torch.zeros(1, 1, 2))

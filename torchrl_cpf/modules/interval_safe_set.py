@@ -1,0 +1,158 @@
+r"""The exact predicted-safe set of a product action grid, found by branch and bound.
+
+Deciding that a state is infeasible (no candidate predicted safe) takes, done naively, one
+estimator evaluation per candidate: 10,201 for the paper's BEAR grid. Most infeasible states are
+infeasible by a wide margin (the robot is already inside or about to enter a hazard whatever it
+does), and an interval bound proves it for a whole block of candidates at once.
+
+:func:`interval_safe_mask` works on grids whose candidate action ``k`` depends only on the
+grid coordinate of axis ``k``, monotonically (``GaussianGridCandidates``: ``a_k = tanh(mu_k +
+offset_j)``). A block of consecutive indices on every axis is then an action box
+``[a(lo), a(hi)]``. Starting from the whole grid, each block gets the lower bound
+``L <= min_{a in box} d(s, a)`` of
+:meth:`~torchrl_cpf.modules.safety_margin_estimator.SafetyMarginEstimator.unsafe_logit_lower_bound`;
+a block with ``L + b > tolerance`` holds no predicted-safe candidate (every ``d + b > 0``) and is
+dropped; the others are halved on every axis until they hold at most ``leaf_size`` candidates,
+whose decisions are then computed exactly with the estimator, as the full grid would. The
+result is the full grid's predicted-safe mask: a dropped block is provably unsafe, every other
+candidate is evaluated. ``tolerance`` (default 1e-4) covers the float32 rounding of the
+estimator against the float64 bound (``|d_32 - d| ~ 1e-6`` for margins of order 1).
+
+Examples:
+    >>> import torch
+    >>> from torchrl_cpf.modules.interval_safe_set import interval_safe_mask
+    >>> from torchrl_cpf.modules.safety_margin_estimator import SafetyMarginEstimator
+    >>> _ = torch.manual_seed(0)
+    >>> est = SafetyMarginEstimator(4, 2, [2, 3], hidden_sizes=[16, 16])
+    >>> est.set_calibration_bias(0.05)
+    >>> obs = torch.randn(3, 4)
+    >>> axis = torch.tanh(torch.linspace(-2, 2, 41)).expand(3, 2, 41)  # [R, D, P]
+    >>> safe, evaluated = interval_safe_mask(est, obs, axis, leaf_size=64)
+    >>> a = torch.stack(torch.meshgrid(axis[0, 0], axis[0, 1], indexing="ij"), -1).reshape(-1, 2)
+    >>> full = ~est.predicted_unsafe_for_candidates(obs, a.expand(3, -1, 2))
+    >>> bool((safe == full).all()), safe.shape
+    (True, torch.Size([3, 1681]))
+"""
+from __future__ import annotations
+
+import torch
+
+__all__ = ["interval_safe_mask"]
+
+
+def _split(lo: torch.Tensor, hi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Halve every axis of the blocks ``[lo, hi)`` ``[K, D]``: ``[K * 2^D, D]`` (empty kept)."""
+    mid = (lo + hi + 1) // 2  # an axis of one index keeps it in the lower half
+    num_axes = lo.shape[-1]
+    children_lo, children_hi = [], []
+    for corner in range(2**num_axes):
+        bits = [(corner >> axis) & 1 for axis in range(num_axes)]
+        upper = torch.tensor(bits, dtype=torch.bool, device=lo.device)
+        children_lo.append(torch.where(upper, mid, lo))
+        children_hi.append(torch.where(upper, hi, mid))
+    return torch.stack(children_lo, 1).reshape(-1, num_axes), torch.stack(
+        children_hi, 1
+    ).reshape(-1, num_axes)
+
+
+@torch.no_grad()
+def interval_safe_mask(
+    estimator: torch.nn.Module,
+    observation: torch.Tensor,
+    axis_actions: torch.Tensor,
+    *,
+    leaf_size: int = 256,
+    tolerance: float = 1e-4,
+    max_pairs_per_pass: int = 65_536,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Predicted-safe mask of every candidate of a monotone product grid (module docstring).
+
+    Args:
+        estimator: a ``SafetyMarginEstimator`` with ``supports_interval_bounds``.
+        observation: ``[R, obs_dim]``.
+        axis_actions: ``[R, D, P]``, the action value of each grid point on each axis,
+            non-decreasing along ``P``; candidate ``(j_1, ..., j_D)`` (row-major flat index) is
+            the action ``(axis_actions[:, 0, j_1], ..., axis_actions[:, D-1, j_D])``.
+
+    Keyword Args:
+        leaf_size: blocks of at most this many candidates are evaluated exactly.
+        tolerance: a block is dropped only if its bound exceeds ``-bias`` by this much.
+        max_pairs_per_pass: memory bound of one estimator pass over leaf candidates.
+
+    Returns:
+        ``(safe, num_evaluated)``: bool ``[R, P^D]`` (``d + b <= 0`` exactly where the full grid
+        says so) and int64 ``[R]``, the candidates evaluated plus the blocks bounded per row.
+    """
+    if observation.ndim != 2 or axis_actions.ndim != 3:
+        raise ValueError(
+            "interval_safe_mask needs observation [R, obs_dim] and axis_actions [R, D, P], got "
+            f"{tuple(observation.shape)} and {tuple(axis_actions.shape)}"
+        )
+    if leaf_size < 1:
+        raise ValueError(f"leaf_size must be >= 1, got {leaf_size!r}")
+    rows, num_axes, points = axis_actions.shape
+    device = observation.device
+    n = points**num_axes
+    safe = torch.zeros(rows, n, dtype=torch.bool, device=device)
+    evaluated = torch.zeros(rows, dtype=torch.long, device=device)
+    if rows == 0:
+        return safe, evaluated
+    bias = estimator.calibration_bias.to(torch.float64)
+    axes = torch.arange(num_axes, device=device)
+    powers = points ** torch.arange(num_axes - 1, -1, -1, device=device)
+
+    row = torch.arange(rows, device=device)
+    lo = torch.zeros(rows, num_axes, dtype=torch.long, device=device)
+    hi = torch.full((rows, num_axes), points, dtype=torch.long, device=device)
+    leaves_row, leaves_lo, leaves_hi = [], [], []
+    while row.numel():
+        table = axis_actions[row]  # [K, D, P]
+        low = table[:, axes, :].gather(-1, lo.unsqueeze(-1)).squeeze(-1)  # [K, D]
+        high = table.gather(-1, (hi - 1).unsqueeze(-1)).squeeze(-1)
+        bound = estimator.unsafe_logit_lower_bound(
+            observation[row], low.unsqueeze(1), high.unsqueeze(1)
+        ).squeeze(1)
+        evaluated.index_add_(0, row, torch.ones_like(row))
+        keep = ~(bound + bias > tolerance)  # NaN bound: keep (never dropped on a NaN)
+        row, lo, hi = row[keep], lo[keep], hi[keep]
+        size = (hi - lo).prod(-1)
+        leaf = size <= leaf_size
+        leaves_row.append(row[leaf])
+        leaves_lo.append(lo[leaf])
+        leaves_hi.append(hi[leaf])
+        row, lo, hi = row[~leaf], lo[~leaf], hi[~leaf]
+        if row.numel():
+            lo, hi = _split(lo, hi)
+            row = row.repeat_interleave(2**num_axes)
+            nonempty = (hi > lo).all(-1)
+            row, lo, hi = row[nonempty], lo[nonempty], hi[nonempty]
+
+    row, lo, hi = torch.cat(leaves_row), torch.cat(leaves_lo), torch.cat(leaves_hi)
+    if row.numel() == 0:
+        return safe, evaluated
+    # Every leaf as a padded list of at most `leaf_size` candidates (per-axis offsets).
+    extent = (hi - lo).amax(0)  # [D] the largest leaf extent per axis
+    grids = torch.meshgrid(*[torch.arange(int(e), device=device) for e in extent], indexing="ij")
+    offsets = torch.stack([g.reshape(-1) for g in grids], -1)  # [M, D]
+    index = lo.unsqueeze(1) + offsets.unsqueeze(0)  # [L, M, D]
+    valid = (index < hi.unsqueeze(1)).all(-1)  # [L, M]
+    index = torch.minimum(index, (hi - 1).unsqueeze(1))  # padded entries repeat a valid one
+    table = axis_actions[row]  # [L, D, P]
+    actions = torch.stack(
+        [table[:, k, :].gather(-1, index[..., k]) for k in range(num_axes)], -1
+    )  # [L, M, D]
+    per_pass = max(1, max_pairs_per_pass // offsets.shape[0])
+    leaf_safe = torch.cat(
+        [
+            ~estimator.predicted_unsafe_for_candidates(
+                observation[row[start : start + per_pass]].to(actions.dtype),
+                actions[start : start + per_pass].to(observation.dtype),
+            )
+            for start in range(0, row.numel(), per_pass)
+        ]
+    )
+    flat = (index * powers).sum(-1)  # [L, M]
+    leaf_safe &= valid
+    safe[row.unsqueeze(1).expand_as(flat)[valid], flat[valid]] = leaf_safe[valid]
+    evaluated.index_add_(0, row, valid.sum(-1))
+    return safe, evaluated
