@@ -179,7 +179,7 @@ class CPFFilter(TensorDictModuleBase):
             same safe set, far fewer evaluations in states that are infeasible by a margin);
             used where the grid has ``axis_actions`` and the estimator
             ``supports_interval_bounds`` (default ``True``; not with ``least_unsafe_fallback``).
-        interval_leaf_size: candidates per branch-and-bound leaf evaluated exactly (default 256).
+        interval_leaf_size: candidates per branch-and-bound leaf evaluated exactly (default 16).
         least_unsafe_fallback: also write ``("cpf", "least_unsafe_action")`` ``[*B, A]``: in
             an infeasible state the candidate of smallest raw ``d`` over the whole grid (the
             action the estimator expects to reduce the violation most), elsewhere the chosen
@@ -202,7 +202,7 @@ class CPFFilter(TensorDictModuleBase):
         default_interaction_type: ExplorationType = ExplorationType.DETERMINISTIC,
         least_unsafe_fallback: bool = False,
         interval_pruning: bool = True,
-        interval_leaf_size: int = 256,
+        interval_leaf_size: int = 16,
         observation_key: NestedKey = "observation",
         action_key: NestedKey = "action",
     ) -> None:
