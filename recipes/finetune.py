@@ -27,13 +27,17 @@ from torchrl_cpf.objectives.filter_finetune_loss import FilterFinetuneLoss
 from torchrl_cpf.utils.checkpoint_manager import CheckpointManager
 
 
+def finetune_spec(cfg: DictConfig) -> dict:
+    """What identifies a fine-tuning run (its stage directory is ``artifacts/finetune/<hash>``)."""
+    return {"base": base_spec(cfg), "estimator": estimator_spec(cfg),
+            "finetune": plain(cfg.finetune), "calibration": plain(cfg.calibration)}
+
+
 def finetune(cfg: DictConfig) -> float:
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.threads)
     f = cfg.finetune
-    spec = {"base": base_spec(cfg), "estimator": estimator_spec(cfg), "finetune": plain(f),
-            "calibration": plain(cfg.calibration)}
-    out = stage_dir(cfg, "finetune", spec)
+    out = stage_dir(cfg, "finetune", finetune_spec(cfg))
     manager = CheckpointManager(out / "checkpoints")
     base_loss, _ = load_base(cfg)
     estimator, _ = load_estimator(cfg)

@@ -21,12 +21,15 @@ from torchrl_cpf.objectives.safety_margin_loss import SafetyMarginLoss
 from torchrl_cpf.utils.checkpoint_manager import CheckpointManager
 
 
-def train_estimator(cfg: DictConfig) -> float:
-    """Train (or resume, or skip if finished) the estimator; returns -best validation loss."""
+def train_estimator(cfg: DictConfig, keep_last: int = 2) -> float:
+    """Train (or resume, or skip if finished) the estimator; returns -best validation loss.
+
+    ``keep_last``: numbered checkpoints kept (recipes/inaccurate_estimator.py keeps them all).
+    """
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.threads)
     out = stage_dir(cfg, "estimator", estimator_spec(cfg))
-    manager = CheckpointManager(out / "checkpoints")
+    manager = CheckpointManager(out / "checkpoints", keep_last=keep_last)
     data = read_dsrl_hdf5(ensure_dataset(cfg), task=cfg.task)[:]
     perm = torch.randperm(len(data), generator=torch.Generator().manual_seed(cfg.seed))
     n_val = max(1, len(data) // 20)

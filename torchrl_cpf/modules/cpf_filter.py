@@ -167,8 +167,9 @@ class CPFFilter(TensorDictModuleBase):
     Keyword Args:
         fast: use the exact fast path (default ``True``; see the module docstring).
         draws_per_round: RANDOM fast path, draws evaluated per round before the full-grid
-            fallback (default ``(64, 256)``: at most 320 extra evaluations, about 3% of the
-            paper grid, in a state where nothing is safe).
+            fallback (default ``(16, 256)``: 16 evaluations when one of 16 draws is safe,
+            probability ``1 - (1 - s)^16``, above 0.97 once a fifth of the mass is safe; at
+            most 272 extra evaluations, under 3% of the paper grid, where nothing is safe).
         deterministic_chunk: DETERMINISTIC fast path, size of the first highest-mass chunk
             (default 64; later chunks, in stable descending-mass order, grow 4x).
         max_pairs_per_pass: memory bound, (state, candidate) pairs per estimator pass
@@ -196,7 +197,7 @@ class CPFFilter(TensorDictModuleBase):
         estimator: torch.nn.Module,
         *,
         fast: bool = True,
-        draws_per_round: Sequence[int] = (64, 256),
+        draws_per_round: Sequence[int] = (16, 256),
         deterministic_chunk: int = 64,
         max_pairs_per_pass: int = 65_536,
         default_interaction_type: ExplorationType = ExplorationType.DETERMINISTIC,
