@@ -50,3 +50,28 @@ def test_error_unknown_infeasible_action():
     cfg = pipeline_config(infeasible_action="brake")
     with pytest.raises(ValueError, match="filter.infeasible_action must be one of .*'brake'"):
         utils.infeasible_action(cfg)
+
+
+def test_parallel_evaluation_env_gives_the_serial_results():
+    from torchrl.envs import ParallelEnv, SerialEnv
+
+    cfg = pipeline_config()
+    cfg.evaluation.num_envs = 2
+    serial = utils.make_eval_env(cfg, seed=5)
+    cfg.evaluation.parallel = True
+    parallel = utils.make_eval_env(cfg, seed=5)
+    assert isinstance(serial, SerialEnv) and isinstance(parallel, ParallelEnv)
+    torch.manual_seed(0)
+    actions = torch.rand(20, 2, 2) * 2 - 1
+    out = []
+    for env in (serial, parallel):
+        td = env.reset()
+        rewards = []
+        for a in actions:
+            td["action"] = a
+            td = env.step(td)
+            rewards.append(td["next", "reward"])
+            td = td["next"]
+        out.append(torch.stack(rewards))
+        env.close()
+    assert torch.equal(out[0], out[1])
