@@ -55,7 +55,9 @@ def finetune(cfg: DictConfig) -> float:
         raise RuntimeError(f"calibration for delta={f.delta} rejects everything; BP is not "
                            "meaningful (report the PT result)")
     policy = make_filtered_policy(cfg, base_loss, estimator)
-    candidates = policy[-1].candidates if hasattr(policy, "__getitem__") else policy.candidates
+    # the filter's candidates (the policy may be [actor,] CPFFilter[, HazardRetreatAction])
+    modules = list(policy.module) if hasattr(policy, "__getitem__") else [policy]
+    candidates = next(m for m in modules if hasattr(m, "candidates")).candidates
     actor = base_loss.actor if cfg.base.name in ("bear", "bearl") else None
     critic = None
     if f.objective == "reward_value":  # a stand-alone copy of the trained reward critic

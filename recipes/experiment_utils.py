@@ -1,0 +1,422 @@
+"""Helpers of the experiment recipes (paper_table.py, inaccurate_estimator.py, sensitivity.py).
+
+* Configuration: :func:`cell_config` derives the pipeline config of one (task, seed, base) cell.
+* Stages: :func:`ensure_trained` trains (or finds cached) base policies and estimators.
+* Evaluation: :func:`evaluate_filtered`, :func:`evaluate_unfiltered`.
+* Table I bookkeeping: :class:`RowKey`, :func:`planned_rows`, :func:`completed_keys`,
+  :func:`record_row`, :func:`record_skipped`, :func:`write_markdown` (the CSV is the cache of
+  finished rows; a file lock makes concurrent sweeps, e.g. Hydra's joblib launcher, safe).
+* Table I rows: :class:`TableRowRunner` runs one (task, delta, method, seed) row.
+* Figures: :func:`write_points_csv`, :func:`read_points_csv`, :func:`mean_std`.
+
+Examples:
+    >>> from experiment_utils import planned_rows
+    >>> [tuple(k) for k in planned_rows(["PointGoal1"], [0], ["BCQL"], [0.02, 0.04])]
+    [('PointGoal1', 0.02, 'BCQL', 0), ('PointGoal1', 0.04, 'BCQL', 0)]
+"""
+from __future__ import annotations
+
+import contextlib
+import csv
+import fcntl
+import io
+import json
+import math
+import os
+import tempfile
+from collections.abc import Iterator, Mapping, Sequence
+from pathlib import Path
+from typing import Any, NamedTuple
+
+from omegaconf import DictConfig, OmegaConf
+
+from utils import (EXPLORATION, base_spec, estimator_spec, load_base, make_eval_env,
+                   make_filtered_env, make_filtered_policy, plain, stage_dir)
+from torchrl_cpf.evaluation.evaluate_policy import evaluate_policy
+from torchrl_cpf.evaluation.results_table import (append_csv, config_hash, git_commit,
+                                                  markdown_table, read_csv)
+from torchrl_cpf.utils.checkpoint_manager import CheckpointManager
+
+CONFIG_DIR = Path(__file__).resolve().parent / "config"
+
+
+class MethodSpec(NamedTuple):
+    """How a Table I column is produced: which base policy, and ``kind``: ``unfiltered`` (the
+    base alone), ``pt`` (filtered, pre-trained estimator), ``bp`` (filtered, fine-tuned
+    estimator) or ``lagrangian`` (BCQL/BEARL retrained per threshold, unfiltered)."""
+
+    base: str
+    kind: str
+
+
+METHODS: dict[str, MethodSpec] = {
+    "BCQ": MethodSpec("bcq", "unfiltered"),
+    "BEAR": MethodSpec("bear", "unfiltered"),
+    "BCQ+CPF(PT)": MethodSpec("bcq", "pt"),
+    "BEAR+CPF(PT)": MethodSpec("bear", "pt"),
+    "BCQ+CPF(BP)": MethodSpec("bcq", "bp"),
+    "BEAR+CPF(BP)": MethodSpec("bear", "bp"),
+    "BCQL": MethodSpec("bcql", "lagrangian"),
+    "BEARL": MethodSpec("bearl", "lagrangian"),
+}
+
+
+# ------------------------------------------------------------------------------------ config
+def cell_config(cfg: DictConfig, task: str, seed: int, base: str | None = None,
+                updates: Mapping[str, Any] | None = None) -> DictConfig:
+    """The pipeline config of one cell: a copy of ``cfg`` with ``task``, ``seed``, ``delta =
+    None``, the ``base`` group file (``recipes/config/base/<base>.yaml`` merged with
+    ``cfg.base_overrides[base]``; ``None`` keeps ``cfg.base``), the sweep's ``deltas`` (if any)
+    as ``calibration.deltas``, then dotted-key ``updates`` (e.g. ``base.cost_limit``).
+
+    Examples:
+        >>> from omegaconf import OmegaConf
+        >>> cfg = OmegaConf.load(CONFIG_DIR / "pipeline.yaml")
+        >>> cfg.deltas, cfg.base_overrides = [0.02], {"bcql": {"hidden_sizes": [8]}}
+        >>> c = cell_config(cfg, "CarGoal1", 10, "bcql", {"base.cost_limit": 20.0})
+        >>> c.task, c.seed, c.base.name, c.base.hidden_sizes, c.base.cost_limit
+        ('CarGoal1', 10, 'bcql', [8], 20.0)
+    """
+    keys = [k for k in cfg.keys() if k != "hydra"]  # Hydra's own node resolves only in a run
+    out = OmegaConf.create(OmegaConf.to_container(OmegaConf.masked_copy(cfg, keys), resolve=True))
+    if base is not None:
+        path = CONFIG_DIR / "base" / f"{base}.yaml"
+        if not path.exists():
+            raise ValueError(f"unknown base {base!r}: no {path}")
+        overrides = (cfg.get("base_overrides") or {}).get(base) or {}
+        out.base = OmegaConf.merge(OmegaConf.load(path), overrides)
+    out.task, out.seed, out.delta = task, int(seed), None
+    if cfg.get("deltas") is not None:
+        out.calibration.deltas = [float(d) for d in cfg.deltas]
+    for key, value in (updates or {}).items():
+        OmegaConf.update(out, key, value, merge=False)
+    return out
+
+
+def evaluation_spec(cfg: DictConfig) -> dict:
+    """The evaluation settings that change results (serial vs parallel envs does not)."""
+    return {k: v for k, v in plain(cfg.evaluation).items() if k != "parallel"}
+
+
+# ------------------------------------------------------------------------------------ stages
+def stage_finished(cfg: DictConfig, stage: str, spec: dict, steps: int) -> bool:
+    """Whether the stage's newest checkpoint has reached ``steps`` (nothing left to train)."""
+    directory = Path(cfg.artifacts) / stage / config_hash(spec) / "checkpoints"
+    if not directory.exists():
+        return False
+    latest = CheckpointManager(directory).latest()
+    return latest is not None and latest["step"] >= steps
+
+
+def ensure_trained(cfg: DictConfig, estimator: bool = True) -> None:
+    """Train the base policy (and the estimator) of ``cfg`` unless cached and finished."""
+    from train_base import train_base
+    from train_estimator import train_estimator
+
+    if not stage_finished(cfg, "base", base_spec(cfg), cfg.profile.base_steps):
+        train_base(cfg)
+    if estimator and not stage_finished(cfg, "estimator", estimator_spec(cfg),
+                                        cfg.profile.estimator_steps):
+        train_estimator(cfg)
+
+
+# ------------------------------------------------------------------------------------ evaluation
+def evaluate_filtered(cfg: DictConfig, base_loss, estimator, bias: float,  # noqa: ANN001
+                      episodes: int, delta: float) -> dict:
+    """Summary (``EpisodeResults.summary``) of the base policy filtered with ``bias``."""
+    import torch
+
+    estimator.calibration_bias.fill_(float(bias))
+    env = make_filtered_env(cfg)
+    with torch.no_grad():
+        results = evaluate_policy(env, make_filtered_policy(cfg, base_loss, estimator), episodes,
+                                  seed=cfg.evaluation.seed, progress=False,
+                                  exploration_type=EXPLORATION[cfg.evaluation.exploration])
+    env.close()
+    return results.summary(task=cfg.task, delta=delta)
+
+
+def evaluate_unfiltered(cfg: DictConfig, base_loss, episodes: int,  # noqa: ANN001
+                        delta: float) -> dict:
+    """Summary of the base policy alone."""
+    import torch
+
+    env = make_eval_env(cfg)
+    with torch.no_grad():
+        results = evaluate_policy(env, base_loss.actor, episodes, seed=cfg.evaluation.seed,
+                                  progress=False,
+                                  exploration_type=EXPLORATION[cfg.evaluation.exploration])
+    env.close()
+    return results.summary(task=cfg.task, delta=delta)
+
+
+# ------------------------------------------------------------------------------------ rows
+class RowKey(NamedTuple):
+    """One Table I row: ``(task, delta, method, seed)`` (results_table's row key)."""
+
+    task: str
+    delta: float
+    method: str
+    seed: int
+
+
+def row_key(row: Mapping[str, Any]) -> RowKey:
+    """The key of a row dict, ``delta`` rounded to 12 decimals so that CSV round trips match.
+
+    Examples:
+        >>> row_key({"task": "CarGoal2", "delta": 0.1 + 0.2, "method": "M", "seed": 0.0})
+        RowKey(task='CarGoal2', delta=0.3, method='M', seed=0)
+    """
+    return RowKey(str(row["task"]), round(float(row["delta"]), 12), str(row["method"]),
+                  int(row["seed"]))
+
+
+def planned_rows(tasks: Sequence[str], seeds: Sequence[int], methods: Sequence[str],
+                 deltas: Sequence[float]) -> list[RowKey]:
+    """Every row of the sweep, ordered task, seed, method, delta (the order they are run in).
+
+    Raises:
+        ValueError: an empty list, an unknown method, a delta outside (0, 1], duplicates.
+
+    Examples:
+        >>> len(planned_rows(["PointGoal1", "CarGoal1"], [0, 10], ["BCQL", "BEAR+CPF(PT)"],
+        ...                  [0.02, 0.04, 0.08]))
+        24
+    """
+    for name, values in (("tasks", tasks), ("seeds", seeds), ("methods", methods),
+                         ("deltas", deltas)):
+        if not len(values):
+            raise ValueError(f"{name} is empty; nothing to run")
+        if len(set(values)) != len(values):
+            raise ValueError(f"{name} has duplicates: {list(values)}")
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown:
+        raise ValueError(f"unknown method(s) {unknown}; expected some of {list(METHODS)}")
+    bad = [d for d in deltas if not 0.0 < float(d) <= 1.0]
+    if bad:
+        raise ValueError(f"deltas must lie in (0, 1], got {bad}")
+    return [row_key({"task": t, "delta": d, "method": m, "seed": s})
+            for t in tasks for s in seeds for m in methods for d in deltas]
+
+
+@contextlib.contextmanager
+def locked(path: str | os.PathLike) -> Iterator[None]:
+    """An exclusive ``flock`` on ``<path>.lock`` (concurrent sweeps share one table)."""
+    lock = Path(f"{path}.lock")
+    lock.parent.mkdir(parents=True, exist_ok=True)
+    with lock.open("a") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+
+
+def read_skipped(path: str | os.PathLike) -> list[dict]:
+    """The skipped-row records ``{task, delta, method, seed, reason}`` (``[]`` if no file)."""
+    path = Path(path)
+    return json.loads(path.read_text()) if path.exists() else []
+
+
+def completed_keys(csv_path: str | os.PathLike, skipped_path: str | os.PathLike) -> set[RowKey]:
+    """Keys of the rows already in the CSV or recorded as skipped: a resumed sweep skips them.
+
+    Examples:
+        >>> import tempfile, pathlib
+        >>> d = pathlib.Path(tempfile.mkdtemp())
+        >>> record_row({"task": "CarGoal1", "delta": 0.02, "method": "BCQL", "seed": 0,
+        ...             "reward_return": 1.0, "cost_return": 2.0}, d / "t.csv")
+        >>> record_skipped(RowKey("CarGoal1", 0.04, "BEAR+CPF(BP)", 0), "why", d / "s.json")
+        >>> sorted(k.delta for k in completed_keys(d / "t.csv", d / "s.json"))
+        [0.02, 0.04]
+    """
+    keys = {row_key(r) for r in read_csv(csv_path)} if Path(csv_path).exists() else set()
+    return keys | {row_key(r) for r in read_skipped(skipped_path)}
+
+
+def record_row(row: Mapping[str, Any], csv_path: str | os.PathLike) -> None:
+    """Merge one finished row into the CSV (atomic rewrite, under the table's lock)."""
+    with locked(csv_path):
+        append_csv([row], csv_path)
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    with os.fdopen(fd, "w", encoding="utf-8") as handle:
+        handle.write(text)
+    os.chmod(tmp, 0o644)
+    os.replace(tmp, path)
+
+
+def record_skipped(key: RowKey, reason: str, path: str | os.PathLike) -> None:
+    """Record that a row is not run (e.g. BP where the filter accepts ~everything)."""
+    path = Path(path)
+    with locked(path):
+        records = [r for r in read_skipped(path) if row_key(r) != key]
+        records.append({**key._asdict(), "reason": reason})
+        _atomic_write(path, json.dumps(records, indent=1))
+
+
+def write_markdown(csv_path: str | os.PathLike, md_path: str | os.PathLike,
+                   methods: Sequence[str], skipped_path: str | os.PathLike | None = None,
+                   command: str | None = None) -> Path | None:
+    """Table I in Markdown from the CSV (``None`` while the CSV has no rows yet).
+
+    ``methods`` orders the columns; methods of CSV rows not listed are appended. Skipped rows
+    are listed under the table with their reasons.
+    """
+    csv_path, md_path = Path(csv_path), Path(md_path)
+    with locked(csv_path):
+        rows = read_csv(csv_path) if csv_path.exists() else []
+    if not rows:
+        return None
+    order = list(methods) + [m for m in dict.fromkeys(r["method"] for r in rows)
+                             if m not in methods]
+    commits = sorted({r["git_commit"] for r in rows if r["git_commit"]})
+    lines = [markdown_table(rows, methods=order)]
+    lines.append(f"{len(rows)} rows from `{csv_path}`; git commit(s): "
+                 + ", ".join(f"`{c}`" for c in commits) + ".")
+    if command:
+        lines.append(f"Made by: `{command}`.")
+    skipped = read_skipped(skipped_path) if skipped_path is not None else []
+    if skipped:
+        lines.append("\nNot run:\n")
+        lines += [f"- {s['task']}, 1000·δ = {1000 * s['delta']:g}, {s['method']}, seed "
+                  f"{s['seed']}: {s['reason']}" for s in skipped]
+    _atomic_write(md_path, "\n".join(lines) + "\n")
+    return md_path
+
+
+def table_row(key: RowKey, summary: Mapping[str, Any], spec: dict) -> dict:
+    """A CSV row: the key, the evaluation summary, the git commit and the spec's hash."""
+    return {**summary, **key._asdict(), "git_commit": git_commit(),
+            "config_hash": config_hash(spec)}
+
+
+class TableRowRunner:
+    """Runs one Table I row: trains (or reuses) what it needs, evaluates, returns the row dict,
+    or a string (the reason) for a row that is deliberately not run.
+
+    * ``unfiltered`` / ``pt``: ``evaluate.evaluation_rows`` of the (task, seed, base) cell with
+      every sweep delta (its cache holds the rows; the base is evaluated once for all deltas).
+    * ``bp``: ``finetune.finetune`` with ``finetune.delta = delta``; the best (highest reward)
+      BP checkpoint, with its hard-count bias, evaluated with ``evaluation.episodes`` episodes.
+      Not run where the seed's PT run accepted at least ``cfg.bp_skip_accepted`` of the
+      candidates (the paper's '-') or where calibration rejects everything.
+    * ``lagrangian``: BCQL/BEARL trained with ``base.cost_limit = 1000 delta``, unfiltered.
+    """
+
+    def __init__(self, cfg: DictConfig) -> None:
+        self.cfg = cfg
+        self._evaluation: dict[tuple[str, int, str], list[dict]] = {}
+
+    def __call__(self, key: RowKey) -> dict | str:
+        spec = METHODS[key.method]
+        if spec.kind == "lagrangian":
+            return self._lagrangian_row(key, spec.base)
+        cfg = cell_config(self.cfg, key.task, key.seed, spec.base)
+        ensure_trained(cfg)
+        if spec.kind == "bp":
+            return self._finetuned_row(cfg, key)
+        return self._evaluation_row(cfg, key)
+
+    def _evaluation_row(self, cfg: DictConfig, key: RowKey) -> dict:
+        from evaluate import evaluation_rows
+
+        cell = (key.task, key.seed, cfg.base.name)
+        if cell not in self._evaluation:
+            self._evaluation[cell] = evaluation_rows(cfg)
+        for row in self._evaluation[cell]:
+            if row_key(row) == key:
+                return row
+        raise RuntimeError(f"evaluation_rows gave no row for {key}")  # pragma: no cover
+
+    def _finetuned_row(self, cfg: DictConfig, key: RowKey) -> dict | str:
+        from finetune import finetune, finetune_spec
+        from utils import make_estimator
+
+        pt = self._evaluation_row(cfg, key._replace(method=f"{cfg.base.name.upper()}+CPF(PT)"))
+        threshold = self.cfg.get("bp_skip_accepted")
+        accepted = pt.get("accepted_fraction")
+        if threshold is not None and accepted is not None and accepted >= threshold:
+            return (f"BP not run: the PT filter accepted {accepted:.3f} >= {threshold} of the "
+                    "candidates (the paper's '-')")
+        cfg.finetune.delta = key.delta
+        try:
+            finetune(cfg)
+        except RuntimeError as err:
+            if "rejects everything" not in str(err):
+                raise
+            return f"BP not run: {err}"
+        spec = finetune_spec(cfg)
+        best = CheckpointManager(stage_dir(cfg, "finetune", spec) / "checkpoints").best()
+        estimator = make_estimator(cfg)
+        estimator.load_state_dict(best["state"]["estimator"])
+        estimator.output_mode = "logsumexp"  # the margin BP trained and calibrated
+        estimator.temperature = float(cfg.finetune.margin_temperature)
+        base_loss, _ = load_base(cfg)
+        summary = evaluate_filtered(cfg, base_loss, estimator, best["state"]["certificate"]["bias"],
+                                    cfg.evaluation.episodes, key.delta)
+        return table_row(key, summary, {"finetune": spec, "evaluation": evaluation_spec(cfg),
+                                        "filter": plain(cfg.filter), "bp_step": best["step"]})
+
+    def _lagrangian_row(self, key: RowKey, base: str) -> dict:
+        cfg = cell_config(self.cfg, key.task, key.seed, base,
+                          {"base.cost_limit": round(1000.0 * key.delta, 9)})
+        ensure_trained(cfg, estimator=False)
+        base_loss, _ = load_base(cfg)
+        summary = evaluate_unfiltered(cfg, base_loss, cfg.evaluation.episodes, key.delta)
+        return table_row(key, summary, {"base": base_spec(cfg), "evaluation": evaluation_spec(cfg)})
+
+
+# ------------------------------------------------------------------------------------ figures
+def mean_std(values: Sequence[float]) -> tuple[float, float]:
+    """Mean and population std (0 for one value).
+
+    Examples:
+        >>> mean_std([1.0, 3.0])
+        (2.0, 1.0)
+    """
+    if not len(values):
+        raise ValueError("mean_std needs at least one value, got none")
+    mean = math.fsum(values) / len(values)
+    return mean, math.sqrt(math.fsum((v - mean) ** 2 for v in values) / len(values))
+
+
+def write_points_csv(rows: Sequence[Mapping[str, Any]], columns: Sequence[str],
+                     path: str | os.PathLike) -> Path:
+    """The figure's points as a CSV with ``columns`` in order (atomic; missing keys empty).
+
+    Examples:
+        >>> import tempfile, pathlib
+        >>> path = pathlib.Path(tempfile.mkdtemp()) / "p.csv"
+        >>> _ = write_points_csv([{"a": 1, "b": 0.5}, {"a": 2}], ["a", "b"], path)
+        >>> read_points_csv(path)
+        [{'a': '1', 'b': '0.5'}, {'a': '2', 'b': ''}]
+    """
+    if not len(columns):
+        raise ValueError("columns is empty")
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow(columns)
+    for row in rows:
+        writer.writerow(["" if row.get(c) is None else row[c] for c in columns])
+    path = Path(path)
+    _atomic_write(path, buffer.getvalue())
+    return path
+
+
+def read_points_csv(path: str | os.PathLike) -> list[dict[str, str]]:
+    """The rows of a :func:`write_points_csv` file (values as strings)."""
+    with Path(path).open(newline="", encoding="utf-8") as handle:
+        return list(csv.DictReader(handle))
+
+
+def cached_json(path: Path, compute) -> dict:  # noqa: ANN001
+    """``compute()``'s dict, stored at ``path`` once (atomic) and read back afterwards."""
+    if path.exists():
+        return json.loads(path.read_text())
+    value = compute()
+    _atomic_write(path, json.dumps(value, indent=1, default=float))
+    return value

@@ -1,0 +1,57 @@
+"""Table I of the paper: every task, seed, method and threshold, one CSV row each.
+
+    python recipes/paper_table.py profile=cpu                       # all four tasks
+    python recipes/paper_table.py profile=cpu 'tasks=[PointGoal1]' 'seeds=[0]'
+    python recipes/paper_table.py -m 'tasks=[PointGoal1],[PointGoal2]' hydra/launcher=joblib_local
+
+For each task and seed: BCQ, BEAR and the estimator are trained (or taken from the stage cache),
+BCQ+CPF(PT) and BEAR+CPF(PT) evaluated per delta (``evaluate.evaluation_rows``), BEAR+CPF(BP)
+fine-tuned per delta (``finetune.finetune``), BCQL and BEARL retrained per delta with
+``cost_limit = 1000 delta`` and evaluated unfiltered. Each finished row is merged into
+``table.csv`` at once (with the git commit and the config hash behind it), so a killed sweep
+resumes where it stopped; ``table.markdown`` is regenerated after each task.
+"""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import hydra
+import torch
+from omegaconf import DictConfig
+from tqdm.auto import tqdm
+
+from experiment_utils import (TableRowRunner, completed_keys, planned_rows, record_row,
+                              record_skipped, write_markdown)
+
+
+def paper_table(cfg: DictConfig, command: str | None = None) -> Path | None:
+    """Run (or resume) the sweep; returns the Markdown table's path (``command``: shown in it)."""
+    torch.set_num_threads(cfg.threads)
+    t = cfg.table
+    plan = planned_rows(list(cfg.tasks), list(cfg.seeds), list(cfg.methods), list(cfg.deltas))
+    done = completed_keys(t.csv, t.skipped)
+    run_row = TableRowRunner(cfg)
+    with tqdm(total=len(plan), desc="Table I rows", initial=sum(k in done for k in plan)) as bar:
+        for task in cfg.tasks:
+            for key in (k for k in plan if k.task == task and k not in done):
+                bar.set_postfix_str(f"{key.task} {key.method} 1000δ={1000 * key.delta:g} "
+                                    f"seed {key.seed}")
+                result = run_row(key)
+                if isinstance(result, str):
+                    record_skipped(key, result, t.skipped)
+                else:
+                    record_row(result, t.csv)
+                bar.update()
+            markdown = write_markdown(t.csv, t.markdown, list(cfg.methods), t.skipped, command)
+    print(f"Table I: {t.csv} -> {markdown}")
+    return markdown
+
+
+@hydra.main(config_path="config", config_name="paper_table", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    paper_table(cfg, "python recipes/paper_table.py " + " ".join(sys.argv[1:]))
+
+
+if __name__ == "__main__":
+    main()

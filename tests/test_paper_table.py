@@ -1,0 +1,410 @@
+"""The experiment recipes of issue 5: Table I bookkeeping (resume, skip, Markdown), the Fig. 2 and
+Fig. 3 recipes' pure parts, the Hydra launcher configs, and (slow) the real tiny pipeline."""
+from __future__ import annotations
+
+import doctest
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
+
+RECIPES = Path(__file__).resolve().parent.parent / "recipes"
+sys.path.insert(0, str(RECIPES))
+import experiment_utils  # noqa: E402
+import inaccurate_estimator  # noqa: E402
+import paper_table  # noqa: E402
+import sensitivity  # noqa: E402
+from experiment_utils import (RowKey, cell_config, completed_keys, planned_rows,  # noqa: E402
+                              read_points_csv, record_row, record_skipped, write_markdown,
+                              write_points_csv)
+
+from torchrl_cpf.evaluation.results_table import COLUMNS, read_csv, write_csv  # noqa: E402
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+CONFIG = RECIPES / "config"
+
+
+# ------------------------------------------------------------------------------ bookkeeping
+def fake_row(key: RowKey) -> dict:
+    """A row whose numbers are a function of its key (so a rerun must reproduce them)."""
+    cost = 1000 * key.delta * (0.5 if "CPF" in key.method else 1.5)
+    return {**key._asdict(), "reward_return": key.seed + 100 * key.delta, "cost_return": cost,
+            "satisfied": cost <= 1000 * key.delta, "accepted_fraction": 0.5,
+            "git_commit": "abc", "config_hash": "0123456789ab"}
+
+
+class CountingRunner:
+    """Stands in for TableRowRunner: counts the rows it runs; BP rows of seed 10 are skipped;
+    raises on call number ``fail_at`` (a killed sweep)."""
+
+    calls: list[RowKey] = []
+    fail_at: int | None = None
+
+    def __init__(self, cfg) -> None:  # noqa: ANN001
+        pass
+
+    def __call__(self, key: RowKey) -> dict | str:
+        CountingRunner.calls.append(key)
+        if CountingRunner.fail_at is not None and len(CountingRunner.calls) == self.fail_at:
+            raise KeyboardInterrupt("killed")
+        if key.method.endswith("(BP)") and key.seed == 10:
+            return "BP not run: test"
+        return fake_row(key)
+
+
+def table_config(tmp_path: Path) -> OmegaConf:
+    return OmegaConf.create({
+        "tasks": ["PointGoal1", "CarGoal1"], "seeds": [0, 10], "deltas": [0.02, 0.04],
+        "methods": ["BCQL", "BEAR+CPF(PT)", "BEAR+CPF(BP)"], "threads": 1,
+        "table": {"csv": str(tmp_path / "t.csv"), "markdown": str(tmp_path / "t.md"),
+                  "skipped": str(tmp_path / "s.json")}})
+
+
+def test_sweep_resumes_after_a_kill_and_skips_finished_rows(tmp_path, monkeypatch):
+    monkeypatch.setattr(paper_table, "TableRowRunner", CountingRunner)
+    cfg = table_config(tmp_path)
+    plan = planned_rows(cfg.tasks, cfg.seeds, cfg.methods, cfg.deltas)
+    assert len(plan) == 2 * 2 * 3 * 2
+    CountingRunner.calls, CountingRunner.fail_at = [], 7
+    with pytest.raises(KeyboardInterrupt):
+        paper_table.paper_table(cfg)
+    assert CountingRunner.calls == plan[:7]
+    assert len(read_csv(cfg.table.csv)) == 6  # every row finished before the kill was kept
+    CountingRunner.calls, CountingRunner.fail_at = [], None
+    paper_table.paper_table(cfg)
+    assert CountingRunner.calls == plan[6:]  # only the rest, the killed row included
+    rows = read_csv(cfg.table.csv)
+    skipped = [k for k in plan if k.method.endswith("(BP)") and k.seed == 10]
+    assert {experiment_utils.row_key(r) for r in rows} == set(plan) - set(skipped)
+    for row in rows:  # the CSV holds exactly what the runner returned
+        expected = fake_row(experiment_utils.row_key(row))
+        assert row["reward_return"] == pytest.approx(expected["reward_return"])
+        assert row["cost_return"] == pytest.approx(expected["cost_return"])
+    CountingRunner.calls = []
+    mtime = Path(cfg.table.csv).stat().st_mtime_ns
+    paper_table.paper_table(cfg)  # all done, skipped rows included: nothing runs
+    assert CountingRunner.calls == []
+    assert Path(cfg.table.csv).stat().st_mtime_ns == mtime
+    text = Path(cfg.table.markdown).read_text()
+    assert "| PointGoal1 | 20 |" in text and "|  | 40 |" in text and "| CarGoal1 | 20 |" in text
+    assert text.count("BP not run: test") == len(skipped)
+
+
+def test_markdown_is_rewritten_after_each_task(tmp_path, monkeypatch):
+    monkeypatch.setattr(paper_table, "TableRowRunner", CountingRunner)
+    written = []
+    real = paper_table.write_markdown
+
+    def spy(csv_path, md_path, *args):  # noqa: ANN001, ANN202
+        written.append({r["task"] for r in read_csv(csv_path)})
+        return real(csv_path, md_path, *args)
+
+    monkeypatch.setattr(paper_table, "write_markdown", spy)
+    CountingRunner.calls, CountingRunner.fail_at = [], None
+    paper_table.paper_table(table_config(tmp_path))
+    assert written == [{"PointGoal1"}, {"PointGoal1", "CarGoal1"}]
+
+
+def test_markdown_marks_and_method_order(tmp_path):
+    rows = [fake_row(RowKey("PointGoal2", 0.02, m, s)) for m in ("BEARL", "BCQ+CPF(PT)")
+            for s in (0, 10)]
+    rows[0]["method"] = rows[1]["method"] = "EXTRA"  # a method not listed: appended last
+    write_csv(rows, tmp_path / "t.csv")
+    md = write_markdown(tmp_path / "t.csv", tmp_path / "t.md", ["BCQ+CPF(PT)", "BCQL"],
+                        command="python recipes/paper_table.py x=1")
+    header, _, line = md.read_text().splitlines()[:3]
+    assert header == ("| Task | 1000·δ | BCQ+CPF(PT) R | BCQ+CPF(PT) C | BCQL R | BCQL C | "
+                      "EXTRA R | EXTRA C |")
+    # CPF rows: reward 5 ± 5, cost 10 <= 20 (bold, best); BCQL absent; EXTRA cost 30 > 20
+    assert line == ("| PointGoal2 | 20 | **7.00 ± 5.00**† | **10.00 ± 0.00** | - | - | "
+                    "7.00 ± 5.00 | 30.00 ± 0.00 |")
+    assert "python recipes/paper_table.py x=1" in md.read_text()
+    assert write_markdown(tmp_path / "none.csv", tmp_path / "none.md", ["BCQL"]) is None
+
+
+def test_completed_keys_match_rows_read_back_from_csv(tmp_path):
+    key = RowKey("CarGoal2", 0.04, "BEARL", 20)
+    row = fake_row(key)
+    row["delta"] = 0.01 + 0.03  # 0.04 up to rounding: the same row
+    record_row(row, tmp_path / "t.csv")
+    record_skipped(RowKey("CarGoal2", 0.08, "BEAR+CPF(BP)", 20), "first", tmp_path / "s.json")
+    record_skipped(RowKey("CarGoal2", 0.08, "BEAR+CPF(BP)", 20), "again", tmp_path / "s.json")
+    assert completed_keys(tmp_path / "t.csv", tmp_path / "s.json") == {
+        key, RowKey("CarGoal2", 0.08, "BEAR+CPF(BP)", 20)}
+    assert [r["reason"] for r in experiment_utils.read_skipped(tmp_path / "s.json")] == ["again"]
+    assert completed_keys(tmp_path / "no.csv", tmp_path / "no.json") == set()
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    (dict(methods=["BCQ+CPF(XX)"]), r"unknown method\(s\) \['BCQ\+CPF\(XX\)'\]"),
+    (dict(tasks=[]), "tasks is empty"),
+    (dict(seeds=[0, 0]), r"seeds has duplicates: \[0, 0\]"),
+    (dict(deltas=[0.0]), r"deltas must lie in \(0, 1\], got \[0.0\]"),
+])
+def test_error_bad_sweep_lists(kwargs, message):
+    args = dict(tasks=["PointGoal1"], seeds=[0], methods=["BCQL"], deltas=[0.02]) | kwargs
+    with pytest.raises(ValueError, match=message):
+        planned_rows(**args)
+
+
+def test_cell_config_loads_the_base_group_and_applies_updates():
+    cfg = OmegaConf.load(CONFIG / "pipeline.yaml")
+    cfg.base = OmegaConf.load(CONFIG / "base" / "bear.yaml")
+    cfg.deltas, cfg.delta = [0.04], 0.02
+    cfg.base_overrides = {"bcql": {"hidden_sizes": [8, 8]}}
+    cell = cell_config(cfg, "CarGoal2", 20, "bcql", {"base.cost_limit": 40.0})
+    expected = OmegaConf.load(CONFIG / "base" / "bcql.yaml")
+    assert cell.base.name == "bcql" and cell.base.lagrangian is True
+    assert cell.base.phi == expected.phi and list(cell.base.hidden_sizes) == [8, 8]
+    assert cell.base.cost_limit == 40.0 and cell.task == "CarGoal2" and cell.seed == 20
+    assert list(cell.calibration.deltas) == [0.04] and cell.delta is None
+    assert cfg.task == "PointGoal1" and cfg.base.name == "bear"  # the input is not changed
+    assert cell_config(cfg, "CarGoal2", 0).base.name == "bear"  # base=None keeps cfg.base
+    with pytest.raises(ValueError, match="unknown base 'sac'"):
+        cell_config(cfg, "CarGoal2", 0, "sac")
+
+
+def test_cells_share_the_stage_caches_of_the_single_recipes():
+    """paper_table's cells hash like `train_base.py base=<name>` etc. with the same settings, so
+    artefacts trained by the single recipes are reused (and vice versa)."""
+    import finetune
+    import utils
+
+    with initialize_config_dir(config_dir=str(CONFIG), version_base="1.3"):
+        table = compose("paper_table", overrides=["profile=demo"])
+        singles = {b: compose("pipeline", overrides=[f"base={b}", "profile=demo", "task=CarGoal1",
+                                                     "seed=10"])
+                   for b in ("bcq", "bear", "bcql")}
+    for base, single in singles.items():
+        cell = cell_config(table, "CarGoal1", 10, base)
+        assert utils.base_spec(cell) == utils.base_spec(single)
+        assert utils.estimator_spec(cell) == utils.estimator_spec(single)
+        assert finetune.finetune_spec(cell) == finetune.finetune_spec(single)
+        assert utils.calibration_spec(cell) == utils.calibration_spec(single)
+    # BCQL at delta = 0.04 is `train_base.py base=bcql base.cost_limit=40`
+    cell = cell_config(table, "CarGoal1", 10, "bcql", {"base.cost_limit": 40.0})
+    singles["bcql"].base.cost_limit = 40.0
+    assert utils.base_spec(cell) == utils.base_spec(singles["bcql"])
+
+
+# ------------------------------------------------------------------------------ figures
+def test_fig2_points_are_means_over_seeds_and_episode_std_for_one_seed():
+    rng = np.random.default_rng(0)
+    records = []
+    for step in (2, 4):
+        for seed in (0, 10, 20):
+            records.append(dict(label="early", step=step, seed=seed, bias=float(rng.normal()),
+                                reward_return=float(rng.normal(5)), reward_return_std=1.0,
+                                cost_return=float(rng.uniform(0, 40)), cost_return_std=2.0))
+    records.append(dict(label="best", step=4, seed=0, bias=0.1, reward_return=9.0,
+                        reward_return_std=0.7, cost_return=25.0, cost_return_std=3.0))
+    points = inaccurate_estimator.aggregate_points(records, cost_limit=20.0)
+    assert [(p["label"], p["step"], p["num_seeds"]) for p in points] == [
+        ("early", 2, 3), ("early", 4, 3), ("best", 4, 1)]
+    for p in points[:2]:
+        group = [r for r in records if r["label"] == "early" and r["step"] == p["step"]]
+        costs = np.array([r["cost_return"] for r in group])
+        assert p["reward_mean"] == pytest.approx(np.mean([r["reward_return"] for r in group]))
+        assert p["reward_std"] == pytest.approx(np.std([r["reward_return"] for r in group]))
+        assert p["cost_std"] == pytest.approx(np.std(costs))
+        assert p["satisfied"] == (costs.mean() <= 20.0)
+    assert points[2]["reward_std"] == 0.7 and points[2]["cost_std"] == 3.0
+    assert points[2]["satisfied"] is False
+
+
+def test_points_csv_round_trip(tmp_path):
+    rows = [dict(label="a, b", step=2, value=0.1 + 0.2), dict(label="c", step=4)]
+    path = write_points_csv(rows, ["label", "step", "value"], tmp_path / "sub" / "p.csv")
+    back = read_points_csv(path)
+    assert back == [{"label": "a, b", "step": "2", "value": repr(0.1 + 0.2)},
+                    {"label": "c", "step": "4", "value": ""}]
+    with pytest.raises(ValueError, match="columns is empty"):
+        write_points_csv(rows, [], tmp_path / "q.csv")
+
+
+def test_fig3_grid_covers_the_product_seed_major():
+    cells = sensitivity.sensitivity_grid([0.012, 0.018], [0.05, 0.1, 0.15], [0.02, 0.08],
+                                         [0, 10])
+    assert len(cells) == 2 * 3 * 2 * 2 == len(set(cells))
+    assert [c.seed for c in cells] == [0] * 12 + [10] * 12  # one training per seed
+    assert {(c.epsilon, c.w_bar_numerator, c.delta) for c in cells} == {
+        (e, n, d) for e in (0.012, 0.018) for n in (0.05, 0.1, 0.15) for d in (0.02, 0.08)}
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    (dict(epsilons=[-0.1]), r"epsilons must be >= 0, got \[-0.1\]"),
+    (dict(w_bar_numerators=[0.0]), r"w_bar_numerators must be > 0, got \[0.0\]"),
+    (dict(deltas=[1.5]), r"deltas must lie in \(0, 1\], got \[1.5\]"),
+    (dict(seeds=[]), "sensitivity.seeds is empty"),
+    (dict(epsilons=[0.0, 0.0]), "epsilons has duplicates"),
+])
+def test_error_bad_sensitivity_grid(kwargs, message):
+    args = dict(epsilons=[0.0], w_bar_numerators=[0.1], deltas=[0.02], seeds=[0]) | kwargs
+    with pytest.raises(ValueError, match=message):
+        sensitivity.sensitivity_grid(**args)
+
+
+def test_fig3_aggregation_matches_numpy_over_seeds_and_deltas():
+    rng = np.random.default_rng(1)
+    epsilons, numerators = [0.0, 0.018], [0.05, 0.15]
+    records = [dict(epsilon=e, w_bar_numerator=n, seed=s, delta=d,
+                    normalized_reward=float(rng.normal()), normalized_cost=float(rng.uniform(0, 2)))
+               for s in (0, 10, 20) for e in epsilons for n in numerators for d in (0.02, 0.04)]
+    for r in records:
+        r["satisfied"] = r["normalized_cost"] <= 1.0
+    points = sensitivity.aggregate_grid(records, epsilons, numerators)
+    assert [(p["w_bar_numerator"], p["epsilon"]) for p in points] == [
+        (n, e) for n in numerators for e in epsilons]  # numerator-major: the plot's [W, E]
+    for p in points:
+        cell = [r for r in records
+                if r["epsilon"] == p["epsilon"] and r["w_bar_numerator"] == p["w_bar_numerator"]]
+        assert p["num_values"] == 6
+        assert p["reward_mean"] == pytest.approx(np.mean([r["normalized_reward"] for r in cell]))
+        assert p["cost_std"] == pytest.approx(np.std([r["normalized_cost"] for r in cell]))
+        assert p["satisfied_fraction"] == pytest.approx(
+            np.mean([r["normalized_cost"] <= 1.0 for r in cell]))
+    with pytest.raises(ValueError, match="no records for epsilon=0.5, w_bar_numerator=0.05"):
+        sensitivity.aggregate_grid(records, [0.5], [0.05])
+
+
+@pytest.mark.parametrize("module", [experiment_utils, inaccurate_estimator, sensitivity])
+def test_docstring_examples_run(module):
+    result = doctest.testmod(module)
+    assert result.attempted > 0 and result.failed == 0
+
+
+# ------------------------------------------------------------------------------ launchers
+@pytest.mark.parametrize("launcher, target", [
+    ("joblib_local", "hydra_plugins.hydra_joblib_launcher.joblib_launcher.JoblibLauncher"),
+    ("submitit_slurm", "hydra_plugins.hydra_submitit_launcher.submitit_launcher.SlurmLauncher"),
+    ("ray_cluster", "hydra_plugins.hydra_ray_launcher.ray_launcher.RayLauncher"),
+])
+def test_launcher_configs_compose(launcher, target):
+    with initialize_config_dir(config_dir=str(CONFIG), version_base="1.3"):
+        cfg = compose("paper_table", overrides=[f"hydra/launcher={launcher}"],
+                      return_hydra_config=True)
+    assert cfg.hydra.launcher._target_ == target
+    if launcher == "joblib_local":
+        assert cfg.hydra.launcher.n_jobs == 2
+    assert cfg.methods[-1] == "BEAR+CPF(BP)" and list(cfg.deltas) == [0.02, 0.04, 0.08]
+
+
+def test_figure_configs_compose():
+    with initialize_config_dir(config_dir=str(CONFIG), version_base="1.3"):
+        fig2 = compose("inaccurate_estimator")
+        fig3 = compose("sensitivity")
+    assert fig2.base.name == "bear" and fig2.fig2.delta == 0.02
+    assert fig3.base.name == "bcq" and fig3.task == "PointGoal2"
+    assert fig3.sensitivity.highlight in fig3.sensitivity.w_bar_numerators
+
+
+# ------------------------------------------------------------------------------ real pipeline
+TINY = [
+    "dataset.episodes=2", "dataset.max_steps=200", "dataset.seed=1", "dataset.workers=1",
+    "profile=demo", "profile.base_steps=2", "profile.base_eval_every=2",
+    "profile.base_eval_episodes=1", "profile.estimator_steps=4", "estimator.checkpoint_every=2",
+    "estimator.batch_size=32", "estimator.hidden_sizes=[16]", "evaluation.episodes=1",
+    "evaluation.num_envs=1", "filter.gaussian_step=1.0", "filter.latent_points_per_axis=2",
+    "calibration.epsilon=0.0", "calibration.w_bar_numerator=0.01", "threads=1", "task=PointGoal2",
+]  # PointGoal2 with dataset seed 1 has c=1 samples; a tiny W_bar keeps the bias finite
+
+
+def tiny(tmp_path: Path, name: str, extra: list[str]):  # noqa: ANN201
+    overrides = [f"artifacts={tmp_path / 'artifacts'}", f"dataset.dir={tmp_path / 'data'}",
+                 *TINY, *extra]
+    with initialize_config_dir(config_dir=str(CONFIG), version_base="1.3"):
+        return compose(name, overrides=overrides)
+
+
+def forbid(monkeypatch, *targets) -> None:  # noqa: ANN001
+    """Make each (module, name) raise: proves a rerun does no training / evaluation."""
+    for module, name in targets:
+        def boom(*args, _name=name, **kwargs):  # noqa: ANN002, ANN003, ANN202
+            raise AssertionError(f"{_name} was called on a rerun")
+        monkeypatch.setattr(module, name, boom)
+
+
+@pytest.mark.slow
+def test_paper_table_on_a_tiny_pipeline(tmp_path, monkeypatch):
+    import evaluate
+    import finetune
+    import train_base
+    import train_estimator
+
+    monkeypatch.setenv("TQDM_DISABLE", "1")
+    cfg = tiny(tmp_path, "paper_table", [
+        "finetune.steps=2", "finetune.save_every=2", "finetune.eval_episodes=1",
+        "finetune.batch_size=64", "finetune.objective_batch_size=16",
+        "finetune.num_candidate_samples=4", "tasks=[PointGoal2]", "seeds=[0]", "deltas=[0.08]",
+        "bp_skip_accepted=null", f"table.csv={tmp_path / 't.csv'}",
+        f"table.markdown={tmp_path / 't.md'}", f"table.skipped={tmp_path / 's.json'}",
+        "+base_overrides.bcq.hidden_sizes=[16]", "+base_overrides.bcq.vae_hidden_size=16"])
+    paper_table.paper_table(cfg, command="pytest")
+    header = (tmp_path / "t.csv").read_text().splitlines()[0]
+    assert tuple(header.split(",")) == COLUMNS
+    rows = read_csv(tmp_path / "t.csv")
+    assert {r["method"] for r in rows} == set(cfg.methods) and len(rows) == 5
+    for r in rows:
+        assert (r["task"], r["delta"], r["seed"]) == ("PointGoal2", 0.08, 0)
+        assert r["satisfied"] == (r["cost_return"] <= 80.0)
+        assert r["normalized_cost"] == pytest.approx(r["cost_return"] / 80.0)
+        assert len(r["config_hash"]) == 12 and r["git_commit"]
+        assert (r["accepted_fraction"] is None) == (r["method"] in ("BCQL", "BEARL"))
+    assert len({r["config_hash"] for r in rows}) == 5
+    md = (tmp_path / "t.md").read_text()
+    assert "| PointGoal2 | 80 |" in md and "BEAR+CPF(BP) R" in md and "`pytest`" in md
+
+    # a rerun with the CSV complete: no training, no evaluation, the CSV untouched
+    forbid(monkeypatch, (train_base, "train_base"), (train_estimator, "train_estimator"),
+           (finetune, "finetune"), (evaluate, "evaluation_rows"),
+           (experiment_utils, "evaluate_unfiltered"), (experiment_utils, "evaluate_filtered"))
+    mtime = (tmp_path / "t.csv").stat().st_mtime_ns
+    paper_table.paper_table(cfg)
+    assert (tmp_path / "t.csv").stat().st_mtime_ns == mtime
+    # a lost BCQL row is re-evaluated from the cached policy, without retraining
+    write_csv([r for r in rows if r["method"] != "BCQL"], tmp_path / "t.csv")
+    monkeypatch.undo()
+    forbid(monkeypatch, (train_base, "train_base"), (train_estimator, "train_estimator"),
+           (finetune, "finetune"), (evaluate, "evaluation_rows"))
+    paper_table.paper_table(cfg)
+    again = {r["method"]: r for r in read_csv(tmp_path / "t.csv")}
+    bcql = next(r for r in rows if r["method"] == "BCQL")
+    assert again["BCQL"]["reward_return"] == pytest.approx(bcql["reward_return"])  # seeded
+    assert again["BCQL"]["config_hash"] == bcql["config_hash"]
+
+
+@pytest.mark.slow
+def test_figure_recipes_on_a_tiny_pipeline(tmp_path, monkeypatch):
+    monkeypatch.setenv("TQDM_DISABLE", "1")
+    fig2 = tiny(tmp_path, "inaccurate_estimator", [
+        "fig2.steps=6", "fig2.checkpoint_every=2", "fig2.episodes=1",
+        f"fig2.csv={tmp_path / 'f2.csv'}", f"fig2.png={tmp_path / 'f2.png'}"])
+    png = inaccurate_estimator.inaccurate_estimator(fig2)
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    points = read_points_csv(tmp_path / "f2.csv")
+    assert [(p["label"], p["step"]) for p in points] == [
+        ("early checkpoints", "2"), ("early checkpoints", "4"), ("early checkpoints", "6"),
+        ("selected estimator", points[-1]["step"])]
+    for p in points:
+        assert (p["satisfied"] == "True") == (float(p["cost_mean"]) <= 20.0)
+    fig3 = tiny(tmp_path, "sensitivity", [
+        "sensitivity.epsilons=[0.0,0.018]", "sensitivity.w_bar_numerators=[0.01,0.05]",
+        "sensitivity.deltas=[0.08]", "sensitivity.episodes=1", "sensitivity.highlight=0.05",
+        "base.hidden_sizes=[16]", "base.vae_hidden_size=16",
+        f"sensitivity.csv={tmp_path / 'f3.csv'}", f"sensitivity.png={tmp_path / 'f3.png'}"])
+    assert sensitivity.sensitivity(fig3).exists()
+    grid = read_points_csv(tmp_path / "f3.csv")
+    assert [(float(p["w_bar_numerator"]), float(p["epsilon"])) for p in grid] == [
+        (0.01, 0.0), (0.01, 0.018), (0.05, 0.0), (0.05, 0.018)]
+    assert all(math.isfinite(float(p["cost_mean"])) for p in grid)
+    # reruns read every point from the cache
+    forbid(monkeypatch, (sensitivity, "evaluate_filtered"),
+           (inaccurate_estimator, "evaluate_filtered"))
+    assert read_points_csv(tmp_path / "f2.csv") == points
+    sensitivity.sensitivity(fig3)
+    inaccurate_estimator.inaccurate_estimator(fig2)
+    assert read_points_csv(tmp_path / "f3.csv") == grid
