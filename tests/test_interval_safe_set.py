@@ -91,3 +91,55 @@ def test_errors():
     assert not gelu.supports_interval_bounds
     with pytest.raises(TypeError, match="monotone activations"):
         gelu.unsafe_logit_lower_bound(torch.zeros(1, 6), torch.zeros(1, 1, 2), torch.zeros(1, 1, 2))
+
+
+def test_latent_grid_pruning_equals_the_full_grid_with_real_bcq_networks():
+    from torchrl_cpf.modules.bcq_actor import BCQActor
+    from torchrl_cpf.modules.bcq_perturbation import BCQPerturbation
+    from torchrl_cpf.modules.conditional_vae import ConditionalVAE
+    from torchrl_cpf.modules.latent_grid_candidates import LatentGridCandidates
+
+    torch.manual_seed(3)
+    actor = BCQActor(ConditionalVAE(6, 2, hidden_size=32), BCQPerturbation(6, 2, hidden_sizes=[32]),
+                     num_samples=1)
+    grid = LatentGridCandidates(actor, points_per_axis=5)  # 625 candidates
+    assert grid.supports_action_bounds
+    est = random_estimator(2, residual=True)
+    obs = torch.randn(8, 6)
+    td = TensorDict({"observation": obs}, [8])
+    d = est.unsafe_logit_for_candidates(obs, grid.candidate_actions(td)).detach()
+    for bias in (float(-d.quantile(0.2)), float(-d.min()) + 0.2):  # a mix; then nothing safe
+        est.set_calibration_bias(bias)
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            pruned = CPFFilter(grid, est, fast=False)(td.clone())
+            full = CPFFilter(grid, est, fast=False, interval_pruning=False)(td.clone())
+        for key in ["infeasible", "candidate_index", "accept_rate", "safe_mass"]:
+            assert torch.equal(pruned["cpf", key], full["cpf", key]), key
+    assert pruned["cpf", "infeasible"].all()
+    assert (pruned["cpf", "num_evaluated"] < full["cpf", "num_evaluated"]).all()
+
+
+def test_block_bounds_contain_every_decoded_candidate():
+    from torchrl_cpf.modules.bcq_actor import BCQActor
+    from torchrl_cpf.modules.bcq_perturbation import BCQPerturbation
+    from torchrl_cpf.modules.conditional_vae import ConditionalVAE
+    from torchrl_cpf.modules.latent_grid_candidates import LatentGridCandidates
+
+    torch.manual_seed(4)
+    actor = BCQActor(ConditionalVAE(6, 2, hidden_size=32), BCQPerturbation(6, 2, hidden_sizes=[32]),
+                     num_samples=1)
+    latent = LatentGridCandidates(actor, points_per_axis=5)
+    gauss = GaussianGridCandidates(2, step=0.5)
+    td = TensorDict({"observation": torch.randn(3, 6), "loc": torch.randn(3, 2),
+                     "scale": torch.rand(3, 2) + 0.1}, [3])
+    for grid in (latent, gauss):
+        lo = torch.randint(0, grid.points_per_axis - 1, (3, grid.num_axes))
+        hi = torch.minimum(lo + torch.randint(1, 4, (3, grid.num_axes)),
+                           torch.tensor(grid.points_per_axis))
+        low, high = grid.block_action_bounds(td, lo, hi)
+        actions = grid.candidate_actions(td).double()  # [3, n, A]
+        axis = grid.flat_to_axis_index(torch.arange(grid.num_candidates)).unsqueeze(0)
+        inside = ((axis >= lo.unsqueeze(1)) & (axis < hi.unsqueeze(1))).all(-1)  # [3, n]
+        for r in range(3):
+            a = actions[r][inside[r]]
+            assert (a >= low[r] - 1e-6).all() and (a <= high[r] + 1e-6).all()

@@ -79,6 +79,42 @@ class BCQPerturbation(nn.Module):
         )
         self.output_layer = nn.Linear(hidden_sizes[-1], action_dim)
 
+    @property
+    def supports_interval_bounds(self) -> bool:
+        """:meth:`bounds` applies: full-precision products only."""
+        return self.matmul_dtype is None
+
+    @torch.no_grad()
+    def bounds(
+        self, observation: Tensor, action_low: Tensor, action_high: Tensor
+    ) -> tuple[Tensor, Tensor]:
+        """Float64 interval bounds of the perturbed action over the box
+        ``[action_low, action_high]``: ``a + phi * max_action * tanh(f)`` is bounded by adding
+        the box's ends and the bounds of ``tanh(f)``, then clamping (both monotone).
+
+        Examples:
+            >>> xi = BCQPerturbation(3, 2, hidden_sizes=[16])
+            >>> obs, lo = torch.randn(1, 1, 3), torch.full((1, 1, 2), -0.3)
+            >>> low, high = xi.bounds(obs, lo, lo + 0.2)
+            >>> a = xi(obs, lo + 0.2 * torch.rand(1, 500, 2)).double()
+            >>> bool(((a >= low - 1e-6) & (a <= high + 1e-6)).all())
+            True
+        """
+        from torchrl_cpf.modules.interval_bounds import linear_bounds, split_linear_bounds
+
+        act = torch.relu if self.activation == "relu" else torch.tanh
+        low, high = split_linear_bounds(self.input_layer, observation, action_low, action_high)
+        low, high = act(low), act(high)
+        for layer in self.hidden_layers:
+            low, high = linear_bounds(low, high, layer.weight, layer.bias)
+            low, high = act(low), act(high)
+        low, high = linear_bounds(low, high, self.output_layer.weight, self.output_layer.bias)
+        scale = self.phi * self.max_action
+        lower = action_low.to(low.dtype) + scale * low.tanh()
+        upper = action_high.to(high.dtype) + scale * high.tanh()
+        return (lower.clamp(-self.max_action, self.max_action),
+                upper.clamp(-self.max_action, self.max_action))
+
     def forward(self, observation: Tensor, action: Tensor) -> Tensor:
         check_input_width(observation, self.observation_dim, "observation", _WHAT)
         check_input_width(action, self.action_dim, "action", _WHAT)

@@ -110,6 +110,36 @@ class ConditionalVAE(nn.Module):
         """Decodes latent codes into actions in ``[-1, 1]`` (batch shapes broadcast)."""
         return torch.tanh(self.decode_pre_tanh(observation, z))
 
+    @property
+    def supports_interval_bounds(self) -> bool:
+        """:meth:`decode_bounds` applies: full-precision products only (bf16 rounding is not
+        bounded by float64 interval arithmetic)."""
+        return self.matmul_dtype is None
+
+    @torch.no_grad()
+    def decode_bounds(
+        self, observation: Tensor, z_low: Tensor, z_high: Tensor
+    ) -> tuple[Tensor, Tensor]:
+        """Float64 interval bounds of :meth:`decode` over the latent box ``[z_low, z_high]``
+        (``observation`` broadcasts against the boxes, e.g. ``[R, 1, obs]`` with ``[R, m, L]``).
+
+        Examples:
+            >>> vae = ConditionalVAE(3, 2, hidden_size=16)
+            >>> obs, lo = torch.randn(1, 1, 3), torch.full((1, 1, 4), -0.2)
+            >>> low, high = vae.decode_bounds(obs, lo, lo + 0.1)
+            >>> a = vae.decode(obs, lo + 0.1 * torch.rand(1, 500, 4)).double()
+            >>> bool(((a >= low - 1e-6) & (a <= high + 1e-6)).all())
+            True
+        """
+        from torchrl_cpf.modules.interval_bounds import linear_bounds, split_linear_bounds
+
+        low, high = split_linear_bounds(self.decoder_input, observation, z_low, z_high)
+        low, high = linear_bounds(low.relu(), high.relu(), self.decoder_hidden.weight,
+                                  self.decoder_hidden.bias)
+        low, high = linear_bounds(low.relu(), high.relu(), self.decoder_head.weight,
+                                  self.decoder_head.bias)
+        return low.tanh(), high.tanh()
+
     def sample_latent(
         self,
         batch_shape: tuple[int, ...] | torch.Size,

@@ -308,15 +308,14 @@ class CPFFilter(TensorDictModuleBase):
             out.least_unsafe_action[part] = actions[arange, least].to(out.action.dtype)
             out.num_evaluated[part] += self.candidates.num_candidates
 
-    def _interval_axis_actions(self, sub: TensorDictBase) -> torch.Tensor | None:
-        """The grid's per-axis actions when interval pruning applies to this filter, else None."""
-        if (
-            not self.interval_pruning
-            or self.least_unsafe_fallback
-            or not getattr(self.estimator, "supports_interval_bounds", False)
-        ):
-            return None
-        return self.candidates.axis_actions(sub)
+    def _interval_pruning_applies(self) -> bool:
+        """Interval pruning is on and both the grid and the estimator give bounds."""
+        return (
+            self.interval_pruning
+            and not self.least_unsafe_fallback
+            and bool(getattr(self.estimator, "supports_interval_bounds", False))
+            and self.candidates.supports_action_bounds
+        )
 
     def _rows_per_pass(self, candidates_per_row: int) -> int:
         return max(1, self.max_pairs_per_pass // max(candidates_per_row, 1))
@@ -340,12 +339,22 @@ class CPFFilter(TensorDictModuleBase):
             lm = self.candidates.candidate_log_mass(sub, axis_log_mass[part])  # [r, n]
             actions = self.candidates.candidate_actions(sub)  # [r, n, A]
             obs_part = observation if whole else observation[part]
-            axis_actions = self._interval_axis_actions(sub)
-            if axis_actions is not None:
+            if self._interval_pruning_applies():
+                grid = self.candidates
+
+                def block_bounds(row, lo, hi, sub=sub):  # noqa: ANN001, ANN202
+                    return grid.block_action_bounds(sub[row], lo, hi)
+
+                def leaf_actions(row, index, sub=sub):  # noqa: ANN001, ANN202
+                    flat_index = grid.axis_to_flat_index(index)
+                    return grid.candidate_actions(sub[row], flat_index)
+
                 safe, count = interval_safe_mask(
                     self.estimator,
                     obs_part,
-                    axis_actions.reshape(part.numel(), *axis_actions.shape[-2:]),
+                    grid_shape=(grid.num_axes, grid.points_per_axis),
+                    block_bounds=block_bounds,
+                    leaf_actions=leaf_actions,
                     leaf_size=self.interval_leaf_size,
                     max_pairs_per_pass=self.max_pairs_per_pass,
                 )

@@ -140,11 +140,19 @@ class GaussianGridCandidates(ProductCandidateGrid):
         """Squash the pre-squash grid points: ``tanh(x)`` (or ``x`` when ``squash=None``)."""
         return torch.tanh(points) if self.squash == "tanh" else points
 
-    def axis_actions(self, tensordict: TensorDictBase) -> torch.Tensor:
-        """``tanh`` (or the identity) of each axis' points, ``[*B, D, P]``: action ``k`` depends
-        on axis ``k`` only, increasingly."""
-        return self._expanded(self.points_to_actions(tensordict, self.axis_points(tensordict)),
-                              tensordict)
+    @property
+    def supports_action_bounds(self) -> bool:
+        """Always: action ``k`` is a non-decreasing function of axis ``k``'s point alone."""
+        return True
+
+    def block_action_bounds(
+        self, tensordict: TensorDictBase, lo: torch.Tensor, hi: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The actions at the blocks' first and last points (the squash is monotone)."""
+        points = self._expanded(self.axis_points(tensordict), tensordict).to(torch.float64)
+        first = points.gather(-1, lo.unsqueeze(-1)).squeeze(-1)  # [K, D]
+        last = points.gather(-1, (hi - 1).unsqueeze(-1)).squeeze(-1)
+        return self.points_to_actions(tensordict, first), self.points_to_actions(tensordict, last)
 
     def extra_repr(self) -> str:
         return (

@@ -37,7 +37,7 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["interval_safe_mask"]
+__all__ = ["interval_safe_mask", "axis_block_bounds"]
 
 
 def _split(lo: torch.Tensor, hi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -55,26 +55,54 @@ def _split(lo: torch.Tensor, hi: torch.Tensor) -> tuple[torch.Tensor, torch.Tens
     ).reshape(-1, num_axes)
 
 
+def axis_block_bounds(axis_actions: torch.Tensor):  # noqa: ANN201
+    """``block_bounds`` for a grid whose action ``k`` is the non-decreasing ``axis_actions[:, k]``
+    (``[R, D, P]``): the actions at each block's first and last points."""
+
+    def block_bounds(row: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor):  # noqa: ANN202
+        table = axis_actions[row].to(torch.float64)  # [K, D, P]
+        low = table.gather(-1, lo.unsqueeze(-1)).squeeze(-1)
+        high = table.gather(-1, (hi - 1).unsqueeze(-1)).squeeze(-1)
+        return low, high
+
+    def leaf_actions(row: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+        table = axis_actions[row]  # [L, D, P]
+        return torch.stack(
+            [table[:, k, :].gather(-1, index[..., k]) for k in range(index.shape[-1])], -1
+        )
+
+    return block_bounds, leaf_actions
+
+
 @torch.no_grad()
 def interval_safe_mask(
     estimator: torch.nn.Module,
     observation: torch.Tensor,
-    axis_actions: torch.Tensor,
+    axis_actions: torch.Tensor | None = None,
     *,
-    leaf_size: int = 256,
+    grid_shape: tuple[int, int] | None = None,
+    block_bounds=None,  # noqa: ANN001
+    leaf_actions=None,  # noqa: ANN001
+    leaf_size: int = 16,
     tolerance: float = 1e-4,
     max_pairs_per_pass: int = 65_536,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Predicted-safe mask of every candidate of a monotone product grid (module docstring).
+    """Predicted-safe mask of every candidate of a product grid (module docstring).
 
     Args:
         estimator: a ``SafetyMarginEstimator`` with ``supports_interval_bounds``.
         observation: ``[R, obs_dim]``.
         axis_actions: ``[R, D, P]``, the action value of each grid point on each axis,
             non-decreasing along ``P``; candidate ``(j_1, ..., j_D)`` (row-major flat index) is
-            the action ``(axis_actions[:, 0, j_1], ..., axis_actions[:, D-1, j_D])``.
+            the action ``(axis_actions[:, 0, j_1], ..., axis_actions[:, D-1, j_D])``. Or, for
+            any other grid, give ``grid_shape``, ``block_bounds`` and ``leaf_actions`` instead.
 
     Keyword Args:
+        grid_shape: ``(D, P)``: axes and points per axis (with ``block_bounds``).
+        block_bounds: ``(row [K], lo [K, D], hi [K, D]) -> (low, high)`` ``[K, action_dim]``,
+            bounds of the actions of every candidate in the index blocks ``lo <= j < hi`` at
+            the states ``row``.
+        leaf_actions: ``(row [L], index [L, M, D]) -> actions [L, M, action_dim]``.
         leaf_size: blocks of at most this many candidates are evaluated exactly.
         tolerance: a block is dropped only if its bound exceeds ``-bias`` by this much.
         max_pairs_per_pass: memory bound of one estimator pass over leaf candidates.
@@ -83,14 +111,23 @@ def interval_safe_mask(
         ``(safe, num_evaluated)``: bool ``[R, P^D]`` (``d + b <= 0`` exactly where the full grid
         says so) and int64 ``[R]``, the candidates evaluated plus the blocks bounded per row.
     """
-    if observation.ndim != 2 or axis_actions.ndim != 3:
+    if axis_actions is not None:
+        if axis_actions.ndim != 3:
+            raise ValueError(
+                f"interval_safe_mask needs axis_actions [R, D, P], got {tuple(axis_actions.shape)}"
+            )
+        grid_shape = tuple(axis_actions.shape[1:])
+        block_bounds, leaf_actions = axis_block_bounds(axis_actions)
+    elif grid_shape is None or block_bounds is None or leaf_actions is None:
+        raise ValueError("give axis_actions, or grid_shape with block_bounds and leaf_actions")
+    if observation.ndim != 2:
         raise ValueError(
-            "interval_safe_mask needs observation [R, obs_dim] and axis_actions [R, D, P], got "
-            f"{tuple(observation.shape)} and {tuple(axis_actions.shape)}"
+            f"interval_safe_mask needs observation [R, obs_dim], got {tuple(observation.shape)}"
         )
     if leaf_size < 1:
         raise ValueError(f"leaf_size must be >= 1, got {leaf_size!r}")
-    rows, num_axes, points = axis_actions.shape
+    rows = observation.shape[0]
+    num_axes, points = (int(v) for v in grid_shape)
     device = observation.device
     n = points**num_axes
     safe = torch.zeros(rows, n, dtype=torch.bool, device=device)
@@ -98,7 +135,6 @@ def interval_safe_mask(
     if rows == 0:
         return safe, evaluated
     bias = estimator.calibration_bias.to(torch.float64)
-    axes = torch.arange(num_axes, device=device)
     powers = points ** torch.arange(num_axes - 1, -1, -1, device=device)
 
     row = torch.arange(rows, device=device)
@@ -106,9 +142,7 @@ def interval_safe_mask(
     hi = torch.full((rows, num_axes), points, dtype=torch.long, device=device)
     leaves_row, leaves_lo, leaves_hi = [], [], []
     while row.numel():
-        table = axis_actions[row]  # [K, D, P]
-        low = table[:, axes, :].gather(-1, lo.unsqueeze(-1)).squeeze(-1)  # [K, D]
-        high = table.gather(-1, (hi - 1).unsqueeze(-1)).squeeze(-1)
+        low, high = block_bounds(row, lo, hi)
         bound = estimator.unsafe_logit_lower_bound(
             observation[row], low.unsqueeze(1), high.unsqueeze(1)
         ).squeeze(1)
@@ -137,16 +171,14 @@ def interval_safe_mask(
     index = lo.unsqueeze(1) + offsets.unsqueeze(0)  # [L, M, D]
     valid = (index < hi.unsqueeze(1)).all(-1)  # [L, M]
     index = torch.minimum(index, (hi - 1).unsqueeze(1))  # padded entries repeat a valid one
-    table = axis_actions[row]  # [L, D, P]
-    actions = torch.stack(
-        [table[:, k, :].gather(-1, index[..., k]) for k in range(num_axes)], -1
-    )  # [L, M, D]
     per_pass = max(1, max_pairs_per_pass // offsets.shape[0])
     leaf_safe = torch.cat(
         [
             ~estimator.predicted_unsafe_for_candidates(
-                observation[row[start : start + per_pass]].to(actions.dtype),
-                actions[start : start + per_pass].to(observation.dtype),
+                observation[row[start : start + per_pass]],
+                leaf_actions(row[start : start + per_pass], index[start : start + per_pass]).to(
+                    observation.dtype
+                ),
             )
             for start in range(0, row.numel(), per_pass)
         ]

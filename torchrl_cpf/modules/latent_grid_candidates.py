@@ -210,6 +210,29 @@ class LatentGridCandidates(ProductCandidateGrid):
             self._action_dim = int(actions.shape[-1])
         return actions
 
+    @property
+    def supports_action_bounds(self) -> bool:
+        """When the VAE and the perturbation give interval bounds (``decode_bounds``,
+        ``bounds``; full-precision products)."""
+        vae, perturbation = self.vae, self.perturbation
+        return bool(
+            getattr(vae, "supports_interval_bounds", False)
+            and getattr(perturbation, "supports_interval_bounds", False)
+        )
+
+    def block_action_bounds(
+        self, tensordict: TensorDictBase, lo: torch.Tensor, hi: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Bounds of the decoded, perturbed actions over the latent box spanned by the blocks'
+        first and last points (interval arithmetic through both networks)."""
+        points = self.axis_points(tensordict).to(torch.float64)  # [D, P], the same every state
+        z_low = points[torch.arange(self.num_axes, device=lo.device), lo]  # [K, D]
+        z_high = points[torch.arange(self.num_axes, device=lo.device), hi - 1]
+        observation = tensordict.get(self.observation_key).unsqueeze(-2)  # [K, 1, obs]
+        low, high = self.vae.decode_bounds(observation, z_low.unsqueeze(-2), z_high.unsqueeze(-2))
+        low, high = self.perturbation.bounds(observation, low, high)
+        return low.squeeze(-2), high.squeeze(-2)
+
     def extra_repr(self) -> str:
         return (
             f"latent_dim={self.latent_dim}, latent_clip={self.latent_clip}, "

@@ -100,11 +100,18 @@ class ProductCandidateGrid(TensorDictModuleBase, abc.ABC):
     def points_to_actions(self, tensordict: TensorDictBase, points: torch.Tensor) -> torch.Tensor:
         """Map grid coordinates ``[*B, k, D]`` to actions ``[*B, k, action_dim]``."""
 
-    def axis_actions(self, tensordict: TensorDictBase) -> torch.Tensor | None:
-        """``[*B, D, P]`` action values per axis when action ``k`` is a non-decreasing function
-        of axis ``k``'s coordinate alone (then an index block is an action box); ``None``
-        otherwise (the default). Used by the filter's interval pruning."""
-        return None
+    @property
+    def supports_action_bounds(self) -> bool:
+        """Whether :meth:`block_action_bounds` applies (default ``False``)."""
+        return False
+
+    def block_action_bounds(
+        self, tensordict: TensorDictBase, lo: torch.Tensor, hi: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Float64 bounds ``[K, action_dim]`` of the actions of every candidate in the index
+        blocks ``lo <= j < hi`` (``[K, D]``) at the states of ``tensordict`` (batch ``[K]``).
+        Used by the filter's interval pruning; subclasses that support it override this."""
+        raise NotImplementedError(f"{type(self).__name__} has no action bounds")
 
     # ------------------------------------------------------------------ derived quantities
     def _batch_shape(self, tensordict: TensorDictBase) -> torch.Size:
