@@ -102,7 +102,8 @@ def test_latent_grid_pruning_equals_the_full_grid_with_real_bcq_networks():
     torch.manual_seed(3)
     actor = BCQActor(ConditionalVAE(6, 2, hidden_size=32), BCQPerturbation(6, 2, hidden_sizes=[32]),
                      num_samples=1)
-    grid = LatentGridCandidates(actor, points_per_axis=5)  # 625 candidates
+    assert not LatentGridCandidates(actor, points_per_axis=5).supports_action_bounds  # opt-in
+    grid = LatentGridCandidates(actor, points_per_axis=5, interval_bounds=True)  # 625
     assert grid.supports_action_bounds
     est = random_estimator(2, residual=True)
     obs = torch.randn(8, 6)
@@ -128,7 +129,7 @@ def test_block_bounds_contain_every_decoded_candidate():
     torch.manual_seed(4)
     actor = BCQActor(ConditionalVAE(6, 2, hidden_size=32), BCQPerturbation(6, 2, hidden_sizes=[32]),
                      num_samples=1)
-    latent = LatentGridCandidates(actor, points_per_axis=5)
+    latent = LatentGridCandidates(actor, points_per_axis=5, interval_bounds=True)
     gauss = GaussianGridCandidates(2, step=0.5)
     td = TensorDict({"observation": torch.randn(3, 6), "loc": torch.randn(3, 2),
                      "scale": torch.rand(3, 2) + 0.1}, [3])

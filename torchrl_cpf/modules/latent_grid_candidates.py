@@ -85,6 +85,8 @@ class LatentGridCandidates(ProductCandidateGrid):
             first call when not given.
         broadcast_observation: call the networks with a broadcast (``[*B, 1, obs_dim]``) or an
             expanded (``[*B, k, obs_dim]``) observation (see the module docstring).
+        interval_bounds: give the filter interval bounds of blocks of candidates
+            (:meth:`block_action_bounds`; default ``False``, see :attr:`supports_action_bounds`).
     """
 
     def __init__(
@@ -96,6 +98,7 @@ class LatentGridCandidates(ProductCandidateGrid):
         observation_key: NestedKey = "observation",
         action_dim: int | None = None,
         broadcast_observation: bool = True,
+        interval_bounds: bool = False,
     ) -> None:
         super().__init__()
         vae = getattr(actor, "vae", None)
@@ -126,6 +129,7 @@ class LatentGridCandidates(ProductCandidateGrid):
         # Registered as submodules when they are modules (so .to(device) follows the actor).
         self.vae = vae
         self.perturbation = perturbation
+        self.interval_bounds = bool(interval_bounds)
         self.latent_dim = latent_dim
         self.latent_clip = float(latent_clip)
         self.num_axes = latent_dim
@@ -212,11 +216,15 @@ class LatentGridCandidates(ProductCandidateGrid):
 
     @property
     def supports_action_bounds(self) -> bool:
-        """When the VAE and the perturbation give interval bounds (``decode_bounds``,
-        ``bounds``; full-precision products)."""
+        """With ``interval_bounds=True``, when the VAE and the perturbation give interval bounds
+        (``decode_bounds``, ``bounds``; full-precision products). Off by default: measured on
+        infeasible PointGoal1 states with a trained BCQ, the bounds through the 400-wide decoder
+        are too loose to prune much and pruning was 5.7x slower than the full grid
+        (``docs/decisions.md``)."""
         vae, perturbation = self.vae, self.perturbation
         return bool(
-            getattr(vae, "supports_interval_bounds", False)
+            self.interval_bounds
+            and getattr(vae, "supports_interval_bounds", False)
             and getattr(perturbation, "supports_interval_bounds", False)
         )
 
