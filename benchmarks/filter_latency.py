@@ -8,7 +8,10 @@ one state is measured for the full-grid rule (``fast=False``) and for the exact 
 (``fast=True``), under ``ExplorationType.RANDOM`` (the deployed policy of eq. 3) and
 ``DETERMINISTIC``. The accept rate of the state is set through the estimator's calibration
 bias: the bias that accepts a given fraction of the base-policy mass on the grid
-(``high`` 0.9, ``medium`` 0.3, ``low`` 0.03; ``none`` = reject everything, an infeasible state).
+(``high`` 0.9, ``medium`` 0.3, ``low`` 0.03; ``none``: an infeasible state, every candidate
+rejected, the closest by a margin of only 0.005). The full-grid reference evaluates every
+candidate (``fast=False, interval_pruning=False``); the fast path uses rejection sampling and,
+where it falls back to the whole grid, exact interval pruning.
 Only the filter is timed (the actor's outputs are precomputed). Full-grid and fast calls
 alternate in one process, so machine load affects both alike.
 
@@ -63,14 +66,20 @@ class _BCQParts(torch.nn.Module):
         self.perturbation = BCQPerturbation(OBS_DIM, ACTION_DIM)
 
 
+INFEASIBLE_MARGIN = 0.005  # min over the grid of d + b in the "none" state
+
+
 def _bias_for_accepted_mass(grid, estimator, td, fraction: float | None) -> float:
-    """Bias whose predicted-safe set holds ``fraction`` of the grid's mass (inf: none)."""
-    if fraction is None:
-        return float("inf")
+    """Bias whose predicted-safe set holds ``fraction`` of the grid's mass; ``None``: a state
+    that is barely infeasible, ``min_i d_i + b = INFEASIBLE_MARGIN`` (infeasible PointGoal1
+    states of the trained pipeline have 0.0004 to 0.01 there, the hard case for pruning)."""
     with torch.no_grad():
         d = estimator.unsafe_logit_for_candidates(
             td["observation"], grid.candidate_actions(td)
         ).double()
+    if fraction is None:
+        return float(-d.min() + INFEASIBLE_MARGIN)
+    with torch.no_grad():
         probs = torch.softmax(grid.candidate_log_mass(td), dim=-1)
     order = torch.argsort(d)
     cumulative = probs[order].cumsum(0)
@@ -92,7 +101,7 @@ def _stats(seconds: list[float]) -> dict:
 
 
 def _measure(grid, estimator, td, mode, full_reps: int, fast_per_full: int) -> dict:
-    full = CPFFilter(grid, estimator, fast=False)
+    full = CPFFilter(grid, estimator, fast=False, interval_pruning=False)  # the plain eq. (3)
     fast = CPFFilter(grid, estimator, fast=True)
     full_times, fast_times, evaluated = [], [], []
     with set_exploration_type(mode), torch.no_grad():
