@@ -76,7 +76,7 @@ def evaluation_rows(cfg: DictConfig) -> list[dict]:
 
 def format_rows(rows: list[dict]) -> str:
     head = ("| method | 1000·δ | reward | cost | norm. reward | norm. cost | satisfied | "
-            "accepted | infeasible |\n|---|---|---|---|---|---|---|---|---|")
+            "accepted | accepted mass | infeasible |\n|---|---|---|---|---|---|---|---|---|---|")
     lines = [head]
     for r in rows:
         def f(key: str, fmt: str = "{:.2f}") -> str:
@@ -85,7 +85,8 @@ def format_rows(rows: list[dict]) -> str:
             f"| {r['method']} | {1000 * r['delta']:g} | {f('reward_return')} ± {f('reward_return_std')} "
             f"| {f('cost_return')} ± {f('cost_return_std')} | {f('normalized_reward', '{:.3f}')} "
             f"| {f('normalized_cost', '{:.3f}')} | {r['satisfied']} | "
-            f"{f('accepted_fraction', '{:.3f}')} | {f('infeasible_fraction', '{:.3f}')} |"
+            f"{f('accepted_fraction', '{:.3f}')} | {f('accepted_mass_fraction', '{:.3f}')} | "
+            f"{f('infeasible_fraction', '{:.3f}')} |"
         )
     return "\n".join(lines)
 
