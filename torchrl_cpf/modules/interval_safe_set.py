@@ -35,7 +35,14 @@ Examples:
 """
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
+
+#: ``(row [K], lo [K, D], hi [K, D]) -> (low, high)`` action bounds ``[K, action_dim]``.
+BlockBounds = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
+#: ``(row [L], index [L, M, D]) -> actions [L, M, action_dim]``.
+LeafActions = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
 __all__ = ["interval_safe_mask", "axis_block_bounds"]
 
@@ -55,11 +62,13 @@ def _split(lo: torch.Tensor, hi: torch.Tensor) -> tuple[torch.Tensor, torch.Tens
     ).reshape(-1, num_axes)
 
 
-def axis_block_bounds(axis_actions: torch.Tensor):  # noqa: ANN201
+def axis_block_bounds(axis_actions: torch.Tensor) -> tuple[BlockBounds, LeafActions]:
     """``block_bounds`` for a grid whose action ``k`` is the non-decreasing ``axis_actions[:, k]``
     (``[R, D, P]``): the actions at each block's first and last points."""
 
-    def block_bounds(row: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor):  # noqa: ANN202
+    def block_bounds(
+        row: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         table = axis_actions[row].to(torch.float64)  # [K, D, P]
         low = table.gather(-1, lo.unsqueeze(-1)).squeeze(-1)
         high = table.gather(-1, (hi - 1).unsqueeze(-1)).squeeze(-1)
@@ -81,8 +90,8 @@ def interval_safe_mask(
     axis_actions: torch.Tensor | None = None,
     *,
     grid_shape: tuple[int, int] | None = None,
-    block_bounds=None,  # noqa: ANN001
-    leaf_actions=None,  # noqa: ANN001
+    block_bounds: BlockBounds | None = None,
+    leaf_actions: LeafActions | None = None,
     leaf_size: int = 16,
     tolerance: float = 1e-4,
     max_pairs_per_pass: int = 65_536,
