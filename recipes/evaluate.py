@@ -17,18 +17,16 @@ import torch
 from omegaconf import DictConfig
 from torch.utils.tensorboard import SummaryWriter
 
-from utils import (EXPLORATION, base_spec, calibrated_biases, deltas, estimator_spec, load_base,
-                   load_estimator, log_scalars, make_eval_env, make_filtered_env,
-                   make_filtered_policy, plain, stage_dir)
+from utils import (EXPLORATION, base_spec, calibrated_biases, deltas, estimator_spec,
+                   evaluation_spec, load_base, load_estimator, log_scalars, make_eval_env,
+                   make_filtered_env, make_filtered_policy, plain, stage_dir)
 from torchrl_cpf.evaluation.evaluate_policy import evaluate_policy
 from torchrl_cpf.evaluation.results_table import config_hash, git_commit
 
 
 def evaluation_rows(cfg: DictConfig) -> list[dict]:
-    # how the envs are run (serial or parallel) does not change the results: not in the spec
-    evaluation = {k: v for k, v in plain(cfg.evaluation).items() if k != "parallel"}
     spec = {"base": base_spec(cfg), "estimator": estimator_spec(cfg),
-            "evaluation": evaluation, "calibration": plain(cfg.calibration),
+            "evaluation": evaluation_spec(cfg), "calibration": plain(cfg.calibration),
             "filter": plain(cfg.filter)}
     out = stage_dir(cfg, "evaluation", spec)
     row_dir = out / "rows"  # one file per (method, delta): concurrent runs of other deltas are safe
@@ -43,8 +41,9 @@ def evaluation_rows(cfg: DictConfig) -> list[dict]:
               "config_hash": config_hash(spec)}
     method = cfg.base.name.upper()
     unfiltered = None  # the base policy does not depend on delta: run it once
+    wanted = [(method, False)] + [(f"{method}+CPF(PT)", True)] * bool(cfg.evaluation.filtered)
     for delta, cert in calibrated_biases(cfg, estimator).items():
-        for name, filtered in ((method, False), (f"{method}+CPF(PT)", True)):
+        for name, filtered in wanted:
             if (name, delta) in done:
                 continue
             if filtered:
@@ -71,7 +70,8 @@ def evaluation_rows(cfg: DictConfig) -> list[dict]:
             tmp = path.with_suffix(".tmp")
             tmp.write_text(json.dumps(row, indent=1, default=float))
             tmp.replace(path)
-    return [r for r in rows if r["delta"] in deltas(cfg)]
+    names = {name for name, _ in wanted}
+    return [r for r in rows if r["delta"] in deltas(cfg) and r["method"] in names]
 
 
 def format_rows(rows: list[dict]) -> str:

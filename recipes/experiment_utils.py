@@ -30,8 +30,8 @@ from typing import Any, NamedTuple
 
 from omegaconf import DictConfig, OmegaConf
 
-from utils import (EXPLORATION, base_spec, estimator_spec, load_base, make_eval_env,
-                   make_filtered_env, make_filtered_policy, plain, stage_dir)
+from utils import (EXPLORATION, base_spec, estimator_spec, evaluation_spec, load_base,  # noqa: F401
+                   make_eval_env, make_filtered_env, make_filtered_policy, plain, stage_dir)
 from torchrl_cpf.evaluation.evaluate_policy import evaluate_policy
 from torchrl_cpf.evaluation.results_table import (append_csv, config_hash, git_commit,
                                                   markdown_table, read_csv)
@@ -92,10 +92,6 @@ def cell_config(cfg: DictConfig, task: str, seed: int, base: str | None = None,
         OmegaConf.update(out, key, value, merge=False)
     return out
 
-
-def evaluation_spec(cfg: DictConfig) -> dict:
-    """The evaluation settings that change results (serial vs parallel envs does not)."""
-    return {k: v for k, v in plain(cfg.evaluation).items() if k != "parallel"}
 
 
 # ------------------------------------------------------------------------------------ stages

@@ -168,6 +168,12 @@ def log_scalars(writer: SummaryWriter, prefix: str, values: dict[str, Any], step
 
 
 # ------------------------------------------------------------------------------------ estimator
+def evaluation_spec(cfg: DictConfig) -> dict:
+    """The evaluation settings that change a row's result (how the envs run, serial or
+    parallel, and which rows are wanted, do not)."""
+    return {k: v for k, v in plain(cfg.evaluation).items() if k not in ("parallel", "filtered")}
+
+
 def estimator_spec(cfg: DictConfig) -> dict:
     return {"dataset": dataset_spec(cfg), "estimator": plain(cfg.estimator), "seed": cfg.seed,
             "task": cfg.task, "steps": cfg.profile.estimator_steps}

@@ -62,6 +62,7 @@ evaluation:
   episodes: 20            # evaluation episodes
   num_envs: 2             # environments stepped together
   parallel: false         # ParallelEnv (one worker process per env) instead of SerialEnv
+  filtered: true          # also evaluate base+CPF(PT); false: the unfiltered base only (BCQL, BEARL)
   exploration: random     # random (sample the filtered policy, as the paper) | deterministic
   fast_filter: true       # exact fast path of the filter (same distribution as the full grid)
   seed: 1000              # evaluation seed (env layouts and sampling)
