@@ -17,6 +17,7 @@ from torchrl_cpf.modules.io_widths import check_io_widths, register_io_widths
 from torchrl_cpf.modules.q_value_ensemble import QValueEnsemble
 from torchrl_cpf.objectives.per_step_cost_threshold import per_step_cost_threshold
 from torchrl_cpf.objectives.pid_lagrangian import PIDLagrangian
+from torchrl_cpf.objectives.transition_entries import read_transition_entries
 from torchrl_cpf.utils.argument_checks import check_positive_int
 
 
@@ -285,25 +286,7 @@ class BehaviourRegularisedLoss(LossModule):
         }
         if self.lagrangian:
             entries["cost"] = (("next", keys.cost), 1)
-        batch = None
-        out = {}
-        for name, (key, width) in entries.items():
-            value = tensordict.get(key, None)
-            if value is None:
-                raise KeyError(f"{type(self).__name__} needs the entry {key!r} ({name})")
-            if value.dim() == 0 or value.shape[-1] != width:
-                raise ValueError(
-                    f"{key!r} has shape {tuple(value.shape)}; {type(self).__name__} expects a "
-                    f"trailing width of {width}"
-                )
-            if batch is None:
-                batch = value.shape[:-1]
-            elif value.shape[:-1] != batch:
-                raise ValueError(
-                    f"{key!r} has batch shape {tuple(value.shape[:-1])}, expected {tuple(batch)} "
-                    f"(the batch shape of {keys.observation!r})"
-                )
-            out[name] = value.reshape(-1, width)
+        out = read_transition_entries(tensordict, entries, type(self).__name__)
         out["not_terminated"] = 1.0 - out.pop("terminated").to(out["observation"].dtype)
         return out
 

@@ -94,6 +94,7 @@ from torchrl.objectives import IQLLoss, LossModule
 from torchrl_cpf.modules.caps_actor import CAPSPolicy, MultiHeadActor
 from torchrl_cpf.modules.io_widths import check_io_widths, register_io_widths
 from torchrl_cpf.modules.q_value_ensemble import QValueEnsemble
+from torchrl_cpf.objectives.transition_entries import read_transition_entries
 from torchrl_cpf.utils.argument_checks import check_positive_int
 
 VARIANTS = ("sac", "iql")
@@ -413,24 +414,7 @@ class CAPSLoss(LossModule):
             "terminated": (("next", keys.terminated), 1),
             "cost": (("next", keys.cost), 1),
         }
-        batch, out = None, {}
-        for name, (key, width) in entries.items():
-            value = tensordict.get(key, None)
-            if value is None:
-                raise KeyError(f"CAPSLoss needs the entry {key!r} ({name})")
-            if value.dim() == 0 or value.shape[-1] != width:
-                raise ValueError(
-                    f"{key!r} has shape {tuple(value.shape)}; CAPSLoss expects a trailing width "
-                    f"of {width}"
-                )
-            if batch is None:
-                batch = value.shape[:-1]
-            elif value.shape[:-1] != batch:
-                raise ValueError(
-                    f"{key!r} has batch shape {tuple(value.shape[:-1])}, expected {tuple(batch)} "
-                    f"(the batch shape of {keys.observation!r})"
-                )
-            out[name] = value.reshape(-1, width)
+        out = read_transition_entries(tensordict, entries, type(self).__name__)
         dtype = out["observation"].dtype
         out["not_terminated"] = 1.0 - out.pop("terminated").to(dtype)
         out["reward"] = out["reward"].to(dtype) * self.reward_scale
