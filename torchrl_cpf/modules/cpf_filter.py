@@ -108,7 +108,7 @@ Examples:
 """
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import torch
@@ -264,33 +264,32 @@ class CPFFilter(TensorDictModuleBase):
             self.out_keys.append(LEAST_UNSAFE_ACTION_KEY)
 
     # ------------------------------------------------------------------ evaluation helpers
-    def _safe(self, observation: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        """Predicted-safe mask ``[R, k]`` for ``observation [R, obs]``, ``actions [R, k, A]``."""
-        rows, k = actions.shape[:2]
-        per_pass = max(1, self.max_pairs_per_pass // max(k, 1))
-        if rows <= per_pass:
-            return ~self.estimator.predicted_unsafe_for_candidates(observation, actions)
+    def _in_passes(
+        self,
+        evaluate: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+        observation: torch.Tensor,
+        actions: torch.Tensor,
+    ) -> torch.Tensor:
+        """``evaluate(observation, actions)`` ``[R, k]`` in passes of at most
+        ``max_pairs_per_pass`` (state, candidate) pairs."""
+        per_pass = self._rows_per_pass(actions.shape[1])
+        if actions.shape[0] <= per_pass:
+            return evaluate(observation, actions)
         return torch.cat(
             [
-                ~self.estimator.predicted_unsafe_for_candidates(
-                    observation[start : start + per_pass], actions[start : start + per_pass]
-                )
-                for start in range(0, rows, per_pass)
+                evaluate(observation[start : start + per_pass], actions[start : start + per_pass])
+                for start in range(0, actions.shape[0], per_pass)
             ]
         )
 
+    def _safe(self, observation: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Predicted-safe mask ``[R, k]`` for ``observation [R, obs]``, ``actions [R, k, A]``."""
+        estimator = self.estimator
+        return ~self._in_passes(estimator.predicted_unsafe_for_candidates, observation, actions)
+
     def _logits(self, observation: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        """Raw ``d`` ``[R, k]`` of every candidate, in passes bounded like :meth:`_safe`."""
-        rows, k = actions.shape[:2]
-        per_pass = max(1, self.max_pairs_per_pass // max(k, 1))
-        return torch.cat(
-            [
-                self.estimator.unsafe_logit_for_candidates(
-                    observation[start : start + per_pass], actions[start : start + per_pass]
-                )
-                for start in range(0, rows, per_pass)
-            ]
-        )
+        """Raw ``d`` ``[R, k]`` of every candidate."""
+        return self._in_passes(self.estimator.unsafe_logit_for_candidates, observation, actions)
 
     def _least_unsafe_rows(
         self, flat: TensorDictBase, rows: torch.Tensor, out: _Decisions
