@@ -301,11 +301,17 @@ class CPFFilter(TensorDictModuleBase):
             part = rows[start : start + per_pass]
             sub = flat[part]
             actions = self.candidates.candidate_actions(sub)
-            logit = self._logits(observation[part], actions)
-            least = logit.nan_to_num(nan=float("inf")).argmin(-1)
-            arange = torch.arange(part.numel(), device=least.device)
-            out.least_unsafe_action[part] = actions[arange, least].to(out.action.dtype)
+            self._store_least_unsafe(out, part, actions, self._logits(observation[part], actions))
             out.num_evaluated[part] += self.candidates.num_candidates
+
+    @staticmethod
+    def _store_least_unsafe(
+        out: _Decisions, part: torch.Tensor, actions: torch.Tensor, logit: torch.Tensor
+    ) -> None:
+        """``out.least_unsafe_action[part]``: the candidate of smallest ``d`` (NaN as +inf)."""
+        least = logit.nan_to_num(nan=float("inf")).argmin(-1)
+        arange = torch.arange(part.numel(), device=least.device)
+        out.least_unsafe_action[part] = actions[arange, least].to(out.action.dtype)
 
     def _interval_pruning_applies(self) -> bool:
         """Interval pruning is on and both the grid and the estimator give bounds."""
@@ -361,9 +367,7 @@ class CPFFilter(TensorDictModuleBase):
             elif out.least_unsafe_action is not None:
                 logit = self._logits(obs_part, actions)
                 safe = ~self.estimator.predicted_unsafe(logit)
-                least = logit.nan_to_num(nan=float("inf")).argmin(-1)
-                rows_arange = torch.arange(part.numel(), device=least.device)
-                out.least_unsafe_action[part] = actions[rows_arange, least].to(out.action.dtype)
+                self._store_least_unsafe(out, part, actions, logit)
             else:
                 safe = self._safe(obs_part, actions)
             safe_lm = lm.masked_fill(~safe, float("-inf"))
