@@ -1,6 +1,7 @@
 """Factories shared by the recipes. The training loops live in the recipe files themselves."""
 from __future__ import annotations
 
+import functools
 import json
 import math
 import sys
@@ -167,6 +168,17 @@ def log_scalars(writer: SummaryWriter, prefix: str, values: dict[str, Any], step
             writer.add_scalar(f"{prefix}/{key}", value, step)
 
 
+@functools.lru_cache(maxsize=None)
+def task_layout(task: str):  # noqa: ANN201
+    """The task's ``ObservationLayout``, read once per process from a built env."""
+    from torchrl_cpf.envs.safety_goal_env import SafetyGoalEnv
+
+    env = SafetyGoalEnv(task)
+    layout = env.layout
+    env.close()
+    return layout
+
+
 # ------------------------------------------------------------------------------------ estimator
 def evaluation_spec(cfg: DictConfig) -> dict:
     """The evaluation settings that change a row's result (how the envs run, serial or
@@ -181,14 +193,13 @@ def estimator_spec(cfg: DictConfig) -> dict:
 
 def make_estimator(cfg: DictConfig):  # noqa: ANN201
     """A fresh SafetyMarginEstimator on the task's safety components (by layout name)."""
-    from torchrl_cpf.envs.safety_goal_env import SafetyGoalEnv
     from torchrl_cpf.modules.safety_margin_estimator import (
         HAZARD_ENTRY_CLOSENESS,
         SafetyMarginEstimator,
     )
 
     defaults = task_defaults(cfg.task)
-    layout = SafetyGoalEnv(cfg.task).layout
+    layout = task_layout(cfg.task)
     indices = layout.indices(list(defaults.safety_components))
     margin = HAZARD_ENTRY_CLOSENESS if cfg.estimator.margin is None else cfg.estimator.margin
     return SafetyMarginEstimator(defaults.obs_dim, defaults.action_dim, indices, margin,
@@ -244,10 +255,9 @@ def make_filtered_policy(cfg: DictConfig, base_loss, estimator):  # noqa: ANN001
                                           points_per_axis=cfg.filter.latent_points_per_axis)
         modules = [CPFFilter(candidates, estimator, **options)]
     if kind == "retreat":
-        from torchrl_cpf.envs.safety_goal_env import SafetyGoalEnv
         from torchrl_cpf.modules.hazard_retreat_action import HazardRetreatAction
 
-        modules.append(HazardRetreatAction.for_task(cfg.task, SafetyGoalEnv(cfg.task).layout))
+        modules.append(HazardRetreatAction.for_task(cfg.task, task_layout(cfg.task)))
     return modules[0] if len(modules) == 1 else TensorDictSequential(*modules)
 
 
