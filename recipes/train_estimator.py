@@ -40,6 +40,11 @@ def train_estimator(cfg: DictConfig, keep_last: int = 2) -> float:
     estimator = make_estimator(cfg)
     if cfg.estimator.normalize_inputs:
         estimator.fit_input_normalization(train["observation"])
+    if (bound := cfg.estimator.get("max_change")) == "auto":
+        bound = estimator.fit_max_change(train["observation"], train["next", "observation"])
+    elif bound is not None:
+        estimator.set_max_change(float(bound))
+    print(f"estimator heads: {estimator.heads}, max change per step: {bound}")
     loss = SafetyMarginLoss(estimator, alpha_bce=cfg.estimator.alpha_bce)
     optimizer = torch.optim.Adam(loss.parameters(), lr=cfg.estimator.lr)
     start = 0

@@ -200,11 +200,15 @@ def make_estimator(cfg: DictConfig):  # noqa: ANN201
 
     defaults = task_defaults(cfg.task)
     layout = task_layout(cfg.task)
-    indices = layout.indices(list(defaults.safety_components))
+    components = list(defaults.safety_components)
+    indices = layout.indices(components)
+    sizes = [len(layout.indices(name)) for name in components]
     margin = HAZARD_ENTRY_CLOSENESS if cfg.estimator.margin is None else cfg.estimator.margin
     return SafetyMarginEstimator(defaults.obs_dim, defaults.action_dim, indices, margin,
                                  hidden_sizes=tuple(cfg.estimator.hidden_sizes),
-                                 residual=bool(cfg.estimator.get("residual", False)))
+                                 residual=bool(cfg.estimator.get("residual", False)),
+                                 heads=cfg.estimator.get("heads", "bins"),
+                                 component_sizes=sizes)
 
 
 def load_estimator(cfg: DictConfig, which: str = "best"):  # noqa: ANN201

@@ -201,7 +201,10 @@ def test_error_candidate_batch_mismatch():
         (dict(safety_indices=[]), "safety_indices must be a non-empty"),
         (dict(safety_indices=[1.5]), "safety_indices must be a non-empty"),
         (dict(safety_indices=[3, 7]), r"safety_indices must lie in \[0, obs_dim=7\), got \[3, 7\]"),
-        (dict(margins=[0.9, 0.9]), r"one value per head \(n_h=3\), got shape \(2,\)"),
+        (dict(margins=[0.9, 0.9]), r"one value per safety index \(n_h=3\), got shape \(2,\)"),
+        (dict(heads="mean"), "heads must be one of"),
+        (dict(heads="max", component_sizes=[2, 2]), r"summing to the number of safety indices \(3\)"),
+        (dict(heads="max", component_sizes=[3, 0]), "component_sizes must be positive ints"),
         (dict(margins=float("nan")), "margins must be finite"),
         (dict(hidden_sizes=[]), "hidden_sizes must be a non-empty"),
         (dict(hidden_sizes=[8, 0]), "hidden_sizes must be a non-empty"),
@@ -286,3 +289,94 @@ def test_error_input_normalization_bad_data():
     bad[3, 1] = float("nan")
     with pytest.raises(ValueError, match="non-finite"):
         estimator.fit_input_normalization(bad)
+
+
+@pytest.mark.parametrize("heads", ["bins", "max", "bins_and_max"])
+def test_component_max_heads_targets_and_residual(heads):
+    # Two components: indices [2, 3] and [4, 5, 6]; per-index margins.
+    margins = torch.tensor([0.1, 0.2, 0.3, 0.4, 0.5])
+    est = make_estimator(safety_indices=[2, 3, 4, 5, 6], margins=margins, heads=heads,
+                         component_sizes=[2, 3], residual=True)
+    nxt = torch.rand(30, 7)
+    bins = nxt[:, 2:] - margins
+    maxima = torch.stack([bins[:, :2].max(-1).values, bins[:, 2:].max(-1).values], -1)
+    expected = {"bins": bins, "max": maxima, "bins_and_max": torch.cat([bins, maxima], -1)}[heads]
+    assert est.num_heads == expected.shape[-1]
+    torch.testing.assert_close(est.target_margins(nxt), expected)
+    # The target d = max over heads is the same in every mode.
+    torch.testing.assert_close(est.target_margins(nxt).max(-1).values, bins.max(-1).values)
+    with torch.no_grad():  # a zero network predicts "no change": the current heads' margins
+        est.module.trunk[-1].weight.zero_()
+        est.module.trunk[-1].bias.zero_()
+    obs, action = torch.rand(30, 7), torch.rand(30, 2)
+    torch.testing.assert_close(est.predict_margins(obs, action), est.target_margins(obs))
+    candidates = torch.rand(30, 4, 2)
+    assert est.margins_for_candidates(obs, candidates).shape == (30, 4, est.num_heads)
+
+
+def test_component_max_heads_interval_bound_holds():
+    est = make_estimator(safety_indices=[4, 5, 6], heads="bins_and_max", residual=True)
+    obs = torch.rand(5, 7)
+    low = torch.rand(5, 3, 2) - 1.0
+    high = low + 0.5
+    bound = est.unsafe_logit_lower_bound(obs, low, high)
+    points = low.unsqueeze(-2) + torch.rand(5, 3, 50, 2) * 0.5
+    values = est.unsafe_logit_for_candidates(
+        obs.unsqueeze(1).expand(5, 3, 7), points
+    )
+    assert bool((values >= bound.unsqueeze(-1) - 1e-5).all())
+
+
+def test_max_change_bounds_every_predicted_change():
+    est = make_estimator(residual=True, heads="bins_and_max", max_change=0.02)
+    with torch.no_grad():  # a large last layer: the unbounded change would be far above 0.02
+        est.module.trunk[-1].weight.mul_(100.0)
+    observation, action = torch.randn(200, 7), torch.rand(200, 2) * 2 - 1
+    change = est.predict_margins(observation, action) - est.target_margins(observation)
+    assert float(change.abs().max()) <= 0.02 + 1e-6  # float32 rounding of (o + r) - o
+    assert float(change.abs().max()) > 0.015  # the bound is reached, not a no-op
+    candidates = torch.rand(200, 5, 2) * 2 - 1
+    torch.testing.assert_close(
+        est.margins_for_candidates(observation, candidates),
+        est.predict_margins(observation.unsqueeze(1).expand(200, 5, 7), candidates),
+        rtol=1e-5, atol=1e-6,
+    )
+    # The interval bound still bounds the (bounded) function from below.
+    low = torch.full((200, 1, 2), -1.0)
+    bound = est.unsafe_logit_lower_bound(observation, low, -low)
+    assert bool((est.unsafe_logit_for_candidates(observation, candidates) >= bound - 1e-6).all())
+
+
+def test_max_change_state_dict_round_trip_and_fit():
+    est = make_estimator(residual=True, heads="max")
+    s = torch.rand(50, 7)
+    s_next = s + 0.01 * torch.randn(50, 7)
+    fitted = est.fit_max_change(s, s_next, factor=1.5)
+    brute = max(abs(float(s_next[i, 4:].max() - s[i, 4:].max())) for i in range(50)) * 1.5
+    assert fitted == pytest.approx(brute, rel=1e-6)
+    copy = make_estimator(residual=True, heads="max")
+    assert math.isinf(float(copy.max_change))
+    copy.load_state_dict(est.state_dict())
+    assert float(copy.max_change) == pytest.approx(brute, rel=1e-6)
+
+
+@pytest.mark.parametrize(
+    "kwargs, value, match",
+    [
+        (dict(residual=False), 0.1, "needs residual=True"),
+        (dict(residual=True), 0.0, r"max_change must be > 0 \(or inf\), got 0.0"),
+        (dict(residual=True), float("nan"), "max_change must be > 0"),
+    ],
+)
+def test_max_change_errors(kwargs, value, match):
+    with pytest.raises(ValueError, match=match):
+        make_estimator(max_change=value, **kwargs)
+
+
+def test_fit_max_change_errors():
+    est = make_estimator(residual=True)
+    s = torch.rand(4, 7)
+    with pytest.raises(ValueError, match="never change"):
+        est.fit_max_change(s, s)
+    with pytest.raises(ValueError, match="factor must be a positive finite number"):
+        est.fit_max_change(s, s + 0.1, factor=0)

@@ -24,8 +24,10 @@ dataset:
 estimator:
   hidden_sizes: [256, 256]  # MLP of the safety-margin estimator
   margin: 0.9             # m_h (lidar closeness); null = the hazard-entry closeness (3 - 0.2) / 3
-  alpha_bce: 1.0          # alpha_L, weight of the BCE term of L = L_reg + alpha_L L_bce
+  alpha_bce: 0.0          # alpha_L, weight of the BCE term of L = L_reg + alpha_L L_bce (0: see docs/decisions.md)
   residual: true          # predict the step's change of the margins (o_h(s) - m_h + f(s, a))
+  heads: max              # max (one head per named component: its closest bin) | bins (one per lidar bin) | bins_and_max
+  max_change: auto        # bound r of the predicted per-step change (r tanh(f / r)): auto (1.5 x the data's largest) | null (none) | a number
   normalize_inputs: true  # standardise observations with the training data's mean and std
   lr: 1.0e-3              # Adam learning rate
   batch_size: 512         # transitions per gradient step
@@ -35,7 +37,7 @@ calibration:
   deltas: [0.02, 0.04, 0.08]  # thresholds of the chance constraint
   epsilon: null           # default-action risk; null = task default (0.018 Point, 0 Car)
   w_bar_numerator: null   # W_bar = numerator / P_Doff[c=1]; null = task default (0.10 / 0.15)
-  xi: 0.1                 # radius of the conservative ball in logit space
+  xi: 0.02                # radius of the conservative ball in logit space (d is in lidar units)
   chunk_size: 65536       # transitions per chunk when computing margins over the dataset
 
 filter:

@@ -62,6 +62,7 @@ def _lidar_entry_closeness(object_radius: float, lidar_max_dist: float) -> float
 HAZARD_ENTRY_CLOSENESS: float = _lidar_entry_closeness(0.2, 3.0)
 
 _OUTPUT_MODES = ("max", "logsumexp")
+_HEAD_MODES = ("bins", "bins_and_max", "max")
 # Elementwise non-decreasing activations: interval bounds map through them endpoint-wise.
 _MONOTONE_ACTIVATIONS = (nn.ReLU, nn.LeakyReLU, nn.ELU, nn.Tanh, nn.Sigmoid, nn.Softplus)
 
@@ -129,6 +130,23 @@ class SafetyMarginEstimator(TensorDictModule):
             (default ``False``: ``z_phi = f(s, a)`` as in the paper). The next observation's
             safety components are close to the current ones, so the network only has to learn
             the step's change; ``docs/decisions.md`` gives the measured effect.
+        heads: which margins the heads predict. ``"bins"`` (default, the paper): one head per
+            safety component ``z^h``. ``"max"``: one head per observation component (e.g. the
+            16 hazard-lidar bins), predicting ``max_h z^h`` over its entries.
+            ``"bins_and_max"``: both. The component maximum is the quantity the cost depends
+            on and it moves smoothly (at most 0.0096 per step on PointGoal1), while a single
+            bin jumps by up to 0.9 when a hazard crosses from one bin to the next; the
+            target ``d = max_h z^h`` is the same in every mode.
+        component_sizes: the sizes of the consecutive components in ``safety_indices``
+            (e.g. ``[16, 16]`` for hazards and vases); default one component of all of them.
+        max_change: with ``residual=True``, bound the predicted change of every margin to
+            ``[-r, r]``: ``z_phi = o_h(s) - m_h + r * tanh(f(s, a) / r)`` (default ``None``:
+            unbounded). A robot moves a bounded distance per control step, so the true change
+            of a component's closest reading is bounded (0.0096 per step on PointGoal1); the
+            bound keeps the estimator's error within ``r`` plus that, also on states far from
+            the dataset, where an unbounded network can predict any change.
+            :meth:`fit_max_change` sets it from data. Stored as a buffer (saved with the
+            weights).
 
     Inputs are normalised by fixed buffers ``(s - loc) / scale`` before the first layer
     (identity until :meth:`fit_input_normalization` sets them from a dataset); they are saved
@@ -155,6 +173,9 @@ class SafetyMarginEstimator(TensorDictModule):
         action_key: NestedKey = "action",
         validate_inputs: bool = True,
         residual: bool = False,
+        heads: str = "bins",
+        component_sizes: Sequence[int] | None = None,
+        max_change: float | None = None,
     ) -> None:
         for name, value in (("obs_dim", obs_dim), ("action_dim", action_dim)):
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
@@ -169,15 +190,30 @@ class SafetyMarginEstimator(TensorDictModule):
             raise ValueError(
                 f"safety_indices must lie in [0, obs_dim={obs_dim}), got {indices.tolist()}"
             )
-        num_heads = int(indices.numel())
+        num_components = int(indices.numel())
         thresholds = torch.as_tensor(margins, dtype=torch.float32)
         if thresholds.ndim == 0:
-            thresholds = thresholds.expand(num_heads).clone()
-        if thresholds.shape != (num_heads,):
+            thresholds = thresholds.expand(num_components).clone()
+        if thresholds.shape != (num_components,):
             raise ValueError(
-                f"margins must be a float or one value per head (n_h={num_heads}), "
+                f"margins must be a float or one value per safety index (n_h={num_components}), "
                 f"got shape {tuple(thresholds.shape)}"
             )
+        if heads not in _HEAD_MODES:
+            raise ValueError(f"heads must be one of {_HEAD_MODES}, got {heads!r}")
+        sizes = [num_components] if component_sizes is None else list(component_sizes)
+        if (
+            not sizes
+            or any(isinstance(n, bool) or not isinstance(n, int) or n < 1 for n in sizes)
+            or sum(sizes) != num_components
+        ):
+            raise ValueError(
+                "component_sizes must be positive ints summing to the number of safety indices "
+                f"({num_components}), got {component_sizes!r}"
+            )
+        num_heads = (num_components if heads != "max" else 0) + (
+            len(sizes) if heads != "bins" else 0
+        )
         if not bool(torch.isfinite(thresholds).all()):
             raise ValueError(f"margins must be finite, got {thresholds.tolist()}")
         hidden_sizes = list(hidden_sizes)
@@ -206,9 +242,14 @@ class SafetyMarginEstimator(TensorDictModule):
         self.temperature = float(temperature)
         self.validate_inputs = bool(validate_inputs)
         self.residual = bool(residual)
+        self.heads = heads
+        self.component_sizes = sizes
         self.register_buffer("safety_indices", indices)
         self.register_buffer("margin_thresholds", thresholds)
         self.register_buffer("calibration_bias", torch.zeros((), dtype=torch.float32))
+        self.register_buffer("max_change", torch.full((), math.inf, dtype=torch.float32))
+        if max_change is not None:
+            self.set_max_change(max_change)
 
     # ------------------------------------------------------------------ helpers
     @staticmethod
@@ -251,6 +292,45 @@ class SafetyMarginEstimator(TensorDictModule):
         network = self.module
         network.observation_loc.copy_(flat.mean(0))
         network.observation_scale.copy_(flat.std(0).clamp_min(min_scale))
+
+    def set_max_change(self, max_change: float) -> None:
+        """Bound the predicted change of every margin to ``[-max_change, max_change]``
+        (``residual=True`` only; ``inf`` removes the bound)."""
+        if not self.residual:
+            raise ValueError("max_change bounds the predicted change: it needs residual=True")
+        value = float(max_change)
+        if not value > 0:  # also rejects NaN
+            raise ValueError(f"max_change must be > 0 (or inf), got {max_change!r}")
+        self.max_change.fill_(value)
+
+    @torch.no_grad()
+    def fit_max_change(
+        self, observations: torch.Tensor, next_observations: torch.Tensor, factor: float = 1.5
+    ) -> float:
+        """Set ``max_change`` to ``factor`` times the largest change of any head's margin over
+        the transitions ``(s, s')``; returns it.
+
+        Examples:
+            >>> est = SafetyMarginEstimator(3, 2, [1, 2], residual=True, heads="max")
+            >>> s = torch.tensor([[0.0, 0.5, 0.2], [0.0, 0.6, 0.1]])
+            >>> round(est.fit_max_change(s, s + torch.tensor([0.0, 0.01, 0.0]), 2.0), 4)
+            0.02
+        """
+        if not (isinstance(factor, (int, float)) and factor > 0 and math.isfinite(factor)):
+            raise ValueError(f"factor must be a positive finite number, got {factor!r}")
+        change = (self.target_margins(next_observations) - self._current_margins(observations))
+        largest = float(change.abs().max()) * factor
+        if not largest > 0:
+            raise ValueError("fit_max_change: the margins never change in these transitions")
+        self.set_max_change(largest)
+        return largest
+
+    def _bounded_change(self, change: torch.Tensor) -> torch.Tensor:
+        """``r * tanh(change / r)`` (the identity when ``max_change`` is inf)."""
+        bound = float(self.max_change)
+        if math.isinf(bound):
+            return change
+        return torch.tanh(change / bound) * bound
 
     def set_calibration_bias(self, bias: float | torch.Tensor) -> None:
         """Set the logit bias ``b`` (``c_hat = 1`` iff ``d + b > 0``); ``+inf`` rejects all."""
@@ -301,12 +381,12 @@ class SafetyMarginEstimator(TensorDictModule):
         return self.temperature * torch.logsumexp(margins / self.temperature, dim=-1)
 
     def target_margins(self, next_observation: torch.Tensor) -> torch.Tensor:
-        """Training targets ``z^h(s') = o_h(s') - m_h``, ``[..., n_h]``."""
+        """Training targets ``z^h(s') = o_h(s') - m_h`` (and the components' maxima, per
+        ``heads``), ``[..., num_heads]``."""
         self._check_width(next_observation, self.obs_dim, "next_observation")
         if self.validate_inputs:
             self._check_finite(next_observation, "next_observation")
-        components = next_observation.index_select(-1, self.safety_indices)
-        return components - self.margin_thresholds.to(components.dtype)
+        return self._current_margins(next_observation)
 
     # ------------------------------------------------------------------ predictions
     def predict_margins(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
@@ -314,12 +394,17 @@ class SafetyMarginEstimator(TensorDictModule):
         self._check_inputs(observation, action)
         margins = self.module(observation, action)
         if self.residual:
-            margins = margins + self._current_margins(observation)
+            margins = self._bounded_change(margins) + self._current_margins(observation)
         return margins
 
     def _current_margins(self, observation: torch.Tensor) -> torch.Tensor:
+        """The heads' margins of an observation's own safety components, ``[..., num_heads]``."""
         components = observation.index_select(-1, self.safety_indices)
-        return components - self.margin_thresholds.to(components.dtype)
+        margins = components - self.margin_thresholds.to(components.dtype)
+        if self.heads == "bins":
+            return margins
+        maxima = [part.amax(-1, keepdim=True) for part in margins.split(self.component_sizes, -1)]
+        return torch.cat(maxima if self.heads == "max" else [margins, *maxima], dim=-1)
 
     def margins_for_candidates(
         self, observation: torch.Tensor, candidate_actions: torch.Tensor
@@ -338,6 +423,7 @@ class SafetyMarginEstimator(TensorDictModule):
             )
         margins = self.module.forward_candidates(observation, candidate_actions)
         if self.residual:
+            margins = self._bounded_change(margins)
             margins = margins + self._current_margins(observation).unsqueeze(-2)
         return margins
 
@@ -410,7 +496,8 @@ class SafetyMarginEstimator(TensorDictModule):
                 lower, upper = centre - radius, centre + radius
             else:
                 lower, upper = layer(lower), layer(upper)
-        if self.residual:
+        if self.residual:  # r * tanh(. / r) is non-decreasing: it maps the bound
+            lower = self._bounded_change(lower)
             lower = lower + self._current_margins(observation.to(f64)).unsqueeze(-2)
         return self.reduce_margins(lower)
 
@@ -437,5 +524,5 @@ class SafetyMarginEstimator(TensorDictModule):
         return (
             f"obs_dim={self.obs_dim}, action_dim={self.action_dim}, num_heads={self.num_heads}, "
             f"hidden_sizes={self.hidden_sizes}, output_mode={self.output_mode!r}, "
-            f"residual={self.residual}"
+            f"residual={self.residual}, heads={self.heads!r}, max_change={float(self.max_change):g}"
         )
