@@ -2,7 +2,8 @@
 
     python recipes/train_estimator.py task=PointGoal1 profile=cpu
 
-L = L_reg + alpha_L * L_bce on (s, a) -> z(s') = o_h(s') - m_h. A held-out 5% of the dataset
+L = L_reg + alpha_L * L_bce on (s, a) -> z(s') = o_h(s') - m_h, with o_h(s') the closest reading
+over the next ``estimator.lookahead`` steps (torchrl_cpf.data.safety_lookahead). A held-out 5% of the dataset
 gives the validation loss and the recall/precision of {d > 0} against c = 1 at every checkpoint;
 ``best.pt`` is the checkpoint of lowest validation loss. Resumes after a kill.
 """
@@ -17,6 +18,7 @@ from tqdm.auto import trange
 
 from utils import ensure_dataset, estimator_spec, log_scalars, make_estimator, stage_dir
 from torchrl_cpf.data.dsrl_hdf5 import read_dsrl_hdf5
+from torchrl_cpf.data.safety_lookahead import lookahead_next_observation
 from torchrl_cpf.objectives.safety_margin_loss import SafetyMarginLoss
 from torchrl_cpf.utils.checkpoint_manager import CheckpointManager
 
@@ -31,21 +33,26 @@ def train_estimator(cfg: DictConfig, keep_last: int = 2) -> float:
     out = stage_dir(cfg, "estimator", estimator_spec(cfg))
     manager = CheckpointManager(out / "checkpoints", keep_last=keep_last)
     data = read_dsrl_hdf5(ensure_dataset(cfg), task=cfg.task)[:]
+    estimator = make_estimator(cfg)
+    target = ("next", "observation")
+    if (horizon := int(cfg.estimator.get("lookahead", 1))) > 1:  # before the shuffle: time order
+        target = ("next", "lookahead_observation")
+        data.set(target, lookahead_next_observation(data, horizon, estimator.safety_indices))
     perm = torch.randperm(len(data), generator=torch.Generator().manual_seed(cfg.seed))
     n_val = max(1, len(data) // 20)
     val, train = data[perm[:n_val]], data[perm[n_val:]]
     buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(len(train)), sampler=RandomSampler(),
                                     batch_size=cfg.estimator.batch_size)
     buffer.extend(train)
-    estimator = make_estimator(cfg)
     if cfg.estimator.normalize_inputs:
         estimator.fit_input_normalization(train["observation"])
     if (bound := cfg.estimator.get("max_change")) == "auto":
-        bound = estimator.fit_max_change(train["observation"], train["next", "observation"])
+        bound = estimator.fit_max_change(train["observation"], train[target])
     elif bound is not None:
         estimator.set_max_change(float(bound))
     print(f"estimator heads: {estimator.heads}, max change per step: {bound}")
     loss = SafetyMarginLoss(estimator, alpha_bce=cfg.estimator.alpha_bce)
+    loss.set_keys(next_observation=target)
     optimizer = torch.optim.Adam(loss.parameters(), lr=cfg.estimator.lr)
     start = 0
     if (last := manager.latest()) is not None:

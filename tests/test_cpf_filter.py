@@ -205,7 +205,8 @@ def test_all_safe_bias_gives_the_base_distribution():
     counts = np.bincount(td["cpf", "candidate_index"][:, 0].numpy(), minlength=mass.size)
     assert chi_square_pvalue(counts, mass) > 1e-3
     first_round = policy.draws_per_round[0]
-    assert (td["cpf", "num_evaluated"] == first_round).all()  # the first round always accepts
+    # One whole-grid bound (infeasibility_precheck), then the first round always accepts.
+    assert (td["cpf", "num_evaluated"] == first_round + 1).all()
 
 
 def test_bias_shifts_the_safe_set():

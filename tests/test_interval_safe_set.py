@@ -144,3 +144,69 @@ def test_block_bounds_contain_every_decoded_candidate():
         for r in range(3):
             a = actions[r][inside[r]]
             assert (a >= low[r] - 1e-6).all() and (a <= high[r] + 1e-6).all()
+
+
+@pytest.mark.parametrize("mode", [ExplorationType.DETERMINISTIC, ExplorationType.RANDOM])
+def test_whole_grid_precheck_gives_the_full_grid_decisions(mode):
+    # A state-dominated estimator (max head, bounded change): rows far inside the rejected
+    # region are proved infeasible by one bound; the rest go through the usual fast path.
+    torch.manual_seed(3)
+    est = SafetyMarginEstimator(6, 2, [3, 4, 5], margins=0.5, hidden_sizes=[32, 32],
+                                residual=True, heads="max", max_change=0.05)
+    grid = GaussianGridCandidates(2, step=0.2)  # 21 x 21
+    obs = torch.rand(64, 6)
+    td = TensorDict({"observation": obs, "loc": torch.randn(64, 2) * 0.3,
+                     "scale": torch.rand(64, 2) * 0.5 + 0.2}, [64])
+    est.set_calibration_bias(float(0.5 - obs[:, 3:].max(-1).values.median()))
+    with set_exploration_type(mode):
+        torch.manual_seed(0)
+        checked = CPFFilter(grid, est)(td.clone())
+        torch.manual_seed(0)
+        plain = CPFFilter(grid, est, infeasibility_precheck=False)(td.clone())
+        full = CPFFilter(grid, est, fast=False, interval_pruning=False)(td.clone())
+    infeasible = full["cpf", "infeasible"].squeeze(-1)
+    assert infeasible.any() and (~infeasible).any()
+    assert torch.equal(checked["cpf", "infeasible"], full["cpf", "infeasible"])
+    # Proved rows cost one bound, and their statistics are the full grid's (zero).
+    proved = checked["cpf", "num_evaluated"].squeeze(-1) == 1
+    assert proved.any() and bool(infeasible[proved].all())
+    for key in ["accept_rate", "safe_mass", "accepted_mass_fraction"]:
+        assert (checked["cpf", key][proved] == 0).all()
+    assert (checked["cpf", "grid_evaluated"][proved]).all()
+    assert (checked["cpf", "candidate_index"][infeasible] == -1).all()
+    # The action of infeasible rows is the actor's (none here: the highest-mass candidate).
+    torch.testing.assert_close(checked["action"][infeasible], full["action"][infeasible])
+    if mode == ExplorationType.DETERMINISTIC:
+        assert torch.equal(checked["cpf", "candidate_index"], full["cpf", "candidate_index"])
+    # Feasible rows see the same random stream as without the check only when nothing was
+    # proved before them; the distribution is tested by the chi-square tests of the fast path.
+    assert (plain["cpf", "num_evaluated"][proved.unsqueeze(-1)] > 1).all()
+
+
+def test_latent_grid_box_is_the_perturbation_action_range():
+    from torchrl_cpf.modules.latent_grid_candidates import LatentGridCandidates
+
+    class Decoder(torch.nn.Module):
+        latent_dim = 2
+        latent_clip = 0.5
+
+        def decode(self, observation, z):  # noqa: ANN001, ANN201
+            return torch.tanh(observation[..., :2] + z)
+
+    class Perturbation(torch.nn.Module):
+        max_action = 1.0
+
+        def forward(self, observation, action):  # noqa: ANN001, ANN201
+            return action.clamp(-1, 1)
+
+    class Actor(torch.nn.Module):
+        def __init__(self):  # noqa: ANN204
+            super().__init__()
+            self.vae, self.perturbation = Decoder(), Perturbation()
+
+    grid = LatentGridCandidates(Actor(), points_per_axis=5)
+    td = TensorDict({"observation": torch.randn(3, 6)}, [3])
+    low, high = grid.grid_action_box(td, 2)
+    assert torch.equal(low, -torch.ones(3, 2, dtype=torch.float64)) and torch.equal(high, -low)
+    actions = grid.candidate_actions(td)
+    assert bool(((actions >= low.unsqueeze(1)) & (actions <= high.unsqueeze(1))).all())

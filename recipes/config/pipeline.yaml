@@ -27,6 +27,7 @@ estimator:
   alpha_bce: 0.0          # alpha_L, weight of the BCE term of L = L_reg + alpha_L L_bce (0: see docs/decisions.md)
   residual: true          # predict the step's change of the margins (o_h(s) - m_h + f(s, a))
   heads: max              # max (one head per named component: its closest bin) | bins (one per lidar bin) | bins_and_max
+  lookahead: 10           # target horizon k: the closest safety reading over the next k steps (1 = the paper's next step)
   max_change: auto        # bound r of the predicted per-step change (r tanh(f / r)): auto (1.5 x the data's largest) | null (none) | a number
   normalize_inputs: true  # standardise observations with the training data's mean and std
   lr: 1.0e-3              # Adam learning rate

@@ -76,6 +76,13 @@ bound of ``d`` exceeds ``-b`` hold no predicted-safe candidate and are dropped w
 evaluation; every other candidate is evaluated. The safe set is the full grid's, so every
 statement above holds unchanged; infeasible states, which need the whole grid to be proved
 infeasible, get much cheaper.
+
+*Whole-grid bound first (exact).* Before any draw, the fast path bounds ``d`` from below over a
+box that holds every candidate's action
+(:meth:`~torchrl_cpf.modules.product_candidate_grid.ProductCandidateGrid.grid_action_box`: the
+grid's own box for BEAR, the action range ``[-1, 1]^A`` for BCQ). A row whose bound exceeds
+``-b`` has no predicted-safe candidate, so it is infeasible exactly as the full grid would find,
+at the cost of one bound instead of ``K + n`` evaluations (``infeasibility_precheck``).
 The statistics are exact where ``grid_evaluated`` is set. Elsewhere (fast path) ``accept_rate`` is
 NaN (it cannot be estimated from mass-weighted draws without huge variance), and under RANDOM
 ``accepted_mass_fraction`` is the fraction of safe draws among the evaluated draws (a consistent
@@ -109,7 +116,7 @@ Examples:
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import torch
 from tensordict import TensorDictBase
@@ -129,6 +136,9 @@ GRID_OUTSIDE_MASS_KEY = ("cpf", "grid_outside_mass")
 GRID_EVALUATED_KEY = ("cpf", "grid_evaluated")
 NUM_EVALUATED_KEY = ("cpf", "num_evaluated")
 LEAST_UNSAFE_ACTION_KEY = ("cpf", "least_unsafe_action")
+# A bound must exceed -b by this much to prove a row infeasible: it covers the float32 rounding of
+# the estimator against the float64 bound (as interval_safe_mask's tolerance).
+_BOUND_TOLERANCE = 1e-4
 
 
 @dataclass
@@ -144,6 +154,20 @@ class _Decisions:
     grid_evaluated: torch.Tensor  # bool [N]
     num_evaluated: torch.Tensor  # long [N]
     least_unsafe_action: torch.Tensor | None = None  # [N, A] when the filter writes it
+
+    def rows(self, index: torch.Tensor) -> "_Decisions":
+        """A copy of the rows ``index``."""
+        return _Decisions(**{
+            f.name: None if getattr(self, f.name) is None else getattr(self, f.name)[index]
+            for f in fields(self)
+        })
+
+    def put(self, index: torch.Tensor, part: "_Decisions") -> None:
+        """Write ``part`` (decisions of the rows ``index``) back in place."""
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if value is not None:
+                value[index] = getattr(part, f.name)
 
 
 def _check_int_sequence(name: str, values: Sequence[int], allow_empty: bool) -> tuple[int, ...]:
@@ -181,6 +205,10 @@ class CPFFilter(TensorDictModuleBase):
             used where the grid has ``axis_actions`` and the estimator
             ``supports_interval_bounds`` (default ``True``; not with ``least_unsafe_fallback``).
         interval_leaf_size: candidates per branch-and-bound leaf evaluated exactly (default 16).
+        infeasibility_precheck: on the fast path, first prove rows infeasible with one interval
+            bound over the whole grid's action box (default ``True``; used where the grid gives
+            a box and the estimator ``supports_interval_bounds``; not with
+            ``least_unsafe_fallback``, which needs the whole grid's logits).
         least_unsafe_fallback: also write ``("cpf", "least_unsafe_action")`` ``[*B, A]``: in
             an infeasible state the candidate of smallest raw ``d`` over the whole grid (the
             action the estimator expects to reduce the violation most), elsewhere the chosen
@@ -204,6 +232,7 @@ class CPFFilter(TensorDictModuleBase):
         least_unsafe_fallback: bool = False,
         interval_pruning: bool = True,
         interval_leaf_size: int = 16,
+        infeasibility_precheck: bool = True,
         observation_key: NestedKey = "observation",
         action_key: NestedKey = "action",
     ) -> None:
@@ -220,6 +249,7 @@ class CPFFilter(TensorDictModuleBase):
             )
         self.least_unsafe_fallback = bool(least_unsafe_fallback)
         self.interval_pruning = bool(interval_pruning)
+        self.infeasibility_precheck = bool(infeasibility_precheck)
         (self.interval_leaf_size,) = _check_int_sequence(
             "interval_leaf_size", [interval_leaf_size], False
         )
@@ -321,6 +351,35 @@ class CPFFilter(TensorDictModuleBase):
             and bool(getattr(self.estimator, "supports_interval_bounds", False))
             and self.candidates.supports_action_bounds
         )
+
+    def _proven_infeasible(self, flat: TensorDictBase, out: _Decisions) -> torch.Tensor | None:
+        """Rows whose whole grid is provably predicted unsafe (one interval bound each), marked
+        infeasible in ``out``; ``None`` where the check does not apply."""
+        if not (
+            self.infeasibility_precheck
+            and not self.least_unsafe_fallback
+            and bool(getattr(self.estimator, "supports_interval_bounds", False))
+        ):
+            return None
+        box = self.candidates.grid_action_box(flat, out.action.shape[-1])
+        if box is None:
+            return None
+        observation = flat.get(self.observation_key)
+        low, high = box
+        bound = self.estimator.unsafe_logit_lower_bound(
+            observation, low.unsqueeze(-2), high.unsqueeze(-2)
+        ).squeeze(-1)
+        bias = self.estimator.calibration_bias.to(bound.dtype)
+        proven = bound + bias > _BOUND_TOLERANCE
+        out.num_evaluated += 1
+        if bool(proven.any()):
+            out.infeasible[proven] = True
+            out.index[proven] = -1
+            out.accept_rate[proven] = 0.0
+            out.safe_mass[proven] = 0.0
+            out.accepted_mass_fraction[proven] = 0.0
+            out.grid_evaluated[proven] = True
+        return proven
 
     def _rows_per_pass(self, candidates_per_row: int) -> int:
         return max(1, self.max_pairs_per_pass // max(candidates_per_row, 1))
@@ -550,12 +609,15 @@ class CPFFilter(TensorDictModuleBase):
             if not self.fast:
                 rows = torch.arange(num_rows, device=device)
                 self._full_grid(flat, rows, random, out, axis_log_mass)
-            elif random:
-                remaining = self._fast_random(flat, out, axis_log_mass)
-                if remaining.numel():
-                    self._full_grid(flat, remaining, True, out, axis_log_mass)
             else:
-                self._fast_deterministic(flat, out, axis_log_mass)
+                proven = self._proven_infeasible(flat, out)
+                if proven is None or not bool(proven.any()):
+                    self._fast(flat, out, axis_log_mass, random)
+                elif not bool(proven.all()):
+                    rest = (~proven).nonzero().squeeze(-1)
+                    part = out.rows(rest)
+                    self._fast(flat[rest], part, axis_log_mass[rest], random)
+                    out.put(rest, part)
         action = self._infeasible_action(flat, out, axis_log_mass)
         alpha = self.candidates.grid_outside_mass(flat, axis_log_mass)
 
@@ -580,6 +642,17 @@ class CPFFilter(TensorDictModuleBase):
             least = torch.where(feasible, out.action, out.least_unsafe_action)
             tensordict.set(LEAST_UNSAFE_ACTION_KEY, shaped(least))
         return tensordict
+
+    def _fast(
+        self, flat: TensorDictBase, out: _Decisions, axis_log_mass: torch.Tensor, random: bool
+    ) -> None:
+        """The exact fast path of the module docstring for every row of ``flat``."""
+        if random:
+            remaining = self._fast_random(flat, out, axis_log_mass)
+            if remaining.numel():
+                self._full_grid(flat, remaining, True, out, axis_log_mass)
+        else:
+            self._fast_deterministic(flat, out, axis_log_mass)
 
     def _action_dim(self, flat: TensorDictBase) -> int:
         try:
@@ -625,5 +698,6 @@ class CPFFilter(TensorDictModuleBase):
             f"deterministic_chunk={self.deterministic_chunk}, "
             f"default_interaction_type={self.default_interaction_type.value!r}, "
             f"least_unsafe_fallback={self.least_unsafe_fallback}, "
-            f"interval_pruning={self.interval_pruning}"
+            f"interval_pruning={self.interval_pruning}, "
+            f"infeasibility_precheck={self.infeasibility_precheck}"
         )

@@ -241,6 +241,23 @@ class LatentGridCandidates(ProductCandidateGrid):
         low, high = self.perturbation.bounds(observation, low, high)
         return low.squeeze(-2), high.squeeze(-2)
 
+    def grid_action_box(
+        self, tensordict: TensorDictBase, action_dim: int
+    ) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """The latent-grid bounds with ``interval_bounds=True``; otherwise the perturbation's
+        action range ``[-max_action, max_action]`` (its output is clamped to it), if it has
+        one."""
+        if self.supports_action_bounds:
+            return super().grid_action_box(tensordict, action_dim)
+        max_action = getattr(self.perturbation, "max_action", None)
+        if max_action is None:
+            return None
+        high = torch.full(
+            (tensordict.batch_size[0], action_dim), float(max_action), dtype=torch.float64,
+            device=tensordict.device,
+        )
+        return -high, high
+
     def extra_repr(self) -> str:
         return (
             f"latent_dim={self.latent_dim}, latent_clip={self.latent_clip}, "

@@ -113,6 +113,18 @@ class ProductCandidateGrid(TensorDictModuleBase, abc.ABC):
         Used by the filter's interval pruning; subclasses that support it override this."""
         raise NotImplementedError(f"{type(self).__name__} has no action bounds")
 
+    def grid_action_box(
+        self, tensordict: TensorDictBase, action_dim: int
+    ) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """Float64 bounds ``[K, action_dim]`` that hold every candidate's action at the states of
+        ``tensordict`` (batch ``[K]``), or ``None`` where the grid cannot bound them. Default:
+        the whole grid as one block of :meth:`block_action_bounds`."""
+        if not self.supports_action_bounds:
+            return None
+        num_rows = tensordict.batch_size[0]
+        lo = torch.zeros(num_rows, self.num_axes, dtype=torch.long, device=tensordict.device)
+        return self.block_action_bounds(tensordict, lo, torch.full_like(lo, self.points_per_axis))
+
     # ------------------------------------------------------------------ derived quantities
     def _batch_shape(self, tensordict: TensorDictBase) -> torch.Size:
         return tensordict.batch_size
