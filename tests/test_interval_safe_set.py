@@ -210,3 +210,36 @@ def test_latent_grid_box_is_the_perturbation_action_range():
     assert torch.equal(low, -torch.ones(3, 2, dtype=torch.float64)) and torch.equal(high, -low)
     actions = grid.candidate_actions(td)
     assert bool(((actions >= low.unsqueeze(1)) & (actions <= high.unsqueeze(1))).all())
+
+
+def test_block_mask_equals_brute_force():
+    from torchrl_cpf.modules.interval_safe_set import _block_mask
+
+    lo = torch.tensor([[0, 1, 2], [3, 0, 0]])
+    hi = torch.tensor([[2, 4, 3], [5, 5, 1]])
+    mask = _block_mask(lo, hi, 5)
+    index = torch.stack(torch.meshgrid(*[torch.arange(5)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    for k in range(2):
+        expected = ((index >= lo[k]) & (index < hi[k])).all(-1)
+        assert torch.equal(mask[k], expected)
+
+
+def test_provably_safe_blocks_are_accepted_without_evaluation():
+    est = random_estimator(2, residual=True, heads="max", max_change=0.05)
+    obs = torch.rand(8, 6)
+    points = torch.linspace(-2, 2, 41)
+    axis = torch.tanh(points + torch.randn(8, 2, 1) * 0.3)
+    actions = torch.stack(torch.meshgrid(axis[0, 0], axis[0, 1], indexing="ij"), -1)
+    grid = torch.stack(torch.meshgrid(torch.arange(41), torch.arange(41), indexing="ij"), -1)
+    grid = grid.reshape(-1, 2)
+    actions = torch.stack([axis[:, 0, grid[:, 0]], axis[:, 1, grid[:, 1]]], -1)
+    d = est.unsafe_logit_for_candidates(obs, actions).detach()
+    # Every row has both kinds of candidates: the boundary crosses the grid.
+    est.set_calibration_bias(float(-d.median()))
+    safe, evaluated = interval_safe_mask(est, obs, axis, leaf_size=16)
+    full = ~est.predicted_unsafe_for_candidates(obs, actions)
+    assert torch.equal(safe, full)
+    # Far from its boundary the safe set is accepted in blocks: fewer than all evaluated.
+    est.set_calibration_bias(float(-d.max()) - 0.2)  # all safe by a margin
+    safe, evaluated = interval_safe_mask(est, obs, axis, leaf_size=16)
+    assert bool(safe.all()) and bool((evaluated == 1).all())

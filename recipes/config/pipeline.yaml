@@ -22,7 +22,7 @@ dataset:
   dir: data               # where generated datasets are written
 
 estimator:
-  hidden_sizes: [256, 256]  # MLP of the safety-margin estimator
+  hidden_sizes: [128, 128]  # MLP of the safety-margin estimator (evaluated on every candidate the filter tests)
   margin: 0.9             # m_h (lidar closeness); null = the hazard-entry closeness (3 - 0.2) / 3
   alpha_bce: 0.0          # alpha_L, weight of the BCE term of L = L_reg + alpha_L L_bce (0: see docs/decisions.md)
   residual: true          # predict the step's change of the margins (o_h(s) - m_h + f(s, a))

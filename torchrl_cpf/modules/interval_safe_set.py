@@ -9,13 +9,15 @@ does), and an interval bound proves it for a whole block of candidates at once.
 grid coordinate of axis ``k``, monotonically (``GaussianGridCandidates``: ``a_k = tanh(mu_k +
 offset_j)``). A block of consecutive indices on every axis is then an action box
 ``[a(lo), a(hi)]``. Starting from the whole grid, each block gets the lower bound
-``L <= min_{a in box} d(s, a)`` of
-:meth:`~torchrl_cpf.modules.safety_margin_estimator.SafetyMarginEstimator.unsafe_logit_lower_bound`;
+``L <= min_{a in box} d(s, a) <= max_{a in box} d(s, a) <= U`` of
+:meth:`~torchrl_cpf.modules.safety_margin_estimator.SafetyMarginEstimator.unsafe_logit_bounds`;
 a block with ``L + b > tolerance`` holds no predicted-safe candidate (every ``d + b > 0``) and is
-dropped; the others are halved on every axis until they hold at most ``leaf_size`` candidates,
-whose decisions are then computed exactly with the estimator, as the full grid would. The
-result is the full grid's predicted-safe mask: a dropped block is provably unsafe, every other
-candidate is evaluated. ``tolerance`` (default 1e-4) covers the float32 rounding of the
+dropped, a block with ``U + b <= -tolerance`` holds only predicted-safe candidates and is
+accepted whole; the others are halved on every axis until they hold at most ``leaf_size``
+candidates, whose decisions are then computed exactly with the estimator, as the full grid
+would. The result is the full grid's predicted-safe mask: a dropped block is provably unsafe,
+an accepted block provably safe, every other candidate is evaluated; only the blocks that the
+boundary of the safe set crosses are split down to leaves. ``tolerance`` (default 1e-4) covers the float32 rounding of the
 estimator against the float64 bound (``|d_32 - d| ~ 1e-6`` for margins of order 1).
 
 Examples:
@@ -60,6 +62,16 @@ def _split(lo: torch.Tensor, hi: torch.Tensor) -> tuple[torch.Tensor, torch.Tens
     return torch.stack(children_lo, 1).reshape(-1, num_axes), torch.stack(
         children_hi, 1
     ).reshape(-1, num_axes)
+
+
+def _block_mask(lo: torch.Tensor, hi: torch.Tensor, points: int) -> torch.Tensor:
+    """Bool ``[K, points^D]``: the row-major flat indices inside each block ``[lo, hi)``."""
+    grid = torch.arange(points, device=lo.device)
+    inside = (grid >= lo.unsqueeze(-1)) & (grid < hi.unsqueeze(-1))  # [K, D, P]
+    mask = inside[:, 0]
+    for axis in range(1, lo.shape[-1]):
+        mask = (mask.unsqueeze(-1) & inside[:, axis].unsqueeze(-2)).flatten(1)
+    return mask
 
 
 def axis_block_bounds(axis_actions: torch.Tensor) -> tuple[BlockBounds, LeafActions]:
@@ -150,13 +162,20 @@ def interval_safe_mask(
     lo = torch.zeros(rows, num_axes, dtype=torch.long, device=device)
     hi = torch.full((rows, num_axes), points, dtype=torch.long, device=device)
     leaves_row, leaves_lo, leaves_hi = [], [], []
+    safe_blocks = torch.zeros(rows, n, dtype=torch.int32, device=device)
     while row.numel():
         low, high = block_bounds(row, lo, hi)
-        bound = estimator.unsafe_logit_lower_bound(
+        lower, upper = estimator.unsafe_logit_bounds(
             observation[row], low.unsqueeze(1), high.unsqueeze(1)
-        ).squeeze(1)
+        )
+        lower, upper = lower.squeeze(1), upper.squeeze(1)
         evaluated.index_add_(0, row, torch.ones_like(row))
-        keep = ~(bound + bias > tolerance)  # NaN bound: keep (never dropped on a NaN)
+        all_safe = upper + bias <= -tolerance  # every candidate of the block is safe
+        if bool(all_safe.any()):
+            mask = _block_mask(lo[all_safe], hi[all_safe], points)
+            safe_blocks.index_add_(0, row[all_safe], mask.to(torch.int32))
+        # NaN bounds: kept and split (never dropped, never accepted on a NaN)
+        keep = ~(lower + bias > tolerance) & ~all_safe
         row, lo, hi = row[keep], lo[keep], hi[keep]
         size = (hi - lo).prod(-1)
         leaf = size <= leaf_size
@@ -170,6 +189,7 @@ def interval_safe_mask(
             nonempty = (hi > lo).all(-1)
             row, lo, hi = row[nonempty], lo[nonempty], hi[nonempty]
 
+    safe |= safe_blocks > 0
     row, lo, hi = torch.cat(leaves_row), torch.cat(leaves_lo), torch.cat(leaves_hi)
     if row.numel() == 0:
         return safe, evaluated

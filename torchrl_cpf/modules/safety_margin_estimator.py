@@ -468,6 +468,23 @@ class SafetyMarginEstimator(TensorDictModule):
             >>> bool((est.unsafe_logit_for_candidates(obs, a) >= bound).all())
             True
         """
+        return self.unsafe_logit_bounds(observation, action_low, action_high)[0]
+
+    @torch.no_grad()
+    def unsafe_logit_bounds(
+        self, observation: torch.Tensor, action_low: torch.Tensor, action_high: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Lower and upper bounds ``[R, m]`` of ``d(s, a)`` over each action box (float64;
+        shapes and method as :meth:`unsafe_logit_lower_bound`).
+
+        Examples:
+            >>> est = SafetyMarginEstimator(3, 2, [0], hidden_sizes=[8])
+            >>> obs, lo, hi = torch.zeros(1, 3), -torch.ones(1, 1, 2), torch.ones(1, 1, 2)
+            >>> lower, upper = est.unsafe_logit_bounds(obs, lo, hi)
+            >>> d = est.unsafe_logit_for_candidates(obs, torch.rand(1, 100, 2) * 2 - 1)
+            >>> bool(((d >= lower) & (d <= upper)).all())
+            True
+        """
         if not self.supports_interval_bounds:
             raise TypeError(
                 "unsafe_logit_lower_bound needs Linear layers and monotone activations "
@@ -496,10 +513,11 @@ class SafetyMarginEstimator(TensorDictModule):
                 lower, upper = centre - radius, centre + radius
             else:
                 lower, upper = layer(lower), layer(upper)
-        if self.residual:  # r * tanh(. / r) is non-decreasing: it maps the bound
-            lower = self._bounded_change(lower)
-            lower = lower + self._current_margins(observation.to(f64)).unsqueeze(-2)
-        return self.reduce_margins(lower)
+        if self.residual:  # r * tanh(. / r) is non-decreasing: it maps the bounds
+            current = self._current_margins(observation.to(f64)).unsqueeze(-2)
+            lower = self._bounded_change(lower) + current
+            upper = self._bounded_change(upper) + current
+        return self.reduce_margins(lower), self.reduce_margins(upper)
 
     def predicted_unsafe(self, logit: torch.Tensor) -> torch.Tensor:
         """``d + calibration_bias > 0``, computed as ``not (d + b <= 0)`` so that a NaN margin
