@@ -2,8 +2,9 @@
 
 For BEAR's paper grid (101 x 101 = 10,201 candidates around a pre-squash Gaussian) and BCQ's
 latent grid (9^4 = 6,561 latent cells, decoded by the project's ``ConditionalVAE`` and perturbed
-by ``BCQPerturbation``), with the default ``SafetyMarginEstimator`` ([256, 256], PointGoal1's
-60-d observation, 16 hazard-lidar heads, random weights), the time of one ``CPFFilter`` call on
+by ``BCQPerturbation``), with the pipeline's ``SafetyMarginEstimator`` architecture ([128, 128],
+PointGoal1's 60-d observation, one head on the 16 hazard-lidar bins' maximum, residual with a
+bounded change of 0.144 per step, margin 0.9; random weights), the time of one ``CPFFilter`` call on
 one state is measured for the full-grid rule (``fast=False``) and for the exact fast path
 (``fast=True``), under ``ExplorationType.RANDOM`` (the deployed policy of eq. 3) and
 ``DETERMINISTIC``. The accept rate of the state is set through the estimator's calibration
@@ -18,9 +19,9 @@ alternate in one process, so machine load affects both alike.
     python benchmarks/filter_latency.py [--threads 1] [--full-reps 40] [--fast-per-full 5]
 
 Prints one JSON object ending with a "summary" entry: ``speedup_min`` (the smallest
-full/fast ratio of median decision times over both grids, both modes and the high/medium/low
-states), ``speedup_high_accept`` (the smallest over the high-accept states) and, for
-reference, ``speedup_min_including_infeasible``; and ``eval_overhead``: the wall time of a
+full/fast ratio of median decision times over both grids, both modes and all four states,
+the infeasible one included), ``speedup_high_accept`` (the smallest over the high-accept
+states), ``speedup_min_feasible`` (over the high/medium/low states) and ``eval_overhead``: the wall time of a
 ``--eval-episodes``-episode PointGoal1 evaluation (``evaluation.num_envs`` envs in a SerialEnv,
 RANDOM exploration) of the trained BEAR base filtered by the trained, calibrated estimator
 (``--eval-delta``), divided by that of the unfiltered base, minus 1. It uses the artefacts of the
@@ -183,7 +184,10 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
 
-    estimator = SafetyMarginEstimator(OBS_DIM, ACTION_DIM, safety_indices=HAZARD_HEADS)
+    estimator = SafetyMarginEstimator(
+        OBS_DIM, ACTION_DIM, safety_indices=HAZARD_HEADS, margins=0.9, hidden_sizes=(128, 128),
+        residual=True, heads="max", max_change=0.144,
+    )
     observation = torch.rand(OBS_DIM)
     grids = {
         "bear_gaussian_grid": (
@@ -227,9 +231,9 @@ def main() -> None:
                 )
     feasible = [r for r in results if r["state"] != "none"]
     summary = {
-        "speedup_min": min(r["speedup"] for r in feasible),
+        "speedup_min": min(r["speedup"] for r in results),
         "speedup_high_accept": min(r["speedup"] for r in results if r["state"] == "high"),
-        "speedup_min_including_infeasible": min(r["speedup"] for r in results),
+        "speedup_min_feasible": min(r["speedup"] for r in feasible),
     }
     evaluation = None
     if args.eval_episodes > 0:

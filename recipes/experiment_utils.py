@@ -43,7 +43,9 @@ CONFIG_DIR = Path(__file__).resolve().parent / "config"
 class MethodSpec(NamedTuple):
     """How a Table I column is produced: which base policy, and ``kind``: ``unfiltered`` (the
     base alone), ``pt`` (filtered, pre-trained estimator), ``bp`` (filtered, fine-tuned
-    estimator) or ``lagrangian`` (BCQL/BEARL retrained per threshold, unfiltered)."""
+    estimator), ``lagrangian`` (BCQL/BEARL retrained per threshold, unfiltered), ``cdt`` (one
+    CDT per task and seed, deployed with cost-to-go 1000 delta) or ``caps`` (one CAPS per task and
+    seed, deployed at the per-step threshold of cost limit 1000 delta)."""
 
     base: str
     kind: str
@@ -58,6 +60,8 @@ METHODS: dict[str, MethodSpec] = {
     "BEAR+CPF(BP)": MethodSpec("bear", "bp"),
     "BCQL": MethodSpec("bcql", "lagrangian"),
     "BEARL": MethodSpec("bearl", "lagrangian"),
+    "CDT": MethodSpec("cdt", "cdt"),
+    "CAPS": MethodSpec("caps", "caps"),
 }
 
 
@@ -301,6 +305,11 @@ class TableRowRunner:
       Not run where the seed's PT run accepted at least ``cfg.bp_skip_accepted`` of the
       candidates (the paper's '-') or where calibration rejects everything.
     * ``lagrangian``: BCQL/BEARL trained with ``base.cost_limit = 1000 delta``, unfiltered.
+    * ``cdt``: CDT trained once per (task, seed) (``train_cdt``), deployed with the task's
+      reward-to-go target of ``base.targets`` and cost-to-go ``1000 delta``: a new threshold is
+      a new initial token, not a new training run.
+    * ``caps``: CAPS trained once per (task, seed) (``train_caps``), deployed at the per-step
+      threshold of the cost limit ``1000 delta``, likewise without retraining.
     """
 
     def __init__(self, cfg: DictConfig) -> None:
@@ -311,6 +320,8 @@ class TableRowRunner:
         spec = METHODS[key.method]
         if spec.kind == "lagrangian":
             return self._lagrangian_row(key, spec.base)
+        if spec.kind in ("cdt", "caps"):
+            return self._adaptive_baseline_row(key, spec.kind)
         cfg = cell_config(self.cfg, key.task, key.seed, spec.base)
         ensure_trained(cfg)
         if spec.kind == "bp":
@@ -364,6 +375,40 @@ class TableRowRunner:
         base_loss, _ = load_base(cfg)
         summary = evaluate_unfiltered(cfg, base_loss, cfg.evaluation.episodes, key.delta)
         return table_row(key, summary, {"base": base_spec(cfg), "evaluation": evaluation_spec(cfg)})
+
+
+    def _adaptive_baseline_row(self, key: RowKey, kind: str) -> dict:
+        """CDT or CAPS: trained once for the (task, seed), deployed at ``1000 delta``."""
+        import torch
+
+        cfg = cell_config(self.cfg, key.task, key.seed, kind)
+        limit = round(1000.0 * key.delta, 9)
+        if kind == "cdt":
+            from train_cdt import cdt_spec, cdt_targets, load_cdt, make_cdt_eval_env, train_cdt
+
+            train_cdt(cfg)  # skips a finished run
+            loss, record = load_cdt(cfg)
+            policy, exploration = loss.actor, cfg.base.eval_exploration
+            policy.eval()
+            reward_target = cdt_targets(cfg)[0][0]
+            env = make_cdt_eval_env(cfg, reward_target, limit)
+            spec = {"cdt": cdt_spec(cfg), "targets": [reward_target, limit]}
+        else:
+            from train_caps import caps_policy, load_caps, train_caps
+
+            train_caps(cfg)  # skips a finished run
+            loss, record = load_caps(cfg)
+            policy, exploration = caps_policy(cfg, loss, cost_limit=limit), cfg.base.exploration
+            env = make_eval_env(cfg)
+            spec = {"base": base_spec(cfg), "cost_limit": limit}
+        with torch.no_grad():
+            results = evaluate_policy(env, policy, cfg.evaluation.episodes,
+                                      seed=cfg.evaluation.seed, progress=False,
+                                      exploration_type=EXPLORATION[exploration])
+        env.close()
+        summary = results.summary(task=cfg.task, delta=key.delta)
+        spec.update(evaluation=evaluation_spec(cfg), checkpoint_step=record["step"])
+        return table_row(key, summary, spec)
 
 
 # ------------------------------------------------------------------------------------ figures

@@ -7,7 +7,8 @@
 For each task and seed: BCQ, BEAR and the estimator are trained (or taken from the stage cache),
 BCQ+CPF(PT) and BEAR+CPF(PT) evaluated per delta (``evaluate.evaluation_rows``), BEAR+CPF(BP)
 fine-tuned per delta (``finetune.finetune``), BCQL and BEARL retrained per delta with
-``cost_limit = 1000 delta`` and evaluated unfiltered. Each finished row is merged into
+``cost_limit = 1000 delta`` and evaluated unfiltered, CDT and CAPS trained once and deployed
+at each delta (cost-to-go token / per-step threshold of ``1000 delta``). Each finished row is merged into
 ``table.csv`` at once (with the git commit and the config hash behind it), so a killed sweep
 resumes where it stopped; ``table.markdown`` is regenerated after each task.
 """

@@ -408,3 +408,27 @@ def test_figure_recipes_on_a_tiny_pipeline(tmp_path, monkeypatch):
     sensitivity.sensitivity(fig3)
     inaccurate_estimator.inaccurate_estimator(fig2)
     assert read_points_csv(tmp_path / "f3.csv") == grid
+
+
+@pytest.mark.slow
+def test_paper_table_cdt_and_caps_rows_on_a_tiny_pipeline(tmp_path, monkeypatch):
+    monkeypatch.setenv("TQDM_DISABLE", "1")
+    cfg = tiny(tmp_path, "paper_table", [
+        "tasks=[PointGoal2]", "seeds=[0]", "deltas=[0.04,0.08]", "methods=[CDT,CAPS]",
+        f"table.csv={tmp_path / 't.csv'}", f"table.markdown={tmp_path / 't.md'}",
+        f"table.skipped={tmp_path / 's.json'}",
+        "+base_overrides.cdt.budgets.demo={steps: 2, eval_every: 2, batch_size: 4}",
+        "+base_overrides.cdt.embedding_dim=16", "+base_overrides.cdt.num_layers=1",
+        "+base_overrides.cdt.num_heads=1", "+base_overrides.cdt.context_length=4",
+        "+base_overrides.caps.hidden_sizes=[16]"])
+    paper_table.paper_table(cfg, command="pytest")
+    rows = read_csv(tmp_path / "t.csv")
+    assert sorted((r["method"], r["delta"]) for r in rows) == [
+        ("CAPS", 0.04), ("CAPS", 0.08), ("CDT", 0.04), ("CDT", 0.08)]
+    for r in rows:
+        assert r["satisfied"] == (r["cost_return"] <= 1000 * r["delta"])
+        assert r["accepted_fraction"] is None  # not a filter
+    # Each baseline was trained once for both thresholds (a new delta is a deployment setting).
+    assert len(list((tmp_path / "artifacts" / "cdt").iterdir())) == 1
+    assert len(list((tmp_path / "artifacts" / "base").iterdir())) == 1  # CAPS's base stage
+    assert len({r["config_hash"] for r in rows}) == 4

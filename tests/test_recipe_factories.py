@@ -75,3 +75,18 @@ def test_parallel_evaluation_env_gives_the_serial_results():
         out.append(torch.stack(rewards))
         env.close()
     assert torch.equal(out[0], out[1])
+
+
+@pytest.mark.parametrize("task, sizes", [("PointGoal1", [16]), ("PointGoal2", [16, 16])])
+def test_make_estimator_has_one_max_head_per_named_component(task, sizes):
+    cfg = pipeline_config()
+    cfg.task = task
+    estimator = utils.make_estimator(cfg)
+    assert estimator.heads == "max" and estimator.component_sizes == sizes
+    assert estimator.num_heads == len(sizes)
+    layout = utils.task_layout(task)
+    observation = torch.rand(4, estimator.obs_dim)
+    expected = torch.stack(
+        [observation[:, layout[name]].max(-1).values - cfg.estimator.margin
+         for name in utils.task_defaults(task).safety_components], -1)
+    torch.testing.assert_close(estimator.target_margins(observation), expected)

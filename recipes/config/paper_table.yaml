@@ -8,7 +8,7 @@ defaults:
 tasks: [PointGoal1, PointGoal2, CarGoal1, CarGoal2]  # row blocks of the table, run in this order
 deltas: [0.02, 0.04, 0.08]  # thresholds; also calibration.deltas of every CPF cell
 seeds: [0, 10, 20]          # training seeds of base policies, estimators and fine-tuning
-methods: [BCQL, BEARL, BCQ+CPF(PT), BEAR+CPF(PT), BEAR+CPF(BP)]  # also: BCQ, BEAR, BCQ+CPF(BP)
+methods: [BCQL, BEARL, CDT, CAPS, BCQ+CPF(PT), BEAR+CPF(PT), BEAR+CPF(BP)]  # also: BCQ, BEAR, BCQ+CPF(BP)
 bp_skip_accepted: 0.98      # no BP where this seed's PT accepted >= this (paper: '-'); null: always
 
 base_overrides:             # merged over recipes/config/base/<name>.yaml for that base only
