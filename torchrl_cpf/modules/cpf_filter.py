@@ -155,6 +155,16 @@ class _Decisions:
     num_evaluated: torch.Tensor  # long [N]
     least_unsafe_action: torch.Tensor | None = None  # [N, A] when the filter writes it
 
+    def mark_infeasible(self, rows: torch.Tensor) -> None:
+        """``rows`` (indices or a mask) have no predicted-safe candidate: the whole grid is
+        decided, its statistics are exactly zero."""
+        self.infeasible[rows] = True
+        self.index[rows] = -1
+        self.accept_rate[rows] = 0.0
+        self.safe_mass[rows] = 0.0
+        self.accepted_mass_fraction[rows] = 0.0
+        self.grid_evaluated[rows] = True
+
     def rows(self, index: torch.Tensor) -> "_Decisions":
         """A copy of the rows ``index``."""
         return _Decisions(**{
@@ -373,12 +383,7 @@ class CPFFilter(TensorDictModuleBase):
         proven = bound + bias > _BOUND_TOLERANCE
         out.num_evaluated += 1
         if bool(proven.any()):
-            out.infeasible[proven] = True
-            out.index[proven] = -1
-            out.accept_rate[proven] = 0.0
-            out.safe_mass[proven] = 0.0
-            out.accepted_mass_fraction[proven] = 0.0
-            out.grid_evaluated[proven] = True
+            out.mark_infeasible(proven)
         return proven
 
     def _rows_per_pass(self, candidates_per_row: int) -> int:
@@ -555,12 +560,7 @@ class CPFFilter(TensorDictModuleBase):
             begin, size = stop, 4 * size
         exhausted = rows[remaining[~found]]
         if exhausted.numel():  # every candidate evaluated, none safe
-            out.infeasible[exhausted] = True
-            out.index[exhausted] = -1
-            out.accept_rate[exhausted] = 0.0
-            out.safe_mass[exhausted] = 0.0
-            out.accepted_mass_fraction[exhausted] = 0.0
-            out.grid_evaluated[exhausted] = True
+            out.mark_infeasible(exhausted)
             if out.least_unsafe_action is not None:
                 self._least_unsafe_rows(flat, exhausted, out)
 
