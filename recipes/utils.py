@@ -299,8 +299,23 @@ def deltas(cfg: DictConfig) -> list[float]:
 
 def calibration_spec(cfg: DictConfig) -> dict:
     epsilon, numerator = calibration_parameters(cfg)
-    return {"estimator": estimator_spec(cfg), "epsilon": epsilon, "w_bar_numerator": numerator,
+    spec = {"estimator": estimator_spec(cfg), "epsilon": epsilon, "w_bar_numerator": numerator,
             "xi": cfg.calibration.xi}
+    if (min_bias := calibration_min_bias(cfg)) is not None:
+        spec["min_bias"] = min_bias
+    return spec
+
+
+def calibration_min_bias(cfg: DictConfig) -> float | None:
+    """``margin - calibration.reject_above``: the smallest bias allowed, so that no action whose
+    predicted closest reading exceeds ``reject_above`` is ever accepted (None: no cap)."""
+    cap = cfg.calibration.get("reject_above")
+    if cap is None:
+        return None
+    from torchrl_cpf.modules.safety_margin_estimator import HAZARD_ENTRY_CLOSENESS
+
+    margin = HAZARD_ENTRY_CLOSENESS if cfg.estimator.margin is None else cfg.estimator.margin
+    return float(margin) - float(cap)
 
 
 def calibrated_biases(cfg: DictConfig, estimator) -> dict[float, dict]:  # noqa: ANN001
@@ -315,7 +330,7 @@ def calibrated_biases(cfg: DictConfig, estimator) -> dict[float, dict]:  # noqa:
         buffer = read_dsrl_hdf5(ensure_dataset(cfg), task=cfg.task)
         calibrator = make_calibrator(cfg, estimator, buffer)
         for delta in missing:
-            cert = calibrator.calibrate(delta)
+            cert = calibrator.calibrate(delta, min_bias=calibration_min_bias(cfg))
             known[delta] = {k: (v.tolist() if isinstance(v, torch.Tensor) else v)
                             for k, v in asdict(cert).items()}
         tmp = cache.with_suffix(".tmp")

@@ -387,3 +387,38 @@ def test_bad_bias_for_certify():
     table = ConservativeCounts(GOOD_D, GOOD_C)
     with pytest.raises(ValueError, match="bias must not be NaN"):
         table.certify(float("nan"))
+
+
+def test_min_bias_gives_the_best_feasible_bias_above_it():
+    rng = np.random.default_rng(77)
+    n_bound = 0
+    for _ in range(200):
+        d, unsafe, delta, eps, w_bar, xi, prior = random_case(rng)
+        resolved = empirical_prior(unsafe) if prior is None else (1 - prior, prior)
+        free = calibrate_bias(torch.tensor(d), torch.tensor(unsafe.astype(np.float32)),
+                              delta=delta, epsilon=eps, w_bar=w_bar, xi=xi, prior=prior)
+        if free.reject_all:
+            continue
+        min_bias = float(free.bias + rng.uniform(-0.5, 1.5))
+        table = ConservativeCounts(torch.tensor(d), torch.tensor(unsafe.astype(np.float32)), xi=xi)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RejectAllWarning)
+            cert = table.calibrate(delta=delta, epsilon=eps, w_bar=w_bar, prior=prior,
+                                   min_bias=min_bias)
+        assert cert.feasible and cert.bound <= delta and cert.bias >= min_bias
+        if free.interval[0] >= min_bias:  # the constraint does not bind: the same answer
+            assert cert.bias == free.bias
+        n_bound += free.bias < min_bias
+        # Brute force: the most accepting feasible interval lying wholly above min_bias (an
+        # interval that holds min_bias is skipped: conservative), or reject-all.
+        intervals = brute_force_intervals(d, unsafe, delta, eps, w_bar, xi, resolved)
+        allowed = [iv for iv in intervals if iv["float32_inside"] and iv["feasible"]
+                   and (iv["low"] >= min_bias or math.isinf(iv["high"]))]
+        assert cert.n_accept == max(iv["counts"]["acc"] for iv in allowed)
+    assert n_bound > 50
+
+
+def test_error_min_bias_not_a_number():
+    table = ConservativeCounts(torch.tensor([0.0, 1.0]), torch.tensor([0.0, 1.0]), xi=0.0)
+    with pytest.raises(ValueError, match="min_bias"):
+        table.calibrate(delta=0.5, min_bias=float("nan"))

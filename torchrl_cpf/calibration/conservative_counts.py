@@ -376,11 +376,17 @@ class ConservativeCounts:
         epsilon: float = 0.0,
         w_bar: float = 5.0,
         prior: float | Sequence[float] | torch.Tensor | None = None,
+        min_bias: float | None = None,
     ) -> CalibrationCertificate:
         """Certificate of the maximum-acceptance feasible bias (see the class docstring).
 
         ``delta`` must satisfy ``epsilon < delta < 1``; ``w_bar`` is ``W_bar`` itself (> 0);
         ``prior`` is ``None`` (empirical), ``prior(c=1)`` or ``(prior(c=0), prior(c=1))``.
+        ``min_bias``: only biases ``>= min_bias`` are considered (a deployment rule such as
+        "never accept a margin above ``-min_bias``"); the result is the maximum-acceptance
+        feasible bias among the intervals of constant counts that lie wholly above it (the one
+        holding ``min_bias`` is skipped, a conservative choice), with its own certificate
+        (``None``: no constraint).
         Warns with :class:`RejectAllWarning` when only ``bias = inf`` is feasible.
 
         Examples:
@@ -400,6 +406,12 @@ class ConservativeCounts:
         # exactly feasible interval passes this loose test, so verifying the candidates in order
         # finds the first exactly feasible one.
         start = int(torch.searchsorted(prefix_min_neg, query, side="left"))
+        if min_bias is not None:
+            min_bias = check_real_number("min_bias", min_bias)
+            # interval j holds the biases in (p_{j-1}, p_j]: allowed once p_{j-1} >= min_bias
+            first = int(torch.searchsorted(
+                self._breakpoints, torch.tensor([min_bias], dtype=torch.float64), side="left"))
+            start = max(start, min(first + 1, self._num_intervals - 1))
         chosen = None
         width = 1  # the first candidate almost always verifies; otherwise scan growing chunks
         while chosen is None:

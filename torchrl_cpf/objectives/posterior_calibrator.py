@@ -350,16 +350,17 @@ class PosteriorCalibrator(LossModule):
         return resolve_prior(self.prior_given, n_safe, n_unsafe)
 
     # ------------------------------------------------------------------ calibration
-    def calibrate(self, delta: float) -> CalibrationCertificate:
+    def calibrate(self, delta: float, min_bias: float | None = None) -> CalibrationCertificate:
         """Exact maximum-acceptance feasible bias for ``delta`` (``epsilon < delta < 1``),
         written into ``estimator.calibration_bias``; no network call once margins are cached
-        (see the class example).
+        (see the class example). ``min_bias``: consider only biases above it
+        (:meth:`ConservativeCounts.calibrate`).
         """
         delta = check_delta_epsilon(delta, self.epsilon)[0]
         if self._counts is None:
             self.refresh_margins()
         cert = self._counts.calibrate(delta, epsilon=self.epsilon, w_bar=self.w_bar,
-                                      prior=self.prior)
+                                      prior=self.prior, min_bias=min_bias)
         with torch.no_grad():
             self.estimator_network.calibration_bias.fill_(cert.bias)
         self.delta = delta
