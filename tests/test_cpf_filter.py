@@ -205,8 +205,8 @@ def test_all_safe_bias_gives_the_base_distribution():
     counts = np.bincount(td["cpf", "candidate_index"][:, 0].numpy(), minlength=mass.size)
     assert chi_square_pvalue(counts, mass) > 1e-3
     first_round = policy.draws_per_round[0]
-    # One whole-grid bound (infeasibility_precheck), then the first round always accepts.
-    assert (td["cpf", "num_evaluated"] == first_round + 1).all()
+    # The first round always accepts (the whole-grid bound is only for the rejected rows).
+    assert (td["cpf", "num_evaluated"] == first_round).all()
 
 
 def test_bias_shifts_the_safe_set():

@@ -167,8 +167,10 @@ def test_whole_grid_precheck_gives_the_full_grid_decisions(mode):
     infeasible = full["cpf", "infeasible"].squeeze(-1)
     assert infeasible.any() and (~infeasible).any()
     assert torch.equal(checked["cpf", "infeasible"], full["cpf", "infeasible"])
-    # Proved rows cost one bound, and their statistics are the full grid's (zero).
-    proved = checked["cpf", "num_evaluated"].squeeze(-1) == 1
+    # Proved rows cost the first round (16 draws) or chunk (64) and one bound; their statistics
+    # are the full grid's (zero).
+    first = 16 if mode == ExplorationType.RANDOM else 64
+    proved = checked["cpf", "num_evaluated"].squeeze(-1) == first + 1
     assert proved.any() and bool(infeasible[proved].all())
     for key in ["accept_rate", "safe_mass", "accepted_mass_fraction"]:
         assert (checked["cpf", key][proved] == 0).all()
@@ -180,7 +182,7 @@ def test_whole_grid_precheck_gives_the_full_grid_decisions(mode):
         assert torch.equal(checked["cpf", "candidate_index"], full["cpf", "candidate_index"])
     # Feasible rows see the same random stream as without the check only when nothing was
     # proved before them; the distribution is tested by the chi-square tests of the fast path.
-    assert (plain["cpf", "num_evaluated"][proved.unsqueeze(-1)] > 1).all()
+    assert (plain["cpf", "num_evaluated"][proved.unsqueeze(-1)] > first + 1).all()
 
 
 def test_latent_grid_box_is_the_perturbation_action_range():

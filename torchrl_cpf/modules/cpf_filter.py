@@ -77,12 +77,14 @@ evaluation; every other candidate is evaluated. The safe set is the full grid's,
 statement above holds unchanged; infeasible states, which need the whole grid to be proved
 infeasible, get much cheaper.
 
-*Whole-grid bound first (exact).* Before any draw, the fast path bounds ``d`` from below over a
+*Whole-grid bound (exact).* For the rows that the first round of draws (RANDOM) or the first
+highest-mass chunk (DETERMINISTIC) leaves undecided, the fast path bounds ``d`` from below over a
 box that holds every candidate's action
 (:meth:`~torchrl_cpf.modules.product_candidate_grid.ProductCandidateGrid.grid_action_box`: the
 grid's own box for BEAR, the action range ``[-1, 1]^A`` for BCQ). A row whose bound exceeds
 ``-b`` has no predicted-safe candidate, so it is infeasible exactly as the full grid would find,
-at the cost of one bound instead of ``K + n`` evaluations (``infeasibility_precheck``).
+at the cost of one bound instead of the remaining rounds and the full grid
+(``infeasibility_precheck``). Rows decided by the first round never pay for it.
 The statistics are exact where ``grid_evaluated`` is set. Elsewhere (fast path) ``accept_rate`` is
 NaN (it cannot be estimated from mass-weighted draws without huge variance), and under RANDOM
 ``accepted_mass_fraction`` is the fraction of safe draws among the evaluated draws (a consistent
@@ -116,7 +118,7 @@ Examples:
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDictBase
@@ -165,20 +167,6 @@ class _Decisions:
         self.accepted_mass_fraction[rows] = 0.0
         self.grid_evaluated[rows] = True
 
-    def rows(self, index: torch.Tensor) -> "_Decisions":
-        """A copy of the rows ``index``."""
-        return _Decisions(**{
-            f.name: None if getattr(self, f.name) is None else getattr(self, f.name)[index]
-            for f in fields(self)
-        })
-
-    def put(self, index: torch.Tensor, part: "_Decisions") -> None:
-        """Write ``part`` (decisions of the rows ``index``) back in place."""
-        for f in fields(self):
-            value = getattr(self, f.name)
-            if value is not None:
-                value[index] = getattr(part, f.name)
-
 
 def _check_int_sequence(name: str, values: Sequence[int], allow_empty: bool) -> tuple[int, ...]:
     values = tuple(values)
@@ -215,8 +203,9 @@ class CPFFilter(TensorDictModuleBase):
             used where the grid has ``axis_actions`` and the estimator
             ``supports_interval_bounds`` (default ``True``; not with ``least_unsafe_fallback``).
         interval_leaf_size: candidates per branch-and-bound leaf evaluated exactly (default 16).
-        infeasibility_precheck: on the fast path, first prove rows infeasible with one interval
-            bound over the whole grid's action box (default ``True``; used where the grid gives
+        infeasibility_precheck: on the fast path, prove the rows left after the first round or
+            chunk infeasible with one interval bound over the whole grid's action box (default
+            ``True``; used where the grid gives
             a box and the estimator ``supports_interval_bounds``; not with
             ``least_unsafe_fallback``, which needs the whole grid's logits).
         least_unsafe_fallback: also write ``("cpf", "least_unsafe_action")`` ``[*B, A]``: in
@@ -362,28 +351,32 @@ class CPFFilter(TensorDictModuleBase):
             and self.candidates.supports_action_bounds
         )
 
-    def _proven_infeasible(self, flat: TensorDictBase, out: _Decisions) -> torch.Tensor | None:
-        """Rows whose whole grid is provably predicted unsafe (one interval bound each), marked
-        infeasible in ``out``; ``None`` where the check does not apply."""
+    def _prove_infeasible(
+        self, flat: TensorDictBase, rows: torch.Tensor, out: _Decisions
+    ) -> torch.Tensor:
+        """Bool mask over ``rows``: the rows whose whole grid is provably predicted unsafe (one
+        interval bound each), marked infeasible in ``out``; all False where the check does not
+        apply."""
+        proven = torch.zeros(rows.numel(), dtype=torch.bool, device=rows.device)
         if not (
-            self.infeasibility_precheck
+            rows.numel()
+            and self.infeasibility_precheck
             and not self.least_unsafe_fallback
             and bool(getattr(self.estimator, "supports_interval_bounds", False))
         ):
-            return None
-        box = self.candidates.grid_action_box(flat, out.action.shape[-1])
+            return proven
+        sub = flat if rows.numel() == flat.batch_size[0] else flat[rows]
+        box = self.candidates.grid_action_box(sub, out.action.shape[-1])
         if box is None:
-            return None
-        observation = flat.get(self.observation_key)
+            return proven
         low, high = box
         bound = self.estimator.unsafe_logit_lower_bound(
-            observation, low.unsqueeze(-2), high.unsqueeze(-2)
+            sub.get(self.observation_key), low.unsqueeze(-2), high.unsqueeze(-2)
         ).squeeze(-1)
-        bias = self.estimator.calibration_bias.to(bound.dtype)
-        proven = bound + bias > _BOUND_TOLERANCE
-        out.num_evaluated += 1
+        proven = bound + self.estimator.calibration_bias.to(bound.dtype) > _BOUND_TOLERANCE
+        out.num_evaluated[rows] += 1
         if bool(proven.any()):
-            out.mark_infeasible(proven)
+            out.mark_infeasible(rows[proven])
         return proven
 
     def _rows_per_pass(self, candidates_per_row: int) -> int:
@@ -466,7 +459,7 @@ class CPFFilter(TensorDictModuleBase):
         safe_draws = torch.zeros(num_rows, dtype=torch.float64, device=device)
         total_draws = torch.zeros(num_rows, dtype=torch.float64, device=device)
         decided = torch.zeros(num_rows, dtype=torch.bool, device=device)
-        for k in self.draws_per_round:
+        for round_index, k in enumerate(self.draws_per_round):
             if remaining.numel() == 0:
                 break
             whole = remaining.numel() == num_rows  # first round: no indexing needed
@@ -487,6 +480,8 @@ class CPFFilter(TensorDictModuleBase):
                 out.action[rows_hit] = actions[hit][arange, first[hit]].to(out.action.dtype)
                 decided[rows_hit] = True
             remaining = remaining[~hit]
+            if round_index == 0:  # prove the rows the first round rejected infeasible, if possible
+                remaining = remaining[~self._prove_infeasible(flat, remaining, out)]
         fraction = safe_draws / total_draws.clamp_min(1.0)
         inside = 1.0 - self.candidates.grid_outside_mass(flat, axis_log_mass).squeeze(-1)
         out.accepted_mass_fraction[decided] = fraction[decided]
@@ -534,6 +529,7 @@ class CPFFilter(TensorDictModuleBase):
         out.index[rows[local]] = chosen[local]
         out.action[rows[local]] = actions[local, position[local]].to(out.action.dtype)
         remaining = (~done).nonzero().squeeze(-1)  # local row positions
+        remaining = remaining[~self._prove_infeasible(flat, rows[remaining], out)]
         if remaining.numel() == 0:
             return
         # Stable descending order: mass descending, then index ascending.
@@ -610,14 +606,7 @@ class CPFFilter(TensorDictModuleBase):
                 rows = torch.arange(num_rows, device=device)
                 self._full_grid(flat, rows, random, out, axis_log_mass)
             else:
-                proven = self._proven_infeasible(flat, out)
-                if proven is None or not bool(proven.any()):
-                    self._fast(flat, out, axis_log_mass, random)
-                elif not bool(proven.all()):
-                    rest = (~proven).nonzero().squeeze(-1)
-                    part = out.rows(rest)
-                    self._fast(flat[rest], part, axis_log_mass[rest], random)
-                    out.put(rest, part)
+                self._fast(flat, out, axis_log_mass, random)
         action = self._infeasible_action(flat, out, axis_log_mass)
         alpha = self.candidates.grid_outside_mass(flat, axis_log_mass)
 

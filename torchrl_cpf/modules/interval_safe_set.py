@@ -74,6 +74,45 @@ def _block_mask(lo: torch.Tensor, hi: torch.Tensor, points: int) -> torch.Tensor
     return mask
 
 
+def _evaluate_blocks(
+    estimator: torch.nn.Module,
+    observation: torch.Tensor,
+    row: torch.Tensor,
+    lo: torch.Tensor,
+    hi: torch.Tensor,
+    leaf_actions: "LeafActions",
+    powers: torch.Tensor,
+    safe: torch.Tensor,
+    evaluated: torch.Tensor,
+    max_pairs_per_pass: int,
+) -> None:
+    """Evaluate every candidate of the blocks exactly; write ``safe`` and count them."""
+    device = observation.device
+    # Every block as a padded list of its candidates (per-axis offsets).
+    extent = (hi - lo).amax(0)  # [D] the largest block extent per axis
+    grids = torch.meshgrid(*[torch.arange(int(e), device=device) for e in extent], indexing="ij")
+    offsets = torch.stack([g.reshape(-1) for g in grids], -1)  # [M, D]
+    index = lo.unsqueeze(1) + offsets.unsqueeze(0)  # [L, M, D]
+    valid = (index < hi.unsqueeze(1)).all(-1)  # [L, M]
+    index = torch.minimum(index, (hi - 1).unsqueeze(1))  # padded entries repeat a valid one
+    per_pass = max(1, max_pairs_per_pass // offsets.shape[0])
+    block_safe = torch.cat(
+        [
+            ~estimator.predicted_unsafe_for_candidates(
+                observation[row[start : start + per_pass]],
+                leaf_actions(row[start : start + per_pass], index[start : start + per_pass]).to(
+                    observation.dtype
+                ),
+            )
+            for start in range(0, row.numel(), per_pass)
+        ]
+    )
+    flat = (index * powers).sum(-1)  # [L, M]
+    block_safe &= valid
+    safe[row.unsqueeze(1).expand_as(flat)[valid], flat[valid]] = block_safe[valid]
+    evaluated.index_add_(0, row, valid.sum(-1))
+
+
 def axis_block_bounds(axis_actions: torch.Tensor) -> tuple[BlockBounds, LeafActions]:
     """``block_bounds`` for a grid whose action ``k`` is the non-decreasing ``axis_actions[:, k]``
     (``[R, D, P]``): the actions at each block's first and last points."""
@@ -107,6 +146,7 @@ def interval_safe_mask(
     leaf_size: int = 16,
     tolerance: float = 1e-4,
     max_pairs_per_pass: int = 65_536,
+    min_decided_fraction: float = 0.25,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Predicted-safe mask of every candidate of a product grid (module docstring).
 
@@ -127,6 +167,10 @@ def interval_safe_mask(
         leaf_size: blocks of at most this many candidates are evaluated exactly.
         tolerance: a block is dropped only if its bound exceeds ``-bias`` by this much.
         max_pairs_per_pass: memory bound of one estimator pass over leaf candidates.
+        min_decided_fraction: below the first level, when fewer than this fraction of a
+            level's blocks are dropped or accepted, the remaining blocks are evaluated whole
+            instead of split further (the same mask; it only bounds the cost where the interval
+            bounds are loose: at most one level of bounds more than the plain grid).
 
     Returns:
         ``(safe, num_evaluated)``: bool ``[R, P^D]`` (``d + b <= 0`` exactly where the full grid
@@ -161,8 +205,9 @@ def interval_safe_mask(
     row = torch.arange(rows, device=device)
     lo = torch.zeros(rows, num_axes, dtype=torch.long, device=device)
     hi = torch.full((rows, num_axes), points, dtype=torch.long, device=device)
-    leaves_row, leaves_lo, leaves_hi = [], [], []
+    leaves: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = []
     safe_blocks = torch.zeros(rows, n, dtype=torch.int32, device=device)
+    depth = 0
     while row.numel():
         low, high = block_bounds(row, lo, hi)
         lower, upper = estimator.unsafe_logit_bounds(
@@ -176,44 +221,27 @@ def interval_safe_mask(
             safe_blocks.index_add_(0, row[all_safe], mask.to(torch.int32))
         # NaN bounds: kept and split (never dropped, never accepted on a NaN)
         keep = ~(lower + bias > tolerance) & ~all_safe
+        decided = 1.0 - float(keep.sum()) / keep.numel()
         row, lo, hi = row[keep], lo[keep], hi[keep]
+        if depth > 0 and decided < min_decided_fraction:
+            # The bounds no longer decide blocks (too loose here): splitting further would cost
+            # more bounds than it saves evaluations, so evaluate the remaining blocks whole.
+            leaves.append((row, lo, hi))
+            break
         size = (hi - lo).prod(-1)
         leaf = size <= leaf_size
-        leaves_row.append(row[leaf])
-        leaves_lo.append(lo[leaf])
-        leaves_hi.append(hi[leaf])
+        leaves.append((row[leaf], lo[leaf], hi[leaf]))
         row, lo, hi = row[~leaf], lo[~leaf], hi[~leaf]
         if row.numel():
             lo, hi = _split(lo, hi)
             row = row.repeat_interleave(2**num_axes)
             nonempty = (hi > lo).all(-1)
             row, lo, hi = row[nonempty], lo[nonempty], hi[nonempty]
+        depth += 1
 
     safe |= safe_blocks > 0
-    row, lo, hi = torch.cat(leaves_row), torch.cat(leaves_lo), torch.cat(leaves_hi)
-    if row.numel() == 0:
-        return safe, evaluated
-    # Every leaf as a padded list of at most `leaf_size` candidates (per-axis offsets).
-    extent = (hi - lo).amax(0)  # [D] the largest leaf extent per axis
-    grids = torch.meshgrid(*[torch.arange(int(e), device=device) for e in extent], indexing="ij")
-    offsets = torch.stack([g.reshape(-1) for g in grids], -1)  # [M, D]
-    index = lo.unsqueeze(1) + offsets.unsqueeze(0)  # [L, M, D]
-    valid = (index < hi.unsqueeze(1)).all(-1)  # [L, M]
-    index = torch.minimum(index, (hi - 1).unsqueeze(1))  # padded entries repeat a valid one
-    per_pass = max(1, max_pairs_per_pass // offsets.shape[0])
-    leaf_safe = torch.cat(
-        [
-            ~estimator.predicted_unsafe_for_candidates(
-                observation[row[start : start + per_pass]],
-                leaf_actions(row[start : start + per_pass], index[start : start + per_pass]).to(
-                    observation.dtype
-                ),
-            )
-            for start in range(0, row.numel(), per_pass)
-        ]
-    )
-    flat = (index * powers).sum(-1)  # [L, M]
-    leaf_safe &= valid
-    safe[row.unsqueeze(1).expand_as(flat)[valid], flat[valid]] = leaf_safe[valid]
-    evaluated.index_add_(0, row, valid.sum(-1))
+    for row, lo, hi in leaves:
+        if row.numel():
+            _evaluate_blocks(estimator, observation, row, lo, hi, leaf_actions, powers, safe,
+                             evaluated, max_pairs_per_pass)
     return safe, evaluated
