@@ -39,7 +39,7 @@ calibration:
   epsilon: null           # default-action risk; null = task default (0.018 Point, 0 Car)
   w_bar_numerator: null   # W_bar = numerator / P_Doff[c=1]; null = task default (0.10 / 0.15)
   xi: 0.02                # radius of the conservative ball in logit space (d is in lidar units)
-  reject_above: 0.9333    # never accept a predicted closest reading above this (hazard entry (3 - 0.2) / 3): bias >= margin - reject_above; null = no cap
+  reject_above: 0.92      # never accept a predicted closest reading above this: hazard entry 0.9333 less one step (0.0096) and the estimator RMSE (0.006); bias >= margin - reject_above; null = no cap
   chunk_size: 65536       # transitions per chunk when computing margins over the dataset
 
 filter:
