@@ -245,7 +245,7 @@ def main() -> None:
         "config": {
             "obs_dim": OBS_DIM,
             "action_dim": ACTION_DIM,
-            "estimator_hidden": [256, 256],
+            "estimator_hidden": [128, 128],
             "num_heads": len(HAZARD_HEADS),
             "batch": "one state per call (unbatched)",
             "threads": args.threads,
