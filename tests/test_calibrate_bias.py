@@ -422,3 +422,15 @@ def test_error_min_bias_not_a_number():
     table = ConservativeCounts(torch.tensor([0.0, 1.0]), torch.tensor([0.0, 1.0]), xi=0.0)
     with pytest.raises(ValueError, match="min_bias"):
         table.calibrate(delta=0.5, min_bias=float("nan"))
+
+
+def test_reject_all_forced_by_min_bias_names_the_floor():
+    # margins [-3, -2, -1, 0.5, 1] with the last two unsafe: a finite bias is feasible (bound
+    # 0.2 at delta 0.3), but none above min_bias = 5; the warning must blame the floor, not say
+    # that no finite bias reaches delta.
+    table = ConservativeCounts(torch.tensor([-3.0, -2.0, -1.0, 0.5, 1.0]),
+                               torch.tensor([0.0, 0.0, 0.0, 1.0, 1.0]), xi=0.0)
+    assert table.calibrate(delta=0.3, w_bar=1.0).feasible
+    with pytest.warns(RejectAllWarning, match="the floor min_bias forces reject-all"):
+        cert = table.calibrate(delta=0.3, w_bar=1.0, min_bias=5.0)
+    assert cert.reject_all

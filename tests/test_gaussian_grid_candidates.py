@@ -196,3 +196,23 @@ def test_error_zero_mass_grid():
 def test_constructor_errors(kwargs, match):
     with pytest.raises(ValueError, match=match):
         GaussianGridCandidates(**kwargs)
+
+
+def test_grid_action_box_is_on_the_data_device_for_a_tensordict_without_device():
+    # TensorDict(...) without device= has device None; the box's block indices must follow the
+    # data (a CUDA state must not get CPU indices). The meta device stands in for an accelerator.
+    seen = []
+
+    class Recording(GaussianGridCandidates):
+        def block_action_bounds(self, tensordict, lo, hi):
+            seen.append((lo.device.type, hi.device.type))
+            return super().block_action_bounds(tensordict, lo, hi)
+
+    td = TensorDict(
+        {"loc": torch.zeros(3, 2, device="meta"), "scale": torch.ones(3, 2, device="meta")}, [3]
+    )
+    assert td.device is None
+    low, high = Recording(2).to("meta").grid_action_box(td, 2)
+    assert seen == [("meta", "meta")]
+    assert low.device.type == "meta" and high.device.type == "meta"
+    assert low.shape == high.shape == (3, 2)

@@ -32,11 +32,12 @@ def test_lower_bound_is_below_every_action_in_the_box(kwargs):
     u = torch.rand(5, 7, 400, 2)
     actions = low.unsqueeze(2) + u * (high - low).unsqueeze(2)
     d = est.unsafe_logit_for_candidates(obs, actions.reshape(5, 7 * 400, 2)).reshape(5, 7, 400)
-    assert (d.double() >= bound.unsqueeze(-1) - 1e-6).all()
-    # tight for a point box: the bound equals d there
+    assert (d.double() >= bound.unsqueeze(-1)).all()  # the float32 d itself, no slack
+    # tight for a point box: the bound is d less the float32 rounding allowance
     point = est.unsafe_logit_lower_bound(obs, low, low)
-    torch.testing.assert_close(point, est.unsafe_logit_for_candidates(obs, low).double(),
-                               rtol=1e-5, atol=1e-5)
+    d_point = est.unsafe_logit_for_candidates(obs, low).double()
+    assert (point <= d_point).all()
+    torch.testing.assert_close(point, d_point, rtol=0, atol=1e-4)
 
 
 @pytest.mark.parametrize("seed", range(4))
@@ -245,3 +246,28 @@ def test_provably_safe_blocks_are_accepted_without_evaluation():
     est.set_calibration_bias(float(-d.max()) - 0.2)  # all safe by a margin
     safe, evaluated = interval_safe_mask(est, obs, axis, leaf_size=16)
     assert bool(safe.all()) and bool((evaluated == 1).all())
+
+
+def test_bounds_hold_the_float32_network_where_its_rounding_exceeds_the_old_tolerance():
+    # W_s s cancels catastrophically at |s| = 1e5: the float32 d differs from the exact d by
+    # ~4e-4, more than any fixed tolerance of 1e-4 would cover (a review's counterexample).
+    est = SafetyMarginEstimator(2, 1, [0], margins=0.0, hidden_sizes=[1], validate_inputs=False)
+    with torch.no_grad():
+        est.module.first_layer.weights[0].copy_(torch.tensor([[1 + 2.0**-22, -1.0]]))
+        est.module.first_layer.weights[1].fill_(1e-3)
+        est.module.first_layer.bias.zero_()
+        est.module.trunk[-1].weight.fill_(1.0)
+        est.module.trunk[-1].bias.zero_()
+    obs = torch.tensor([[1e5, 1e5]])
+    point = torch.zeros(1, 1, 1)
+    d32 = float(est.unsafe_logit_for_candidates(obs, point))
+    lower, upper = est.unsafe_logit_bounds(obs, point.double(), point.double())
+    exact = 1e5 * 2.0**-22  # the real-number d at a = 0
+    assert abs(d32 - exact) > 1e-4  # the rounding really is that large here
+    assert float(lower) <= d32 <= float(upper)
+    # a bias between the float32 d and the exact d: the mask must still be the full grid's
+    est.set_calibration_bias(-(d32 + exact) / 2)
+    axis = torch.linspace(-1e-3, 1e-3, 3).reshape(1, 1, 3)
+    safe, _ = interval_safe_mask(est, obs, axis, leaf_size=1)
+    full = ~est.predicted_unsafe_for_candidates(obs, axis.reshape(1, 3, 1))
+    assert torch.equal(safe, full)

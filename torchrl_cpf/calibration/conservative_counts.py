@@ -428,13 +428,25 @@ class ConservativeCounts:
         if int(self._n_accept[chosen]) == 0:
             index = self._num_intervals - 1
             best_finite = self._best_finite_bound(prefix_min_neg, epsilon, w_bar)
+            if min_bias is not None and best_finite <= delta:
+                cause = (
+                    f"no finite bias >= min_bias={min_bias:.6g} does, although smaller finite "
+                    f"biases reach a bound of {best_finite:.6g} <= delta: the floor min_bias "
+                    f"forces reject-all. Lower min_bias (raise reject_above), raise delta, or "
+                    f"improve the estimator."
+                )
+            else:
+                floor = "" if min_bias is None else f" (any bias, min_bias={min_bias:.6g} aside)"
+                cause = (
+                    f"the smallest bound a finite bias reaches{floor} is {best_finite:.6g} > "
+                    f"delta. Raise delta, lower xi or W_bar, or improve the estimator."
+                )
             warnings.warn(
                 f"calibration: no finite bias satisfies the sufficient condition (8) for "
                 f"delta={delta}, epsilon={epsilon}, W_bar={w_bar:.6g}, xi={self.xi} on "
-                f"{self.n_total} samples ({self.n_unsafe} unsafe); the smallest bound a finite "
-                f"bias reaches is {best_finite:.6g} > delta. Returning bias=+inf: EVERY action "
-                f"is predicted unsafe and the filter will ALWAYS use the default action. Raise "
-                f"delta, lower xi or W_bar, or improve the estimator.",
+                f"{self.n_total} samples ({self.n_unsafe} unsafe); {cause} Returning "
+                f"bias=+inf: EVERY action is predicted unsafe and the filter will ALWAYS use the "
+                f"default action.",
                 RejectAllWarning,
                 stacklevel=2,
             )

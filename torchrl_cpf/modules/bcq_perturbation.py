@@ -97,23 +97,31 @@ class BCQPerturbation(nn.Module):
             >>> obs, lo = torch.randn(1, 1, 3), torch.full((1, 1, 2), -0.3)
             >>> low, high = xi.bounds(obs, lo, lo + 0.2)
             >>> a = xi(obs, lo + 0.2 * torch.rand(1, 500, 2)).double()
-            >>> bool(((a >= low - 1e-6) & (a <= high + 1e-6)).all())
+            >>> bool(((a >= low) & (a <= high)).all())
             True
         """
-        from torchrl_cpf.modules.interval_bounds import linear_bounds, split_linear_bounds
+        from torchrl_cpf.modules.interval_bounds import (elementwise_error, linear_bounds,
+                                                         monotone_bounds, split_linear_bounds)
 
+        # float32 rounding included (interval_bounds): ReLU is exact, tanh is widened
+        dtype = self.output_layer.weight.dtype
+        act_dtype = None if self.activation == "relu" else dtype
         act = torch.relu if self.activation == "relu" else torch.tanh
         low, high = split_linear_bounds(self.input_layer, observation, action_low, action_high)
-        low, high = act(low), act(high)
+        low, high = monotone_bounds(act, low, high, act_dtype)
         for layer in self.hidden_layers:
             low, high = linear_bounds(low, high, layer.weight, layer.bias)
-            low, high = act(low), act(high)
+            low, high = monotone_bounds(act, low, high, act_dtype)
         low, high = linear_bounds(low, high, self.output_layer.weight, self.output_layer.bias)
+        low, high = monotone_bounds(torch.tanh, low, high, dtype)
         scale = self.phi * self.max_action
-        lower = action_low.to(low.dtype) + scale * low.tanh()
-        upper = action_high.to(high.dtype) + scale * high.tanh()
-        return (lower.clamp(-self.max_action, self.max_action),
-                upper.clamp(-self.max_action, self.max_action))
+        lower = action_low.to(low.dtype) + scale * low
+        upper = action_high.to(high.dtype) + scale * high
+        # the product by scale and the sum, each rounded once in float32 (clamp is exact)
+        error = elementwise_error(lower, upper, dtype, ulps=1) + elementwise_error(
+            scale * low, scale * high, dtype, ulps=1)
+        return ((lower - error).clamp(-self.max_action, self.max_action),
+                (upper + error).clamp(-self.max_action, self.max_action))
 
     def forward(self, observation: Tensor, action: Tensor) -> Tensor:
         check_input_width(observation, self.observation_dim, "observation", _WHAT)

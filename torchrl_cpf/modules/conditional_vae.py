@@ -128,17 +128,20 @@ class ConditionalVAE(nn.Module):
             >>> obs, lo = torch.randn(1, 1, 3), torch.full((1, 1, 4), -0.2)
             >>> low, high = vae.decode_bounds(obs, lo, lo + 0.1)
             >>> a = vae.decode(obs, lo + 0.1 * torch.rand(1, 500, 4)).double()
-            >>> bool(((a >= low - 1e-6) & (a <= high + 1e-6)).all())
+            >>> bool(((a >= low) & (a <= high)).all())
             True
         """
-        from torchrl_cpf.modules.interval_bounds import linear_bounds, split_linear_bounds
+        from torchrl_cpf.modules.interval_bounds import (linear_bounds, monotone_bounds,
+                                                         split_linear_bounds)
 
+        # float32 rounding included (interval_bounds): the bounds hold the float32 decoder's
+        # actions; ReLU is exact, tanh is widened by a few ulps
         low, high = split_linear_bounds(self.decoder_input, observation, z_low, z_high)
         low, high = linear_bounds(low.relu(), high.relu(), self.decoder_hidden.weight,
                                   self.decoder_hidden.bias)
         low, high = linear_bounds(low.relu(), high.relu(), self.decoder_head.weight,
                                   self.decoder_head.bias)
-        return low.tanh(), high.tanh()
+        return monotone_bounds(torch.tanh, low, high, self.decoder_head.weight.dtype)
 
     def sample_latent(
         self,

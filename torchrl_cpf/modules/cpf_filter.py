@@ -138,9 +138,10 @@ GRID_OUTSIDE_MASS_KEY = ("cpf", "grid_outside_mass")
 GRID_EVALUATED_KEY = ("cpf", "grid_evaluated")
 NUM_EVALUATED_KEY = ("cpf", "num_evaluated")
 LEAST_UNSAFE_ACTION_KEY = ("cpf", "least_unsafe_action")
-# A bound must exceed -b by this much to prove a row infeasible: it covers the float32 rounding of
-# the estimator against the float64 bound (as interval_safe_mask's tolerance).
-_BOUND_TOLERANCE = 1e-4
+# A bound must exceed -b by this much to prove a row infeasible. The bounds already hold the
+# float32 estimator's rounding (interval_bounds), and a float64 sum that rounds above 0 is above 0,
+# so no slack is needed (as interval_safe_mask's default tolerance).
+_BOUND_TOLERANCE = 0.0
 
 
 @dataclass
@@ -647,7 +648,8 @@ class CPFFilter(TensorDictModuleBase):
         try:
             width = int(self.candidates.action_dim)
         except AttributeError:  # a latent grid learns its action width from one decode
-            probe = torch.zeros(1, 1, dtype=torch.long, device=flat.device)
+            device = flat.get(self.observation_key).device  # flat.device may be None
+            probe = torch.zeros(1, 1, dtype=torch.long, device=device)
             width = int(self.candidates.candidate_actions(flat[:1], probe).shape[-1])
         existing = flat.get(self.action_key, None)
         if existing is not None and existing.shape[-1:] != (width,):

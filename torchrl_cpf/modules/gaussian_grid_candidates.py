@@ -35,6 +35,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
+from torchrl_cpf.modules.interval_bounds import elementwise_error
 from torchrl_cpf.modules.product_candidate_grid import (
     ProductCandidateGrid,
     check_finite_entry,
@@ -148,11 +149,17 @@ class GaussianGridCandidates(ProductCandidateGrid):
     def block_action_bounds(
         self, tensordict: TensorDictBase, lo: torch.Tensor, hi: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """The actions at the blocks' first and last points (the squash is monotone)."""
-        points = self._expanded(self.axis_points(tensordict), tensordict).to(torch.float64)
+        """The actions at the blocks' first and last points (the squash is monotone), widened
+        by the squash's float32 rounding (:func:`~torchrl_cpf.modules.interval_bounds.elementwise_error`)."""
+        points = self._expanded(self.axis_points(tensordict), tensordict)
+        dtype = points.dtype
+        points = points.to(torch.float64)
         first = points.gather(-1, lo.unsqueeze(-1)).squeeze(-1)  # [K, D]
         last = points.gather(-1, (hi - 1).unsqueeze(-1)).squeeze(-1)
-        return self.points_to_actions(tensordict, first), self.points_to_actions(tensordict, last)
+        low = self.points_to_actions(tensordict, first)
+        high = self.points_to_actions(tensordict, last)
+        error = elementwise_error(low, high, dtype)
+        return low - error, high + error
 
     def extra_repr(self) -> str:
         return (

@@ -17,8 +17,10 @@ accepted whole; the others are halved on every axis until they hold at most ``le
 candidates, whose decisions are then computed exactly with the estimator, as the full grid
 would. The result is the full grid's predicted-safe mask: a dropped block is provably unsafe,
 an accepted block provably safe, every other candidate is evaluated; only the blocks that the
-boundary of the safe set crosses are split down to leaves. ``tolerance`` (default 1e-4) covers the float32 rounding of the
-estimator against the float64 bound (``|d_32 - d| ~ 1e-6`` for margins of order 1).
+boundary of the safe set crosses are split down to leaves. The bounds already hold the float32
+network's own rounding (:mod:`~torchrl_cpf.modules.interval_bounds`), so the comparison with
+``-b`` needs no slack: ``tolerance`` defaults to 0 (a positive value only makes pruning more
+conservative).
 
 Examples:
     >>> import torch
@@ -144,7 +146,7 @@ def interval_safe_mask(
     block_bounds: BlockBounds | None = None,
     leaf_actions: LeafActions | None = None,
     leaf_size: int = 16,
-    tolerance: float = 1e-4,
+    tolerance: float = 0.0,
     max_pairs_per_pass: int = 65_536,
     min_decided_fraction: float = 0.25,
 ) -> tuple[torch.Tensor, torch.Tensor]:

@@ -254,7 +254,7 @@ class LatentGridCandidates(ProductCandidateGrid):
             return None
         high = torch.full(
             (tensordict.batch_size[0], action_dim), float(max_action), dtype=torch.float64,
-            device=tensordict.device,
+            device=tensordict.get(self.observation_key).device,  # tensordict.device may be None
         )
         return -high, high
 

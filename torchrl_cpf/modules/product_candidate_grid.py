@@ -122,7 +122,9 @@ class ProductCandidateGrid(TensorDictModuleBase, abc.ABC):
         if not self.supports_action_bounds:
             return None
         num_rows = tensordict.batch_size[0]
-        lo = torch.zeros(num_rows, self.num_axes, dtype=torch.long, device=tensordict.device)
+        # the device of the data, not tensordict.device (None for a TensorDict made without one)
+        device = tensordict.get(self.in_keys[0]).device
+        lo = torch.zeros(num_rows, self.num_axes, dtype=torch.long, device=device)
         return self.block_action_bounds(tensordict, lo, torch.full_like(lo, self.points_per_axis))
 
     # ------------------------------------------------------------------ derived quantities

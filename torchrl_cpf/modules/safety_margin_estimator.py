@@ -50,6 +50,9 @@ from tensordict.utils import NestedKey
 import torch.nn.functional as F
 from torch import nn
 
+from torchrl_cpf.modules.interval_bounds import (ELEMENTWISE_ULPS, elementwise_error, gamma,
+                                                 linear_bounds, monotone_bounds,
+                                                 split_linear_bounds, unit_roundoff)
 from torchrl_cpf.modules.split_input_linear import SplitInputLinear
 
 
@@ -457,8 +460,10 @@ class SafetyMarginEstimator(TensorDictModule):
         ``low <= a <= high`` elementwise) -> ``[R, m]``, with ``d(s, a) >= bound`` for every
         ``a`` in the box (interval bound propagation: a linear layer maps the box's centre and
         radius by ``W`` and ``|W|``, a monotone activation maps the bounds; the max or
-        log-sum-exp over heads is monotone in each head). The bound is computed in float64, so
-        it bounds the exact function; the float32 network differs from it by rounding only.
+        log-sum-exp over heads is monotone in each head). The bound is computed in float64 and
+        widened by the float32 network's own rounding at every step
+        (:mod:`~torchrl_cpf.modules.interval_bounds`), so it bounds the ``d`` that the network
+        computes, not only the exact function.
 
         Examples:
             >>> est = SafetyMarginEstimator(3, 2, [0], hidden_sizes=[8])
@@ -497,27 +502,48 @@ class SafetyMarginEstimator(TensorDictModule):
                 f"action_low {tuple(action_low.shape)} and action_high "
                 f"{tuple(action_high.shape)} must have the same shape"
             )
+        # The bounds hold the float32 network's own output (interval_bounds: every layer's box
+        # is widened by its rounding error), so a bound that clears -b decides the float32
+        # comparison d + b <= 0.
         net = self.module
         f64 = torch.float64
-        w_s, w_a = (w.to(f64) for w in net.first_layer.weights)
-        state = F.linear(net.normalize(observation.to(f64)), w_s, net.first_layer.bias.to(f64))
-        low, high = action_low.to(f64), action_high.to(f64)
-        centre = F.linear((low + high) / 2, w_a) + state.unsqueeze(-2)
-        radius = F.linear((high - low) / 2, w_a.abs())
-        lower, upper = centre - radius, centre + radius
+        dtype = net.first_layer.weights[0].dtype
+        u = unit_roundoff(dtype)
+        obs64 = observation.to(f64)
+        normalized = net.normalize(obs64).unsqueeze(-2)  # [R, 1, obs]
+        # float32 (s - loc) / scale: two roundings
+        lower, upper = split_linear_bounds(
+            net.first_layer, normalized, action_low, action_high,
+            fixed_radius=gamma(2, u) * normalized.abs(),
+        )
         for layer in net.trunk:
             if isinstance(layer, nn.Linear):
-                weight, bias = layer.weight.to(f64), layer.bias.to(f64)
-                centre = F.linear((lower + upper) / 2, weight, bias)
-                radius = F.linear((upper - lower) / 2, weight.abs())
-                lower, upper = centre - radius, centre + radius
-            else:
-                lower, upper = layer(lower), layer(upper)
+                lower, upper = linear_bounds(lower, upper, layer.weight, layer.bias)
+            else:  # ReLU is exact in floating point; the other activations round
+                exact = isinstance(layer, nn.ReLU)
+                lower, upper = monotone_bounds(layer, lower, upper, None if exact else dtype)
         if self.residual:  # r * tanh(. / r) is non-decreasing: it maps the bounds
-            current = self._current_margins(observation.to(f64)).unsqueeze(-2)
-            lower = self._bounded_change(lower) + current
-            upper = self._bounded_change(upper) + current
-        return self.reduce_margins(lower), self.reduce_margins(upper)
+            current = self._current_margins(obs64).unsqueeze(-2)
+            radius = float(self.max_change)
+            if not math.isinf(radius):
+                # float32 f / r perturbs tanh's argument by u |f / r| (tanh is 1-Lipschitz, and
+                # the change stays within [-r, r]); tanh and the product by r round once more
+                spread = torch.clamp(u * torch.maximum(lower.abs(), upper.abs()), max=2 * radius)
+                lower, upper = self._bounded_change(lower), self._bounded_change(upper)
+                spread = spread + elementwise_error(lower, upper, dtype) + u * radius
+                lower, upper = lower - spread, upper + spread
+            # o_h(s) - m_h rounds once, and so does the sum with the change
+            current_error = u * current.abs()
+            lower, upper = lower + current - current_error, upper + current + current_error
+            error = elementwise_error(lower, upper, dtype, ulps=1)
+            lower, upper = lower - error, upper + error
+        lower, upper = self.reduce_margins(lower), self.reduce_margins(upper)
+        if self.output_mode == "logsumexp":  # max is exact; log-sum-exp rounds
+            error = (self.num_heads + 4 * ELEMENTWISE_ULPS) * u * (
+                torch.maximum(lower.abs(), upper.abs()) + self.temperature
+            )
+            lower, upper = lower - error, upper + error
+        return lower, upper
 
     def predicted_unsafe(self, logit: torch.Tensor) -> torch.Tensor:
         """``d + calibration_bias > 0``, computed as ``not (d + b <= 0)`` so that a NaN margin
