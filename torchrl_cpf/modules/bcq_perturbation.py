@@ -101,7 +101,8 @@ class BCQPerturbation(nn.Module):
             True
         """
         from torchrl_cpf.modules.interval_bounds import (elementwise_error, linear_bounds,
-                                                         monotone_bounds, split_linear_bounds)
+                                                         monotone_bounds, split_linear_bounds,
+                                                         widen)
 
         # float32 rounding included (interval_bounds): ReLU is exact, tanh is widened
         dtype = self.output_layer.weight.dtype
@@ -118,10 +119,10 @@ class BCQPerturbation(nn.Module):
         lower = action_low.to(low.dtype) + scale * low
         upper = action_high.to(high.dtype) + scale * high
         # the product by scale and the sum, each rounded once in float32 (clamp is exact)
-        error = elementwise_error(lower, upper, dtype, ulps=1) + elementwise_error(
-            scale * low, scale * high, dtype, ulps=1)
-        return ((lower - error).clamp(-self.max_action, self.max_action),
-                (upper + error).clamp(-self.max_action, self.max_action))
+        lower, upper = widen(lower, upper, elementwise_error(lower, upper, dtype, ulps=1)
+                             + elementwise_error(scale * low, scale * high, dtype, ulps=1))
+        return (lower.clamp(-self.max_action, self.max_action),
+                upper.clamp(-self.max_action, self.max_action))
 
     def forward(self, observation: Tensor, action: Tensor) -> Tensor:
         check_input_width(observation, self.observation_dim, "observation", _WHAT)

@@ -35,7 +35,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
-from torchrl_cpf.modules.interval_bounds import elementwise_error
+from torchrl_cpf.modules.interval_bounds import elementwise_error, widen
 from torchrl_cpf.modules.product_candidate_grid import (
     ProductCandidateGrid,
     check_finite_entry,
@@ -158,8 +158,7 @@ class GaussianGridCandidates(ProductCandidateGrid):
         last = points.gather(-1, (hi - 1).unsqueeze(-1)).squeeze(-1)
         low = self.points_to_actions(tensordict, first)
         high = self.points_to_actions(tensordict, last)
-        error = elementwise_error(low, high, dtype)
-        return low - error, high + error
+        return widen(low, high, elementwise_error(low, high, dtype))
 
     def extra_repr(self) -> str:
         return (

@@ -40,9 +40,11 @@ __all__ = [
     "elementwise_error",
     "gamma",
     "linear_bounds",
+    "magnitude",
     "monotone_bounds",
     "split_linear_bounds",
     "unit_roundoff",
+    "widen",
 ]
 
 F64 = torch.float64
@@ -78,15 +80,28 @@ def gamma(n: int, u: float) -> float:
     return nu / (1.0 - nu) if nu < 1.0 else math.inf
 
 
-def _widen(
-    lower: torch.Tensor, upper: torch.Tensor, error: torch.Tensor
+def widen(
+    lower: torch.Tensor, upper: torch.Tensor, error: torch.Tensor | float
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    # an infinite error (or NaN) makes the box the whole line: sound, and decides nothing
+    """The box ``[lower - error, upper + error]``; an infinite or NaN error makes it the whole
+    line (sound, and it decides nothing).
+
+    Examples:
+        >>> widen(torch.tensor([0.0]), torch.tensor([1.0]), torch.tensor([0.5]))
+        (tensor([-0.5000]), tensor([1.5000]))
+    """
+    error = torch.as_tensor(error, dtype=lower.dtype, device=lower.device)
     error = torch.where(torch.isfinite(error), error, torch.full_like(error, math.inf))
     return lower - error, upper + error
 
 
-def _magnitude(lower: torch.Tensor, upper: torch.Tensor) -> torch.Tensor:
+def magnitude(lower: torch.Tensor, upper: torch.Tensor) -> torch.Tensor:
+    """``max(|lower|, |upper|)``: the largest absolute value in the box.
+
+    Examples:
+        >>> magnitude(torch.tensor([-2.0]), torch.tensor([1.0]))
+        tensor([2.])
+    """
     return torch.maximum(lower.abs(), upper.abs())
 
 
@@ -103,7 +118,7 @@ def elementwise_error(
         True
     """
     info = torch.finfo(dtype)
-    return 2 * ulps * unit_roundoff(dtype) * _magnitude(lower, upper) + ulps * info.tiny
+    return 2 * ulps * unit_roundoff(dtype) * magnitude(lower, upper) + ulps * info.tiny
 
 
 def linear_bounds(
@@ -125,9 +140,9 @@ def linear_bounds(
     if not rounding:
         return low, high
     g = gamma(weight.shape[-1] + 1, unit_roundoff(weight.dtype, matmul=True))
-    magnitude = F.linear(_magnitude(lower, upper), weight64.abs(),
-                         None if bias64 is None else bias64.abs())
-    return _widen(low, high, g * magnitude)
+    size = F.linear(magnitude(lower, upper), weight64.abs(),
+                    None if bias64 is None else bias64.abs())
+    return widen(low, high, g * size)
 
 
 def split_linear_bounds(
@@ -152,17 +167,16 @@ def split_linear_bounds(
     low, high = linear_bounds(lower, upper, weight_box, rounding=False)
     low, high = low + state, high + state
     if fixed_radius is not None:
-        spread = F.linear(fixed_radius.to(F64), w0.abs())
-        low, high = low - spread, high + spread
+        low, high = widen(low, high, F.linear(fixed_radius.to(F64), w0.abs()))
     if not rounding:
         return low, high
     fixed_magnitude = fixed.abs() if fixed_radius is None else fixed.abs() + fixed_radius.to(F64)
     k = weight_fixed.shape[-1] + weight_box.shape[-1] + 2
     g = gamma(k, unit_roundoff(weight_box.dtype, matmul=True))
-    magnitude = F.linear(fixed_magnitude, w0.abs(), bias.abs()) + F.linear(
-        _magnitude(lower.to(F64), upper.to(F64)), weight_box.to(F64).abs()
+    size = F.linear(fixed_magnitude, w0.abs(), bias.abs()) + F.linear(
+        magnitude(lower.to(F64), upper.to(F64)), weight_box.to(F64).abs()
     )
-    return _widen(low, high, g * magnitude)
+    return widen(low, high, g * size)
 
 
 def monotone_bounds(
@@ -176,4 +190,4 @@ def monotone_bounds(
     low, high = activation(lower), activation(upper)
     if dtype is None:
         return low, high
-    return _widen(low, high, elementwise_error(low, high, dtype))
+    return widen(low, high, elementwise_error(low, high, dtype))

@@ -51,8 +51,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from torchrl_cpf.modules.interval_bounds import (ELEMENTWISE_ULPS, elementwise_error, gamma,
-                                                 linear_bounds, monotone_bounds,
-                                                 split_linear_bounds, unit_roundoff)
+                                                 linear_bounds, magnitude, monotone_bounds,
+                                                 split_linear_bounds, unit_roundoff, widen)
 from torchrl_cpf.modules.split_input_linear import SplitInputLinear
 
 
@@ -528,21 +528,19 @@ class SafetyMarginEstimator(TensorDictModule):
             if not math.isinf(radius):
                 # float32 f / r perturbs tanh's argument by u |f / r| (tanh is 1-Lipschitz, and
                 # the change stays within [-r, r]); tanh and the product by r round once more
-                spread = torch.clamp(u * torch.maximum(lower.abs(), upper.abs()), max=2 * radius)
+                spread = torch.clamp(u * magnitude(lower, upper), max=2 * radius)
                 lower, upper = self._bounded_change(lower), self._bounded_change(upper)
                 spread = spread + elementwise_error(lower, upper, dtype) + u * radius
-                lower, upper = lower - spread, upper + spread
+                lower, upper = widen(lower, upper, spread)
             # o_h(s) - m_h rounds once, and so does the sum with the change
-            current_error = u * current.abs()
-            lower, upper = lower + current - current_error, upper + current + current_error
-            error = elementwise_error(lower, upper, dtype, ulps=1)
-            lower, upper = lower - error, upper + error
+            lower, upper = widen(lower + current, upper + current, u * current.abs())
+            lower, upper = widen(lower, upper, elementwise_error(lower, upper, dtype, ulps=1))
         lower, upper = self.reduce_margins(lower), self.reduce_margins(upper)
         if self.output_mode == "logsumexp":  # max is exact; log-sum-exp rounds
             error = (self.num_heads + 4 * ELEMENTWISE_ULPS) * u * (
-                torch.maximum(lower.abs(), upper.abs()) + self.temperature
+                magnitude(lower, upper) + self.temperature
             )
-            lower, upper = lower - error, upper + error
+            lower, upper = widen(lower, upper, error)
         return lower, upper
 
     def predicted_unsafe(self, logit: torch.Tensor) -> torch.Tensor:
