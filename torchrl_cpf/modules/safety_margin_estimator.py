@@ -53,6 +53,7 @@ from torch import nn
 from torchrl_cpf.modules.interval_bounds import (ELEMENTWISE_ULPS, elementwise_error, gamma,
                                                  linear_bounds, magnitude, monotone_bounds,
                                                  split_linear_bounds, unit_roundoff, widen)
+from torchrl_cpf.modules.linear_relaxation_bounds import split_mlp_bounds, supports_linear_relaxation
 from torchrl_cpf.modules.split_input_linear import SplitInputLinear
 
 
@@ -67,6 +68,7 @@ HAZARD_ENTRY_CLOSENESS: float = _lidar_entry_closeness(0.2, 3.0)
 _OUTPUT_MODES = ("max", "logsumexp")
 _HEAD_MODES = ("bins", "bins_and_max", "max")
 # Elementwise non-decreasing activations: interval bounds map through them endpoint-wise.
+_BOUND_METHODS = ("linear", "interval")
 _MONOTONE_ACTIVATIONS = (nn.ReLU, nn.LeakyReLU, nn.ELU, nn.Tanh, nn.Sigmoid, nn.Softplus)
 
 
@@ -150,6 +152,12 @@ class SafetyMarginEstimator(TensorDictModule):
             the dataset, where an unbounded network can predict any change.
             :meth:`fit_max_change` sets it from data. Stored as a buffer (saved with the
             weights).
+        bound_method: how :meth:`unsafe_logit_bounds` bounds ``d`` over an action box:
+            ``"linear"`` (default; linear relaxation,
+            :mod:`~torchrl_cpf.modules.linear_relaxation_bounds`, intersected with interval
+            propagation: never wider, and 10-25x tighter on the filter's blocks; ReLU trunks,
+            other activations fall back to intervals) or ``"interval"`` (interval bound
+            propagation only). Both are sound for the float32 network; a settable attribute.
 
     Inputs are normalised by fixed buffers ``(s - loc) / scale`` before the first layer
     (identity until :meth:`fit_input_normalization` sets them from a dataset); they are saved
@@ -179,6 +187,7 @@ class SafetyMarginEstimator(TensorDictModule):
         heads: str = "bins",
         component_sizes: Sequence[int] | None = None,
         max_change: float | None = None,
+        bound_method: str = "linear",
     ) -> None:
         for name, value in (("obs_dim", obs_dim), ("action_dim", action_dim)):
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
@@ -253,6 +262,18 @@ class SafetyMarginEstimator(TensorDictModule):
         self.register_buffer("max_change", torch.full((), math.inf, dtype=torch.float32))
         if max_change is not None:
             self.set_max_change(max_change)
+        self.bound_method = bound_method
+
+    @property
+    def bound_method(self) -> str:
+        """``"linear"`` or ``"interval"``: how :meth:`unsafe_logit_bounds` bounds ``d``."""
+        return self._bound_method
+
+    @bound_method.setter
+    def bound_method(self, value: str) -> None:
+        if value not in _BOUND_METHODS:
+            raise ValueError(f"bound_method must be one of {_BOUND_METHODS}, got {value!r}")
+        self._bound_method = value
 
     # ------------------------------------------------------------------ helpers
     @staticmethod
@@ -454,13 +475,15 @@ class SafetyMarginEstimator(TensorDictModule):
     def unsafe_logit_lower_bound(
         self, observation: torch.Tensor, action_low: torch.Tensor, action_high: torch.Tensor
     ) -> torch.Tensor:
-        """A lower bound of ``d(s, a)`` over each action box, by interval arithmetic (float64).
+        """A lower bound of ``d(s, a)`` over each action box (float64).
 
         ``observation [R, obs]``, ``action_low`` / ``action_high`` ``[R, m, act]`` (the box
         ``low <= a <= high`` elementwise) -> ``[R, m]``, with ``d(s, a) >= bound`` for every
-        ``a`` in the box (interval bound propagation: a linear layer maps the box's centre and
-        radius by ``W`` and ``|W|``, a monotone activation maps the bounds; the max or
-        log-sum-exp over heads is monotone in each head). The bound is computed in float64 and
+        ``a`` in the box. The trunk is bounded by ``bound_method``: linear relaxation
+        (:mod:`~torchrl_cpf.modules.linear_relaxation_bounds`) or interval bound propagation (a
+        linear layer maps the box's centre and radius by ``W`` and ``|W|``, a monotone
+        activation maps the bounds); ``r tanh(f / r)``, the residual and the max or log-sum-exp
+        over heads are monotone in each head. The bound is computed in float64 and
         widened by the float32 network's own rounding at every step
         (:mod:`~torchrl_cpf.modules.interval_bounds`), so it bounds the ``d`` that the network
         computes, not only the exact function.
@@ -512,16 +535,24 @@ class SafetyMarginEstimator(TensorDictModule):
         obs64 = observation.to(f64)
         normalized = net.normalize(obs64).unsqueeze(-2)  # [R, 1, obs]
         # float32 (s - loc) / scale: two roundings
-        lower, upper = split_linear_bounds(
-            net.first_layer, normalized, action_low, action_high,
-            fixed_radius=gamma(2, u) * normalized.abs(),
-        )
-        for layer in net.trunk:
-            if isinstance(layer, nn.Linear):
-                lower, upper = linear_bounds(lower, upper, layer.weight, layer.bias)
-            else:  # ReLU is exact in floating point; the other activations round
-                exact = isinstance(layer, nn.ReLU)
-                lower, upper = monotone_bounds(layer, lower, upper, None if exact else dtype)
+        fixed_radius = gamma(2, u) * normalized.abs()
+        if self.bound_method == "linear" and supports_linear_relaxation(
+            net.first_layer, net.trunk
+        ):
+            lower, upper = split_mlp_bounds(
+                net.first_layer, net.trunk, normalized, action_low, action_high,
+                fixed_radius=fixed_radius,
+            )
+        else:
+            lower, upper = split_linear_bounds(
+                net.first_layer, normalized, action_low, action_high, fixed_radius=fixed_radius
+            )
+            for layer in net.trunk:
+                if isinstance(layer, nn.Linear):
+                    lower, upper = linear_bounds(lower, upper, layer.weight, layer.bias)
+                else:  # ReLU is exact in floating point; the other activations round
+                    exact = isinstance(layer, nn.ReLU)
+                    lower, upper = monotone_bounds(layer, lower, upper, None if exact else dtype)
         if self.residual:  # r * tanh(. / r) is non-decreasing: it maps the bounds
             current = self._current_margins(obs64).unsqueeze(-2)
             radius = float(self.max_change)

@@ -1,0 +1,156 @@
+from __future__ import annotations
+
+import pytest
+import torch
+from torch import nn
+
+from torchrl_cpf.modules.interval_safe_set import interval_safe_mask
+from torchrl_cpf.modules.linear_relaxation_bounds import split_mlp_bounds, supports_linear_relaxation
+from torchrl_cpf.modules.safety_margin_estimator import SafetyMarginEstimator
+from torchrl_cpf.modules.split_input_linear import SplitInputLinear
+
+
+def estimator(seed: int, method: str, **kwargs) -> SafetyMarginEstimator:
+    torch.manual_seed(seed)
+    kwargs.setdefault("hidden_sizes", [32, 32])
+    est = SafetyMarginEstimator(6, 2, [3, 4, 5], margins=0.5, bound_method=method, **kwargs)
+    est.fit_input_normalization(torch.randn(100, 6) * 2 + 1)
+    return est
+
+
+def sampled_d(est, obs, low, high, per_box=400):
+    """The float32 ``d`` at random points and all corners of each box: ``[R, m, k]``."""
+    rows, boxes, _ = low.shape
+    u = torch.rand(rows, boxes, per_box, 2)
+    u[:, :, :4] = torch.tensor([[0.0, 0.0], [0.0, 1.0], [1.0, 0.0], [1.0, 1.0]])
+    actions = low.unsqueeze(2) + u * (high - low).unsqueeze(2)
+    d = est.unsafe_logit_for_candidates(obs, actions.reshape(rows, -1, 2))
+    return d.reshape(rows, boxes, per_box).double()
+
+
+@pytest.mark.parametrize("method", ["linear", "interval"])
+@pytest.mark.parametrize(
+    "kwargs",
+    [{}, {"residual": True, "max_change": 0.2, "heads": "max"}, {"hidden_sizes": [16, 16, 16]},
+     {"output_mode": "logsumexp", "temperature": 0.1}, {"hidden_sizes": [64]}],
+)
+def test_bounds_hold_every_float32_output_in_the_box(method, kwargs):
+    for seed in range(3):
+        est = estimator(seed, method, **kwargs)
+        obs = torch.randn(4, 6) * 3
+        low = torch.rand(4, 9, 2) * 1.6 - 1
+        high = low + torch.rand(4, 9, 2) * torch.tensor([0.4, 0.02]).repeat_interleave(
+            torch.tensor([5, 4]), 0
+        ).reshape(1, 9, 1)  # large and small boxes
+        lower, upper = est.unsafe_logit_bounds(obs, low, high)
+        d = sampled_d(est, obs, low, high)
+        assert (d >= lower.unsqueeze(-1)).all() and (d <= upper.unsqueeze(-1)).all()
+
+
+def test_linear_bounds_are_never_wider_and_much_tighter_on_small_boxes():
+    est = estimator(1, "linear", residual=True)
+    obs = torch.randn(6, 6)
+    for width, least_gain in ((0.5, 1.0), (0.02, 4.0)):
+        low = torch.rand(6, 20, 2) * 1.5 - 1
+        high = low + width
+        lin_low, lin_high = est.unsafe_logit_bounds(obs, low, high)
+        est.bound_method = "interval"
+        ibp_low, ibp_high = est.unsafe_logit_bounds(obs, low, high)
+        est.bound_method = "linear"
+        assert (lin_low >= ibp_low).all() and (lin_high <= ibp_high).all()  # intersected
+        d = sampled_d(est, obs, low, high, per_box=2000)
+        true_range = d.amax(-1) - d.amin(-1)
+        # linear: close to the true range on small boxes; interval: a multiple of it
+        assert ((ibp_high - ibp_low) / (lin_high - lin_low)).median() >= least_gain
+        if width < 0.1:
+            assert ((lin_high - lin_low) / true_range).median() < 1.5
+
+
+def test_exact_for_an_affine_network():
+    # All weights and inputs positive: every ReLU is active, the network is affine in a, and
+    # its extremes over a box are at two corners; the bounds must equal them up to rounding.
+    torch.manual_seed(0)
+    first = SplitInputLinear((3, 2), 8)
+    trunk = nn.Sequential(nn.ReLU(), nn.Linear(8, 8), nn.ReLU(), nn.Linear(8, 1))
+    with torch.no_grad():
+        for p in [*first.parameters(), *trunk.parameters()]:
+            p.abs_().add_(0.01)
+        first.weights[1].mul_(torch.tensor([1.0, -1.0]))  # decreasing in a_1: mixed signs
+        first.bias.add_(5.0)  # keeps the first layer's pre-activations positive
+    s = torch.rand(2, 1, 3)
+    low, high = torch.rand(2, 3, 2) - 0.5, torch.rand(2, 3, 2) + 0.5
+    lower, upper = split_mlp_bounds(first, trunk, s.double(), low, high)
+    corners = torch.tensor([[0.0, 0.0], [0.0, 1.0], [1.0, 0.0], [1.0, 1.0]])
+    points = low.unsqueeze(2) + corners * (high - low).unsqueeze(2)  # [2, 3, 4, 2]
+    y = trunk(first(s.unsqueeze(1), points)).double()  # [2, 3, 4, 1]
+    torch.testing.assert_close(lower, y.amin(2), rtol=0, atol=1e-4)
+    torch.testing.assert_close(upper, y.amax(2), rtol=0, atol=1e-4)
+    exact_low, exact_high = split_mlp_bounds(first, trunk, s.double(), low, high, rounding=False)
+    assert (lower <= exact_low).all() and (upper >= exact_high).all()
+
+
+@pytest.mark.parametrize("method", ["linear", "interval"])
+def test_rounding_is_held_where_it_exceeds_the_true_range(method):
+    # W_s s cancels catastrophically at |s| = 1e5 (float32 d off by ~4e-4 from the exact d).
+    est = SafetyMarginEstimator(2, 1, [0], margins=0.0, hidden_sizes=[1], validate_inputs=False,
+                                bound_method=method)
+    with torch.no_grad():
+        est.module.first_layer.weights[0].copy_(torch.tensor([[1 + 2.0**-22, -1.0]]))
+        est.module.first_layer.weights[1].fill_(1e-3)
+        est.module.first_layer.bias.zero_()
+        est.module.trunk[-1].weight.fill_(1.0)
+        est.module.trunk[-1].bias.zero_()
+    obs = torch.tensor([[1e5, 1e5]])
+    point = torch.zeros(1, 1, 1)
+    d32 = float(est.unsafe_logit_for_candidates(obs, point).detach())
+    lower, upper = est.unsafe_logit_bounds(obs, point.double(), point.double())
+    assert abs(d32 - 1e5 * 2.0**-22) > 1e-4
+    assert float(lower) <= d32 <= float(upper)
+
+
+def test_safe_mask_equals_brute_force_and_evaluates_less_with_linear_bounds():
+    est = estimator(3, "linear", residual=True, max_change=0.3)
+    obs = torch.randn(10, 6)
+    points = torch.linspace(-2, 2, 41)
+    axis = torch.tanh(points * 0.5 + torch.randn(10, 2, 1) * 0.3)  # [R, D, P], increasing
+    grid = torch.stack(torch.meshgrid(torch.arange(41), torch.arange(41), indexing="ij"), -1)
+    grid = grid.reshape(-1, 2)
+    actions = torch.stack([axis[:, 0, grid[:, 0]], axis[:, 1, grid[:, 1]]], -1)
+    d = est.unsafe_logit_for_candidates(obs, actions).detach()
+    # the boundary crosses many grids; the bias lies between two candidates' d (a d + b of
+    # exactly 0 may round either way in a different batch, as the filter's docstring says)
+    ordered = d.flatten().sort().values
+    middle = ordered.numel() // 2
+    est.set_calibration_bias(float(-(ordered[middle] + ordered[middle + 1]) / 2))
+    full = ~est.predicted_unsafe_for_candidates(obs, actions)
+    counts = {}
+    for method in ("linear", "interval"):
+        est.bound_method = method
+        safe, evaluated = interval_safe_mask(est, obs, axis, leaf_size=16)
+        assert torch.equal(safe, full)
+        counts[method] = int(evaluated.sum())
+    assert counts["linear"] < counts["interval"]
+
+
+def test_supports_and_errors():
+    first = SplitInputLinear((3, 2), 4)
+    assert not supports_linear_relaxation(first, nn.Sequential(nn.Tanh(), nn.Linear(4, 1)))
+    assert not supports_linear_relaxation(nn.Linear(5, 4), nn.Sequential(nn.ReLU()))
+    reduced = SplitInputLinear((3, 2), 4, matmul_dtype=torch.bfloat16)
+    assert not supports_linear_relaxation(reduced, nn.Sequential(nn.ReLU(), nn.Linear(4, 1)))
+    with pytest.raises(TypeError, match="nn.Linear / nn.ReLU"):
+        split_mlp_bounds(first, nn.Sequential(nn.Tanh(), nn.Linear(4, 1)), torch.zeros(1, 1, 3),
+                         torch.zeros(1, 1, 2), torch.ones(1, 1, 2))
+    with pytest.raises(ValueError, match="bound_method must be one of"):
+        SafetyMarginEstimator(6, 2, [3], bound_method="crown")
+    est = SafetyMarginEstimator(6, 2, [3])
+    with pytest.raises(ValueError, match="bound_method must be one of"):
+        est.bound_method = "exact"
+    # a tanh trunk falls back to interval propagation (still sound)
+    torch.manual_seed(0)
+    tanh_est = SafetyMarginEstimator(6, 2, [3], hidden_sizes=[16], activation_class=nn.Tanh)
+    obs, low = torch.randn(2, 6), torch.rand(2, 3, 2) - 0.5
+    high = low + 0.3
+    lower, upper = tanh_est.unsafe_logit_bounds(obs, low, high)
+    d = sampled_d(tanh_est, obs, low, high)
+    assert (d >= lower.unsqueeze(-1)).all() and (d <= upper.unsqueeze(-1)).all()

@@ -1,0 +1,198 @@
+r"""Bounds of a ReLU MLP over an input box by linear relaxation, far tighter than intervals.
+
+Interval bound propagation (:mod:`~torchrl_cpf.modules.interval_bounds`) forgets at every layer
+that all neurons depend on the same few inputs, so its bound over a box grows with the weights'
+absolute row sums, not with how much the function changes: on the trained PointGoal1 estimator
+the IBP width over a 4 x 4 block of BEAR's grid is about 25x the true range of ``d`` there, and
+over the whole grid about 20x, so interval pruning decided almost no block and the filter
+evaluated the whole 10,201-candidate grid in every state where few candidates were safe.
+
+Here every neuron instead carries two affine functions of the box coordinates ``t in [-1, 1]^A``
+(``a = mid + rad * t``) that bound it from below and above for every ``a`` in the box (a
+forward, symbolic-interval form of the CROWN relaxation; Zhang et al., *Efficient Neural Network
+Robustness Certification with General Activation Functions*, NeurIPS 2018; Wang et al.,
+*Formal Security Analysis of Neural Networks using Symbolic Intervals*, USENIX Security 2018):
+
+* the first layer ``W_s s + W_a a + b`` is affine in ``a``: both functions are exact;
+* a linear layer ``y = W x + b`` maps them as ``L' = W^+ L + W^- U + b``,
+  ``U' = W^+ U + W^- L + b``;
+* ReLU, with the neuron's pre-activation known to lie in ``[l, u]``: exact where ``l >= 0``
+  (identity) or ``u <= 0`` (zero); otherwise ``relu(z) <= u (z - l) / (u - l)`` (the chord)
+  and ``relu(z) >= lambda z`` with ``lambda = 1`` if ``u >= -l`` else 0 (both valid on
+  ``[l, u]``; substituting ``U`` in the first and ``L`` in the second keeps them bounds because
+  both slopes are non-negative).
+
+``[l, u]`` at each layer is the tighter of the two affine functions' extremes over the box
+(``c -/+ sum_k |w_k|``) and plain interval propagation, both sound for the exact network. In a
+small box almost every neuron is stable and the bounds approach the function's true range.
+
+Rounding. Those bounds hold for the network computed in exact arithmetic; the filter compares
+what the float32 network computes. With ``e_k`` a bound on ``|z_fl - z_exact|`` at layer ``k``,
+a float32 layer adds at most ``gamma_{n+1} (|W| |x_fl| + |b|)`` (Higham, Sec. 3.1) and the
+inputs' error passes through as ``|W| e_k`` (ReLU is exact and 1-Lipschitz), so
+``e_{k+1} = |W| e_k + gamma_{n+1} (|W| |x_fl| + |b|)`` with ``|x_fl|`` bounded by the layer's
+box widened by ``e_k``; the result is widened by the last ``e``. The first layer's error is the
+one of :func:`~torchrl_cpf.modules.interval_bounds.split_linear_bounds` (the normalised state
+is given within ``fixed_radius`` of its exact value). The float64 arithmetic of the bounds
+themselves is covered as in :mod:`~torchrl_cpf.modules.interval_bounds`: the unit roundoff there
+includes float64's own, and every float64 sum here is bounded by the same magnitudes.
+
+Examples:
+    >>> import torch
+    >>> from torchrl_cpf.modules.linear_relaxation_bounds import split_mlp_bounds
+    >>> from torchrl_cpf.modules.split_input_linear import SplitInputLinear
+    >>> _ = torch.manual_seed(0)
+    >>> first = SplitInputLinear((3, 2), 16)
+    >>> trunk = torch.nn.Sequential(torch.nn.ReLU(), torch.nn.Linear(16, 1))
+    >>> s = torch.randn(1, 1, 3)
+    >>> low, high = torch.zeros(1, 1, 2), torch.full((1, 1, 2), 0.1)
+    >>> lo, hi = split_mlp_bounds(first, trunk, s.double(), low, high)
+    >>> a = low + torch.rand(1, 500, 2) * (high - low)
+    >>> y = trunk(first(s, a)).double()
+    >>> bool(((y >= lo) & (y <= hi)).all())
+    True
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from torchrl_cpf.modules.interval_bounds import gamma, magnitude, unit_roundoff, widen
+
+__all__ = ["split_mlp_bounds", "supports_linear_relaxation"]
+
+F64 = torch.float64
+
+
+def supports_linear_relaxation(first_layer: nn.Module, trunk: nn.Sequential) -> bool:
+    """Whether :func:`split_mlp_bounds` applies: a two-input first layer computed in its
+    parameters' dtype, then only ``nn.Linear`` and ``nn.ReLU`` layers.
+
+    Examples:
+        >>> from torchrl_cpf.modules.split_input_linear import SplitInputLinear
+        >>> first = SplitInputLinear((3, 2), 4)
+        >>> supports_linear_relaxation(first, nn.Sequential(nn.ReLU(), nn.Linear(4, 1)))
+        True
+        >>> supports_linear_relaxation(first, nn.Sequential(nn.Tanh(), nn.Linear(4, 1)))
+        False
+    """
+    weights = getattr(first_layer, "weights", None)
+    return (
+        weights is not None
+        and len(weights) == 2
+        and getattr(first_layer, "bias", None) is not None
+        and getattr(first_layer, "matmul_dtype", None) is None
+        and all(isinstance(m, (nn.Linear, nn.ReLU)) for m in trunk)
+    )
+
+
+def _concretise(forms: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Extremes over ``t in [-1, 1]^A`` of affine forms ``[..., A + 1, n]`` (last row: the
+    constant): ``(min, max)`` ``[..., n]``."""
+    spread = forms[..., :-1, :].abs().sum(-2)
+    return forms[..., -1, :] - spread, forms[..., -1, :] + spread
+
+
+@torch.no_grad()
+def split_mlp_bounds(
+    first_layer: nn.Module,
+    trunk: nn.Sequential,
+    fixed: torch.Tensor,
+    lower: torch.Tensor,
+    upper: torch.Tensor,
+    *,
+    fixed_radius: torch.Tensor | None = None,
+    rounding: bool = True,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Bounds ``[R, m, out]`` of ``trunk(first_layer(fixed, x))`` for every ``x`` in each box.
+
+    Args:
+        first_layer: a :class:`~torchrl_cpf.modules.split_input_linear.SplitInputLinear` with
+            two inputs (the fixed one first).
+        trunk: ``nn.Linear`` and ``nn.ReLU`` layers (:func:`supports_linear_relaxation`).
+        fixed: the first input, ``[R, 1, d_0]`` (broadcast over the boxes).
+        lower, upper: the boxes of the second input, ``[R, m, A]``.
+
+    Keyword Args:
+        fixed_radius: the network sees the fixed input within this radius of ``fixed``
+            (e.g. the rounding of its float32 normalisation).
+        rounding: widen by the float32 network's own rounding (module docstring).
+
+    Returns:
+        ``(low, high)`` in float64: with ``rounding``, they hold the network's output in its
+        parameters' dtype for every input in the box; without, the exact function's.
+    """
+    if not supports_linear_relaxation(first_layer, trunk):
+        raise TypeError(
+            "split_mlp_bounds needs a two-input SplitInputLinear then nn.Linear / nn.ReLU "
+            f"layers only, got {first_layer} and {trunk}"
+        )
+    weight_fixed, weight_box = first_layer.weights
+    dtype = weight_box.dtype
+    u = unit_roundoff(dtype, matmul=True)
+    lower, upper = lower.to(F64), upper.to(F64)
+    mid, rad = (lower + upper) / 2, (upper - lower) / 2  # [R, m, A]
+    fixed = fixed.to(F64)
+    w0, w1 = weight_fixed.to(F64), weight_box.to(F64)
+    bias = first_layer.bias.to(F64)
+    state = F.linear(fixed, w0, bias)  # [R, 1, n]
+    # Affine forms in t: coefficient rows rad_k * W_a[:, k], then the constant row.
+    coefficients = rad.unsqueeze(-1) * w1.t()  # [R, m, A, n]
+    constant = (state + F.linear(mid, w1)).unsqueeze(-2)  # [R, m, 1, n]
+    low_form = torch.cat([coefficients, constant], dim=-2)  # [R, m, A + 1, n]
+    high_form = low_form
+    low, high = _concretise(low_form)  # exact extremes of an affine function
+    if rounding:
+        fixed_magnitude = fixed.abs()
+        error = torch.zeros_like(low)
+        if fixed_radius is not None:
+            fixed_radius = fixed_radius.to(F64)
+            error = error + F.linear(fixed_radius, w0.abs())
+            fixed_magnitude = fixed_magnitude + fixed_radius
+        g = gamma(w0.shape[-1] + w1.shape[-1] + 2, u)
+        error = error + g * (
+            F.linear(fixed_magnitude, w0.abs(), bias.abs()) + F.linear(magnitude(lower, upper), w1.abs())
+        )
+    nonnegative = False  # whether the current values are ReLU outputs (float value >= 0)
+    for layer in trunk:
+        if isinstance(layer, nn.ReLU):
+            on, off = low >= 0, high <= 0
+            unstable = ~(on | off)
+            chord = torch.where(unstable, high / (high - low).clamp_min(1e-300), on.to(F64))
+            lam = torch.where(unstable, (high >= -low).to(F64), on.to(F64))
+            intercept = torch.where(unstable, -chord * low, torch.zeros_like(low))
+            high_form = high_form * chord.unsqueeze(-2)
+            high_form = torch.cat(
+                [high_form[..., :-1, :], high_form[..., -1:, :] + intercept.unsqueeze(-2)], dim=-2
+            )
+            low_form = low_form * lam.unsqueeze(-2)
+            low, high = low.clamp_min(0), high.clamp_min(0)
+            nonnegative = True
+            continue
+        weight = layer.weight.to(F64)
+        layer_bias = None if layer.bias is None else layer.bias.to(F64)
+        positive, negative = weight.clamp_min(0), weight.clamp_max(0)
+        new_low = F.linear(low_form, positive) + F.linear(high_form, negative)
+        new_high = F.linear(high_form, positive) + F.linear(low_form, negative)
+        if layer_bias is not None:
+            new_low[..., -1, :] += layer_bias
+            new_high[..., -1, :] += layer_bias
+        low_form, high_form = new_low, new_high
+        # Interval propagation of the previous box, intersected with the forms' extremes.
+        centre = F.linear((low + high) / 2, weight, layer_bias)
+        radius = F.linear((high - low) / 2, weight.abs())
+        form_low, _ = _concretise(low_form)
+        _, form_high = _concretise(high_form)
+        if rounding:
+            value_magnitude = (high + error) if nonnegative else magnitude(low - error, high + error)
+            g = gamma(weight.shape[-1] + 1, u)
+            error = F.linear(error, weight.abs()) + g * F.linear(
+                value_magnitude, weight.abs(), None if layer_bias is None else layer_bias.abs()
+            )
+        low = torch.maximum(form_low, centre - radius)
+        high = torch.minimum(form_high, centre + radius)
+        nonnegative = False
+    if not rounding:
+        return low, high
+    return widen(low, high, error)
