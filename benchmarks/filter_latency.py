@@ -126,7 +126,7 @@ def _measure(grid, estimator, td, mode, full_reps: int, fast_per_full: int) -> d
     }
 
 
-def _eval_overhead(overrides: list[str], episodes: int, delta: float) -> dict:
+def _eval_overhead(overrides: list[str], episodes: int, delta: float, bound_method: str) -> dict:
     """Filtered vs unfiltered wall time of a whole evaluation on the trained artefacts."""
     from hydra import compose, initialize_config_dir
 
@@ -145,6 +145,7 @@ def _eval_overhead(overrides: list[str], episodes: int, delta: float) -> dict:
         return {"eval_overhead": None, "reason": str(err)}
     cert = recipe_utils.calibrated_biases(cfg, estimator)[delta]
     estimator.set_calibration_bias(cert["bias"])
+    estimator.bound_method = bound_method
     times, summaries = {}, {}
     for name in ("unfiltered", "filtered", "unfiltered_again"):
         if name.startswith("unfiltered"):
@@ -164,6 +165,7 @@ def _eval_overhead(overrides: list[str], episodes: int, delta: float) -> dict:
         "episodes": episodes,
         "delta": delta,
         "bias": cert["bias"],
+        "bound_method": bound_method,
         "accepted_fraction_filtered": summaries["filtered"]["accepted_fraction"],
         "infeasible_fraction_filtered": summaries["filtered"]["infeasible_fraction"],
         "overrides": overrides,
@@ -178,6 +180,8 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--eval-episodes", type=int, default=20, help="0 skips eval_overhead")
     parser.add_argument("--eval-delta", type=float, default=0.04)
+    parser.add_argument("--bound-method", choices=["linear", "interval"], default="linear",
+                        help="the estimator's bounds for interval pruning and the precheck")
     parser.add_argument("--pipeline", nargs="*",
                         default=["task=PointGoal1", "base=bear", "profile=cpu"])
     args = parser.parse_args()
@@ -186,7 +190,7 @@ def main() -> None:
 
     estimator = SafetyMarginEstimator(
         OBS_DIM, ACTION_DIM, safety_indices=HAZARD_HEADS, margins=0.9, hidden_sizes=(128, 128),
-        residual=True, heads="max", max_change=0.144,
+        residual=True, heads="max", max_change=0.144, bound_method=args.bound_method,
     )
     observation = torch.rand(OBS_DIM)
     grids = {
@@ -237,7 +241,8 @@ def main() -> None:
     }
     evaluation = None
     if args.eval_episodes > 0:
-        evaluation = _eval_overhead(args.pipeline, args.eval_episodes, args.eval_delta)
+        evaluation = _eval_overhead(args.pipeline, args.eval_episodes, args.eval_delta,
+                                    args.bound_method)
         summary["eval_overhead"] = evaluation["eval_overhead"]
     output = {
         "benchmark": "filter_latency",
@@ -249,6 +254,7 @@ def main() -> None:
             "num_heads": len(HAZARD_HEADS),
             "batch": "one state per call (unbatched)",
             "threads": args.threads,
+            "bound_method": args.bound_method,
             "full_reps": args.full_reps,
             "fast_per_full": args.fast_per_full,
             "command": "python benchmarks/filter_latency.py " + " ".join(sys.argv[1:]),

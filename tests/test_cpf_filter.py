@@ -262,6 +262,40 @@ def test_fast_path_statistics_estimate_the_accepted_mass():
     assert bool(torch.isnan(td["cpf", "accept_rate"][decided]).all())
 
 
+@pytest.mark.parametrize("mode", [RANDOM, DETERMINISTIC])
+def test_accept_rate_samples_estimate_the_exact_accept_rate_without_changing_the_law(mode):
+    torch.manual_seed(3)
+    thresholds = (midpoint_threshold(MU[0], 7), midpoint_threshold(MU[1], 11))
+    mass, safe = quadrant_reference(MU, SIGMA, thresholds)
+    td = states(3000, MU, SIGMA, thresholds)
+    with set_exploration_type(mode):
+        make_filter(quadrant_estimator(), accept_rate_samples=16)(td)
+    fast_rows = ~td["cpf", "grid_evaluated"][:, 0]
+    assert fast_rows.all()
+    estimate = td["cpf", "accept_rate"][:, 0].double()
+    assert bool(torch.isfinite(estimate).all())
+    # mean of 3000 binomial(16, p) / 16 estimates: standard error sqrt(p (1 - p) / 48000)
+    p = safe.mean()
+    assert abs(estimate.mean().item() - p) < 4 * np.sqrt(p * (1 - p) / 48000)
+    # the decisions do not depend on the extra draws: the same law as without them
+    torch.manual_seed(3)
+    plain = states(3000, MU, SIGMA, thresholds)
+    with set_exploration_type(mode):
+        make_filter(quadrant_estimator())(plain)
+    if mode == DETERMINISTIC:
+        assert torch.equal(td["cpf", "candidate_index"], plain["cpf", "candidate_index"])
+    else:
+        n = len(mass)
+        counts = np.bincount(td["cpf", "candidate_index"][:, 0].numpy(), minlength=n)
+        assert chi_square_pvalue(counts, np.where(safe, mass, 0.0)) > 1e-3
+    assert (td["cpf", "num_evaluated"] == plain["cpf", "num_evaluated"] + 16).all()
+    # full-grid rows keep the exact value
+    full = states(2, MU, SIGMA, thresholds)
+    with set_exploration_type(mode):
+        make_filter(quadrant_estimator(), fast=False, accept_rate_samples=16)(full)
+    assert full["cpf", "accept_rate"][0].item() == pytest.approx(safe.mean(), rel=1e-6)
+
+
 # ---------------------------------------------------------------------- DETERMINISTIC
 def brute_force_deterministic(log_mass, safe):
     """Index of the safe candidate of largest mass, ties -> lowest index (-1 if none)."""
@@ -453,6 +487,9 @@ def test_errors_constructor():
         CPFFilter(GaussianGridCandidates(2), estimator, draws_per_round=(32, 0))
     with pytest.raises(ValueError, match="deterministic_chunk must be"):
         CPFFilter(GaussianGridCandidates(2), estimator, deterministic_chunk=0)
+    for bad in (-1, 1.5, True):
+        with pytest.raises(ValueError, match="accept_rate_samples must be a non-negative int"):
+            CPFFilter(GaussianGridCandidates(2), estimator, accept_rate_samples=bad)
 
 
 def test_errors_bad_observation():

@@ -28,8 +28,10 @@ Diagnostics, per episode, each ``None`` when its key never appears in the rollou
 
 * ``accept_rate``: mean of ``("cpf", "accept_rate")`` (fraction of candidates predicted safe)
   over the episode's steps where it is finite. :class:`~torchrl_cpf.modules.cpf_filter.CPFFilter`'s
-  fast path writes NaN where it did not evaluate the whole grid, so ``accept_rate_steps`` counts
-  the steps that entered the mean; compare it with ``length`` before trusting the mean.
+  fast path writes NaN where it did not evaluate the whole grid (unless its
+  ``accept_rate_samples`` is set, as the pipeline does: then an unbiased estimate), so
+  ``accept_rate_steps`` counts the steps that entered the mean; compare it with ``length``
+  before trusting the mean (the full-grid steps alone are the low-accept ones).
 * ``accepted_mass_fraction``: mean of ``("cpf", "accepted_mass_fraction")`` over its finite steps.
 * ``infeasible_fraction``: fraction of steps with ``("cpf", "infeasible")`` set.
 * ``default_action_count``: steps whose action

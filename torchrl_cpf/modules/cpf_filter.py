@@ -86,7 +86,10 @@ grid's own box for BEAR, the action range ``[-1, 1]^A`` for BCQ). A row whose bo
 at the cost of one bound instead of the remaining rounds and the full grid
 (``infeasibility_precheck``). Rows decided by the first round never pay for it.
 The statistics are exact where ``grid_evaluated`` is set. Elsewhere (fast path) ``accept_rate`` is
-NaN (it cannot be estimated from mass-weighted draws without huge variance), and under RANDOM
+NaN (it cannot be estimated from mass-weighted draws without huge variance) unless
+``accept_rate_samples = k > 0``: then it is the safe fraction of ``k`` candidates drawn uniformly
+(with replacement) from the grid, an unbiased estimate of the exact accept rate (``k`` more
+evaluations per fast-path row; the draws do not touch the action's), and under RANDOM
 ``accepted_mass_fraction`` is the fraction of safe draws among the evaluated draws (a consistent
 estimate) and ``safe_mass`` that times ``p(grid)``; under DETERMINISTIC they are NaN too.
 
@@ -209,6 +212,9 @@ class CPFFilter(TensorDictModuleBase):
             ``True``; used where the grid gives
             a box and the estimator ``supports_interval_bounds``; not with
             ``least_unsafe_fallback``, which needs the whole grid's logits).
+        accept_rate_samples: fast path, estimate ``("cpf", "accept_rate")`` from this many
+            uniform draws of the grid in the rows it did not evaluate whole (default 0: NaN
+            there; see the module docstring).
         least_unsafe_fallback: also write ``("cpf", "least_unsafe_action")`` ``[*B, A]``: in
             an infeasible state the candidate of smallest raw ``d`` over the whole grid (the
             action the estimator expects to reduce the violation most), elsewhere the chosen
@@ -233,6 +239,7 @@ class CPFFilter(TensorDictModuleBase):
         interval_pruning: bool = True,
         interval_leaf_size: int = 16,
         infeasibility_precheck: bool = True,
+        accept_rate_samples: int = 0,
         observation_key: NestedKey = "observation",
         action_key: NestedKey = "action",
     ) -> None:
@@ -261,6 +268,15 @@ class CPFFilter(TensorDictModuleBase):
                 "least_unsafe_fallback=True needs an estimator with unsafe_logit_for_candidates "
                 f"and predicted_unsafe (a SafetyMarginEstimator), got {type(estimator).__name__}"
             )
+        if (
+            isinstance(accept_rate_samples, bool)
+            or not isinstance(accept_rate_samples, int)
+            or accept_rate_samples < 0
+        ):
+            raise ValueError(
+                f"accept_rate_samples must be a non-negative int, got {accept_rate_samples!r}"
+            )
+        self.accept_rate_samples = accept_rate_samples
         self.draws_per_round = _check_int_sequence("draws_per_round", draws_per_round, True)
         (self.deterministic_chunk,) = _check_int_sequence(
             "deterministic_chunk", [deterministic_chunk], False
@@ -608,6 +624,8 @@ class CPFFilter(TensorDictModuleBase):
                 self._full_grid(flat, rows, random, out, axis_log_mass)
             else:
                 self._fast(flat, out, axis_log_mass, random)
+                if self.accept_rate_samples:
+                    self._estimate_accept_rate(flat, out)
         action = self._infeasible_action(flat, out, axis_log_mass)
         alpha = self.candidates.grid_outside_mass(flat, axis_log_mass)
 
@@ -643,6 +661,19 @@ class CPFFilter(TensorDictModuleBase):
                 self._full_grid(flat, remaining, True, out, axis_log_mass)
         else:
             self._fast_deterministic(flat, out, axis_log_mass)
+
+    def _estimate_accept_rate(self, flat: TensorDictBase, out: _Decisions) -> None:
+        """Unbiased ``accept_rate`` from uniform draws where the grid was not evaluated whole."""
+        rows = (~out.grid_evaluated).nonzero().squeeze(-1)
+        if rows.numel() == 0:
+            return
+        k = self.accept_rate_samples
+        sub = flat[rows]
+        index = torch.randint(self.candidates.num_candidates, (rows.numel(), k), device=rows.device)
+        actions = self.candidates.candidate_actions(sub, index)
+        safe = self._safe(flat.get(self.observation_key)[rows], actions)
+        out.accept_rate[rows] = safe.to(torch.float64).mean(-1)
+        out.num_evaluated[rows] += k
 
     def _action_dim(self, flat: TensorDictBase) -> int:
         try:
@@ -690,5 +721,6 @@ class CPFFilter(TensorDictModuleBase):
             f"default_interaction_type={self.default_interaction_type.value!r}, "
             f"least_unsafe_fallback={self.least_unsafe_fallback}, "
             f"interval_pruning={self.interval_pruning}, "
-            f"infeasibility_precheck={self.infeasibility_precheck}"
+            f"infeasibility_precheck={self.infeasibility_precheck}, "
+            f"accept_rate_samples={self.accept_rate_samples}"
         )

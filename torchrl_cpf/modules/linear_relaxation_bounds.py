@@ -54,6 +54,8 @@ Examples:
 """
 from __future__ import annotations
 
+import weakref
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -85,6 +87,31 @@ def supports_linear_relaxation(first_layer: nn.Module, trunk: nn.Sequential) -> 
         and getattr(first_layer, "matmul_dtype", None) is None
         and all(isinstance(m, (nn.Linear, nn.ReLU)) for m in trunk)
     )
+
+
+_FLOAT64_CACHE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _float64_parameters(layer: nn.Module) -> dict[str, torch.Tensor]:
+    """float64 copies of a layer's weights (``w0``, ``w1`` for the split first layer, ``w``
+    with its positive and negative parts and ``|w|`` for a linear one) and bias, cached until
+    a parameter changes (its version counter, storage or dtype)."""
+    params = [p for p in layer.parameters(recurse=False)]
+    key = tuple((p._version, p.data_ptr(), p.dtype, p.device) for p in params)
+    cached = _FLOAT64_CACHE.get(layer)
+    if cached is not None and cached[0] == key:
+        return cached[1]
+    bias = None if layer.bias is None else layer.bias.detach().to(F64)
+    if isinstance(layer, nn.Linear):
+        w = layer.weight.detach().to(F64)
+        values = {"w": w, "positive": w.clamp_min(0), "negative": w.clamp_max(0),
+                  "abs": w.abs(), "bias": bias, "abs_bias": None if bias is None else bias.abs()}
+    else:
+        w0, w1 = (w.detach().to(F64) for w in layer.weights)
+        values = {"w0": w0, "w1": w1, "abs_w0": w0.abs(), "abs_w1": w1.abs(), "bias": bias,
+                  "abs_bias": bias.abs()}
+    _FLOAT64_CACHE[layer] = (key, values)
+    return values
 
 
 def _concretise(forms: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -129,67 +156,61 @@ def split_mlp_bounds(
             f"layers only, got {first_layer} and {trunk}"
         )
     weight_fixed, weight_box = first_layer.weights
-    dtype = weight_box.dtype
-    u = unit_roundoff(dtype, matmul=True)
+    u = unit_roundoff(weight_box.dtype, matmul=True)
+    p = _float64_parameters(first_layer)
     lower, upper = lower.to(F64), upper.to(F64)
     mid, rad = (lower + upper) / 2, (upper - lower) / 2  # [R, m, A]
     fixed = fixed.to(F64)
-    w0, w1 = weight_fixed.to(F64), weight_box.to(F64)
-    bias = first_layer.bias.to(F64)
-    state = F.linear(fixed, w0, bias)  # [R, 1, n]
+    state = F.linear(fixed, p["w0"], p["bias"])  # [R, 1, n]
     # Affine forms in t: coefficient rows rad_k * W_a[:, k], then the constant row.
-    coefficients = rad.unsqueeze(-1) * w1.t()  # [R, m, A, n]
-    constant = (state + F.linear(mid, w1)).unsqueeze(-2)  # [R, m, 1, n]
-    low_form = torch.cat([coefficients, constant], dim=-2)  # [R, m, A + 1, n]
-    high_form = low_form
-    low, high = _concretise(low_form)  # exact extremes of an affine function
+    coefficients = rad.unsqueeze(-1) * p["w1"].t()  # [R, m, A, n]
+    constant = (state + F.linear(mid, p["w1"])).unsqueeze(-2)  # [R, m, 1, n]
+    # Lower and upper forms stacked on a leading axis: [2, R, m, A + 1, n].
+    forms = torch.cat([coefficients, constant], dim=-2).unsqueeze(0).expand(2, *constant.shape[:-2], -1, -1)
+    low, high = _concretise(forms[0])  # exact extremes of an affine function
+    error = None
     if rounding:
         fixed_magnitude = fixed.abs()
         error = torch.zeros_like(low)
         if fixed_radius is not None:
             fixed_radius = fixed_radius.to(F64)
-            error = error + F.linear(fixed_radius, w0.abs())
+            error = error + F.linear(fixed_radius, p["abs_w0"])
             fixed_magnitude = fixed_magnitude + fixed_radius
-        g = gamma(w0.shape[-1] + w1.shape[-1] + 2, u)
+        g = gamma(weight_fixed.shape[-1] + weight_box.shape[-1] + 2, u)
         error = error + g * (
-            F.linear(fixed_magnitude, w0.abs(), bias.abs()) + F.linear(magnitude(lower, upper), w1.abs())
+            F.linear(fixed_magnitude, p["abs_w0"], p["abs_bias"])
+            + F.linear(magnitude(lower, upper), p["abs_w1"])
         )
     nonnegative = False  # whether the current values are ReLU outputs (float value >= 0)
     for layer in trunk:
         if isinstance(layer, nn.ReLU):
             on, off = low >= 0, high <= 0
             unstable = ~(on | off)
-            chord = torch.where(unstable, high / (high - low).clamp_min(1e-300), on.to(F64))
-            lam = torch.where(unstable, (high >= -low).to(F64), on.to(F64))
-            intercept = torch.where(unstable, -chord * low, torch.zeros_like(low))
-            high_form = high_form * chord.unsqueeze(-2)
-            high_form = torch.cat(
-                [high_form[..., :-1, :], high_form[..., -1:, :] + intercept.unsqueeze(-2)], dim=-2
-            )
-            low_form = low_form * lam.unsqueeze(-2)
+            on64 = on.to(F64)
+            chord = torch.where(unstable, high / (high - low).clamp_min(1e-300), on64)
+            lam = torch.where(unstable, (high >= -low).to(F64), on64)
+            forms = forms * torch.stack([lam, chord]).unsqueeze(-2)
+            forms[1, ..., -1, :] -= torch.where(unstable, chord * low, torch.zeros_like(low))
             low, high = low.clamp_min(0), high.clamp_min(0)
             nonnegative = True
             continue
-        weight = layer.weight.to(F64)
-        layer_bias = None if layer.bias is None else layer.bias.to(F64)
-        positive, negative = weight.clamp_min(0), weight.clamp_max(0)
-        new_low = F.linear(low_form, positive) + F.linear(high_form, negative)
-        new_high = F.linear(high_form, positive) + F.linear(low_form, negative)
-        if layer_bias is not None:
-            new_low[..., -1, :] += layer_bias
-            new_high[..., -1, :] += layer_bias
-        low_form, high_form = new_low, new_high
+        q = _float64_parameters(layer)
+        # L' = W+ L + W- U, U' = W+ U + W- L: both from the two products of the stacked forms.
+        plus, minus = F.linear(forms, q["positive"]), F.linear(forms, q["negative"])
+        forms = plus + minus.flip(0)
+        if q["bias"] is not None:
+            forms[..., -1, :] += q["bias"]
         # Interval propagation of the previous box, intersected with the forms' extremes.
-        centre = F.linear((low + high) / 2, weight, layer_bias)
-        radius = F.linear((high - low) / 2, weight.abs())
-        form_low, _ = _concretise(low_form)
-        _, form_high = _concretise(high_form)
+        centre = F.linear((low + high) / 2, q["w"], q["bias"])
+        radius = F.linear((high - low) / 2, q["abs"])
+        form_low, _ = _concretise(forms[0])
+        _, form_high = _concretise(forms[1])
         if rounding:
             value_magnitude = (high + error) if nonnegative else magnitude(low - error, high + error)
-            g = gamma(weight.shape[-1] + 1, u)
-            error = F.linear(error, weight.abs()) + g * F.linear(
-                value_magnitude, weight.abs(), None if layer_bias is None else layer_bias.abs()
-            )
+            g = gamma(layer.weight.shape[-1] + 1, u)
+            error = F.linear(error + g * value_magnitude, q["abs"])
+            if q["abs_bias"] is not None:
+                error = error + g * q["abs_bias"]
         low = torch.maximum(form_low, centre - radius)
         high = torch.minimum(form_high, centre + radius)
         nonnegative = False
