@@ -229,7 +229,7 @@ def test_full_grid_statistics_are_exact():
     thresholds = (midpoint_threshold(MU[0], 5), midpoint_threshold(MU[1], 10))
     td = states(2, MU, SIGMA, thresholds)
     with set_exploration_type(RANDOM):
-        make_filter(quadrant_estimator(), fast=False)(td)
+        make_filter(quadrant_estimator(), fast=False, interval_leaf_size=16)(td)
     mass, safe = quadrant_reference(MU, SIGMA, thresholds)
     assert td["cpf", "accept_rate"][0].item() == pytest.approx(safe.mean(), rel=1e-6)
     assert td["cpf", "safe_mass"][0].item() == pytest.approx(mass[safe].sum(), rel=1e-5)
@@ -245,6 +245,13 @@ def test_full_grid_statistics_are_exact():
     assert unpruned["cpf", "num_evaluated"][0].item() == 17 * 17
     for key in ["accept_rate", "safe_mass", "accepted_mass_fraction", "infeasible"]:
         assert torch.equal(unpruned["cpf", key], td["cpf", key]), key
+    # estimator calls split into chunks of 7 pairs (across and within rows): the same results
+    chunked = states(2, MU, SIGMA, thresholds)
+    with set_exploration_type(RANDOM):
+        make_filter(quadrant_estimator(), fast=False, interval_pruning=False,
+                    evaluation_chunk=7)(chunked)
+    for key in ["accept_rate", "safe_mass", "accepted_mass_fraction", "infeasible"]:
+        assert torch.equal(chunked["cpf", key], td["cpf", key]), key
 
 
 def test_fast_path_statistics_estimate_the_accepted_mass():
@@ -487,6 +494,8 @@ def test_errors_constructor():
         CPFFilter(GaussianGridCandidates(2), estimator, draws_per_round=(32, 0))
     with pytest.raises(ValueError, match="deterministic_chunk must be"):
         CPFFilter(GaussianGridCandidates(2), estimator, deterministic_chunk=0)
+    with pytest.raises(ValueError, match="evaluation_chunk must be a sequence of positive ints"):
+        CPFFilter(GaussianGridCandidates(2), estimator, evaluation_chunk=0)
     for bad in (-1, 1.5, True):
         with pytest.raises(ValueError, match="accept_rate_samples must be a non-negative int"):
             CPFFilter(GaussianGridCandidates(2), estimator, accept_rate_samples=bad)

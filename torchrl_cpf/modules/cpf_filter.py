@@ -198,15 +198,23 @@ class CPFFilter(TensorDictModuleBase):
             most 272 extra evaluations, under 3% of the paper grid, where nothing is safe).
         deterministic_chunk: DETERMINISTIC fast path, size of the first highest-mass chunk
             (default 64; later chunks, in stable descending-mass order, grow 4x).
-        max_pairs_per_pass: memory bound, (state, candidate) pairs per estimator pass
+        max_pairs_per_pass: memory bound, (state, candidate) pairs per batch of rows
             (default 65,536).
+        evaluation_chunk: (state, candidate) pairs per estimator call (default 2,048; a row's
+            candidates are split too). On one CPU core the whole 10,201-candidate grid in one
+            call takes 15-17 ms, in chunks of 2,048 6.7 ms: the chunk's activations stay in
+            cache and reuse the allocator's memory instead of fresh pages.
         default_interaction_type: the mode used when no exploration type is set.
         interval_pruning: decide full-grid rows by branch and bound with interval bounds of the
             estimator (:func:`~torchrl_cpf.modules.interval_safe_set.interval_safe_mask`: the
             same safe set, far fewer evaluations in states that are infeasible by a margin);
             used where the grid has ``axis_actions`` and the estimator
             ``supports_interval_bounds`` (default ``True``; not with ``least_unsafe_fallback``).
-        interval_leaf_size: candidates per branch-and-bound leaf evaluated exactly (default 16).
+        interval_leaf_size: blocks of at most this many candidates are evaluated exactly
+            instead of split (default 700: 26 x 26 blocks of the paper grid). One bound call
+            costs about as much as a thousand exact evaluations on a CPU core (fixed operator
+            overhead), so splitting small blocks does not pay: on 2,000 states of a filtered
+            BEAR rollout 700 took 19-22 s against 34-41 s with leaves of 16.
         infeasibility_precheck: on the fast path, prove the rows left after the first round or
             chunk infeasible with one interval bound over the whole grid's action box (default
             ``True``; used where the grid gives
@@ -234,10 +242,11 @@ class CPFFilter(TensorDictModuleBase):
         draws_per_round: Sequence[int] = (16, 256),
         deterministic_chunk: int = 64,
         max_pairs_per_pass: int = 65_536,
+        evaluation_chunk: int = 2_048,
         default_interaction_type: ExplorationType = ExplorationType.DETERMINISTIC,
         least_unsafe_fallback: bool = False,
         interval_pruning: bool = True,
-        interval_leaf_size: int = 16,
+        interval_leaf_size: int = 700,
         infeasibility_precheck: bool = True,
         accept_rate_samples: int = 0,
         observation_key: NestedKey = "observation",
@@ -284,6 +293,9 @@ class CPFFilter(TensorDictModuleBase):
         (self.max_pairs_per_pass,) = _check_int_sequence(
             "max_pairs_per_pass", [max_pairs_per_pass], False
         )
+        (self.evaluation_chunk,) = _check_int_sequence(
+            "evaluation_chunk", [evaluation_chunk], False
+        )
         self.candidates = candidates
         self.estimator = estimator
         self.fast = bool(fast)
@@ -316,15 +328,30 @@ class CPFFilter(TensorDictModuleBase):
         observation: torch.Tensor,
         actions: torch.Tensor,
     ) -> torch.Tensor:
-        """``evaluate(observation, actions)`` ``[R, k]`` in passes of at most
-        ``max_pairs_per_pass`` (state, candidate) pairs."""
-        per_pass = self._rows_per_pass(actions.shape[1])
-        if actions.shape[0] <= per_pass:
+        """``evaluate(observation, actions)`` ``[R, k]`` in calls of at most
+        ``evaluation_chunk`` (state, candidate) pairs (whole rows, or parts of one row)."""
+        rows, k = actions.shape[:2]
+        limit = self.evaluation_chunk
+        if rows * k <= limit:
             return evaluate(observation, actions)
+        if k <= limit:
+            per_call = limit // k
+            return torch.cat(
+                [
+                    evaluate(observation[start : start + per_call], actions[start : start + per_call])
+                    for start in range(0, rows, per_call)
+                ]
+            )
         return torch.cat(
             [
-                evaluate(observation[start : start + per_pass], actions[start : start + per_pass])
-                for start in range(0, actions.shape[0], per_pass)
+                torch.cat(
+                    [
+                        evaluate(observation[row : row + 1], actions[row : row + 1, c : c + limit])
+                        for c in range(0, k, limit)
+                    ],
+                    dim=-1,
+                )
+                for row in range(rows)
             ]
         )
 
@@ -435,7 +462,7 @@ class CPFFilter(TensorDictModuleBase):
                     block_bounds=block_bounds,
                     leaf_actions=leaf_actions,
                     leaf_size=self.interval_leaf_size,
-                    max_pairs_per_pass=self.max_pairs_per_pass,
+                    max_pairs_per_pass=min(self.max_pairs_per_pass, self.evaluation_chunk),
                 )
                 out.num_evaluated[part] += count - n  # n is added below for every row
             elif out.least_unsafe_action is not None:

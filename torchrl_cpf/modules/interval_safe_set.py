@@ -98,17 +98,21 @@ def _evaluate_blocks(
     valid = (index < hi.unsqueeze(1)).all(-1)  # [L, M]
     index = torch.minimum(index, (hi - 1).unsqueeze(1))  # padded entries repeat a valid one
     per_pass = max(1, max_pairs_per_pass // offsets.shape[0])
-    block_safe = torch.cat(
-        [
-            ~estimator.predicted_unsafe_for_candidates(
-                observation[row[start : start + per_pass]],
-                leaf_actions(row[start : start + per_pass], index[start : start + per_pass]).to(
-                    observation.dtype
-                ),
-            )
-            for start in range(0, row.numel(), per_pass)
-        ]
-    )
+
+    def leaves_safe(start: int) -> torch.Tensor:
+        part = row[start : start + per_pass]
+        obs = observation[part]
+        actions = leaf_actions(part, index[start : start + per_pass]).to(observation.dtype)
+        width = max_pairs_per_pass  # blocks larger than a pass are split along candidates
+        return torch.cat(
+            [
+                ~estimator.predicted_unsafe_for_candidates(obs, actions[:, c : c + width])
+                for c in range(0, actions.shape[1], width)
+            ],
+            dim=-1,
+        )
+
+    block_safe = torch.cat([leaves_safe(start) for start in range(0, row.numel(), per_pass)])
     flat = (index * powers).sum(-1)  # [L, M]
     block_safe &= valid
     safe[row.unsqueeze(1).expand_as(flat)[valid], flat[valid]] = block_safe[valid]
