@@ -42,14 +42,16 @@ def test_lower_bound_is_below_every_action_in_the_box(kwargs):
 
 @pytest.mark.parametrize("seed", range(4))
 @pytest.mark.parametrize("leaf_size", [1, 16, 300])
-def test_safe_mask_equals_the_full_grid(seed, leaf_size):
+@pytest.mark.parametrize("skip_whole_grid", [False, True])
+def test_safe_mask_equals_the_full_grid(seed, leaf_size, skip_whole_grid):
     est = random_estimator(seed, residual=True)
     obs = torch.randn(12, 6)
     d = est.unsafe_logit_for_candidates(obs, torch.rand(12, 50, 2) * 2 - 1).detach()
     est.set_calibration_bias(float(-d.quantile(0.3)))  # a mix of feasible and infeasible rows
     points = torch.linspace(-2, 2, 33)
     axis = torch.tanh(points + torch.randn(12, 2, 1) * 0.3)  # [R, D, P], increasing
-    safe, evaluated = interval_safe_mask(est, obs, axis, leaf_size=leaf_size)
+    safe, evaluated = interval_safe_mask(est, obs, axis, leaf_size=leaf_size,
+                                         skip_whole_grid=skip_whole_grid)
     grid = torch.stack(torch.meshgrid(torch.arange(33), torch.arange(33), indexing="ij"), -1)
     grid = grid.reshape(-1, 2)
     actions = torch.stack([axis[:, 0, grid[:, 0]], axis[:, 1, grid[:, 1]]], -1)  # [R, n, 2]

@@ -395,6 +395,14 @@ class CPFFilter(TensorDictModuleBase):
             and self.candidates.supports_action_bounds
         )
 
+    def _precheck_applies(self) -> bool:
+        """The whole-grid infeasibility precheck is on and the estimator gives bounds."""
+        return (
+            self.infeasibility_precheck
+            and not self.least_unsafe_fallback
+            and bool(getattr(self.estimator, "supports_interval_bounds", False))
+        )
+
     def _prove_infeasible(
         self, flat: TensorDictBase, rows: torch.Tensor, out: _Decisions
     ) -> torch.Tensor:
@@ -402,12 +410,7 @@ class CPFFilter(TensorDictModuleBase):
         interval bound each), marked infeasible in ``out``; all False where the check does not
         apply."""
         proven = torch.zeros(rows.numel(), dtype=torch.bool, device=rows.device)
-        if not (
-            rows.numel()
-            and self.infeasibility_precheck
-            and not self.least_unsafe_fallback
-            and bool(getattr(self.estimator, "supports_interval_bounds", False))
-        ):
+        if not (rows.numel() and self._precheck_applies()):
             return proven
         sub = flat if rows.numel() == flat.batch_size[0] else flat[rows]
         box = self.candidates.grid_action_box(sub, out.action.shape[-1])
@@ -433,8 +436,11 @@ class CPFFilter(TensorDictModuleBase):
         random: bool,
         out: _Decisions,
         axis_log_mass: torch.Tensor,
+        whole_grid_bounded: bool = False,
     ) -> None:
-        """Exact full-grid decision (and exact statistics) for ``rows`` of the flat batch."""
+        """Exact full-grid decision (and exact statistics) for ``rows`` of the flat batch
+        (``whole_grid_bounded``: the precheck already bounded the whole grid of these rows, so
+        the branch and bound starts from its halves)."""
         n = self.candidates.num_candidates
         per_pass = self._rows_per_pass(n)
         observation = flat.get(self.observation_key)
@@ -463,6 +469,7 @@ class CPFFilter(TensorDictModuleBase):
                     leaf_actions=leaf_actions,
                     leaf_size=self.interval_leaf_size,
                     max_pairs_per_pass=min(self.max_pairs_per_pass, self.evaluation_chunk),
+                    skip_whole_grid=whole_grid_bounded,
                 )
                 out.num_evaluated[part] += count - n  # n is added below for every row
             elif out.least_unsafe_action is not None:
@@ -685,7 +692,8 @@ class CPFFilter(TensorDictModuleBase):
         if random:
             remaining = self._fast_random(flat, out, axis_log_mass)
             if remaining.numel():
-                self._full_grid(flat, remaining, True, out, axis_log_mass)
+                self._full_grid(flat, remaining, True, out, axis_log_mass,
+                                whole_grid_bounded=self._precheck_applies())
         else:
             self._fast_deterministic(flat, out, axis_log_mass)
 

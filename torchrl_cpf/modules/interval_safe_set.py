@@ -153,6 +153,7 @@ def interval_safe_mask(
     tolerance: float = 0.0,
     max_pairs_per_pass: int = 65_536,
     min_decided_fraction: float = 0.25,
+    skip_whole_grid: bool = False,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Predicted-safe mask of every candidate of a product grid (module docstring).
 
@@ -177,6 +178,8 @@ def interval_safe_mask(
             level's blocks are dropped or accepted, the remaining blocks are evaluated whole
             instead of split further (the same mask; it only bounds the cost where the interval
             bounds are loose: at most one level of bounds more than the plain grid).
+        skip_whole_grid: start from the grid's ``2^D`` halves instead of bounding the whole
+            grid first (for callers that have just bounded it; the mask is the same).
 
     Returns:
         ``(safe, num_evaluated)``: bool ``[R, P^D]`` (``d + b <= 0`` exactly where the full grid
@@ -214,6 +217,12 @@ def interval_safe_mask(
     leaves: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = []
     safe_blocks = torch.zeros(rows, n, dtype=torch.int32, device=device)
     depth = 0
+    if skip_whole_grid and n > 1:
+        lo, hi = _split(lo, hi)
+        row = row.repeat_interleave(2**num_axes)
+        nonempty = (hi > lo).all(-1)
+        row, lo, hi = row[nonempty], lo[nonempty], hi[nonempty]
+        depth = 1
     while row.numel():
         low, high = block_bounds(row, lo, hi)
         lower, upper = estimator.unsafe_logit_bounds(
