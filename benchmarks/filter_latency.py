@@ -149,9 +149,9 @@ def _eval_overhead(overrides: list[str], episodes: int, delta: float, bound_meth
     times, summaries = {}, {}
     for name in ("unfiltered", "filtered", "unfiltered_again"):
         if name.startswith("unfiltered"):
-            env, policy = recipe_utils.make_eval_env(cfg), base_loss.actor
+            env, policy = recipe_utils.make_eval_env(cfg, episodes=episodes), base_loss.actor
         else:
-            env = recipe_utils.make_filtered_env(cfg)
+            env = recipe_utils.make_filtered_env(cfg, episodes=episodes)
             policy = recipe_utils.make_filtered_policy(cfg, base_loss, estimator)
         start = time.perf_counter()
         results = evaluate_policy(env, policy, episodes, seed=cfg.evaluation.seed, progress=False)

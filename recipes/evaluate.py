@@ -48,9 +48,10 @@ def evaluation_rows(cfg: DictConfig) -> list[dict]:
                 continue
             if filtered:
                 estimator.calibration_bias.fill_(cert["bias"])
-                env, policy = make_filtered_env(cfg), make_filtered_policy(cfg, base_loss, estimator)
+                env = make_filtered_env(cfg, episodes=cfg.evaluation.episodes)
+                policy = make_filtered_policy(cfg, base_loss, estimator)
             elif unfiltered is None:
-                env, policy = make_eval_env(cfg), base_loss.actor
+                env, policy = make_eval_env(cfg, episodes=cfg.evaluation.episodes), base_loss.actor
             if filtered or unfiltered is None:
                 results = evaluate_policy(env, policy, cfg.evaluation.episodes,
                                           seed=cfg.evaluation.seed, exploration_type=exploration,

@@ -127,7 +127,7 @@ def evaluate_filtered(cfg: DictConfig, base_loss, estimator, bias: float,  # noq
     import torch
 
     estimator.calibration_bias.fill_(float(bias))
-    env = make_filtered_env(cfg)
+    env = make_filtered_env(cfg, episodes=episodes)
     with torch.no_grad():
         results = evaluate_policy(env, make_filtered_policy(cfg, base_loss, estimator), episodes,
                                   seed=cfg.evaluation.seed, progress=False,
@@ -141,7 +141,7 @@ def evaluate_unfiltered(cfg: DictConfig, base_loss, episodes: int,  # noqa: ANN0
     """Summary of the base policy alone."""
     import torch
 
-    env = make_eval_env(cfg)
+    env = make_eval_env(cfg, episodes=episodes)
     with torch.no_grad():
         results = evaluate_policy(env, base_loss.actor, episodes, seed=cfg.evaluation.seed,
                                   progress=False,
@@ -391,7 +391,7 @@ class TableRowRunner:
             policy, exploration = loss.actor, cfg.base.eval_exploration
             policy.eval()
             reward_target = cdt_targets(cfg)[0][0]
-            env = make_cdt_eval_env(cfg, reward_target, limit)
+            env = make_cdt_eval_env(cfg, reward_target, limit, episodes=cfg.evaluation.episodes)
             spec = {"cdt": cdt_spec(cfg), "targets": [reward_target, limit]}
         else:
             from train_caps import caps_policy, load_caps, train_caps
@@ -399,7 +399,7 @@ class TableRowRunner:
             train_caps(cfg)  # skips a finished run
             loss, record = load_caps(cfg)
             policy, exploration = caps_policy(cfg, loss, cost_limit=limit), cfg.base.exploration
-            env = make_eval_env(cfg)
+            env = make_eval_env(cfg, episodes=cfg.evaluation.episodes)
             spec = {"base": base_spec(cfg), "cost_limit": limit}
         with torch.no_grad():
             results = evaluate_policy(env, policy, cfg.evaluation.episodes,

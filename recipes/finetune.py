@@ -83,7 +83,7 @@ def finetune(cfg: DictConfig) -> float:
         if (step + 1) % f.save_every == 0 or step + 1 == f.steps:
             calibrator.refresh_margins()  # ALWAYS recalibrate with hard counts
             cert = calibrator.calibrate(f.delta)
-            env = make_filtered_env(cfg)
+            env = make_filtered_env(cfg, episodes=f.eval_episodes)
             results = evaluate_policy(env, make_filtered_policy(cfg, base_loss, estimator),
                                       f.eval_episodes, seed=cfg.evaluation.seed, progress=False,
                                       exploration_type=EXPLORATION[cfg.evaluation.exploration])

@@ -40,7 +40,7 @@ def train_base(cfg: DictConfig) -> float:
         start = last["step"]
         print(f"resuming from checkpoint step {start} ({manager.directory})", flush=True)
     writer = SummaryWriter(out / "tensorboard")
-    eval_env = make_eval_env(cfg)
+    eval_env = make_eval_env(cfg, episodes=cfg.profile.base_eval_episodes)
     for step in trange(start, cfg.profile.base_steps, desc=f"{cfg.base.name} {cfg.task}",
                        initial=start, total=cfg.profile.base_steps):
         losses = loss(buffer.sample())

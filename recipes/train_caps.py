@@ -113,7 +113,7 @@ def train_caps(cfg: DictConfig) -> float:
         start = last["step"]
         print(f"resuming from checkpoint step {start} ({manager.directory})", flush=True)
     writer = SummaryWriter(out / "tensorboard")
-    eval_env = make_eval_env(cfg)
+    eval_env = make_eval_env(cfg, episodes=cfg.profile.base_eval_episodes)
     policy = caps_policy(cfg, loss)
     steps = cfg.profile.base_steps
     for step in trange(start, steps, desc=f"caps({cfg.base.variant}) {cfg.task}",

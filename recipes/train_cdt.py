@@ -84,9 +84,11 @@ def load_cdt(cfg: DictConfig, which: str = "best") -> tuple[CDTLoss, dict]:
     return loss, record
 
 
-def make_cdt_eval_env(cfg: DictConfig, reward: float, cost: float, seed: int | None = None):  # noqa: ANN201
+def make_cdt_eval_env(cfg: DictConfig, reward: float, cost: float, seed: int | None = None,  # noqa: ANN201
+                      episodes: int | None = None):
     """The evaluation env with the reward-to-go / cost-to-go / step-count transforms."""
-    return make_eval_env(cfg, seed=seed).append_transform(CDTActor.target_transforms(reward, cost))
+    return make_eval_env(cfg, seed=seed, episodes=episodes).append_transform(
+        CDTActor.target_transforms(reward, cost))
 
 
 def evaluate_cdt(cfg: DictConfig, loss: CDTLoss, env, episodes: int) -> dict:  # noqa: ANN001
@@ -140,7 +142,7 @@ def train_cdt(cfg: DictConfig) -> float:
         start = last["step"]
         print(f"resuming from checkpoint step {start} ({manager.directory})", flush=True)
     writer = SummaryWriter(out / "tensorboard")
-    eval_env = make_cdt_eval_env(cfg, *cdt_targets(cfg)[0])
+    eval_env = make_cdt_eval_env(cfg, *cdt_targets(cfg)[0], episodes=cfg.profile.base_eval_episodes)
     steps = budget["steps"]
     for step in trange(start, steps, desc=f"cdt {cfg.task}", initial=start, total=steps):
         losses = loss(buffer.sample())

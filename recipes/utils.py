@@ -149,9 +149,14 @@ def load_base(cfg: DictConfig, which: str = "best"):  # noqa: ANN201
 
 
 # ------------------------------------------------------------------------------------ envs
-def make_eval_env(cfg: DictConfig, seed: int | None = None) -> EnvBase:
-    """``evaluation.num_envs`` copies of the task in a SerialEnv / ParallelEnv (or the env)."""
-    return make_env(cfg.task, seed=seed, num_envs=cfg.evaluation.num_envs,
+def make_eval_env(cfg: DictConfig, seed: int | None = None,
+                  episodes: int | None = None) -> EnvBase:
+    """``evaluation.num_envs`` copies of the task in a SerialEnv / ParallelEnv (or the env);
+    no more copies than ``episodes`` when given (the extra rows would run unused episodes)."""
+    num_envs = cfg.evaluation.num_envs
+    if episodes is not None:
+        num_envs = max(1, min(num_envs, int(episodes)))
+    return make_env(cfg.task, seed=seed, num_envs=num_envs,
                     parallel=bool(cfg.evaluation.get("parallel", False)))
 
 
@@ -277,14 +282,15 @@ def infeasible_action(cfg: DictConfig) -> str:
     return kind
 
 
-def make_filtered_env(cfg: DictConfig, seed: int | None = None) -> EnvBase:
+def make_filtered_env(cfg: DictConfig, seed: int | None = None,
+                      episodes: int | None = None) -> EnvBase:
     """The evaluation env with the task's default action swapped in where the filter is empty."""
     from torchrl_cpf.envs.default_action_transform import DefaultActionTransform
 
     from torchrl_cpf.modules.cpf_filter import LEAST_UNSAFE_ACTION_KEY
     from torchrl_cpf.modules.hazard_retreat_action import FALLBACK_ACTION_KEY
 
-    env = make_eval_env(cfg, seed=seed)
+    env = make_eval_env(cfg, seed=seed, episodes=episodes)
     fallback = {"default": None, "least_unsafe": LEAST_UNSAFE_ACTION_KEY,
                 "retreat": FALLBACK_ACTION_KEY}[infeasible_action(cfg)]
     return env.append_transform(

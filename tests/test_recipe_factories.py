@@ -90,3 +90,13 @@ def test_make_estimator_has_one_max_head_per_named_component(task, sizes):
         [observation[:, layout[name]].max(-1).values - cfg.estimator.margin
          for name in utils.task_defaults(task).safety_components], -1)
     torch.testing.assert_close(estimator.target_margins(observation), expected)
+
+
+def test_eval_env_has_no_more_rows_than_episodes():
+    cfg = pipeline_config()
+    cfg.evaluation.num_envs = 3
+    for episodes, rows in ((None, 3), (2, 2), (20, 3)):
+        env = utils.make_eval_env(cfg, seed=0, episodes=episodes)
+        assert env.batch_size == torch.Size([rows])  # (never started: nothing to close)
+    assert utils.make_eval_env(cfg, seed=0, episodes=1).batch_size.numel() <= 1  # one env
+    assert utils.make_filtered_env(cfg, seed=0, episodes=2).batch_size == torch.Size([2])
