@@ -65,7 +65,7 @@ finetune:
 
 evaluation:
   episodes: 20            # evaluation episodes
-  num_envs: 10            # environments stepped together (at most the episodes asked for); 10: one filter call for 10 states, 3-4x faster filtered evaluation than 2
+  num_envs: 10            # environments stepped together (at most the episodes asked for); 10: one filter call for 10 states (filtered evaluation 107 s vs 172-394 s with 2)
   parallel: false         # ParallelEnv (one worker process per env) instead of SerialEnv
   filtered: true          # also evaluate base+CPF(PT); false: the unfiltered base only (BCQL, BEARL)
   exploration: random     # random (sample the filtered policy, as the paper) | deterministic
