@@ -154,3 +154,82 @@ def test_supports_and_errors():
     lower, upper = tanh_est.unsafe_logit_bounds(obs, low, high)
     d = sampled_d(tanh_est, obs, low, high)
     assert (d >= lower.unsqueeze(-1)).all() and (d <= upper.unsqueeze(-1)).all()
+
+
+def test_cached_parameters_follow_every_kind_of_weight_change():
+    # The float64 copies are cached per layer; any change of the weights must be seen.
+    est = estimator(4, "linear", residual=True)
+    obs = torch.randn(3, 6)
+    low = torch.rand(3, 5, 2) - 0.5
+    high = low + 0.2
+
+    def assert_bounds_hold():
+        lower, upper = est.unsafe_logit_bounds(obs, low, high)
+        d = sampled_d(est, obs, low, high, per_box=200)
+        assert (d >= lower.unsqueeze(-1)).all() and (d <= upper.unsqueeze(-1)).all()
+
+    assert_bounds_hold()
+    first, last = est.module.first_layer, est.module.trunk[-1]
+    with torch.no_grad():
+        first.weights[1].mul_(-3.0)  # the split first layer's own weights
+    assert_bounds_hold()
+    first.weights[0].data.copy_(torch.randn_like(first.weights[0]))  # .data: no version bump
+    assert_bounds_hold()
+    last.weight.data.mul_(5.0)
+    assert_bounds_hold()
+    last.weight.detach().numpy()[:] *= -1.0  # through a numpy view
+    assert_bounds_hold()
+    with torch.inference_mode():
+        frozen = estimator(5, "linear")
+    obs5 = torch.randn(2, 6)
+    frozen.unsafe_logit_bounds(obs5, low[:2], high[:2])  # inference tensors: no crash
+
+
+@pytest.mark.parametrize("method", ["linear", "interval"])
+def test_float32_overflow_and_underflow_decide_nothing_wrongly(method):
+    # overflow: the float32 network gives NaN (predicted unsafe) for a finite observation
+    est = SafetyMarginEstimator(2, 1, [1], margins=0.0, hidden_sizes=[2], bound_method=method)
+    with torch.no_grad():
+        first = est.module.first_layer
+        first.weights[0].copy_(torch.tensor([[1.2, 0.0], [1.2, 0.0]]))
+        first.weights[1].fill_(0.01)
+        first.bias.zero_()
+        est.module.trunk[-1].weight.copy_(torch.tensor([[1.0, -2.0]]))
+        est.module.trunk[-1].bias.zero_()
+    obs = torch.tensor([[3e38, 0.0]])
+    axis = torch.linspace(-1, 1, 5).reshape(1, 1, 5)
+    full = ~est.predicted_unsafe_for_candidates(obs, axis.reshape(1, 5, 1))
+    safe, _ = interval_safe_mask(est, obs, axis, leaf_size=1)
+    assert torch.equal(safe, full)
+    # underflow: a normalised state in the subnormal range has an absolute rounding error
+    est = SafetyMarginEstimator(2, 1, [1], margins=0.0, hidden_sizes=[1], bound_method=method)
+    with torch.no_grad():
+        first = est.module.first_layer
+        first.weights[0].copy_(torch.tensor([[1.0, 0.0]]))
+        first.weights[1].zero_()
+        first.bias.zero_()
+        est.module.trunk[-1].weight.fill_(1.0)
+        est.module.trunk[-1].bias.zero_()
+        est.module.observation_scale.fill_(1e10)
+    obs = torch.tensor([[1e-30, 0.0]])
+    axis = torch.linspace(-1, 1, 4).reshape(1, 1, 4)
+    d32 = est.unsafe_logit_for_candidates(obs, axis.reshape(1, 4, 1)).detach()
+    est.set_calibration_bias(-d32[0, 0])
+    lower, upper = est.unsafe_logit_bounds(obs, -torch.ones(1, 1, 1), torch.ones(1, 1, 1))
+    assert float(lower) <= float(d32[0, 0]) <= float(upper)
+    safe, _ = interval_safe_mask(est, obs, axis, leaf_size=1)
+    assert torch.equal(safe, ~est.predicted_unsafe_for_candidates(obs, axis.reshape(1, 4, 1)))
+
+
+def test_never_wider_than_intervals_at_large_observations():
+    # large |s| makes the rounding term dominate; dead ReLUs must not carry it forward
+    est = estimator(6, "linear", residual=True)
+    est.module.observation_loc.zero_()
+    est.module.observation_scale.fill_(1.0)
+    obs = torch.randn(4, 6) * 1e4
+    low = torch.rand(4, 50, 2) - 0.5
+    high = low + 0.1
+    lin = est.unsafe_logit_bounds(obs, low, high)
+    est.bound_method = "interval"
+    ibp = est.unsafe_logit_bounds(obs, low, high)
+    assert ((lin[1] - lin[0]) <= (ibp[1] - ibp[0]) * (1 + 1e-9)).all()

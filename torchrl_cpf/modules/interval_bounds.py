@@ -42,6 +42,7 @@ __all__ = [
     "linear_bounds",
     "magnitude",
     "monotone_bounds",
+    "rounding_error",
     "split_linear_bounds",
     "unit_roundoff",
     "widen",
@@ -121,6 +122,22 @@ def elementwise_error(
     return 2 * ulps * unit_roundoff(dtype) * magnitude(lower, upper) + ulps * info.tiny
 
 
+def rounding_error(size: torch.Tensor, g: float, terms: int, dtype: torch.dtype) -> torch.Tensor:
+    """Error bound of a sum of ``terms`` products computed in ``dtype`` whose absolute values
+    add up to at most ``size``: ``g size`` (``g = gamma_terms``) plus one subnormal spacing per
+    term (products that underflow have an absolute, not a relative, error), and infinite where
+    the computation may overflow (``size (1 + g)`` reaching the largest finite value).
+
+    Examples:
+        >>> e = rounding_error(torch.tensor([1.0, 4e38]), 1e-6, 3, torch.float32)
+        >>> bool(e[0] > 1e-6), bool(torch.isinf(e[1]))
+        (True, True)
+    """
+    info = torch.finfo(dtype)
+    error = g * size + terms * info.smallest_normal * info.eps
+    return torch.where(size * (1.0 + g) >= info.max, torch.full_like(error, math.inf), error)
+
+
 def linear_bounds(
     lower: torch.Tensor,
     upper: torch.Tensor,
@@ -139,10 +156,11 @@ def linear_bounds(
     low, high = centre - radius, centre + radius
     if not rounding:
         return low, high
-    g = gamma(weight.shape[-1] + 1, unit_roundoff(weight.dtype, matmul=True))
+    terms = weight.shape[-1] + 1
+    g = gamma(terms, unit_roundoff(weight.dtype, matmul=True))
     size = F.linear(magnitude(lower, upper), weight64.abs(),
                     None if bias64 is None else bias64.abs())
-    return widen(low, high, g * size)
+    return widen(low, high, rounding_error(size, g, terms, weight.dtype))
 
 
 def split_linear_bounds(
@@ -176,7 +194,7 @@ def split_linear_bounds(
     size = F.linear(fixed_magnitude, w0.abs(), bias.abs()) + F.linear(
         magnitude(lower.to(F64), upper.to(F64)), weight_box.to(F64).abs()
     )
-    return widen(low, high, g * size)
+    return widen(low, high, rounding_error(size, g, k, weight_box.dtype))
 
 
 def monotone_bounds(

@@ -60,7 +60,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from torchrl_cpf.modules.interval_bounds import gamma, magnitude, unit_roundoff, widen
+from torchrl_cpf.modules.interval_bounds import gamma, magnitude, rounding_error, unit_roundoff, widen
 
 __all__ = ["split_mlp_bounds", "supports_linear_relaxation"]
 
@@ -92,14 +92,24 @@ def supports_linear_relaxation(first_layer: nn.Module, trunk: nn.Sequential) -> 
 _FLOAT64_CACHE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
+def _read_tensors(layer: nn.Module) -> list[torch.Tensor]:
+    """The tensors the bounds read from a layer (weights, then bias)."""
+    weights = list(layer.weights) if hasattr(layer, "weights") else [layer.weight]
+    return [w.detach() for w in weights] + ([] if layer.bias is None else [layer.bias.detach()])
+
+
 def _float64_parameters(layer: nn.Module) -> dict[str, torch.Tensor]:
     """float64 copies of a layer's weights (``w0``, ``w1`` for the split first layer, ``w``
-    with its positive and negative parts and ``|w|`` for a linear one) and bias, cached until
-    a parameter changes (its version counter, storage or dtype)."""
-    params = [p for p in layer.parameters(recurse=False)]
-    key = tuple((p._version, p.data_ptr(), p.dtype, p.device) for p in params)
+    with its positive and negative parts and ``|w|`` for a linear one) and bias, cached while
+    the layer's tensors are equal to the cached copies (compared elementwise at every call, so
+    any change, in place or not, with or without autograd, is seen)."""
+    tensors = _read_tensors(layer)
     cached = _FLOAT64_CACHE.get(layer)
-    if cached is not None and cached[0] == key:
+    if cached is not None and len(cached[0]) == len(tensors) and all(
+        old.dtype == new.dtype and old.device == new.device and old.shape == new.shape
+        and torch.equal(old, new)
+        for old, new in zip(cached[0], tensors)
+    ):
         return cached[1]
     bias = None if layer.bias is None else layer.bias.detach().to(F64)
     if isinstance(layer, nn.Linear):
@@ -110,7 +120,7 @@ def _float64_parameters(layer: nn.Module) -> dict[str, torch.Tensor]:
         w0, w1 = (w.detach().to(F64) for w in layer.weights)
         values = {"w0": w0, "w1": w1, "abs_w0": w0.abs(), "abs_w1": w1.abs(), "bias": bias,
                   "abs_bias": bias.abs()}
-    _FLOAT64_CACHE[layer] = (key, values)
+    _FLOAT64_CACHE[layer] = ([t.clone() for t in tensors], values)
     return values
 
 
@@ -176,11 +186,11 @@ def split_mlp_bounds(
             fixed_radius = fixed_radius.to(F64)
             error = error + F.linear(fixed_radius, p["abs_w0"])
             fixed_magnitude = fixed_magnitude + fixed_radius
-        g = gamma(weight_fixed.shape[-1] + weight_box.shape[-1] + 2, u)
-        error = error + g * (
-            F.linear(fixed_magnitude, p["abs_w0"], p["abs_bias"])
-            + F.linear(magnitude(lower, upper), p["abs_w1"])
+        k = weight_fixed.shape[-1] + weight_box.shape[-1] + 2
+        size = F.linear(fixed_magnitude, p["abs_w0"], p["abs_bias"]) + F.linear(
+            magnitude(lower, upper), p["abs_w1"]
         )
+        error = error + rounding_error(size, gamma(k, u), k, weight_box.dtype)
     nonnegative = False  # whether the current values are ReLU outputs (float value >= 0)
     for layer in trunk:
         if isinstance(layer, nn.ReLU):
@@ -191,6 +201,9 @@ def split_mlp_bounds(
             lam = torch.where(unstable, (high >= -low).to(F64), on64)
             forms = forms * torch.stack([lam, chord]).unsqueeze(-2)
             forms[1, ..., -1, :] -= torch.where(unstable, chord * low, torch.zeros_like(low))
+            if error is not None:
+                # both the float32 and the exact output lie in [0, relu(high + e)]
+                error = torch.minimum(error, (high + error).clamp_min(0))
             low, high = low.clamp_min(0), high.clamp_min(0)
             nonnegative = True
             continue
@@ -207,10 +220,10 @@ def split_mlp_bounds(
         _, form_high = _concretise(forms[1])
         if rounding:
             value_magnitude = (high + error) if nonnegative else magnitude(low - error, high + error)
-            g = gamma(layer.weight.shape[-1] + 1, u)
-            error = F.linear(error + g * value_magnitude, q["abs"])
-            if q["abs_bias"] is not None:
-                error = error + g * q["abs_bias"]
+            k = layer.weight.shape[-1] + 1
+            size = F.linear(value_magnitude, q["abs"], q["abs_bias"])
+            error = F.linear(error, q["abs"]) + rounding_error(size, gamma(k, u), k,
+                                                               layer.weight.dtype)
         low = torch.maximum(form_low, centre - radius)
         high = torch.minimum(form_high, centre + radius)
         nonnegative = False

@@ -534,8 +534,12 @@ class SafetyMarginEstimator(TensorDictModule):
         u = unit_roundoff(dtype)
         obs64 = observation.to(f64)
         normalized = net.normalize(obs64).unsqueeze(-2)  # [R, 1, obs]
-        # float32 (s - loc) / scale: two roundings
-        fixed_radius = gamma(2, u) * normalized.abs()
+        # float32 (s - loc) / scale: two roundings (relative, or one subnormal spacing), and no
+        # bound at all where it may overflow
+        info = torch.finfo(dtype)
+        fixed_radius = gamma(2, u) * normalized.abs() + 2 * info.smallest_normal * info.eps
+        fixed_radius = torch.where(normalized.abs() * (1 + gamma(2, u)) >= info.max,
+                                   torch.full_like(fixed_radius, math.inf), fixed_radius)
         if self.bound_method == "linear" and supports_linear_relaxation(
             net.first_layer, net.trunk
         ):
