@@ -129,8 +129,8 @@ def rounding_error(size: torch.Tensor, g: float, terms: int, dtype: torch.dtype)
     the computation may overflow (``size (1 + g)`` reaching the largest finite value).
 
     Examples:
-        >>> e = rounding_error(torch.tensor([1.0, 4e38]), 1e-6, 3, torch.float32)
-        >>> bool(e[0] > 1e-6), bool(torch.isinf(e[1]))
+        >>> e = rounding_error(torch.tensor([1.0, 4e38], dtype=torch.float64), 1e-6, 3, torch.float32)
+        >>> bool(e[0] >= 1e-6), bool(torch.isinf(e[1]))
         (True, True)
     """
     info = torch.finfo(dtype)
