@@ -4,11 +4,19 @@ from __future__ import annotations
 import functools
 import json
 import math
+import os
 import sys
 from pathlib import Path
 from typing import Any
 
-import torch
+# Bitwise-reproducible MKL on CPU (conditional numerical reproducibility). Without it the first
+# evaluation of a process computed the actor's loc 1 ulp differently from later ones with the
+# same seed, and the filter turned that into different episodes (docs/decisions.md,
+# "Reproducibility"); ~10-15% slower matrix products. MKL reads it at its first call, so it
+# must be set before any computation; an MKL_CBWR already in the environment wins.
+os.environ.setdefault("MKL_CBWR", "AUTO,STRICT")
+
+import torch  # noqa: E402
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
 from torch.utils.tensorboard import SummaryWriter
