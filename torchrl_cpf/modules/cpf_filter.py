@@ -53,7 +53,7 @@ that exhausts the grid is infeasible.
 The estimator is evaluated on the candidates with the state's part of its first layer computed once
 per state
 (:meth:`~torchrl_cpf.modules.safety_margin_estimator.SafetyMarginEstimator.margins_for_candidates`),
-all states of the batch at once, in passes of at most ``max_pairs_per_pass`` (state, candidate)
+all states of the batch at once, in calls of at most ``evaluation_chunk`` (state, candidate)
 pairs to bound memory. "Same decisions" holds up to floating-point rounding of the estimator at
 ``d + b = 0`` exactly (a different batch size can change the last bit of ``d``); calibration
 returns biases strictly between breakpoints, so the calibration data never sits there.
