@@ -44,6 +44,7 @@ __all__ = [
     "monotone_bounds",
     "rounding_error",
     "split_linear_bounds",
+    "split_linear_error",
     "unit_roundoff",
     "widen",
 ]
@@ -163,6 +164,39 @@ def linear_bounds(
     return widen(low, high, rounding_error(size, g, terms, weight.dtype))
 
 
+def split_linear_error(
+    layer: torch.nn.Module,
+    fixed: torch.Tensor,
+    lower: torch.Tensor,
+    upper: torch.Tensor,
+    *,
+    fixed_radius: torch.Tensor | None = None,
+    rounding: bool = True,
+) -> torch.Tensor:
+    """How far what a two-input
+    :class:`~torchrl_cpf.modules.split_input_linear.SplitInputLinear` computes can be from the
+    exact ``W_0 s + W_1 x + b`` at ``s = fixed``, for ``x`` in ``[lower, upper]`` (float64):
+    ``|W_0| r`` when the layer sees ``s`` only within ``r = fixed_radius``, plus, with
+    ``rounding``, its rounding in its weights' dtype (any order of the two products and the
+    sum: ``gamma_{d_0 + d_1 + 2}``)."""
+    weight_fixed, weight_box = layer.weights
+    fixed = fixed.to(F64)
+    abs_w0 = weight_fixed.to(F64).abs()
+    error = torch.zeros((), dtype=F64, device=fixed.device)
+    fixed_magnitude = fixed.abs()
+    if fixed_radius is not None:
+        error = F.linear(fixed_radius.to(F64), abs_w0)
+        fixed_magnitude = fixed_magnitude + fixed_radius.to(F64)
+    if not rounding:
+        return error
+    k = weight_fixed.shape[-1] + weight_box.shape[-1] + 2
+    g = gamma(k, unit_roundoff(weight_box.dtype, matmul=True))
+    size = F.linear(fixed_magnitude, abs_w0, layer.bias.to(F64).abs()) + F.linear(
+        magnitude(lower.to(F64), upper.to(F64)), weight_box.to(F64).abs()
+    )
+    return error + rounding_error(size, g, k, weight_box.dtype)
+
+
 def split_linear_bounds(
     layer: torch.nn.Module,
     fixed: torch.Tensor,
@@ -175,26 +209,15 @@ def split_linear_bounds(
     """Bounds of a two-input :class:`~torchrl_cpf.modules.split_input_linear.SplitInputLinear`
     ``W_0 s + W_1 x + b`` with ``s`` fixed (``[..., 1, d_0]`` or broadcastable; within
     ``fixed_radius`` of ``fixed`` if given) and ``x`` in ``[lower, upper]``; with ``rounding``,
-    widened for the layer computed in its weights' dtype (any order of the two products and the
-    sum: ``gamma_{d_0 + d_1 + 2}``)."""
+    widened for the layer computed in its weights' dtype (:func:`split_linear_error`)."""
     weight_fixed, weight_box = layer.weights
-    fixed = fixed.to(F64)
-    w0 = weight_fixed.to(F64)
-    bias = layer.bias.to(F64)
-    state = F.linear(fixed, w0, bias)
+    state = F.linear(fixed.to(F64), weight_fixed.to(F64), layer.bias.to(F64))
     low, high = linear_bounds(lower, upper, weight_box, rounding=False)
     low, high = low + state, high + state
-    if fixed_radius is not None:
-        low, high = widen(low, high, F.linear(fixed_radius.to(F64), w0.abs()))
-    if not rounding:
+    if fixed_radius is None and not rounding:
         return low, high
-    fixed_magnitude = fixed.abs() if fixed_radius is None else fixed.abs() + fixed_radius.to(F64)
-    k = weight_fixed.shape[-1] + weight_box.shape[-1] + 2
-    g = gamma(k, unit_roundoff(weight_box.dtype, matmul=True))
-    size = F.linear(fixed_magnitude, w0.abs(), bias.abs()) + F.linear(
-        magnitude(lower.to(F64), upper.to(F64)), weight_box.to(F64).abs()
-    )
-    return widen(low, high, rounding_error(size, g, k, weight_box.dtype))
+    return widen(low, high, split_linear_error(layer, fixed, lower, upper,
+                                               fixed_radius=fixed_radius, rounding=rounding))
 
 
 def monotone_bounds(

@@ -60,7 +60,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from torchrl_cpf.modules.interval_bounds import gamma, magnitude, rounding_error, unit_roundoff, widen
+from torchrl_cpf.modules.interval_bounds import (gamma, magnitude, rounding_error, split_linear_error,
+                                                 unit_roundoff, widen)
 
 __all__ = ["split_mlp_bounds", "supports_linear_relaxation"]
 
@@ -99,7 +100,7 @@ def _read_tensors(layer: nn.Module) -> list[torch.Tensor]:
 
 
 def _float64_parameters(layer: nn.Module) -> dict[str, torch.Tensor]:
-    """float64 copies of a layer's weights (``w0``, ``w1`` for the split first layer, ``w``
+    """float64 copies of a layer's weights (``w0``, ``w1`` for the split first layer; ``w``
     with its positive and negative parts and ``|w|`` for a linear one) and bias, cached while
     the layer's tensors are equal to the cached copies (compared elementwise at every call, so
     any change, in place or not, with or without autograd, is seen)."""
@@ -118,8 +119,7 @@ def _float64_parameters(layer: nn.Module) -> dict[str, torch.Tensor]:
                   "abs": w.abs(), "bias": bias, "abs_bias": None if bias is None else bias.abs()}
     else:
         w0, w1 = (w.detach().to(F64) for w in layer.weights)
-        values = {"w0": w0, "w1": w1, "abs_w0": w0.abs(), "abs_w1": w1.abs(), "bias": bias,
-                  "abs_bias": bias.abs()}
+        values = {"w0": w0, "w1": w1, "bias": bias}
     _FLOAT64_CACHE[layer] = ([t.clone() for t in tensors], values)
     return values
 
@@ -165,8 +165,7 @@ def split_mlp_bounds(
             "split_mlp_bounds needs a two-input SplitInputLinear then nn.Linear / nn.ReLU "
             f"layers only, got {first_layer} and {trunk}"
         )
-    weight_fixed, weight_box = first_layer.weights
-    u = unit_roundoff(weight_box.dtype, matmul=True)
+    u = unit_roundoff(first_layer.weights[1].dtype, matmul=True)
     p = _float64_parameters(first_layer)
     lower, upper = lower.to(F64), upper.to(F64)
     mid, rad = (lower + upper) / 2, (upper - lower) / 2  # [R, m, A]
@@ -178,19 +177,10 @@ def split_mlp_bounds(
     # Lower and upper forms stacked on a leading axis: [2, R, m, A + 1, n].
     forms = torch.cat([coefficients, constant], dim=-2).unsqueeze(0).expand(2, *constant.shape[:-2], -1, -1)
     low, high = _concretise(forms[0])  # exact extremes of an affine function
-    error = None
-    if rounding:
-        fixed_magnitude = fixed.abs()
-        error = torch.zeros_like(low)
-        if fixed_radius is not None:
-            fixed_radius = fixed_radius.to(F64)
-            error = error + F.linear(fixed_radius, p["abs_w0"])
-            fixed_magnitude = fixed_magnitude + fixed_radius
-        k = weight_fixed.shape[-1] + weight_box.shape[-1] + 2
-        size = F.linear(fixed_magnitude, p["abs_w0"], p["abs_bias"]) + F.linear(
-            magnitude(lower, upper), p["abs_w1"]
-        )
-        error = error + rounding_error(size, gamma(k, u), k, weight_box.dtype)
+    error = None  # bound on |float output - exact output|, per neuron
+    if rounding or fixed_radius is not None:
+        error = split_linear_error(first_layer, fixed, lower, upper, fixed_radius=fixed_radius,
+                                   rounding=rounding).expand_as(low)
     nonnegative = False  # whether the current values are ReLU outputs (float value >= 0)
     for layer in trunk:
         if isinstance(layer, nn.ReLU):
@@ -218,15 +208,19 @@ def split_mlp_bounds(
         radius = F.linear((high - low) / 2, q["abs"])
         form_low, _ = _concretise(forms[0])
         _, form_high = _concretise(forms[1])
-        if rounding:
-            value_magnitude = (high + error) if nonnegative else magnitude(low - error, high + error)
-            k = layer.weight.shape[-1] + 1
-            size = F.linear(value_magnitude, q["abs"], q["abs_bias"])
-            error = F.linear(error, q["abs"]) + rounding_error(size, gamma(k, u), k,
-                                                               layer.weight.dtype)
+        if error is not None:
+            carried = F.linear(error, q["abs"])  # the inputs' error, through |W|
+            if rounding:
+                # the float inputs lie in the box widened by their error
+                value_magnitude = (high + error) if nonnegative else magnitude(low - error,
+                                                                               high + error)
+                k = layer.weight.shape[-1] + 1
+                size = F.linear(value_magnitude, q["abs"], q["abs_bias"])
+                carried = carried + rounding_error(size, gamma(k, u), k, layer.weight.dtype)
+            error = carried
         low = torch.maximum(form_low, centre - radius)
         high = torch.minimum(form_high, centre + radius)
         nonnegative = False
-    if not rounding:
+    if error is None:
         return low, high
     return widen(low, high, error)
