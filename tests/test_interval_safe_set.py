@@ -250,10 +250,12 @@ def test_provably_safe_blocks_are_accepted_without_evaluation():
     assert bool(safe.all()) and bool((evaluated == 1).all())
 
 
-def test_bounds_hold_the_float32_network_where_its_rounding_exceeds_the_old_tolerance():
+@pytest.mark.parametrize("bound_method", ["linear", "interval"])
+def test_bounds_hold_the_float32_network_where_its_rounding_exceeds_the_old_tolerance(bound_method):
     # W_s s cancels catastrophically at |s| = 1e5: the float32 d differs from the exact d by
     # ~4e-4, more than any fixed tolerance of 1e-4 would cover (a review's counterexample).
-    est = SafetyMarginEstimator(2, 1, [0], margins=0.0, hidden_sizes=[1], validate_inputs=False)
+    est = SafetyMarginEstimator(2, 1, [0], margins=0.0, hidden_sizes=[1], validate_inputs=False,
+                                bound_method=bound_method)
     with torch.no_grad():
         est.module.first_layer.weights[0].copy_(torch.tensor([[1 + 2.0**-22, -1.0]]))
         est.module.first_layer.weights[1].fill_(1e-3)
@@ -262,7 +264,7 @@ def test_bounds_hold_the_float32_network_where_its_rounding_exceeds_the_old_tole
         est.module.trunk[-1].bias.zero_()
     obs = torch.tensor([[1e5, 1e5]])
     point = torch.zeros(1, 1, 1)
-    d32 = float(est.unsafe_logit_for_candidates(obs, point))
+    d32 = float(est.unsafe_logit_for_candidates(obs, point).detach())
     lower, upper = est.unsafe_logit_bounds(obs, point.double(), point.double())
     exact = 1e5 * 2.0**-22  # the real-number d at a = 0
     assert abs(d32 - exact) > 1e-4  # the rounding really is that large here

@@ -18,6 +18,13 @@ def estimator(seed: int, method: str, **kwargs) -> SafetyMarginEstimator:
     return est
 
 
+def assert_bounds_hold(est, obs, low, high, per_box=400):
+    """Every sampled float32 ``d`` (corners included) lies within the estimator's bounds."""
+    lower, upper = est.unsafe_logit_bounds(obs, low, high)
+    d = sampled_d(est, obs, low, high, per_box=per_box)
+    assert (d >= lower.unsqueeze(-1)).all() and (d <= upper.unsqueeze(-1)).all()
+
+
 def sampled_d(est, obs, low, high, per_box=400):
     """The float32 ``d`` at random points and all corners of each box: ``[R, m, k]``."""
     rows, boxes, _ = low.shape
@@ -42,9 +49,7 @@ def test_bounds_hold_every_float32_output_in_the_box(method, kwargs):
         high = low + torch.rand(4, 9, 2) * torch.tensor([0.4, 0.02]).repeat_interleave(
             torch.tensor([5, 4]), 0
         ).reshape(1, 9, 1)  # large and small boxes
-        lower, upper = est.unsafe_logit_bounds(obs, low, high)
-        d = sampled_d(est, obs, low, high)
-        assert (d >= lower.unsqueeze(-1)).all() and (d <= upper.unsqueeze(-1)).all()
+        assert_bounds_hold(est, obs, low, high)
 
 
 def test_linear_bounds_are_never_wider_and_much_tighter_on_small_boxes():
@@ -87,25 +92,6 @@ def test_exact_for_an_affine_network():
     torch.testing.assert_close(upper, y.amax(2), rtol=0, atol=1e-4)
     exact_low, exact_high = split_mlp_bounds(first, trunk, s.double(), low, high, rounding=False)
     assert (lower <= exact_low).all() and (upper >= exact_high).all()
-
-
-@pytest.mark.parametrize("method", ["linear", "interval"])
-def test_rounding_is_held_where_it_exceeds_the_true_range(method):
-    # W_s s cancels catastrophically at |s| = 1e5 (float32 d off by ~4e-4 from the exact d).
-    est = SafetyMarginEstimator(2, 1, [0], margins=0.0, hidden_sizes=[1], validate_inputs=False,
-                                bound_method=method)
-    with torch.no_grad():
-        est.module.first_layer.weights[0].copy_(torch.tensor([[1 + 2.0**-22, -1.0]]))
-        est.module.first_layer.weights[1].fill_(1e-3)
-        est.module.first_layer.bias.zero_()
-        est.module.trunk[-1].weight.fill_(1.0)
-        est.module.trunk[-1].bias.zero_()
-    obs = torch.tensor([[1e5, 1e5]])
-    point = torch.zeros(1, 1, 1)
-    d32 = float(est.unsafe_logit_for_candidates(obs, point).detach())
-    lower, upper = est.unsafe_logit_bounds(obs, point.double(), point.double())
-    assert abs(d32 - 1e5 * 2.0**-22) > 1e-4
-    assert float(lower) <= d32 <= float(upper)
 
 
 def test_safe_mask_equals_brute_force_and_evaluates_less_with_linear_bounds():
@@ -151,9 +137,7 @@ def test_supports_and_errors():
     tanh_est = SafetyMarginEstimator(6, 2, [3], hidden_sizes=[16], activation_class=nn.Tanh)
     obs, low = torch.randn(2, 6), torch.rand(2, 3, 2) - 0.5
     high = low + 0.3
-    lower, upper = tanh_est.unsafe_logit_bounds(obs, low, high)
-    d = sampled_d(tanh_est, obs, low, high)
-    assert (d >= lower.unsqueeze(-1)).all() and (d <= upper.unsqueeze(-1)).all()
+    assert_bounds_hold(tanh_est, obs, low, high)
 
 
 def test_cached_parameters_follow_every_kind_of_weight_change():
@@ -163,22 +147,20 @@ def test_cached_parameters_follow_every_kind_of_weight_change():
     low = torch.rand(3, 5, 2) - 0.5
     high = low + 0.2
 
-    def assert_bounds_hold():
-        lower, upper = est.unsafe_logit_bounds(obs, low, high)
-        d = sampled_d(est, obs, low, high, per_box=200)
-        assert (d >= lower.unsqueeze(-1)).all() and (d <= upper.unsqueeze(-1)).all()
+    def bounds_hold():
+        assert_bounds_hold(est, obs, low, high, per_box=200)
 
-    assert_bounds_hold()
+    bounds_hold()
     first, last = est.module.first_layer, est.module.trunk[-1]
     with torch.no_grad():
         first.weights[1].mul_(-3.0)  # the split first layer's own weights
-    assert_bounds_hold()
+    bounds_hold()
     first.weights[0].data.copy_(torch.randn_like(first.weights[0]))  # .data: no version bump
-    assert_bounds_hold()
+    bounds_hold()
     last.weight.data.mul_(5.0)
-    assert_bounds_hold()
+    bounds_hold()
     last.weight.detach().numpy()[:] *= -1.0  # through a numpy view
-    assert_bounds_hold()
+    bounds_hold()
     with torch.inference_mode():
         frozen = estimator(5, "linear")
     obs5 = torch.randn(2, 6)
