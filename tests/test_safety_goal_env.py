@@ -168,6 +168,23 @@ def test_seeded_reset_is_deterministic() -> None:
     assert torch.equal(a, b) and not torch.equal(a, c)
 
 
+def test_reset_seed_keyword_ignores_history() -> None:
+    """``env.reset(seed=s)`` (the Gymnasium idiom) gives the layout of ``s`` whatever the env did
+    before, the same as ``set_seed(s)`` before ``reset()`` on a fresh env."""
+    fresh = SafetyGoalEnv("CarGoal1")
+    fresh.set_seed(3)
+    expected = fresh.reset()["observation"]
+    env = SafetyGoalEnv("CarGoal1", seed=11)
+    td = env.reset()
+    for _ in range(20):
+        td = env.step(td.set("action", env.action_spec.rand()))["next"]
+    env.reset()  # the env's own stream moved on
+    assert torch.equal(env.reset(seed=3)["observation"], expected)
+    assert not torch.equal(env.reset(seed=4)["observation"], expected)
+    with pytest.raises(TypeError, match="seed must be an int"):
+        env.reset(seed=1.5)
+
+
 def test_bad_input_errors() -> None:
     with pytest.raises(ValueError, match="unknown task 'PointGoal3'"):
         make_env("PointGoal3")

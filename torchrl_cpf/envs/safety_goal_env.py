@@ -56,7 +56,8 @@ class SafetyGoalEnv(EnvBase):
         task: ``"PointGoal1"``, ``"PointGoal2"``, ``"CarGoal1"``, ``"CarGoal2"`` (or the
             Safety-Gymnasium id).
         seed: seed of the first reset (later resets continue the env's own random stream, as
-            Safety-Gymnasium does); ``None`` draws one.
+            Safety-Gymnasium does); ``None`` draws one. ``env.reset(seed=s)`` reseeds that reset,
+            as ``env.set_seed(s)`` before it does.
         fast_reset: build worlds without the skybox images and YAML parse (same observations).
         fast_observations: assemble the flat observation directly in the layout's order instead
             of building a dict, asserting it against the space and flattening it (same values).
@@ -128,7 +129,14 @@ class SafetyGoalEnv(EnvBase):
         return self._env
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
+        # ``env.reset(seed=s)`` (the Gymnasium idiom) is ``env.set_seed(s); env.reset()``: the
+        # layout is then a function of ``s`` alone, whatever the env did before.
         seed, self._next_seed = self._next_seed, None
+        if kwargs.get("seed") is not None:
+            seed = kwargs["seed"]
+            if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
+                raise TypeError(f"seed must be an int, got {seed!r}")
+            seed = int(seed)
         context = fast_world_builds() if self.fast_reset else contextlib.nullcontext()
         with context:
             obs, _ = self._env.reset(seed=seed)
