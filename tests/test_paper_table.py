@@ -153,6 +153,7 @@ def test_error_bad_sweep_lists(kwargs, message):
 
 def test_cell_config_loads_the_base_group_and_applies_updates():
     cfg = OmegaConf.load(CONFIG / "pipeline.yaml")
+    cfg.profile = OmegaConf.load(CONFIG / "profile" / "cpu.yaml")  # the base batch comes from it
     cfg.base = OmegaConf.load(CONFIG / "base" / "bear.yaml")
     cfg.deltas, cfg.delta = [0.04], 0.02
     cfg.base_overrides = {"bcql": {"hidden_sizes": [8, 8]}}
@@ -161,6 +162,7 @@ def test_cell_config_loads_the_base_group_and_applies_updates():
     assert cell.base.name == "bcql" and cell.base.lagrangian is True
     assert cell.base.phi == expected.phi and list(cell.base.hidden_sizes) == [8, 8]
     assert cell.base.cost_limit == 40.0 and cell.task == "CarGoal2" and cell.seed == 20
+    assert cell.base.batch_size == cfg.profile.base_batch_size == 128
     assert list(cell.calibration.deltas) == [0.04] and cell.delta is None
     assert cfg.task == "PointGoal1" and cfg.base.name == "bear"  # the input is not changed
     assert cell_config(cfg, "CarGoal2", 0).base.name == "bear"  # base=None keeps cfg.base
@@ -347,14 +349,14 @@ def test_paper_table_on_a_tiny_pipeline(tmp_path, monkeypatch):
     header = (tmp_path / "t.csv").read_text().splitlines()[0]
     assert tuple(header.split(",")) == COLUMNS
     rows = read_csv(tmp_path / "t.csv")
-    assert {r["method"] for r in rows} == set(cfg.methods) and len(rows) == 5
+    assert {r["method"] for r in rows} == set(cfg.methods) and len(rows) == len(cfg.methods) == 7
     for r in rows:
         assert (r["task"], r["delta"], r["seed"]) == ("PointGoal2", 0.08, 0)
         assert r["satisfied"] == (r["cost_return"] <= 80.0)
         assert r["normalized_cost"] == pytest.approx(r["cost_return"] / 80.0)
         assert len(r["config_hash"]) == 12 and r["git_commit"]
-        assert (r["accepted_fraction"] is None) == (r["method"] in ("BCQL", "BEARL"))
-    assert len({r["config_hash"] for r in rows}) == 5
+        assert (r["accepted_fraction"] is None) == (r["method"] in ("BCQL", "BEARL", "CDT", "CAPS"))
+    assert len({r["config_hash"] for r in rows}) == 7
     md = (tmp_path / "t.md").read_text()
     assert "| PointGoal2 | 80 |" in md and "BEAR+CPF(BP) R" in md and "`pytest`" in md
 

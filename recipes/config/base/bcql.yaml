@@ -10,5 +10,5 @@ num_samples: 10           # decoded candidates scored by the critic when acting
 gamma: 0.99               # discount
 tau: 0.005                # target soft-update rate
 lr: 1.0e-3                # Adam learning rate (all networks)
-batch_size: 512           # transitions per gradient step
+batch_size: ${profile.base_batch_size}  # transitions per gradient step (OSRL: 512); set by the profile
 pid_gains: [0.1, 0.003, 0.001]  # PID Lagrangian (Kp, Ki, Kd), BCQL only

@@ -8,5 +8,5 @@ num_qvalue_nets: 4        # critic ensemble size
 gamma: 0.99               # discount
 tau: 0.005                # target soft-update rate
 lr: 1.0e-3                # Adam learning rate (all networks)
-batch_size: 512           # transitions per gradient step
+batch_size: ${profile.base_batch_size}  # transitions per gradient step (OSRL: 512); set by the profile
 pid_gains: [0.1, 0.003, 0.001]  # PID Lagrangian (Kp, Ki, Kd), BEARL only

@@ -13,7 +13,7 @@ tau: 0.005                # target soft-update rate of both critic ensembles
 lr: 1.0e-3                # Adam learning rate of the critics and the IQL value nets (CAPS critic_lr)
 actor_lr: 1.0e-4          # Adam learning rate of the multi-head actor (CAPS actor_lr)
 alpha_lr: 1.0e-4          # Adam learning rate of the SAC temperature (CAPS alpha_lr)
-batch_size: 512           # transitions per gradient step
+batch_size: ${profile.base_batch_size}  # transitions per gradient step (OSRL: 512); set by the profile
 reward_scale: 0.1         # multiplier of the reward signal (CAPS(SAC)'s reward_scale)
 cost_scale: 1.0           # multiplier of the cost signal (keep 1: the threshold is in cost units)
 bc_weight: 1.0            # SAC: weight of the behaviour-cloning MSE of each head
