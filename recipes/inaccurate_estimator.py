@@ -64,6 +64,26 @@ def aggregate_points(records: Sequence[dict], cost_limit: float) -> list[dict]:
     return points
 
 
+def evenly_spaced(items: Sequence, max_points: int | None) -> list:
+    """At most ``max_points`` of ``items``, evenly spaced, the first and last always in
+    (``None``: all of them).
+
+    Examples:
+        >>> evenly_spaced(list(range(2000, 32000, 2000)), 5)
+        [2000, 10000, 16000, 24000, 30000]
+        >>> evenly_spaced([1, 2, 3], None), evenly_spaced([1, 2, 3], 10)
+        ([1, 2, 3], [1, 2, 3])
+    """
+    items = list(items)
+    if max_points is None or len(items) <= int(max_points):
+        return items
+    if int(max_points) < 2:
+        raise ValueError(f"fig2.max_points must be >= 2 (the first and last checkpoints) or "
+                         f"null, got {max_points}")
+    last, k = len(items) - 1, int(max_points) - 1
+    return [items[(i * last + k // 2) // k] for i in range(k + 1)]
+
+
 def checkpoint_records(cfg: DictConfig, seed: int) -> list[dict]:
     """Calibrate and evaluate every early checkpoint (and the selected estimator) of ``seed``."""
     from train_estimator import train_estimator
@@ -102,6 +122,7 @@ def checkpoint_records(cfg: DictConfig, seed: int) -> list[dict]:
         cert = make_calibrator(cell, estimator, buffer).calibrate(float(f.delta))
         return {**evaluate(estimator, cert.bias, EARLY, record["step"]), "bound": cert.bound}
 
+    files = evenly_spaced(files, f.get("max_points"))
     records = [cached_json(out / f"{p.stem}.json", lambda p=p: early_point(p))
                for p in tqdm(files, desc=f"Fig. 2 seed {seed}")]
     if f.include_selected:

@@ -194,6 +194,20 @@ def test_cells_share_the_stage_caches_of_the_single_recipes():
 
 
 # ------------------------------------------------------------------------------ figures
+def test_fig2_max_points_keeps_the_ends_and_spaces_the_rest_evenly():
+    steps = list(range(2000, 32000, 2000))  # 15 checkpoints
+    for k in range(2, 16):
+        kept = inaccurate_estimator.evenly_spaced(steps, k)
+        assert len(kept) == k and kept[0] == 2000 and kept[-1] == 30000
+        assert kept == sorted(set(kept))
+        gaps = [b - a for a, b in zip(kept, kept[1:])]
+        assert max(gaps) - min(gaps) <= 2000  # as even as a 2000-step grid allows
+    assert inaccurate_estimator.evenly_spaced(steps, None) == steps
+    assert inaccurate_estimator.evenly_spaced(steps, 99) == steps
+    with pytest.raises(ValueError, match="max_points must be >= 2"):
+        inaccurate_estimator.evenly_spaced(steps, 1)
+
+
 def test_fig2_points_are_means_over_seeds_and_episode_std_for_one_seed():
     rng = np.random.default_rng(0)
     records = []
