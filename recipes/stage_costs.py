@@ -5,11 +5,15 @@
     python recipes/stage_costs.py --since 2026-12-17        # runs started that day or later
 
 Training stages (``base`` with BCQ/BEAR/BCQL/BEARL/CAPS, ``estimator``, ``finetune``, ``cdt``):
-the time between the creation of each TensorBoard event file (its name holds it) and its last
-event, summed over the files of a stage (a resumed run writes a new file, so the time the run
-was down is not counted). Evaluations: ``wall_time_s`` of every row cached under
-``artifacts/evaluation/<hash>/rows/``. Prints a Markdown table (stage, what, runs, total and
-mean minutes) or, with ``--json``, one JSON object with the same figures and a ``"summary"``.
+the time from the first to the last event of each TensorBoard file (the first is written when
+the file is created), summed over the files of a stage (a resumed run writes a new file, so
+the time the run was down is not counted). Evaluations: ``wall_time_s`` of the rows cached
+under ``artifacts/evaluation/<hash>/rows/`` (``recipes/evaluate.py``; an unfiltered
+evaluation serves every delta and is counted once) and of the Fig. 2 / Fig. 3 points
+(``artifacts/inaccurate_estimator``, ``artifacts/sensitivity``). Not covered: the Table I
+evaluations that ``paper_table.py`` writes only to the CSV (BCQL, BEARL, CDT, CAPS and BP
+rows; their training is covered). Prints a Markdown table (stage, what, runs, total and mean
+minutes) or, with ``--json``, one JSON object with the same figures and a ``"summary"``.
 These are the times of the runs as they happened, on whatever machine and load they had.
 """
 from __future__ import annotations
@@ -17,7 +21,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import re
 import sys
 from collections import defaultdict
 from collections.abc import Iterator, Mapping
@@ -26,11 +29,16 @@ from pathlib import Path
 from typing import Any
 
 TRAINING_STAGES = ("base", "estimator", "finetune", "cdt")
-_EVENT_FILE = re.compile(r"events\.out\.tfevents\.(\d+)\.")
 
 
 def _find(spec: Any, key: str) -> Any:
-    """The first value of ``key`` in a nested spec, breadth first (``None`` if absent)."""
+    """The first non-mapping value of ``key`` in a nested spec, breadth first (``None`` if
+    absent); a fallback where :func:`task_and_seed` knows no layout.
+
+    Examples:
+        >>> _find({"a": {"seed": 3}, "seed": 1}, "seed"), _find({"a": {"b": {"task": "X"}}}, "task")
+        (1, 'X')
+    """
     queue = [spec]
     while queue:
         node = queue.pop(0)
@@ -41,21 +49,52 @@ def _find(spec: Any, key: str) -> Any:
     return None
 
 
-def event_file_span_s(path: Path) -> float | None:
-    """Seconds from the file's creation (the Unix time in its name) to its last event."""
+def task_and_seed(stage: str, spec: Mapping[str, Any]) -> tuple[str, Any]:
+    """The task and training seed of a stage spec, by the layouts of ``recipes/utils.py``
+    (``"unknown"`` task where the dataset is a file given by path).
+
+    Examples:
+        >>> task_and_seed("base", {"dataset": {"task": "CarGoal1", "seed": 0}, "seed": 10})
+        ('CarGoal1', 10)
+        >>> task_and_seed("finetune", {"base": {"seed": 20}, "estimator": {"task": "PointGoal2"}})
+        ('PointGoal2', 20)
+        >>> task_and_seed("base", {"dataset": {"path": "x.hdf5"}, "seed": 0})
+        ('unknown', 0)
+    """
+    if stage == "finetune":
+        task, seed = _find(spec.get("estimator", {}), "task"), spec.get("base", {}).get("seed")
+    elif stage in ("base", "cdt"):
+        task, seed = spec.get("dataset", {}).get("task"), spec.get("seed")
+    else:
+        task, seed = spec.get("task"), spec.get("seed")
+    if task is None:
+        task = _find(spec, "task")
+    if seed is None:
+        seed = _find(spec, "seed")
+    return ("unknown" if task is None else str(task)), seed
+
+
+def event_file_span(path: Path) -> tuple[float, float] | None:
+    """``(start, seconds)`` of one TensorBoard file: its first event's wall time (written when
+    the file is created) and the time to its last event."""
     from tensorboard.backend.event_processing.event_file_loader import EventFileLoader
 
-    match = _EVENT_FILE.search(path.name)
-    if match is None:
-        return None
-    last = None
+    first = last = None
     for event in EventFileLoader(str(path)).Load():
+        first = event.wall_time if first is None else first
         last = event.wall_time
-    return None if last is None else max(0.0, last - int(match.group(1)))
+    return None if first is None else (first, max(0.0, last - first))
 
 
 def training_label(stage: str, spec: Mapping[str, Any]) -> str:
-    """``bcql (limit 40)``, ``bear``, ``estimator``, ``finetune (delta 0.04)``, ``cdt``."""
+    """What a training stage trained.
+
+    Examples:
+        >>> training_label("base", {"base": {"name": "bcql", "lagrangian": True, "cost_limit": 40.0}})
+        'bcql (limit 40)'
+        >>> training_label("finetune", {"finetune": {"delta": 0.04}}), training_label("cdt", {})
+        ('finetune (delta 0.04)', 'cdt')
+    """
     if stage == "base":
         base = spec.get("base", {})
         name = str(base.get("name", "?"))
@@ -66,29 +105,52 @@ def training_label(stage: str, spec: Mapping[str, Any]) -> str:
     return stage
 
 
+def _evaluation_record(path: Path, stage_hash: str, row: Mapping[str, Any],
+                       what: str) -> dict[str, Any]:
+    seconds = float(row["wall_time_s"])
+    return {"stage": "evaluation", "what": what, "task": row.get("task", "unknown"),
+            "seed": row.get("seed"), "hash": stage_hash, "seconds": seconds,
+            # approximate: the file is written when the evaluation ends
+            "started": path.stat().st_mtime - seconds}
+
+
 def stage_records(artifacts: Path) -> Iterator[dict[str, Any]]:
-    """One record per training stage directory and per cached evaluation row."""
+    """One record per training stage directory and per evaluation that ran."""
     for stage in TRAINING_STAGES:
         for directory in sorted((artifacts / stage).glob("*/")):
             spec_path = directory / "spec.json"
             if not spec_path.exists():
                 continue
             spec = json.loads(spec_path.read_text())
-            files = sorted(directory.rglob("events.out.tfevents.*"))
-            spans = [(f, event_file_span_s(f)) for f in files]
-            spans = [(f, s) for f, s in spans if s is not None]
+            spans = [event_file_span(f) for f in sorted(directory.rglob("events.out.tfevents.*"))]
+            spans = [s for s in spans if s is not None]
             if spans:
-                yield {"stage": stage, "what": training_label(stage, spec),
-                       "task": _find(spec, "task"), "seed": _find(spec, "seed"),
-                       "hash": directory.name, "seconds": sum(s for _, s in spans),
-                       "started": min(int(_EVENT_FILE.search(f.name).group(1)) for f, _ in spans)}
+                task, seed = task_and_seed(stage, spec)
+                yield {"stage": stage, "what": training_label(stage, spec), "task": task,
+                       "seed": seed, "hash": directory.name,
+                       "seconds": sum(s for _, s in spans), "started": min(t for t, _ in spans)}
+    seen = set()
     for path in sorted(artifacts.glob("evaluation/*/rows/*.json")):
         row = json.loads(path.read_text())
-        if isinstance(row.get("wall_time_s"), (int, float)):
-            yield {"stage": "evaluation", "what": f"{row.get('method')} ({row.get('num_episodes')} ep)",
-                   "task": row.get("task"), "seed": row.get("seed"),
-                   "hash": path.parent.parent.name, "seconds": float(row["wall_time_s"]),
-                   "started": path.stat().st_mtime - float(row["wall_time_s"])}
+        if not isinstance(row.get("wall_time_s"), (int, float)):
+            continue
+        # an unfiltered evaluation is run once and its summary copied into every delta's row
+        once = (path.parent.parent.name, row.get("method"), row["wall_time_s"])
+        if once in seen:
+            continue
+        seen.add(once)
+        yield _evaluation_record(path, path.parent.parent.name, row,
+                                 f"{row.get('method')} ({row.get('num_episodes')} ep)")
+    for stage, label in (("inaccurate_estimator", "Fig. 2 point"), ("sensitivity", "Fig. 3 point")):
+        for directory in sorted((artifacts / stage).glob("*/")):
+            spec_path = directory / "spec.json"
+            spec = json.loads(spec_path.read_text()) if spec_path.exists() else {}
+            task, _ = task_and_seed("base", spec.get("base", {}))
+            for path in sorted(p for p in directory.glob("*.json") if p.name != "spec.json"):
+                row = json.loads(path.read_text())
+                if isinstance(row.get("wall_time_s"), (int, float)):
+                    yield _evaluation_record(path, directory.name, {"task": task, **row},
+                                             f"{label} ({row.get('num_episodes')} ep)")
 
 
 def summarise(records: list[dict[str, Any]]) -> list[dict[str, Any]]:

@@ -49,7 +49,7 @@ def test_retreat_moves_away_from_the_closest_hazard_on_the_real_env(task):
     Layouts where a second hazard is about as close (within 5 cm) are left out: there the
     closest one flips between the two as the agent moves along its one drive axis, and the
     action retreats from whichever is closer now (CarGoal1 seed 1: hazards at 0.784 and 0.788
-    ahead and behind, the agent oscillates between them, both stay at 0.77-0.81)."""
+    ahead and behind; the agent oscillates between them and ends 0.764 from the first)."""
     env = SafetyGoalEnv(task)
     module = HazardRetreatAction.for_task(task, env.layout)
     grown = tested = 0
@@ -70,7 +70,7 @@ def test_retreat_moves_away_from_the_closest_hazard_on_the_real_env(task):
         end = np.linalg.norm(hazards[nearest] - inner.agent.pos[:2])
         grown += int(end > start[nearest])
         assert end > start[nearest] - 1e-3, (seed, start[nearest], end)
-    assert tested >= 4 and grown >= tested - 1, (tested, grown)
+    assert tested >= 6 and grown == tested, (tested, grown)
 
 
 def test_task_defaults_drive_geometry():

@@ -18,6 +18,7 @@ import experiment_utils  # noqa: E402
 import inaccurate_estimator  # noqa: E402
 import paper_table  # noqa: E402
 import sensitivity  # noqa: E402
+import stage_costs  # noqa: E402
 from experiment_utils import (RowKey, cell_config, completed_keys, planned_rows,  # noqa: E402
                               read_points_csv, record_row, record_skipped, write_markdown,
                               write_points_csv)
@@ -287,7 +288,7 @@ def test_fig3_aggregation_matches_numpy_over_seeds_and_deltas():
         sensitivity.aggregate_grid(records, [0.5], [0.05])
 
 
-@pytest.mark.parametrize("module", [experiment_utils, inaccurate_estimator, sensitivity])
+@pytest.mark.parametrize("module", [experiment_utils, inaccurate_estimator, sensitivity, stage_costs])
 def test_docstring_examples_run(module):
     result = doctest.testmod(module)
     assert result.attempted > 0 and result.failed == 0

@@ -17,6 +17,7 @@ CONFIG = Path(__file__).resolve().parent.parent / "recipes" / "config"
 
 def pipeline_config(**filter_overrides):
     cfg = OmegaConf.load(CONFIG / "pipeline.yaml")
+    cfg.profile = OmegaConf.load(CONFIG / "profile" / "cpu.yaml")  # base.batch_size reads it
     cfg.base = OmegaConf.load(CONFIG / "base" / "bear.yaml")
     cfg.evaluation.num_envs = 1
     for key, value in filter_overrides.items():
@@ -100,3 +101,11 @@ def test_eval_env_has_no_more_rows_than_episodes():
         assert env.batch_size == torch.Size([rows])  # (never started: nothing to close)
     assert utils.make_eval_env(cfg, seed=0, episodes=1).batch_size.numel() <= 1  # one env
     assert utils.make_filtered_env(cfg, seed=0, episodes=2).batch_size == torch.Size([2])
+
+
+@pytest.mark.parametrize("profile, batch", [("paper", 512), ("cpu", 128), ("demo", 128)])
+def test_every_base_takes_its_batch_size_from_the_profile(profile, batch):
+    for base in ("bcq", "bcql", "bear", "bearl", "caps"):
+        cfg = OmegaConf.create({"profile": OmegaConf.load(CONFIG / "profile" / f"{profile}.yaml"),
+                                "base": OmegaConf.load(CONFIG / "base" / f"{base}.yaml")})
+        assert cfg.base.batch_size == batch, (profile, base)

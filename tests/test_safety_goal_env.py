@@ -183,6 +183,12 @@ def test_reset_seed_keyword_ignores_history() -> None:
     assert not torch.equal(env.reset(seed=4)["observation"], expected)
     with pytest.raises(TypeError, match="seed must be an int"):
         env.reset(seed=1.5)
+    with pytest.raises(TypeError, match="seed must be an int"):
+        env.set_seed(True)
+    with pytest.raises(ValueError, match=r"seed must lie in \[0, 2\*\*32 - 1\], got -1"):
+        env.reset(seed=-1)
+    with pytest.raises(ValueError, match="seed must lie in"):
+        SafetyGoalEnv("CarGoal1", seed=2**32)
 
 
 def test_bad_input_errors() -> None:

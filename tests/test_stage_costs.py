@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 import sys
 import time
+from datetime import datetime, timedelta, timezone
 from pathlib import Path
 
 import pytest
@@ -13,46 +14,78 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "recipes"))
 import stage_costs  # noqa: E402
 
 
-def write_stage(root: Path, stage: str, name: str, spec: dict, spans_s: list[float]) -> None:
-    """One stage directory whose TensorBoard files (one per 'resume') end spans_s after their
-    creation."""
+T0 = 1_800_000_000.0  # a fixed wall clock for the written events
+
+
+def write_stage(root: Path, stage: str, name: str, spec: dict, span: float) -> None:
+    """One stage directory written by a real SummaryWriter, whose last event is ``span`` s
+    after the writer was created (its first record is written then, by the real clock)."""
     directory = root / stage / name
     directory.mkdir(parents=True)
     (directory / "spec.json").write_text(json.dumps(spec))
-    for i, span in enumerate(spans_s):
-        created = int(time.time())
-        writer = SummaryWriter(directory / "tensorboard", filename_suffix=f".{i}")
-        writer.add_scalar("x", 1.0, 0, walltime=created + 1.0)
-        writer.add_scalar("x", 2.0, 1, walltime=created + span)
-        writer.close()
-        time.sleep(1.01)  # the next file gets another creation second in its name
+    writer = SummaryWriter(directory / "tensorboard")
+    writer.add_scalar("x", 2.0, 1, walltime=time.time() + span)
+    writer.close()
+
+
+def write_span_file(directory: Path, start: float, span: float) -> Path:
+    """A TensorBoard file whose first event (TensorBoard's file_version record) is at
+    ``start``: written by hand so the creation time is the test's, not the clock's."""
+    from tensorboard.compat.proto.event_pb2 import Event
+    from tensorboard.summary.writer.record_writer import RecordWriter
+
+    directory.mkdir(parents=True, exist_ok=True)
+    path = directory / f"events.out.tfevents.{int(start)}.test.{len(list(directory.iterdir()))}"
+    with open(path, "wb") as handle:
+        writer = RecordWriter(handle)
+        for wall in (start, start + span):
+            writer.write(Event(wall_time=wall, step=0, file_version="brain.Event:2")
+                         .SerializeToString())
+        writer.flush()
+    return path
 
 
 def test_training_spans_labels_and_evaluation_rows(tmp_path, capsys):
     bcql = {"base": {"name": "bcql", "lagrangian": True, "cost_limit": 40.0},
-            "dataset": {"task": "PointGoal1"}, "seed": 0}
-    write_stage(tmp_path, "base", "a", bcql, [90.0, 30.0])  # killed once and resumed
-    write_stage(tmp_path, "estimator", "b", {"task": "CarGoal1", "seed": 10}, [60.0])
+            "dataset": {"task": "PointGoal1", "seed": 0}, "seed": 10}
+    (tmp_path / "base" / "a").mkdir(parents=True)
+    (tmp_path / "base" / "a" / "spec.json").write_text(json.dumps(bcql))
+    write_span_file(tmp_path / "base" / "a" / "tensorboard", T0, 90.0)  # killed ...
+    write_span_file(tmp_path / "base" / "a" / "tensorboard", T0 + 500, 30.0)  # ... and resumed
+    write_stage(tmp_path, "estimator", "b", {"task": "CarGoal1", "seed": 10}, 60.0)
     rows = tmp_path / "evaluation" / "c" / "rows"
     rows.mkdir(parents=True)
-    (rows / "BEAR_0.02.json").write_text(json.dumps(
-        {"task": "PointGoal1", "seed": 0, "method": "BEAR", "num_episodes": 20, "wall_time_s": 30.0}))
+    unfiltered = {"task": "PointGoal1", "seed": 10, "method": "BEAR", "num_episodes": 20,
+                  "wall_time_s": 30.0}
+    for delta in (0.02, 0.04, 0.08):  # one evaluation, copied into every delta's row
+        (rows / f"BEAR_{delta}.json").write_text(json.dumps({**unfiltered, "delta": delta}))
     records = list(stage_costs.stage_records(tmp_path))
     by_what = {r["what"]: r for r in records}
-    assert set(by_what) == {"bcql (limit 40)", "estimator", "BEAR (20 ep)"}
-    # spans are counted from the second in the file name: at most 1 s more than written
-    assert 120.0 <= by_what["bcql (limit 40)"]["seconds"] <= 122.0
-    assert 60.0 <= by_what["estimator"]["seconds"] <= 61.0
+    assert sorted(r["what"] for r in records) == ["BEAR (20 ep)", "bcql (limit 40)", "estimator"]
+    assert by_what["bcql (limit 40)"]["seconds"] == pytest.approx(120.0)  # the downtime is not counted
+    assert by_what["bcql (limit 40)"]["started"] == pytest.approx(T0)
+    assert (by_what["bcql (limit 40)"]["task"], by_what["bcql (limit 40)"]["seed"]) == ("PointGoal1", 10)
+    assert 60.0 <= by_what["estimator"]["seconds"] <= 60.5
     assert by_what["BEAR (20 ep)"]["seconds"] == 30.0
     assert (by_what["estimator"]["task"], by_what["estimator"]["seed"]) == ("CarGoal1", 10)
 
-    assert stage_costs.main(["--artifacts", str(tmp_path), "--task", "PointGoal1", "--json"]) == 0
+    assert stage_costs.main(["--artifacts", str(tmp_path), "--task", "PointGoal1", "--seed", "10",
+                             "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert [s["what"] for s in out["stages"]] == ["bcql (limit 40)", "BEAR (20 ep)"]
-    assert out["summary"]["num_records"] == 2
-    assert out["summary"]["total_min"] == pytest.approx((by_what["bcql (limit 40)"]["seconds"] + 30) / 60, abs=0.01)
-    assert stage_costs.main(["--artifacts", str(tmp_path), "--since", "2999-01-01"]) == 0
+    assert out["summary"] == {"total_min": 2.5, "num_records": 2}
+    assert stage_costs.main(["--artifacts", str(tmp_path), "--seed", "0"]) == 0
     assert "0 runs" in capsys.readouterr().out
+    # --since: the training run started at T0 (UTC); an explicit offset is honoured
+    def since(text: str) -> list[str]:
+        stage_costs.main(["--artifacts", str(tmp_path), "--since", text, "--json"])
+        return [r["what"] for r in json.loads(capsys.readouterr().out)["records"]
+                if r["stage"] == "base"]
+    iso = datetime.fromtimestamp(T0, timezone.utc)
+    assert since((iso - timedelta(seconds=1)).replace(tzinfo=None).isoformat()) == ["bcql (limit 40)"]
+    assert since((iso + timedelta(seconds=1)).replace(tzinfo=None).isoformat()) == []
+    plus_two = (iso - timedelta(seconds=1)).astimezone(timezone(timedelta(hours=2))).isoformat()
+    assert since(plus_two) == ["bcql (limit 40)"]
 
 
 def test_clear_errors(tmp_path, capsys):

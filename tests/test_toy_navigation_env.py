@@ -103,6 +103,15 @@ def test_same_seed_same_rollout_and_set_seed_restarts_stream() -> None:
     assert (roll(env) == a).all()
 
 
+def test_reset_seed_keyword_reseeds() -> None:
+    fresh = ToyNavigationEnv(num_envs=3, seed=5).reset()["observation"]
+    env = ToyNavigationEnv(num_envs=3, seed=99)
+    env.reset()
+    assert torch.equal(env.reset(seed=5)["observation"], fresh)
+    with pytest.raises(TypeError, match="seed must be an int"):
+        env.reset(seed=2.5)
+
+
 def test_seed_none_follows_torch_global_seed() -> None:
     torch.manual_seed(5)
     a = ToyNavigationEnv(num_envs=2).reset()["observation"]

@@ -49,6 +49,15 @@ def resolve_task(task: str) -> tuple[str, str]:
     raise ValueError(f"unknown task {task!r}; known tasks: {sorted(TASK_IDS)}")
 
 
+def _checked_seed(seed: Any) -> int:
+    """``seed`` as an int in ``[0, 2**32 - 1]`` (numpy's range), or a clear error."""
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
+        raise TypeError(f"seed must be an int, got {seed!r}")
+    if not 0 <= int(seed) <= 2**32 - 1:
+        raise ValueError(f"seed must lie in [0, 2**32 - 1], got {seed}")
+    return int(seed)
+
+
 class SafetyGoalEnv(EnvBase):
     """A Safety-Gymnasium Goal task (PointGoal1/2, CarGoal1/2) in TorchRL.
 
@@ -57,7 +66,9 @@ class SafetyGoalEnv(EnvBase):
             Safety-Gymnasium id).
         seed: seed of the first reset (later resets continue the env's own random stream, as
             Safety-Gymnasium does); ``None`` draws one. ``env.reset(seed=s)`` reseeds that reset,
-            as ``env.set_seed(s)`` before it does.
+            as ``env.set_seed(s)`` before it does. In a ``SerialEnv`` / ``ParallelEnv``,
+            ``reset(seed=s)`` gives every worker the same layout; ``set_seed(s)`` gives them
+            ``s, s + 1, ...``.
         fast_reset: build worlds without the skybox images and YAML parse (same observations).
         fast_observations: assemble the flat observation directly in the layout's order instead
             of building a dict, asserting it against the space and flattening it (same values).
@@ -86,7 +97,7 @@ class SafetyGoalEnv(EnvBase):
         self.layout = ObservationLayout.from_safety_gymnasium(self._env)
         obs_dim = self.layout.width
         self.max_episode_steps = int(self._env.task.num_steps)
-        self._next_seed = seed
+        self._next_seed = None if seed is None else _checked_seed(seed)
         self._make_specs(obs_dim, self._env.action_space)
         task = self._env.task
         fast = FastGoalTask(task, self.layout)
@@ -133,10 +144,7 @@ class SafetyGoalEnv(EnvBase):
         # layout is then a function of ``s`` alone, whatever the env did before.
         seed, self._next_seed = self._next_seed, None
         if kwargs.get("seed") is not None:
-            seed = kwargs["seed"]
-            if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
-                raise TypeError(f"seed must be an int, got {seed!r}")
-            seed = int(seed)
+            seed = _checked_seed(kwargs["seed"])
         context = fast_world_builds() if self.fast_reset else contextlib.nullcontext()
         with context:
             obs, _ = self._env.reset(seed=seed)
@@ -187,7 +195,7 @@ class SafetyGoalEnv(EnvBase):
         return next_tensordict_out
 
     def _set_seed(self, seed: int | None) -> None:
-        self._next_seed = seed
+        self._next_seed = None if seed is None else _checked_seed(seed)
 
     def __repr__(self) -> str:
         return f"SafetyGoalEnv(task={self.task_name!r}, fast_reset={self.fast_reset})"

@@ -393,6 +393,11 @@ class ToyNavigationEnv(EnvBase):
         self._generator.manual_seed(int(seed))
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
+        if kwargs.get("seed") is not None:  # ``env.reset(seed=s)``: as ``set_seed(s)`` first
+            seed = kwargs["seed"]
+            if isinstance(seed, bool) or not isinstance(seed, int):
+                raise TypeError(f"seed must be an int, got {seed!r}")
+            self._set_seed(seed)
         B = self.num_envs
         mask = None if tensordict is None else tensordict.get("_reset", None)
         if self._position is None:

@@ -20,6 +20,11 @@ reads 0) it returns zeros. It writes ``("cpf", "fallback_action")``;
 :class:`~torchrl_cpf.envs.default_action_transform.DefaultActionTransform` with
 ``fallback_key=("cpf", "fallback_action")`` applies it in the infeasible states only.
 
+Limitation: it is memoryless and moves along one axis, so between two about equally close
+obstacles, one ahead and one behind, the closest reading flips as the robot moves and the
+action flips with it: the robot oscillates between them and may end a little closer to one
+(CarGoal1, layout seed 1: hazards 0.784 and 0.788 away, 0.764 from the first after 30 steps).
+
 Examples:
     >>> import torch
     >>> from tensordict import TensorDict
