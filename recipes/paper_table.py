@@ -9,8 +9,10 @@ BCQ+CPF(PT) and BEAR+CPF(PT) evaluated per delta (``evaluate.evaluation_rows``),
 fine-tuned per delta (``finetune.finetune``), BCQL and BEARL retrained per delta with
 ``cost_limit = 1000 delta`` and evaluated unfiltered, CDT and CAPS trained once and deployed
 at each delta (cost-to-go token / per-step threshold of ``1000 delta``). Each finished row is merged into
-``table.csv`` at once (with the git commit and the config hash behind it), so a killed sweep
-resumes where it stopped; ``table.markdown`` is regenerated after each task.
+``table.csv`` at once (with the git commit and the config hash behind it); the PT rows of a
+(task, seed, base) cell are evaluated for all deltas together (the unfiltered base once) and
+merged when the cell is done, each evaluation cached under ``artifacts/evaluation/`` as it
+ends. A killed sweep resumes where it stopped; ``table.markdown`` is regenerated after each task.
 """
 from __future__ import annotations
 
