@@ -75,12 +75,14 @@ def evenly_spaced(items: Sequence, max_points: int | None) -> list:
         ([1, 2, 3], [1, 2, 3])
     """
     items = list(items)
-    if max_points is None or len(items) <= int(max_points):
+    if max_points is None:
         return items
-    if int(max_points) < 2:
-        raise ValueError(f"fig2.max_points must be >= 2 (the first and last checkpoints) or "
-                         f"null, got {max_points}")
-    last, k = len(items) - 1, int(max_points) - 1
+    if isinstance(max_points, bool) or not isinstance(max_points, int) or max_points < 2:
+        raise ValueError(f"fig2.max_points must be an integer >= 2 (the first and last "
+                         f"checkpoints) or null, got {max_points!r}")
+    if len(items) <= max_points:
+        return items
+    last, k = len(items) - 1, max_points - 1
     return [items[(i * last + k // 2) // k] for i in range(k + 1)]
 
 

@@ -205,8 +205,9 @@ def test_fig2_max_points_keeps_the_ends_and_spaces_the_rest_evenly():
         assert max(gaps) - min(gaps) <= 2000  # as even as a 2000-step grid allows
     assert inaccurate_estimator.evenly_spaced(steps, None) == steps
     assert inaccurate_estimator.evenly_spaced(steps, 99) == steps
-    with pytest.raises(ValueError, match="max_points must be >= 2"):
-        inaccurate_estimator.evenly_spaced(steps, 1)
+    for bad in (1, 0, 2.5, True):
+        with pytest.raises(ValueError, match="max_points must be an integer >= 2"):
+            inaccurate_estimator.evenly_spaced(steps[:1], bad)
 
 
 def test_fig2_points_are_means_over_seeds_and_episode_std_for_one_seed():
