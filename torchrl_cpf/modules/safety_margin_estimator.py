@@ -52,7 +52,8 @@ from torch import nn
 
 from torchrl_cpf.modules.interval_bounds import (ELEMENTWISE_ULPS, elementwise_error, gamma,
                                                  linear_bounds, magnitude, monotone_bounds,
-                                                 split_linear_bounds, unit_roundoff, widen)
+                                                 rounding_error, split_linear_bounds, unit_roundoff,
+                                                 widen)
 from torchrl_cpf.modules.linear_relaxation_bounds import split_mlp_bounds, supports_linear_relaxation
 from torchrl_cpf.modules.split_input_linear import SplitInputLinear
 
@@ -534,12 +535,9 @@ class SafetyMarginEstimator(TensorDictModule):
         u = unit_roundoff(dtype)
         obs64 = observation.to(f64)
         normalized = net.normalize(obs64).unsqueeze(-2)  # [R, 1, obs]
-        # float32 (s - loc) / scale: two roundings (relative, or one subnormal spacing), and no
-        # bound at all where it may overflow
-        info = torch.finfo(dtype)
-        fixed_radius = gamma(2, u) * normalized.abs() + 2 * info.smallest_normal * info.eps
-        fixed_radius = torch.where(normalized.abs() * (1 + gamma(2, u)) >= info.max,
-                                   torch.full_like(fixed_radius, math.inf), fixed_radius)
+        # float32 (s - loc) / scale: two roundings (relative, or one subnormal spacing each),
+        # and no bound at all where it may overflow
+        fixed_radius = rounding_error(normalized.abs(), gamma(2, u), 2, dtype)
         if self.bound_method == "linear" and supports_linear_relaxation(
             net.first_layer, net.trunk
         ):
