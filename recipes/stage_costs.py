@@ -10,9 +10,10 @@ the file is created), summed over the files of a stage (a resumed run writes a n
 the time the run was down is not counted). Evaluations: ``wall_time_s`` of the rows cached
 under ``artifacts/evaluation/<hash>/rows/`` (``recipes/evaluate.py``; an unfiltered
 evaluation serves every delta and is counted once) and of the Fig. 2 / Fig. 3 points
-(``artifacts/inaccurate_estimator``, ``artifacts/sensitivity``). Not covered: the Table I
-evaluations that ``paper_table.py`` writes only to the CSV (BCQL, BEARL, CDT, CAPS and BP
-rows; their training is covered). Prints a Markdown table (stage, what, runs, total and mean
+(``artifacts/inaccurate_estimator``, ``artifacts/sensitivity``), and ``wall_time_s`` of the
+rows of the Table I CSV (``--table``, default ``docs/results/table1.csv``) that are not cached
+rows, i.e. the evaluations that ``paper_table.py`` writes only to the CSV (BCQL, BEARL, CDT,
+CAPS and BP rows). A CSV row has no start time, so ``--since`` leaves these out. Prints a Markdown table (stage, what, runs, total and mean
 minutes) or, with ``--json``, one JSON object with the same figures and a ``"summary"``.
 These are the times of the runs as they happened, on whatever machine and load they had.
 """
@@ -114,8 +115,9 @@ def _evaluation_record(path: Path, stage_hash: str, row: Mapping[str, Any],
             "started": path.stat().st_mtime - seconds}
 
 
-def stage_records(artifacts: Path) -> Iterator[dict[str, Any]]:
-    """One record per training stage directory and per evaluation that ran."""
+def stage_records(artifacts: Path, table: Path | None = None) -> Iterator[dict[str, Any]]:
+    """One record per training stage directory and per evaluation that ran (``table``: a
+    Table I CSV whose rows that no cached row holds are evaluations too)."""
     for stage in TRAINING_STAGES:
         for directory in sorted((artifacts / stage).glob("*/")):
             spec_path = directory / "spec.json"
@@ -141,6 +143,17 @@ def stage_records(artifacts: Path) -> Iterator[dict[str, Any]]:
         seen.add(once)
         yield _evaluation_record(path, path.parent.parent.name, row,
                                  f"{row.get('method')} ({row.get('num_episodes')} ep)")
+    if table is not None and table.exists():
+        from torchrl_cpf.evaluation.results_table import read_csv
+
+        for row in read_csv(table):
+            once = (row["config_hash"], row["method"], row["wall_time_s"])
+            if row["wall_time_s"] is None or once in seen:
+                continue  # a table written before wall_time_s, or a cached row counted above
+            seen.add(once)
+            yield {"stage": "evaluation", "what": f"{row['method']} ({row['num_episodes']} ep)",
+                   "task": row["task"], "seed": row["seed"], "hash": row["config_hash"],
+                   "seconds": row["wall_time_s"], "started": None}
     for stage, label in (("inaccurate_estimator", "Fig. 2 point"), ("sensitivity", "Fig. 3 point")):
         for directory in sorted((artifacts / stage).glob("*/")):
             spec_path = directory / "spec.json"
@@ -167,6 +180,8 @@ def summarise(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--artifacts", type=Path, default=Path("artifacts"), help="stage cache root")
+    parser.add_argument("--table", type=Path, default=Path("docs/results/table1.csv"),
+                        help="Table I CSV whose CSV-only rows (BCQL, BEARL, CDT, CAPS, BP) count")
     parser.add_argument("--task", help="only this task (e.g. PointGoal1)")
     parser.add_argument("--seed", type=int, help="only this training seed")
     parser.add_argument("--since", help="only runs started at or after this ISO date/time (UTC)")
@@ -181,10 +196,10 @@ def main(argv: list[str] | None = None) -> int:
         except ValueError:
             parser.error(f"--since {args.since!r} is not an ISO date or date-time (e.g. 2026-12-17)")
         since = (since if since.tzinfo else since.replace(tzinfo=timezone.utc)).timestamp()
-    records = [r for r in stage_records(args.artifacts)
+    records = [r for r in stage_records(args.artifacts, args.table)
                if (args.task is None or r["task"] == args.task)
                and (args.seed is None or r["seed"] == args.seed)
-               and (since is None or r["started"] >= since)]
+               and (since is None or (r["started"] is not None and r["started"] >= since))]
     rows = summarise(records)
     total = round(sum(r["seconds"] for r in records) / 60, 2)
     if args.json:

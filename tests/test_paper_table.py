@@ -372,6 +372,11 @@ def test_paper_table_on_a_tiny_pipeline(tmp_path, monkeypatch):
         assert r["normalized_cost"] == pytest.approx(r["cost_return"] / 80.0)
         assert len(r["config_hash"]) == 12 and r["git_commit"]
         assert (r["accepted_fraction"] is None) == (r["method"] in ("BCQL", "BEARL", "CDT", "CAPS"))
+        # Every method's row carries its episode count, spreads and wall time.
+        assert r["num_episodes"] == cfg.evaluation.episodes
+        assert r["reward_return_std"] >= 0.0 and r["cost_return_std"] >= 0.0
+        assert r["wall_time_s"] > 0.0
+        assert (r["infeasible_fraction"] is None) == (r["accepted_fraction"] is None)
     assert len({r["config_hash"] for r in rows}) == 7
     md = (tmp_path / "t.md").read_text()
     assert "| PointGoal2 | 80 |" in md and "BEAR+CPF(BP) R" in md and "`pytest`" in md

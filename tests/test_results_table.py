@@ -90,7 +90,8 @@ def full_rows():
     return [
         row("PointGoal2", 0.08, "BEAR+CPF(BP)", 20, 0.1 + 0.2, 61.82, accepted=0.5123456789,
             normalized_reward=0.0108, normalized_cost=0.77275, satisfied=True,
-            git_commit="abc123-dirty", config_hash="0123456789ab", reward_return_std=1.0),
+            git_commit="abc123-dirty", config_hash="0123456789ab", reward_return_std=1.0,
+            num_episodes=20, cost_return_std=0.0, infeasible_fraction=0.25, wall_time_s=12.5),
         row("CarGoal1", 0.02, "BCQL", 0, 22.31, 30.63, satisfied=False),
     ]
 
@@ -100,7 +101,8 @@ def test_csv_round_trip_and_column_order(tmp_path):
     assert write_csv(full_rows(), path) == path
     lines = path.read_text().splitlines()
     assert lines[0] == ",".join(COLUMNS)
-    assert lines[2] == "CarGoal1,0.02,BCQL,0,22.31,30.63,,,False,,,"
+    assert lines[2] == "CarGoal1,0.02,BCQL,0,22.31,30.63,,,False,,,,,,,,"
+    assert lines[1].endswith(",abc123-dirty,0123456789ab,20,1.0,0.0,0.25,12.5")
     back = read_csv(path)
     expected = [{name: r.get(name) for name in COLUMNS} for r in full_rows()]
     assert back == expected
@@ -129,6 +131,10 @@ def test_csv_bad_inputs(tmp_path):
         ({**good, "reward_return": math.nan}, ValueError, "reward_return must be finite"),
         ({**good, "method": ""}, TypeError, "method must be a non-empty string"),
         ({**good, "normalized_cost": "0.5"}, TypeError, "normalized_cost must be a real number"),
+        ({**good, "num_episodes": 20.0}, TypeError, "num_episodes must be an int, got 20.0"),
+        ({**good, "num_episodes": 0}, ValueError, "num_episodes must be >= 1, got 0"),
+        ({**good, "cost_return_std": -1.0}, ValueError, "cost_return_std must be >= 0"),
+        ({**good, "wall_time_s": math.nan}, ValueError, "wall_time_s must be >= 0, got nan"),
     ]
     for bad, error, message in cases:
         with pytest.raises(error, match=message):
@@ -149,6 +155,26 @@ def test_csv_bad_inputs(tmp_path):
     broken.write_text(broken.read_text().replace("0.02", "two percent"))
     with pytest.raises(ValueError, match="column 'delta' has unparsable value 'two percent'"):
         read_csv(broken)
+
+
+def test_reads_a_table_written_before_the_per_episode_columns(tmp_path):
+    # The header and a row as the first tables were written (12 columns, git history).
+    legacy = tmp_path / "table1.csv"
+    legacy.write_text(",".join(COLUMNS[:12]) + "\n"
+                      "PointGoal1,0.04,BCQL,0,16.11,38.5,0.53,0.96,True,,abc,0123456789ab\n")
+    (old,) = read_csv(legacy)
+    assert old["cost_return"] == 38.5 and old["satisfied"] is True
+    assert [old[name] for name in COLUMNS[12:]] == [None] * 5
+    # Appending a new row rewrites the file with the full header, the old row kept.
+    append_csv([full_rows()[0]], legacy)
+    assert legacy.read_text().splitlines()[0] == ",".join(COLUMNS)
+    back = read_csv(legacy)
+    assert back[0] == old and back[1]["wall_time_s"] == 12.5
+    # Any other prefix of the header is still an error.
+    short = tmp_path / "short.csv"
+    short.write_text(",".join(COLUMNS[:13]) + "\n")
+    with pytest.raises(ValueError, match="has header"):
+        read_csv(short)
 
 
 def test_config_hash_stable_and_canonical():

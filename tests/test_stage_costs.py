@@ -69,16 +69,17 @@ def test_training_spans_labels_and_evaluation_rows(tmp_path, capsys):
     assert by_what["BEAR (20 ep)"]["seconds"] == 30.0
     assert (by_what["estimator"]["task"], by_what["estimator"]["seed"]) == ("CarGoal1", 10)
 
+    no_table = ["--table", str(tmp_path / "absent.csv")]
     assert stage_costs.main(["--artifacts", str(tmp_path), "--task", "PointGoal1", "--seed", "10",
-                             "--json"]) == 0
+                             "--json", *no_table]) == 0
     out = json.loads(capsys.readouterr().out)
     assert [s["what"] for s in out["stages"]] == ["bcql (limit 40)", "BEAR (20 ep)"]
     assert out["summary"] == {"total_min": 2.5, "num_records": 2}
-    assert stage_costs.main(["--artifacts", str(tmp_path), "--seed", "0"]) == 0
+    assert stage_costs.main(["--artifacts", str(tmp_path), "--seed", "0", *no_table]) == 0
     assert "0 runs" in capsys.readouterr().out
     # --since: the training run started at T0 (UTC); an explicit offset is honoured
     def since(text: str) -> list[str]:
-        stage_costs.main(["--artifacts", str(tmp_path), "--since", text, "--json"])
+        stage_costs.main(["--artifacts", str(tmp_path), "--since", text, "--json", *no_table])
         return [r["what"] for r in json.loads(capsys.readouterr().out)["records"]
                 if r["stage"] == "base"]
     iso = datetime.fromtimestamp(T0, timezone.utc)
@@ -86,6 +87,33 @@ def test_training_spans_labels_and_evaluation_rows(tmp_path, capsys):
     assert since((iso + timedelta(seconds=1)).replace(tzinfo=None).isoformat()) == []
     plus_two = (iso - timedelta(seconds=1)).astimezone(timezone(timedelta(hours=2))).isoformat()
     assert since(plus_two) == ["bcql (limit 40)"]
+
+
+def test_table_rows_count_once_beside_the_cached_ones(tmp_path, capsys):
+    from torchrl_cpf.evaluation.results_table import write_csv
+
+    rows = tmp_path / "evaluation" / "h1" / "rows"
+    rows.mkdir(parents=True)
+    cached = {"task": "PointGoal1", "seed": 0, "method": "BEAR+CPF(PT)", "num_episodes": 20,
+              "delta": 0.02, "reward_return": 5.0, "cost_return": 4.0, "wall_time_s": 300.0,
+              "config_hash": "h1"}
+    (rows / "BEAR+CPF(PT)_0.02.json").write_text(json.dumps(cached))
+    table = tmp_path / "table1.csv"
+    write_csv([cached,  # also a cached row: counted once
+               {**cached, "method": "BCQL", "config_hash": "h2", "wall_time_s": 30.0},
+               {**cached, "method": "CDT", "config_hash": "h3", "seed": 10, "wall_time_s": 90.0},
+               {**cached, "method": "CAPS", "config_hash": "h4", "wall_time_s": None}], table)
+    records = list(stage_costs.stage_records(tmp_path, table))
+    assert sorted((r["what"], r["seconds"], r["seed"]) for r in records) == [
+        ("BCQL (20 ep)", 30.0, 0), ("BEAR+CPF(PT) (20 ep)", 300.0, 0), ("CDT (20 ep)", 90.0, 10)]
+    assert stage_costs.main(["--artifacts", str(tmp_path), "--table", str(table), "--seed", "0",
+                             "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["summary"] == {"total_min": 5.5, "num_records": 2}
+    # CSV rows have no start time: --since keeps only the cached row
+    assert stage_costs.main(["--artifacts", str(tmp_path), "--table", str(table), "--since",
+                             "2000-01-01", "--json"]) == 0
+    assert [r["what"] for r in json.loads(capsys.readouterr().out)["records"]] == [
+        "BEAR+CPF(PT) (20 ep)"]
 
 
 def test_clear_errors(tmp_path, capsys):

@@ -4,10 +4,12 @@ A *row* is one evaluation of one method on one task at one threshold with one se
 the keys of :data:`COLUMNS`::
 
     task, delta, method, seed, reward_return, cost_return, normalized_reward, normalized_cost,
-    satisfied, accepted_fraction, git_commit, config_hash
+    satisfied, accepted_fraction, git_commit, config_hash, num_episodes, reward_return_std,
+    cost_return_std, infeasible_fraction, wall_time_s
 
 (``task``, ``delta``, ``method``, ``seed``, ``reward_return`` and ``cost_return`` are required,
-the others may be ``None``, written as an empty CSV field; extra keys, e.g. the rest of
+the others may be ``None``, written as an empty CSV field; the ``*_std`` columns are over the
+row's episodes, ``wall_time_s`` is the evaluation's wall time; extra keys, e.g. the rest of
 :meth:`~torchrl_cpf.evaluation.evaluate_policy.EpisodeResults.summary`, are ignored). So a recipe
 writes ``{"task": ..., "delta": ..., "method": ..., "seed": ..., **results.summary(task, delta),
 "git_commit": git_commit(), "config_hash": config_hash(cfg)}``.
@@ -16,7 +18,8 @@ writes ``{"task": ..., "delta": ..., "method": ..., "seed": ..., **results.summa
   the same ``(task, delta, method, seed)`` as an existing one replaces it, so a re-run sweep
   updates its rows instead of duplicating them); both write atomically (a temporary file in the
   same directory, then ``os.replace``), so a killed sweep never leaves a half-written table.
-  :func:`read_csv` reads them back with their types.
+  :func:`read_csv` reads them back with their types; it also reads a table written before the
+  last five columns existed (they are ``None`` there), and the next write adds them.
 * :func:`markdown_table` renders Table I: one row per ``(task, 1000 delta)``, one ``R``/``C``
   column pair per method, ``mean ± std`` over seeds (population std, ``ddof=0``, unless told
   otherwise), **bold** where the mean cost return is at most ``1000 delta`` (the constraint is
@@ -80,15 +83,24 @@ COLUMNS: tuple[str, ...] = (
     "accepted_fraction",
     "git_commit",
     "config_hash",
+    # added after the first tables were written: appended, so older files are a prefix
+    "num_episodes",
+    "reward_return_std",
+    "cost_return_std",
+    "infeasible_fraction",
+    "wall_time_s",
 )
 REQUIRED_COLUMNS: tuple[str, ...] = (
     "task", "delta", "method", "seed", "reward_return", "cost_return"
 )
 _STRING_COLUMNS = ("task", "method", "git_commit", "config_hash")
+_INT_COLUMNS = ("seed", "num_episodes")
 _FLOAT_COLUMNS = (
     "delta", "reward_return", "cost_return", "normalized_reward", "normalized_cost",
-    "accepted_fraction",
+    "accepted_fraction", "reward_return_std", "cost_return_std", "infeasible_fraction",
+    "wall_time_s",
 )
+_LEGACY_COLUMNS = COLUMNS[:12]  # the header of the tables written before num_episodes & co.
 _ROW_KEY = ("task", "delta", "method", "seed")
 
 BEST_MARK = "†"
@@ -112,9 +124,9 @@ def _normalise_row(row: Any, index: int) -> dict[str, Any]:
             if not isinstance(value, str) or value == "":
                 raise TypeError(f"row {index}: {name} must be a non-empty string, got {value!r}")
             out[name] = value
-        elif name == "seed":
+        elif name in _INT_COLUMNS:
             if isinstance(value, bool) or not isinstance(value, int):
-                raise TypeError(f"row {index}: seed must be an int, got {value!r}")
+                raise TypeError(f"row {index}: {name} must be an int, got {value!r}")
             out[name] = value
         elif name == "satisfied":
             if not isinstance(value, bool):
@@ -129,6 +141,11 @@ def _normalise_row(row: Any, index: int) -> dict[str, Any]:
     for name in ("reward_return", "cost_return"):
         if not math.isfinite(out[name]):
             raise ValueError(f"row {index}: {name} must be finite, got {out[name]!r}")
+    if out["num_episodes"] is not None and out["num_episodes"] < 1:
+        raise ValueError(f"row {index}: num_episodes must be >= 1, got {out['num_episodes']!r}")
+    for name in ("reward_return_std", "cost_return_std", "wall_time_s"):
+        if out[name] is not None and not out[name] >= 0.0:  # also rejects NaN
+            raise ValueError(f"row {index}: {name} must be >= 0, got {out[name]!r}")
     return out
 
 
@@ -158,7 +175,7 @@ def _parse_field(name: str, text: str, line: int) -> Any:
     try:
         if name in _STRING_COLUMNS:
             return text
-        if name == "seed":
+        if name in _INT_COLUMNS:
             return int(text)
         if name == "satisfied":
             if text not in ("True", "False"):
@@ -229,7 +246,8 @@ def read_csv(path: str | os.PathLike) -> list[dict[str, Any]]:
 
     Raises:
         FileNotFoundError: no file at ``path``.
-        ValueError: a header other than :data:`COLUMNS`, a short line, an unparsable value.
+        ValueError: a header other than :data:`COLUMNS` (or the first 12 of them, a table
+            written before the last five were added), a short line, an unparsable value.
 
     Examples:
         >>> import tempfile, pathlib
@@ -245,17 +263,18 @@ def read_csv(path: str | os.PathLike) -> list[dict[str, Any]]:
     with path.open(encoding="utf-8", newline="") as handle:
         reader = csv.reader(handle)
         header = next(reader, None)
-        if header is None or tuple(header) != COLUMNS:
+        if header is None or tuple(header) not in (COLUMNS, _LEGACY_COLUMNS):
             raise ValueError(f"{path} has header {header!r}, expected {list(COLUMNS)!r}")
+        names = tuple(header)
         rows = []
         for line, fields in enumerate(reader, start=2):
-            if len(fields) != len(COLUMNS):
+            if len(fields) != len(names):
                 raise ValueError(
-                    f"{path} line {line} has {len(fields)} fields, expected {len(COLUMNS)}"
+                    f"{path} line {line} has {len(fields)} fields, expected {len(names)}"
                 )
-            rows.append({
-                name: _parse_field(name, text, line) for name, text in zip(COLUMNS, fields)
-            })
+            row = dict.fromkeys(COLUMNS)
+            row.update({name: _parse_field(name, text, line) for name, text in zip(names, fields)})
+            rows.append(row)
     return rows
 
 
