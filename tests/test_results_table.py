@@ -214,5 +214,19 @@ def test_git_commit(tmp_path):
     assert git_commit(tmp_path) == head and len(head) == 40
     (tmp_path / "untracked.log").write_text("logs do not make the tree dirty")
     assert git_commit(tmp_path) == head
+    # A sweep rewriting its own tracked table does not make the code dirty ...
+    results = tmp_path / "docs" / "results"
+    results.mkdir(parents=True)
+    (results / "table1.csv").write_text("a")
+    git("add", "docs/results/table1.csv")
+    git("commit", "-q", "-m", "table")
+    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=tmp_path, capture_output=True,
+                          text=True, check=True).stdout.strip()
+    (results / "table1.csv").write_text("b")
+    assert git_commit(tmp_path) == head
+    assert git_commit(results) == head  # the same from a subdirectory
+    assert git_commit(tmp_path, ignore=()) == head + "-dirty"  # unless told to count it
+    # ... a changed source file does, from any directory
     (tmp_path / "f.txt").write_text("two")
     assert git_commit(tmp_path) == head + "-dirty"
+    assert git_commit(results) == head + "-dirty"

@@ -68,6 +68,7 @@ __all__ = [
     "markdown_table",
     "git_commit",
     "config_hash",
+    "RESULT_PATHS",
 ]
 
 COLUMNS: tuple[str, ...] = (
@@ -459,11 +460,18 @@ def markdown_table(
 
 
 # --------------------------------------------------------------------------- provenance
-def git_commit(repo_dir: str | os.PathLike | None = None) -> str:
+RESULT_PATHS: tuple[str, ...] = ("docs/results",)
+"""Where the experiments write their tables and figures: changes there are outputs, not code."""
+
+
+def git_commit(repo_dir: str | os.PathLike | None = None,
+               ignore: Sequence[str] = RESULT_PATHS) -> str:
     """``git rev-parse HEAD`` of ``repo_dir`` (default: the working directory).
 
     ``"-dirty"`` is appended when tracked files differ from ``HEAD`` (untracked files, e.g.
-    logs and outputs, do not count). ``"unknown"`` outside a git work tree or without git.
+    logs and outputs, do not count, and neither do the tracked files under ``ignore``, paths
+    relative to the repository root: by default ``docs/results``, which a running sweep itself
+    rewrites). ``"unknown"`` outside a git work tree or without git.
 
     Examples:
         >>> import tempfile
@@ -482,7 +490,8 @@ def git_commit(repo_dir: str | os.PathLike | None = None) -> str:
         head = git("rev-parse", "--verify", "HEAD")
         if head.returncode != 0:
             return "unknown"
-        status = git("status", "--porcelain", "--untracked-files=no")
+        status = git("status", "--porcelain", "--untracked-files=no", "--", ":/",
+                     *(f":(top,exclude){path}" for path in ignore))
     except (OSError, subprocess.SubprocessError):
         return "unknown"
     commit = head.stdout.strip()
