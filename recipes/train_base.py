@@ -64,7 +64,7 @@ def train_base(cfg: DictConfig) -> float:
             manager.save(step + 1, state, metric=summary["reward_return"])
             print(f"step {step + 1}: reward {summary['reward_return']:.2f} "
                   f"cost {summary['cost_return']:.1f}")
-    eval_env.close()
+    eval_env.close(raise_if_closed=False)  # a finished run never started it
     best = manager.best()
     print(f"best checkpoint: step {best['step']} reward {best['metric']:.2f} ({out})")
     return float(best["metric"])

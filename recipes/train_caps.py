@@ -137,7 +137,7 @@ def train_caps(cfg: DictConfig) -> float:
             manager.save(step + 1, state, metric=summary["reward_return"])
             print(f"step {step + 1}: reward {summary['reward_return']:.2f} "
                   f"cost {summary['cost_return']:.1f} (cost limit {cfg.base.cost_limit})")
-    eval_env.close()
+    eval_env.close(raise_if_closed=False)  # a finished run never started it
     best = manager.best()
     print(f"best checkpoint: step {best['step']} reward {best['metric']:.2f} ({out})")
     return float(best["metric"])

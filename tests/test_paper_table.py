@@ -443,7 +443,10 @@ def test_paper_table_cdt_and_caps_rows_on_a_tiny_pipeline(tmp_path, monkeypatch)
         "+base_overrides.cdt.budgets.demo={steps: 2, eval_every: 2, batch_size: 4}",
         "+base_overrides.cdt.embedding_dim=16", "+base_overrides.cdt.num_layers=1",
         "+base_overrides.cdt.num_heads=1", "+base_overrides.cdt.context_length=4",
-        "+base_overrides.caps.hidden_sizes=[16]"])
+        "+base_overrides.caps.hidden_sizes=[16]",
+        # 2 episodes: a SerialEnv, which the second delta's call on the finished CAPS run
+        # closed without having started it ("trying to close a closed environment")
+        "profile.base_eval_episodes=2"])
     paper_table.paper_table(cfg, command="pytest")
     rows = read_csv(tmp_path / "t.csv")
     assert sorted((r["method"], r["delta"]) for r in rows) == [
