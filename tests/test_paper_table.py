@@ -446,7 +446,7 @@ def test_paper_table_cdt_and_caps_rows_on_a_tiny_pipeline(tmp_path, monkeypatch)
         "+base_overrides.caps.hidden_sizes=[16]",
         # 2 episodes: a SerialEnv, which the second delta's call on the finished CAPS run
         # closed without having started it ("trying to close a closed environment")
-        "profile.base_eval_episodes=2"])
+        "profile.base_eval_episodes=2", "evaluation.num_envs=2"])
     paper_table.paper_table(cfg, command="pytest")
     rows = read_csv(tmp_path / "t.csv")
     assert sorted((r["method"], r["delta"]) for r in rows) == [
