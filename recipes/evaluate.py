@@ -17,17 +17,23 @@ import torch
 from omegaconf import DictConfig
 from torch.utils.tensorboard import SummaryWriter
 
-from utils import (EXPLORATION, base_spec, calibrated_biases, deltas, estimator_spec,
-                   evaluation_spec, load_base, load_estimator, log_scalars, make_eval_env,
-                   make_filtered_env, make_filtered_policy, plain, stage_dir)
+from utils import (EXPLORATION, base_spec, calibrated_biases, calibration_settings, deltas,
+                   estimator_spec, evaluation_spec, load_base, load_estimator, log_scalars,
+                   make_eval_env, make_filtered_env, make_filtered_policy, plain, stage_dir)
 from torchrl_cpf.evaluation.evaluate_policy import evaluate_policy
 from torchrl_cpf.evaluation.results_table import config_hash, git_commit
 
 
-def evaluation_rows(cfg: DictConfig) -> list[dict]:
-    spec = {"base": base_spec(cfg), "estimator": estimator_spec(cfg),
-            "evaluation": evaluation_spec(cfg), "calibration": plain(cfg.calibration),
+def evaluation_rows_spec(cfg: DictConfig) -> dict:
+    """What identifies the evaluation stage (``artifacts/evaluation/<hash>``; the thresholds
+    asked for are not part of it: each (method, delta) row is its own file)."""
+    return {"base": base_spec(cfg), "estimator": estimator_spec(cfg),
+            "evaluation": evaluation_spec(cfg), "calibration": calibration_settings(cfg),
             "filter": plain(cfg.filter)}
+
+
+def evaluation_rows(cfg: DictConfig) -> list[dict]:
+    spec = evaluation_rows_spec(cfg)
     out = stage_dir(cfg, "evaluation", spec)
     row_dir = out / "rows"  # one file per (method, delta): concurrent runs of other deltas are safe
     row_dir.mkdir(exist_ok=True)

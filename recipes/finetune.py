@@ -19,9 +19,9 @@ from omegaconf import DictConfig
 from torch.utils.tensorboard import SummaryWriter
 from tqdm.auto import trange
 
-from utils import (EXPLORATION, ensure_dataset, estimator_spec, load_base, load_estimator,
-                   load_replay_buffer, log_scalars, make_calibrator, make_filtered_env,
-                   make_filtered_policy, plain, stage_dir, base_spec)
+from utils import (EXPLORATION, base_spec, calibration_settings, ensure_dataset, estimator_spec,
+                   load_base, load_estimator, load_replay_buffer, log_scalars, make_calibrator,
+                   make_filtered_env, make_filtered_policy, plain, stage_dir)
 from torchrl_cpf.evaluation.evaluate_policy import evaluate_policy
 from torchrl_cpf.objectives.filter_finetune_loss import FilterFinetuneLoss
 from torchrl_cpf.utils.checkpoint_manager import CheckpointManager
@@ -30,7 +30,7 @@ from torchrl_cpf.utils.checkpoint_manager import CheckpointManager
 def finetune_spec(cfg: DictConfig) -> dict:
     """What identifies a fine-tuning run (its stage directory is ``artifacts/finetune/<hash>``)."""
     return {"base": base_spec(cfg), "estimator": estimator_spec(cfg),
-            "finetune": plain(cfg.finetune), "calibration": plain(cfg.calibration)}
+            "finetune": plain(cfg.finetune), "calibration": calibration_settings(cfg)}
 
 
 def finetune(cfg: DictConfig) -> float:

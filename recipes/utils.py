@@ -321,6 +321,13 @@ def calibration_spec(cfg: DictConfig) -> dict:
     return spec
 
 
+def calibration_settings(cfg: DictConfig) -> dict:
+    """``cfg.calibration`` without ``deltas``, for the specs of stages that work per delta
+    (evaluation rows, fine-tuning): which other thresholds a sweep asks for does not change
+    a row, so a run with ``deltas=[0.08]`` reuses what a run with all three cached."""
+    return {k: v for k, v in plain(cfg.calibration).items() if k != "deltas"}
+
+
 def calibration_min_bias(cfg: DictConfig) -> float | None:
     """``margin - calibration.reject_above``: the smallest bias allowed, so that no action whose
     predicted closest reading exceeds ``reject_above`` is ever accepted (None: no cap)."""

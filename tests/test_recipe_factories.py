@@ -109,3 +109,18 @@ def test_every_base_takes_its_batch_size_from_the_profile(profile, batch):
         cfg = OmegaConf.create({"profile": OmegaConf.load(CONFIG / "profile" / f"{profile}.yaml"),
                                 "base": OmegaConf.load(CONFIG / "base" / f"{base}.yaml")})
         assert cfg.base.batch_size == batch, (profile, base)
+
+
+def test_per_delta_stages_do_not_depend_on_the_other_deltas_asked_for():
+    import evaluate
+    import finetune
+
+    cfg = pipeline_config()
+    cfg.task, cfg.seed = "PointGoal1", 0
+    one = cfg.copy()
+    one.calibration.deltas = [0.08]
+    for spec in (evaluate.evaluation_rows_spec, finetune.finetune_spec):
+        assert spec(cfg) == spec(one)  # a deltas=[0.08] run reuses the 3-delta run's stages
+        other = cfg.copy()
+        other.calibration.xi = float(cfg.calibration.xi) * 2
+        assert spec(other) != spec(cfg)  # every other calibration setting still counts
