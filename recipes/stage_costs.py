@@ -13,8 +13,9 @@ evaluation serves every delta and is counted once) and of the Fig. 2 / Fig. 3 po
 (``artifacts/inaccurate_estimator``, ``artifacts/sensitivity``), and ``wall_time_s`` of the
 rows of the Table I CSV (``--table``, default ``docs/results/table1.csv``) that are not cached
 rows, i.e. the evaluations that ``paper_table.py`` writes only to the CSV (BCQL, BEARL, CDT,
-CAPS and BP rows). A CSV row has no start time, so ``--since`` leaves these out. Prints a Markdown table (stage, what, runs, total and mean
-minutes) or, with ``--json``, one JSON object with the same figures and a ``"summary"``.
+CAPS and BP rows). A CSV row has no start time, so ``--since`` leaves these out. Prints a
+Markdown table (stage, what, runs, total and mean minutes) or, with ``--json``, one JSON
+object with the same figures and a ``"summary"``.
 These are the times of the runs as they happened, on whatever machine and load they had.
 """
 from __future__ import annotations
