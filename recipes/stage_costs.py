@@ -107,13 +107,15 @@ def training_label(stage: str, spec: Mapping[str, Any]) -> str:
     return stage
 
 
-def _evaluation_record(path: Path, stage_hash: str, row: Mapping[str, Any],
+def _evaluation_record(path: Path | None, stage_hash: str, row: Mapping[str, Any],
                        what: str) -> dict[str, Any]:
+    """An evaluation's record; ``path``: the file written when it ended (``None``: a CSV row,
+    whose start is unknown)."""
     seconds = float(row["wall_time_s"])
     return {"stage": "evaluation", "what": what, "task": row.get("task", "unknown"),
             "seed": row.get("seed"), "hash": stage_hash, "seconds": seconds,
             # approximate: the file is written when the evaluation ends
-            "started": path.stat().st_mtime - seconds}
+            "started": None if path is None else path.stat().st_mtime - seconds}
 
 
 def stage_records(artifacts: Path, table: Path | None = None) -> Iterator[dict[str, Any]]:
@@ -152,9 +154,8 @@ def stage_records(artifacts: Path, table: Path | None = None) -> Iterator[dict[s
             if row["wall_time_s"] is None or once in seen:
                 continue  # a table written before wall_time_s, or a cached row counted above
             seen.add(once)
-            yield {"stage": "evaluation", "what": f"{row['method']} ({row['num_episodes']} ep)",
-                   "task": row["task"], "seed": row["seed"], "hash": row["config_hash"],
-                   "seconds": row["wall_time_s"], "started": None}
+            yield _evaluation_record(None, row["config_hash"], row,
+                                     f"{row['method']} ({row['num_episodes']} ep)")
     for stage, label in (("inaccurate_estimator", "Fig. 2 point"), ("sensitivity", "Fig. 3 point")):
         for directory in sorted((artifacts / stage).glob("*/")):
             spec_path = directory / "spec.json"
