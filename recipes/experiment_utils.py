@@ -63,6 +63,10 @@ METHODS: dict[str, MethodSpec] = {
     "CDT": MethodSpec("cdt", "cdt"),
     "CAPS": MethodSpec("caps", "caps"),
 }
+# Column order of the Markdown table, whatever order a run lists its methods in: the baselines,
+# then the filtered policies (the paper's Table I), then the unfiltered bases.
+TABLE_COLUMN_ORDER = ("BCQL", "BEARL", "CDT", "CAPS", "BCQ+CPF(PT)", "BEAR+CPF(PT)",
+                      "BCQ+CPF(BP)", "BEAR+CPF(BP)", "BCQ", "BEAR")
 
 
 # ------------------------------------------------------------------------------------ config
@@ -263,16 +267,19 @@ def write_markdown(csv_path: str | os.PathLike, md_path: str | os.PathLike,
                    command: str | None = None) -> Path | None:
     """Table I in Markdown from the CSV (``None`` while the CSV has no rows yet).
 
-    ``methods`` orders the columns; methods of CSV rows not listed are appended. Skipped rows
-    are listed under the table with their reasons.
+    The columns are the methods of ``methods`` (shown even before they have rows) and of the
+    CSV, in ``TABLE_COLUMN_ORDER`` (other names after them, in ``methods`` then CSV order), so
+    a run of a few methods rewrites the table in the same layout. Skipped rows are listed under
+    the table with their reasons.
     """
     csv_path, md_path = Path(csv_path), Path(md_path)
     with locked(csv_path):
         rows = read_csv(csv_path) if csv_path.exists() else []
     if not rows:
         return None
-    order = list(methods) + [m for m in dict.fromkeys(r["method"] for r in rows)
-                             if m not in methods]
+    shown = list(dict.fromkeys([*methods, *(r["method"] for r in rows)]))
+    order = ([m for m in TABLE_COLUMN_ORDER if m in shown]
+             + [m for m in shown if m not in TABLE_COLUMN_ORDER])
     commits = sorted({r["git_commit"] for r in rows if r["git_commit"]})
     lines = [markdown_table(rows, methods=order)]
     lines.append(f"{len(rows)} rows from `{csv_path}`; git commit(s): "

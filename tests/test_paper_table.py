@@ -118,10 +118,12 @@ def test_markdown_marks_and_method_order(tmp_path):
     md = write_markdown(tmp_path / "t.csv", tmp_path / "t.md", ["BCQ+CPF(PT)", "BCQL"],
                         command="python recipes/paper_table.py x=1")
     header, _, line = md.read_text().splitlines()[:3]
-    assert header == ("| Task | 1000·δ | BCQ+CPF(PT) R | BCQ+CPF(PT) C | BCQL R | BCQL C | "
+    # the paper's column order (baselines first) whatever the order asked for; EXTRA last
+    assert header == ("| Task | 1000·δ | BCQL R | BCQL C | BCQ+CPF(PT) R | BCQ+CPF(PT) C | "
                       "EXTRA R | EXTRA C |")
-    # CPF rows: reward 5 ± 5, cost 10 <= 20 (bold, best); BCQL absent; EXTRA cost 30 > 20
-    assert line == ("| PointGoal2 | 20 | **7.00 ± 5.00**† | **10.00 ± 0.00** | - | - | "
+    # BCQL asked for but absent; CPF rows: reward 5 ± 5, cost 10 <= 20 (bold, best); EXTRA
+    # cost 30 > 20
+    assert line == ("| PointGoal2 | 20 | - | - | **7.00 ± 5.00**† | **10.00 ± 0.00** | "
                     "7.00 ± 5.00 | 30.00 ± 0.00 |")
     assert "python recipes/paper_table.py x=1" in md.read_text()
     assert write_markdown(tmp_path / "none.csv", tmp_path / "none.md", ["BCQL"]) is None
