@@ -483,6 +483,40 @@ def test_latent_grid_random_distribution(fast):
     assert chi_square_pvalue(counts[safe], mass[safe]) > 1e-3
 
 
+@pytest.mark.parametrize("mode", [RANDOM, ExplorationType.DETERMINISTIC])
+def test_latent_grid_precheck_proves_infeasible_states_from_decoder_bounds(mode):
+    """A BCQ state whose every candidate is rejected by a small margin: the fast path proves it
+    from the decoder's action boxes (a few bounds) exactly as the full grid flags it; with the
+    action range [-1, 1]^2 instead (box_splits=0) it has to decode and test the whole grid."""
+    from torchrl_cpf.modules.bcq_actor import BCQActor
+    from torchrl_cpf.modules.bcq_perturbation import BCQPerturbation
+    from torchrl_cpf.modules.conditional_vae import ConditionalVAE
+
+    torch.manual_seed(5)
+    actor = BCQActor(ConditionalVAE(6, 2, hidden_size=32), BCQPerturbation(6, 2, hidden_sizes=[32]),
+                     num_samples=1)
+    est = SafetyMarginEstimator(6, 2, safety_indices=[0, 1], hidden_sizes=[32], residual=True)
+    observation = torch.randn(6, 6)
+    td = TensorDict({"observation": observation}, [6])
+    tight = LatentGridCandidates(actor, points_per_axis=5)
+    d = est.unsafe_logit_for_candidates(observation, tight.candidate_actions(td)).detach()
+    n = tight.num_candidates
+    for row in range(6):  # each state alone, infeasible by 0.02
+        one = td[row : row + 1]
+        est.set_calibration_bias(float(-d[row].min()) + 0.02)
+        with set_exploration_type(mode):
+            full = CPFFilter(tight, est, fast=False, interval_pruning=False)(one.clone())
+            fast = CPFFilter(tight, est)(one.clone())
+            wide = CPFFilter(LatentGridCandidates(actor, points_per_axis=5, box_splits=0), est)(
+                one.clone())
+        for out in (full, fast, wide):
+            assert out["cpf", "infeasible"].all() and (out["cpf", "candidate_index"] == -1).all()
+        # the first round (16 draws) or chunk (64 candidates), then the 2^4 boxes' bounds
+        first = 16 if mode == RANDOM else 64
+        assert int(fast["cpf", "num_evaluated"]) == first + 16
+        assert int(wide["cpf", "num_evaluated"]) >= n
+
+
 # ---------------------------------------------------------------------- bad input
 def test_errors_constructor():
     estimator = quadrant_estimator()

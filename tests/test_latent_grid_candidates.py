@@ -172,3 +172,70 @@ def test_error_bad_points_and_observation():
     observation[1, 0] = float("nan")
     with pytest.raises(ValueError, match=r"'observation' must be finite, got nan at index \(1, 0\)"):
         grid(TensorDict({"observation": observation}, [2]))
+
+
+# ------------------------------------------------------------------ action boxes of the grid
+def trained_like_bcq(seed: int):
+    from torchrl_cpf.modules.bcq_actor import BCQActor
+    from torchrl_cpf.modules.bcq_perturbation import BCQPerturbation
+    from torchrl_cpf.modules.conditional_vae import ConditionalVAE
+
+    torch.manual_seed(seed)
+    return BCQActor(ConditionalVAE(6, 2, hidden_size=32), BCQPerturbation(6, 2, hidden_sizes=[32]),
+                    num_samples=1)
+
+
+@pytest.mark.parametrize("method", ["linear", "interval"])
+def test_decode_bounds_hold_sampled_decodes_and_linear_is_tighter(method):
+    vae = trained_like_bcq(0).vae
+    obs = torch.randn(20, 1, 6)
+    lo = torch.rand(20, 8, 4) - 0.5
+    hi = lo + 0.3 * torch.rand(20, 8, 4)
+    low, high = vae.decode_bounds(obs, lo, hi, method=method)
+    t = torch.rand(20, 8, 200, 4)
+    z = (lo.unsqueeze(-2) + t * (hi - lo).unsqueeze(-2)).reshape(20, 1600, 4)
+    z = torch.cat([z, lo, hi], 1)  # corners of the boxes too
+    a = vae.decode(obs, z).double()
+    inside_low = torch.cat([low.repeat_interleave(200, 1), low, low], 1)
+    inside_high = torch.cat([high.repeat_interleave(200, 1), high, high], 1)
+    assert ((a >= inside_low) & (a <= inside_high)).all()
+    if method == "linear":
+        ilow, ihigh = vae.decode_bounds(obs, lo, hi, method="interval")
+        width, iwidth = high - low, ihigh - ilow
+        assert (width <= iwidth + 1e-12).all()
+        assert width.mean() < 0.2 * iwidth.mean()  # measured 0.06x on this network
+    with pytest.raises(ValueError, match="method must be 'linear' or 'interval', got 'crown'"):
+        vae.decode_bounds(obs, lo, hi, method="crown")
+
+
+@pytest.mark.parametrize("splits", [1, 2, 3])
+def test_grid_action_boxes_hold_every_candidate(splits):
+    grid = LatentGridCandidates(trained_like_bcq(1), points_per_axis=5, box_splits=splits)
+    td = TensorDict({"observation": torch.randn(7, 6)}, [7])
+    low, high = grid.grid_action_boxes(td, 2)
+    assert low.shape == high.shape == (7, splits ** 4, 2)
+    actions = grid.candidate_actions(td).double().unsqueeze(-2)  # [7, n, 1, 2]
+    inside = ((actions >= low.unsqueeze(1)) & (actions <= high.unsqueeze(1))).all(-1)  # [7, n, m]
+    assert inside.any(-1).all()  # brute force: every candidate lies in one of the boxes
+    # each candidate lies in the box of its latent sub-box (the cell that holds its point)
+    points = grid.candidate_points(td)[0].double()  # [n, 4]
+    cell = ((points + 0.5) / (1.0 / splits)).floor().clamp(0, splits - 1).long()
+    flat_cell = (cell * splits ** torch.arange(3, -1, -1)).sum(-1)
+    assert inside[:, torch.arange(grid.num_candidates), flat_cell].all()
+
+
+def test_grid_action_boxes_fall_back_to_the_action_range():
+    actor = trained_like_bcq(2)
+    td = TensorDict({"observation": torch.randn(3, 6)}, [3])
+    low, high = LatentGridCandidates(actor, points_per_axis=3, box_splits=0).grid_action_boxes(td, 2)
+    assert torch.equal(low, -torch.ones(3, 1, 2, dtype=torch.float64)) and torch.equal(high, -low)
+    tight_low, tight_high = LatentGridCandidates(actor, points_per_axis=3).grid_action_boxes(td, 2)
+    assert ((tight_high - tight_low) < 2.0).all()
+    # networks without bounds (the stand-ins): the perturbation's range, or None without one
+    assert LatentGridCandidates(StandInBCQActor(), points_per_axis=3).grid_action_boxes(td, 2) is None
+
+
+@pytest.mark.parametrize("bad", [-1, 1.5, True, "2"])
+def test_error_bad_box_splits(bad):
+    with pytest.raises(ValueError, match="box_splits must be a non-negative int"):
+        LatentGridCandidates(StandInBCQActor(), box_splits=bad)

@@ -118,10 +118,19 @@ class ConditionalVAE(nn.Module):
 
     @torch.no_grad()
     def decode_bounds(
-        self, observation: Tensor, z_low: Tensor, z_high: Tensor
+        self, observation: Tensor, z_low: Tensor, z_high: Tensor, method: str = "linear"
     ) -> tuple[Tensor, Tensor]:
-        """Float64 interval bounds of :meth:`decode` over the latent box ``[z_low, z_high]``
+        """Float64 bounds of :meth:`decode` over the latent box ``[z_low, z_high]``
         (``observation`` broadcasts against the boxes, e.g. ``[R, 1, obs]`` with ``[R, m, L]``).
+
+        ``method="linear"`` (default) bounds the decoder before its tanh by linear relaxation
+        (:func:`~torchrl_cpf.modules.linear_relaxation_bounds.split_mlp_bounds`, never wider
+        than intervals and far tighter over wide boxes: over the whole latent box of the
+        trained PointGoal1 BCQ the action box is 0.10 x 0.57 wide in the median state);
+        ``"interval"`` uses interval propagation (also what ``linear`` falls back to with
+        ``observation`` not broadcast as ``[R, 1, obs]``). Both include the float32 decoder's
+        own rounding (:mod:`~torchrl_cpf.modules.interval_bounds`), so they hold the actions
+        it computes.
 
         Examples:
             >>> vae = ConditionalVAE(3, 2, hidden_size=16)
@@ -133,14 +142,21 @@ class ConditionalVAE(nn.Module):
         """
         from torchrl_cpf.modules.interval_bounds import (linear_bounds, monotone_bounds,
                                                          split_linear_bounds)
+        from torchrl_cpf.modules.linear_relaxation_bounds import split_mlp_bounds
 
-        # float32 rounding included (interval_bounds): the bounds hold the float32 decoder's
-        # actions; ReLU is exact, tanh is widened by a few ulps
-        low, high = split_linear_bounds(self.decoder_input, observation, z_low, z_high)
-        low, high = linear_bounds(low.relu(), high.relu(), self.decoder_hidden.weight,
-                                  self.decoder_hidden.bias)
-        low, high = linear_bounds(low.relu(), high.relu(), self.decoder_head.weight,
-                                  self.decoder_head.bias)
+        if method not in ("linear", "interval"):
+            raise ValueError(f"method must be 'linear' or 'interval', got {method!r}")
+        if method == "linear" and observation.ndim == z_low.ndim and observation.shape[-2] == 1:
+            trunk = nn.Sequential(nn.ReLU(), self.decoder_hidden, nn.ReLU(), self.decoder_head)
+            low, high = split_mlp_bounds(self.decoder_input, trunk, observation, z_low, z_high)
+        else:
+            # float32 rounding included (interval_bounds): the bounds hold the float32 decoder's
+            # actions; ReLU is exact, tanh is widened by a few ulps
+            low, high = split_linear_bounds(self.decoder_input, observation, z_low, z_high)
+            low, high = linear_bounds(low.relu(), high.relu(), self.decoder_hidden.weight,
+                                      self.decoder_hidden.bias)
+            low, high = linear_bounds(low.relu(), high.relu(), self.decoder_head.weight,
+                                      self.decoder_head.bias)
         return monotone_bounds(torch.tanh, low, high, self.decoder_head.weight.dtype)
 
     def sample_latent(

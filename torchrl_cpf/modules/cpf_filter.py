@@ -78,13 +78,14 @@ statement above holds unchanged; infeasible states, which need the whole grid to
 infeasible, get much cheaper.
 
 *Whole-grid bound (exact).* For the rows that the first round of draws (RANDOM) or the first
-highest-mass chunk (DETERMINISTIC) leaves undecided, the fast path bounds ``d`` from below over a
-box that holds every candidate's action
-(:meth:`~torchrl_cpf.modules.product_candidate_grid.ProductCandidateGrid.grid_action_box`: the
-grid's own box for BEAR, the action range ``[-1, 1]^A`` for BCQ). A row whose bound exceeds
-``-b`` has no predicted-safe candidate, so it is infeasible exactly as the full grid would find,
-at the cost of one bound instead of the remaining rounds and the full grid
-(``infeasibility_precheck``). Rows decided by the first round never pay for it.
+highest-mass chunk (DETERMINISTIC) leaves undecided, the fast path bounds ``d`` from below over
+boxes whose union holds every candidate's action
+(:meth:`~torchrl_cpf.modules.product_candidate_grid.ProductCandidateGrid.grid_action_boxes`: the
+grid's own box for BEAR; for BCQ the decoder's and perturbation's bounds over 16 sub-boxes of the
+latent box). A row whose bound exceeds ``-b`` on every box has no predicted-safe candidate, so it
+is infeasible exactly as the full grid would find, at the cost of the bounds instead of the
+remaining rounds and the full grid (``infeasibility_precheck``). Rows decided by the first round
+never pay for it.
 The statistics are exact where ``grid_evaluated`` is set. Elsewhere (fast path) ``accept_rate`` is
 NaN (it cannot be estimated from mass-weighted draws without huge variance) unless
 ``accept_rate_samples = k > 0``: then it is the safe fraction of ``k`` candidates drawn uniformly
@@ -413,15 +414,14 @@ class CPFFilter(TensorDictModuleBase):
         if not (rows.numel() and self._precheck_applies()):
             return proven
         sub = flat if rows.numel() == flat.batch_size[0] else flat[rows]
-        box = self.candidates.grid_action_box(sub, out.action.shape[-1])
-        if box is None:
+        boxes = self.candidates.grid_action_boxes(sub, out.action.shape[-1])
+        if boxes is None:
             return proven
-        low, high = box
-        bound = self.estimator.unsafe_logit_lower_bound(
-            sub.get(self.observation_key), low.unsqueeze(-2), high.unsqueeze(-2)
-        ).squeeze(-1)
-        proven = bound + self.estimator.calibration_bias.to(bound.dtype) > _BOUND_TOLERANCE
-        out.num_evaluated[rows] += 1
+        low, high = boxes  # [r, m, A]: every candidate's action lies in one of the m boxes
+        bound = self.estimator.unsafe_logit_lower_bound(sub.get(self.observation_key), low, high)
+        bias = self.estimator.calibration_bias.to(bound.dtype)
+        proven = (bound + bias > _BOUND_TOLERANCE).all(-1)
+        out.num_evaluated[rows] += low.shape[-2]
         if bool(proven.any()):
             out.mark_infeasible(rows[proven])
         return proven

@@ -87,6 +87,10 @@ class LatentGridCandidates(ProductCandidateGrid):
             expanded (``[*B, k, obs_dim]``) observation (see the module docstring).
         interval_bounds: give the filter interval bounds of blocks of candidates
             (:meth:`block_action_bounds`; default ``False``, see :attr:`supports_action_bounds`).
+        box_splits: :meth:`grid_action_boxes` bounds the decoded, perturbed actions over the
+            ``box_splits ** L`` equal sub-boxes of the latent box (default 2: 16 boxes for
+            ``L = 4``); 0 gives the perturbation's action range ``[-max_action, max_action]``
+            only (see :meth:`grid_action_boxes`).
     """
 
     def __init__(
@@ -99,6 +103,7 @@ class LatentGridCandidates(ProductCandidateGrid):
         action_dim: int | None = None,
         broadcast_observation: bool = True,
         interval_bounds: bool = False,
+        box_splits: int = 2,
     ) -> None:
         super().__init__()
         vae = getattr(actor, "vae", None)
@@ -125,6 +130,9 @@ class LatentGridCandidates(ProductCandidateGrid):
                 f"vae.latent_clip must be a positive finite number, got {latent_clip!r}"
             )
         check_positive_int("points_per_axis", points_per_axis)
+        if isinstance(box_splits, bool) or not isinstance(box_splits, int) or box_splits < 0:
+            raise ValueError(f"box_splits must be a non-negative int, got {box_splits!r}")
+        self.box_splits = box_splits
         check_optional_positive_int("action_dim", action_dim)
         # Registered as submodules when they are modules (so .to(device) follows the actor).
         self.vae = vae
@@ -258,10 +266,53 @@ class LatentGridCandidates(ProductCandidateGrid):
         )
         return -high, high
 
+    def _decoder_bounds_apply(self) -> bool:
+        """The VAE and the perturbation both give sound bounds (full-precision products)."""
+        vae, perturbation = self.vae, self.perturbation
+        return bool(
+            getattr(vae, "supports_interval_bounds", False)
+            and callable(getattr(vae, "decode_bounds", None))
+            and getattr(perturbation, "supports_interval_bounds", False)
+            and callable(getattr(perturbation, "bounds", None))
+        )
+
+    def grid_action_boxes(
+        self, tensordict: TensorDictBase, action_dim: int
+    ) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """Action boxes ``[K, box_splits ** L, A]`` that hold every candidate: every latent grid
+        point lies in ``[-c, c]^L``, so in one of its ``box_splits ** L`` equal closed sub-boxes,
+        and its action in that sub-box's bounds through the decoder (linear relaxation,
+        :meth:`ConditionalVAE.decode_bounds`) and the perturbation (``a`` moves by at most
+        ``phi * max_action``, then the clamp). Both include the float32 networks' rounding, so
+        the boxes hold the candidates the filter evaluates. On the trained PointGoal1 BCQ these
+        boxes prove 91 of 100 infeasible states of its filtered rollouts infeasible, against 11
+        for ``[-1, 1]^2``, at ~12 ms per state instead of a ~70 ms decode of the whole grid
+        (``docs/decisions.md``). Falls back to :meth:`grid_action_box` with ``box_splits = 0``
+        or networks without bounds."""
+        if self.box_splits == 0 or not self._decoder_bounds_apply():
+            return super().grid_action_boxes(tensordict, action_dim)
+        observation = tensordict.get(self.observation_key)
+        f64 = torch.float64
+        edges = torch.linspace(-self.latent_clip, self.latent_clip, self.box_splits + 1,
+                               dtype=f64, device=observation.device)
+        edges[0], edges[-1] = -self.latent_clip, self.latent_clip  # exact ends
+        cells = torch.cartesian_prod(*[torch.arange(self.box_splits, device=observation.device)]
+                                     * self.latent_dim).reshape(-1, self.latent_dim)
+        z_low, z_high = edges[cells], edges[cells + 1]  # [m, L]
+        lows, highs = [], []
+        for start in range(0, observation.shape[0], 64):  # bounds memory: [2, r, m, L+1, width]
+            obs = observation[start : start + 64].unsqueeze(-2)
+            shape = (obs.shape[0], *z_low.shape)
+            low, high = self.vae.decode_bounds(obs, z_low.expand(shape), z_high.expand(shape))
+            low, high = self.perturbation.bounds(obs, low, high)
+            lows.append(low)
+            highs.append(high)
+        return torch.cat(lows), torch.cat(highs)
+
     def extra_repr(self) -> str:
         return (
             f"latent_dim={self.latent_dim}, latent_clip={self.latent_clip}, "
             f"points_per_axis={self.points_per_axis}, num_candidates={self.num_candidates}, "
-            f"fold_tails={self.fold_tails}"
+            f"fold_tails={self.fold_tails}, box_splits={self.box_splits}"
         )
 

@@ -127,6 +127,16 @@ class ProductCandidateGrid(TensorDictModuleBase, abc.ABC):
         lo = torch.zeros(num_rows, self.num_axes, dtype=torch.long, device=device)
         return self.block_action_bounds(tensordict, lo, torch.full_like(lo, self.points_per_axis))
 
+    def grid_action_boxes(
+        self, tensordict: TensorDictBase, action_dim: int
+    ) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """Float64 boxes ``[K, m, action_dim]`` whose union holds every candidate's action at
+        the states of ``tensordict`` (batch ``[K]``), or ``None``; the filter proves a state
+        infeasible when ``d`` is bounded above ``-b`` on every box. Default: the single box of
+        :meth:`grid_action_box`."""
+        box = self.grid_action_box(tensordict, action_dim)
+        return None if box is None else (box[0].unsqueeze(-2), box[1].unsqueeze(-2))
+
     # ------------------------------------------------------------------ derived quantities
     def _batch_shape(self, tensordict: TensorDictBase) -> torch.Size:
         return tensordict.batch_size
