@@ -295,7 +295,11 @@ class LatentGridCandidates(ProductCandidateGrid):
         f64 = torch.float64
         edges = torch.linspace(-self.latent_clip, self.latent_clip, self.box_splits + 1,
                                dtype=f64, device=observation.device)
-        edges[0], edges[-1] = -self.latent_clip, self.latent_clip  # exact ends
+        # the ends must hold the latents the decoder sees, rounded to the observation's dtype
+        # (float32(c) can exceed c by an ulp); the inner edges only split the box
+        points = self.axis_points(tensordict).to(f64)
+        edges[0] = torch.minimum(edges[0], points.min())
+        edges[-1] = torch.maximum(edges[-1], points.max())
         cells = torch.cartesian_prod(*[torch.arange(self.box_splits, device=observation.device)]
                                      * self.latent_dim).reshape(-1, self.latent_dim)
         z_low, z_high = edges[cells], edges[cells + 1]  # [m, L]
