@@ -21,7 +21,7 @@ from utils import (EXPLORATION, base_spec, calibrated_biases, calibration_settin
                    estimator_spec, evaluation_spec, load_base, load_estimator, log_scalars,
                    make_eval_env, make_filtered_env, make_filtered_policy, plain, stage_dir)
 from torchrl_cpf.evaluation.evaluate_policy import evaluate_policy
-from torchrl_cpf.evaluation.results_table import config_hash, git_commit
+from torchrl_cpf.evaluation.results_table import config_hash, loaded_code_commit
 
 
 def evaluation_rows_spec(cfg: DictConfig) -> dict:
@@ -43,7 +43,7 @@ def evaluation_rows(cfg: DictConfig) -> list[dict]:
     estimator, _ = load_estimator(cfg)
     writer = SummaryWriter(out / "tensorboard")
     exploration = EXPLORATION[cfg.evaluation.exploration]
-    common = {"task": cfg.task, "seed": cfg.seed, "git_commit": git_commit(),
+    common = {"task": cfg.task, "seed": cfg.seed, "git_commit": loaded_code_commit(),
               "config_hash": config_hash(spec)}
     method = cfg.base.name.upper()
     unfiltered = None  # the base policy does not depend on delta: run it once
@@ -100,6 +100,7 @@ def format_rows(rows: list[dict]) -> str:
 
 @hydra.main(config_path="config", config_name="pipeline", version_base="1.3")
 def main(cfg: DictConfig) -> None:
+    loaded_code_commit()  # the commit of the code this run imports, before it runs for long
     torch.set_num_threads(cfg.threads)
     print(format_rows(evaluation_rows(cfg)))
 

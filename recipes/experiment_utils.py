@@ -33,7 +33,7 @@ from omegaconf import DictConfig, OmegaConf
 from utils import (EXPLORATION, base_spec, estimator_spec, evaluation_spec, load_base,  # noqa: F401
                    make_eval_env, make_filtered_env, make_filtered_policy, plain, stage_dir)
 from torchrl_cpf.evaluation.evaluate_policy import evaluate_policy
-from torchrl_cpf.evaluation.results_table import (append_csv, config_hash, git_commit,
+from torchrl_cpf.evaluation.results_table import (append_csv, config_hash, loaded_code_commit,
                                                   markdown_table, read_csv)
 from torchrl_cpf.utils.checkpoint_manager import CheckpointManager
 
@@ -284,6 +284,7 @@ def write_markdown(csv_path: str | os.PathLike, md_path: str | os.PathLike,
     lines = [markdown_table(rows, methods=order)]
     lines.append(f"{len(rows)} rows from `{csv_path}`; git commit(s): "
                  + ", ".join(f"`{c}`" for c in commits) + ".")
+    lines.append(seeds_line(rows, order))
     if command:
         lines.append(f"Made by: `{command}`.")
     skipped = read_skipped(skipped_path) if skipped_path is not None else []
@@ -295,9 +296,33 @@ def write_markdown(csv_path: str | os.PathLike, md_path: str | os.PathLike,
     return md_path
 
 
+def seeds_line(rows: Sequence[Mapping[str, Any]], methods: Sequence[str]) -> str:
+    """Which seeds each entry averages (methods sharing a seed set are grouped), per task:
+    entries shown without ± have a single seed.
+
+    Examples:
+        >>> rows = [dict(task="PointGoal1", method=m, seed=s, delta=d)
+        ...         for m, seeds in [("A", [0, 10]), ("B", [0]), ("C", [0])] for s in seeds
+        ...         for d in (0.02, 0.04)]
+        >>> seeds_line(rows, ["A", "B", "C"])
+        'Seeds per entry: PointGoal1: A 0, 10; B, C 0.'
+    """
+    per_task: dict[str, dict[str, set[int]]] = {}
+    for r in rows:
+        per_task.setdefault(r["task"], {}).setdefault(r["method"], set()).add(int(r["seed"]))
+    parts = []
+    for task, seeds in per_task.items():
+        groups: dict[tuple[int, ...], list[str]] = {}
+        for method in [m for m in methods if m in seeds]:
+            groups.setdefault(tuple(sorted(seeds[method])), []).append(method)
+        parts.append(f"{task}: " + "; ".join(f"{', '.join(ms)} {', '.join(map(str, key))}"
+                                              for key, ms in groups.items()))
+    return "Seeds per entry: " + "; ".join(parts) + "."
+
+
 def table_row(key: RowKey, summary: Mapping[str, Any], spec: dict) -> dict:
     """A CSV row: the key, the evaluation summary, the git commit and the spec's hash."""
-    return {**summary, **key._asdict(), "git_commit": git_commit(),
+    return {**summary, **key._asdict(), "git_commit": loaded_code_commit(),
             "config_hash": config_hash(spec)}
 
 

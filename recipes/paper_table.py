@@ -26,10 +26,12 @@ from tqdm.auto import tqdm
 
 from experiment_utils import (TableRowRunner, completed_keys, planned_rows, record_row,
                               record_skipped, write_markdown)
+from torchrl_cpf.evaluation.results_table import loaded_code_commit
 
 
 def paper_table(cfg: DictConfig, command: str | None = None) -> Path | None:
     """Run (or resume) the sweep; returns the Markdown table's path (``command``: shown in it)."""
+    loaded_code_commit()  # rows record the commit of the code imported now, not a later HEAD
     torch.set_num_threads(cfg.threads)
     t = cfg.table
     plan = planned_rows(list(cfg.tasks), list(cfg.seeds), list(cfg.methods), list(cfg.deltas))

@@ -230,3 +230,17 @@ def test_git_commit(tmp_path):
     (tmp_path / "f.txt").write_text("two")
     assert git_commit(tmp_path) == head + "-dirty"
     assert git_commit(results) == head + "-dirty"
+
+
+def test_loaded_code_commit_is_taken_once_per_process(monkeypatch):
+    """A long sweep records the commit of the code it imported, not HEAD at each row."""
+    import torchrl_cpf.evaluation.results_table as results_table
+
+    heads = iter(["a" * 40, "b" * 40 + "-dirty"])
+    monkeypatch.setattr(results_table, "git_commit", lambda: next(heads))
+    results_table.loaded_code_commit.cache_clear()
+    try:
+        assert results_table.loaded_code_commit() == "a" * 40
+        assert results_table.loaded_code_commit() == "a" * 40  # HEAD moved on: still the first
+    finally:
+        results_table.loaded_code_commit.cache_clear()

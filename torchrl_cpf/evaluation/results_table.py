@@ -45,6 +45,7 @@ Examples:
 from __future__ import annotations
 
 import csv
+import functools
 import hashlib
 import io
 import json
@@ -498,6 +499,21 @@ def git_commit(repo_dir: str | os.PathLike | None = None,
     if status.returncode != 0:
         return commit
     return commit + ("-dirty" if status.stdout.strip() else "")
+
+
+@functools.cache
+def loaded_code_commit() -> str:
+    """:func:`git_commit` of the working directory, taken once per process: the code a long
+    run imported at its start, which is what produced its rows (a sweep that runs for hours
+    would otherwise record whatever ``HEAD`` is when each row is written, although the code it
+    runs was loaded before that commit). The recipes call it when they start.
+
+    Examples:
+        >>> from torchrl_cpf.evaluation.results_table import loaded_code_commit
+        >>> loaded_code_commit() == loaded_code_commit()
+        True
+    """
+    return git_commit()
 
 
 def _to_plain(cfg: Any) -> Any:
