@@ -15,7 +15,8 @@ Robustness Certification with General Activation Functions*, NeurIPS 2018; Wang 
 
 * the first layer ``W_s s + W_a a + b`` is affine in ``a``: both functions are exact;
 * a linear layer ``y = W x + b`` maps them as ``L' = W^+ L + W^- U + b``,
-  ``U' = W^+ U + W^- L + b``;
+  ``U' = W^+ U + W^- L + b``, computed as ``W C -/+ |W| R + b`` with ``C = (L + U) / 2``,
+  ``R = (U - L) / 2`` (the same forms, half the products);
 * ReLU, with the neuron's pre-activation known to lie in ``[l, u]``: exact where ``l >= 0``
   (identity) or ``u <= 0`` (zero); otherwise ``relu(z) <= u (z - l) / (u - l)`` (the chord)
   and ``relu(z) >= lambda z`` with ``lambda = 1`` if ``u >= -l`` else 0 (both valid on
@@ -101,7 +102,7 @@ def _read_tensors(layer: nn.Module) -> list[torch.Tensor]:
 
 def _float64_parameters(layer: nn.Module) -> dict[str, torch.Tensor]:
     """float64 copies of a layer's weights (``w0``, ``w1`` for the split first layer; ``w``
-    with its positive and negative parts and ``|w|`` for a linear one) and bias, cached while
+    and ``|w|`` for a linear one) and bias, cached while
     the layer's tensors are equal to the cached copies (compared elementwise at every call, so
     any change, in place or not, with or without autograd, is seen)."""
     tensors = _read_tensors(layer)
@@ -115,8 +116,8 @@ def _float64_parameters(layer: nn.Module) -> dict[str, torch.Tensor]:
     bias = None if layer.bias is None else layer.bias.detach().to(F64)
     if isinstance(layer, nn.Linear):
         w = layer.weight.detach().to(F64)
-        values = {"w": w, "positive": w.clamp_min(0), "negative": w.clamp_max(0),
-                  "abs": w.abs(), "bias": bias, "abs_bias": None if bias is None else bias.abs()}
+        values = {"w": w, "abs": w.abs(), "bias": bias,
+                  "abs_bias": None if bias is None else bias.abs()}
     else:
         w0, w1 = (w.detach().to(F64) for w in layer.weights)
         values = {"w0": w0, "w1": w1, "bias": bias}
@@ -198,9 +199,12 @@ def split_mlp_bounds(
             nonnegative = True
             continue
         q = _float64_parameters(layer)
-        # L' = W+ L + W- U, U' = W+ U + W- L: both from the two products of the stacked forms.
-        plus, minus = F.linear(forms, q["positive"]), F.linear(forms, q["negative"])
-        forms = plus + minus.flip(0)
+        # L' = W+ L + W- U = W C - |W| R and U' = W+ U + W- L = W C + |W| R with C = (L + U) / 2,
+        # R = (U - L) / 2 (an identity for any forms L, U): two products of one form's size
+        # instead of two of the stacked pair.
+        centre_form = F.linear((forms[0] + forms[1]) * 0.5, q["w"])
+        radius_form = F.linear((forms[1] - forms[0]) * 0.5, q["abs"])
+        forms = torch.stack([centre_form - radius_form, centre_form + radius_form])
         if q["bias"] is not None:
             forms[..., -1, :] += q["bias"]
         # Interval propagation of the previous box, intersected with the forms' extremes.
