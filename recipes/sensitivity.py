@@ -48,7 +48,8 @@ def sensitivity_grid(epsilons: Sequence[float], w_bar_numerators: Sequence[float
 
     Raises:
         ValueError: an empty or duplicated list, epsilon < 0, a numerator <= 0, a delta
-            outside (0, 1].
+            outside (0, 1], an epsilon not below every delta (the calibration needs
+            epsilon < delta; checked here, before any cell runs).
 
     Examples:
         >>> cells = sensitivity_grid([0.0, 0.018], [0.1], [0.02, 0.04], [0, 10])
@@ -67,6 +68,10 @@ def sensitivity_grid(epsilons: Sequence[float], w_bar_numerators: Sequence[float
         raise ValueError(f"sensitivity.w_bar_numerators must be > 0, got {list(w_bar_numerators)}")
     if any(not 0 < d <= 1 for d in deltas):
         raise ValueError(f"sensitivity.deltas must lie in (0, 1], got {list(deltas)}")
+    if max(epsilons) >= min(deltas):
+        raise ValueError(
+            f"every epsilon must be below every delta (the calibration needs epsilon < delta), "
+            f"got sensitivity.epsilons={list(epsilons)} and sensitivity.deltas={list(deltas)}")
     return [GridCell(int(s), float(e), float(n), float(d))
             for s, e, n, d in itertools.product(seeds, epsilons, w_bar_numerators, deltas)]
 

@@ -262,6 +262,10 @@ def test_fig3_grid_covers_the_product_seed_major():
     (dict(deltas=[1.5]), r"deltas must lie in \(0, 1\], got \[1.5\]"),
     (dict(seeds=[]), "sensitivity.seeds is empty"),
     (dict(epsilons=[0.0, 0.0]), "epsilons has duplicates"),
+    # found by a run that failed on its 14th cell: caught before any cell now
+    (dict(epsilons=[0.012, 0.024], deltas=[0.02, 0.04]),
+     r"every epsilon must be below every delta .*epsilons=\[0.012, 0.024\] and "
+     r"sensitivity.deltas=\[0.02, 0.04\]"),
 ])
 def test_error_bad_sensitivity_grid(kwargs, message):
     args = dict(epsilons=[0.0], w_bar_numerators=[0.1], deltas=[0.02], seeds=[0]) | kwargs
