@@ -20,7 +20,7 @@ from torch.utils.tensorboard import SummaryWriter
 from tqdm.auto import trange
 
 from utils import (EXPLORATION, base_spec, calibration_settings, ensure_dataset, estimator_spec,
-                   load_base, load_estimator, load_replay_buffer, log_scalars, make_calibrator,
+                   finished_run, load_base, load_estimator, load_replay_buffer, log_scalars, make_calibrator,
                    make_filtered_env, make_filtered_policy, plain, stage_dir)
 from torchrl_cpf.evaluation.evaluate_policy import evaluate_policy
 from torchrl_cpf.objectives.filter_finetune_loss import FilterFinetuneLoss
@@ -39,6 +39,8 @@ def finetune(cfg: DictConfig) -> float:
     f = cfg.finetune
     out = stage_dir(cfg, "finetune", finetune_spec(cfg))
     manager = CheckpointManager(out / "checkpoints")
+    if (done := finished_run(manager, f.steps, f"BP {cfg.base.name} {cfg.task}")) is not None:
+        return done
     base_loss, _ = load_base(cfg)
     estimator, _ = load_estimator(cfg)
     estimator.output_mode, estimator.temperature = "logsumexp", float(f.margin_temperature)

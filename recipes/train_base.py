@@ -15,7 +15,8 @@ from torch.utils.tensorboard import SummaryWriter
 from torchrl.objectives import SoftUpdate
 from tqdm.auto import trange
 
-from utils import EXPLORATION, base_spec, ensure_dataset, load_replay_buffer, log_scalars, make_base_loss, make_eval_env, stage_dir
+from utils import (EXPLORATION, base_spec, ensure_dataset, finished_run, load_replay_buffer,
+                   log_scalars, make_base_loss, make_eval_env, stage_dir)
 from torchrl_cpf.envs.task_defaults import task_defaults
 from torchrl_cpf.evaluation.evaluate_policy import evaluate_policy
 from torchrl_cpf.utils.checkpoint_manager import CheckpointManager
@@ -28,6 +29,8 @@ def train_base(cfg: DictConfig) -> float:
     defaults = task_defaults(cfg.task)
     out = stage_dir(cfg, "base", base_spec(cfg))
     manager = CheckpointManager(out / "checkpoints")
+    if (done := finished_run(manager, cfg.profile.base_steps, f"{cfg.base.name} {cfg.task}")) is not None:
+        return done
     buffer = load_replay_buffer(ensure_dataset(cfg), cfg.task, cfg.base.batch_size)
     loss = make_base_loss(cfg, defaults.obs_dim, defaults.action_dim)
     optimizer = torch.optim.Adam(loss.parameters(), lr=cfg.base.lr)
@@ -64,7 +67,7 @@ def train_base(cfg: DictConfig) -> float:
             manager.save(step + 1, state, metric=summary["reward_return"])
             print(f"step {step + 1}: reward {summary['reward_return']:.2f} "
                   f"cost {summary['cost_return']:.1f}")
-    eval_env.close(raise_if_closed=False)  # a finished run never started it
+    eval_env.close(raise_if_closed=False)  # never started if no step ran
     best = manager.best()
     print(f"best checkpoint: step {best['step']} reward {best['metric']:.2f} ({out})")
     return float(best["metric"])

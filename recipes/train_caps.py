@@ -23,6 +23,7 @@ from utils import (
     EXPLORATION,
     base_spec,
     ensure_dataset,
+    finished_run,
     load_replay_buffer,
     log_scalars,
     make_eval_env,
@@ -101,6 +102,8 @@ def train_caps(cfg: DictConfig) -> float:
     defaults = task_defaults(cfg.task)
     out = stage_dir(cfg, "base", base_spec(cfg))
     manager = CheckpointManager(out / "checkpoints")
+    if (done := finished_run(manager, cfg.profile.base_steps, f"caps {cfg.task}")) is not None:
+        return done
     buffer = load_replay_buffer(ensure_dataset(cfg), cfg.task, cfg.base.batch_size)
     loss = make_caps_loss(cfg, defaults.obs_dim, defaults.action_dim)
     optimizer = make_caps_optimizer(cfg, loss)
@@ -137,7 +140,7 @@ def train_caps(cfg: DictConfig) -> float:
             manager.save(step + 1, state, metric=summary["reward_return"])
             print(f"step {step + 1}: reward {summary['reward_return']:.2f} "
                   f"cost {summary['cost_return']:.1f} (cost limit {cfg.base.cost_limit})")
-    eval_env.close(raise_if_closed=False)  # a finished run never started it
+    eval_env.close(raise_if_closed=False)  # never started if no step ran
     best = manager.best()
     print(f"best checkpoint: step {best['step']} reward {best['metric']:.2f} ({out})")
     return float(best["metric"])

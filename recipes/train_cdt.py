@@ -24,6 +24,7 @@ from utils import (
     EXPLORATION,
     dataset_spec,
     ensure_dataset,
+    finished_run,
     log_scalars,
     make_eval_env,
     plain,
@@ -119,6 +120,8 @@ def train_cdt(cfg: DictConfig) -> float:
     budget = cdt_budget(cfg)
     out = stage_dir(cfg, "cdt", cdt_spec(cfg))
     manager = CheckpointManager(out / "checkpoints")
+    if (done := finished_run(manager, budget["steps"], f"cdt {cfg.task}")) is not None:
+        return done
     data = read_dsrl_hdf5(ensure_dataset(cfg), task=cfg.task)
     buffer = trajectory_segment_buffer(data, cfg.base.context_length,
                                        batch_size=budget["batch_size"],
@@ -173,7 +176,7 @@ def train_cdt(cfg: DictConfig) -> float:
             print(f"step {step + 1}: " + "; ".join(
                 f"{name} reward {s['reward_return']:.2f} cost {s['cost_return']:.1f}"
                 for name, s in summaries.items()), flush=True)
-    eval_env.close(raise_if_closed=False)  # a finished run never started it
+    eval_env.close(raise_if_closed=False)  # never started if no step ran
     best = manager.best()
     print(f"best checkpoint: step {best['step']} mean reward {best['metric']:.2f} ({out})")
     return float(best["metric"])

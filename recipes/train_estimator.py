@@ -16,7 +16,8 @@ from torch.utils.tensorboard import SummaryWriter
 from torchrl.data import LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
 from tqdm.auto import trange
 
-from utils import ensure_dataset, estimator_spec, log_scalars, make_estimator, stage_dir
+from utils import (ensure_dataset, estimator_spec, finished_run, log_scalars, make_estimator,
+                   stage_dir)
 from torchrl_cpf.data.dsrl_hdf5 import read_dsrl_hdf5
 from torchrl_cpf.data.safety_lookahead import lookahead_next_observation
 from torchrl_cpf.objectives.safety_margin_loss import SafetyMarginLoss
@@ -32,6 +33,9 @@ def train_estimator(cfg: DictConfig, keep_last: int = 2) -> float:
     torch.set_num_threads(cfg.threads)
     out = stage_dir(cfg, "estimator", estimator_spec(cfg))
     manager = CheckpointManager(out / "checkpoints", keep_last=keep_last)
+    done = finished_run(manager, cfg.profile.estimator_steps, f"estimator {cfg.task}")
+    if done is not None:
+        return done
     data = read_dsrl_hdf5(ensure_dataset(cfg), task=cfg.task)[:]
     estimator = make_estimator(cfg)
     target = ("next", "observation")

@@ -124,6 +124,21 @@ def stage_checkpoint(cfg: DictConfig, stage: str, spec: dict, which: str, hint: 
     return record
 
 
+def finished_run(manager, total_steps: int, what: str) -> float | None:  # noqa: ANN001
+    """The best checkpoint's metric of a run whose newest checkpoint is at ``total_steps`` or
+    beyond (nothing left to train), else ``None``. A recipe returns it before it loads data,
+    builds networks, opens a TensorBoard writer or an evaluation env for a finished run."""
+    last = manager.latest()
+    if last is None or last["step"] < total_steps:
+        return None
+    best = manager.best()
+    if best is None or best["metric"] is None:
+        return None
+    print(f"{what}: finished at step {last['step']}; best checkpoint step {best['step']} "
+          f"metric {best['metric']:.2f} ({manager.directory})", flush=True)
+    return float(best["metric"])
+
+
 def base_spec(cfg: DictConfig) -> dict:
     return {"dataset": dataset_spec(cfg), "base": plain(cfg.base), "seed": cfg.seed,
             "steps": cfg.profile.base_steps, "eval_every": cfg.profile.base_eval_every,

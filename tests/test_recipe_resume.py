@@ -47,3 +47,21 @@ def test_train_estimator_resumes_after_sigkill(tmp_path: Path) -> None:
     assert rerun.returncode == 0, rerun.stdout[-2000:] + rerun.stderr[-2000:]
     assert f"resuming from checkpoint step {last_step}" in rerun.stdout
     assert "best estimator: step" in rerun.stdout
+
+
+def test_finished_runs_return_before_loading_anything(tmp_path: Path, monkeypatch) -> None:
+    """A finished training returns its best metric without reading the dataset, building the
+    loss, or opening an evaluation env (the sweep calls each trainer again for every row)."""
+    from test_paper_table import forbid, tiny  # puts recipes/ on sys.path
+
+    import train_base
+    import train_estimator
+
+    monkeypatch.setenv("TQDM_DISABLE", "1")
+    cfg = tiny(tmp_path, "pipeline", ["base=bear"])
+    first_base, first_estimator = train_base.train_base(cfg), train_estimator.train_estimator(cfg)
+    forbid(monkeypatch, (train_base, "load_replay_buffer"), (train_base, "make_eval_env"),
+           (train_base, "make_base_loss"), (train_estimator, "read_dsrl_hdf5"),
+           (train_estimator, "make_estimator"))
+    assert train_base.train_base(cfg) == first_base
+    assert train_estimator.train_estimator(cfg) == first_estimator
