@@ -297,15 +297,15 @@ def write_markdown(csv_path: str | os.PathLike, md_path: str | os.PathLike,
 
 
 def seeds_line(rows: Sequence[Mapping[str, Any]], methods: Sequence[str]) -> str:
-    """Which seeds each entry averages (methods sharing a seed set are grouped), per task:
-    entries shown without ± have a single seed.
+    """Which seeds each method has rows for (methods sharing a seed set are grouped), per task;
+    an entry shown without ± has one seed (a method may lack a seed at some delta).
 
     Examples:
         >>> rows = [dict(task="PointGoal1", method=m, seed=s, delta=d)
         ...         for m, seeds in [("A", [0, 10]), ("B", [0]), ("C", [0])] for s in seeds
         ...         for d in (0.02, 0.04)]
         >>> seeds_line(rows, ["A", "B", "C"])
-        'Seeds per entry: PointGoal1: A 0, 10; B, C 0.'
+        'Seeds per method: PointGoal1: A 0, 10; B, C 0 (entries without ± have one seed).'
     """
     per_task: dict[str, dict[str, set[int]]] = {}
     for r in rows:
@@ -317,7 +317,8 @@ def seeds_line(rows: Sequence[Mapping[str, Any]], methods: Sequence[str]) -> str
             groups.setdefault(tuple(sorted(seeds[method])), []).append(method)
         parts.append(f"{task}: " + "; ".join(f"{', '.join(ms)} {', '.join(map(str, key))}"
                                               for key, ms in groups.items()))
-    return "Seeds per entry: " + "; ".join(parts) + "."
+    return ("Seeds per method: " + "; ".join(parts)
+            + " (entries without ± have one seed).")
 
 
 def table_row(key: RowKey, summary: Mapping[str, Any], spec: dict) -> dict:

@@ -126,7 +126,7 @@ def test_markdown_marks_and_method_order(tmp_path):
     assert line == ("| PointGoal2 | 20 | - | - | **7.00 ± 5.00**† | **10.00 ± 0.00** | "
                     "7.00 ± 5.00 | 30.00 ± 0.00 |")
     assert "python recipes/paper_table.py x=1" in md.read_text()
-    assert "Seeds per entry: PointGoal2: BCQ+CPF(PT), EXTRA 0, 10." in md.read_text()
+    assert "Seeds per method: PointGoal2: BCQ+CPF(PT), EXTRA 0, 10 (" in md.read_text()
     assert write_markdown(tmp_path / "none.csv", tmp_path / "none.md", ["BCQL"]) is None
 
 
