@@ -51,22 +51,20 @@ class MethodSpec(NamedTuple):
     kind: str
 
 
+# In the Markdown table's column order, whatever order a run lists its methods in: the
+# baselines, then the filtered policies (the paper's Table I), then the unfiltered bases.
 METHODS: dict[str, MethodSpec] = {
-    "BCQ": MethodSpec("bcq", "unfiltered"),
-    "BEAR": MethodSpec("bear", "unfiltered"),
-    "BCQ+CPF(PT)": MethodSpec("bcq", "pt"),
-    "BEAR+CPF(PT)": MethodSpec("bear", "pt"),
-    "BCQ+CPF(BP)": MethodSpec("bcq", "bp"),
-    "BEAR+CPF(BP)": MethodSpec("bear", "bp"),
     "BCQL": MethodSpec("bcql", "lagrangian"),
     "BEARL": MethodSpec("bearl", "lagrangian"),
     "CDT": MethodSpec("cdt", "cdt"),
     "CAPS": MethodSpec("caps", "caps"),
+    "BCQ+CPF(PT)": MethodSpec("bcq", "pt"),
+    "BEAR+CPF(PT)": MethodSpec("bear", "pt"),
+    "BCQ+CPF(BP)": MethodSpec("bcq", "bp"),
+    "BEAR+CPF(BP)": MethodSpec("bear", "bp"),
+    "BCQ": MethodSpec("bcq", "unfiltered"),
+    "BEAR": MethodSpec("bear", "unfiltered"),
 }
-# Column order of the Markdown table, whatever order a run lists its methods in: the baselines,
-# then the filtered policies (the paper's Table I), then the unfiltered bases.
-TABLE_COLUMN_ORDER = ("BCQL", "BEARL", "CDT", "CAPS", "BCQ+CPF(PT)", "BEAR+CPF(PT)",
-                      "BCQ+CPF(BP)", "BEAR+CPF(BP)", "BCQ", "BEAR")
 
 
 # ------------------------------------------------------------------------------------ config
@@ -268,7 +266,7 @@ def write_markdown(csv_path: str | os.PathLike, md_path: str | os.PathLike,
     """Table I in Markdown from the CSV (``None`` while the CSV has no rows yet).
 
     The columns are the methods of ``methods`` (shown even before they have rows) and of the
-    CSV, in ``TABLE_COLUMN_ORDER`` (other names after them, in ``methods`` then CSV order), so
+    CSV, in the order of ``METHODS`` (other names after them, in ``methods`` then CSV order), so
     a run of a few methods rewrites the table in the same layout. Skipped rows are listed under
     the table with their reasons.
     """
@@ -278,8 +276,7 @@ def write_markdown(csv_path: str | os.PathLike, md_path: str | os.PathLike,
     if not rows:
         return None
     shown = list(dict.fromkeys([*methods, *(r["method"] for r in rows)]))
-    order = ([m for m in TABLE_COLUMN_ORDER if m in shown]
-             + [m for m in shown if m not in TABLE_COLUMN_ORDER])
+    order = [m for m in METHODS if m in shown] + [m for m in shown if m not in METHODS]
     commits = sorted({r["git_commit"] for r in rows if r["git_commit"]})
     lines = [markdown_table(rows, methods=order)]
     lines.append(f"{len(rows)} rows from `{csv_path}`; git commit(s): "

@@ -20,8 +20,8 @@ from torch.utils.tensorboard import SummaryWriter
 from tqdm.auto import trange
 
 from utils import (EXPLORATION, base_spec, calibration_settings, ensure_dataset, estimator_spec,
-                   finished_run, load_base, load_estimator, load_replay_buffer, log_scalars, make_calibrator,
-                   make_filtered_env, make_filtered_policy, plain, stage_dir)
+                   finished_run, load_base, load_estimator, load_replay_buffer, log_scalars,
+                   make_calibrator, make_filtered_env, make_filtered_policy, plain, stage_dir)
 from torchrl_cpf.evaluation.evaluate_policy import evaluate_policy
 from torchrl_cpf.objectives.filter_finetune_loss import FilterFinetuneLoss
 from torchrl_cpf.utils.checkpoint_manager import CheckpointManager
@@ -39,7 +39,9 @@ def finetune(cfg: DictConfig) -> float:
     f = cfg.finetune
     out = stage_dir(cfg, "finetune", finetune_spec(cfg))
     manager = CheckpointManager(out / "checkpoints")
-    if (done := finished_run(manager, f.steps, f"BP {cfg.base.name} {cfg.task}")) is not None:
+    last = manager.latest()
+    done = finished_run(manager, last, f.steps, f"BP {cfg.base.name} {cfg.task}")
+    if done is not None:
         return done
     base_loss, _ = load_base(cfg)
     estimator, _ = load_estimator(cfg)
@@ -48,7 +50,7 @@ def finetune(cfg: DictConfig) -> float:
     calibrator = make_calibrator(cfg, estimator, buffer)
     calibrator.beta, calibrator.temperature = float(f.beta), float(f.acceptance_temperature)
     start = 0
-    if (last := manager.latest()) is not None:
+    if last is not None:
         estimator.load_state_dict(last["state"]["estimator"])
         start = last["step"]
     calibrator.refresh_margins()

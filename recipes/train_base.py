@@ -29,14 +29,16 @@ def train_base(cfg: DictConfig) -> float:
     defaults = task_defaults(cfg.task)
     out = stage_dir(cfg, "base", base_spec(cfg))
     manager = CheckpointManager(out / "checkpoints")
-    if (done := finished_run(manager, cfg.profile.base_steps, f"{cfg.base.name} {cfg.task}")) is not None:
+    last = manager.latest()
+    done = finished_run(manager, last, cfg.profile.base_steps, f"{cfg.base.name} {cfg.task}")
+    if done is not None:
         return done
     buffer = load_replay_buffer(ensure_dataset(cfg), cfg.task, cfg.base.batch_size)
     loss = make_base_loss(cfg, defaults.obs_dim, defaults.action_dim)
     optimizer = torch.optim.Adam(loss.parameters(), lr=cfg.base.lr)
     updater = SoftUpdate(loss, tau=cfg.base.tau)
     start = 0
-    if (last := manager.latest()) is not None:  # resume after a kill
+    if last is not None:  # resume after a kill
         loss.load_state_dict(last["state"]["loss"])
         optimizer.load_state_dict(last["state"]["optimizer"])
         torch.set_rng_state(last["state"]["rng"])

@@ -120,7 +120,9 @@ def train_cdt(cfg: DictConfig) -> float:
     budget = cdt_budget(cfg)
     out = stage_dir(cfg, "cdt", cdt_spec(cfg))
     manager = CheckpointManager(out / "checkpoints")
-    if (done := finished_run(manager, budget["steps"], f"cdt {cfg.task}")) is not None:
+    last = manager.latest()
+    done = finished_run(manager, last, budget["steps"], f"cdt {cfg.task}")
+    if done is not None:
         return done
     data = read_dsrl_hdf5(ensure_dataset(cfg), task=cfg.task)
     buffer = trajectory_segment_buffer(data, cfg.base.context_length,
@@ -135,7 +137,7 @@ def train_cdt(cfg: DictConfig) -> float:
                                                   lambda s: min((s + 1) / warmup, 1.0))
     temperature_optimizer = torch.optim.Adam([loss.log_temperature], lr=cfg.base.temperature_lr)
     start = 0
-    if (last := manager.latest()) is not None:  # resume after a kill
+    if last is not None:  # resume after a kill
         state = last["state"]
         loss.load_state_dict(state["loss"])
         optimizer.load_state_dict(state["optimizer"])

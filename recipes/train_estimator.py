@@ -33,7 +33,8 @@ def train_estimator(cfg: DictConfig, keep_last: int = 2) -> float:
     torch.set_num_threads(cfg.threads)
     out = stage_dir(cfg, "estimator", estimator_spec(cfg))
     manager = CheckpointManager(out / "checkpoints", keep_last=keep_last)
-    done = finished_run(manager, cfg.profile.estimator_steps, f"estimator {cfg.task}")
+    last = manager.latest()
+    done = finished_run(manager, last, cfg.profile.estimator_steps, f"estimator {cfg.task}")
     if done is not None:
         return done
     data = read_dsrl_hdf5(ensure_dataset(cfg), task=cfg.task)[:]
@@ -59,7 +60,7 @@ def train_estimator(cfg: DictConfig, keep_last: int = 2) -> float:
     loss.set_keys(next_observation=target)
     optimizer = torch.optim.Adam(loss.parameters(), lr=cfg.estimator.lr)
     start = 0
-    if (last := manager.latest()) is not None:
+    if last is not None:
         estimator.load_state_dict(last["state"]["estimator"])
         optimizer.load_state_dict(last["state"]["optimizer"])
         torch.set_rng_state(last["state"]["rng"])

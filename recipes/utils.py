@@ -124,11 +124,12 @@ def stage_checkpoint(cfg: DictConfig, stage: str, spec: dict, which: str, hint: 
     return record
 
 
-def finished_run(manager, total_steps: int, what: str) -> float | None:  # noqa: ANN001
-    """The best checkpoint's metric of a run whose newest checkpoint is at ``total_steps`` or
-    beyond (nothing left to train), else ``None``. A recipe returns it before it loads data,
-    builds networks, opens a TensorBoard writer or an evaluation env for a finished run."""
-    last = manager.latest()
+def finished_run(manager, last: dict | None, total_steps: int,  # noqa: ANN001
+                 what: str) -> float | None:
+    """The best checkpoint's metric of a run whose newest checkpoint ``last`` (the recipe's
+    ``manager.latest()``, which it also resumes from) is at ``total_steps`` or beyond (nothing
+    left to train), else ``None``. A recipe returns it before it loads data, builds networks,
+    opens a TensorBoard writer or an evaluation env for a finished run."""
     if last is None or last["step"] < total_steps:
         return None
     best = manager.best()

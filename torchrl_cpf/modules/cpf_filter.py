@@ -217,10 +217,11 @@ class CPFFilter(TensorDictModuleBase):
             overhead), so splitting small blocks does not pay: on 2,000 states of a filtered
             BEAR rollout 700 took 19-22 s against 34-41 s with leaves of 16.
         infeasibility_precheck: on the fast path, prove the rows left after the first round or
-            chunk infeasible with one interval bound over the whole grid's action box (default
-            ``True``; used where the grid gives
-            a box and the estimator ``supports_interval_bounds``; not with
-            ``least_unsafe_fallback``, which needs the whole grid's logits).
+            chunk infeasible with bounds over action boxes that hold every candidate
+            (``grid_action_boxes``: one for BEAR, 16 latent sub-boxes' for BCQ; default
+            ``True``; used where the grid gives boxes and the estimator
+            ``supports_interval_bounds``; not with ``least_unsafe_fallback``, which needs the
+            whole grid's logits).
         accept_rate_samples: fast path, estimate ``("cpf", "accept_rate")`` from this many
             uniform draws of the grid in the rows it did not evaluate whole (default 0: NaN
             there; see the module docstring).
