@@ -21,7 +21,7 @@ from utils import (EXPLORATION, base_spec, calibrated_biases, calibration_settin
                    estimator_spec, evaluation_spec, load_base, load_estimator, log_scalars,
                    make_eval_env, make_filtered_env, make_filtered_policy, plain, stage_dir)
 from torchrl_cpf.evaluation.evaluate_policy import evaluate_policy
-from torchrl_cpf.evaluation.results_table import config_hash, loaded_code_commit
+from torchrl_cpf.evaluation.results_table import config_hash, loaded_code_commit, pin_loaded_code
 
 
 def evaluation_rows_spec(cfg: DictConfig) -> dict:
@@ -100,7 +100,7 @@ def format_rows(rows: list[dict]) -> str:
 
 @hydra.main(config_path="config", config_name="pipeline", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    loaded_code_commit()  # the commit of the code this run imports, before it runs for long
+    pin_loaded_code()  # load all the code now and take its commit, before it runs for long
     torch.set_num_threads(cfg.threads)
     print(format_rows(evaluation_rows(cfg)))
 

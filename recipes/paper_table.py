@@ -26,12 +26,15 @@ from tqdm.auto import tqdm
 
 from experiment_utils import (TableRowRunner, completed_keys, planned_rows, record_row,
                               record_skipped, write_markdown)
-from torchrl_cpf.evaluation.results_table import loaded_code_commit
+from torchrl_cpf.evaluation.results_table import pin_loaded_code
+
+#: The recipes a sweep reaches only later (imported lazily by ``TableRowRunner``).
+STAGE_RECIPES = ("train_base", "train_estimator", "evaluate", "finetune", "train_cdt", "train_caps")
 
 
 def paper_table(cfg: DictConfig, command: str | None = None) -> Path | None:
     """Run (or resume) the sweep; returns the Markdown table's path (``command``: shown in it)."""
-    loaded_code_commit()  # rows record the commit of the code imported now, not a later HEAD
+    pin_loaded_code(STAGE_RECIPES)  # rows record the commit of the code loaded now, all of it
     torch.set_num_threads(cfg.threads)
     t = cfg.table
     plan = planned_rows(list(cfg.tasks), list(cfg.seeds), list(cfg.methods), list(cfg.deltas))

@@ -465,3 +465,25 @@ def test_paper_table_cdt_and_caps_rows_on_a_tiny_pipeline(tmp_path, monkeypatch)
     assert len(list((tmp_path / "artifacts" / "cdt").iterdir())) == 1
     assert len(list((tmp_path / "artifacts" / "base").iterdir())) == 1  # CAPS's base stage
     assert len({r["config_hash"] for r in rows}) == 4
+
+
+def test_stage_recipes_cover_every_recipe_the_sweep_imports_later():
+    """paper_table pins every recipe module that experiment_utils imports inside functions, so
+    a row's commit is the code that made it (a missing name would load after the commit)."""
+    import ast
+
+    tree = ast.parse((RECIPES / "experiment_utils.py").read_text())
+    recipe_files = {p.stem for p in RECIPES.glob("*.py")}
+    lazy = {
+        node.module
+        for function in ast.walk(tree) if isinstance(function, ast.FunctionDef)
+        for node in ast.walk(function)
+        if isinstance(node, ast.ImportFrom) and node.module in recipe_files
+    }
+    top_level = {
+        node.module for node in tree.body
+        if isinstance(node, ast.ImportFrom) and node.module in recipe_files
+    }
+    assert {"train_cdt", "train_caps", "finetune"} <= lazy
+    assert lazy - top_level <= set(paper_table.STAGE_RECIPES)
+    assert set(paper_table.STAGE_RECIPES) <= recipe_files

@@ -244,3 +244,31 @@ def test_loaded_code_commit_is_taken_once_per_process(monkeypatch):
         assert results_table.loaded_code_commit() == "a" * 40  # HEAD moved on: still the first
     finally:
         results_table.loaded_code_commit.cache_clear()
+
+
+def test_pin_loaded_code_imports_every_module_before_taking_the_commit(monkeypatch):
+    """Lazily imported code is loaded before the commit is recorded, so it is that commit's."""
+    import pkgutil
+    import sys
+
+    import torchrl_cpf
+    import torchrl_cpf.evaluation.results_table as results_table
+
+    names = [m.name for m in pkgutil.walk_packages(torchrl_cpf.__path__, "torchrl_cpf.")]
+    assert "torchrl_cpf.modules.cpf_filter" in names and len(names) > 40
+    seen = {}
+
+    def fake_commit():
+        seen["loaded"] = [n for n in names + ["json"] if n in sys.modules]
+        return "c" * 40
+
+    monkeypatch.setattr(results_table, "git_commit", fake_commit)
+    monkeypatch.delitem(sys.modules, "torchrl_cpf.modules.hazard_retreat_action", raising=False)
+    results_table.loaded_code_commit.cache_clear()
+    try:
+        assert results_table.pin_loaded_code(["json"]) == "c" * 40
+        assert seen["loaded"] == names + ["json"]  # all imported before the commit was taken
+        with pytest.raises(ModuleNotFoundError):
+            results_table.pin_loaded_code(["no_such_module_here"])
+    finally:
+        results_table.loaded_code_commit.cache_clear()

@@ -47,10 +47,12 @@ from __future__ import annotations
 import csv
 import functools
 import hashlib
+import importlib
 import io
 import json
 import math
 import os
+import pkgutil
 import subprocess
 import tempfile
 from collections.abc import Iterable, Mapping, Sequence
@@ -68,6 +70,7 @@ __all__ = [
     "read_csv",
     "markdown_table",
     "git_commit",
+    "pin_loaded_code",
     "config_hash",
     "RESULT_PATHS",
 ]
@@ -514,6 +517,30 @@ def loaded_code_commit() -> str:
         True
     """
     return git_commit()
+
+
+def pin_loaded_code(modules: Iterable[str] = ()) -> str:
+    """Import every ``torchrl_cpf`` module and ``modules`` (e.g. the recipes a sweep reaches
+    only hours later), then take :func:`loaded_code_commit`: a Python module is loaded once,
+    so from here on the process runs the code of the commit it records, even if the working
+    tree changes under it (a lazy import after a new commit would run newer code under the
+    older commit's name).
+
+    Examples:
+        >>> import sys
+        >>> from torchrl_cpf.evaluation.results_table import loaded_code_commit, pin_loaded_code
+        >>> pin_loaded_code() == loaded_code_commit()
+        True
+        >>> "torchrl_cpf.modules.cpf_filter" in sys.modules
+        True
+    """
+    import torchrl_cpf
+
+    for info in pkgutil.walk_packages(torchrl_cpf.__path__, "torchrl_cpf."):
+        importlib.import_module(info.name)
+    for name in modules:
+        importlib.import_module(name)
+    return loaded_code_commit()
 
 
 def _to_plain(cfg: Any) -> Any:
