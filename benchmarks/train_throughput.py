@@ -4,7 +4,9 @@ Prints one JSON object. For each algorithm and thread count: our ms per gradient
 steps/s, OSRL's (osrl-lib 0.1.0) under the same batch, sizes and thread count, and the ratio
 (OSRL ms / our ms, i.e. how many times more steps per second we do); then ``"machine"`` and
 ``"summary"`` (``ratio_min``: the smallest ratio over the four algorithms and all thread counts,
-for the first precision in ``--precision``).
+for the first precision in ``--precision``). With ``--cdt``, CDT's training step too (issue 7):
+``results.cdt`` against OSRL's ``CDTTrainer.train_one_step`` at OSRL's CDT sizes
+(``benchmarks/cdt_throughput.py``, which also runs alone), and ``summary.cdt_ratio_min``.
 
 What one "gradient step" is, on both sides: every network of the algorithm takes one optimiser
 step on one batch (VAE, critic ensemble(s), actor, BEAR's dual variable), the target networks
@@ -43,6 +45,8 @@ Examples:
     $ python benchmarks/train_throughput.py --install-osrl /tmp/osrl-venv
     $ python benchmarks/train_throughput.py --osrl-venv /tmp/osrl-venv --threads 1 2 \\
           --precision float32 bfloat16
+    $ python benchmarks/train_throughput.py --osrl-venv /tmp/osrl-venv --threads 1 \\
+          --algorithms bcq --cdt --cdt-batch-size 64     # CDT's step too (issue 7)
 """
 from __future__ import annotations
 
@@ -265,6 +269,32 @@ class OurStep:
         return (time.perf_counter() - t0) / steps * 1e3
 
 
+def time_cdt(args: argparse.Namespace, python: Path | None, results: dict[str, Any]) -> list[float]:
+    """CDT's training step, ours and (with ``python``) OSRL's ``CDTTrainer.train_one_step``, at
+    OSRL's CDT sizes (``cdt_throughput.SIZES``) for each thread count, into ``results["cdt"]``;
+    returns the ratios OSRL ms / our ms."""
+    import cdt_throughput
+
+    ratios, entries = [], {}
+    for threads in args.threads:
+        config = {"batch_size": args.cdt_batch_size, "threads": threads, "steps": args.steps,
+                  "blocks": args.blocks, "warmup": args.warmup, "device": "cpu",
+                  "sizes": cdt_throughput.SIZES}
+        ours = cdt_throughput.time_ours(args.cdt_batch_size, threads, args.steps, args.warmup,
+                                        args.blocks, "cpu")
+        entry: dict[str, Any] = {"ours": summarise(ours["blocks"])}
+        if python is not None:
+            osrl = cdt_throughput.time_osrl(python, config)
+            entry["osrl"] = summarise(osrl["blocks"])
+            entry["osrl_reference"] = "CDTTrainer.train_one_step"
+            ratio = entry["osrl"]["ms_per_step"] / entry["ours"]["ms_per_step"]
+            entry["ratio"] = round(ratio, 3)
+            ratios.append(ratio)
+        entries[f"threads_{threads}"] = entry
+    results["cdt"] = {"batch_size": args.cdt_batch_size, "sizes": cdt_throughput.SIZES, **entries}
+    return ratios
+
+
 def summarise(blocks: list[float]) -> dict[str, float]:
     median = statistics.median(blocks)
     return {
@@ -297,10 +327,15 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         help="network sizes: OSRL's training config (default) or its class defaults",
     )
     parser.add_argument("--batch-size", type=int, default=512)
+    parser.add_argument("--cdt", action="store_true",
+                        help="also time CDT against OSRL's CDTTrainer (benchmarks/cdt_throughput.py)")
+    parser.add_argument("--cdt-batch-size", type=int, default=64,
+                        help="CDT segments per step (OSRL 2048; ~0.3-0.4 s per step at 64 on a core)")
     parser.add_argument("--observation-dim", type=int, default=60)
     parser.add_argument("--action-dim", type=int, default=2)
     args = parser.parse_args(argv)
-    for name in ("blocks", "steps", "batch_size", "observation_dim", "action_dim"):
+    for name in ("blocks", "steps", "batch_size", "observation_dim", "action_dim",
+                 "cdt_batch_size"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     if args.warmup < 0:
@@ -364,6 +399,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if worker is not None:
         machine["osrl_torch"] = worker.torch_version
         worker.close()
+    cdt_ratios = time_cdt(args, python, results) if args.cdt else []
     machine["load_average_end"] = list(os.getloadavg())
 
     summary: dict[str, Any] = {"target_ratio": TARGET_RATIO, "headline_precision": args.precision[0]}
@@ -375,6 +411,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     else:
         summary["ratio_min"] = None
         summary["note"] = "OSRL not measured: pass --osrl-venv or --install-osrl"
+    if cdt_ratios:  # not part of ratio_min, which is the four algorithms of the target
+        summary["cdt_ratio_min"] = round(min(cdt_ratios), 3)
     report = {
         "benchmark": "train_throughput",
         "config": {**config, "blocks": args.blocks, "steps_per_block": args.steps},
