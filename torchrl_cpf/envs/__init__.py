@@ -1,6 +1,7 @@
 """Environments: the Safety-Gymnasium Goal tasks, the toy navigation env, transforms."""
 from __future__ import annotations
 
+from torchrl_cpf.envs.close_env import close_env
 from torchrl_cpf.envs.default_action_transform import DefaultActionTransform
 from torchrl_cpf.envs.make_env import make_env
 from torchrl_cpf.envs.observation_layout import ObservationLayout
@@ -19,6 +20,7 @@ __all__ = [
     "TaskDefaults",
     "ToyNavigationEnv",
     "ViolationRateMonitor",
+    "close_env",
     "fast_world_builds",
     "import_safety_gymnasium",
     "make_env",
