@@ -176,7 +176,8 @@ def _eval_overhead(overrides: list[str], episodes: int, delta: float, bound_meth
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
-    parser.add_argument("--full-reps", type=int, default=40)
+    parser.add_argument("--full-reps", type=int, default=40,
+                        help="full-grid calls per state (0 skips the latency table)")
     parser.add_argument("--fast-per-full", type=int, default=5)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--eval-episodes", type=int, default=20, help="0 skips eval_overhead")
@@ -186,6 +187,8 @@ def main() -> None:
     parser.add_argument("--pipeline", nargs="*",
                         default=["task=PointGoal1", "base=bear", "profile=cpu"])
     args = parser.parse_args()
+    if args.full_reps < 0 or args.fast_per_full < 1 or args.eval_episodes < 0:
+        parser.error("--full-reps and --eval-episodes must be >= 0, --fast-per-full >= 1")
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
 
@@ -213,7 +216,7 @@ def main() -> None:
         ),
     }
     results = []
-    for grid_name, (grid, td) in grids.items():
+    for grid_name, (grid, td) in grids.items() if args.full_reps else ():
         for state, fraction in ACCEPT_TARGETS.items():
             bias = _bias_for_accepted_mass(grid, estimator, td, fraction)
             estimator.set_calibration_bias(bias)
@@ -239,7 +242,7 @@ def main() -> None:
         "speedup_min": min(r["speedup"] for r in results),
         "speedup_high_accept": min(r["speedup"] for r in results if r["state"] == "high"),
         "speedup_min_feasible": min(r["speedup"] for r in feasible),
-    }
+    } if results else {}
     evaluation = None
     if args.eval_episodes > 0:
         evaluation = _eval_overhead(args.pipeline, args.eval_episodes, args.eval_delta,
