@@ -7,7 +7,8 @@ The base policy and the estimator are trained once per seed (or taken from the s
 each (epsilon, W_bar numerator) cell only recalibrates the bias (cached per cell) and evaluates
 the filtered policy for every delta. A point is the mean and std of the normalised reward and
 normalised cost over seeds x deltas (the paper's nine values). Evaluations are cached under
-``artifacts/sensitivity/``; the points go to ``sensitivity.csv``, the figure to
+``artifacts/sensitivity/``, once per (bias, delta): cells whose calibration gives the same bias
+deploy the same filter and share it. The points go to ``sensitivity.csv``, the figure to
 ``sensitivity.png``.
 """
 from __future__ import annotations
@@ -130,10 +131,13 @@ def grid_records(cfg: DictConfig) -> list[dict]:
         path = (stage_dir(c, "sensitivity", spec)
                 / f"eps{cell.epsilon:g}_num{cell.w_bar_numerator:g}_delta{cell.delta:g}.json")
 
-        def evaluate(c: DictConfig = c, cell: GridCell = cell) -> dict:
+        def evaluate(c: DictConfig = c, cell: GridCell = cell, path: Path = path) -> dict:
             cert = calibrated_biases(c, estimator)[cell.delta]  # cached per (epsilon, W_bar)
-            summary = evaluate_filtered(c, base_loss, estimator, cert["bias"], int(s.episodes),
-                                        cell.delta)
+            # cells calibrated to the same bias deploy the same filter (e.g. all at the
+            # reject_above floor): evaluated once per (bias, delta)
+            same_filter = path.parent / f"bias{float(cert['bias']).hex()}_delta{cell.delta:g}.json"
+            summary = cached_json(same_filter, lambda: evaluate_filtered(
+                c, base_loss, estimator, cert["bias"], int(s.episodes), cell.delta))
             return {**cell._asdict(), "bias": cert["bias"], "bound": cert["bound"], **summary}
 
         records.append(cached_json(path, evaluate))

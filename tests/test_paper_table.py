@@ -3,6 +3,7 @@ Fig. 3 recipes' pure parts, the Hydra launcher configs, and (slow) the real tiny
 from __future__ import annotations
 
 import doctest
+import itertools
 import math
 import sys
 from pathlib import Path
@@ -426,7 +427,18 @@ def test_figure_recipes_on_a_tiny_pipeline(tmp_path, monkeypatch):
         "sensitivity.deltas=[0.08]", "sensitivity.episodes=1", "sensitivity.highlight=0.05",
         "base.hidden_sizes=[16]", "base.vae_hidden_size=16",
         f"sensitivity.csv={tmp_path / 'f3.csv'}", f"sensitivity.png={tmp_path / 'f3.png'}"])
+    evaluated = []
+    evaluate_filtered = sensitivity.evaluate_filtered
+    monkeypatch.setattr(sensitivity, "evaluate_filtered", lambda *a: evaluated.append(a[3:])
+                        or evaluate_filtered(*a))
     assert sensitivity.sensitivity(fig3).exists()
+    monkeypatch.setattr(sensitivity, "evaluate_filtered", evaluate_filtered)
+    records = sensitivity.grid_records(fig3)  # from the cache now
+    # one evaluation per distinct (bias, delta); cells that share a bias share its episodes
+    assert sorted(evaluated) == sorted({(r["bias"], 1, r["delta"]) for r in records})
+    for a, b in itertools.combinations(records, 2):
+        if a["bias"] == b["bias"]:
+            assert a["cost_return"] == b["cost_return"]
     grid = read_points_csv(tmp_path / "f3.csv")
     assert [(float(p["w_bar_numerator"]), float(p["epsilon"])) for p in grid] == [
         (0.01, 0.0), (0.01, 0.018), (0.05, 0.0), (0.05, 0.018)]
