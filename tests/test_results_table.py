@@ -263,7 +263,6 @@ def test_pin_loaded_code_imports_every_module_before_taking_the_commit(monkeypat
         return "c" * 40
 
     monkeypatch.setattr(results_table, "git_commit", fake_commit)
-    monkeypatch.delitem(sys.modules, "torchrl_cpf.modules.hazard_retreat_action", raising=False)
     results_table.loaded_code_commit.cache_clear()
     try:
         assert results_table.pin_loaded_code(["json"]) == "c" * 40
