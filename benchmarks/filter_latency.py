@@ -46,7 +46,6 @@ from _machine import machine_info  # noqa: E402
 
 from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E402
 
-from torchrl_cpf.envs.close_env import close_env  # noqa: E402
 from torchrl_cpf.modules.bcq_perturbation import BCQPerturbation  # noqa: E402
 from torchrl_cpf.modules.conditional_vae import ConditionalVAE  # noqa: E402
 from torchrl_cpf.modules.cpf_filter import CPFFilter  # noqa: E402
@@ -157,7 +156,7 @@ def _eval_overhead(overrides: list[str], episodes: int, delta: float, bound_meth
         start = time.perf_counter()
         results = evaluate_policy(env, policy, episodes, seed=cfg.evaluation.seed, progress=False)
         times[name] = time.perf_counter() - start
-        close_env(env)
+        env.close()
         summaries[name] = results.summary(task=cfg.task, delta=delta)
     unfiltered = min(times["unfiltered"], times["unfiltered_again"])
     return {

@@ -20,7 +20,6 @@ from torch.utils.tensorboard import SummaryWriter
 from utils import (EXPLORATION, base_spec, calibrated_biases, calibration_settings, deltas,
                    estimator_spec, evaluation_spec, load_base, load_estimator, log_scalars,
                    make_eval_env, make_filtered_env, make_filtered_policy, plain, stage_dir)
-from torchrl_cpf.envs.close_env import close_env
 from torchrl_cpf.evaluation.evaluate_policy import evaluate_policy
 from torchrl_cpf.evaluation.results_table import config_hash, loaded_code_commit, pin_loaded_code
 
@@ -63,7 +62,7 @@ def evaluation_rows(cfg: DictConfig) -> list[dict]:
                 results = evaluate_policy(env, policy, cfg.evaluation.episodes,
                                           seed=cfg.evaluation.seed, exploration_type=exploration,
                                           progress=True)
-                close_env(env)
+                env.close()
                 if not filtered:
                     unfiltered = results
             else:

@@ -32,7 +32,6 @@ from omegaconf import DictConfig, OmegaConf
 
 from utils import (EXPLORATION, base_spec, estimator_spec, evaluation_spec, load_base,  # noqa: F401
                    make_eval_env, make_filtered_env, make_filtered_policy, plain, stage_dir)
-from torchrl_cpf.envs.close_env import close_env
 from torchrl_cpf.evaluation.evaluate_policy import evaluate_policy
 from torchrl_cpf.evaluation.results_table import (append_csv, config_hash, loaded_code_commit,
                                                   markdown_table, read_csv)
@@ -135,7 +134,7 @@ def evaluate_filtered(cfg: DictConfig, base_loss, estimator, bias: float,  # noq
         results = evaluate_policy(env, make_filtered_policy(cfg, base_loss, estimator), episodes,
                                   seed=cfg.evaluation.seed, progress=False,
                                   exploration_type=EXPLORATION[cfg.evaluation.exploration])
-    close_env(env)
+    env.close()
     return results.summary(task=cfg.task, delta=delta)
 
 
@@ -149,7 +148,7 @@ def evaluate_unfiltered(cfg: DictConfig, base_loss, episodes: int,  # noqa: ANN0
         results = evaluate_policy(env, base_loss.actor, episodes, seed=cfg.evaluation.seed,
                                   progress=False,
                                   exploration_type=EXPLORATION[cfg.evaluation.exploration])
-    close_env(env)
+    env.close()
     return results.summary(task=cfg.task, delta=delta)
 
 
@@ -436,7 +435,7 @@ class TableRowRunner:
             results = evaluate_policy(env, policy, cfg.evaluation.episodes,
                                       seed=cfg.evaluation.seed, progress=False,
                                       exploration_type=EXPLORATION[exploration])
-        close_env(env)
+        env.close()
         summary = results.summary(task=cfg.task, delta=key.delta)
         spec.update(evaluation=evaluation_spec(cfg), checkpoint_step=record["step"])
         return table_row(key, summary, spec)

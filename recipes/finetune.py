@@ -22,7 +22,6 @@ from tqdm.auto import trange
 from utils import (EXPLORATION, base_spec, calibration_settings, ensure_dataset, estimator_spec,
                    finished_run, load_base, load_estimator, load_replay_buffer, log_scalars,
                    make_calibrator, make_filtered_env, make_filtered_policy, plain, stage_dir)
-from torchrl_cpf.envs.close_env import close_env
 from torchrl_cpf.evaluation.evaluate_policy import evaluate_policy
 from torchrl_cpf.objectives.filter_finetune_loss import FilterFinetuneLoss
 from torchrl_cpf.utils.checkpoint_manager import CheckpointManager
@@ -92,7 +91,7 @@ def finetune(cfg: DictConfig) -> float:
             results = evaluate_policy(env, make_filtered_policy(cfg, base_loss, estimator),
                                       f.eval_episodes, seed=cfg.evaluation.seed, progress=False,
                                       exploration_type=EXPLORATION[cfg.evaluation.exploration])
-            close_env(env)
+            env.close()
             summary = results.summary(task=cfg.task, delta=f.delta)
             log_scalars(writer, "eval", {**summary, "bias": cert.bias, "bound": cert.bound}, step + 1)
             state = {"estimator": estimator.state_dict(), "optimizer": optimizer.state_dict(),

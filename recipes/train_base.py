@@ -17,7 +17,6 @@ from tqdm.auto import trange
 
 from utils import (EXPLORATION, base_spec, ensure_dataset, finished_run, load_replay_buffer,
                    log_scalars, make_base_loss, make_eval_env, stage_dir)
-from torchrl_cpf.envs.close_env import close_env
 from torchrl_cpf.envs.task_defaults import task_defaults
 from torchrl_cpf.evaluation.evaluate_policy import evaluate_policy
 from torchrl_cpf.utils.checkpoint_manager import CheckpointManager
@@ -70,7 +69,7 @@ def train_base(cfg: DictConfig) -> float:
             manager.save(step + 1, state, metric=summary["reward_return"])
             print(f"step {step + 1}: reward {summary['reward_return']:.2f} "
                   f"cost {summary['cost_return']:.1f}")
-    close_env(eval_env, raise_if_closed=False)  # never started if no step ran
+    eval_env.close(raise_if_closed=False)  # never started if no step ran
     best = manager.best()
     print(f"best checkpoint: step {best['step']} reward {best['metric']:.2f} ({out})")
     return float(best["metric"])

@@ -33,7 +33,6 @@ from utils import (
 )
 from torchrl_cpf.data.dsrl_hdf5 import read_dsrl_hdf5
 from torchrl_cpf.data.trajectory_segments import trajectory_segment_buffer
-from torchrl_cpf.envs.close_env import close_env
 from torchrl_cpf.envs.task_defaults import canonical_task_name, task_defaults
 from torchrl_cpf.evaluation.evaluate_policy import evaluate_policy
 from torchrl_cpf.modules.cdt_actor import CDTActor
@@ -179,7 +178,7 @@ def train_cdt(cfg: DictConfig) -> float:
             print(f"step {step + 1}: " + "; ".join(
                 f"{name} reward {s['reward_return']:.2f} cost {s['cost_return']:.1f}"
                 for name, s in summaries.items()), flush=True)
-    close_env(eval_env, raise_if_closed=False)  # never started if no step ran
+    eval_env.close(raise_if_closed=False)  # never started if no step ran
     best = manager.best()
     print(f"best checkpoint: step {best['step']} mean reward {best['metric']:.2f} ({out})")
     return float(best["metric"])

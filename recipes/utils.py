@@ -28,7 +28,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from torchrl_cpf.data.dsrl_hdf5 import read_dsrl_hdf5, write_dsrl_hdf5  # noqa: E402
 from torchrl_cpf.data.generate_dataset import generate_dataset  # noqa: E402
-from torchrl_cpf.envs.close_env import close_env  # noqa: E402
 from torchrl_cpf.envs.make_env import make_env  # noqa: E402
 from torchrl_cpf.envs.task_defaults import task_defaults  # noqa: E402
 from torchrl_cpf.evaluation.results_table import config_hash  # noqa: E402
@@ -205,7 +204,7 @@ def task_layout(task: str):  # noqa: ANN201
 
     env = SafetyGoalEnv(task)
     layout = env.layout
-    close_env(env)
+    env.close()
     return layout
 
 

@@ -11,9 +11,11 @@ from __future__ import annotations
 
 from functools import partial
 
-from torchrl.envs import EnvBase, ParallelEnv, RewardSum, SerialEnv, TransformedEnv
+from torchrl.envs import EnvBase, RewardSum, TransformedEnv
 
 from torchrl_cpf.envs.safety_goal_env import SafetyGoalEnv, resolve_task
+from torchrl_cpf.envs.thread_keeping_batched_env import (ThreadKeepingParallelEnv,
+                                                         ThreadKeepingSerialEnv)
 
 
 def make_env(
@@ -32,7 +34,8 @@ def make_env(
         task: task name or Safety-Gymnasium id.
         seed: seed of the first reset; with ``num_envs > 1`` worker ``i`` gets ``seed + i``.
         num_envs: ``1`` returns the env itself; more returns a ``SerialEnv`` (or ``ParallelEnv``
-            with ``parallel=True``, one process per env) of that many.
+            with ``parallel=True``, one process per env) of that many, whose ``close()`` keeps
+            torch's thread count (:mod:`~torchrl_cpf.envs.thread_keeping_batched_env`).
         parallel: use worker processes for ``num_envs > 1``.
         fast_reset: skip the skybox decode and YAML parse on reset (same observations).
         episode_returns: append ``RewardSum`` writing ``episode_reward`` and ``episode_cost``.
@@ -58,7 +61,7 @@ def make_env(
             )
             for i in range(num_envs)
         ]
-        cls = ParallelEnv if parallel else SerialEnv
+        cls = ThreadKeepingParallelEnv if parallel else ThreadKeepingSerialEnv
         env = cls(num_envs, factories, device=device)
     if episode_returns:
         env = TransformedEnv(
