@@ -128,6 +128,13 @@ def time_ours(batch_size: int, threads: int, steps: int, warmup: int, blocks: in
     return {"ms_per_step": statistics.median(times), "blocks": times}
 
 
+def run_config(batch_size: int, threads: int, steps: int, blocks: int, warmup: int,
+               device: str) -> dict[str, Any]:
+    """The settings both sides run under (the OSRL worker's argument, the report's header)."""
+    return {"batch_size": batch_size, "threads": threads, "steps": steps, "blocks": blocks,
+            "warmup": warmup, "device": device, "sizes": SIZES}
+
+
 def time_osrl(python: Path, config: dict[str, Any]) -> dict[str, Any]:
     """OSRL's CDTTrainer.train_one_step in its own interpreter."""
     result = subprocess.run([str(python), "-c", OSRL_WORKER, json.dumps(config)],
@@ -153,9 +160,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     for name in ("batch_size", "threads", "steps", "blocks"):
         if getattr(args, name) < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
-    config = {"batch_size": args.batch_size, "threads": args.threads, "steps": args.steps,
-              "blocks": args.blocks, "warmup": args.warmup, "device": args.device,
-              "sizes": SIZES}
+    config = run_config(args.batch_size, args.threads, args.steps, args.blocks, args.warmup,
+                        args.device)
     report: dict[str, Any] = {"benchmark": "cdt_train_step", **config,
                               "torch": torch.__version__}
     report["ours"] = time_ours(args.batch_size, args.threads, args.steps, args.warmup,

@@ -277,9 +277,8 @@ def time_cdt(args: argparse.Namespace, python: Path | None, results: dict[str, A
 
     ratios, entries = [], {}
     for threads in args.threads:
-        config = {"batch_size": args.cdt_batch_size, "threads": threads, "steps": args.steps,
-                  "blocks": args.blocks, "warmup": args.warmup, "device": "cpu",
-                  "sizes": cdt_throughput.SIZES}
+        config = cdt_throughput.run_config(args.cdt_batch_size, threads, args.steps,
+                                           args.blocks, args.warmup, "cpu")
         ours = cdt_throughput.time_ours(args.cdt_batch_size, threads, args.steps, args.warmup,
                                         args.blocks, "cpu")
         entry: dict[str, Any] = {"ours": summarise(ours["blocks"])}
