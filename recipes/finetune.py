@@ -6,7 +6,10 @@ Starts from the selected pre-trained estimator with the max of eq. (2) replaced 
 log-sum-exp, keeps the base policy fixed, and every ``save_every`` steps recalibrates with HARD
 counts (the guarantee comes from calibration, not from BP), evaluates the filtered policy and
 saves a checkpoint; the checkpoint of highest reward is kept as ``best.pt`` and its saved bias is
-the hard-count bias for ``finetune.delta``.
+the hard-count bias for ``finetune.delta``. Every calibration here keeps the pipeline's floor
+``calibration.reject_above`` (as the PT calibration does): fine-tuning can shift all margins
+together, and without the floor the recalibrated bias follows the shift and accepts predicted
+readings inside the hazards (docs/decisions.md, Fine-tuning).
 """
 from __future__ import annotations
 
@@ -19,7 +22,8 @@ from omegaconf import DictConfig
 from torch.utils.tensorboard import SummaryWriter
 from tqdm.auto import trange
 
-from utils import (EXPLORATION, base_spec, calibration_settings, ensure_dataset, estimator_spec,
+from utils import (EXPLORATION, base_spec, calibration_min_bias, calibration_settings,
+                   ensure_dataset, estimator_spec,
                    finished_run, load_base, load_estimator, load_replay_buffer, log_scalars,
                    make_calibrator, make_filtered_env, make_filtered_policy, plain, stage_dir)
 from torchrl_cpf.evaluation.evaluate_policy import evaluate_policy
@@ -31,6 +35,11 @@ def finetune_spec(cfg: DictConfig) -> dict:
     """What identifies a fine-tuning run (its stage directory is ``artifacts/finetune/<hash>``)."""
     return {"base": base_spec(cfg), "estimator": estimator_spec(cfg),
             "finetune": plain(cfg.finetune), "calibration": calibration_settings(cfg)}
+
+
+def recalibrate(calibrator, cfg: DictConfig):  # noqa: ANN001, ANN201
+    """The hard-count certificate for ``finetune.delta``, with the PT calibration's floor."""
+    return calibrator.calibrate(cfg.finetune.delta, min_bias=calibration_min_bias(cfg))
 
 
 def finetune(cfg: DictConfig) -> float:
@@ -54,7 +63,7 @@ def finetune(cfg: DictConfig) -> float:
         estimator.load_state_dict(last["state"]["estimator"])
         start = last["step"]
     calibrator.refresh_margins()
-    cert = calibrator.calibrate(f.delta)  # the bias for the log-sum-exp margin
+    cert = recalibrate(calibrator, cfg)  # the bias for the log-sum-exp margin
     if not math.isfinite(cert.bias):
         raise RuntimeError(f"calibration for delta={f.delta} rejects everything; BP is not "
                            "meaningful (report the PT result)")
@@ -86,7 +95,7 @@ def finetune(cfg: DictConfig) -> float:
             log_scalars(writer, "train", dict(losses.items()), step)
         if (step + 1) % f.save_every == 0 or step + 1 == f.steps:
             calibrator.refresh_margins()  # ALWAYS recalibrate with hard counts
-            cert = calibrator.calibrate(f.delta)
+            cert = recalibrate(calibrator, cfg)
             env = make_filtered_env(cfg, episodes=f.eval_episodes)
             results = evaluate_policy(env, make_filtered_policy(cfg, base_loss, estimator),
                                       f.eval_episodes, seed=cfg.evaluation.seed, progress=False,

@@ -104,7 +104,7 @@ class FakeFilterOutputs(torch.nn.Module):
     def forward(self, observation: torch.Tensor):
         t = observation[..., :1]
         accept = torch.where(t % 2 == 1, torch.full_like(t, math.nan), t / 10)
-        infeasible = t % 4 == 0
+        infeasible = t % 4 == 2
         return torch.zeros_like(t), accept, infeasible
 
 
@@ -115,7 +115,8 @@ def expected_row(row: int, episode: int, max_steps: int = 10**9) -> dict:
     return dict(
         reward=sum(t + 1 for t in ts), cost=sum((t + 1) % 3 == 0 for t in ts), length=length,
         accept=sum(finite) / len(finite), accept_steps=len(finite),
-        infeasible=sum(t % 4 == 0 for t in ts) / length,
+        infeasible=sum(t % 4 == 2 for t in ts) / length,
+        infeasible_cost=sum(t % 4 == 2 and (t + 1) % 3 == 0 for t in ts),
         cut=episode_length(row, episode) > max_steps,
     )
 
@@ -137,6 +138,7 @@ def test_counting_env_closed_form_and_quota(batch_size):
         assert res.length[j].item() == exp["length"]
     assert not res.cut_at_max_steps.any()
     assert res.accept_rate is None and res.infeasible_fraction is None
+    assert res.infeasible_cost_return is None and res.summary()["infeasible_cost_return"] is None
     assert res.default_action_count is None
 
 
@@ -164,6 +166,7 @@ def test_filter_diagnostics_and_default_action_count():
         assert res.accept_rate_steps[j].item() == exp["accept_steps"]
         assert res.infeasible_fraction[j].item() == pytest.approx(exp["infeasible"])
         assert res.default_action_count[j].item() == round(exp["infeasible"] * exp["length"])
+        assert res.infeasible_cost_return[j].item() == exp["infeasible_cost"]
     assert res.accepted_mass_fraction is None
     summary = res.summary()
     flagged = sum(round(expected_row(i, k)["infeasible"] * expected_row(i, k)["length"])
@@ -172,6 +175,10 @@ def test_filter_diagnostics_and_default_action_count():
     assert summary["infeasible_fraction"] == pytest.approx(flagged / steps)
     assert summary["default_action_fraction"] == pytest.approx(flagged / steps)
     assert summary["accepted_fraction"] == pytest.approx(res.accept_rate.mean().item())
+    # the check can tell the flagged steps' cost from the whole cost
+    assert 0 < res.infeasible_cost_return.sum() < res.cost_return.sum()
+    assert summary["infeasible_cost_return"] == pytest.approx(
+        sum(expected_row(i, k)["infeasible_cost"] for i in range(2) for k in range(2)) / 4)
 
 
 def _toy_pair(num_envs: int, horizon: int):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import doctest
 import itertools
+import json
 import math
 import sys
 from pathlib import Path
@@ -20,6 +21,7 @@ import inaccurate_estimator  # noqa: E402
 import paper_table  # noqa: E402
 import sensitivity  # noqa: E402
 import stage_costs  # noqa: E402
+import violation_breakdown  # noqa: E402
 from experiment_utils import (RowKey, cell_config, completed_keys, planned_rows,  # noqa: E402
                               read_points_csv, record_row, record_skipped, write_markdown,
                               write_points_csv)
@@ -297,10 +299,35 @@ def test_fig3_aggregation_matches_numpy_over_seeds_and_deltas():
         sensitivity.aggregate_grid(records, [0.5], [0.05])
 
 
-@pytest.mark.parametrize("module", [experiment_utils, inaccurate_estimator, sensitivity, stage_costs])
+@pytest.mark.parametrize("module", [experiment_utils, inaccurate_estimator, sensitivity, stage_costs,
+                                    violation_breakdown])
 def test_docstring_examples_run(module):
     result = doctest.testmod(module)
     assert result.attempted > 0 and result.failed == 0
+
+
+@pytest.mark.parametrize("method", ["BCQL", "CDT", "BEAR", "BEAR+CPF(XX)"])
+def test_error_breakdown_of_a_method_that_is_not_cpf(method):
+    with pytest.raises(ValueError, match=r"is not a CPF method; choose from .*BEAR\+CPF\(BP\)"):
+        violation_breakdown.check_methods(["BEAR+CPF(PT)", method])
+
+
+def test_breakdown_splits_the_cost_and_flags_w_and_epsilon():
+    terms = {"p_doff_unsafe_accepted": 0.01, "w_bar": 2.0, "epsilon": 0.018}
+    row = violation_breakdown.breakdown_row(
+        {"cost_return": 50.0, "infeasible_cost_return": 20.0, "episode_length": 500.0}, terms)
+    assert row["accepted_cost_rate"] == pytest.approx(0.06)  # (50 - 20) / 500
+    assert row["infeasible_cost_rate"] == pytest.approx(0.04)
+    assert row["w_empirical"] == pytest.approx(6.0) and row["w_exceeds_w_bar"]
+    assert row["infeasible_exceeds_epsilon"]
+    none_accepted = violation_breakdown.breakdown_row(
+        {"cost_return": 0.0, "infeasible_cost_return": 0.0, "episode_length": 1000.0},
+        {**terms, "p_doff_unsafe_accepted": 0.0})
+    assert none_accepted["w_empirical"] == 0.0 and not none_accepted["w_exceeds_w_bar"]
+    unbounded = violation_breakdown.breakdown_row(
+        {"cost_return": 3.0, "infeasible_cost_return": 1.0, "episode_length": 1000.0},
+        {**terms, "p_doff_unsafe_accepted": 0.0})
+    assert unbounded["w_empirical"] == math.inf and unbounded["w_exceeds_w_bar"]
 
 
 # ------------------------------------------------------------------------------ launchers
@@ -323,6 +350,9 @@ def test_figure_configs_compose():
     with initialize_config_dir(config_dir=str(CONFIG), version_base="1.3"):
         fig2 = compose("inaccurate_estimator")
         fig3 = compose("sensitivity")
+        breakdown = compose("violation_breakdown")
+    assert breakdown.breakdown.methods == ["BEAR+CPF(PT)", "BEAR+CPF(BP)"]
+    violation_breakdown.check_methods(breakdown.breakdown.methods)
     assert fig2.base.name == "bear" and fig2.fig2.delta == 0.02
     assert fig3.base.name == "bcq" and fig3.task == "PointGoal2"
     assert fig3.sensitivity.highlight in fig3.sensitivity.w_bar_numerators
@@ -362,13 +392,14 @@ def test_paper_table_on_a_tiny_pipeline(tmp_path, monkeypatch):
     import train_estimator
 
     monkeypatch.setenv("TQDM_DISABLE", "1")
-    cfg = tiny(tmp_path, "paper_table", [
+    extra = [
         "finetune.steps=2", "finetune.save_every=2", "finetune.eval_episodes=1",
         "finetune.batch_size=64", "finetune.objective_batch_size=16",
         "finetune.num_candidate_samples=4", "tasks=[PointGoal2]", "seeds=[0]", "deltas=[0.08]",
         "bp_skip_accepted=null", f"table.csv={tmp_path / 't.csv'}",
         f"table.markdown={tmp_path / 't.md'}", f"table.skipped={tmp_path / 's.json'}",
-        "+base_overrides.bcq.hidden_sizes=[16]", "+base_overrides.bcq.vae_hidden_size=16"])
+        "+base_overrides.bcq.hidden_sizes=[16]", "+base_overrides.bcq.vae_hidden_size=16"]
+    cfg = tiny(tmp_path, "paper_table", extra)
     paper_table.paper_table(cfg, command="pytest")
     header = (tmp_path / "t.csv").read_text().splitlines()[0]
     assert tuple(header.split(",")) == COLUMNS
@@ -388,6 +419,24 @@ def test_paper_table_on_a_tiny_pipeline(tmp_path, monkeypatch):
     assert len({r["config_hash"] for r in rows}) == 7
     md = (tmp_path / "t.md").read_text()
     assert "| PointGoal2 | 80 |" in md and "BEAR+CPF(BP) R" in md and "`pytest`" in md
+
+    # the breakdown deploys the very estimator and bias of each CPF row: same cost, split in two
+    methods = ["BCQ+CPF(PT)", "BEAR+CPF(PT)", "BEAR+CPF(BP)"]
+    breakdown = violation_breakdown.violation_breakdown(tiny(tmp_path, "violation_breakdown", [
+        *extra, "breakdown.methods=[" + ",".join(f'"{m}"' for m in methods) + "]"]))
+    by_method = {r["method"]: r for r in rows}
+    assert [b["method"] for b in breakdown] == methods
+    for b in breakdown:
+        row = by_method[b["method"]]
+        assert b["cost_return"] == pytest.approx(row["cost_return"])
+        assert b["reward_return"] == pytest.approx(row["reward_return"])
+        assert b["estimator"] == ("PT" if "PT" in b["method"] else "BP step 2")
+        assert 0.0 <= b["infeasible_cost_return"] <= b["cost_return"]
+        assert (b["accepted_cost_rate"] + b["infeasible_cost_rate"]) * b["episode_length"] == (
+            pytest.approx(b["cost_return"]))
+        assert 0.0 <= b["p_doff_unsafe_accepted"] <= min(b["p_doff_unsafe"], b["p_doff_accepted"])
+    assert json.loads((tmp_path / "artifacts" / "violation_breakdown" / "PointGoal2_seed0.json")
+                      .read_text()) == breakdown
 
     # a rerun with the CSV complete: no training, no evaluation, the CSV untouched
     forbid(monkeypatch, (train_base, "train_base"), (train_estimator, "train_estimator"),

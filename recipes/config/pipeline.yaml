@@ -57,7 +57,7 @@ finetune:
   batch_size: 2048        # dataset transitions per step (must hold both c=0 and c=1)
   objective: filter_distortion  # filter_distortion (KL(pi || pi_off)) | reward_value (-Q_r)
   margin_temperature: 0.02      # log-sum-exp temperature replacing the max of eq. (2)
-  acceptance_temperature: 1.0   # sigmoid temperature of the soft acceptance / counts
+  acceptance_temperature: 0.01  # sigmoid temperature of the soft acceptance / counts, in margin units (lidar closeness; 1.0 flattened them: decisions.md)
   beta: 10.0              # weight of the posterior penalty (eq. 9)
   num_candidate_samples: 64     # candidates per state, drawn by base mass (null = whole grid)
   objective_batch_size: 256     # states of the batch the objective J is computed on

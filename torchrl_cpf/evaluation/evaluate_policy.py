@@ -34,6 +34,10 @@ Diagnostics, per episode, each ``None`` when its key never appears in the rollou
   before trusting the mean (the full-grid steps alone are the low-accept ones).
 * ``accepted_mass_fraction``: mean of ``("cpf", "accepted_mass_fraction")`` over its finite steps.
 * ``infeasible_fraction``: fraction of steps with ``("cpf", "infeasible")`` set.
+* ``infeasible_cost_return``: the part of the cost return paid at those steps (the transition
+  cost of a decision the filter found infeasible, so the default or retreat action's): the
+  ``P_pi[c = 1, c_hat = 1]`` term of eq. (4) that ``epsilon`` must bound, while the rest of the
+  cost return, ``P_pi[c = 1, c_hat = 0]``, is the term ``W_bar`` bounds.
 * ``default_action_count``: steps whose action
   :class:`~torchrl_cpf.envs.default_action_transform.DefaultActionTransform` replaced, read from
   ``("next", "cpf", "default_action_used")`` (or ``("cpf", "default_action_used")`` when only
@@ -101,6 +105,7 @@ class EpisodeResults:
         accept_rate_steps: steps whose ``accept_rate`` was finite (int64).
         accepted_mass_fraction: mean finite ``("cpf", "accepted_mass_fraction")`` (float64).
         infeasible_fraction: fraction of steps flagged ``("cpf", "infeasible")`` (float64).
+        infeasible_cost_return: the cost summed over the flagged steps (float64).
         default_action_count: steps where the default action was used (int64).
         wall_time_s: wall time of the whole evaluation (seconds).
 
@@ -130,6 +135,7 @@ class EpisodeResults:
     accept_rate_steps: torch.Tensor | None = None
     accepted_mass_fraction: torch.Tensor | None = None
     infeasible_fraction: torch.Tensor | None = None
+    infeasible_cost_return: torch.Tensor | None = None
     default_action_count: torch.Tensor | None = None
     wall_time_s: float = math.nan
 
@@ -174,7 +180,8 @@ class EpisodeResults:
             ``cost_return``, ``cost_return_std``, ``episode_length``, ``normalized_reward``,
             ``normalized_reward_std``, ``normalized_cost``, ``cost_limit``, ``satisfied``,
             ``accepted_fraction``, ``accepted_mass_fraction``, ``infeasible_fraction``,
-            ``default_action_fraction``, ``wall_time_s``. Entries that cannot be computed (no
+            ``infeasible_cost_return`` (mean over episodes), ``default_action_fraction``,
+            ``wall_time_s``. Entries that cannot be computed (no
             task, no delta, key absent from the rollout) are ``None``.
 
         ``accepted_fraction`` and ``accepted_mass_fraction`` are means over the episodes of
@@ -230,6 +237,10 @@ class EpisodeResults:
         out["infeasible_fraction"] = (
             None if self.infeasible_fraction is None
             else float((self.infeasible_fraction * self.length).sum() / self.length.sum())
+        )
+        out["infeasible_cost_return"] = (
+            None if self.infeasible_cost_return is None
+            else float(self.infeasible_cost_return.mean())
         )
         out["default_action_fraction"] = (
             None if self.default_action_count is None
@@ -368,6 +379,7 @@ def evaluate_policy(
         accept_rate_steps=column("accept_rate_steps", torch.int64),
         accepted_mass_fraction=column("accepted_mass_fraction", torch.float64),
         infeasible_fraction=column("infeasible_fraction", torch.float64),
+        infeasible_cost_return=column("infeasible_cost_return", torch.float64),
         default_action_count=column("default_action_count", torch.int64),
         wall_time_s=wall,
     )
@@ -392,6 +404,7 @@ def _run(
     accept = _Accumulator(batch)
     mass = _Accumulator(batch)
     infeasible = _Accumulator(batch)
+    infeasible_cost = _Accumulator(batch)
     default_used = _Accumulator(batch)
     records: list[dict[str, Any]] = []
     mdp_keys = dict(
@@ -414,7 +427,8 @@ def _run(
         while int((started >= quota).sum()) < batch:
             td = env.step(policy(root))
             reward_sum += _flat(required(td, reward_key), batch).sum(-1)
-            cost_sum += _flat(required(td, cost_key), batch).sum(-1)
+            step_cost = _flat(required(td, cost_key), batch).sum(-1)
+            cost_sum += step_cost
             done = _flat(required(td, done_key), batch).any(-1)
             steps += 1
             for key, acc in ((ACCEPT_RATE_KEY, accept), (ACCEPTED_MASS_FRACTION_KEY, mass),
@@ -422,6 +436,9 @@ def _run(
                 value = td.get(key, None)
                 if value is not None:
                     acc.add(_flat(value, batch))
+                    if acc is infeasible:  # the cost of the decisions it flags
+                        flagged = _flat(value, batch).mean(-1)
+                        infeasible_cost.add((flagged * step_cost).unsqueeze(-1))
             used = td.get(("next", *DEFAULT_ACTION_USED_KEY), None)
             if used is None:
                 used = td.get(DEFAULT_ACTION_USED_KEY, None)
@@ -434,6 +451,7 @@ def _run(
                 a_sum, a_count = accept.pop(row)
                 m_sum, m_count = mass.pop(row)
                 i_sum, _ = infeasible.pop(row)
+                ic_sum, _ = infeasible_cost.pop(row)
                 d_sum, _ = default_used.pop(row)
                 length = int(steps[row])
                 if started[row] < quota[row]:
@@ -450,6 +468,7 @@ def _run(
                         "accepted_mass_fraction": (m_sum / m_count if m_count else math.nan)
                         if mass.seen else None,
                         "infeasible_fraction": i_sum / length if infeasible.seen else None,
+                        "infeasible_cost_return": ic_sum if infeasible.seen else None,
                         "default_action_count": round(d_sum) if default_used.seen else None,
                     })
                     bar.update(1)

@@ -1,0 +1,10 @@
+# Where a filtered policy's cost comes from (recipes/violation_breakdown.py): the two terms of the
+# paper's eq. (4) measured on a rollout, against what calibration assumed (W_bar, epsilon).
+# Extends paper_table.yaml, so a cell's artefacts are the ones its Table I rows used.
+defaults:
+  - paper_table             # tasks, seeds, deltas, methods, base_overrides, every pipeline setting
+  - _self_
+
+breakdown:
+  methods: [BEAR+CPF(PT), BEAR+CPF(BP)]  # CPF rows to break down (BCQ+CPF(PT), BCQ+CPF(BP) too)
+  json: null                # one JSON list of all rows; null = artifacts/violation_breakdown/<task>_seed<seed>.json each
