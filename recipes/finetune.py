@@ -79,7 +79,8 @@ def finetune(cfg: DictConfig) -> float:
     loss = FilterFinetuneLoss(estimator, candidates, calibrator, actor=actor,
                               objective=f.objective, critic=critic,
                               num_candidate_samples=f.num_candidate_samples,
-                              objective_batch_size=f.objective_batch_size)
+                              objective_batch_size=f.objective_batch_size,
+                              anchor_weight=f.anchor_weight)
     optimizer = torch.optim.Adam(loss.parameters(), lr=f.lr)
     if last is not None:
         optimizer.load_state_dict(last["state"]["optimizer"])

@@ -107,6 +107,39 @@ def test_gradients_reach_only_the_estimator():
         estimator.zero_grad()
 
 
+def test_anchor_is_the_squared_margin_change_against_the_frozen_start():
+    estimator, data, _, calibrator = make_setup()
+    estimator.set_calibration_bias(0.1)
+    batch = data[:200]
+    with torch.no_grad():
+        start = estimator.predict_margins(batch["observation"], batch["action"])
+        start = 0.3 * torch.logsumexp(start / 0.3, dim=-1)  # the loss's log-sum-exp margin
+    loss = FilterFinetuneLoss(estimator, GaussianGridCandidates(2, step=0.5), calibrator,
+                              actor=fixed_actor(), delta=0.05, num_candidate_samples=8,
+                              anchor_weight=50.0)
+    # the frozen copy is not trained: the loss's parameters are still exactly the estimator's
+    assert {id(p) for p in loss.parameters()} == {id(p) for p in estimator.parameters()}
+    assert float(loss(batch)["loss_anchor"].detach()) == 0.0  # nothing moved yet
+    optimizer = torch.optim.Adam(loss.parameters(), lr=1e-2)
+    for _ in range(5):  # fine-tuning without the anchor in the total moves the margins
+        out = loss(batch)
+        optimizer.zero_grad()
+        (out["loss_objective"] + out["loss_posterior"]).backward()
+        optimizer.step()
+    with torch.no_grad():
+        now = estimator.predict_margins(batch["observation"], batch["action"])
+        now = 0.3 * torch.logsumexp(now / 0.3, dim=-1)
+    out = loss(batch)
+    expected = 50.0 * float((now - start).pow(2).mean())
+    assert expected > 0 and float(out["loss_anchor"].detach()) == pytest.approx(expected, rel=1e-5)
+    out["loss_anchor"].backward()  # its gradient pulls the estimator back, nothing else
+    assert all(p.grad is not None and float(p.grad.abs().sum()) > 0
+               for p in estimator.parameters() if p.requires_grad)
+    plain = FilterFinetuneLoss(estimator, GaussianGridCandidates(2, step=0.5), calibrator,
+                               actor=fixed_actor(), delta=0.05, num_candidate_samples=8)
+    assert float(plain(batch)["loss_anchor"].detach()) == 0.0 and not plain.has_reference
+
+
 def test_bcq_latent_grid_reads_the_observation_itself():
     """BCQ: no separate actor; the latent grid's VAE and perturbation stay frozen."""
     estimator, data, _, calibrator = make_setup()
@@ -381,6 +414,8 @@ def test_bad_inputs_raise_clear_errors():
         make(acceptance_temperature=-1.0)
     with pytest.raises(ValueError, match="beta must be >= 0.0, got -2.0"):
         make(beta=-2.0)
+    with pytest.raises(ValueError, match="anchor_weight must be >= 0.0, got -1.0"):
+        make(anchor_weight=-1.0)
     with pytest.raises(ValueError, match="objective must be one of"):
         make(objective="reward")
     with pytest.raises(ValueError, match="needs a critic"):

@@ -22,6 +22,7 @@ import paper_table  # noqa: E402
 import sensitivity  # noqa: E402
 import stage_costs  # noqa: E402
 import violation_breakdown  # noqa: E402
+from utils import calibration_min_bias  # noqa: E402
 from experiment_utils import (RowKey, cell_config, completed_keys, planned_rows,  # noqa: E402
                               read_points_csv, record_row, record_skipped, write_markdown,
                               write_points_csv)
@@ -435,6 +436,8 @@ def test_paper_table_on_a_tiny_pipeline(tmp_path, monkeypatch):
         assert (b["accepted_cost_rate"] + b["infeasible_cost_rate"]) * b["episode_length"] == (
             pytest.approx(b["cost_return"]))
         assert 0.0 <= b["p_doff_unsafe_accepted"] <= min(b["p_doff_unsafe"], b["p_doff_accepted"])
+    bp = next(b for b in breakdown if b["method"] == "BEAR+CPF(BP)")
+    assert bp["bias"] >= calibration_min_bias(cfg)  # BP keeps the reject_above floor
     assert json.loads((tmp_path / "artifacts" / "violation_breakdown" / "PointGoal2_seed0.json")
                       .read_text()) == breakdown
 

@@ -59,6 +59,7 @@ finetune:
   margin_temperature: 0.02      # log-sum-exp temperature replacing the max of eq. (2)
   acceptance_temperature: 0.01  # sigmoid temperature of the soft acceptance / counts, in margin units (lidar closeness; 1.0 flattened them: decisions.md)
   beta: 10.0              # weight of the posterior penalty (eq. 9)
+  anchor_weight: 1000.0   # weight of mean (d - d_PT)^2 on the batch (lidar units^2): BP may not shift the margins past reject_above (0 = the paper's loss; decisions.md)
   num_candidate_samples: 64     # candidates per state, drawn by base mass (null = whole grid)
   objective_batch_size: 256     # states of the batch the objective J is computed on
   eval_episodes: 4        # episodes per checkpoint evaluation (best = highest reward)

@@ -103,6 +103,7 @@ Examples:
 """
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass
 
@@ -163,8 +164,16 @@ class FilterFinetuneLoss(LossModule):
             costs one estimator call per transition and needs both classes (take a large batch),
             ``J`` costs ``k`` per state. A replay-buffer sample is random, so its first ``M``
             states are a random subset.
+        anchor_weight: ``lambda >= 0`` of ``loss_anchor = lambda * mean_i (d_i - d_i^ref)^2``
+            over the batch's dataset pairs, ``d^ref`` the margins of a frozen copy of the
+            estimator as it was when this loss was built (the pre-trained one). Default 0: the
+            paper's loss. Eq. (9) only constrains the dataset posterior, so it lets fine-tuning
+            move every margin together (the recalibration then moves the bias back); where the
+            margins are predictions in physical units (a closest lidar reading) and a deployment
+            rule relies on those units (a cap on the predicted reading), the anchor keeps them.
 
-    Outputs: ``loss_objective`` (``mean_t J_soft``), ``loss_posterior`` and the detached logs
+    Outputs: ``loss_objective`` (``mean_t J_soft``), ``loss_posterior``, ``loss_anchor`` (0
+    without an anchor) and the detached logs
     ``accepted_mass`` (soft, mean over states), ``accepted_mass_hard`` (``d + b <= 0`` with this
     loss's margin), ``filter_distortion`` (mean ``-log`` soft accepted mass), ``posterior_soft``,
     ``p_accept_soft``, ``delta_prime`` and, with a critic, ``filtered_q_value``.
@@ -189,6 +198,7 @@ class FilterFinetuneLoss(LossModule):
     out_keys = [
         "loss_objective",
         "loss_posterior",
+        "loss_anchor",
         "accepted_mass",
         "accepted_mass_hard",
         "filter_distortion",
@@ -209,6 +219,9 @@ class FilterFinetuneLoss(LossModule):
     critic_network: nn.Module
     critic_network_params: TensorDictParams
     target_critic_network_params: TensorDictParams
+    reference_network: SafetyMarginEstimator
+    reference_network_params: TensorDictParams
+    target_reference_network_params: TensorDictParams
 
     def __init__(
         self,
@@ -225,6 +238,7 @@ class FilterFinetuneLoss(LossModule):
         acceptance_temperature: float | None = None,
         num_candidate_samples: int | None = 64,
         objective_batch_size: int | None = None,
+        anchor_weight: float = 0.0,
     ) -> None:
         if not isinstance(estimator, SafetyMarginEstimator):
             raise TypeError(
@@ -293,6 +307,8 @@ class FilterFinetuneLoss(LossModule):
         check_optional_positive_int("objective_batch_size", objective_batch_size, "every state")
         self.objective_batch_size = objective_batch_size
         self.objective = objective
+        self.anchor_weight = check_real_number("anchor_weight", anchor_weight, minimum=0.0)
+        reference = copy.deepcopy(estimator) if self.anchor_weight > 0 else None
 
         super().__init__()
         self.convert_to_functional(estimator, "estimator_network", create_target_params=False)
@@ -303,6 +319,11 @@ class FilterFinetuneLoss(LossModule):
         self.has_critic = critic is not None
         if critic is not None:
             self._register_frozen(critic, "critic_network")
+        self.has_reference = reference is not None
+        if reference is not None:  # the margins as they were before fine-tuning
+            for p in reference.parameters():
+                p.requires_grad_(False)
+            self._register_frozen(reference, "reference_network")
         # not a submodule: the calibrator holds the replay buffer and the same estimator
         self.__dict__["calibrator"] = calibrator
 
@@ -439,6 +460,14 @@ class FilterFinetuneLoss(LossModule):
             data_margin = self._reduce(
                 self.estimator_network.predict_margins(observation, action)
             )  # [N]
+        if self.has_reference:
+            with torch.no_grad(), self.reference_network_params.to_module(self.reference_network):
+                reference_margin = self._reduce(
+                    self.reference_network.predict_margins(observation, action)
+                )
+            loss_anchor = self.anchor_weight * (data_margin - reference_margin).pow(2).mean()
+        else:
+            loss_anchor = data_margin.new_zeros(())
 
         # soft acceptance sigma_i = sigmoid(-(d_i + b) / tau), in log space
         log_accept = F.logsigmoid(-(candidate_margin + bias) / tau)
@@ -469,6 +498,7 @@ class FilterFinetuneLoss(LossModule):
         out = {
             "loss_objective": loss_objective,
             "loss_posterior": loss_posterior,
+            "loss_anchor": loss_anchor,
             "accepted_mass": log_accepted_mass.detach().exp().mean(),
             "accepted_mass_hard": accepted_mass_hard.mean().to(torch.float32),
             "filter_distortion": distortion.detach().mean(),
