@@ -124,3 +124,43 @@ def test_per_delta_stages_do_not_depend_on_the_other_deltas_asked_for():
         other = cfg.copy()
         other.calibration.xi = float(cfg.calibration.xi) * 2
         assert spec(other) != spec(cfg)  # every other calibration setting still counts
+
+
+def test_bp_recalibration_keeps_the_reject_above_floor():
+    """finetune.recalibrate: the PT calibration's floor on the bias holds for BP too (brute
+    force: the floor is the smallest bias whose accepted set excludes readings above the cap)."""
+    import finetune
+    from tensordict import TensorDict
+    from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+    from torchrl_cpf.objectives.posterior_calibrator import PosteriorCalibrator
+
+    class FixedMargin(torch.nn.Module):  # d = observation[0]: margins chosen by hand
+        def __init__(self) -> None:
+            super().__init__()
+            self.register_buffer("calibration_bias", torch.zeros(()))
+
+        def forward(self, observation, action):  # noqa: ANN001, ANN201
+            return observation[..., :1]
+
+    from tensordict.nn import TensorDictModule
+    module = TensorDictModule(FixedMargin(), ["observation", "action"], ["unsafe_logit"])
+    module.calibration_bias = module.module.calibration_bias
+    margins = torch.linspace(-0.3, 0.1, 400)
+    costs = (margins > 0.05).float()  # only the very top is unsafe: calibration goes low
+    data = TensorDict({"observation": margins[:, None], "action": torch.zeros(400, 1),
+                       ("next", "cost"): costs[:, None]}, [400])
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(400))
+    buffer.extend(data)
+    calibrator = PosteriorCalibrator(module, buffer, epsilon=0.0, w_bar=1.0, xi=0.001)
+    cfg = pipeline_config()
+    cfg.finetune.delta = 0.5
+    unconstrained = calibrator.calibrate(0.5)
+    floor = utils.calibration_min_bias(cfg)
+    assert unconstrained.bias < floor  # the case the floor exists for
+    cert = finetune.recalibrate(calibrator, cfg)
+    assert cert.bias >= floor
+    accepted = margins + cert.bias <= 0
+    assert not bool((margins[accepted] > -floor).any())  # nothing above the cap accepted
+    cfg.calibration.reject_above = None  # no cap: the unconstrained optimum
+    assert finetune.recalibrate(calibrator, cfg).bias == unconstrained.bias
