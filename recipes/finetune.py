@@ -58,6 +58,7 @@ def finetune(cfg: DictConfig) -> float:
     buffer = load_replay_buffer(ensure_dataset(cfg), cfg.task, f.batch_size)
     calibrator = make_calibrator(cfg, estimator, buffer)
     calibrator.beta, calibrator.temperature = float(f.beta), float(f.acceptance_temperature)
+    pretrained = copy.deepcopy(estimator)  # what the anchor keeps, also after a resume
     start = 0
     if last is not None:
         estimator.load_state_dict(last["state"]["estimator"])
@@ -80,7 +81,7 @@ def finetune(cfg: DictConfig) -> float:
                               objective=f.objective, critic=critic,
                               num_candidate_samples=f.num_candidate_samples,
                               objective_batch_size=f.objective_batch_size,
-                              anchor_weight=f.anchor_weight)
+                              anchor_weight=f.anchor_weight, anchor_reference=pretrained)
     optimizer = torch.optim.Adam(loss.parameters(), lr=f.lr)
     if last is not None:
         optimizer.load_state_dict(last["state"]["optimizer"])

@@ -2,6 +2,7 @@
 fine-tuning on the toy navigation data that survives the hard-count recalibration."""
 from __future__ import annotations
 
+import copy
 import math
 
 import pytest
@@ -138,6 +139,31 @@ def test_anchor_is_the_squared_margin_change_against_the_frozen_start():
     plain = FilterFinetuneLoss(estimator, GaussianGridCandidates(2, step=0.5), calibrator,
                                actor=fixed_actor(), delta=0.05, num_candidate_samples=8)
     assert float(plain(batch)["loss_anchor"].detach()) == 0.0 and not plain.has_reference
+
+
+def test_anchor_reference_survives_a_resume():
+    """A resumed run builds the loss on the fine-tuned weights: the anchor must still measure
+    against the pre-trained estimator it is given, not against the resumed one."""
+    estimator, data, _, calibrator = make_setup()
+    estimator.set_calibration_bias(0.1)
+    batch = data[:200]
+    pretrained = copy.deepcopy(estimator)
+    with torch.no_grad():  # "fine-tuned" weights, as loaded from a checkpoint
+        for p in estimator.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    loss = FilterFinetuneLoss(estimator, GaussianGridCandidates(2, step=0.5), calibrator,
+                              actor=fixed_actor(), delta=0.05, num_candidate_samples=8,
+                              anchor_weight=3.0, anchor_reference=pretrained)
+    with torch.no_grad():
+        reduce = lambda e: 0.3 * torch.logsumexp(  # noqa: E731
+            e.predict_margins(batch["observation"], batch["action"]) / 0.3, dim=-1)
+        expected = 3.0 * float((reduce(estimator) - reduce(pretrained)).pow(2).mean())
+    assert expected > 0
+    assert float(loss(batch)["loss_anchor"].detach()) == pytest.approx(expected, rel=1e-5)
+    with pytest.raises(ValueError, match="anchor_reference must be a SafetyMarginEstimator"):
+        FilterFinetuneLoss(estimator, GaussianGridCandidates(2, step=0.5), calibrator,
+                           actor=fixed_actor(), delta=0.05, anchor_weight=1.0,
+                           anchor_reference=torch.nn.Linear(2, 2))
 
 
 def test_bcq_latent_grid_reads_the_observation_itself():

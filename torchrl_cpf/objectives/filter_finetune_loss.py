@@ -171,6 +171,9 @@ class FilterFinetuneLoss(LossModule):
             move every margin together (the recalibration then moves the bias back); where the
             margins are predictions in physical units (a closest lidar reading) and a deployment
             rule relies on those units (a cap on the predicted reading), the anchor keeps them.
+        anchor_reference: the estimator whose margins the anchor keeps (copied and frozen);
+            default ``None``: ``estimator`` as passed. A run resumed from a fine-tuning
+            checkpoint passes the pre-trained estimator here.
 
     Outputs: ``loss_objective`` (``mean_t J_soft``), ``loss_posterior``, ``loss_anchor`` (0
     without an anchor) and the detached logs
@@ -239,6 +242,7 @@ class FilterFinetuneLoss(LossModule):
         num_candidate_samples: int | None = 64,
         objective_batch_size: int | None = None,
         anchor_weight: float = 0.0,
+        anchor_reference: SafetyMarginEstimator | None = None,
     ) -> None:
         if not isinstance(estimator, SafetyMarginEstimator):
             raise TypeError(
@@ -308,7 +312,17 @@ class FilterFinetuneLoss(LossModule):
         self.objective_batch_size = objective_batch_size
         self.objective = objective
         self.anchor_weight = check_real_number("anchor_weight", anchor_weight, minimum=0.0)
-        reference = copy.deepcopy(estimator) if self.anchor_weight > 0 else None
+        if anchor_reference is not None and (
+            not isinstance(anchor_reference, SafetyMarginEstimator)
+            or anchor_reference.state_dict().keys() != estimator.state_dict().keys()
+        ):
+            raise ValueError(
+                "anchor_reference must be a SafetyMarginEstimator of the estimator's architecture "
+                f"(same parameters), got {type(anchor_reference).__name__}"
+            )
+        reference = None
+        if self.anchor_weight > 0:
+            reference = copy.deepcopy(estimator if anchor_reference is None else anchor_reference)
 
         super().__init__()
         self.convert_to_functional(estimator, "estimator_network", create_target_params=False)
