@@ -14,7 +14,15 @@ For a batch of dataset transitions ``(s_t, a_t, c_t)``:
 * **Soft acceptance** (eq. 10). With the log-sum-exp margin ``d_i = T logsumexp_h(z^h(s, a_i) / T)``
   and the estimator's (fixed) ``calibration_bias`` ``b``, candidate ``i`` is accepted with weight
   ``sigma_i = sigmoid(-(d_i + b) / tau)``; with ``tau = 1`` this is exactly the softmax
-  probability ``p(c_hat = 0; [0, d_i + b])`` of eq. (10).
+  probability ``p(c_hat = 0; [0, d_i + b])`` of eq. (10) for margins that are logits. Margins
+  in physical units need ``tau`` on their scale: the pipeline's lidar-closeness margins
+  (``|d + b| < 0.3``) use 0.01; with 1 every ``sigma_i`` was 0.47-0.57 and the penalty never
+  acted (docs/decisions.md, Fine-tuning).
+* **Anchor** (``anchor_weight``, not in the paper): ``lambda * mean_t (d(s_t, a_t) -
+  d_ref(s_t, a_t))^2`` against a frozen copy of the starting estimator. The penalty constrains
+  only the dataset posterior, which is invariant to moving every margin together (the
+  recalibration moves the bias back), so without it fine-tuning can shift the margins' units
+  away from under a rule that relies on them.
 * **Objective** ``J`` (DESIGN.md, "Fine-tuning (BP)"), ``objective=``:
 
   - ``"filter_distortion"`` (default): ``J(s) = -log sum_i m_i sigma_i``, the soft version of
@@ -90,11 +98,13 @@ Examples:
     >>> calibrator = PosteriorCalibrator(estimator, buffer, epsilon=0.0, w_bar=1.0)
     >>> cert = calibrator.calibrate(delta=0.1)
     >>> loss = FilterFinetuneLoss(estimator, GaussianGridCandidates(2, step=0.5), calibrator,
-    ...     actor=actor, num_candidate_samples=32)
+    ...     actor=actor, num_candidate_samples=32, anchor_weight=100.0)
     >>> out = loss(buffer.sample(128))
     >>> sorted(k for k in out.keys() if k.startswith("loss_"))
-    ['loss_objective', 'loss_posterior']
-    >>> (out["loss_objective"] + out["loss_posterior"]).backward()
+    ['loss_anchor', 'loss_objective', 'loss_posterior']
+    >>> out["loss_anchor"].item()  # nothing has moved from the frozen start yet
+    0.0
+    >>> (out["loss_objective"] + out["loss_posterior"] + out["loss_anchor"]).backward()
     >>> all(p.grad is not None for p in estimator.parameters())
     True
     >>> _ = calibrator.refresh_margins()  # after fine-tuning: ALWAYS recalibrate (hard counts)
