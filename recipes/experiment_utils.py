@@ -152,6 +152,25 @@ def evaluate_unfiltered(cfg: DictConfig, base_loss, episodes: int,  # noqa: ANN0
     return results.summary(task=cfg.task, delta=delta)
 
 
+def finetuned_estimator(cfg: DictConfig):  # noqa: ANN201
+    """The selected (best) BP checkpoint of ``cfg``'s fine-tune for ``cfg.finetune.delta``, as
+    deployed: ``(estimator in its log-sum-exp mode, hard-count bias, step)``; ``FileNotFoundError``
+    when that fine-tune has no checkpoint yet."""
+    from finetune import finetune_spec
+    from utils import make_estimator
+
+    best = CheckpointManager(stage_dir(cfg, "finetune", finetune_spec(cfg)) / "checkpoints").best()
+    if best is None:
+        raise FileNotFoundError(f"no BP fine-tune of {cfg.task} seed {cfg.seed} delta "
+                                f"{cfg.finetune.delta}: run recipes/paper_table.py with this "
+                                "method first")
+    estimator = make_estimator(cfg)
+    estimator.load_state_dict(best["state"]["estimator"])
+    estimator.output_mode = "logsumexp"  # the margin BP trained and calibrated
+    estimator.temperature = float(cfg.finetune.margin_temperature)
+    return estimator, float(best["state"]["certificate"]["bias"]), int(best["step"])
+
+
 # ------------------------------------------------------------------------------------ rows
 class RowKey(NamedTuple):
     """One Table I row: ``(task, delta, method, seed)`` (results_table's row key)."""
@@ -371,7 +390,6 @@ class TableRowRunner:
 
     def _finetuned_row(self, cfg: DictConfig, key: RowKey) -> dict | str:
         from finetune import finetune, finetune_spec
-        from utils import make_estimator
 
         pt = self._evaluation_row(cfg, key._replace(method=f"{cfg.base.name.upper()}+CPF(PT)"))
         threshold = self.cfg.get("bp_skip_accepted")
@@ -387,16 +405,12 @@ class TableRowRunner:
                 raise
             return f"BP not run: {err}"
         spec = finetune_spec(cfg)
-        best = CheckpointManager(stage_dir(cfg, "finetune", spec) / "checkpoints").best()
-        estimator = make_estimator(cfg)
-        estimator.load_state_dict(best["state"]["estimator"])
-        estimator.output_mode = "logsumexp"  # the margin BP trained and calibrated
-        estimator.temperature = float(cfg.finetune.margin_temperature)
+        estimator, bias, step = finetuned_estimator(cfg)
         base_loss, _ = load_base(cfg)
-        summary = evaluate_filtered(cfg, base_loss, estimator, best["state"]["certificate"]["bias"],
-                                    cfg.evaluation.episodes, key.delta)
+        summary = evaluate_filtered(cfg, base_loss, estimator, bias, cfg.evaluation.episodes,
+                                    key.delta)
         return table_row(key, summary, {"finetune": spec, "evaluation": evaluation_spec(cfg),
-                                        "filter": plain(cfg.filter), "bp_step": best["step"]})
+                                        "filter": plain(cfg.filter), "bp_step": step})
 
     def _lagrangian_row(self, key: RowKey, base: str) -> dict:
         cfg = cell_config(self.cfg, key.task, key.seed, base,

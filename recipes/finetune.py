@@ -22,7 +22,7 @@ from omegaconf import DictConfig
 from torch.utils.tensorboard import SummaryWriter
 from tqdm.auto import trange
 
-from utils import (EXPLORATION, base_spec, calibration_min_bias, calibration_settings,
+from utils import (EXPLORATION, base_spec, calibrate_with_floor, calibration_settings,
                    ensure_dataset, estimator_spec,
                    finished_run, load_base, load_estimator, load_replay_buffer, log_scalars,
                    make_calibrator, make_filtered_env, make_filtered_policy, plain, stage_dir)
@@ -39,7 +39,7 @@ def finetune_spec(cfg: DictConfig) -> dict:
 
 def recalibrate(calibrator, cfg: DictConfig):  # noqa: ANN001, ANN201
     """The hard-count certificate for ``finetune.delta``, with the PT calibration's floor."""
-    return calibrator.calibrate(cfg.finetune.delta, min_bias=calibration_min_bias(cfg))
+    return calibrate_with_floor(calibrator, cfg, cfg.finetune.delta)
 
 
 def finetune(cfg: DictConfig) -> float:

@@ -356,6 +356,12 @@ def calibration_min_bias(cfg: DictConfig) -> float | None:
     return float(margin) - float(cap)
 
 
+def calibrate_with_floor(calibrator, cfg: DictConfig, delta: float):  # noqa: ANN001, ANN201
+    """``calibrator.calibrate(delta)`` under the pipeline's ``calibration.reject_above`` floor
+    (:func:`calibration_min_bias`): every calibration the recipes deploy goes through here."""
+    return calibrator.calibrate(delta, min_bias=calibration_min_bias(cfg))
+
+
 def calibrated_biases(cfg: DictConfig, estimator) -> dict[float, dict]:  # noqa: ANN001
     """Certificates (as dicts) for every delta, computed once and cached by config hash."""
     from dataclasses import asdict
@@ -368,7 +374,7 @@ def calibrated_biases(cfg: DictConfig, estimator) -> dict[float, dict]:  # noqa:
         buffer = read_dsrl_hdf5(ensure_dataset(cfg), task=cfg.task)
         calibrator = make_calibrator(cfg, estimator, buffer)
         for delta in missing:
-            cert = calibrator.calibrate(delta, min_bias=calibration_min_bias(cfg))
+            cert = calibrate_with_floor(calibrator, cfg, delta)
             known[delta] = {k: (v.tolist() if isinstance(v, torch.Tensor) else v)
                             for k, v in asdict(cert).items()}
         tmp = cache.with_suffix(".tmp")

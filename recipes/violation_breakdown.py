@@ -34,50 +34,43 @@ import hydra
 import torch
 from omegaconf import DictConfig
 
-from experiment_utils import METHODS, cell_config, ensure_trained, evaluate_filtered
-from utils import (calibrated_biases, ensure_dataset, load_base, load_estimator,
-                   make_calibrator, make_estimator, stage_dir)
+from experiment_utils import (METHODS, _atomic_write, cell_config, ensure_trained,
+                              evaluate_filtered, finetuned_estimator)
+from utils import calibrated_biases, ensure_dataset, load_base, load_estimator, make_calibrator
 from torchrl_cpf.data.dsrl_hdf5 import read_dsrl_hdf5
 from torchrl_cpf.evaluation.results_table import loaded_code_commit, pin_loaded_code
-from torchrl_cpf.utils.checkpoint_manager import CheckpointManager
 
 CPF_KINDS = ("pt", "bp")
 
 
-def deployed_estimator(cfg: DictConfig, method: str, delta: float):  # noqa: ANN201
-    """The estimator and bias a Table I row of ``method`` deploys at ``delta``, and a label of
-    where they come from (``PT`` or the BP step)."""
-    from finetune import finetune_spec
-
-    spec = METHODS[method]
-    if spec.kind == "pt":
+def deployed_estimators(cfg: DictConfig, method: str, deltas: list[float]):  # noqa: ANN201
+    """``(delta, estimator, bias, source)`` that the Table I rows of ``method`` deploy: the PT
+    estimator (loaded once) with each delta's certificate, or each delta's selected BP
+    checkpoint with its hard-count bias (``experiment_utils.finetuned_estimator``)."""
+    if METHODS[method].kind == "pt":
         estimator, _ = load_estimator(cfg)
-        return estimator, float(calibrated_biases(cfg, estimator)[delta]["bias"]), "PT"
-    cfg.finetune.delta = delta
-    best = CheckpointManager(stage_dir(cfg, "finetune", finetune_spec(cfg)) / "checkpoints").best()
-    if best is None:
-        raise FileNotFoundError(f"no BP fine-tune of {cfg.task} seed {cfg.seed} delta {delta}: "
-                                "run recipes/paper_table.py with this method first")
-    estimator = make_estimator(cfg)
-    estimator.load_state_dict(best["state"]["estimator"])
-    estimator.output_mode = "logsumexp"  # as in the BP row (the margin BP trained and calibrated)
-    estimator.temperature = float(cfg.finetune.margin_temperature)
-    return estimator, float(best["state"]["certificate"]["bias"]), f"BP step {best['step']}"
+        certificates = calibrated_biases(cfg, estimator)
+        return [(d, estimator, float(certificates[d]["bias"]), "PT") for d in deltas]
+    out = []
+    for delta in deltas:
+        cfg.finetune.delta = delta
+        estimator, bias, step = finetuned_estimator(cfg)
+        out.append((delta, estimator, bias, f"BP step {step}"))
+    return out
 
 
-def dataset_terms(cfg: DictConfig, estimator, bias: float) -> dict:  # noqa: ANN001
-    """``P_Doff[c=1]``, ``P_Doff[c_hat=0]``, ``P_Doff[c=1, c_hat=0]`` and ``W_bar`` of the
-    deployed decision ``d + b <= 0`` on the whole dataset."""
-    buffer = read_dsrl_hdf5(ensure_dataset(cfg), task=cfg.task)
-    calibrator = make_calibrator(cfg, estimator, buffer)
-    margins = calibrator.refresh_margins().double()
-    unsafe = calibrator.costs > 0
+def dataset_terms(margins: torch.Tensor, costs: torch.Tensor, bias: float, w_bar: float,
+                  epsilon: float) -> dict:
+    """``P_Doff[c=1]``, ``P_Doff[c_hat=0]``, ``P_Doff[c=1, c_hat=0]`` (the deployed decision
+    ``d + b <= 0`` on the dataset's margins), ``W_bar`` and ``epsilon``."""
+    margins = margins.double()
+    unsafe = costs > 0
     accepted = margins + bias <= 0
     n = margins.numel()
     return {"p_doff_unsafe": float(unsafe.sum()) / n,
             "p_doff_accepted": float(accepted.sum()) / n,
             "p_doff_unsafe_accepted": float((unsafe & accepted).sum()) / n,
-            "w_bar": float(calibrator.w_bar), "epsilon": float(calibrator.epsilon)}
+            "w_bar": float(w_bar), "epsilon": float(epsilon)}
 
 
 def breakdown_row(summary: dict, terms: dict, horizon: int = 1000) -> dict:
@@ -117,10 +110,7 @@ def markdown(rows: list[dict]) -> str:
 
 
 def write_rows(rows: list[dict], path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(rows, indent=1))
-    tmp.replace(path)
+    _atomic_write(path, json.dumps(rows, indent=1))
 
 
 def check_methods(methods) -> None:  # noqa: ANN001
@@ -143,9 +133,15 @@ def violation_breakdown(cfg: DictConfig) -> list[dict]:
                 torch.set_num_threads(cell.threads)
                 ensure_trained(cell)
                 base_loss, _ = load_base(cell)
-                for delta in (float(d) for d in cfg.deltas):
-                    estimator, bias, source = deployed_estimator(cell, method, delta)
-                    terms = dataset_terms(cell, estimator, bias)
+                buffer = read_dsrl_hdf5(ensure_dataset(cell), task=task)
+                calibrators = {}  # one per estimator: its margins are computed once
+                for delta, estimator, bias, source in deployed_estimators(
+                        cell, method, [float(d) for d in cfg.deltas]):
+                    if id(estimator) not in calibrators:
+                        calibrators[id(estimator)] = make_calibrator(cell, estimator, buffer)
+                    calibrator = calibrators[id(estimator)]
+                    terms = dataset_terms(calibrator.margins, calibrator.costs, bias,
+                                          calibrator.w_bar, calibrator.epsilon)
                     summary = evaluate_filtered(cell, base_loss, estimator, bias,
                                                 cell.evaluation.episodes, delta)
                     row = {"task": task, "seed": int(seed), "delta": delta, "method": method,

@@ -431,14 +431,15 @@ def _run(
             cost_sum += step_cost
             done = _flat(required(td, done_key), batch).any(-1)
             steps += 1
-            for key, acc in ((ACCEPT_RATE_KEY, accept), (ACCEPTED_MASS_FRACTION_KEY, mass),
-                             (INFEASIBLE_KEY, infeasible)):
+            for key, acc in ((ACCEPT_RATE_KEY, accept), (ACCEPTED_MASS_FRACTION_KEY, mass)):
                 value = td.get(key, None)
                 if value is not None:
                     acc.add(_flat(value, batch))
-                    if acc is infeasible:  # the cost of the decisions it flags
-                        flagged = _flat(value, batch).mean(-1)
-                        infeasible_cost.add((flagged * step_cost).unsqueeze(-1))
+            flagged = td.get(INFEASIBLE_KEY, None)
+            if flagged is not None:
+                flagged = _flat(flagged, batch)
+                infeasible.add(flagged)
+                infeasible_cost.add(flagged.mean(-1, keepdim=True) * step_cost.unsqueeze(-1))
             used = td.get(("next", *DEFAULT_ACTION_USED_KEY), None)
             if used is None:
                 used = td.get(DEFAULT_ACTION_USED_KEY, None)
