@@ -5,12 +5,12 @@
 
 The estimator is pre-trained for ``fig2.steps`` steps keeping every checkpoint (one per
 ``fig2.checkpoint_every`` steps; the same weights as the first steps of the pipeline's longer
-run with the same seed); each checkpoint is calibrated for ``fig2.delta`` and the filtered base
-policy (BEAR by default) evaluated with ``fig2.episodes`` episodes. With
-``fig2.include_selected`` the pipeline's selected estimator (``profile.estimator_steps``) is
-added as the reference point. Every point is cached under ``artifacts/inaccurate_estimator/``;
-the points go to ``fig2.csv`` (mean and std over seeds; over episodes with one seed) and the
-figure to ``fig2.png``.
+run with the same seed); each checkpoint is calibrated for ``fig2.delta`` under the same
+``calibration.reject_above`` floor as Table I's rows, and the filtered base policy (BEAR by
+default) evaluated with ``fig2.episodes`` episodes. With ``fig2.include_selected`` the
+pipeline's selected estimator (``profile.estimator_steps``) is added as the reference point.
+Every point is cached under ``artifacts/inaccurate_estimator/``; the points go to ``fig2.csv``
+(mean and std over seeds; over episodes with one seed) and the figure to ``fig2.png``.
 """
 from __future__ import annotations
 
@@ -25,9 +25,9 @@ from tqdm.auto import tqdm
 
 from experiment_utils import (cached_json, cell_config, ensure_trained, evaluate_filtered,
                               evaluation_spec, mean_std, stage_finished, write_points_csv)
-from utils import (base_spec, calibrated_biases, calibration_parameters, ensure_dataset,
-                   estimator_spec, load_base, load_estimator, make_calibrator, make_estimator,
-                   plain, stage_dir)
+from utils import (base_spec, calibrate_with_floor, calibrated_biases, calibration_min_bias,
+                   calibration_parameters, ensure_dataset, estimator_spec, load_base,
+                   load_estimator, make_calibrator, make_estimator, plain, stage_dir)
 from torchrl_cpf.data.dsrl_hdf5 import read_dsrl_hdf5
 from torchrl_cpf.evaluation.plots import plot_reward_vs_cost
 
@@ -109,6 +109,8 @@ def checkpoint_records(cfg: DictConfig, seed: int) -> list[dict]:
             "epsilon": epsilon, "w_bar_numerator": numerator, "xi": cell.calibration.xi,
             "episodes": int(f.episodes), "evaluation": evaluation_spec(cell),
             "filter": plain(cell.filter)}
+    if (min_bias := calibration_min_bias(cell)) is not None:
+        spec["min_bias"] = min_bias  # the same ``reject_above`` floor as Table I's rows
     out = stage_dir(cell, "inaccurate_estimator", spec)
     base_loss, _ = load_base(cell)
     buffer = read_dsrl_hdf5(ensure_dataset(cell), task=cell.task)
@@ -121,7 +123,7 @@ def checkpoint_records(cfg: DictConfig, seed: int) -> list[dict]:
         record = torch.load(path, map_location="cpu", weights_only=False)
         estimator = make_estimator(cell)
         estimator.load_state_dict(record["state"]["estimator"])
-        cert = make_calibrator(cell, estimator, buffer).calibrate(float(f.delta))
+        cert = calibrate_with_floor(make_calibrator(cell, estimator, buffer), cell, float(f.delta))
         return {**evaluate(estimator, cert.bias, EARLY, record["step"]), "bound": cert.bound}
 
     files = evenly_spaced(files, f.get("max_points"))

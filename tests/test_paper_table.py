@@ -465,10 +465,13 @@ def test_figure_recipes_on_a_tiny_pipeline(tmp_path, monkeypatch):
     monkeypatch.setenv("TQDM_DISABLE", "1")
     fig2 = tiny(tmp_path, "inaccurate_estimator", [
         "fig2.steps=6", "fig2.checkpoint_every=2", "fig2.episodes=1",
+        "calibration.reject_above=1.9",  # floor 0.9 - 1.9 = -1: binds (unfloored biases ~ -1.18)
         f"fig2.csv={tmp_path / 'f2.csv'}", f"fig2.png={tmp_path / 'f2.png'}"])
     png = inaccurate_estimator.inaccurate_estimator(fig2)
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     points = read_points_csv(tmp_path / "f2.csv")
+    # every point, early or selected, is calibrated under Table I's reject_above floor
+    assert all(-1.0 <= float(p["bias_mean"]) < math.inf for p in points), points
     assert [(p["label"], p["step"]) for p in points] == [
         ("early checkpoints", "2"), ("early checkpoints", "4"), ("early checkpoints", "6"),
         ("selected estimator", points[-1]["step"])]
