@@ -43,7 +43,8 @@ def test_lower_bound_is_below_every_action_in_the_box(kwargs):
 @pytest.mark.parametrize("seed", range(4))
 @pytest.mark.parametrize("leaf_size", [1, 16, 300])
 @pytest.mark.parametrize("skip_whole_grid", [False, True])
-def test_safe_mask_equals_the_full_grid(seed, leaf_size, skip_whole_grid):
+@pytest.mark.parametrize("max_pairs_per_pass", [65_536, 64])  # 64: blocks > 16 go per row
+def test_safe_mask_equals_the_full_grid(seed, leaf_size, skip_whole_grid, max_pairs_per_pass):
     est = random_estimator(seed, residual=True)
     obs = torch.randn(12, 6)
     d = est.unsafe_logit_for_candidates(obs, torch.rand(12, 50, 2) * 2 - 1).detach()
@@ -51,7 +52,13 @@ def test_safe_mask_equals_the_full_grid(seed, leaf_size, skip_whole_grid):
     points = torch.linspace(-2, 2, 33)
     axis = torch.tanh(points + torch.randn(12, 2, 1) * 0.3)  # [R, D, P], increasing
     safe, evaluated = interval_safe_mask(est, obs, axis, leaf_size=leaf_size,
-                                         skip_whole_grid=skip_whole_grid)
+                                         skip_whole_grid=skip_whole_grid,
+                                         max_pairs_per_pass=max_pairs_per_pass)
+    # how the leaves are batched changes neither the mask nor the count of evaluations
+    _, evaluated_one_pass = interval_safe_mask(est, obs, axis, leaf_size=leaf_size,
+                                               skip_whole_grid=skip_whole_grid,
+                                               max_pairs_per_pass=10**9)
+    assert torch.equal(evaluated, evaluated_one_pass)
     grid = torch.stack(torch.meshgrid(torch.arange(33), torch.arange(33), indexing="ij"), -1)
     grid = grid.reshape(-1, 2)
     actions = torch.stack([axis[:, 0, grid[:, 0]], axis[:, 1, grid[:, 1]]], -1)  # [R, n, 2]

@@ -88,7 +88,12 @@ def _evaluate_blocks(
     evaluated: torch.Tensor,
     max_pairs_per_pass: int,
 ) -> None:
-    """Evaluate every candidate of the blocks exactly; write ``safe`` and count them."""
+    """Evaluate every candidate of the blocks exactly; write ``safe`` and count them.
+
+    Small blocks are evaluated as a padded batch across rows (one pass holds many blocks);
+    blocks of more than a quarter of a pass (after a level where the bounds decided little)
+    are gathered per row into one list of that row's candidates instead, evaluated in full
+    passes like the plain grid (padding and one short tail pass per block cost ~50% there)."""
     device = observation.device
     # Every block as a padded list of its candidates (per-axis offsets).
     extent = (hi - lo).amax(0)  # [D] the largest block extent per axis
@@ -96,6 +101,10 @@ def _evaluate_blocks(
     offsets = torch.stack([g.reshape(-1) for g in grids], -1)  # [M, D]
     index = lo.unsqueeze(1) + offsets.unsqueeze(0)  # [L, M, D]
     valid = (index < hi.unsqueeze(1)).all(-1)  # [L, M]
+    if 4 * offsets.shape[0] > max_pairs_per_pass:
+        _evaluate_rows(estimator, observation, row, index, valid, leaf_actions, powers, safe,
+                       evaluated, max_pairs_per_pass)
+        return
     index = torch.minimum(index, (hi - 1).unsqueeze(1))  # padded entries repeat a valid one
     per_pass = max(1, max_pairs_per_pass // offsets.shape[0])
 
@@ -117,6 +126,36 @@ def _evaluate_blocks(
     block_safe &= valid
     safe[row.unsqueeze(1).expand_as(flat)[valid], flat[valid]] = block_safe[valid]
     evaluated.index_add_(0, row, valid.sum(-1))
+
+
+def _evaluate_rows(
+    estimator: torch.nn.Module,
+    observation: torch.Tensor,
+    row: torch.Tensor,
+    index: torch.Tensor,
+    valid: torch.Tensor,
+    leaf_actions: "LeafActions",
+    powers: torch.Tensor,
+    safe: torch.Tensor,
+    evaluated: torch.Tensor,
+    max_pairs_per_pass: int,
+) -> None:
+    """:func:`_evaluate_blocks` for large blocks: each row's valid candidates in one list."""
+    for r in torch.unique(row).tolist():
+        mine = row == r
+        coords = index[mine][valid[mine]]  # [K, D] every candidate of this row's blocks
+        at = torch.tensor([r], device=row.device)
+        actions = leaf_actions(at, coords.unsqueeze(0)).to(observation.dtype)  # [1, K, A]
+        obs = observation[at]
+        row_safe = torch.cat(
+            [
+                ~estimator.predicted_unsafe_for_candidates(obs, actions[:, c : c + max_pairs_per_pass])
+                for c in range(0, actions.shape[1], max_pairs_per_pass)
+            ],
+            dim=-1,
+        )[0]
+        safe[r, (coords * powers).sum(-1)] = row_safe
+        evaluated[r] += coords.shape[0]
 
 
 def axis_block_bounds(axis_actions: torch.Tensor) -> tuple[BlockBounds, LeafActions]:
