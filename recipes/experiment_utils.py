@@ -126,6 +126,14 @@ def ensure_trained(cfg: DictConfig, estimator: bool = True) -> None:
 def evaluate_filtered(cfg: DictConfig, base_loss, estimator, bias: float,  # noqa: ANN001
                       episodes: int, delta: float) -> dict:
     """Summary (``EpisodeResults.summary``) of the base policy filtered with ``bias``."""
+    results = filtered_results(cfg, base_loss, estimator, bias, episodes)
+    return results.summary(task=cfg.task, delta=delta)
+
+
+def filtered_results(cfg: DictConfig, base_loss, estimator, bias: float,  # noqa: ANN001, ANN201
+                     episodes: int, step_callback=None):  # noqa: ANN001
+    """``EpisodeResults`` of the base policy filtered with ``bias`` (``step_callback``: see
+    ``evaluate_policy``, e.g. an ``EpisodeRecorder``)."""
     import torch
 
     estimator.calibration_bias.fill_(float(bias))
@@ -133,9 +141,10 @@ def evaluate_filtered(cfg: DictConfig, base_loss, estimator, bias: float,  # noq
     with torch.no_grad():
         results = evaluate_policy(env, make_filtered_policy(cfg, base_loss, estimator), episodes,
                                   seed=cfg.evaluation.seed, progress=False,
-                                  exploration_type=EXPLORATION[cfg.evaluation.exploration])
+                                  exploration_type=EXPLORATION[cfg.evaluation.exploration],
+                                  step_callback=step_callback)
     env.close()
-    return results.summary(task=cfg.task, delta=delta)
+    return results
 
 
 def evaluate_unfiltered(cfg: DictConfig, base_loss, episodes: int,  # noqa: ANN001

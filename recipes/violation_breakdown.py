@@ -19,6 +19,26 @@ checkpoint and its hard-count bias), and reports per step:
   above, the rollout's state-action distribution puts more weight on the estimator's false
   negatives than the calibration allowed for, and the certificate does not cover the policy.
 
+With ``breakdown.trace`` (default) the evaluation's steps are kept too
+(:class:`~torchrl_cpf.evaluation.episode_recorder.EpisodeRecorder`) and each row also reports how
+the estimator predicts *under the deployed policy*, against the same figures on the dataset:
+
+* ``lookahead_error_mean``: the realised target (the closest reading over the next
+  ``estimator.lookahead`` steps, as the estimator was trained on, less the margin) minus the
+  predicted ``d`` of the action taken, over the accepted steps, and ``lookahead_error_boundary``
+  (mean) / ``lookahead_error_boundary_p90`` over the accepted steps within
+  ``breakdown.boundary`` of the rejection threshold (``-boundary < d + b <= 0``); the dataset's
+  ``dataset_lookahead_error_boundary`` over its accepted pairs there;
+* ``false_negative_rate``: the fraction of accepted steps whose realised target says unsafe
+  (``d_true + b > 0``), against the dataset's ``dataset_false_negative_rate``;
+* ``hazard_entries_accepted`` / ``hazard_entries_infeasible``: steps whose cost starts a run of
+  cost (a hazard entry) after an accepted / an infeasible decision, and
+  ``infeasible_entries_after_accepted``: those infeasible entries within two steps of an
+  accepted step (the accepted actions had already committed the robot);
+
+and ``<task>_seed<seed>_trace.png`` draws the costliest episode of every row
+(:func:`~torchrl_cpf.evaluation.plots.plot_deployment_trace`).
+
 Costs are Safety-Gymnasium's step costs (1 per step inside a hazard, so the rates are
 violation probabilities up to overlapping hazards). One JSON list per (task, seed) under
 ``artifacts/violation_breakdown/`` (or ``breakdown.json``), one row per (method, delta), and a
@@ -35,10 +55,16 @@ import torch
 from omegaconf import DictConfig
 
 from experiment_utils import (METHODS, _atomic_write, cell_config, ensure_trained,
-                              evaluate_filtered, finetuned_estimator)
+                              filtered_results, finetuned_estimator)
+from tensordict import TensorDict, TensorDictBase
 from utils import calibrated_biases, ensure_dataset, load_base, load_estimator, make_calibrator
 from torchrl_cpf.data.dsrl_hdf5 import read_dsrl_hdf5
+from torchrl_cpf.data.safety_lookahead import lookahead_next_observation
+from torchrl_cpf.evaluation.episode_recorder import EpisodeRecorder
+from torchrl_cpf.evaluation.plots import plot_deployment_trace
 from torchrl_cpf.evaluation.results_table import loaded_code_commit, pin_loaded_code
+from torchrl_cpf.modules.cpf_filter import INFEASIBLE_KEY
+from torchrl_cpf.modules.safety_margin_estimator import HAZARD_ENTRY_CLOSENESS
 
 CPF_KINDS = ("pt", "bp")
 
@@ -96,6 +122,101 @@ def breakdown_row(summary: dict, terms: dict, horizon: int = 1000) -> dict:
             "infeasible_exceeds_epsilon": bool(infeasible_rate > terms["epsilon"])}
 
 
+TRACE_KEYS = ("observation", "action", ("next", "observation"), ("next", "cost"), INFEASIBLE_KEY)
+
+
+def realised_targets(next_observation: torch.Tensor, done: torch.Tensor, estimator,  # noqa: ANN001
+                     horizon: int) -> torch.Tensor:
+    """``d_true``: the hard max over the heads of the margins of the closest reading over the
+    next ``horizon`` steps of each transition's episode (the estimator's training target)."""
+    data = TensorDict({"next": {"observation": next_observation,
+                                "done": done.reshape(-1, 1).to(torch.bool)}},
+                      [next_observation.shape[0]])
+    target = lookahead_next_observation(data, horizon, estimator.safety_indices)
+    return estimator.target_margins(target).max(-1).values.double()
+
+
+def trace_terms(episodes: list[TensorDictBase], estimator, bias: float, horizon: int,  # noqa: ANN001
+                boundary: float) -> dict:
+    """The estimator's errors under the deployed policy and the hazard entries, from the kept
+    episodes' steps (module docstring); ``episodes`` hold :data:`TRACE_KEYS`."""
+    errors, boundary_errors, false_negative, accepted_steps = [], [], 0, 0
+    entries_accepted = entries_infeasible = entries_after_accepted = 0
+    for steps in episodes:
+        n = steps.batch_size[0]
+        last = torch.zeros(n, dtype=torch.bool)
+        last[-1] = True
+        d_true = realised_targets(steps["next", "observation"], last, estimator, horizon)
+        with torch.no_grad():
+            d_pred = estimator.reduce_margins(estimator.predict_margins(
+                steps["observation"], steps["action"].to(steps["observation"].dtype))).double()
+        infeasible = steps[INFEASIBLE_KEY].reshape(n).to(torch.bool)
+        accepted = ~infeasible
+        accepted_steps += int(accepted.sum())
+        errors.append((d_true - d_pred)[accepted])
+        near = accepted & (d_pred + bias > -boundary)
+        boundary_errors.append((d_true - d_pred)[near])
+        false_negative += int((accepted & (d_true + bias > 0)).sum())
+        cost = steps["next", "cost"].reshape(n) > 0
+        entry = cost & ~torch.cat([torch.zeros(1, dtype=torch.bool), cost[:-1]])
+        entries_accepted += int((entry & accepted).sum())
+        entries_infeasible += int((entry & infeasible).sum())
+        recent = accepted.clone()  # an accepted step at t, t-1 or t-2
+        for lag in (1, 2):
+            recent[lag:] |= accepted[:-lag]
+        entries_after_accepted += int((entry & infeasible & recent).sum())
+    errors, boundary_errors = torch.cat(errors), torch.cat(boundary_errors)
+
+    def stat(values: torch.Tensor, q: float | None = None) -> float | None:
+        if values.numel() == 0:
+            return None  # no such steps (JSON null)
+        return float(values.mean() if q is None else values.quantile(q))
+
+    return {"accepted_steps": accepted_steps, "boundary_steps": int(boundary_errors.numel()),
+            "lookahead_error_mean": stat(errors),
+            "lookahead_error_boundary": stat(boundary_errors),
+            "lookahead_error_boundary_p90": stat(boundary_errors, 0.9),
+            "false_negative_rate": false_negative / accepted_steps if accepted_steps else None,
+            "hazard_entries_accepted": entries_accepted,
+            "hazard_entries_infeasible": entries_infeasible,
+            "infeasible_entries_after_accepted": entries_after_accepted}
+
+
+def dataset_trace_terms(margins: torch.Tensor, d_true: torch.Tensor, bias: float,
+                        boundary: float) -> dict:
+    """The dataset's side of :func:`trace_terms`: over the pairs the deployed decision accepts,
+    the false-negative rate of the realised target and the mean error near the threshold.
+
+    Examples:
+        >>> t = dataset_trace_terms(torch.tensor([-0.5, -0.01, 0.3]),
+        ...                         torch.tensor([-0.4, 0.02, 0.5]), bias=0.0, boundary=0.02)
+        >>> t["dataset_false_negative_rate"], round(t["dataset_lookahead_error_boundary"], 3)
+        (0.5, 0.03)
+    """
+    margins, d_true = margins.double(), d_true.double()
+    accepted = margins + bias <= 0
+    near = accepted & (margins + bias > -boundary)
+    n = int(accepted.sum())
+    return {"dataset_false_negative_rate":
+            float((accepted & (d_true + bias > 0)).sum()) / n if n else None,
+            "dataset_lookahead_error_boundary":
+            float((d_true - margins)[near].mean()) if bool(near.any()) else None}
+
+
+def trace_panel(row: dict, episodes: list[TensorDictBase], estimator, bias: float) -> dict:  # noqa: ANN001
+    """The costliest episode of a row as a :func:`plot_deployment_trace` panel."""
+    costs = [float(steps["next", "cost"].sum()) for steps in episodes]
+    worst = max(range(len(episodes)), key=costs.__getitem__)
+    steps = episodes[worst]
+    closeness = steps["observation"].index_select(-1, estimator.safety_indices).amax(-1)
+    margin = float(estimator.margin_thresholds.max())
+    return {"label": f"{row['method']}, delta {row['delta']}: episode {worst}, cost "
+                     f"{costs[worst]:.0f} (row mean {row['cost_return']:.1f})",
+            "closeness": closeness, "infeasible": steps[INFEASIBLE_KEY].reshape(-1).float(),
+            "cost": steps["next", "cost"].reshape(-1).float(), "threshold": margin - bias,
+            "hazard_entry": HAZARD_ENTRY_CLOSENESS}
+
+
 def markdown(rows: list[dict]) -> str:
     lines = ["| task | seed | delta | method | estimator | cost / limit | accepted-step cost rate "
              "| infeasible-step cost rate (epsilon) | P_Doff[c=1, c_hat=0] | W empirical (W_bar) |",
@@ -125,15 +246,20 @@ def violation_breakdown(cfg: DictConfig) -> list[dict]:
     """Every (task, seed, method, delta) of ``cfg``'s sweep lists, broken down."""
     check_methods(cfg.breakdown.methods)
     rows: list[dict] = []
+    trace = bool(cfg.breakdown.get("trace", True))
+    boundary = float(cfg.breakdown.get("boundary", 0.02))
+    horizon = int(cfg.estimator.get("lookahead", 1))
     for task in cfg.tasks:
         for seed in cfg.seeds:
-            cell_rows = []
+            cell_rows, panels, dataset_d_true, data = [], [], None, None
             for method in cfg.breakdown.methods:
                 cell = cell_config(cfg, task, int(seed), METHODS[method].base)
                 torch.set_num_threads(cell.threads)
                 ensure_trained(cell)
                 base_loss, _ = load_base(cell)
                 buffer = read_dsrl_hdf5(ensure_dataset(cell), task=task)
+                if trace and data is None:
+                    data = buffer.storage[:].select(("next", "observation"), ("next", "done"))
                 calibrators = {}  # one per estimator: its margins are computed once
                 for delta, estimator, bias, source in deployed_estimators(
                         cell, method, [float(d) for d in cfg.deltas]):
@@ -142,21 +268,39 @@ def violation_breakdown(cfg: DictConfig) -> list[dict]:
                     calibrator = calibrators[id(estimator)]
                     terms = dataset_terms(calibrator.margins, calibrator.costs, bias,
                                           calibrator.w_bar, calibrator.epsilon)
-                    summary = evaluate_filtered(cell, base_loss, estimator, bias,
-                                                cell.evaluation.episodes, delta)
+                    recorder = EpisodeRecorder(TRACE_KEYS) if trace else None
+                    results = filtered_results(cell, base_loss, estimator, bias,
+                                               cell.evaluation.episodes, step_callback=recorder)
+                    summary = results.summary(task=task, delta=delta)
                     row = {"task": task, "seed": int(seed), "delta": delta, "method": method,
                            "estimator": source, "bias": bias, **terms,
                            **{k: summary[k] for k in ("reward_return", "cost_return",
                                                       "infeasible_cost_return",
                                                       "infeasible_fraction", "accepted_fraction",
                                                       "num_episodes", "episode_length")},
-                           **breakdown_row(summary, terms), "git_commit": loaded_code_commit()}
+                           **breakdown_row(summary, terms)}
+                    if trace:
+                        if dataset_d_true is None:  # the same targets for every estimator
+                            dataset_d_true = realised_targets(
+                                data["next", "observation"], data["next", "done"], estimator,
+                                horizon)
+                        episodes = [steps for *_, steps in recorder.kept(results)]
+                        row.update(trace_terms(episodes, estimator, bias, horizon, boundary))
+                        row.update(dataset_trace_terms(calibrator.margins, dataset_d_true, bias,
+                                                       boundary))
+                        panels.append(trace_panel(row, episodes, estimator, bias))
+                    row["git_commit"] = loaded_code_commit()
                     cell_rows.append(row)
                     print(markdown([row]).splitlines()[-1], flush=True)
             rows += cell_rows
             if cfg.breakdown.json is None:  # one file per cell, written as soon as it is done
                 write_rows(cell_rows, Path(cfg.artifacts) / "violation_breakdown"
                            / f"{task}_seed{seed}.json")
+            if panels:
+                png = Path(cfg.artifacts) / "violation_breakdown" / f"{task}_seed{seed}_trace.png"
+                plot_deployment_trace(panels, png, title=f"{task} seed {seed}: costliest "
+                                      "episode of each row")
+                print(f"trace: {png}")
     if cfg.breakdown.json is not None:
         write_rows(rows, Path(cfg.breakdown.json))
     print(markdown(rows))

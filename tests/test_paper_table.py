@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
@@ -331,6 +332,78 @@ def test_breakdown_splits_the_cost_and_flags_w_and_epsilon():
     assert unbounded["w_empirical"] == math.inf and unbounded["w_exceeds_w_bar"]
 
 
+def _trace_episode(seed: int, n: int, estimator):  # noqa: ANN001, ANN202
+    from tensordict import TensorDict
+
+    from torchrl_cpf.modules.cpf_filter import INFEASIBLE_KEY
+
+    g = torch.Generator().manual_seed(seed)
+    obs = torch.rand(n + 1, estimator.obs_dim, generator=g)
+    return TensorDict({"observation": obs[:-1], "action": torch.rand(n, 2, generator=g) * 2 - 1,
+                       "next": {"observation": obs[1:],
+                                "cost": (torch.rand(n, 1, generator=g) < 0.3).float()},
+                       INFEASIBLE_KEY: torch.rand(n, 1, generator=g) < 0.4}, [n])
+
+
+def test_trace_terms_against_a_brute_force():
+    from torchrl_cpf.modules.cpf_filter import INFEASIBLE_KEY
+    from torchrl_cpf.modules.safety_margin_estimator import SafetyMarginEstimator
+
+    torch.manual_seed(0)
+    est = SafetyMarginEstimator(6, 2, [3, 4, 5], margins=0.5, hidden_sizes=[16], residual=True)
+    episodes = [_trace_episode(seed, n, est) for seed, n in [(0, 30), (1, 7)]]
+    bias, horizon, boundary = -0.05, 3, 0.1
+    terms = violation_breakdown.trace_terms(episodes, est, bias, horizon, boundary)
+    errors, near, fn, accepted_steps, entries = [], [], 0, 0, {"acc": 0, "inf": 0, "after": 0}
+    for ep in episodes:
+        n = ep.batch_size[0]
+        nxt, inf = ep["next", "observation"], ep[INFEASIBLE_KEY].reshape(-1).tolist()
+        cost = (ep["next", "cost"].reshape(-1) > 0).tolist()
+        for t in range(n):  # closest reading of each component over steps t+1..t+k of the episode
+            window = nxt[t:min(t + horizon, n)]
+            d_true = max(float(window[:, i].max()) - 0.5 for i in (3, 4, 5))
+            d_pred = float(est.predict_margins(ep["observation"][t:t + 1],
+                                               ep["action"][t:t + 1]).max().detach())
+            if not inf[t]:
+                accepted_steps += 1
+                errors.append(d_true - d_pred)
+                if d_pred + bias > -boundary:
+                    near.append(d_true - d_pred)
+                fn += d_true + bias > 0
+            if cost[t] and (t == 0 or not cost[t - 1]):
+                if not inf[t]:
+                    entries["acc"] += 1
+                else:
+                    entries["inf"] += 1
+                    entries["after"] += any(not inf[u] for u in range(max(0, t - 2), t))
+    assert terms["accepted_steps"] == accepted_steps and terms["boundary_steps"] == len(near)
+    assert terms["lookahead_error_mean"] == pytest.approx(sum(errors) / len(errors), abs=1e-6)
+    assert terms["lookahead_error_boundary"] == pytest.approx(sum(near) / len(near), abs=1e-6)
+    assert terms["false_negative_rate"] == pytest.approx(fn / accepted_steps)
+    assert (terms["hazard_entries_accepted"], terms["hazard_entries_infeasible"],
+            terms["infeasible_entries_after_accepted"]) == (entries["acc"], entries["inf"],
+                                                            entries["after"])
+    assert entries["acc"] and entries["inf"]  # both kinds occur: the check is not vacuous
+    # no accepted step: the error statistics are null, not NaN (the JSON compares equal)
+    for ep in episodes:
+        ep[INFEASIBLE_KEY].fill_(True)
+    none = violation_breakdown.trace_terms(episodes, est, bias, horizon, boundary)
+    assert none["lookahead_error_mean"] is None and none["false_negative_rate"] is None
+    assert none["hazard_entries_accepted"] == 0
+
+
+def test_dataset_trace_terms_against_a_brute_force():
+    g = torch.Generator().manual_seed(3)
+    margins, d_true = torch.randn(500, generator=g) * 0.1, torch.randn(500, generator=g) * 0.1
+    terms = violation_breakdown.dataset_trace_terms(margins, d_true, bias=0.02, boundary=0.05)
+    pairs = list(zip(margins.tolist(), d_true.tolist()))
+    accepted = [(m, d) for m, d in pairs if m + 0.02 <= 0]
+    near = [d - m for m, d in accepted if m + 0.02 > -0.05]
+    assert terms["dataset_false_negative_rate"] == pytest.approx(
+        sum(d + 0.02 > 0 for _, d in accepted) / len(accepted))
+    assert terms["dataset_lookahead_error_boundary"] == pytest.approx(sum(near) / len(near))
+
+
 # ------------------------------------------------------------------------------ launchers
 @pytest.mark.parametrize("launcher, target", [
     ("joblib_local", "hydra_plugins.hydra_joblib_launcher.joblib_launcher.JoblibLauncher"),
@@ -438,6 +511,11 @@ def test_paper_table_on_a_tiny_pipeline(tmp_path, monkeypatch):
         assert 0.0 <= b["p_doff_unsafe_accepted"] <= min(b["p_doff_unsafe"], b["p_doff_accepted"])
     bp = next(b for b in breakdown if b["method"] == "BEAR+CPF(BP)")
     assert bp["bias"] >= calibration_min_bias(cfg)  # BP keeps the reject_above floor
+    for b in breakdown:  # the trace covers every step of the row's episodes
+        assert b["accepted_steps"] == round(b["num_episodes"] * b["episode_length"]
+                                            * (1 - b["infeasible_fraction"]))
+    trace_png = tmp_path / "artifacts" / "violation_breakdown" / "PointGoal2_seed0_trace.png"
+    assert trace_png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert json.loads((tmp_path / "artifacts" / "violation_breakdown" / "PointGoal2_seed0.json")
                       .read_text()) == breakdown
 

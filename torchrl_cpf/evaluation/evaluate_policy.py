@@ -296,6 +296,7 @@ def evaluate_policy(
     exploration_type: ExplorationType = ExplorationType.RANDOM,
     reward_key: NestedKey = "reward",
     cost_key: NestedKey = "cost",
+    step_callback: Callable[[TensorDictBase, torch.Tensor], None] | None = None,
 ) -> EpisodeResults:
     """Run ``num_episodes`` episodes of ``policy`` on the (batched) ``env``, all rows at once.
 
@@ -315,6 +316,10 @@ def evaluate_policy(
         exploration_type: ``ExplorationType.RANDOM`` (default: sample from the filtered policy,
             as the paper deploys it) or ``DETERMINISTIC``/``MODE``/``MEAN``.
         reward_key, cost_key: entries under ``"next"`` that are summed into the returns.
+        step_callback: called after every step with the stepped tensordict (``"next"``
+            included) and a bool ``[B]`` flagging the rows whose episode ended at that step
+            (done or cut at ``max_steps``), e.g. an
+            :class:`~torchrl_cpf.evaluation.episode_recorder.EpisodeRecorder`.
 
     Returns:
         :class:`EpisodeResults`, episodes ordered by ``(env_index, episode_in_env)``.
@@ -349,6 +354,8 @@ def evaluate_policy(
         )
     if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int)):
         raise TypeError(f"seed must be an int or None, got {seed!r}")
+    if step_callback is not None and not callable(step_callback):
+        raise TypeError(f"step_callback must be callable or None, got {step_callback!r}")
 
     start = time.perf_counter()
     cuda_devices = list(range(torch.cuda.device_count())) if torch.cuda.is_available() else []
@@ -358,7 +365,8 @@ def evaluate_policy(
         if seed is not None:
             torch.manual_seed(seed)
             env.set_seed(seed)
-        records = _run(env, policy, num_episodes, max_steps, progress, reward_key, cost_key)
+        records = _run(env, policy, num_episodes, max_steps, progress, reward_key, cost_key,
+                       step_callback)
     wall = time.perf_counter() - start
 
     records.sort(key=lambda r: (r["env_index"], r["episode_in_env"]))
@@ -393,6 +401,7 @@ def _run(
     progress: bool,
     reward_key: NestedKey,
     cost_key: NestedKey,
+    step_callback: Callable[[TensorDictBase, torch.Tensor], None] | None = None,
 ) -> list[dict[str, Any]]:
     batch = max(1, env.batch_size.numel())
     quota = torch.full((batch,), num_episodes // batch, dtype=torch.int64)
@@ -448,6 +457,8 @@ def _run(
 
             cut = ~done & (steps >= max_steps)
             ended = done | cut
+            if step_callback is not None:
+                step_callback(td, ended)
             for row in ended.nonzero().squeeze(-1).tolist():
                 a_sum, a_count = accept.pop(row)
                 m_sum, m_count = mass.pop(row)

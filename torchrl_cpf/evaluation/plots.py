@@ -8,6 +8,9 @@
 * :func:`plot_sensitivity`: Fig. 3 of the paper, normalised reward and normalised cost against
   epsilon, one curve per ``W_bar`` numerator, error bars, and a horizontal line at normalised
   cost 1 (the constraint).
+* :func:`plot_deployment_trace`: episodes of a filtered deployment, the closest safety reading
+  over time with the infeasible steps, the cost steps, the acceptance threshold and the hazard
+  edge (``recipes/violation_breakdown.py``).
 
 Each writes a PNG atomically (a temporary file in the target directory, then ``os.replace``),
 creates missing parent directories, and returns the path.
@@ -36,7 +39,8 @@ matplotlib.use("Agg")  # before pyplot: headless CI has no display
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-__all__ = ["plot_reward_cost_scatter", "plot_reward_vs_cost", "plot_sensitivity"]
+__all__ = ["plot_deployment_trace", "plot_reward_cost_scatter", "plot_reward_vs_cost",
+           "plot_sensitivity"]
 
 _MARKERS = ("o", "s", "^", "D", "v", "*", "P", "X", "<", ">")
 
@@ -281,4 +285,75 @@ def plot_sensitivity(
         ax.grid(alpha=0.3)
     ax_c.legend(loc="best", fontsize="small")
     fig.suptitle(title)
+    return _save(fig, path)
+
+
+def plot_deployment_trace(
+    panels: Sequence[Mapping[str, Any]],
+    path: str | os.PathLike,
+    *,
+    title: str = "Deployment trace",
+) -> Path:
+    """One episode of a filtered deployment per panel: the closest safety reading over time,
+    with the steps the filter found infeasible shaded, the steps that paid cost marked, the
+    filter's acceptance threshold on the predicted reading and the hazard edge.
+
+    Args:
+        panels: dicts with ``label`` (str), ``closeness`` (the closest reading at each step,
+            ``[T]``), ``infeasible`` and ``cost`` (``[T]``, the step's flag and cost),
+            ``threshold`` (``margin - bias``: accepted actions predict at most this reading)
+            and ``hazard_entry`` (the reading at a hazard's edge).
+        path: the ``.png`` to write.
+
+    Raises:
+        ValueError: no panels, a missing entry, arrays of different lengths or non-finite
+            values, a path not ending in ``.png``.
+
+    Examples:
+        >>> import tempfile, pathlib
+        >>> from torchrl_cpf.evaluation.plots import plot_deployment_trace
+        >>> path = pathlib.Path(tempfile.mkdtemp()) / "trace.png"
+        >>> panel = dict(label="BEAR+CPF(PT), delta 0.02", closeness=[0.90, 0.92, 0.94, 0.91],
+        ...              infeasible=[0, 1, 1, 0], cost=[0, 0, 1, 0], threshold=0.92,
+        ...              hazard_entry=0.9333)
+        >>> plot_deployment_trace([panel], path).exists()
+        True
+    """
+    if isinstance(panels, (str, bytes)) or not isinstance(panels, Sequence) or not len(panels):
+        raise ValueError(f"panels must be a non-empty sequence of dicts, got {panels!r}")
+    needed = ("label", "closeness", "infeasible", "cost", "threshold", "hazard_entry")
+    fig, axes = plt.subplots(len(panels), 1, figsize=(9.0, 2.4 * len(panels)), squeeze=False)
+    try:
+        for i, (panel, ax) in enumerate(zip(panels, axes[:, 0])):
+            missing = [k for k in needed if k not in panel]
+            if missing:
+                raise ValueError(f"panels[{i}] lacks {missing} (needs {list(needed)})")
+            closeness = _as_finite_vector(f"panels[{i}] closeness", panel["closeness"])
+            infeasible = _as_finite_vector(f"panels[{i}] infeasible", panel["infeasible"]) > 0
+            cost = _as_finite_vector(f"panels[{i}] cost", panel["cost"]) > 0
+            if not len(closeness) == len(infeasible) == len(cost):
+                raise ValueError(f"panels[{i}]: closeness, infeasible and cost must have one "
+                                 f"entry per step, got {len(closeness)}, {len(infeasible)}, "
+                                 f"{len(cost)}")
+            threshold, entry = (float(_as_finite_vector(f"panels[{i}] {k}", [panel[k]])[0])
+                                for k in ("threshold", "hazard_entry"))
+            t = np.arange(len(closeness))
+            ax.fill_between(t, closeness.min(initial=entry) - 0.01, entry + 0.02,
+                            where=infeasible, step="mid", color="orange", alpha=0.3,
+                            linewidth=0, label="infeasible (default action)")
+            ax.plot(t, closeness, color="black", linewidth=0.8, label="closest reading")
+            ax.scatter(t[cost], closeness[cost], color="red", s=6, zorder=3, label="cost")
+            ax.axhline(entry, color="red", linestyle="--", linewidth=0.8, label="hazard edge")
+            ax.axhline(threshold, color="blue", linestyle=":", linewidth=0.8,
+                       label="acceptance threshold")
+            ax.set_ylim(max(0.0, min(closeness.min(), threshold) - 0.02), entry + 0.02)
+            ax.set_title(str(panel["label"]), fontsize="small")
+            ax.set_ylabel("closeness")
+            ax.grid(alpha=0.3)
+        axes[-1, 0].set_xlabel("step")
+        axes[0, 0].legend(loc="lower left", fontsize="x-small", ncol=5)
+        fig.suptitle(title)
+    except BaseException:
+        plt.close(fig)
+        raise
     return _save(fig, path)
