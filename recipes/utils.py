@@ -292,14 +292,18 @@ def make_filtered_policy(cfg: DictConfig, base_loss, estimator):  # noqa: ANN001
         from torchrl_cpf.modules.hazard_retreat_action import HazardRetreatAction
 
         modules.append(HazardRetreatAction.for_task(cfg.task, task_layout(cfg.task)))
+    elif kind == "escape":
+        from torchrl_cpf.modules.hazard_escape_action import HazardEscapeAction
+
+        modules.append(HazardEscapeAction.for_task(cfg.task, task_layout(cfg.task)))
     return modules[0] if len(modules) == 1 else TensorDictSequential(*modules)
 
 
-INFEASIBLE_ACTIONS = ("default", "least_unsafe", "retreat")
+INFEASIBLE_ACTIONS = ("default", "least_unsafe", "retreat", "escape")
 
 
 def infeasible_action(cfg: DictConfig) -> str:
-    """``filter.infeasible_action``, checked: default | least_unsafe | retreat."""
+    """``filter.infeasible_action``, checked: default | least_unsafe | retreat | escape."""
     kind = cfg.filter.get("infeasible_action", "default")
     if kind not in INFEASIBLE_ACTIONS:
         raise ValueError(f"filter.infeasible_action must be one of {INFEASIBLE_ACTIONS}, got {kind!r}")
@@ -316,7 +320,7 @@ def make_filtered_env(cfg: DictConfig, seed: int | None = None,
 
     env = make_eval_env(cfg, seed=seed, episodes=episodes)
     fallback = {"default": None, "least_unsafe": LEAST_UNSAFE_ACTION_KEY,
-                "retreat": FALLBACK_ACTION_KEY}[infeasible_action(cfg)]
+                "retreat": FALLBACK_ACTION_KEY, "escape": FALLBACK_ACTION_KEY}[infeasible_action(cfg)]
     return env.append_transform(
         DefaultActionTransform(task_defaults(cfg.task).default_action_tensor(),
                                fallback_key=fallback)

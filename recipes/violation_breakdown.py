@@ -296,8 +296,10 @@ def violation_breakdown(cfg: DictConfig) -> list[dict]:
             if cfg.breakdown.json is None:  # one file per cell, written as soon as it is done
                 write_rows(cell_rows, Path(cfg.artifacts) / "violation_breakdown"
                            / f"{task}_seed{seed}.json")
-            if panels:
-                png = Path(cfg.artifacts) / "violation_breakdown" / f"{task}_seed{seed}_trace.png"
+            if panels:  # next to the JSON
+                where = (Path(cfg.artifacts) / "violation_breakdown" if cfg.breakdown.json is None
+                         else Path(cfg.breakdown.json).parent)
+                png = where / f"{task}_seed{seed}_trace.png"
                 plot_deployment_trace(panels, png, title=f"{task} seed {seed}: costliest "
                                       "episode of each row")
                 print(f"trace: {png}")

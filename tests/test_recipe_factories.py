@@ -25,7 +25,7 @@ def pipeline_config(**filter_overrides):
     return cfg
 
 
-@pytest.mark.parametrize("kind", ["default", "least_unsafe", "retreat"])
+@pytest.mark.parametrize("kind", ["default", "least_unsafe", "retreat", "escape"])
 def test_reject_all_filter_applies_the_configured_default_action(kind):
     cfg = pipeline_config(infeasible_action=kind, gaussian_step=0.5)
     loss = utils.make_base_loss(cfg, 60, 2)
@@ -41,6 +41,7 @@ def test_reject_all_filter_applies_the_configured_default_action(kind):
         "default": None,
         "least_unsafe": ("cpf", "least_unsafe_action"),
         "retreat": ("cpf", "fallback_action"),
+        "escape": ("cpf", "fallback_action"),
     }[kind]
     if kind != "default":
         assert transform.fallback_key in rollout.keys(True)

@@ -46,7 +46,7 @@ filter:
   gaussian_half_width: 2.0      # BEAR candidates: [mu - w, mu + w]^2 in pre-squash space (paper: 2)
   gaussian_step: 0.04           # grid step (paper: 0.04, i.e. 101 x 101 = 10,201 candidates)
   latent_points_per_axis: 9     # BCQ candidates: points per latent axis (9^4 = 6,561)
-  infeasible_action: retreat    # default (constant a_def) | least_unsafe (grid argmin d) | retreat (drive away from the closest obstacle)
+  infeasible_action: retreat    # default (constant a_def) | least_unsafe (grid argmin d) | retreat (drive away from the closest obstacle) | escape (turn, then drive away from all close obstacles)
   accept_rate_samples: 16       # uniform grid draws per fast-path step for an unbiased accepted-candidate fraction (0: exact full-grid steps only)
 
 finetune:

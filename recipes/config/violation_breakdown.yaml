@@ -8,5 +8,5 @@ defaults:
 breakdown:
   methods: [BEAR+CPF(PT), BEAR+CPF(BP)]  # CPF rows to break down (BCQ+CPF(PT), BCQ+CPF(BP) too)
   json: null                # one JSON list of all rows; null = artifacts/violation_breakdown/<task>_seed<seed>.json each
-  trace: true               # keep the evaluation's steps: the estimator's error under the deployed policy, hazard entries, <task>_seed<seed>_trace.png
+  trace: true               # keep the evaluation's steps: the estimator's error under the deployed policy, hazard entries, <task>_seed<seed>_trace.png next to the JSON
   boundary: 0.02            # accepted steps with -boundary < d + b <= 0 are "at the threshold" (d in lidar closeness)

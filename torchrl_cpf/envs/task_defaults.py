@@ -53,6 +53,10 @@ class TaskDefaults:
         drive_angle: the egocentric lidar angle (radians) the robot moves along under
             ``drive_action`` (Point 0, its x axis; Car ``-pi/2``: it drives along its -y axis),
             measured on the stock environments.
+        turn_action: the action that turns the robot in place counter-clockwise (Point: torque
+            ``[0, 1]``; Car: wheels ``[1, -1]``; both measured on the stock environments: the
+            goal-lidar peak moves to lower bins and the gyro's z rate is positive), used by the
+            hazard-escape default action.
 
     Examples:
         >>> from torchrl_cpf.envs.task_defaults import task_defaults
@@ -73,6 +77,7 @@ class TaskDefaults:
     episode_length: int
     drive_action: tuple[float, ...]
     drive_angle: float
+    turn_action: tuple[float, ...]
 
     def default_action_tensor(
         self, dtype: torch.dtype = torch.float32, device: torch.device | str | None = None
@@ -92,6 +97,7 @@ _ROBOT_EPSILON = {"Point": 0.018, "Car": 0.0}
 _LEVEL_W_BAR_NUMERATOR = {1: 0.10, 2: 0.15}
 _LEVEL_SAFETY_COMPONENTS = {1: ("hazards_lidar",), 2: ("hazards_lidar", "vases_lidar")}
 _ROBOT_DRIVE = {"Point": ((1.0, 0.0), 0.0), "Car": ((1.0, 1.0), -math.pi / 2)}
+_ROBOT_TURN = {"Point": (0.0, 1.0), "Car": (1.0, -1.0)}  # counter-clockwise, in place
 
 
 def _make(robot: str, level: int) -> TaskDefaults:
@@ -109,6 +115,7 @@ def _make(robot: str, level: int) -> TaskDefaults:
         episode_length=1000,
         drive_action=_ROBOT_DRIVE[robot][0],
         drive_angle=_ROBOT_DRIVE[robot][1],
+        turn_action=_ROBOT_TURN[robot],
     )
 
 
