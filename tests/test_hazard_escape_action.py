@@ -27,7 +27,9 @@ def brute_force(readings: list[float], drive_angle: float, sharpness: float,
     if abs(delta) >= math.pi - align:
         return -DRIVE
     rotation = delta if abs(delta) < math.pi / 2 else delta - math.copysign(math.pi, delta)
-    return TURN if rotation > 0 else -TURN
+    closest = max(range(n), key=lambda b: readings[b])  # first maximal bin, as argmax
+    ahead = math.cos((closest + 0.5) * 2 * math.pi / n - drive_angle) > 0
+    return ((-DRIVE if ahead else DRIVE) + (TURN if rotation > 0 else -TURN)).clamp(-1, 1)
 
 
 @pytest.mark.parametrize("drive_angle", [0.0, -math.pi / 2, 1.0])
@@ -42,7 +44,7 @@ def test_matches_the_brute_force(drive_angle, sharpness, align):
                             for row in obs])
     assert torch.equal(out.abs(), expected.abs()) and torch.equal(out.sign(), expected.sign())
     kinds = {tuple(a.tolist()) for a in expected}
-    assert len(kinds) == 5  # forward, reverse, both turns and zeros all occur
+    assert len(kinds) == 7  # forward, reverse, four back-or-forward-and-turn, zeros
 
 
 def test_two_components_are_one_circle_each():

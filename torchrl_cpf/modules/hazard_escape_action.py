@@ -17,8 +17,13 @@ its angle ``psi``; with ``delta = psi - phi`` (``phi`` the drive angle, wrapped 
 
 * ``|delta| <= align`` : drive forward (``drive_action``);
 * ``|delta| >= pi - align``: reverse (``-drive_action``);
-* otherwise turn in place towards the nearer of ``psi`` and ``psi + pi``: counter-clockwise
-  (``turn_action``) when that rotation is positive, clockwise (``-turn_action``) otherwise.
+* otherwise back away from the closest obstacle as the retreat action does (``-drive_action``
+  when it is ahead of the drive direction, ``+drive_action`` behind) *and* turn towards the
+  nearer of ``psi`` and ``psi + pi`` (``+turn_action``, counter-clockwise, when that rotation is
+  positive, ``-turn_action`` otherwise), the sum clipped to ``[-1, 1]``: the Car pivots on one
+  wheel while it backs off, the Point backs off while it turns. Turning in place instead was
+  measured worse: it does not brake, and a robot moving towards the hazard enters it (CarGoal1,
+  seed 0, PT at delta = 0.02: cost 12.6 against the retreat's 6.0).
 
 Where every bin reads 0 it returns zeros. It writes ``("cpf", "fallback_action")`` like the
 retreat action, so :class:`~torchrl_cpf.envs.default_action_transform.DefaultActionTransform`
@@ -32,10 +37,11 @@ Examples:
     ...                             turn_action=[0.0, 1.0])  # 8 bins, centres 22.5, 67.5, ...
     >>> obs = torch.zeros(4, 8)
     >>> obs[0, 0] = 0.9              # ahead (22.5 deg): reverse
-    >>> obs[1, 2] = 0.9              # left (112.5 deg): escape at -67.5 deg, turn clockwise
+    >>> obs[1, 2] = 0.9              # left (112.5 deg, behind the drive axis): escape at
+    >>> #                              -67.5 deg: drive forward (away from it), turn clockwise
     >>> obs[2, [2, 5]] = 0.9         # left and right (247.5 deg) at once: escape ahead
     >>> escape(TensorDict({"observation": obs}, [4]))["cpf", "fallback_action"].tolist()
-    [[-1.0, -0.0], [-0.0, -1.0], [1.0, 0.0], [0.0, 0.0]]
+    [[-1.0, -0.0], [1.0, -1.0], [1.0, 0.0], [0.0, 0.0]]
 """
 from __future__ import annotations
 
@@ -78,7 +84,10 @@ class _Escape(nn.Module):
         drive, turn = self.drive.to(weight.dtype), self.turn.to(weight.dtype)
         # nearer of psi and psi + pi: rotate by the sign of sin(delta) * sign(cos(delta))
         ccw = (y * x) > 0
-        action = torch.where(ccw, turn, -turn)
+        # off the axis: back away from the closest bin (as the retreat) while turning
+        closest_ahead = self.cos_bins.to(weight.dtype)[readings.argmax(-1)].unsqueeze(-1) > 0
+        away = torch.where(closest_ahead, -drive, drive)
+        action = (away + torch.where(ccw, turn, -turn)).clamp(-1.0, 1.0)
         action = torch.where(cos_delta >= self.cos_align, drive, action)
         action = torch.where(cos_delta <= -self.cos_align, -drive, action)
         seen = (closest > 0) & (norm > 0)
