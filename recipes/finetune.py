@@ -23,7 +23,7 @@ from torch.utils.tensorboard import SummaryWriter
 from tqdm.auto import trange
 
 from utils import (EXPLORATION, base_spec, calibrate_with_floor, calibration_settings,
-                   ensure_dataset, estimator_spec,
+                   ensure_dataset, estimator_spec, evaluation_spec,
                    finished_run, load_base, load_estimator, load_replay_buffer, log_scalars,
                    make_calibrator, make_filtered_env, make_filtered_policy, plain, stage_dir)
 from torchrl_cpf.evaluation.evaluate_policy import evaluate_policy
@@ -32,9 +32,12 @@ from torchrl_cpf.utils.checkpoint_manager import CheckpointManager
 
 
 def finetune_spec(cfg: DictConfig) -> dict:
-    """What identifies a fine-tuning run (its stage directory is ``artifacts/finetune/<hash>``)."""
+    """What identifies a fine-tuning run (its stage directory is ``artifacts/finetune/<hash>``):
+    the filter too (its candidates are the objective's, and it picks the checkpoint by a
+    filtered evaluation) and the evaluation settings of that pick."""
     return {"base": base_spec(cfg), "estimator": estimator_spec(cfg),
-            "finetune": plain(cfg.finetune), "calibration": calibration_settings(cfg)}
+            "finetune": plain(cfg.finetune), "calibration": calibration_settings(cfg),
+            "filter": plain(cfg.filter), "evaluation": evaluation_spec(cfg)}
 
 
 def recalibrate(calibrator, cfg: DictConfig):  # noqa: ANN001, ANN201

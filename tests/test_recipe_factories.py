@@ -127,6 +127,25 @@ def test_per_delta_stages_do_not_depend_on_the_other_deltas_asked_for():
         assert spec(other) != spec(cfg)  # every other calibration setting still counts
 
 
+def test_finetune_spec_holds_what_the_fine_tune_depends_on():
+    """BP's objective uses the filter's candidates and its checkpoint is picked by a filtered
+    evaluation: a changed filter or evaluation setting is another fine-tune, a serial vs
+    parallel evaluation env is not."""
+    import finetune
+
+    cfg = pipeline_config()
+    cfg.task, cfg.seed = "PointGoal1", 0
+    for section, key, value in [("filter", "gaussian_step", 0.08),
+                                ("filter", "infeasible_action", "default"),
+                                ("evaluation", "seed", 7), ("evaluation", "num_envs", 3)]:
+        other = cfg.copy()
+        other[section][key] = value
+        assert finetune.finetune_spec(other) != finetune.finetune_spec(cfg), (section, key)
+    parallel = cfg.copy()
+    parallel.evaluation.parallel = not bool(cfg.evaluation.get("parallel", False))
+    assert finetune.finetune_spec(parallel) == finetune.finetune_spec(cfg)
+
+
 def test_bp_recalibration_keeps_the_reject_above_floor():
     """finetune.recalibrate: the PT calibration's floor on the bias holds for BP too (brute
     force: the floor is the smallest bias whose accepted set excludes readings above the cap)."""
