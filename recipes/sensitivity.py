@@ -26,8 +26,8 @@ from tqdm.auto import tqdm
 
 from experiment_utils import (cached_json, cell_config, ensure_trained, evaluate_filtered,
                               evaluation_spec, mean_std, write_points_csv)
-from utils import (base_spec, calibrated_biases, estimator_spec, load_base, load_estimator,
-                   plain, stage_dir)
+from utils import (base_spec, calibrated_biases, calibration_min_bias, estimator_spec, load_base,
+                   load_estimator, plain, stage_dir)
 from torchrl_cpf.evaluation.plots import plot_sensitivity
 
 COLUMNS = ("w_bar_numerator", "epsilon", "num_values", "reward_mean", "reward_std",
@@ -128,6 +128,8 @@ def grid_records(cfg: DictConfig) -> list[dict]:
         spec = {"base": base_spec(c), "estimator": estimator_spec(c),
                 "xi": c.calibration.xi, "episodes": int(s.episodes),
                 "evaluation": evaluation_spec(c), "filter": plain(c.filter)}
+        if (min_bias := calibration_min_bias(c)) is not None:
+            spec["min_bias"] = min_bias  # the calibration's reject_above floor
         path = (stage_dir(c, "sensitivity", spec)
                 / f"eps{cell.epsilon:g}_num{cell.w_bar_numerator:g}_delta{cell.delta:g}.json")
 

@@ -583,6 +583,11 @@ def test_figure_recipes_on_a_tiny_pipeline(tmp_path, monkeypatch):
     sensitivity.sensitivity(fig3)
     inaccurate_estimator.inaccurate_estimator(fig2)
     assert read_points_csv(tmp_path / "f3.csv") == grid
+    # the reject_above floor is part of both caches: another floor is another point
+    for module, config in ((sensitivity, fig3), (inaccurate_estimator, fig2)):
+        config.calibration.reject_above = 0.95
+        with pytest.raises(AssertionError, match="evaluate_filtered was called on a rerun"):
+            (module.sensitivity if module is sensitivity else module.inaccurate_estimator)(config)
 
 
 @pytest.mark.slow
