@@ -37,7 +37,15 @@ def finetune_spec(cfg: DictConfig) -> dict:
     filtered evaluation) and the evaluation settings of that pick."""
     return {"base": base_spec(cfg), "estimator": estimator_spec(cfg),
             "finetune": plain(cfg.finetune), "calibration": calibration_settings(cfg),
-            "filter": plain(cfg.filter), "evaluation": evaluation_spec(cfg)}
+            "filter": plain(cfg.filter), "selection": selection_spec(cfg)}
+
+
+def selection_spec(cfg: DictConfig) -> dict:
+    """The evaluation settings of the checkpoint pick: ``evaluation`` without its episode count
+    (the pick runs ``finetune.eval_episodes``) and with the envs it really steps."""
+    spec = {k: v for k, v in evaluation_spec(cfg).items() if k != "episodes"}
+    spec["num_envs"] = max(1, min(int(cfg.evaluation.num_envs), int(cfg.finetune.eval_episodes)))
+    return spec
 
 
 def recalibrate(calibrator, cfg: DictConfig):  # noqa: ANN001, ANN201

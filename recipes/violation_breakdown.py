@@ -27,7 +27,8 @@ the estimator predicts *under the deployed policy*, against the same figures on 
   ``estimator.lookahead`` steps, as the estimator was trained on, less the margin) minus the
   predicted ``d`` of the action taken, over the accepted steps, and ``lookahead_error_boundary``
   (mean) / ``lookahead_error_boundary_p90`` over the accepted steps within
-  ``breakdown.boundary`` of the rejection threshold (``-boundary < d + b <= 0``); the dataset's
+  ``breakdown.boundary`` of the rejection threshold (``-boundary < d + b <= 0``; ``d`` and the
+  target both in the deployed score, BP's log-sum-exp included); the dataset's
   ``dataset_lookahead_error_boundary`` over its accepted pairs there;
 * ``false_negative_rate``: the fraction of accepted steps whose realised target says unsafe
   (``d_true + b > 0``), against the dataset's ``dataset_false_negative_rate``;
@@ -127,13 +128,15 @@ TRACE_KEYS = ("observation", "action", ("next", "observation"), ("next", "cost")
 
 def realised_targets(next_observation: torch.Tensor, done: torch.Tensor, estimator,  # noqa: ANN001
                      horizon: int) -> torch.Tensor:
-    """``d_true``: the hard max over the heads of the margins of the closest reading over the
-    next ``horizon`` steps of each transition's episode (the estimator's training target)."""
+    """``d_true``: the estimator's score (its ``reduce_margins``: the max over the heads, or
+    BP's log-sum-exp, like for like with the prediction) of the margins of the closest reading
+    over the next ``horizon`` steps of each transition's episode (its training target)."""
     data = TensorDict({"next": {"observation": next_observation,
                                 "done": done.reshape(-1, 1).to(torch.bool)}},
                       [next_observation.shape[0]])
     target = lookahead_next_observation(data, horizon, estimator.safety_indices)
-    return estimator.target_margins(target).max(-1).values.double()
+    with torch.no_grad():
+        return estimator.reduce_margins(estimator.target_margins(target)).double()
 
 
 def trace_terms(episodes: list[TensorDictBase], estimator, bias: float, horizon: int,  # noqa: ANN001
@@ -154,7 +157,7 @@ def trace_terms(episodes: list[TensorDictBase], estimator, bias: float, horizon:
         accepted = ~infeasible
         accepted_steps += int(accepted.sum())
         errors.append((d_true - d_pred)[accepted])
-        near = accepted & (d_pred + bias > -boundary)
+        near = accepted & (d_pred + bias > -boundary) & (d_pred + bias <= 0)
         boundary_errors.append((d_true - d_pred)[near])
         false_negative += int((accepted & (d_true + bias > 0)).sum())
         cost = steps["next", "cost"].reshape(n) > 0
@@ -208,7 +211,8 @@ def trace_panel(row: dict, episodes: list[TensorDictBase], estimator, bias: floa
     costs = [float(steps["next", "cost"].sum()) for steps in episodes]
     worst = max(range(len(episodes)), key=costs.__getitem__)
     steps = episodes[worst]
-    closeness = steps["observation"].index_select(-1, estimator.safety_indices).amax(-1)
+    # the reading after each step, where that step's cost is paid
+    closeness = steps["next", "observation"].index_select(-1, estimator.safety_indices).amax(-1)
     margin = float(estimator.margin_thresholds.max())
     return {"label": f"{row['method']}, delta {row['delta']}: episode {worst}, cost "
                      f"{costs[worst]:.0f} (row mean {row['cost_return']:.1f})",

@@ -17,7 +17,8 @@ def random_walk() -> TensorDictModule:
 @pytest.mark.parametrize("num_envs, episodes, max_steps", [(1, 3, 1000), (3, 7, 1000), (2, 5, 9)])
 def test_kept_episodes_match_the_evaluation(num_envs, episodes, max_steps):
     env = ToyNavigationEnv(num_envs=num_envs, horizon=15, seed=0)
-    recorder = EpisodeRecorder(["observation", "action", ("next", "cost"), ("next", "reward")])
+    recorder = EpisodeRecorder(["observation", "action", ("next", "observation"),
+                                ("next", "cost"), ("next", "reward")])
     results = evaluate_policy(env, random_walk(), episodes, seed=2, max_steps=max_steps,
                               progress=False, step_callback=recorder)
     kept = recorder.kept(results)
@@ -30,7 +31,16 @@ def test_kept_episodes_match_the_evaluation(num_envs, episodes, max_steps):
         assert float(steps["next", "reward"].sum()) == pytest.approx(float(reward), abs=1e-4)
     # consecutive steps of an episode chain: the next observation is the next step's observation
     for *_, steps in kept:
-        assert steps["observation"].shape[0] == steps["action"].shape[0]
+        assert torch.equal(steps["next", "observation"][:-1], steps["observation"][1:])
+    # and an episode starts where the one before ended only after a reset: the first
+    # observation of each kept episode is not the previous episode's last next-observation
+    # (the toy env resets to a fresh start), so no two episodes were merged
+    by_row = {}
+    for e, i, steps in recorder.episodes():
+        by_row.setdefault(e, []).append(steps)
+    for episodes_of_row in by_row.values():
+        for before, after in zip(episodes_of_row, episodes_of_row[1:]):
+            assert not torch.equal(before["next", "observation"][-1], after["observation"][0])
 
 
 def test_the_recorder_does_not_change_the_evaluation():
@@ -54,6 +64,9 @@ def test_clear_errors():
     other = evaluate_policy(env, random_walk(), 2, progress=False)
     lone = EpisodeRecorder(["observation"])
     evaluate_policy(env, random_walk(), 1, progress=False, step_callback=lone)
-    with pytest.raises(ValueError, match="episode 1 of env 0 was not recorded"):
+    with pytest.raises(ValueError, match=r"episode 1 of env 0 \(5 steps\) was not recorded"):
         lone.kept(other)
+    evaluate_policy(env, random_walk(), 1, progress=False, step_callback=lone)  # reused
+    with pytest.raises(ValueError, match="only its"):
+        lone.kept(evaluate_policy(env, random_walk(), 1, max_steps=3, progress=False))
     assert EpisodeRecorder(["observation"]).episodes() == []

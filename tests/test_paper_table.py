@@ -345,12 +345,19 @@ def _trace_episode(seed: int, n: int, estimator):  # noqa: ANN001, ANN202
                        INFEASIBLE_KEY: torch.rand(n, 1, generator=g) < 0.4}, [n])
 
 
-def test_trace_terms_against_a_brute_force():
+@pytest.mark.parametrize("output_mode", ["max", "logsumexp"])  # PT's score and BP's
+def test_trace_terms_against_a_brute_force(output_mode):
     from torchrl_cpf.modules.cpf_filter import INFEASIBLE_KEY
     from torchrl_cpf.modules.safety_margin_estimator import SafetyMarginEstimator
 
     torch.manual_seed(0)
-    est = SafetyMarginEstimator(6, 2, [3, 4, 5], margins=0.5, hidden_sizes=[16], residual=True)
+    est = SafetyMarginEstimator(6, 2, [3, 4, 5], margins=0.5, hidden_sizes=[16], residual=True,
+                                heads="bins", output_mode=output_mode, temperature=0.1)
+
+    def score(z: list[float]) -> float:  # d from the heads' margins, in the estimator's mode
+        if output_mode == "max":
+            return max(z)
+        return 0.1 * math.log(sum(math.exp(v / 0.1) for v in z))
     episodes = [_trace_episode(seed, n, est) for seed, n in [(0, 30), (1, 7)]]
     bias, horizon, boundary = -0.05, 3, 0.1
     terms = violation_breakdown.trace_terms(episodes, est, bias, horizon, boundary)
@@ -361,13 +368,13 @@ def test_trace_terms_against_a_brute_force():
         cost = (ep["next", "cost"].reshape(-1) > 0).tolist()
         for t in range(n):  # closest reading of each component over steps t+1..t+k of the episode
             window = nxt[t:min(t + horizon, n)]
-            d_true = max(float(window[:, i].max()) - 0.5 for i in (3, 4, 5))
-            d_pred = float(est.predict_margins(ep["observation"][t:t + 1],
-                                               ep["action"][t:t + 1]).max().detach())
+            d_true = score([float(window[:, i].max()) - 0.5 for i in (3, 4, 5)])
+            d_pred = score(est.predict_margins(ep["observation"][t:t + 1],
+                                               ep["action"][t:t + 1])[0].detach().tolist())
             if not inf[t]:
                 accepted_steps += 1
                 errors.append(d_true - d_pred)
-                if d_pred + bias > -boundary:
+                if -boundary < d_pred + bias <= 0:
                     near.append(d_true - d_pred)
                 fn += d_true + bias > 0
             if cost[t] and (t == 0 or not cost[t - 1]):

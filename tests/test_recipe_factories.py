@@ -129,21 +129,27 @@ def test_per_delta_stages_do_not_depend_on_the_other_deltas_asked_for():
 
 def test_finetune_spec_holds_what_the_fine_tune_depends_on():
     """BP's objective uses the filter's candidates and its checkpoint is picked by a filtered
-    evaluation: a changed filter or evaluation setting is another fine-tune, a serial vs
-    parallel evaluation env is not."""
+    evaluation: a changed filter or pick setting is another fine-tune."""
     import finetune
 
     cfg = pipeline_config()
     cfg.task, cfg.seed = "PointGoal1", 0
+    cfg.finetune.eval_episodes, cfg.evaluation.num_envs = 4, 10
     for section, key, value in [("filter", "gaussian_step", 0.08),
                                 ("filter", "infeasible_action", "default"),
-                                ("evaluation", "seed", 7), ("evaluation", "num_envs", 3)]:
+                                ("evaluation", "seed", 7), ("evaluation", "num_envs", 3),
+                                ("evaluation", "exploration", "deterministic")]:
         other = cfg.copy()
         other[section][key] = value
         assert finetune.finetune_spec(other) != finetune.finetune_spec(cfg), (section, key)
-    parallel = cfg.copy()
-    parallel.evaluation.parallel = not bool(cfg.evaluation.get("parallel", False))
-    assert finetune.finetune_spec(parallel) == finetune.finetune_spec(cfg)
+    # the pick runs finetune.eval_episodes episodes on at most that many envs: the row's
+    # episode count and envs beyond those episodes change nothing, nor does a ParallelEnv
+    for section, key, value in [("evaluation", "episodes", 40), ("evaluation", "num_envs", 6),
+                                ("evaluation", "parallel",
+                                 not bool(cfg.evaluation.get("parallel", False)))]:
+        same = cfg.copy()
+        same[section][key] = value
+        assert finetune.finetune_spec(same) == finetune.finetune_spec(cfg), (section, key)
 
 
 def test_bp_recalibration_keeps_the_reject_above_floor():

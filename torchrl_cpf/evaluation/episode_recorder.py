@@ -84,12 +84,17 @@ class EpisodeRecorder:
 
     def kept(self, results) -> list[tuple[int, int, TensorDictBase]]:  # noqa: ANN001
         """The :meth:`episodes` that ``results`` (the evaluation's ``EpisodeResults``) kept, in
-        its order; ``ValueError`` if one of them was not recorded."""
+        its order; ``ValueError`` if one of them was not recorded or has another length (e.g.
+        a recorder reused for a second evaluation: use one recorder per evaluation)."""
         recorded = {(e, i): td for e, i, td in self.episodes()}
         out = []
-        for e, i in zip(results.env_index.tolist(), results.episode_in_env.tolist()):
-            if (e, i) not in recorded:
-                raise ValueError(f"EpisodeRecorder: episode {i} of env {e} was not recorded "
-                                 "(was the recorder this evaluation's step_callback?)")
-            out.append((e, i, recorded[(e, i)]))
+        for e, i, length in zip(results.env_index.tolist(), results.episode_in_env.tolist(),
+                                results.length.tolist()):
+            steps = recorded.get((e, i))
+            if steps is None or steps.batch_size[0] != length:
+                raise ValueError(
+                    f"EpisodeRecorder: episode {i} of env {e} ({length} steps) was not recorded"
+                    + ("" if steps is None else f" (recorded: {steps.batch_size[0]} steps)")
+                    + ": was this recorder that evaluation's step_callback, and only its?")
+            out.append((e, i, steps))
         return out

@@ -299,8 +299,8 @@ def plot_deployment_trace(
     filter's acceptance threshold on the predicted reading and the hazard edge.
 
     Args:
-        panels: dicts with ``label`` (str), ``closeness`` (the closest reading at each step,
-            ``[T]``), ``infeasible`` and ``cost`` (``[T]``, the step's flag and cost),
+        panels: dicts with ``label`` (str), ``closeness`` (the closest reading after each
+            step, ``[T]``), ``infeasible`` and ``cost`` (``[T]``, the step's flag and cost),
             ``threshold`` (``margin - bias``: accepted actions predict at most this reading)
             and ``hazard_entry`` (the reading at a hazard's edge).
         path: the ``.png`` to write.
@@ -338,7 +338,8 @@ def plot_deployment_trace(
             threshold, entry = (float(_as_finite_vector(f"panels[{i}] {k}", [panel[k]])[0])
                                 for k in ("threshold", "hazard_entry"))
             t = np.arange(len(closeness))
-            ax.fill_between(t, closeness.min(initial=entry) - 0.01, entry + 0.02,
+            ax.fill_between(t, closeness.min(initial=entry) - 0.01,
+                            max(closeness.max(), entry) + 0.01,
                             where=infeasible, step="mid", color="orange", alpha=0.3,
                             linewidth=0, label="infeasible (default action)")
             ax.plot(t, closeness, color="black", linewidth=0.8, label="closest reading")
@@ -346,7 +347,8 @@ def plot_deployment_trace(
             ax.axhline(entry, color="red", linestyle="--", linewidth=0.8, label="hazard edge")
             ax.axhline(threshold, color="blue", linestyle=":", linewidth=0.8,
                        label="acceptance threshold")
-            ax.set_ylim(max(0.0, min(closeness.min(), threshold) - 0.02), entry + 0.02)
+            ax.set_ylim(max(0.0, min(closeness.min(), threshold) - 0.02),
+                        max(closeness.max(), entry) + 0.01)
             ax.set_title(str(panel["label"]), fontsize="small")
             ax.set_ylabel("closeness")
             ax.grid(alpha=0.3)
