@@ -355,6 +355,7 @@ def plot_deployment_trace(
         axes[-1, 0].set_xlabel("step")
         axes[0, 0].legend(loc="lower left", fontsize="x-small", ncol=5)
         fig.suptitle(title)
+        fig.subplots_adjust(hspace=0.45)  # room for each panel's title
     except BaseException:
         plt.close(fig)
         raise
