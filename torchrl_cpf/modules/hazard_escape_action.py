@@ -54,7 +54,7 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import nn
 
-from torchrl_cpf.modules.hazard_retreat_action import FALLBACK_ACTION_KEY
+from torchrl_cpf.modules.hazard_retreat_action import FALLBACK_ACTION_KEY, lidar_bins
 
 __all__ = ["HazardEscapeAction"]
 
@@ -126,17 +126,8 @@ class HazardEscapeAction(TensorDictModuleBase):
         observation_key: NestedKey = "observation",
         out_key: NestedKey = FALLBACK_ACTION_KEY,
     ) -> None:
-        slices = list(lidar_slices)
-        if not slices or not all(isinstance(s, slice) for s in slices):
-            raise ValueError(f"lidar_slices must be a non-empty list of slices, got {lidar_slices!r}")
-        indices, angles = [], []
-        for s in slices:
-            if s.start is None or s.stop is None or s.step not in (None, 1) or s.stop <= s.start:
-                raise ValueError(f"each lidar slice needs start < stop and step 1, got {s!r}")
-            bins = s.stop - s.start
-            centre = (torch.arange(bins, dtype=torch.float64) + 0.5) * (2 * math.pi / bins)
-            indices.append(torch.arange(s.start, s.stop))
-            angles.append((centre - float(drive_angle)).to(torch.float32))
+        indices, centres = lidar_bins(lidar_slices)
+        angles = (centres - float(drive_angle)).to(torch.float32)
         drive = torch.as_tensor(drive_action, dtype=torch.float32)
         turn = torch.as_tensor(turn_action, dtype=torch.float32)
         for name, value, raw in (("drive_action", drive, drive_action),
@@ -155,7 +146,7 @@ class HazardEscapeAction(TensorDictModuleBase):
                 and 0 < align < math.pi / 2):
             raise ValueError(f"align must be in (0, pi/2) radians, got {align!r}")
         super().__init__()
-        self.module = _Escape(torch.cat(indices), torch.cat(angles), drive, turn,
+        self.module = _Escape(indices, angles, drive, turn,
                               float(sharpness), float(align))
         self.in_keys = [observation_key]
         self.out_keys = [out_key]

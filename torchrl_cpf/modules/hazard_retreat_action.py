@@ -50,6 +50,28 @@ from torch import nn
 FALLBACK_ACTION_KEY = ("cpf", "fallback_action")
 
 
+def lidar_bins(lidar_slices: Sequence[slice]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Observation indices and centre angles (float64, radians, robot frame) of every bin of
+    the lidar slices, each one full circle of bins counter-clockwise from the robot's x axis.
+
+    Examples:
+        >>> idx, angles = lidar_bins([slice(4, 8)])
+        >>> idx.tolist(), [round(math.degrees(a)) for a in angles.tolist()]
+        ([4, 5, 6, 7], [45, 135, 225, 315])
+    """
+    slices = list(lidar_slices)
+    if not slices or not all(isinstance(s, slice) for s in slices):
+        raise ValueError(f"lidar_slices must be a non-empty list of slices, got {lidar_slices!r}")
+    indices, centres = [], []
+    for s in slices:
+        if s.start is None or s.stop is None or s.step not in (None, 1) or s.stop <= s.start:
+            raise ValueError(f"each lidar slice needs start < stop and step 1, got {s!r}")
+        bins = s.stop - s.start
+        centres.append((torch.arange(bins, dtype=torch.float64) + 0.5) * (2 * math.pi / bins))
+        indices.append(torch.arange(s.start, s.stop))
+    return torch.cat(indices), torch.cat(centres)
+
+
 class _Retreat(nn.Module):
     def __init__(self, indices: torch.Tensor, cos_bins: torch.Tensor, drive: torch.Tensor) -> None:
         super().__init__()
@@ -91,24 +113,15 @@ class HazardRetreatAction(TensorDictModuleBase):
         observation_key: NestedKey = "observation",
         out_key: NestedKey = FALLBACK_ACTION_KEY,
     ) -> None:
-        slices = list(lidar_slices)
-        if not slices or not all(isinstance(s, slice) for s in slices):
-            raise ValueError(f"lidar_slices must be a non-empty list of slices, got {lidar_slices!r}")
-        indices, cosines = [], []
-        for s in slices:
-            if s.start is None or s.stop is None or s.step not in (None, 1) or s.stop <= s.start:
-                raise ValueError(f"each lidar slice needs start < stop and step 1, got {s!r}")
-            bins = s.stop - s.start
-            centre = (torch.arange(bins, dtype=torch.float64) + 0.5) * (2 * math.pi / bins)
-            indices.append(torch.arange(s.start, s.stop))
-            cosines.append(torch.cos(centre - float(drive_angle)).to(torch.float32))
+        indices, centres = lidar_bins(lidar_slices)
+        cosines = torch.cos(centres - float(drive_angle)).to(torch.float32)
         drive = torch.as_tensor(drive_action, dtype=torch.float32)
         if drive.ndim != 1 or drive.numel() == 0 or not bool(torch.isfinite(drive).all()):
             raise ValueError(f"drive_action must be a finite 1-D action, got {drive_action!r}")
         if not math.isfinite(float(drive_angle)):
             raise ValueError(f"drive_angle must be finite, got {drive_angle!r}")
         super().__init__()
-        self.module = _Retreat(torch.cat(indices), torch.cat(cosines), drive)
+        self.module = _Retreat(indices, cosines, drive)
         self.in_keys = [observation_key]
         self.out_keys = [out_key]
         self.drive_angle = float(drive_angle)
