@@ -221,6 +221,39 @@ def trace_panel(row: dict, episodes: list[TensorDictBase], estimator, bias: floa
             "hazard_entry": HAZARD_ENTRY_CLOSENESS}
 
 
+def trace_markdown(rows: list[dict]) -> str:
+    """The trace figures of the rows that have them, as a Markdown table ('' if none).
+
+    Examples:
+        >>> r = dict(task="PointGoal1", seed=0, delta=0.02, method="BEAR+CPF(PT)",
+        ...          accepted_steps=100, boundary_steps=40, lookahead_error_boundary=-0.005,
+        ...          lookahead_error_boundary_p90=0.012, false_negative_rate=0.1,
+        ...          dataset_false_negative_rate=0.003, hazard_entries_accepted=1,
+        ...          hazard_entries_infeasible=5, infeasible_entries_after_accepted=2)
+        >>> trace_markdown([r]).splitlines()[-1]
+        '| PointGoal1 | 0 | 0.02 | BEAR+CPF(PT) | 40 / 100 | -0.0050 / 0.0120 | 0.1000 / 0.0030 | 1 / 5 (2) |'
+    """
+    rows = [r for r in rows if "accepted_steps" in r]
+    if not rows:
+        return ""
+
+    def num(value: float | None) -> str:
+        return "n/a" if value is None else f"{value:.4f}"
+
+    lines = ["| task | seed | delta | method | boundary / accepted steps | lookahead error at the "
+             "boundary, mean / p90 | false-negative rate, deployed / dataset | hazard entries "
+             "accepted / infeasible (after accepted) |", "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(
+            f"| {r['task']} | {r['seed']} | {r['delta']} | {r['method']} | "
+            f"{r['boundary_steps']} / {r['accepted_steps']} | "
+            f"{num(r['lookahead_error_boundary'])} / {num(r['lookahead_error_boundary_p90'])} | "
+            f"{num(r['false_negative_rate'])} / {num(r['dataset_false_negative_rate'])} | "
+            f"{r['hazard_entries_accepted']} / {r['hazard_entries_infeasible']} "
+            f"({r['infeasible_entries_after_accepted']}) |")
+    return "\n".join(lines)
+
+
 def markdown(rows: list[dict]) -> str:
     lines = ["| task | seed | delta | method | estimator | cost / limit | accepted-step cost rate "
              "| infeasible-step cost rate (epsilon) | P_Doff[c=1, c_hat=0] | W empirical (W_bar) |",
@@ -310,6 +343,8 @@ def violation_breakdown(cfg: DictConfig) -> list[dict]:
     if cfg.breakdown.json is not None:
         write_rows(rows, Path(cfg.breakdown.json))
     print(markdown(rows))
+    if trace:
+        print(trace_markdown(rows))
     return rows
 
 
