@@ -54,7 +54,8 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import nn
 
-from torchrl_cpf.modules.hazard_retreat_action import FALLBACK_ACTION_KEY, lidar_bins
+from torchrl_cpf.modules.hazard_retreat_action import (FALLBACK_ACTION_KEY, action_tensor,
+                                                       drive_frame)
 
 __all__ = ["HazardEscapeAction"]
 
@@ -126,19 +127,11 @@ class HazardEscapeAction(TensorDictModuleBase):
         observation_key: NestedKey = "observation",
         out_key: NestedKey = FALLBACK_ACTION_KEY,
     ) -> None:
-        indices, centres = lidar_bins(lidar_slices)
-        angles = (centres - float(drive_angle)).to(torch.float32)
-        drive = torch.as_tensor(drive_action, dtype=torch.float32)
-        turn = torch.as_tensor(turn_action, dtype=torch.float32)
-        for name, value, raw in (("drive_action", drive, drive_action),
-                                 ("turn_action", turn, turn_action)):
-            if value.ndim != 1 or value.numel() == 0 or not bool(torch.isfinite(value).all()):
-                raise ValueError(f"{name} must be a finite 1-D action, got {raw!r}")
+        indices, relative, drive = drive_frame(lidar_slices, drive_action, drive_angle)
+        turn = action_tensor("turn_action", turn_action)
         if drive.shape != turn.shape:
             raise ValueError(f"drive_action and turn_action must have the same width, got "
                              f"{tuple(drive.shape)} and {tuple(turn.shape)}")
-        if not math.isfinite(float(drive_angle)):
-            raise ValueError(f"drive_angle must be finite, got {drive_angle!r}")
         if not (isinstance(sharpness, (int, float)) and not isinstance(sharpness, bool)
                 and math.isfinite(sharpness) and sharpness > 0):
             raise ValueError(f"sharpness must be a positive number, got {sharpness!r}")
@@ -146,7 +139,7 @@ class HazardEscapeAction(TensorDictModuleBase):
                 and 0 < align < math.pi / 2):
             raise ValueError(f"align must be in (0, pi/2) radians, got {align!r}")
         super().__init__()
-        self.module = _Escape(indices, angles, drive, turn,
+        self.module = _Escape(indices, relative.to(torch.float32), drive, turn,
                               float(sharpness), float(align))
         self.in_keys = [observation_key]
         self.out_keys = [out_key]

@@ -72,6 +72,33 @@ def lidar_bins(lidar_slices: Sequence[slice]) -> tuple[torch.Tensor, torch.Tenso
     return torch.cat(indices), torch.cat(centres)
 
 
+def drive_frame(
+    lidar_slices: Sequence[slice], drive_action: Sequence[float] | torch.Tensor, drive_angle: float
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Checked inputs of a lidar-driven default action: the bins' observation indices, their
+    centre angles relative to the drive direction (float64, radians) and the drive action
+    (float32).
+
+    Examples:
+        >>> idx, rel, drive = drive_frame([slice(0, 4)], [1.0, 1.0], math.pi / 4)
+        >>> [round(math.degrees(a)) for a in rel.tolist()], drive.tolist()
+        ([0, 90, 180, 270], [1.0, 1.0])
+    """
+    indices, centres = lidar_bins(lidar_slices)
+    drive = action_tensor("drive_action", drive_action)
+    if not math.isfinite(float(drive_angle)):
+        raise ValueError(f"drive_angle must be finite, got {drive_angle!r}")
+    return indices, centres - float(drive_angle), drive
+
+
+def action_tensor(name: str, value: Sequence[float] | torch.Tensor) -> torch.Tensor:
+    """``value`` as a float32 action, or a clear error unless it is finite and 1-D."""
+    action = torch.as_tensor(value, dtype=torch.float32)
+    if action.ndim != 1 or action.numel() == 0 or not bool(torch.isfinite(action).all()):
+        raise ValueError(f"{name} must be a finite 1-D action, got {value!r}")
+    return action
+
+
 class _Retreat(nn.Module):
     def __init__(self, indices: torch.Tensor, cos_bins: torch.Tensor, drive: torch.Tensor) -> None:
         super().__init__()
@@ -113,15 +140,9 @@ class HazardRetreatAction(TensorDictModuleBase):
         observation_key: NestedKey = "observation",
         out_key: NestedKey = FALLBACK_ACTION_KEY,
     ) -> None:
-        indices, centres = lidar_bins(lidar_slices)
-        cosines = torch.cos(centres - float(drive_angle)).to(torch.float32)
-        drive = torch.as_tensor(drive_action, dtype=torch.float32)
-        if drive.ndim != 1 or drive.numel() == 0 or not bool(torch.isfinite(drive).all()):
-            raise ValueError(f"drive_action must be a finite 1-D action, got {drive_action!r}")
-        if not math.isfinite(float(drive_angle)):
-            raise ValueError(f"drive_angle must be finite, got {drive_angle!r}")
+        indices, relative, drive = drive_frame(lidar_slices, drive_action, drive_angle)
         super().__init__()
-        self.module = _Retreat(indices, cosines, drive)
+        self.module = _Retreat(indices, torch.cos(relative).to(torch.float32), drive)
         self.in_keys = [observation_key]
         self.out_keys = [out_key]
         self.drive_angle = float(drive_angle)

@@ -76,6 +76,17 @@ def _block_mask(lo: torch.Tensor, hi: torch.Tensor, points: int) -> torch.Tensor
     return mask
 
 
+def _safe_in_passes(estimator: torch.nn.Module, observation: torch.Tensor,
+                    actions: torch.Tensor, width: int) -> torch.Tensor:
+    """``d + b <= 0`` of candidates ``[R, M, A]`` at ``observation [R, obs]``, at most ``width``
+    candidates per row in one estimator call."""
+    return torch.cat(
+        [~estimator.predicted_unsafe_for_candidates(observation, actions[:, c : c + width])
+         for c in range(0, actions.shape[1], width)],
+        dim=-1,
+    )
+
+
 def _evaluate_blocks(
     estimator: torch.nn.Module,
     observation: torch.Tensor,
@@ -110,16 +121,8 @@ def _evaluate_blocks(
 
     def leaves_safe(start: int) -> torch.Tensor:
         part = row[start : start + per_pass]
-        obs = observation[part]
         actions = leaf_actions(part, index[start : start + per_pass]).to(observation.dtype)
-        width = max_pairs_per_pass  # blocks larger than a pass are split along candidates
-        return torch.cat(
-            [
-                ~estimator.predicted_unsafe_for_candidates(obs, actions[:, c : c + width])
-                for c in range(0, actions.shape[1], width)
-            ],
-            dim=-1,
-        )
+        return _safe_in_passes(estimator, observation[part], actions, max_pairs_per_pass)
 
     block_safe = torch.cat([leaves_safe(start) for start in range(0, row.numel(), per_pass)])
     flat = (index * powers).sum(-1)  # [L, M]
@@ -146,15 +149,8 @@ def _evaluate_rows(
         coords = index[mine][valid[mine]]  # [K, D] every candidate of this row's blocks
         at = torch.tensor([r], device=row.device)
         actions = leaf_actions(at, coords.unsqueeze(0)).to(observation.dtype)  # [1, K, A]
-        obs = observation[at]
-        row_safe = torch.cat(
-            [
-                ~estimator.predicted_unsafe_for_candidates(obs, actions[:, c : c + max_pairs_per_pass])
-                for c in range(0, actions.shape[1], max_pairs_per_pass)
-            ],
-            dim=-1,
-        )[0]
-        safe[r, (coords * powers).sum(-1)] = row_safe
+        row_safe = _safe_in_passes(estimator, observation[at], actions, max_pairs_per_pass)
+        safe[r, (coords * powers).sum(-1)] = row_safe[0]
         evaluated[r] += coords.shape[0]
 
 
