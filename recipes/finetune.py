@@ -23,7 +23,7 @@ from torch.utils.tensorboard import SummaryWriter
 from tqdm.auto import trange
 
 from utils import (EXPLORATION, base_spec, calibrate_with_floor, calibration_settings,
-                   ensure_dataset, estimator_spec, evaluation_spec,
+                   ensure_dataset, estimator_spec, eval_num_envs, evaluation_spec,
                    finished_run, load_base, load_estimator, load_replay_buffer, log_scalars,
                    make_calibrator, make_filtered_env, make_filtered_policy, plain, stage_dir)
 from torchrl_cpf.evaluation.evaluate_policy import evaluate_policy
@@ -44,7 +44,7 @@ def selection_spec(cfg: DictConfig) -> dict:
     """The evaluation settings of the checkpoint pick: ``evaluation`` without its episode count
     (the pick runs ``finetune.eval_episodes``) and with the envs it really steps."""
     spec = {k: v for k, v in evaluation_spec(cfg).items() if k != "episodes"}
-    spec["num_envs"] = max(1, min(int(cfg.evaluation.num_envs), int(cfg.finetune.eval_episodes)))
+    spec["num_envs"] = eval_num_envs(cfg, cfg.finetune.eval_episodes)
     return spec
 
 

@@ -173,14 +173,18 @@ def load_base(cfg: DictConfig, which: str = "best"):  # noqa: ANN201
 
 
 # ------------------------------------------------------------------------------------ envs
+def eval_num_envs(cfg: DictConfig, episodes: int | None = None) -> int:
+    """``evaluation.num_envs``, but no more than ``episodes`` when given."""
+    if episodes is None:
+        return int(cfg.evaluation.num_envs)
+    return max(1, min(int(cfg.evaluation.num_envs), int(episodes)))
+
+
 def make_eval_env(cfg: DictConfig, seed: int | None = None,
                   episodes: int | None = None) -> EnvBase:
     """``evaluation.num_envs`` copies of the task in a SerialEnv / ParallelEnv (or the env);
     no more copies than ``episodes`` when given (the extra rows would run unused episodes)."""
-    num_envs = cfg.evaluation.num_envs
-    if episodes is not None:
-        num_envs = max(1, min(num_envs, int(episodes)))
-    return make_env(cfg.task, seed=seed, num_envs=num_envs,
+    return make_env(cfg.task, seed=seed, num_envs=eval_num_envs(cfg, episodes),
                     parallel=bool(cfg.evaluation.get("parallel", False)))
 
 
