@@ -7,7 +7,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_cpf.modules.cpf_filter import CPFFilter
 from torchrl_cpf.modules.gaussian_grid_candidates import GaussianGridCandidates
-from torchrl_cpf.modules.interval_safe_set import interval_safe_mask
+from torchrl_cpf.modules.interval_safe_set import axis_block_bounds, grid_blocks, interval_safe_mask
 from torchrl_cpf.modules.safety_margin_estimator import SafetyMarginEstimator
 
 
@@ -65,6 +65,76 @@ def test_safe_mask_equals_the_full_grid(seed, leaf_size, skip_whole_grid, max_pa
     full = ~est.predicted_unsafe_for_candidates(obs, actions)
     assert torch.equal(safe, full)
     assert (~full.any(-1)).any() and full.any(-1).any()  # both kinds of rows occur
+
+
+@pytest.mark.parametrize("depth", [0, 1, 2, 3])
+def test_safe_mask_from_bounded_blocks_equals_the_full_grid(depth):
+    # Start from one level's blocks with their bounds, the blocks proven unsafe left out (what
+    # the filter's precheck hands over): the same mask as from the whole grid, and the given
+    # bounds are not counted again.
+    est = random_estimator(5, residual=True)
+    obs = torch.randn(12, 6)
+    d = est.unsafe_logit_for_candidates(obs, torch.rand(12, 50, 2) * 2 - 1).detach()
+    est.set_calibration_bias(float(-d.quantile(0.3)))
+    axis = torch.tanh(torch.linspace(-2, 2, 33) + torch.randn(12, 2, 1) * 0.3)
+    block_bounds, _ = axis_block_bounds(axis)
+    lo, hi = grid_blocks(2, 33, depth)
+    rows = torch.arange(12).repeat_interleave(lo.shape[0])
+    lo, hi = lo.repeat(12, 1), hi.repeat(12, 1)
+    low, high = block_bounds(rows, lo, hi)
+    lower, upper = est.unsafe_logit_bounds(obs[rows], low.unsqueeze(1), high.unsqueeze(1))
+    lower, upper = lower.squeeze(1), upper.squeeze(1)
+    kept = ~(lower + est.calibration_bias.double() > 0)
+    assert (~kept).any()  # some blocks are proven unsafe and left out
+    given = (rows[kept], lo[kept], hi[kept], lower[kept], upper[kept])
+    safe, evaluated = interval_safe_mask(est, obs, axis, leaf_size=16, bounded_blocks=given)
+    reference, _ = interval_safe_mask(est, obs, axis, leaf_size=1)
+    assert torch.equal(safe, reference)
+    assert (~safe.any(-1)).any() and safe.any(-1).any()
+    # only leaves and the levels below the given one are counted: no more than the grid
+    assert (evaluated <= 33 * 33 + 4 * 33 * 33).all()
+    with pytest.raises(ValueError, match="bounded_blocks must be"):
+        interval_safe_mask(est, obs, axis, bounded_blocks=(rows[kept], lo[kept], hi[kept],
+                                                           lower[kept]))
+
+
+def test_grid_blocks_partition_the_grid():
+    for points, depth in [(5, 1), (21, 3), (101, 3), (3, 4)]:
+        lo, hi = grid_blocks(2, points, depth)
+        cover = torch.zeros(points, points, dtype=torch.long)
+        for (a, b), (c, e) in zip(lo.tolist(), hi.tolist()):
+            cover[a:c, b:e] += 1
+        assert (cover == 1).all() and (hi > lo).all()
+    assert grid_blocks(2, 101, 3)[0].shape[0] == 64
+    with pytest.raises(ValueError, match="depth must be >= 0"):
+        grid_blocks(2, 5, -1)
+
+
+@pytest.mark.parametrize("mode", [ExplorationType.DETERMINISTIC, ExplorationType.RANDOM])
+def test_precheck_depth_changes_no_decision(mode):
+    # The precheck's depth changes only what is bounded: with the same random stream the
+    # decisions and statistics are the same at every depth (RANDOM: the same draws, since the
+    # precheck draws nothing), and deeper blocks prove at least as many rows.
+    torch.manual_seed(3)
+    est = SafetyMarginEstimator(6, 2, [3, 4, 5], margins=0.5, hidden_sizes=[32, 32],
+                                residual=True, heads="max", max_change=0.05)
+    grid = GaussianGridCandidates(2, step=0.2)
+    obs = torch.rand(64, 6)
+    td = TensorDict({"observation": obs, "loc": torch.randn(64, 2) * 0.3,
+                     "scale": torch.rand(64, 2) * 0.5 + 0.2}, [64])
+    est.set_calibration_bias(float(0.5 - obs[:, 3:].max(-1).values.median()))
+    results = {}
+    with set_exploration_type(mode):
+        for depth in [0, 1, 3]:
+            torch.manual_seed(0)
+            results[depth] = CPFFilter(grid, est, precheck_depth=depth)(td.clone())
+    for depth in [1, 3]:
+        for key in [("cpf", "infeasible"), ("cpf", "candidate_index"), "action"]:
+            assert torch.equal(results[depth][key], results[0][key]), (depth, key)
+    with pytest.raises(ValueError, match="precheck_depth must be"):
+        CPFFilter(grid, est, precheck_depth=-1)
+    with pytest.raises(ValueError, match="precheck_depth must be"):
+        CPFFilter(grid, est, precheck_depth=2.0)
 
 
 def test_far_infeasible_rows_take_few_evaluations_and_the_filter_is_unchanged():
@@ -180,7 +250,8 @@ def test_whole_grid_precheck_gives_the_full_grid_decisions(mode):
     # Proved rows cost the first round (16 draws) or chunk (64) and one bound; their statistics
     # are the full grid's (zero).
     first = 16 if mode == ExplorationType.RANDOM else 64
-    proved = checked["cpf", "num_evaluated"].squeeze(-1) == first + 1
+    blocks = grid_blocks(2, grid.points_per_axis, 2)[0].shape[0]  # precheck_depth 2
+    proved = checked["cpf", "num_evaluated"].squeeze(-1) == first + blocks
     assert proved.any() and bool(infeasible[proved].all())
     for key in ["accept_rate", "safe_mass", "accepted_mass_fraction"]:
         assert (checked["cpf", key][proved] == 0).all()
@@ -192,7 +263,7 @@ def test_whole_grid_precheck_gives_the_full_grid_decisions(mode):
         assert torch.equal(checked["cpf", "candidate_index"], full["cpf", "candidate_index"])
     # Feasible rows see the same random stream as without the check only when nothing was
     # proved before them; the distribution is tested by the chi-square tests of the fast path.
-    assert (plain["cpf", "num_evaluated"][proved.unsqueeze(-1)] > first + 1).all()
+    assert (plain["cpf", "num_evaluated"][proved.unsqueeze(-1)] > first + blocks).all()
 
 
 def test_latent_grid_box_is_the_perturbation_action_range():

@@ -79,13 +79,16 @@ infeasible, get much cheaper.
 
 *Whole-grid bound (exact).* For the rows that the first round of draws (RANDOM) or the first
 highest-mass chunk (DETERMINISTIC) leaves undecided, the fast path bounds ``d`` from below over
-boxes whose union holds every candidate's action
-(:meth:`~torchrl_cpf.modules.product_candidate_grid.ProductCandidateGrid.grid_action_boxes`: the
-grid's own box for BEAR; for BCQ the decoder's and perturbation's bounds over 16 sub-boxes of the
-latent box). A row whose bound exceeds ``-b`` on every box has no predicted-safe candidate, so it
-is infeasible exactly as the full grid would find, at the cost of the bounds instead of the
-remaining rounds and the full grid (``infeasibility_precheck``). Rows decided by the first round
-never pay for it.
+boxes whose union holds every candidate's action (for BEAR the ``2^(D * precheck_depth)`` index
+blocks of the grid, 16 by default; for BCQ
+:meth:`~torchrl_cpf.modules.product_candidate_grid.ProductCandidateGrid.grid_action_boxes`, the
+decoder's and perturbation's bounds over 16 sub-boxes of the latent box), in one bound call. A
+row whose bound exceeds ``-b`` on every box has no predicted-safe candidate, so it is infeasible
+exactly as the full grid would find, at the cost of the bounds instead of the remaining rounds
+and the full grid (``infeasibility_precheck``). For the other rows the blocks proven unsafe are
+exactly those the branch and bound would drop at that level, so the full grid's branch and bound
+starts from the remaining blocks with the same bounds (the same mask). Rows decided by the first
+round never pay for it.
 The statistics are exact where ``grid_evaluated`` is set. Elsewhere (fast path) ``accept_rate`` is
 NaN (it cannot be estimated from mass-weighted draws without huge variance) unless
 ``accept_rate_samples = k > 0``: then it is the safe fraction of ``k`` candidates drawn uniformly
@@ -130,7 +133,7 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torchrl.envs.utils import ExplorationType, exploration_type
 
-from torchrl_cpf.modules.interval_safe_set import interval_safe_mask
+from torchrl_cpf.modules.interval_safe_set import grid_blocks, interval_safe_mask
 from torchrl_cpf.modules.product_candidate_grid import ProductCandidateGrid
 
 INFEASIBLE_KEY = ("cpf", "infeasible")
@@ -161,6 +164,9 @@ class _Decisions:
     grid_evaluated: torch.Tensor  # bool [N]
     num_evaluated: torch.Tensor  # long [N]
     least_unsafe_action: torch.Tensor | None = None  # [N, A] when the filter writes it
+    # (row [M], lo [M, D], hi [M, D], lower [M], upper [M]): the precheck's blocks not proven
+    # unsafe, with their bounds (product grids), for the full grid to start from
+    bounded_blocks: tuple[torch.Tensor, ...] | None = None
 
     def mark_infeasible(self, rows: torch.Tensor) -> None:
         """``rows`` (indices or a mask) have no predicted-safe candidate: the whole grid is
@@ -217,11 +223,20 @@ class CPFFilter(TensorDictModuleBase):
             overhead), so splitting small blocks does not pay: on 2,000 states of a filtered
             BEAR rollout 700 took 19-22 s against 34-41 s with leaves of 16.
         infeasibility_precheck: on the fast path, prove the rows left after the first round or
-            chunk infeasible with bounds over action boxes that hold every candidate
-            (``grid_action_boxes``: one for BEAR, 16 latent sub-boxes' for BCQ; default
-            ``True``; used where the grid gives boxes and the estimator
-            ``supports_interval_bounds``; not with ``least_unsafe_fallback``, which needs the
-            whole grid's logits).
+            chunk infeasible with bounds over action boxes that hold every candidate (the
+            ``2^(D * precheck_depth)`` index blocks of a grid with ``supports_action_bounds``,
+            e.g. BEAR's; else ``grid_action_boxes``: 16 latent sub-boxes' for BCQ; default
+            ``True``; used where the estimator ``supports_interval_bounds``; not with
+            ``least_unsafe_fallback``, which needs the whole grid's logits).
+        precheck_depth: halvings of every grid axis for the precheck's blocks (default 2: 16
+            blocks of about 25 x 25 on the paper's BEAR grid, each within the default
+            ``interval_leaf_size``, so a row the precheck leaves is decided by evaluating its
+            blocks not proven unsafe). A bound call costs nearly the same for 1 block as for 16
+            (operator overhead): on 200 full-grid states of a filtered PointGoal1 BEAR rollout
+            (delta = 0.04) the blocks of depth 0 / 2 / 3 / 4 proved 0 / 86 / 94 / 99% of the
+            infeasible ones, and on 300 of its 10-env steps the filter took 22.0 / 16.9 / 20.3
+            ms per step at depth 0 / 2 / 3 (depth 4: 2.3x depth 2). 0: the whole grid as one
+            box.
         accept_rate_samples: fast path, estimate ``("cpf", "accept_rate")`` from this many
             uniform draws of the grid in the rows it did not evaluate whole (default 0: NaN
             there; see the module docstring).
@@ -250,6 +265,7 @@ class CPFFilter(TensorDictModuleBase):
         interval_pruning: bool = True,
         interval_leaf_size: int = 700,
         infeasibility_precheck: bool = True,
+        precheck_depth: int = 2,
         accept_rate_samples: int = 0,
         observation_key: NestedKey = "observation",
         action_key: NestedKey = "action",
@@ -268,6 +284,11 @@ class CPFFilter(TensorDictModuleBase):
         self.least_unsafe_fallback = bool(least_unsafe_fallback)
         self.interval_pruning = bool(interval_pruning)
         self.infeasibility_precheck = bool(infeasibility_precheck)
+        if isinstance(precheck_depth, bool) or not isinstance(precheck_depth, int) or not (
+            0 <= precheck_depth <= 8
+        ):
+            raise ValueError(f"precheck_depth must be an int in [0, 8], got {precheck_depth!r}")
+        self.precheck_depth = precheck_depth
         (self.interval_leaf_size,) = _check_int_sequence(
             "interval_leaf_size", [interval_leaf_size], False
         )
@@ -409,23 +430,59 @@ class CPFFilter(TensorDictModuleBase):
         self, flat: TensorDictBase, rows: torch.Tensor, out: _Decisions
     ) -> torch.Tensor:
         """Bool mask over ``rows``: the rows whose whole grid is provably predicted unsafe (one
-        interval bound each), marked infeasible in ``out``; all False where the check does not
-        apply."""
+        bound call over boxes that hold every candidate), marked infeasible in ``out``; all
+        False where the check does not apply. On grids with block bounds the blocks not
+        proven unsafe of the other rows are kept in ``out.bounded_blocks``."""
         proven = torch.zeros(rows.numel(), dtype=torch.bool, device=rows.device)
         if not (rows.numel() and self._precheck_applies()):
             return proven
         sub = flat if rows.numel() == flat.batch_size[0] else flat[rows]
-        boxes = self.candidates.grid_action_boxes(sub, out.action.shape[-1])
-        if boxes is None:
-            return proven
-        low, high = boxes  # [r, m, A]: every candidate's action lies in one of the m boxes
-        bound = self.estimator.unsafe_logit_lower_bound(sub.get(self.observation_key), low, high)
-        bias = self.estimator.calibration_bias.to(bound.dtype)
-        proven = (bound + bias > _BOUND_TOLERANCE).all(-1)
-        out.num_evaluated[rows] += low.shape[-2]
+        observation = sub.get(self.observation_key)
+        bias = self.estimator.calibration_bias.to(torch.float64)
+        grid = self.candidates
+        if grid.supports_action_bounds:
+            lo, hi = grid_blocks(grid.num_axes, grid.points_per_axis, self.precheck_depth,
+                                 device=rows.device)  # [K, D]
+            num_rows, num_blocks = rows.numel(), lo.shape[0]
+            local = torch.arange(num_rows, device=rows.device).repeat_interleave(num_blocks)
+            block_lo, block_hi = lo.repeat(num_rows, 1), hi.repeat(num_rows, 1)
+            low, high = grid.block_action_bounds(sub[local], block_lo, block_hi)  # [r * K, A]
+            shape = (num_rows, num_blocks, low.shape[-1])
+            lower, upper = self.estimator.unsafe_logit_bounds(
+                observation, low.reshape(shape), high.reshape(shape)
+            )  # [r, K]
+            unsafe = lower + bias > _BOUND_TOLERANCE
+            proven = unsafe.all(-1)
+            out.num_evaluated[rows] += num_blocks
+            kept = (~unsafe & ~proven.unsqueeze(-1)).reshape(-1)
+            out.bounded_blocks = (rows[local[kept]], block_lo[kept], block_hi[kept],
+                                  lower.reshape(-1)[kept], upper.reshape(-1)[kept])
+        else:
+            boxes = grid.grid_action_boxes(sub, out.action.shape[-1])
+            if boxes is None:
+                return proven
+            low, high = boxes  # [r, m, A]: every candidate's action lies in one of the m boxes
+            bound = self.estimator.unsafe_logit_lower_bound(observation, low, high)
+            proven = (bound + bias.to(bound.dtype) > _BOUND_TOLERANCE).all(-1)
+            out.num_evaluated[rows] += low.shape[-2]
         if bool(proven.any()):
             out.mark_infeasible(rows[proven])
         return proven
+
+    @staticmethod
+    def _blocks_of(bounded: tuple[torch.Tensor, ...] | None, part: torch.Tensor,
+                   num_rows: int) -> tuple[torch.Tensor, ...] | None:
+        """The precheck's bounded blocks of the flat rows ``part``, re-indexed to positions in
+        ``part``; ``None`` where the precheck did not bound every row of ``part``."""
+        if bounded is None:
+            return None
+        position = torch.full((num_rows,), -1, dtype=torch.long, device=part.device)
+        position[part] = torch.arange(part.numel(), device=part.device)
+        local = position[bounded[0]]
+        mine = local >= 0
+        if torch.unique(local[mine]).numel() != part.numel():
+            return None  # a row without kept blocks would have been proven infeasible
+        return (local[mine], *(t[mine] for t in bounded[1:]))
 
     def _rows_per_pass(self, candidates_per_row: int) -> int:
         return max(1, self.max_pairs_per_pass // max(candidates_per_row, 1))
@@ -437,11 +494,9 @@ class CPFFilter(TensorDictModuleBase):
         random: bool,
         out: _Decisions,
         axis_log_mass: torch.Tensor,
-        whole_grid_bounded: bool = False,
     ) -> None:
-        """Exact full-grid decision (and exact statistics) for ``rows`` of the flat batch
-        (``whole_grid_bounded``: the precheck already bounded the whole grid of these rows, so
-        the branch and bound starts from its halves)."""
+        """Exact full-grid decision (and exact statistics) for ``rows`` of the flat batch (where
+        the precheck bounded blocks of these rows, the branch and bound starts from them)."""
         n = self.candidates.num_candidates
         per_pass = self._rows_per_pass(n)
         observation = flat.get(self.observation_key)
@@ -470,7 +525,8 @@ class CPFFilter(TensorDictModuleBase):
                     leaf_actions=leaf_actions,
                     leaf_size=self.interval_leaf_size,
                     max_pairs_per_pass=min(self.max_pairs_per_pass, self.evaluation_chunk),
-                    skip_whole_grid=whole_grid_bounded,
+                    bounded_blocks=self._blocks_of(out.bounded_blocks, part,
+                                                   flat.batch_size[0]),
                 )
                 out.num_evaluated[part] += count - n  # n is added below for every row
             elif out.least_unsafe_action is not None:
@@ -693,8 +749,7 @@ class CPFFilter(TensorDictModuleBase):
         if random:
             remaining = self._fast_random(flat, out, axis_log_mass)
             if remaining.numel():
-                self._full_grid(flat, remaining, True, out, axis_log_mass,
-                                whole_grid_bounded=self._precheck_applies())
+                self._full_grid(flat, remaining, True, out, axis_log_mass)
         else:
             self._fast_deterministic(flat, out, axis_log_mass)
 
@@ -758,5 +813,6 @@ class CPFFilter(TensorDictModuleBase):
             f"least_unsafe_fallback={self.least_unsafe_fallback}, "
             f"interval_pruning={self.interval_pruning}, "
             f"infeasibility_precheck={self.infeasibility_precheck}, "
+            f"precheck_depth={self.precheck_depth}, "
             f"accept_rate_samples={self.accept_rate_samples}"
         )

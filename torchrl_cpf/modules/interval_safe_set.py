@@ -48,7 +48,7 @@ BlockBounds = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], tuple[torch.T
 #: ``(row [L], index [L, M, D]) -> actions [L, M, action_dim]``.
 LeafActions = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
-__all__ = ["interval_safe_mask", "axis_block_bounds"]
+__all__ = ["interval_safe_mask", "axis_block_bounds", "grid_blocks"]
 
 
 def _split(lo: torch.Tensor, hi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -64,6 +64,29 @@ def _split(lo: torch.Tensor, hi: torch.Tensor) -> tuple[torch.Tensor, torch.Tens
     return torch.stack(children_lo, 1).reshape(-1, num_axes), torch.stack(
         children_hi, 1
     ).reshape(-1, num_axes)
+
+
+def grid_blocks(
+    num_axes: int, points: int, depth: int, device: torch.device | str | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The non-empty blocks ``[lo, hi)`` ``[K, D]`` of a ``points^num_axes`` grid after
+    ``depth`` halvings of every axis (the blocks :func:`interval_safe_mask` bounds at that
+    level; ``K <= 2^(D * depth)``).
+
+    Examples:
+        >>> lo, hi = grid_blocks(2, 5, 1)
+        >>> lo.tolist(), hi.tolist()
+        ([[0, 0], [3, 0], [0, 3], [3, 3]], [[3, 3], [5, 3], [3, 5], [5, 5]])
+    """
+    if depth < 0:
+        raise ValueError(f"depth must be >= 0, got {depth!r}")
+    lo = torch.zeros(1, num_axes, dtype=torch.long, device=device)
+    hi = torch.full((1, num_axes), points, dtype=torch.long, device=device)
+    for _ in range(depth):
+        lo, hi = _split(lo, hi)
+        nonempty = (hi > lo).all(-1)
+        lo, hi = lo[nonempty], hi[nonempty]
+    return lo, hi
 
 
 def _block_mask(lo: torch.Tensor, hi: torch.Tensor, points: int) -> torch.Tensor:
@@ -189,6 +212,7 @@ def interval_safe_mask(
     max_pairs_per_pass: int = 65_536,
     min_decided_fraction: float = 0.25,
     skip_whole_grid: bool = False,
+    bounded_blocks: tuple[torch.Tensor, ...] | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Predicted-safe mask of every candidate of a product grid (module docstring).
 
@@ -215,6 +239,11 @@ def interval_safe_mask(
             bounds are loose: at most one level of bounds more than the plain grid).
         skip_whole_grid: start from the grid's ``2^D`` halves instead of bounding the whole
             grid first (for callers that have just bounded it; the mask is the same).
+        bounded_blocks: ``(row, lo, hi, lower, upper)``: start from these blocks of one level
+            (depth > 0) with the bounds the caller computed for them (``unsafe_logit_bounds``,
+            ``[K]`` each) instead of from the whole grid; the caller has proved every other
+            block of that level unsafe (its lower bound above ``-b``). Their bounds are not
+            counted again in ``num_evaluated``.
 
     Returns:
         ``(safe, num_evaluated)``: bool ``[R, P^D]`` (``d + b <= 0`` exactly where the full grid
@@ -252,19 +281,37 @@ def interval_safe_mask(
     leaves: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = []
     safe_blocks = torch.zeros(rows, n, dtype=torch.int32, device=device)
     depth = 0
-    if skip_whole_grid and n > 1:
+    given = None
+    if bounded_blocks is not None:
+        if len(bounded_blocks) != 5 or not (
+            bounded_blocks[0].shape[0] == bounded_blocks[1].shape[0]
+            == bounded_blocks[2].shape[0] == bounded_blocks[3].shape[0]
+            == bounded_blocks[4].shape[0]
+        ) or bounded_blocks[1].shape[-1] != num_axes:
+            raise ValueError(
+                "bounded_blocks must be (row [K], lo [K, D], hi [K, D], lower [K], upper [K]) "
+                f"with D = {num_axes}, got shapes "
+                f"{[tuple(t.shape) for t in bounded_blocks]}"
+            )
+        row, lo, hi, *given = bounded_blocks
+        depth = 0 if bool((hi - lo == points).all()) else 1  # the whole grid is level 0
+    elif skip_whole_grid and n > 1:
         lo, hi = _split(lo, hi)
         row = row.repeat_interleave(2**num_axes)
         nonempty = (hi > lo).all(-1)
         row, lo, hi = row[nonempty], lo[nonempty], hi[nonempty]
         depth = 1
     while row.numel():
-        low, high = block_bounds(row, lo, hi)
-        lower, upper = estimator.unsafe_logit_bounds(
-            observation[row], low.unsqueeze(1), high.unsqueeze(1)
-        )
-        lower, upper = lower.squeeze(1), upper.squeeze(1)
-        evaluated.index_add_(0, row, torch.ones_like(row))
+        if given is not None:  # the caller's bounds of this level
+            lower, upper = (t.to(torch.float64) for t in given)
+            given = None
+        else:
+            low, high = block_bounds(row, lo, hi)
+            lower, upper = estimator.unsafe_logit_bounds(
+                observation[row], low.unsqueeze(1), high.unsqueeze(1)
+            )
+            lower, upper = lower.squeeze(1), upper.squeeze(1)
+            evaluated.index_add_(0, row, torch.ones_like(row))
         all_safe = upper + bias <= -tolerance  # every candidate of the block is safe
         if bool(all_safe.any()):
             mask = _block_mask(lo[all_safe], hi[all_safe], points)
