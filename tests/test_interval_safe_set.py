@@ -226,6 +226,33 @@ def test_block_bounds_contain_every_decoded_candidate():
             assert (a >= low[r] - 1e-6).all() and (a <= high[r] + 1e-6).all()
 
 
+def test_shared_block_action_bounds_equal_the_per_state_bounds():
+    # The same blocks at every state: the Gaussian grid's gather and the default (states
+    # repeated) give block_action_bounds of each (state, block) pair.
+    from torchrl_cpf.modules.bcq_actor import BCQActor
+    from torchrl_cpf.modules.bcq_perturbation import BCQPerturbation
+    from torchrl_cpf.modules.conditional_vae import ConditionalVAE
+    from torchrl_cpf.modules.latent_grid_candidates import LatentGridCandidates
+    from torchrl_cpf.modules.product_candidate_grid import ProductCandidateGrid
+
+    torch.manual_seed(6)
+    actor = BCQActor(ConditionalVAE(6, 2, hidden_size=32), BCQPerturbation(6, 2, hidden_sizes=[32]),
+                     num_samples=1)
+    latent = LatentGridCandidates(actor, points_per_axis=5, interval_bounds=True)
+    gauss = GaussianGridCandidates(2, step=0.2)
+    td = TensorDict({"observation": torch.randn(3, 6), "loc": torch.randn(3, 2),
+                     "scale": torch.rand(3, 2) + 0.1}, [3])
+    for grid in (latent, gauss):
+        lo, hi = grid_blocks(grid.num_axes, grid.points_per_axis, 2)
+        low, high = grid.shared_block_action_bounds(td, lo, hi)
+        default = ProductCandidateGrid.shared_block_action_bounds(grid, td, lo, hi)
+        assert low.shape == (3, lo.shape[0], 2)
+        for r in range(3):
+            ref_low, ref_high = grid.block_action_bounds(td[[r] * lo.shape[0]], lo, hi)
+            assert torch.equal(low[r], ref_low) and torch.equal(high[r], ref_high)
+            assert torch.equal(default[0][r], ref_low) and torch.equal(default[1][r], ref_high)
+
+
 @pytest.mark.parametrize("mode", [ExplorationType.DETERMINISTIC, ExplorationType.RANDOM])
 def test_whole_grid_precheck_gives_the_full_grid_decisions(mode):
     # A state-dominated estimator (max head, bounded change): rows far inside the rejected

@@ -289,6 +289,7 @@ class CPFFilter(TensorDictModuleBase):
         ):
             raise ValueError(f"precheck_depth must be an int in [0, 8], got {precheck_depth!r}")
         self.precheck_depth = precheck_depth
+        self._block_cache: dict = {}
         (self.interval_leaf_size,) = _check_int_sequence(
             "interval_leaf_size", [interval_leaf_size], False
         )
@@ -441,16 +442,12 @@ class CPFFilter(TensorDictModuleBase):
         bias = self.estimator.calibration_bias.to(torch.float64)
         grid = self.candidates
         if grid.supports_action_bounds:
-            lo, hi = grid_blocks(grid.num_axes, grid.points_per_axis, self.precheck_depth,
-                                 device=rows.device)  # [K, D]
+            lo, hi = self._precheck_blocks(rows.device)  # [K, D]
             num_rows, num_blocks = rows.numel(), lo.shape[0]
+            low, high = grid.shared_block_action_bounds(sub, lo, hi)  # [r, K, A]
+            lower, upper = self.estimator.unsafe_logit_bounds(observation, low, high)  # [r, K]
             local = torch.arange(num_rows, device=rows.device).repeat_interleave(num_blocks)
             block_lo, block_hi = lo.repeat(num_rows, 1), hi.repeat(num_rows, 1)
-            low, high = grid.block_action_bounds(sub[local], block_lo, block_hi)  # [r * K, A]
-            shape = (num_rows, num_blocks, low.shape[-1])
-            lower, upper = self.estimator.unsafe_logit_bounds(
-                observation, low.reshape(shape), high.reshape(shape)
-            )  # [r, K]
             unsafe = lower + bias > _BOUND_TOLERANCE
             proven = unsafe.all(-1)
             out.num_evaluated[rows] += num_blocks
@@ -468,6 +465,16 @@ class CPFFilter(TensorDictModuleBase):
         if bool(proven.any()):
             out.mark_infeasible(rows[proven])
         return proven
+
+    def _precheck_blocks(self, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+        """The grid's index blocks at ``precheck_depth`` (cached per device)."""
+        grid = self.candidates
+        key = (grid.num_axes, grid.points_per_axis, self.precheck_depth, str(device))
+        cached = self._block_cache.get(key)
+        if cached is None:
+            cached = grid_blocks(*key[:3], device=device)
+            self._block_cache = {key: cached}
+        return cached
 
     @staticmethod
     def _blocks_of(bounded: tuple[torch.Tensor, ...] | None, part: torch.Tensor,

@@ -160,6 +160,19 @@ class GaussianGridCandidates(ProductCandidateGrid):
         high = self.points_to_actions(tensordict, last)
         return widen(low, high, elementwise_error(low, high, dtype))
 
+    def shared_block_action_bounds(
+        self, tensordict: TensorDictBase, lo: torch.Tensor, hi: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`block_action_bounds` of the same blocks ``[K, D]`` at every state (batch
+        ``[R]``): ``[R, K, D]``, gathered from the axis points without copying the states."""
+        points = self._expanded(self.axis_points(tensordict), tensordict)  # [R, D, P]
+        dtype = points.dtype
+        points = points.to(torch.float64)
+        axes = torch.arange(lo.shape[-1], device=lo.device).expand_as(lo)  # [K, D]
+        low = self.points_to_actions(tensordict, points[:, axes, lo])  # [R, K, D]
+        high = self.points_to_actions(tensordict, points[:, axes, hi - 1])
+        return widen(low, high, elementwise_error(low, high, dtype))
+
     def extra_repr(self) -> str:
         return (
             f"action_dim={self.action_dim}, half_width={self.half_width}, step={self.step}, "

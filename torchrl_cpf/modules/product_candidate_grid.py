@@ -113,6 +113,20 @@ class ProductCandidateGrid(TensorDictModuleBase, abc.ABC):
         Used by the filter's interval pruning; subclasses that support it override this."""
         raise NotImplementedError(f"{type(self).__name__} has no action bounds")
 
+    def shared_block_action_bounds(
+        self, tensordict: TensorDictBase, lo: torch.Tensor, hi: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`block_action_bounds` of the same blocks ``[K, D]`` at every state of
+        ``tensordict`` (batch ``[R]``): ``[R, K, action_dim]``. Default: the states repeated
+        ``K`` times; subclasses may compute it without the copies."""
+        num_rows, num_blocks = tensordict.batch_size[0], lo.shape[0]
+        device = lo.device
+        rows = torch.arange(num_rows, device=device).repeat_interleave(num_blocks)
+        low, high = self.block_action_bounds(tensordict[rows], lo.repeat(num_rows, 1),
+                                             hi.repeat(num_rows, 1))
+        shape = (num_rows, num_blocks, low.shape[-1])
+        return low.reshape(shape), high.reshape(shape)
+
     def grid_action_box(
         self, tensordict: TensorDictBase, action_dim: int
     ) -> tuple[torch.Tensor, torch.Tensor] | None:
