@@ -67,35 +67,76 @@ def test_safe_mask_equals_the_full_grid(seed, leaf_size, skip_whole_grid, max_pa
     assert (~full.any(-1)).any() and full.any(-1).any()  # both kinds of rows occur
 
 
+def _level_blocks(est, obs, axis, depth):
+    """Every block of one level at every state, with its bounds (what the precheck gives)."""
+    block_bounds, _ = axis_block_bounds(axis)
+    lo, hi = grid_blocks(2, axis.shape[-1], depth)
+    rows = torch.arange(obs.shape[0]).repeat_interleave(lo.shape[0])
+    lo, hi = lo.repeat(obs.shape[0], 1), hi.repeat(obs.shape[0], 1)
+    low, high = block_bounds(rows, lo, hi)
+    lower, upper = est.unsafe_logit_bounds(obs[rows], low.unsqueeze(1), high.unsqueeze(1))
+    return rows, lo, hi, lower.squeeze(1), upper.squeeze(1)
+
+
 @pytest.mark.parametrize("depth", [0, 1, 2, 3])
-def test_safe_mask_from_bounded_blocks_equals_the_full_grid(depth):
-    # Start from one level's blocks with their bounds, the blocks proven unsafe left out (what
-    # the filter's precheck hands over): the same mask as from the whole grid, and the given
-    # bounds are not counted again.
+@pytest.mark.parametrize("leaf_size", [1, 16])
+def test_safe_mask_from_bounded_blocks_equals_the_full_grid(depth, leaf_size):
+    # Start from one level's blocks with their bounds (what the filter's precheck hands over):
+    # the same mask as from the whole grid.
     est = random_estimator(5, residual=True)
     obs = torch.randn(12, 6)
     d = est.unsafe_logit_for_candidates(obs, torch.rand(12, 50, 2) * 2 - 1).detach()
     est.set_calibration_bias(float(-d.quantile(0.3)))
     axis = torch.tanh(torch.linspace(-2, 2, 33) + torch.randn(12, 2, 1) * 0.3)
-    block_bounds, _ = axis_block_bounds(axis)
-    lo, hi = grid_blocks(2, 33, depth)
-    rows = torch.arange(12).repeat_interleave(lo.shape[0])
-    lo, hi = lo.repeat(12, 1), hi.repeat(12, 1)
-    low, high = block_bounds(rows, lo, hi)
-    lower, upper = est.unsafe_logit_bounds(obs[rows], low.unsqueeze(1), high.unsqueeze(1))
-    lower, upper = lower.squeeze(1), upper.squeeze(1)
-    kept = ~(lower + est.calibration_bias.double() > 0)
-    assert (~kept).any()  # some blocks are proven unsafe and left out
-    given = (rows[kept], lo[kept], hi[kept], lower[kept], upper[kept])
-    safe, evaluated = interval_safe_mask(est, obs, axis, leaf_size=16, bounded_blocks=given)
+    given = _level_blocks(est, obs, axis, depth)
+    safe, _ = interval_safe_mask(est, obs, axis, leaf_size=leaf_size, bounded_blocks=given)
     reference, _ = interval_safe_mask(est, obs, axis, leaf_size=1)
     assert torch.equal(safe, reference)
     assert (~safe.any(-1)).any() and safe.any(-1).any()
-    # only leaves and the levels below the given one are counted: no more than the grid
-    assert (evaluated <= 33 * 33 + 4 * 33 * 33).all()
-    with pytest.raises(ValueError, match="bounded_blocks must be"):
-        interval_safe_mask(est, obs, axis, bounded_blocks=(rows[kept], lo[kept], hi[kept],
-                                                           lower[kept]))
+    # a state's blocks left out count as proven unsafe
+    some = given[0] != 0
+    safe_wo_row0, _ = interval_safe_mask(est, obs, axis, leaf_size=leaf_size,
+                                         bounded_blocks=tuple(t[some] for t in given))
+    assert not safe_wo_row0[0].any() and torch.equal(safe_wo_row0[1:], reference[1:])
+
+
+def test_bounded_blocks_are_not_counted_again():
+    # With every given block a leaf, the count is exactly the candidates of the blocks that
+    # the given bounds neither dropped nor accepted whole.
+    est = random_estimator(6, residual=True)
+    obs = torch.randn(8, 6)
+    d = est.unsafe_logit_for_candidates(obs, torch.rand(8, 50, 2) * 2 - 1).detach()
+    est.set_calibration_bias(float(-d.quantile(0.4)))
+    axis = torch.tanh(torch.linspace(-2, 2, 33) + torch.randn(8, 2, 1) * 0.3)
+    rows, lo, hi, lower, upper = _level_blocks(est, obs, axis, 2)
+    bias = est.calibration_bias.double()
+    undecided = ~(lower + bias > 0) & ~(upper + bias <= 0)
+    size = (hi - lo).prod(-1)
+    expected = torch.zeros(8, dtype=torch.long).index_add_(0, rows[undecided], size[undecided])
+    _, evaluated = interval_safe_mask(est, obs, axis, leaf_size=33 * 33,
+                                      bounded_blocks=(rows, lo, hi, lower, upper))
+    assert torch.equal(evaluated, expected)
+    assert undecided.any() and (~undecided).any()
+
+
+def test_bounded_blocks_errors():
+    est = random_estimator(7, residual=True)
+    obs = torch.randn(3, 6)
+    axis = torch.tanh(torch.linspace(-2, 2, 9) + torch.zeros(3, 2, 1))
+    rows, lo, hi, lower, upper = _level_blocks(est, obs, axis, 1)
+    cases = [
+        ((rows, lo, hi, lower), "five tensors"),
+        ((rows, lo, hi, lower, [0.0]), "five tensors"),
+        ((rows, lo, hi[:, :1], lower, upper), "with D = 2"),
+        ((rows, lo, hi, lower.unsqueeze(-1), upper), "with D = 2"),
+        ((rows.float(), lo, hi, lower, upper), "int64"),
+        ((rows + 3, lo, hi, lower, upper), r"row must lie in \[0, 3\)"),
+        ((rows, lo, hi + 9, lower, upper), "0 <= lo < hi <= 9"),
+        ((rows, hi, hi, lower, upper), "0 <= lo < hi <= 9"),
+    ]
+    for blocks, match in cases:
+        with pytest.raises(ValueError, match=match):
+            interval_safe_mask(est, obs, axis, bounded_blocks=blocks)
 
 
 def test_grid_blocks_partition_the_grid():
@@ -111,30 +152,84 @@ def test_grid_blocks_partition_the_grid():
 
 
 @pytest.mark.parametrize("mode", [ExplorationType.DETERMINISTIC, ExplorationType.RANDOM])
-def test_precheck_depth_changes_no_decision(mode):
-    # The precheck's depth changes only what is bounded: with the same random stream the
-    # decisions and statistics are the same at every depth (RANDOM: the same draws, since the
-    # precheck draws nothing), and deeper blocks prove at least as many rows.
-    torch.manual_seed(3)
-    est = SafetyMarginEstimator(6, 2, [3, 4, 5], margins=0.5, hidden_sizes=[32, 32],
-                                residual=True, heads="max", max_change=0.05)
+@pytest.mark.parametrize("depth", [0, 1, 2, 3])
+def test_precheck_blocks_give_the_full_grid_decisions(mode, depth):
+    # One draw per round, so that many rows reach the full grid: every row whose grid was
+    # decided whole has the plain full grid's decision and exact statistics, at every depth.
+    # A strongly action-dependent estimator and a bias at the median of the rows' smallest d:
+    # half the rows infeasible, the others with few safe candidates.
+    est = random_estimator(5)
     grid = GaussianGridCandidates(2, step=0.2)
-    obs = torch.rand(64, 6)
-    td = TensorDict({"observation": obs, "loc": torch.randn(64, 2) * 0.3,
-                     "scale": torch.rand(64, 2) * 0.5 + 0.2}, [64])
-    est.set_calibration_bias(float(0.5 - obs[:, 3:].max(-1).values.median()))
-    results = {}
+    torch.manual_seed(1)
+    obs = torch.randn(64, 6)
+    td = TensorDict({"observation": obs, "loc": torch.randn(64, 2),
+                     "scale": torch.rand(64, 2) * 0.3 + 0.05}, [64])
+    d = est.unsafe_logit_for_candidates(obs, grid.candidate_actions(td)).detach()
+    est.set_calibration_bias(float(-d.min(-1).values.median()))
     with set_exploration_type(mode):
-        for depth in [0, 1, 3]:
-            torch.manual_seed(0)
-            results[depth] = CPFFilter(grid, est, precheck_depth=depth)(td.clone())
-    for depth in [1, 3]:
-        for key in [("cpf", "infeasible"), ("cpf", "candidate_index"), "action"]:
-            assert torch.equal(results[depth][key], results[0][key]), (depth, key)
-    with pytest.raises(ValueError, match="precheck_depth must be"):
-        CPFFilter(grid, est, precheck_depth=-1)
-    with pytest.raises(ValueError, match="precheck_depth must be"):
-        CPFFilter(grid, est, precheck_depth=2.0)
+        torch.manual_seed(0)
+        blocks = CPFFilter(grid, est, precheck_depth=depth, draws_per_round=(1,),
+                           deterministic_chunk=1)(td.clone())
+        torch.manual_seed(0)
+        whole = CPFFilter(grid, est, precheck_depth=0, draws_per_round=(1,),
+                          deterministic_chunk=1)(td.clone())
+        full = CPFFilter(grid, est, fast=False, interval_pruning=False)(td.clone())
+    decided = blocks["cpf", "grid_evaluated"].squeeze(-1)
+    feasible = ~full["cpf", "infeasible"].squeeze(-1)
+    assert (decided & ~feasible).any()
+    if mode == ExplorationType.RANDOM:  # DETERMINISTIC searches feasible rows by mass instead
+        assert (decided & feasible).sum() >= 10
+    assert torch.equal(blocks["cpf", "infeasible"], full["cpf", "infeasible"])
+    for key in ["accept_rate", "safe_mass", "accepted_mass_fraction"]:
+        torch.testing.assert_close(blocks["cpf", key][decided], full["cpf", key][decided])
+    if mode == ExplorationType.DETERMINISTIC:
+        assert torch.equal(blocks["cpf", "candidate_index"], full["cpf", "candidate_index"])
+    assert torch.equal(blocks["cpf", "infeasible"], whole["cpf", "infeasible"])
+    # The draws come before the precheck, so the rows they decide are the same at every depth
+    # (RANDOM's full-grid picks are one batched draw over the rows that reach it, which the
+    # depth can change; their law is the chi-square tests' in test_cpf_filter.py).
+    by_draws = ~decided & ~whole["cpf", "grid_evaluated"].squeeze(-1)
+    if mode == ExplorationType.RANDOM:
+        assert by_draws.any()
+    compare = torch.ones_like(decided) if mode == ExplorationType.DETERMINISTIC else by_draws
+    for key in [("cpf", "candidate_index"), "action"]:
+        assert torch.equal(blocks[key][compare], whole[key][compare]), key
+
+
+def test_precheck_depth_errors():
+    est = SafetyMarginEstimator(6, 2, [3, 4, 5], hidden_sizes=[8])
+    grid = GaussianGridCandidates(2, step=0.5)
+    for bad in (-1, 9, 2.0, True):
+        with pytest.raises(ValueError, match="precheck_depth must be"):
+            CPFFilter(grid, est, precheck_depth=bad)
+
+
+def test_latent_grid_precheck_keeps_its_boxes_where_blocks_would_be_too_many():
+    # A 4-d latent grid with block bounds would have 256 blocks at depth 2: the precheck
+    # keeps the latent grid's own 16 boxes, and the fast path still decides as the full grid.
+    from torchrl_cpf.modules.bcq_actor import BCQActor
+    from torchrl_cpf.modules.bcq_perturbation import BCQPerturbation
+    from torchrl_cpf.modules.conditional_vae import ConditionalVAE
+    from torchrl_cpf.modules.latent_grid_candidates import LatentGridCandidates
+
+    torch.manual_seed(3)
+    actor = BCQActor(ConditionalVAE(6, 2, hidden_size=32), BCQPerturbation(6, 2, hidden_sizes=[32]),
+                     num_samples=1)
+    grid = LatentGridCandidates(actor, points_per_axis=5, interval_bounds=True)
+    est = random_estimator(2, residual=True)
+    obs = torch.randn(8, 6)
+    td = TensorDict({"observation": obs}, [8])
+    d = est.unsafe_logit_for_candidates(obs, grid.candidate_actions(td)).detach()
+    est.set_calibration_bias(float(-d.min()) + 0.2)  # nothing safe
+    filt = CPFFilter(grid, est)
+    assert not filt._block_precheck_applies()
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        out = filt(td.clone())
+        full = CPFFilter(grid, est, fast=False, interval_pruning=False)(td.clone())
+    assert torch.equal(out["cpf", "infeasible"], full["cpf", "infeasible"])
+    boxes = grid.grid_action_boxes(td, 2)[0].shape[-2]
+    proved = out["cpf", "num_evaluated"].squeeze(-1) == 64 + boxes
+    assert proved.any()
 
 
 def test_far_infeasible_rows_take_few_evaluations_and_the_filter_is_unchanged():

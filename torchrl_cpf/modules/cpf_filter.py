@@ -79,16 +79,16 @@ infeasible, get much cheaper.
 
 *Whole-grid bound (exact).* For the rows that the first round of draws (RANDOM) or the first
 highest-mass chunk (DETERMINISTIC) leaves undecided, the fast path bounds ``d`` from below over
-boxes whose union holds every candidate's action (for BEAR the ``2^(D * precheck_depth)`` index
-blocks of the grid, 16 by default; for BCQ
-:meth:`~torchrl_cpf.modules.product_candidate_grid.ProductCandidateGrid.grid_action_boxes`, the
-decoder's and perturbation's bounds over 16 sub-boxes of the latent box), in one bound call. A
+boxes whose union holds every candidate's action (on grids that bound index blocks, e.g. BEAR's,
+the ``2^(D * precheck_depth)`` blocks of the grid, 16 for BEAR's 2-d grid by default, at most
+``MAX_PRECHECK_BLOCKS``; otherwise
+:meth:`~torchrl_cpf.modules.product_candidate_grid.ProductCandidateGrid.grid_action_boxes`, for BCQ
+the decoder's and perturbation's bounds over 16 sub-boxes of the latent box), in one bound call. A
 row whose bound exceeds ``-b`` on every box has no predicted-safe candidate, so it is infeasible
 exactly as the full grid would find, at the cost of the bounds instead of the remaining rounds
-and the full grid (``infeasibility_precheck``). For the other rows the blocks proven unsafe are
-exactly those the branch and bound would drop at that level, so the full grid's branch and bound
-starts from the remaining blocks with the same bounds (the same mask). Rows decided by the first
-round never pay for it.
+and the full grid (``infeasibility_precheck``). For the other rows these are the blocks, and the
+bounds, of one level of the full grid's branch and bound, which therefore starts from them (the
+same mask). Rows decided by the first round never pay for it.
 The statistics are exact where ``grid_evaluated`` is set. Elsewhere (fast path) ``accept_rate`` is
 NaN (it cannot be estimated from mass-weighted draws without huge variance) unless
 ``accept_rate_samples = k > 0``: then it is the safe fraction of ``k`` candidates drawn uniformly
@@ -149,6 +149,11 @@ LEAST_UNSAFE_ACTION_KEY = ("cpf", "least_unsafe_action")
 # float32 estimator's rounding (interval_bounds), and a float64 sum that rounds above 0 is above 0,
 # so no slack is needed (as interval_safe_mask's default tolerance).
 _BOUND_TOLERANCE = 0.0
+
+
+#: The most index blocks the precheck bounds per state (16 for a 2-d grid at depth 2; a 4-d
+#: latent grid would need 256 there and keeps its ``grid_action_boxes`` instead).
+MAX_PRECHECK_BLOCKS = 64
 
 
 @dataclass
@@ -225,7 +230,8 @@ class CPFFilter(TensorDictModuleBase):
         infeasibility_precheck: on the fast path, prove the rows left after the first round or
             chunk infeasible with bounds over action boxes that hold every candidate (the
             ``2^(D * precheck_depth)`` index blocks of a grid with ``supports_action_bounds``,
-            e.g. BEAR's; else ``grid_action_boxes``: 16 latent sub-boxes' for BCQ; default
+            e.g. BEAR's, where they are at most ``MAX_PRECHECK_BLOCKS``; else
+            ``grid_action_boxes``: 16 latent sub-boxes' for BCQ; default
             ``True``; used where the estimator ``supports_interval_bounds``; not with
             ``least_unsafe_fallback``, which needs the whole grid's logits).
         precheck_depth: halvings of every grid axis for the precheck's blocks (default 2: 16
@@ -433,7 +439,7 @@ class CPFFilter(TensorDictModuleBase):
         """Bool mask over ``rows``: the rows whose whole grid is provably predicted unsafe (one
         bound call over boxes that hold every candidate), marked infeasible in ``out``; all
         False where the check does not apply. On grids with block bounds the blocks not
-        proven unsafe of the other rows are kept in ``out.bounded_blocks``."""
+        blocks of the other rows are kept, with their bounds, in ``out.bounded_blocks``."""
         proven = torch.zeros(rows.numel(), dtype=torch.bool, device=rows.device)
         if not (rows.numel() and self._precheck_applies()):
             return proven
@@ -441,7 +447,7 @@ class CPFFilter(TensorDictModuleBase):
         observation = sub.get(self.observation_key)
         bias = self.estimator.calibration_bias.to(torch.float64)
         grid = self.candidates
-        if grid.supports_action_bounds:
+        if self._block_precheck_applies():
             lo, hi = self._precheck_blocks(rows.device)  # [K, D]
             num_rows, num_blocks = rows.numel(), lo.shape[0]
             low, high = grid.shared_block_action_bounds(sub, lo, hi)  # [r, K, A]
@@ -451,7 +457,9 @@ class CPFFilter(TensorDictModuleBase):
             unsafe = lower + bias > _BOUND_TOLERANCE
             proven = unsafe.all(-1)
             out.num_evaluated[rows] += num_blocks
-            kept = (~unsafe & ~proven.unsqueeze(-1)).reshape(-1)
+            # every block of the rows left, the proven-unsafe ones too, so that the branch and
+            # bound sees this level as if it had bounded it itself
+            kept = (~proven).repeat_interleave(num_blocks)
             out.bounded_blocks = (rows[local[kept]], block_lo[kept], block_hi[kept],
                                   lower.reshape(-1)[kept], upper.reshape(-1)[kept])
         else:
@@ -465,6 +473,14 @@ class CPFFilter(TensorDictModuleBase):
         if bool(proven.any()):
             out.mark_infeasible(rows[proven])
         return proven
+
+    def _block_precheck_applies(self) -> bool:
+        """The precheck bounds index blocks: the grid bounds blocks and has at most
+        ``MAX_PRECHECK_BLOCKS`` of them at ``precheck_depth`` (else its ``grid_action_boxes``)."""
+        grid = self.candidates
+        return bool(grid.supports_action_bounds) and (
+            2 ** (grid.num_axes * self.precheck_depth) <= MAX_PRECHECK_BLOCKS
+        )
 
     def _precheck_blocks(self, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
         """The grid's index blocks at ``precheck_depth`` (cached per device)."""

@@ -89,6 +89,32 @@ def grid_blocks(
     return lo, hi
 
 
+def _check_bounded_blocks(blocks: tuple, rows: int, num_axes: int, points: int) -> None:
+    """Clear errors for ``interval_safe_mask(bounded_blocks=...)``."""
+    form = "(row [K] int64, lo [K, D] int64, hi [K, D] int64, lower [K], upper [K])"
+    if not isinstance(blocks, (tuple, list)) or len(blocks) != 5 or not all(
+        isinstance(t, torch.Tensor) for t in blocks
+    ):
+        raise ValueError(f"bounded_blocks must be five tensors {form}, got {blocks!r:.200}")
+    row, lo, hi, lower, upper = blocks
+    k = row.shape[0] if row.ndim == 1 else -1
+    shapes_ok = (
+        row.ndim == 1 and lower.shape == (k,) and upper.shape == (k,)
+        and lo.shape == (k, num_axes) and hi.shape == (k, num_axes)
+    )
+    if not shapes_ok:
+        raise ValueError(
+            f"bounded_blocks must be {form} with D = {num_axes}, got shapes "
+            f"{[tuple(t.shape) for t in blocks]}"
+        )
+    if any(t.dtype != torch.long for t in (row, lo, hi)):
+        raise ValueError(f"bounded_blocks: row, lo and hi must be int64 {form}")
+    if k and (int(row.min()) < 0 or int(row.max()) >= rows):
+        raise ValueError(f"bounded_blocks: row must lie in [0, {rows}), the observation's rows")
+    if k and (bool((lo < 0).any()) or bool((hi > points).any()) or bool((hi <= lo).any())):
+        raise ValueError(f"bounded_blocks: blocks must satisfy 0 <= lo < hi <= {points}")
+
+
 def _block_mask(lo: torch.Tensor, hi: torch.Tensor, points: int) -> torch.Tensor:
     """Bool ``[K, points^D]``: the row-major flat indices inside each block ``[lo, hi)``."""
     grid = torch.arange(points, device=lo.device)
@@ -239,11 +265,12 @@ def interval_safe_mask(
             bounds are loose: at most one level of bounds more than the plain grid).
         skip_whole_grid: start from the grid's ``2^D`` halves instead of bounding the whole
             grid first (for callers that have just bounded it; the mask is the same).
-        bounded_blocks: ``(row, lo, hi, lower, upper)``: start from these blocks of one level
-            (depth > 0) with the bounds the caller computed for them (``unsafe_logit_bounds``,
-            ``[K]`` each) instead of from the whole grid; the caller has proved every other
-            block of that level unsafe (its lower bound above ``-b``). Their bounds are not
-            counted again in ``num_evaluated``.
+        bounded_blocks: ``(row, lo, hi, lower, upper)``: start from every block of one level
+            (the whole grid, or its blocks after some halvings, :func:`grid_blocks`) at the
+            states ``row`` (int64 in ``[0, R)``), with the bounds the caller computed for them
+            (``unsafe_logit_bounds``, ``[K]`` each), instead of from the whole grid; a state's
+            blocks that are left out count as proven unsafe. Their bounds are not counted again
+            in ``num_evaluated``.
 
     Returns:
         ``(safe, num_evaluated)``: bool ``[R, P^D]`` (``d + b <= 0`` exactly where the full grid
@@ -283,16 +310,7 @@ def interval_safe_mask(
     depth = 0
     given = None
     if bounded_blocks is not None:
-        if len(bounded_blocks) != 5 or not (
-            bounded_blocks[0].shape[0] == bounded_blocks[1].shape[0]
-            == bounded_blocks[2].shape[0] == bounded_blocks[3].shape[0]
-            == bounded_blocks[4].shape[0]
-        ) or bounded_blocks[1].shape[-1] != num_axes:
-            raise ValueError(
-                "bounded_blocks must be (row [K], lo [K, D], hi [K, D], lower [K], upper [K]) "
-                f"with D = {num_axes}, got shapes "
-                f"{[tuple(t.shape) for t in bounded_blocks]}"
-            )
+        _check_bounded_blocks(bounded_blocks, rows, num_axes, points)
         row, lo, hi, *given = bounded_blocks
         depth = 0 if bool((hi - lo == points).all()) else 1  # the whole grid is level 0
     elif skip_whole_grid and n > 1:
