@@ -25,7 +25,8 @@ from tqdm.auto import trange
 from utils import (EXPLORATION, base_spec, calibrate_with_floor, calibration_settings,
                    ensure_dataset, estimator_spec, eval_num_envs, evaluation_spec,
                    finished_run, load_base, load_estimator, load_replay_buffer, log_scalars,
-                   make_calibrator, make_filtered_env, make_filtered_policy, plain, stage_dir)
+                   make_calibrator, make_filtered_env, make_filtered_policy, plain, stage_dir,
+                   stage_lock)
 from torchrl_cpf.evaluation.evaluate_policy import evaluate_policy
 from torchrl_cpf.objectives.filter_finetune_loss import FilterFinetuneLoss
 from torchrl_cpf.utils.checkpoint_manager import CheckpointManager
@@ -54,6 +55,15 @@ def recalibrate(calibrator, cfg: DictConfig):  # noqa: ANN001, ANN201
 
 
 def finetune(cfg: DictConfig) -> float:
+    """Fine-tune (or resume, or skip if finished) the pre-trained estimator by back-propagation
+    (Ours(BP)); returns the best evaluation reward."""
+    with stage_lock(stage_dir(cfg, "finetune", finetune_spec(cfg)),
+                    f"BP {cfg.base.name} {cfg.task}"):
+        return _finetune(cfg)
+
+
+def _finetune(cfg: DictConfig) -> float:
+    """The body of :func:`finetune`, under its stage lock."""
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.threads)
     f = cfg.finetune

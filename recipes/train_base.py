@@ -16,7 +16,7 @@ from torchrl.objectives import SoftUpdate
 from tqdm.auto import trange
 
 from utils import (EXPLORATION, base_spec, ensure_dataset, finished_run, load_replay_buffer,
-                   log_scalars, make_base_loss, make_eval_env, stage_dir)
+                   log_scalars, make_base_loss, make_eval_env, stage_dir, stage_lock)
 from torchrl_cpf.envs.task_defaults import task_defaults
 from torchrl_cpf.evaluation.evaluate_policy import evaluate_policy
 from torchrl_cpf.utils.checkpoint_manager import CheckpointManager
@@ -24,6 +24,12 @@ from torchrl_cpf.utils.checkpoint_manager import CheckpointManager
 
 def train_base(cfg: DictConfig) -> float:
     """Train (or resume, or skip if finished) the base policy; returns the best eval reward."""
+    with stage_lock(stage_dir(cfg, "base", base_spec(cfg)), f"{cfg.base.name} {cfg.task}"):
+        return _train_base(cfg)
+
+
+def _train_base(cfg: DictConfig) -> float:
+    """The body of :func:`train_base`, under its stage lock."""
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.threads)
     defaults = task_defaults(cfg.task)

@@ -29,6 +29,7 @@ from utils import (
     make_eval_env,
     stage_checkpoint,
     stage_dir,
+    stage_lock,
 )
 from torchrl_cpf.envs.task_defaults import task_defaults
 from torchrl_cpf.evaluation.evaluate_policy import evaluate_policy
@@ -97,6 +98,12 @@ def load_caps(cfg: DictConfig, which: str = "best") -> tuple[CAPSLoss, dict]:
 def train_caps(cfg: DictConfig) -> float:
     """Train (or resume, or skip if finished) CAPS; returns the best evaluation reward."""
     check_caps(cfg)
+    with stage_lock(stage_dir(cfg, "base", base_spec(cfg)), f"caps {cfg.task}"):
+        return _train_caps(cfg)
+
+
+def _train_caps(cfg: DictConfig) -> float:
+    """The body of :func:`train_caps`, under its stage lock."""
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.threads)
     defaults = task_defaults(cfg.task)

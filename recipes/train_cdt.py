@@ -30,6 +30,7 @@ from utils import (
     plain,
     stage_checkpoint,
     stage_dir,
+    stage_lock,
 )
 from torchrl_cpf.data.dsrl_hdf5 import read_dsrl_hdf5
 from torchrl_cpf.data.trajectory_segments import trajectory_segment_buffer
@@ -115,6 +116,12 @@ def train_cdt(cfg: DictConfig) -> float:
     """Train (or resume, or skip if finished) CDT; returns the best mean evaluation reward."""
     if cfg.base.name != "cdt":
         raise ValueError(f"train_cdt.py trains base=cdt, got base={cfg.base.name!r}")
+    with stage_lock(stage_dir(cfg, "cdt", cdt_spec(cfg)), f"cdt {cfg.task}"):
+        return _train_cdt(cfg)
+
+
+def _train_cdt(cfg: DictConfig) -> float:
+    """The body of :func:`train_cdt`, under its stage lock."""
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.threads)
     budget = cdt_budget(cfg)

@@ -17,7 +17,7 @@ from torchrl.data import LazyTensorStorage, RandomSampler, TensorDictReplayBuffe
 from tqdm.auto import trange
 
 from utils import (ensure_dataset, estimator_spec, finished_run, log_scalars, make_estimator,
-                   stage_dir)
+                   stage_dir, stage_lock)
 from torchrl_cpf.data.dsrl_hdf5 import read_dsrl_hdf5
 from torchrl_cpf.data.safety_lookahead import lookahead_next_observation
 from torchrl_cpf.objectives.safety_margin_loss import SafetyMarginLoss
@@ -29,6 +29,12 @@ def train_estimator(cfg: DictConfig, keep_last: int = 2) -> float:
 
     ``keep_last``: numbered checkpoints kept (recipes/inaccurate_estimator.py keeps them all).
     """
+    with stage_lock(stage_dir(cfg, "estimator", estimator_spec(cfg)), f"estimator {cfg.task}"):
+        return _train_estimator(cfg, keep_last)
+
+
+def _train_estimator(cfg: DictConfig, keep_last: int = 2) -> float:
+    """The body of :func:`train_estimator`, under its stage lock."""
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.threads)
     out = stage_dir(cfg, "estimator", estimator_spec(cfg))

@@ -112,6 +112,15 @@ def stage_dir(cfg: DictConfig, stage: str, spec: dict) -> Path:
     return directory
 
 
+def stage_lock(directory: Path, what: str):  # noqa: ANN201
+    """Hold the stage directory's lock while training it (``torchrl_cpf.utils.file_lock``): a
+    concurrent run of the same stage waits, then finds it finished."""
+    from torchrl_cpf.utils.file_lock import file_lock
+
+    return file_lock(directory / ".lock",
+                     f"{what}: another process is training {directory}; waiting for it")
+
+
 def stage_checkpoint(cfg: DictConfig, stage: str, spec: dict, which: str, hint: str) -> dict:
     """The ``best`` (or ``latest``) checkpoint record of a stage, or a clear error with ``hint``."""
     from torchrl_cpf.utils.checkpoint_manager import CheckpointManager
