@@ -64,3 +64,24 @@ def test_reentrant_in_one_process_and_released_on_error(tmp_path):
     assert ready.wait(60)  # the lock was released despite the error
     other.join(60)
     assert other.exitcode == 0
+
+
+def _try(path: str, started, out) -> None:
+    started.set()
+    start = time.perf_counter()
+    with file_lock(path):
+        out.value = time.perf_counter() - start
+
+
+def test_a_forked_child_does_not_inherit_the_parents_hold(tmp_path):
+    # The child of a process that holds the lock must wait for it like any other process.
+    path = tmp_path / ".lock"
+    ctx = mp.get_context("fork")
+    started, waited = ctx.Event(), ctx.Value("d", -1.0)
+    with file_lock(path):
+        child = ctx.Process(target=_try, args=(str(path), started, waited))
+        child.start()
+        assert started.wait(60)
+        time.sleep(1.0)
+    child.join(60)
+    assert child.exitcode == 0 and waited.value > 0.5

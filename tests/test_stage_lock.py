@@ -42,6 +42,7 @@ def test_training_runs_under_its_stage_lock(tmp_path, monkeypatch, module_name, 
             cfg = compose("pipeline", overrides=overrides)
     assert getattr(module, entry)(cfg) == 1.0
     (lock,) = held["locks"]  # exactly one lock held during the training: the stage's
+    pid, lock = lock
     assert Path(lock).name == ".lock" and Path(lock).parent.parent == tmp_path / stage
     assert file_lock_module._HELD == {}  # released afterwards
 

@@ -35,7 +35,8 @@ from pathlib import Path
 
 __all__ = ["file_lock"]
 
-_HELD: dict[str, int] = {}  # resolved path -> nesting depth in this process
+_HELD: dict[tuple[int, str], int] = {}  # (pid, resolved path) -> nesting depth (a forked child
+# inherits this dict, not the lock: the pid tells them apart)
 
 
 @contextlib.contextmanager
@@ -47,7 +48,7 @@ def file_lock(path: str | os.PathLike, message: str | None = None) -> Iterator[N
         message: printed to stderr once if another process holds the lock (default: a line
             naming ``path``), before this one waits for it.
     """
-    key = str(Path(path).resolve())
+    key = (os.getpid(), str(Path(path).resolve()))
     if _HELD.get(key):
         _HELD[key] += 1
         try:
@@ -55,7 +56,7 @@ def file_lock(path: str | os.PathLike, message: str | None = None) -> Iterator[N
         finally:
             _HELD[key] -= 1
         return
-    lock = Path(key)
+    lock = Path(key[1])
     lock.parent.mkdir(parents=True, exist_ok=True)
     with lock.open("a") as handle:
         try:
