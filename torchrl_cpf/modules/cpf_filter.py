@@ -169,8 +169,8 @@ class _Decisions:
     grid_evaluated: torch.Tensor  # bool [N]
     num_evaluated: torch.Tensor  # long [N]
     least_unsafe_action: torch.Tensor | None = None  # [N, A] when the filter writes it
-    # (row [M], lo [M, D], hi [M, D], lower [M], upper [M]): the precheck's blocks not proven
-    # unsafe, with their bounds (product grids), for the full grid to start from
+    # (row [M], lo [M, D], hi [M, D], lower [M], upper [M]): every precheck block of the rows it
+    # did not prove infeasible, with its bounds (product grids), for the full grid to start from
     bounded_blocks: tuple[torch.Tensor, ...] | None = None
 
     def mark_infeasible(self, rows: torch.Tensor) -> None:
@@ -438,8 +438,8 @@ class CPFFilter(TensorDictModuleBase):
     ) -> torch.Tensor:
         """Bool mask over ``rows``: the rows whose whole grid is provably predicted unsafe (one
         bound call over boxes that hold every candidate), marked infeasible in ``out``; all
-        False where the check does not apply. On grids with block bounds the blocks not
-        blocks of the other rows are kept, with their bounds, in ``out.bounded_blocks``."""
+        False where the check does not apply. On grids with block bounds every block of the
+        other rows is kept, with its bounds, in ``out.bounded_blocks``."""
         proven = torch.zeros(rows.numel(), dtype=torch.bool, device=rows.device)
         if not (rows.numel() and self._precheck_applies()):
             return proven
@@ -504,7 +504,7 @@ class CPFFilter(TensorDictModuleBase):
         local = position[bounded[0]]
         mine = local >= 0
         if torch.unique(local[mine]).numel() != part.numel():
-            return None  # a row without kept blocks would have been proven infeasible
+            return None  # a row the precheck did not bound
         return (local[mine], *(t[mine] for t in bounded[1:]))
 
     def _rows_per_pass(self, candidates_per_row: int) -> int:

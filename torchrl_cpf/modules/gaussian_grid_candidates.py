@@ -151,14 +151,10 @@ class GaussianGridCandidates(ProductCandidateGrid):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """The actions at the blocks' first and last points (the squash is monotone), widened
         by the squash's float32 rounding (:func:`~torchrl_cpf.modules.interval_bounds.elementwise_error`)."""
-        points = self._expanded(self.axis_points(tensordict), tensordict)
-        dtype = points.dtype
-        points = points.to(torch.float64)
+        points = self._expanded(self.axis_points(tensordict), tensordict)  # [K, D, P]
         first = points.gather(-1, lo.unsqueeze(-1)).squeeze(-1)  # [K, D]
         last = points.gather(-1, (hi - 1).unsqueeze(-1)).squeeze(-1)
-        low = self.points_to_actions(tensordict, first)
-        high = self.points_to_actions(tensordict, last)
-        return widen(low, high, elementwise_error(low, high, dtype))
+        return self._squashed_bounds(tensordict, first, last)
 
     def shared_block_action_bounds(
         self, tensordict: TensorDictBase, lo: torch.Tensor, hi: torch.Tensor
@@ -166,11 +162,16 @@ class GaussianGridCandidates(ProductCandidateGrid):
         """:meth:`block_action_bounds` of the same blocks ``[K, D]`` at every state (batch
         ``[R]``): ``[R, K, D]``, gathered from the axis points without copying the states."""
         points = self._expanded(self.axis_points(tensordict), tensordict)  # [R, D, P]
-        dtype = points.dtype
-        points = points.to(torch.float64)
         axes = torch.arange(lo.shape[-1], device=lo.device).expand_as(lo)  # [K, D]
-        low = self.points_to_actions(tensordict, points[:, axes, lo])  # [R, K, D]
-        high = self.points_to_actions(tensordict, points[:, axes, hi - 1])
+        return self._squashed_bounds(tensordict, points[:, axes, lo], points[:, axes, hi - 1])
+
+    def _squashed_bounds(self, tensordict: TensorDictBase, first: torch.Tensor,
+                         last: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Float64 actions at the blocks' first and last grid points, widened by the squash's
+        float32 rounding."""
+        dtype = first.dtype
+        low = self.points_to_actions(tensordict, first.to(torch.float64))
+        high = self.points_to_actions(tensordict, last.to(torch.float64))
         return widen(low, high, elementwise_error(low, high, dtype))
 
     def extra_repr(self) -> str:
