@@ -5,10 +5,21 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from torchrl_cpf.modules.bcq_actor import BCQActor
+from torchrl_cpf.modules.bcq_perturbation import BCQPerturbation
+from torchrl_cpf.modules.conditional_vae import ConditionalVAE
 from torchrl_cpf.modules.cpf_filter import CPFFilter
 from torchrl_cpf.modules.gaussian_grid_candidates import GaussianGridCandidates
 from torchrl_cpf.modules.interval_safe_set import axis_block_bounds, grid_blocks, interval_safe_mask
+from torchrl_cpf.modules.latent_grid_candidates import LatentGridCandidates
 from torchrl_cpf.modules.safety_margin_estimator import SafetyMarginEstimator
+
+
+def small_bcq_actor(seed: int) -> BCQActor:
+    """A BCQ actor with small real networks (6-d observation, 2-d action), seeded."""
+    torch.manual_seed(seed)
+    return BCQActor(ConditionalVAE(6, 2, hidden_size=32), BCQPerturbation(6, 2, hidden_sizes=[32]),
+                    num_samples=1)
 
 
 def random_estimator(seed: int, **kwargs) -> SafetyMarginEstimator:
@@ -207,14 +218,7 @@ def test_precheck_depth_errors():
 def test_latent_grid_precheck_keeps_its_boxes_where_blocks_would_be_too_many():
     # A 4-d latent grid with block bounds would have 256 blocks at depth 2: the precheck
     # keeps the latent grid's own 16 boxes, and the fast path still decides as the full grid.
-    from torchrl_cpf.modules.bcq_actor import BCQActor
-    from torchrl_cpf.modules.bcq_perturbation import BCQPerturbation
-    from torchrl_cpf.modules.conditional_vae import ConditionalVAE
-    from torchrl_cpf.modules.latent_grid_candidates import LatentGridCandidates
-
-    torch.manual_seed(3)
-    actor = BCQActor(ConditionalVAE(6, 2, hidden_size=32), BCQPerturbation(6, 2, hidden_sizes=[32]),
-                     num_samples=1)
+    actor = small_bcq_actor(3)
     grid = LatentGridCandidates(actor, points_per_axis=5, interval_bounds=True)
     est = random_estimator(2, residual=True)
     obs = torch.randn(8, 6)
@@ -269,14 +273,7 @@ def test_errors():
 
 
 def test_latent_grid_pruning_equals_the_full_grid_with_real_bcq_networks():
-    from torchrl_cpf.modules.bcq_actor import BCQActor
-    from torchrl_cpf.modules.bcq_perturbation import BCQPerturbation
-    from torchrl_cpf.modules.conditional_vae import ConditionalVAE
-    from torchrl_cpf.modules.latent_grid_candidates import LatentGridCandidates
-
-    torch.manual_seed(3)
-    actor = BCQActor(ConditionalVAE(6, 2, hidden_size=32), BCQPerturbation(6, 2, hidden_sizes=[32]),
-                     num_samples=1)
+    actor = small_bcq_actor(3)
     assert not LatentGridCandidates(actor, points_per_axis=5).supports_action_bounds  # opt-in
     grid = LatentGridCandidates(actor, points_per_axis=5, interval_bounds=True)  # 625
     assert grid.supports_action_bounds
@@ -296,14 +293,7 @@ def test_latent_grid_pruning_equals_the_full_grid_with_real_bcq_networks():
 
 
 def test_block_bounds_contain_every_decoded_candidate():
-    from torchrl_cpf.modules.bcq_actor import BCQActor
-    from torchrl_cpf.modules.bcq_perturbation import BCQPerturbation
-    from torchrl_cpf.modules.conditional_vae import ConditionalVAE
-    from torchrl_cpf.modules.latent_grid_candidates import LatentGridCandidates
-
-    torch.manual_seed(4)
-    actor = BCQActor(ConditionalVAE(6, 2, hidden_size=32), BCQPerturbation(6, 2, hidden_sizes=[32]),
-                     num_samples=1)
+    actor = small_bcq_actor(4)
     latent = LatentGridCandidates(actor, points_per_axis=5, interval_bounds=True)
     gauss = GaussianGridCandidates(2, step=0.5)
     td = TensorDict({"observation": torch.randn(3, 6), "loc": torch.randn(3, 2),
@@ -324,15 +314,9 @@ def test_block_bounds_contain_every_decoded_candidate():
 def test_shared_block_action_bounds_equal_the_per_state_bounds():
     # The same blocks at every state: the Gaussian grid's gather and the default (states
     # repeated) give block_action_bounds of each (state, block) pair.
-    from torchrl_cpf.modules.bcq_actor import BCQActor
-    from torchrl_cpf.modules.bcq_perturbation import BCQPerturbation
-    from torchrl_cpf.modules.conditional_vae import ConditionalVAE
-    from torchrl_cpf.modules.latent_grid_candidates import LatentGridCandidates
     from torchrl_cpf.modules.product_candidate_grid import ProductCandidateGrid
 
-    torch.manual_seed(6)
-    actor = BCQActor(ConditionalVAE(6, 2, hidden_size=32), BCQPerturbation(6, 2, hidden_sizes=[32]),
-                     num_samples=1)
+    actor = small_bcq_actor(6)
     latent = LatentGridCandidates(actor, points_per_axis=5, interval_bounds=True)
     gauss = GaussianGridCandidates(2, step=0.2)
     td = TensorDict({"observation": torch.randn(3, 6), "loc": torch.randn(3, 2),
