@@ -422,6 +422,24 @@ def test_batch_shapes_unbatched_and_two_dims():
     assert single["cpf", "candidate_index"].item() == flat["cpf", "candidate_index"][0].item()
 
 
+@pytest.mark.parametrize("mode", [RANDOM, DETERMINISTIC])
+def test_one_state_equals_a_batch_of_one(mode):
+    """An unbatched state (a deployed controller's call) takes the same draws and decision,
+    with the same statistics, as the same state in a batch of one."""
+    thresholds = (midpoint_threshold(MU[0], 6), 5.0)
+    batch = states(1, MU, SIGMA, thresholds)
+    single = batch[0].clone()
+    with set_exploration_type(mode):
+        torch.manual_seed(3)
+        make_filter(quadrant_estimator())(batch)
+        torch.manual_seed(3)
+        make_filter(quadrant_estimator())(single)
+    for key in batch.keys(True, True):
+        expected, got = batch[key][0], single[key]
+        assert got.shape == expected.shape, key
+        assert torch.equal(got.nan_to_num(-7.0), expected.nan_to_num(-7.0)), key
+
+
 def test_composition_with_a_bear_style_actor():
     class GaussianHead(nn.Module):
         def forward(self, observation):

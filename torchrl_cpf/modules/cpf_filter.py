@@ -580,9 +580,11 @@ class CPFFilter(TensorDictModuleBase):
             out.num_evaluated[part] += n
 
     def _fast_random(
-        self, flat: TensorDictBase, out: _Decisions, axis_log_mass: torch.Tensor
+        self, flat: TensorDictBase, out: _Decisions, axis_log_mass: torch.Tensor,
+        alpha: torch.Tensor,
     ) -> torch.Tensor:
-        """Rejection sampling rounds; returns the rows left for the full-grid fallback."""
+        """Rejection sampling rounds; returns the rows left for the full-grid fallback
+        (``alpha``: the grid's outside mass ``[N, 1]``)."""
         observation = flat.get(self.observation_key)
         num_rows = observation.shape[0]
         device = observation.device
@@ -590,6 +592,7 @@ class CPFFilter(TensorDictModuleBase):
         safe_draws = torch.zeros(num_rows, dtype=torch.float64, device=device)
         total_draws = torch.zeros(num_rows, dtype=torch.float64, device=device)
         decided = torch.zeros(num_rows, dtype=torch.bool, device=device)
+        all_decided = False
         for round_index, k in enumerate(self.draws_per_round):
             if remaining.numel() == 0:
                 break
@@ -601,10 +604,23 @@ class CPFFilter(TensorDictModuleBase):
             safe = self._safe(observation if whole else observation[remaining], actions)
             hit = safe.any(-1)
             first = safe.to(torch.int8).argmax(-1)  # position of the first safe draw
-            safe_draws[remaining] += safe.sum(-1).to(torch.float64)
-            total_draws[remaining] += k
-            out.num_evaluated[remaining] += k
-            if bool(hit.any()):
+            num_hit = int(hit.sum())
+            if whole:  # the rows are 0..N-1: whole-tensor updates, no index puts
+                safe_draws += safe.sum(-1).to(torch.float64)
+                total_draws += k
+                out.num_evaluated += k
+            else:
+                safe_draws[remaining] += safe.sum(-1).to(torch.float64)
+                total_draws[remaining] += k
+                out.num_evaluated[remaining] += k
+            if whole and num_hit == num_rows:  # every row decided by its first round
+                out.index.copy_(index.gather(-1, first.unsqueeze(-1)).squeeze(-1))
+                picked = first.reshape(-1, 1, 1).expand(-1, 1, actions.shape[-1])
+                out.action.copy_(actions.gather(1, picked).squeeze(1).to(out.action.dtype))
+                all_decided = True
+                remaining = remaining[:0]
+                break
+            if num_hit:
                 rows_hit = remaining[hit]
                 arange = torch.arange(rows_hit.numel(), device=device)
                 out.index[rows_hit] = index[hit][arange, first[hit]]
@@ -614,9 +630,13 @@ class CPFFilter(TensorDictModuleBase):
             if round_index == 0:  # prove the rows the first round rejected infeasible, if possible
                 remaining = remaining[~self._prove_infeasible(flat, remaining, out)]
         fraction = safe_draws / total_draws.clamp_min(1.0)
-        inside = 1.0 - self.candidates.grid_outside_mass(flat, axis_log_mass).squeeze(-1)
-        out.accepted_mass_fraction[decided] = fraction[decided]
-        out.safe_mass[decided] = (fraction * inside)[decided]
+        inside = 1.0 - alpha.squeeze(-1)
+        if all_decided:
+            out.accepted_mass_fraction.copy_(fraction)
+            out.safe_mass.copy_(fraction * inside)
+        else:
+            out.accepted_mass_fraction[decided] = fraction[decided]
+            out.safe_mass[decided] = (fraction * inside)[decided]
         return remaining
 
     def _fast_deterministic(
@@ -645,17 +665,25 @@ class CPFFilter(TensorDictModuleBase):
         n = self.candidates.num_candidates
         k = self.deterministic_chunk
         device = rows.device
-        sub = flat if rows.numel() == flat.batch_size[0] else flat[rows]
+        whole = rows.numel() == flat.batch_size[0]  # rows are 0..N-1
+        sub = flat if whole else flat[rows]
         observation = sub.get(self.observation_key)
-        log_mass = self.candidates.candidate_log_mass(sub, axis_log_mass[rows])  # [r, n]
+        log_mass = self.candidates.candidate_log_mass(
+            sub, axis_log_mass if whole else axis_log_mass[rows])  # [r, n]
         top_lm, top_index = log_mass.topk(k, dim=-1)  # sorted descending
         actions = self.candidates.candidate_actions(sub, top_index)
         safe = self._safe(observation, actions)
-        out.num_evaluated[rows] += k
         best = top_lm.masked_fill(~safe, float("-inf")).max(dim=-1).values
         is_best = safe & (top_lm == best.unsqueeze(-1))
         chosen, position = torch.where(is_best, top_index, torch.full_like(top_index, n)).min(-1)
         done = (best > float("-inf")) & (best > top_lm[:, -1])
+        if whole and bool(done.all()):  # every row decided by the first chunk: no index puts
+            out.num_evaluated += k
+            out.index.copy_(chosen)
+            picked = position.reshape(-1, 1, 1).expand(-1, 1, actions.shape[-1])
+            out.action.copy_(actions.gather(1, picked).squeeze(1).to(out.action.dtype))
+            return
+        out.num_evaluated[rows] += k
         local = done.nonzero().squeeze(-1)
         out.index[rows[local]] = chosen[local]
         out.action[rows[local]] = actions[local, position[local]].to(out.action.dtype)
@@ -698,7 +726,12 @@ class CPFFilter(TensorDictModuleBase):
         batch = tensordict.batch_size
         inputs = tensordict.select(*self.in_keys, self.action_key, strict=False)
         # reshape(numel), not reshape(-1): tensordict maps -1 to 1 for batches like [2, 0]
-        flat = inputs.reshape(batch.numel()) if len(batch) != 1 else inputs
+        if len(batch) == 1:
+            flat = inputs
+        elif len(batch) == 0:  # one state (a deployed controller): unsqueeze is half a reshape
+            flat = inputs.unsqueeze(0)
+        else:
+            flat = inputs.reshape(batch.numel())
         observation = flat.get(self.observation_key, None)
         if observation is None:
             raise KeyError(
@@ -732,16 +765,16 @@ class CPFFilter(TensorDictModuleBase):
         )
         if self.least_unsafe_fallback:
             out.least_unsafe_action = torch.zeros_like(out.action)
+        alpha = self.candidates.grid_outside_mass(flat, axis_log_mass)
         if num_rows:
             if not self.fast:
                 rows = torch.arange(num_rows, device=device)
                 self._full_grid(flat, rows, random, out, axis_log_mass)
             else:
-                self._fast(flat, out, axis_log_mass, random)
+                self._fast(flat, out, axis_log_mass, random, alpha)
                 if self.accept_rate_samples:
                     self._estimate_accept_rate(flat, out)
         action = self._infeasible_action(flat, out, axis_log_mass)
-        alpha = self.candidates.grid_outside_mass(flat, axis_log_mass)
 
         def shaped(value: torch.Tensor, dtype: torch.dtype | None = None) -> torch.Tensor:
             value = value if dtype is None else value.to(dtype)
@@ -766,11 +799,12 @@ class CPFFilter(TensorDictModuleBase):
         return tensordict
 
     def _fast(
-        self, flat: TensorDictBase, out: _Decisions, axis_log_mass: torch.Tensor, random: bool
+        self, flat: TensorDictBase, out: _Decisions, axis_log_mass: torch.Tensor, random: bool,
+        alpha: torch.Tensor,
     ) -> None:
         """The exact fast path of the module docstring for every row of ``flat``."""
         if random:
-            remaining = self._fast_random(flat, out, axis_log_mass)
+            remaining = self._fast_random(flat, out, axis_log_mass, alpha)
             if remaining.numel():
                 self._full_grid(flat, remaining, True, out, axis_log_mass)
         else:

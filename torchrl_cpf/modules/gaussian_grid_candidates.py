@@ -119,6 +119,10 @@ class GaussianGridCandidates(ProductCandidateGrid):
                     f"{owner}: {name!r} must have last dimension action_dim={self.action_dim}, "
                     f"got shape {tuple(value.shape)}"
                 )
+        # one host sync when the inputs are fine; the checks below name the first bad entry
+        if bool((torch.isfinite(loc).all() & torch.isfinite(scale).all() & (scale > 0).all())):
+            return
+        for name, value in ((self.loc_key, loc), (self.scale_key, scale)):
             check_finite_entry(value, str(name), owner)
         if bool((scale <= 0).any()):
             raise ValueError(

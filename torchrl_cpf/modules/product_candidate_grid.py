@@ -159,19 +159,26 @@ class ProductCandidateGrid(TensorDictModuleBase, abc.ABC):
         batch = self._batch_shape(tensordict)
         return tensor.expand(*batch, *tensor.shape[-2:])
 
+    def _index_powers(self, device: torch.device) -> torch.Tensor:
+        """``[P^(D-1), ..., P, 1]`` (int64), cached per device: the row-major strides."""
+        cache = self.__dict__.setdefault("_index_powers_cache", {})
+        key = (self.num_axes, self.points_per_axis, str(device))
+        powers = cache.get(key)
+        if powers is None:
+            powers = self.points_per_axis ** torch.arange(
+                self.num_axes - 1, -1, -1, device=device
+            )
+            cache[key] = powers
+        return powers
+
     def flat_to_axis_index(self, index: torch.Tensor) -> torch.Tensor:
         """Row-major flat candidate index ``[..., k]`` -> per-axis index ``[..., k, D]``."""
-        powers = self.points_per_axis ** torch.arange(
-            self.num_axes - 1, -1, -1, device=index.device
-        )
+        powers = self._index_powers(index.device)
         return torch.div(index.unsqueeze(-1), powers, rounding_mode="floor") % self.points_per_axis
 
     def axis_to_flat_index(self, axis_index: torch.Tensor) -> torch.Tensor:
         """Per-axis index ``[..., k, D]`` -> row-major flat index ``[..., k]``."""
-        powers = self.points_per_axis ** torch.arange(
-            self.num_axes - 1, -1, -1, device=axis_index.device
-        )
-        return (axis_index * powers).sum(-1)
+        return (axis_index * self._index_powers(axis_index.device)).sum(-1)
 
     def _outer_sum(self, per_axis: torch.Tensor) -> torch.Tensor:
         """``[*B, D, P] -> [*B, P ** D]`` with entry ``sum_d per_axis[d, i_d]`` (row-major)."""

@@ -395,7 +395,9 @@ class SafetyMarginEstimator(TensorDictModule):
         self._check_width(action, self.action_dim, "action")
         self._check_dtype(observation, "observation")
         self._check_dtype(action, "action")
-        if self.validate_inputs:
+        if self.validate_inputs and not bool(
+            torch.isfinite(observation).all() & torch.isfinite(action).all()
+        ):  # one host sync when both are finite; the checks name the first bad entry
             self._check_finite(observation, "observation")
             self._check_finite(action, "action")
 
