@@ -33,6 +33,7 @@ from omegaconf import DictConfig, OmegaConf
 from utils import (EXPLORATION, base_spec, estimator_spec, evaluation_spec, load_base,  # noqa: F401
                    make_eval_env, make_filtered_env, make_filtered_policy, plain, stage_dir)
 from torchrl_cpf.evaluation.evaluate_policy import evaluate_policy
+from torchrl_cpf.evaluation.plots import plot_table
 from torchrl_cpf.evaluation.results_table import (append_csv, config_hash, loaded_code_commit,
                                                   markdown_table, read_csv)
 from torchrl_cpf.utils.checkpoint_manager import CheckpointManager
@@ -288,6 +289,24 @@ def record_skipped(key: RowKey, reason: str, path: str | os.PathLike) -> None:
         _atomic_write(path, json.dumps(records, indent=1))
 
 
+def _method_order(methods: Sequence[str], rows: Sequence[Mapping[str, Any]]) -> list[str]:
+    """``methods`` and the CSV's methods in the order of ``METHODS`` (others after them)."""
+    shown = list(dict.fromkeys([*methods, *(r["method"] for r in rows)]))
+    return [m for m in METHODS if m in shown] + [m for m in shown if m not in METHODS]
+
+
+def write_plot(csv_path: str | os.PathLike, png_path: str | os.PathLike,
+               methods: Sequence[str], title: str = "Table I") -> Path | None:
+    """Table I as a figure (:func:`~torchrl_cpf.evaluation.plots.plot_table`) from the CSV,
+    methods in the Markdown table's order (``None`` while the CSV has no rows yet)."""
+    csv_path = Path(csv_path)
+    with locked(csv_path):
+        rows = read_csv(csv_path) if csv_path.exists() else []
+    if not rows:
+        return None
+    return plot_table(rows, png_path, methods=_method_order(methods, rows), title=title)
+
+
 def write_markdown(csv_path: str | os.PathLike, md_path: str | os.PathLike,
                    methods: Sequence[str], skipped_path: str | os.PathLike | None = None,
                    command: str | None = None) -> Path | None:
@@ -303,8 +322,7 @@ def write_markdown(csv_path: str | os.PathLike, md_path: str | os.PathLike,
         rows = read_csv(csv_path) if csv_path.exists() else []
     if not rows:
         return None
-    shown = list(dict.fromkeys([*methods, *(r["method"] for r in rows)]))
-    order = [m for m in METHODS if m in shown] + [m for m in shown if m not in METHODS]
+    order = _method_order(methods, rows)
     commits = sorted({r["git_commit"] for r in rows if r["git_commit"]})
     lines = [markdown_table(rows, methods=order)]
     lines.append(f"{len(rows)} rows from `{csv_path}`; git commit(s): "

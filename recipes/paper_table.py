@@ -25,7 +25,7 @@ from omegaconf import DictConfig
 from tqdm.auto import tqdm
 
 from experiment_utils import (TableRowRunner, completed_keys, planned_rows, record_row,
-                              record_skipped, write_markdown)
+                              record_skipped, write_markdown, write_plot)
 from torchrl_cpf.evaluation.results_table import pin_loaded_code
 
 #: The recipes a sweep reaches only later (imported lazily by ``TableRowRunner``).
@@ -52,8 +52,16 @@ def paper_table(cfg: DictConfig, command: str | None = None) -> Path | None:
                     record_row(result, t.csv)
                 bar.update()
             markdown = write_markdown(t.csv, t.markdown, list(cfg.methods), t.skipped, command)
+            if t.get("plot"):
+                write_plot(t.csv, t.plot, list(cfg.methods), _plot_title(cfg))
     print(f"Table I: {t.csv} -> {markdown}")
     return markdown
+
+
+def _plot_title(cfg: DictConfig) -> str:
+    profile = cfg.get("profile")
+    name = profile.get("name") if profile is not None else None
+    return f"Table I ({name} profile; mean ± std over seeds)" if name else "Table I"
 
 
 @hydra.main(config_path="config", config_name="paper_table", version_base="1.3")

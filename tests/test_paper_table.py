@@ -644,3 +644,14 @@ def test_stage_recipes_cover_every_recipe_the_sweep_imports_later():
     assert {"train_cdt", "train_caps", "finetune"} <= lazy
     assert lazy - top_level <= set(paper_table.STAGE_RECIPES)
     assert set(paper_table.STAGE_RECIPES) <= recipe_files
+
+
+def test_sweep_draws_the_table_as_a_figure(tmp_path, monkeypatch):
+    monkeypatch.setattr(paper_table, "TableRowRunner", CountingRunner)
+    cfg = table_config(tmp_path)
+    cfg.table.plot = str(tmp_path / "t.png")
+    cfg.profile = {"name": "cpu"}
+    CountingRunner.calls, CountingRunner.fail_at = [], None
+    paper_table.paper_table(cfg)
+    assert Path(cfg.table.plot).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert paper_table._plot_title(cfg) == "Table I (cpu profile; mean ± std over seeds)"

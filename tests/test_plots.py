@@ -8,10 +8,14 @@ import matplotlib
 import pytest
 import torch
 
+import numpy as np
+
+from torchrl_cpf.evaluation import plots
 from torchrl_cpf.evaluation.plots import (
     plot_reward_cost_scatter,
     plot_reward_vs_cost,
     plot_sensitivity,
+    plot_table,
 )
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -90,3 +94,53 @@ def test_bad_inputs(tmp_path):
     with pytest.raises(ValueError, match="highlight=0.2 is not one of"):
         plot_sensitivity([0.0, 0.018], [0.1], good, good, good, good, png, highlight=0.2)
     assert not png.exists()
+
+
+def table_rows():
+    rows = []
+    for task, shift in (("PointGoal1", 0.0), ("CarGoal2", 100.0)):
+        for delta in (0.02, 0.08):
+            for seed in (0, 10, 20):
+                for method, reward, cost in (("BCQL", 10.0, 50.0), ("BEAR+CPF(PT)", 4.0, 9.0)):
+                    rows.append(dict(task=task, delta=delta, method=method, seed=seed,
+                                     reward_return=reward + seed + shift + delta,
+                                     cost_return=cost * (1 + seed / 10) + delta))
+    return rows
+
+
+def test_table_figure_draws_the_seed_means_per_task_and_delta(tmp_path, monkeypatch):
+    figures = []
+    save = plots._save
+    monkeypatch.setattr(plots, "_save", lambda fig, path: (figures.append(fig), save(fig, path))[1])
+    rows = table_rows()
+    path = plot_table(rows, tmp_path / "t.png", methods=["BEAR+CPF(PT)", "BCQL", "CDT"])
+    assert_png(path)
+    axes = figures[0].axes
+    assert [ax.get_title() for ax in axes] == [
+        "PointGoal1, 1000·δ = 20 (3 seeds)", "PointGoal1, 1000·δ = 80 (3 seeds)",
+        "CarGoal2, 1000·δ = 20 (3 seeds)", "CarGoal2, 1000·δ = 80 (3 seeds)"]
+    for ax, (task, delta) in zip(axes, [("PointGoal1", 0.02), ("PointGoal1", 0.08),
+                                         ("CarGoal2", 0.02), ("CarGoal2", 0.08)]):
+        drawn = {c.get_label(): c.lines[0].get_xydata()[0] for c in ax.containers}
+        assert list(drawn) == ["BEAR+CPF(PT)", "BCQL"]  # the order asked for; CDT has no rows
+        for method, (x, y) in drawn.items():
+            mine = [r for r in rows if (r["task"], r["delta"], r["method"]) == (task, delta, method)]
+            assert x == pytest.approx(np.mean([r["cost_return"] for r in mine]))
+            assert y == pytest.approx(np.mean([r["reward_return"] for r in mine]))
+        limits = [line.get_xdata()[0] for line in ax.lines if line.get_linestyle() == "--"]
+        assert limits == [pytest.approx(1000 * delta)]
+
+
+def test_table_figure_bad_inputs(tmp_path):
+    png = tmp_path / "t.png"
+    rows = table_rows()
+    with pytest.raises(ValueError, match="nothing to plot"):
+        plot_table([], png)
+    with pytest.raises(ValueError, match="nothing to plot.*the rows hold"):
+        plot_table(rows, png, methods=["CDT"])
+    with pytest.raises(ValueError, match=r"rows\[0\] lacks \['cost_return'\]"):
+        plot_table([{k: v for k, v in rows[0].items() if k != "cost_return"}], png)
+    with pytest.raises(ValueError, match="non-finite"):
+        plot_table([{**rows[0], "reward_return": float("nan")}], png)
+    with pytest.raises(ValueError, match="must end in .png"):
+        plot_table(rows, tmp_path / "t.svg")

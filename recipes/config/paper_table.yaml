@@ -21,3 +21,4 @@ table:
   csv: docs/results/table1.csv         # a row per (task, delta, method, seed), commit, config hash
   markdown: docs/results/table1.md     # mean ± std over seeds, rewritten after each task
   skipped: docs/results/table1_skipped.json  # rows deliberately not run, with the reasons
+  plot: docs/results/table1.png        # Table I as a figure, rewritten with the Markdown (null: none)

@@ -8,6 +8,9 @@
 * :func:`plot_sensitivity`: Fig. 3 of the paper, normalised reward and normalised cost against
   epsilon, one curve per ``W_bar`` numerator, error bars, and a horizontal line at normalised
   cost 1 (the constraint).
+* :func:`plot_table`: Table I as a figure, one panel per ``(task, delta)``: each method's mean
+  reward return against its mean cost return over the seeds (error bars: the std over seeds),
+  the cost limit ``1000 delta`` as a vertical line (left of it: the constraint is satisfied).
 * :func:`plot_deployment_trace`: episodes of a filtered deployment, the closest safety reading
   over time with the infeasible steps, the cost steps, the acceptance threshold and the hazard
   edge (``recipes/violation_breakdown.py``).
@@ -40,7 +43,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 __all__ = ["plot_deployment_trace", "plot_reward_cost_scatter", "plot_reward_vs_cost",
-           "plot_sensitivity"]
+           "plot_sensitivity", "plot_table"]
 
 _MARKERS = ("o", "s", "^", "D", "v", "*", "P", "X", "<", ">")
 
@@ -213,6 +216,95 @@ def plot_reward_vs_cost(
     ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend(loc="best", fontsize="small")
+    return _save(fig, path)
+
+
+def plot_table(
+    rows: Sequence[Mapping[str, Any]],
+    path: str | os.PathLike,
+    *,
+    methods: Sequence[str] | None = None,
+    title: str = "Table I",
+) -> Path:
+    """Table I as a figure: a panel per ``(task, delta)`` (tasks down, deltas across), a point per
+    method at its mean cost return (x) and mean reward return (y) over the seeds, with the std
+    over the seeds as error bars, and the cost limit ``1000 delta`` as a dashed vertical line.
+
+    Args:
+        rows: result rows with ``task``, ``delta``, ``method``, ``seed``, ``reward_return`` and
+            ``cost_return`` (e.g. :func:`~torchrl_cpf.evaluation.results_table.read_csv`).
+        path: the ``.png`` to write.
+        methods: the methods to draw, in this order (colours and legend); default: all, in the
+            order they first appear. A listed method without rows is left out.
+        title: the legend's title (each panel's title gives its number of seeds).
+
+    Raises:
+        ValueError: no rows (or none of ``methods``), a row without one of the keys above,
+            non-finite values, a path not ending in ``.png``.
+
+    Examples:
+        >>> import tempfile, pathlib
+        >>> from torchrl_cpf.evaluation.plots import plot_table
+        >>> rows = [dict(task="PointGoal1", delta=d, method=m, seed=s, reward_return=r + s,
+        ...              cost_return=c) for d in (0.02, 0.04) for s in (0, 10)
+        ...         for m, r, c in (("BCQL", 10.0, 40.0), ("BEAR+CPF(PT)", 5.0, 12.0))]
+        >>> path = pathlib.Path(tempfile.mkdtemp()) / "table1.png"
+        >>> plot_table(rows, path).exists()
+        True
+    """
+    keys = ("task", "delta", "method", "seed", "reward_return", "cost_return")
+    cells: dict[tuple[str, float], dict[str, list[tuple[float, float]]]] = {}
+    seeds: dict[str, set] = {}
+    cell_seeds: dict[tuple[str, float], set] = {}
+    order: list[str] = []
+    for i, row in enumerate(rows):
+        missing = [k for k in keys if row.get(k) is None]
+        if missing:
+            raise ValueError(f"rows[{i}] lacks {missing}: {dict(row)!r}")
+        values = _as_finite_vector(f"rows[{i}] delta, reward_return, cost_return",
+                                   [row["delta"], row["reward_return"], row["cost_return"]])
+        method = str(row["method"])
+        if method not in order:
+            order.append(method)
+        cell = cells.setdefault((str(row["task"]), float(values[0])), {})
+        cell.setdefault(method, []).append((float(values[1]), float(values[2])))
+        seeds.setdefault(method, set()).add(row["seed"])
+        cell_seeds.setdefault((str(row["task"]), float(values[0])), set()).add(row["seed"])
+    wanted = [m for m in (order if methods is None else methods) if m in seeds]
+    if not wanted:
+        raise ValueError(f"nothing to plot: {len(cells)} cells, methods {methods!r} "
+                         f"(the rows hold {order!r})")
+    tasks = list(dict.fromkeys(task for task, _ in cells))
+    deltas = sorted({delta for _, delta in cells})
+    colours = plt.get_cmap("tab10")
+    fig, axes = plt.subplots(len(tasks), len(deltas), squeeze=False,
+                             figsize=(3.6 * len(deltas), 3.0 * len(tasks)))
+    for r, task in enumerate(tasks):
+        for c, delta in enumerate(deltas):
+            ax = axes[r][c]
+            cell = cells.get((task, delta), {})
+            for k, method in enumerate(wanted):
+                if method not in cell:
+                    continue
+                reward, cost = np.asarray(cell[method]).T
+                ax.errorbar(cost.mean(), reward.mean(), xerr=cost.std(), yerr=reward.std(),
+                            fmt=_MARKERS[k % len(_MARKERS)], color=colours(k % 10), capsize=2,
+                            markersize=6, label=method)
+            ax.axvline(1000 * delta, color="red", linestyle="--", linewidth=1.0)
+            count = len(cell_seeds.get((task, delta), ()))
+            ax.set_title(f"{task}, 1000·δ = {1000 * delta:g} ({count} seed{'s' * (count != 1)})",
+                         fontsize="medium")
+            ax.grid(alpha=0.3)
+            if r == len(tasks) - 1:
+                ax.set_xlabel("cost return")
+            if c == 0:
+                ax.set_ylabel("reward return")
+    handles = [plt.Line2D([], [], linestyle="none", marker=_MARKERS[k % len(_MARKERS)],
+                          color=colours(k % 10), label=m) for k, m in enumerate(wanted)]
+    handles.append(plt.Line2D([], [], color="red", linestyle="--", label="cost limit 1000·δ"))
+    fig.tight_layout()
+    fig.legend(handles=handles, loc="lower center", ncol=min(4, len(handles)),
+               fontsize="small", bbox_to_anchor=(0.5, 1.0), title=title)
     return _save(fig, path)
 
 
