@@ -21,7 +21,7 @@ from pathlib import Path
 
 import hydra
 import torch
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 from tqdm.auto import tqdm
 
 from experiment_utils import (TableRowRunner, completed_keys, planned_rows, record_row,
@@ -59,8 +59,7 @@ def paper_table(cfg: DictConfig, command: str | None = None) -> Path | None:
 
 
 def _plot_title(cfg: DictConfig) -> str:
-    profile = cfg.get("profile")
-    name = profile.get("name") if profile is not None else None
+    name = OmegaConf.select(cfg, "profile.name", default=None)
     return f"Table I ({name} profile; mean ± std over seeds)" if name else "Table I"
 
 

@@ -170,6 +170,9 @@ def test_batched_shapes_and_sequential_composition():
         ([0.0, 0.0], [0.5, 0.0], r"'scale' must be positive, got min 0.0"),
         ([0.0, 0.0], [-0.1, 0.3], r"'scale' must be positive"),
         ([0.0, 0.0, 0.0], [0.5, 0.5, 0.5], r"'loc' must have last dimension action_dim=2"),
+        # the first problem in reading order: loc's value before scale's width
+        ([float("nan"), 0.0], [0.5, 0.5, 0.5], r"'loc' must be finite"),
+        ([0.0, 0.0], [float("nan"), 0.5, 0.5], r"'scale' must have last dimension"),
     ],
 )
 def test_errors_bad_inputs(loc, scale, match):

@@ -116,11 +116,11 @@ def test_table_figure_draws_the_seed_means_per_task_and_delta(tmp_path, monkeypa
     path = plot_table(rows, tmp_path / "t.png", methods=["BEAR+CPF(PT)", "BCQL", "CDT"])
     assert_png(path)
     axes = figures[0].axes
-    assert [ax.get_title() for ax in axes] == [
-        "PointGoal1, 1000·δ = 20 (3 seeds)", "PointGoal1, 1000·δ = 80 (3 seeds)",
-        "CarGoal2, 1000·δ = 20 (3 seeds)", "CarGoal2, 1000·δ = 80 (3 seeds)"]
-    for ax, (task, delta) in zip(axes, [("PointGoal1", 0.02), ("PointGoal1", 0.08),
-                                         ("CarGoal2", 0.02), ("CarGoal2", 0.08)]):
+    assert [ax.get_title() for ax in axes] == [  # tasks in the Markdown table's order
+        "CarGoal2, 1000·δ = 20 (3 seeds)", "CarGoal2, 1000·δ = 80 (3 seeds)",
+        "PointGoal1, 1000·δ = 20 (3 seeds)", "PointGoal1, 1000·δ = 80 (3 seeds)"]
+    for ax, (task, delta) in zip(axes, [("CarGoal2", 0.02), ("CarGoal2", 0.08),
+                                         ("PointGoal1", 0.02), ("PointGoal1", 0.08)]):
         drawn = {c.get_label(): c.lines[0].get_xydata()[0] for c in ax.containers}
         assert list(drawn) == ["BEAR+CPF(PT)", "BCQL"]  # the order asked for; CDT has no rows
         for method, (x, y) in drawn.items():
@@ -129,6 +129,25 @@ def test_table_figure_draws_the_seed_means_per_task_and_delta(tmp_path, monkeypa
             assert y == pytest.approx(np.mean([r["reward_return"] for r in mine]))
         limits = [line.get_xdata()[0] for line in ax.lines if line.get_linestyle() == "--"]
         assert limits == [pytest.approx(1000 * delta)]
+
+
+def test_table_figure_titles_count_the_seeds_of_the_drawn_methods(tmp_path, monkeypatch):
+    figures = []
+    save = plots._save
+    monkeypatch.setattr(plots, "_save", lambda fig, path: (figures.append(fig), save(fig, path))[1])
+    rows = [r for r in table_rows() if not (r["method"] == "BCQL" and r["seed"] == 20
+                                            and r["task"] == "CarGoal2" and r["delta"] == 0.02)]
+    rows += [dict(task="CarGoal2", delta=0.08, method="CDT", seed=s, reward_return=1.0,
+                  cost_return=1.0) for s in (0, 10, 20, 30)]
+    plot_table(rows, tmp_path / "t.png", methods=["BCQL", "BEAR+CPF(PT)"])
+    titles = [ax.get_title() for ax in figures[0].axes]
+    assert titles[:2] == ["CarGoal2, 1000·δ = 20 (2-3 seeds)",  # BCQL has 2 seeds there
+                          "CarGoal2, 1000·δ = 80 (3 seeds)"]  # CDT (4 seeds) is not drawn
+    drawn = {c.get_label(): c for c in figures[0].axes[0].containers}
+    mine = [r["cost_return"] for r in rows
+            if (r["task"], r["delta"], r["method"]) == ("CarGoal2", 0.02, "BCQL")]
+    assert len(mine) == 2
+    assert drawn["BCQL"].lines[0].get_xydata()[0][0] == pytest.approx(np.mean(mine))
 
 
 def test_table_figure_bad_inputs(tmp_path):
@@ -142,5 +161,11 @@ def test_table_figure_bad_inputs(tmp_path):
         plot_table([{k: v for k, v in rows[0].items() if k != "cost_return"}], png)
     with pytest.raises(ValueError, match="non-finite"):
         plot_table([{**rows[0], "reward_return": float("nan")}], png)
+    with pytest.raises(ValueError, match=r"duplicate row for \(task, delta, method, seed\) = "
+                                         r"\('PointGoal1', 0.02, 'BCQL', 0\)"):
+        plot_table([rows[0], dict(rows[0], reward_return=1.0)], png)
+    import matplotlib.pyplot as plt
+    plt.close("all")
     with pytest.raises(ValueError, match="must end in .png"):
         plot_table(rows, tmp_path / "t.svg")
+    assert plt.get_fignums() == []  # the figure is closed, not leaked

@@ -83,6 +83,7 @@ def _as_finite_matrix(name: str, values: Any, shape: tuple[int, int]) -> np.ndar
 def _save(fig: plt.Figure, path: str | os.PathLike) -> Path:
     path = Path(path)
     if path.suffix.lower() != ".png":
+        plt.close(fig)
         raise ValueError(f"path must end in .png, got {str(path)!r}")
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".png.tmp")
@@ -236,11 +237,15 @@ def plot_table(
         path: the ``.png`` to write.
         methods: the methods to draw, in this order (colours and legend); default: all, in the
             order they first appear. A listed method without rows is left out.
-        title: the legend's title (each panel's title gives its number of seeds).
+        title: the legend's title (each panel's title gives its seeds per drawn method, e.g.
+            ``2-3 seeds`` where some method has fewer rows there).
+
+    Tasks are drawn in alphabetical order, as the Markdown table lists them.
 
     Raises:
         ValueError: no rows (or none of ``methods``), a row without one of the keys above,
-            non-finite values, a path not ending in ``.png``.
+            non-finite values, a repeated ``(task, delta, method, seed)``, a path not ending in
+            ``.png``.
 
     Examples:
         >>> import tempfile, pathlib
@@ -254,8 +259,7 @@ def plot_table(
     """
     keys = ("task", "delta", "method", "seed", "reward_return", "cost_return")
     cells: dict[tuple[str, float], dict[str, list[tuple[float, float]]]] = {}
-    seeds: dict[str, set] = {}
-    cell_seeds: dict[tuple[str, float], set] = {}
+    seen: set[tuple[str, float, str, Any]] = set()
     order: list[str] = []
     for i, row in enumerate(rows):
         missing = [k for k in keys if row.get(k) is None]
@@ -263,18 +267,20 @@ def plot_table(
             raise ValueError(f"rows[{i}] lacks {missing}: {dict(row)!r}")
         values = _as_finite_vector(f"rows[{i}] delta, reward_return, cost_return",
                                    [row["delta"], row["reward_return"], row["cost_return"]])
-        method = str(row["method"])
+        method, where = str(row["method"]), (str(row["task"]), round(float(values[0]), 12))
+        key = (*where, method, row["seed"])
+        if key in seen:
+            raise ValueError(f"duplicate row for (task, delta, method, seed) = {key}")
+        seen.add(key)
         if method not in order:
             order.append(method)
-        cell = cells.setdefault((str(row["task"]), float(values[0])), {})
-        cell.setdefault(method, []).append((float(values[1]), float(values[2])))
-        seeds.setdefault(method, set()).add(row["seed"])
-        cell_seeds.setdefault((str(row["task"]), float(values[0])), set()).add(row["seed"])
-    wanted = [m for m in (order if methods is None else methods) if m in seeds]
+        cells.setdefault(where, {}).setdefault(method, []).append(
+            (float(values[1]), float(values[2])))
+    wanted = [m for m in (order if methods is None else methods) if m in order]
     if not wanted:
         raise ValueError(f"nothing to plot: {len(cells)} cells, methods {methods!r} "
                          f"(the rows hold {order!r})")
-    tasks = list(dict.fromkeys(task for task, _ in cells))
+    tasks = sorted({task for task, _ in cells})  # the Markdown table's order
     deltas = sorted({delta for _, delta in cells})
     colours = plt.get_cmap("tab10")
     fig, axes = plt.subplots(len(tasks), len(deltas), squeeze=False,
@@ -291,8 +297,11 @@ def plot_table(
                             fmt=_MARKERS[k % len(_MARKERS)], color=colours(k % 10), capsize=2,
                             markersize=6, label=method)
             ax.axvline(1000 * delta, color="red", linestyle="--", linewidth=1.0)
-            count = len(cell_seeds.get((task, delta), ()))
-            ax.set_title(f"{task}, 1000·δ = {1000 * delta:g} ({count} seed{'s' * (count != 1)})",
+            counts = sorted({len(cell[m]) for m in wanted if m in cell})
+            seeds = (f"{counts[0]}" if len(counts) == 1 else f"{counts[0]}-{counts[-1]}"
+                     if counts else "no")
+            plural = "s" * (counts != [1])
+            ax.set_title(f"{task}, 1000·δ = {1000 * delta:g} ({seeds} seed{plural})",
                          fontsize="medium")
             ax.grid(alpha=0.3)
             if r == len(tasks) - 1:

@@ -113,18 +113,17 @@ class GaussianGridCandidates(ProductCandidateGrid):
         """``loc``/``scale`` must have width ``action_dim``, be finite, and ``scale > 0``."""
         owner = type(self).__name__
         loc, scale = self._loc_scale(tensordict)
+        # one host sync when the values are fine; the checks below name the first bad entry
+        fine = bool(torch.isfinite(loc).all() & torch.isfinite(scale).all() & (scale > 0).all())
         for name, value in ((self.loc_key, loc), (self.scale_key, scale)):
             if value.shape[-1:] != (self.action_dim,):
                 raise ValueError(
                     f"{owner}: {name!r} must have last dimension action_dim={self.action_dim}, "
                     f"got shape {tuple(value.shape)}"
                 )
-        # one host sync when the inputs are fine; the checks below name the first bad entry
-        if bool((torch.isfinite(loc).all() & torch.isfinite(scale).all() & (scale > 0).all())):
-            return
-        for name, value in ((self.loc_key, loc), (self.scale_key, scale)):
-            check_finite_entry(value, str(name), owner)
-        if bool((scale <= 0).any()):
+            if not fine:
+                check_finite_entry(value, str(name), owner)
+        if not fine and bool((scale <= 0).any()):
             raise ValueError(
                 f"{owner}: {self.scale_key!r} must be positive, got min {scale.min().item()!r}"
             )
