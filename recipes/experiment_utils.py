@@ -18,13 +18,12 @@ from __future__ import annotations
 
 import contextlib
 import csv
-import fcntl
 import io
 import json
 import math
 import os
 import tempfile
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -37,6 +36,7 @@ from torchrl_cpf.evaluation.plots import plot_table
 from torchrl_cpf.evaluation.results_table import (append_csv, config_hash, loaded_code_commit,
                                                   markdown_table, read_csv)
 from torchrl_cpf.utils.checkpoint_manager import CheckpointManager
+from torchrl_cpf.utils.file_lock import file_lock
 
 CONFIG_DIR = Path(__file__).resolve().parent / "config"
 
@@ -230,17 +230,10 @@ def planned_rows(tasks: Sequence[str], seeds: Sequence[int], methods: Sequence[s
             for t in tasks for s in seeds for m in methods for d in deltas]
 
 
-@contextlib.contextmanager
-def locked(path: str | os.PathLike) -> Iterator[None]:
-    """An exclusive ``flock`` on ``<path>.lock`` (concurrent sweeps share one table)."""
-    lock = Path(f"{path}.lock")
-    lock.parent.mkdir(parents=True, exist_ok=True)
-    with lock.open("a") as handle:
-        fcntl.flock(handle, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(handle, fcntl.LOCK_UN)
+def locked(path: str | os.PathLike) -> contextlib.AbstractContextManager[None]:
+    """An exclusive ``flock`` on ``<path>.lock`` (concurrent sweeps share one table):
+    :func:`~torchrl_cpf.utils.file_lock.file_lock`, the stages' lock."""
+    return file_lock(Path(f"{path}.lock"), f"waiting for another sweep that writes {path}")
 
 
 def read_skipped(path: str | os.PathLike) -> list[dict]:
