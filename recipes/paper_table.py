@@ -13,6 +13,8 @@ at each delta (cost-to-go token / per-step threshold of ``1000 delta``). Each fi
 (task, seed, base) cell are evaluated for all deltas together (the unfiltered base once) and
 merged when the cell is done, each evaluation cached under ``artifacts/evaluation/`` as it
 ends. A killed sweep resumes where it stopped; ``table.markdown`` is regenerated after each task.
+The CSV is read again before each row, so a row that a concurrent sweep of the same table has
+finished meanwhile is not run twice.
 """
 from __future__ import annotations
 
@@ -43,6 +45,9 @@ def paper_table(cfg: DictConfig, command: str | None = None) -> Path | None:
     with tqdm(total=len(plan), desc="Table I rows", initial=sum(k in done for k in plan)) as bar:
         for task in cfg.tasks:
             for key in (k for k in plan if k.task == task and k not in done):
+                if key in completed_keys(t.csv, t.skipped):  # a concurrent sweep finished it
+                    bar.update()
+                    continue
                 bar.set_postfix_str(f"{key.task} {key.method} 1000δ={1000 * key.delta:g} "
                                     f"seed {key.seed}")
                 result = run_row(key)

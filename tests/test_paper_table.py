@@ -100,6 +100,29 @@ def test_sweep_resumes_after_a_kill_and_skips_finished_rows(tmp_path, monkeypatc
     assert text.count("BP not run: test") == len(skipped)
 
 
+class ConcurrentRunner(CountingRunner):
+    """Like CountingRunner, but its first call also writes the plan's last row, as a second
+    sweep of the same table would while this one is busy."""
+
+    def __call__(self, key: RowKey) -> dict | str:
+        if not CountingRunner.calls:
+            record_row(fake_row(self.other), self.csv)
+        return super().__call__(key)
+
+
+def test_sweep_skips_a_row_that_a_concurrent_sweep_finished(tmp_path, monkeypatch):
+    monkeypatch.setattr(paper_table, "TableRowRunner", ConcurrentRunner)
+    cfg = table_config(tmp_path)
+    plan = [k for k in planned_rows(cfg.tasks, cfg.seeds, cfg.methods, cfg.deltas)
+            if not (k.method.endswith("(BP)") and k.seed == 10)]
+    ConcurrentRunner.other, ConcurrentRunner.csv = plan[-1], cfg.table.csv
+    CountingRunner.calls, CountingRunner.fail_at = [], None
+    paper_table.paper_table(cfg)
+    assert plan[-1] not in CountingRunner.calls  # the other sweep's row was not run again
+    assert CountingRunner.calls[0] == plan[0] and plan[-2] in CountingRunner.calls
+    assert {experiment_utils.row_key(r) for r in read_csv(cfg.table.csv)} == set(plan)
+
+
 def test_markdown_is_rewritten_after_each_task(tmp_path, monkeypatch):
     monkeypatch.setattr(paper_table, "TableRowRunner", CountingRunner)
     written = []
