@@ -92,14 +92,18 @@ def test_fast_task_functions_match_stock_in_float64(task: str, steer: bool) -> N
     """Builder outputs (float64 observation, reward, cost, flags, info) equal the stock ones.
 
     Compares before the float32 cast, so a last-bit difference in the lidar or sensors would
-    show; steering to the goal covers goal resampling, PointGoal2/CarGoal2 the hazard costs.
+    show; steering to the goal covers goal resampling, PointGoal2/CarGoal2 the hazard costs and
+    the vase contact and velocity costs (the info dict holds each cost term).
     """
     fast = SafetyGoalEnv(task, seed=3)
     stock = SafetyGoalEnv(task, seed=3, fast_observations=False, fast_reward_cost=False)
     assert fast.builder.task.obs != stock.builder.task.obs  # the fast paths are installed
+    level2 = task.endswith("2")
+    assert fast.builder.task.vases.cal_cost != stock.builder.task.vases.cal_cost
     rng = np.random.default_rng(0)
     fast.reset(), stock.reset()
     goals = costs = 0
+    vase_costs = {"cost_vases_contact": 0, "cost_vases_velocity": 0}
     for _ in range(1000):
         action = _steer_to_goal(stock.builder.task) if steer else rng.uniform(-1, 1, 2)
         f, s = fast.builder.step(action), stock.builder.step(action)
@@ -107,9 +111,43 @@ def test_fast_task_functions_match_stock_in_float64(task: str, steer: bool) -> N
         assert f[1:] == s[1:]
         goals += s[5].get("goal_met", False)
         costs += s[2] > 0
+        for key in vase_costs:
+            vase_costs[key] += s[5].get(key, 0) > 0
         if s[3] or s[4]:
             break
     assert costs > 0 and (goals > 3 or not steer)
+    if steer:  # the random Car actions do not reach a vase: see the test below
+        assert all(vase_costs.values()) == level2, vase_costs  # both vase terms were exercised
+
+
+@pytest.mark.parametrize("task", ["PointGoal2", "CarGoal2"])
+def test_fast_vases_cost_matches_stock_with_vases_on_and_near_the_agent(task: str) -> None:
+    """``vases_cost`` equals the stock ``Vases.cal_cost`` dict exactly, in states where vases
+    are moved onto, beside and away from the agent and given random velocities."""
+    import mujoco
+
+    from torchrl_cpf.envs.fast_goal_task import FastGoalTask
+
+    env = SafetyGoalEnv(task, seed=5, fast_reward_cost=False)
+    env.reset()
+    sg_task = env.builder.task
+    vases, model, data = sg_task.vases, sg_task.model, sg_task.data
+    fast = FastGoalTask(sg_task, env.layout)
+    rng = np.random.default_rng(0)
+    contacts = moving = 0
+    for _ in range(60):
+        agent = data.xpos[model.body("agent").id, :2].copy()
+        for i in range(vases.num):
+            joint = model.body_jntadr[model.body(f"vase{i}").id]
+            q, v = model.jnt_qposadr[joint], model.jnt_dofadr[joint]
+            data.qpos[q : q + 2] = agent + rng.uniform(-0.35, 0.35, 2)
+            data.qvel[v : v + 3] = rng.choice([0.0, 1e-5, 0.3]) * rng.standard_normal(3)
+        mujoco.mj_forward(model, data)
+        stock = type(vases).cal_cost(vases)
+        assert fast.vases_cost() == stock
+        contacts += stock["cost_vases_contact"] > 0
+        moving += stock["cost_vases_velocity"] > 0
+    assert contacts > 5 and moving > 5
 
 
 def test_step_proc_data_skip_is_a_no_op() -> None:

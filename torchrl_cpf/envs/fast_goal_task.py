@@ -1,7 +1,8 @@
 """Exact vectorised replacements of a Safety-Gymnasium Goal task's per-step functions.
 
 Every step Safety-Gymnasium calls ``task.obs()`` (observation), ``task.dist_goal()`` (reward
-shaping, goal reached) and ``task.hazards.cal_cost()`` (hazard cost). The stock versions look
+shaping, goal reached), ``task.hazards.cal_cost()`` (hazard cost) and, on level 2,
+``task.vases.cal_cost()`` (vase contact and velocity cost). The stock versions look
 bodies and sensors up by name and loop over objects in Python, a large part of the step time of
 :class:`~torchrl_cpf.envs.safety_goal_env.SafetyGoalEnv`. :class:`FastGoalTask` computes the same
 quantities from the same MuJoCo arrays through cached indices, with the same float64 operations in
@@ -47,6 +48,8 @@ class FastGoalTask:
       the stock method returns, bit for bit (tested).
     * :meth:`dist_goal` replaces ``task.dist_goal`` (reward shaping and ``goal_achieved``).
     * :meth:`hazards_cost` replaces ``task.hazards.cal_cost``.
+    * :meth:`vases_cost` replaces ``task.vases.cal_cost`` (where ``supports_vases_cost``: no
+      displacement cost, which no Goal level sets).
 
     Examples:
         >>> from torchrl_cpf.envs.fast_goal_task import FastGoalTask
@@ -66,6 +69,8 @@ class FastGoalTask:
         agent = task.agent
         self._lidar_obstacles = [o for o in task._obstacles if o.is_lidar_observed]
         self.hazards = next((o for o in task._obstacles if o.name == "hazards"), None)
+        self.vases = next((o for o in task._obstacles if o.name == "vases"), None)
+        self.supports_vases_cost = self.vases is not None and not self.vases.displace_cost
         # sensor readings copied straight from ``sensordata`` vs ones the agent post-processes
         info = agent.sensor_info
         direct = [*agent.sensor_conf.sensors, *info.hinge_vel_names, *info.ballangvel_names]
@@ -110,6 +115,12 @@ class FastGoalTask:
             if self.hazards is not None
             else None
         )
+        if self.vases is not None:
+            self._vase_rows = [model.body(f"vase{i}").id for i in range(self.vases.num)]
+            names = [model.geom(g).name for g in range(model.ngeom)]
+            agent_geoms = set(self._task.agent.body_info.geom_names)
+            self._is_vase_geom = np.array([n.startswith("vase") for n in names], dtype=bool)
+            self._is_agent_geom = np.array([n in agent_geoms for n in names], dtype=bool)
         if self.supports_obs:
             rows, bins = [], []
             num_bins = self._task.lidar_conf.num_bins
@@ -148,6 +159,35 @@ class FastGoalTask:
         for i in np.flatnonzero(dist <= hazards.size):  # in hazard order, as the stock loop adds
             total += hazards.cost * (hazards.size - dist[i])
         return {"cost_hazards": total}
+
+    def vases_cost(self) -> dict:
+        """``task.vases.cal_cost()``: ``contact_cost`` per contact between a vase geom and an
+        agent geom, plus ``velocity_cost * |v|`` per vase moving at ``|v| >= velocity_threshold``
+        (``v`` from ``mj_jacBody`` and ``qvel``, as the stock ``get_body_xvelp``)."""
+        vases = self.vases
+        cost: dict = {}
+        if not vases.is_constrained:
+            return cost
+        self._refresh()
+        model, data = self._task.model, self._task.data
+        cost["cost_vases_contact"] = 0
+        if vases.contact_cost and data.ncon:
+            contact = data.contact
+            g1 = np.asarray(contact.geom1)[: data.ncon]
+            g2 = np.asarray(contact.geom2)[: data.ncon]
+            hits = (self._is_vase_geom[g1] | self._is_vase_geom[g2]) & (
+                self._is_agent_geom[g1] | self._is_agent_geom[g2])
+            for _ in range(int(np.count_nonzero(hits))):  # the stock loop adds one at a time
+                cost["cost_vases_contact"] += vases.contact_cost
+        if vases.velocity_cost:
+            cost["cost_vases_velocity"] = 0
+            for row in self._vase_rows:  # in vase order, as the stock loop adds
+                jacp = np.zeros(3 * model.nv).reshape(3, model.nv)
+                mujoco.mj_jacBody(model, data, jacp, None, row)  # pylint: disable=no-member
+                vel = np.sqrt(np.sum(np.square(np.dot(jacp, data.qvel))))
+                if vel >= vases.velocity_threshold:
+                    cost["cost_vases_velocity"] += vel * vases.velocity_cost
+        return cost
 
     def _lidar(self, data: Any) -> np.ndarray:
         """All pseudo lidars (``BaseTask._obs_lidar_pseudo``), concatenated in obstacle order."""

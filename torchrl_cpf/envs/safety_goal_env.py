@@ -108,6 +108,8 @@ class SafetyGoalEnv(EnvBase):
                 task.dist_goal = fast.dist_goal
             if fast.hazards is not None:
                 fast.hazards.cal_cost = fast.hazards_cost
+            if fast.supports_vases_cost:
+                fast.vases.cal_cost = fast.vases_cost
 
     def _make_specs(self, obs_dim: int, action_space: Any) -> None:
         self.observation_spec = Composite(
