@@ -32,6 +32,7 @@ from omegaconf import DictConfig, OmegaConf
 from utils import (EXPLORATION, base_spec, estimator_spec, evaluation_spec, load_base,  # noqa: F401
                    make_eval_env, make_filtered_env, make_filtered_policy, plain, stage_dir)
 from torchrl_cpf.evaluation.evaluate_policy import evaluate_policy
+from torchrl_cpf.evaluation.paper_reference_table import PAPER_METHODS, paper_comparison_markdown
 from torchrl_cpf.evaluation.plots import plot_table
 from torchrl_cpf.evaluation.results_table import (append_csv, config_hash, loaded_code_commit,
                                                   markdown_table, read_csv)
@@ -298,6 +299,27 @@ def write_plot(csv_path: str | os.PathLike, png_path: str | os.PathLike,
     if not rows:
         return None
     return plot_table(rows, png_path, methods=_method_order(methods, rows), title=title)
+
+
+def write_paper_comparison(csv_path: str | os.PathLike, md_path: str | os.PathLike,
+                           methods: Sequence[str], heading: str) -> Path | None:
+    """The CSV's rows beside the paper's Table I
+    (:func:`~torchrl_cpf.evaluation.paper_reference_table.paper_comparison_markdown`), under
+    ``heading``, for the methods of ``methods`` the paper reports (``None`` while no row matches
+    a setting of the paper)."""
+    csv_path = Path(csv_path)
+    with locked(csv_path):
+        rows = read_csv(csv_path) if csv_path.exists() else []
+    shown = [m for m in PAPER_METHODS if m in methods]
+    rows = [r for r in rows if r["method"] in shown]
+    try:
+        table = paper_comparison_markdown(rows, methods=shown)
+    except ValueError as err:
+        if "no row matches" in str(err):
+            return None
+        raise
+    _atomic_write(Path(md_path), f"{heading}\n\n{table}")
+    return Path(md_path)
 
 
 def write_markdown(csv_path: str | os.PathLike, md_path: str | os.PathLike,

@@ -12,7 +12,9 @@ at each delta (cost-to-go token / per-step threshold of ``1000 delta``). Each fi
 ``table.csv`` at once (with the git commit and the config hash behind it); the PT rows of a
 (task, seed, base) cell are evaluated for all deltas together (the unfiltered base once) and
 merged when the cell is done, each evaluation cached under ``artifacts/evaluation/`` as it
-ends. A killed sweep resumes where it stopped; ``table.markdown`` is regenerated after each task.
+ends. A killed sweep resumes where it stopped; ``table.markdown`` (with ``table.plot`` and
+``table.paper_comparison``, this project's rows beside the paper's Table I) is regenerated after
+each task.
 The CSV is read again before each row, so a row that a concurrent sweep of the same table has
 finished meanwhile is not run twice.
 """
@@ -27,7 +29,7 @@ from omegaconf import DictConfig, OmegaConf
 from tqdm.auto import tqdm
 
 from experiment_utils import (TableRowRunner, completed_keys, planned_rows, record_row,
-                              record_skipped, write_markdown, write_plot)
+                              record_skipped, write_markdown, write_paper_comparison, write_plot)
 from torchrl_cpf.evaluation.results_table import pin_loaded_code
 
 #: The recipes a sweep reaches only later (imported lazily by ``TableRowRunner``).
@@ -59,6 +61,9 @@ def paper_table(cfg: DictConfig, command: str | None = None) -> Path | None:
             markdown = write_markdown(t.csv, t.markdown, list(cfg.methods), t.skipped, command)
             if t.get("plot"):
                 write_plot(t.csv, t.plot, list(cfg.methods), _plot_title(cfg))
+            if t.get("paper_comparison"):
+                write_paper_comparison(t.csv, t.paper_comparison, list(cfg.methods),
+                                       _comparison_heading(cfg, command))
     print(f"Table I: {t.csv} -> {markdown}")
     return markdown
 
@@ -66,6 +71,15 @@ def paper_table(cfg: DictConfig, command: str | None = None) -> Path | None:
 def _plot_title(cfg: DictConfig) -> str:
     name = OmegaConf.select(cfg, "profile.name", default=None)
     return f"Table I ({name} profile; mean ± std over seeds)" if name else "Table I"
+
+
+def _comparison_heading(cfg: DictConfig, command: str | None) -> str:
+    name = OmegaConf.select(cfg, "profile.name", default=None)
+    profile = f"the `{name}` profile's" if name else "this project's"
+    made = f" Made by: `{command}`." if command else ""
+    return (f"# Table I: {profile} rows beside the paper's\n\nThe paper's figures are its "
+            "Table I (its budgets, `profile=paper`); the rows here are this project's, from "
+            f"`{cfg.table.csv}`.{made}")
 
 
 @hydra.main(config_path="config", config_name="paper_table", version_base="1.3")

@@ -678,3 +678,32 @@ def test_sweep_draws_the_table_as_a_figure(tmp_path, monkeypatch):
     paper_table.paper_table(cfg)
     assert Path(cfg.table.plot).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert paper_table._plot_title(cfg) == "Table I (cpu profile; mean ± std over seeds)"
+
+
+def test_sweep_writes_its_rows_beside_the_papers_table(tmp_path, monkeypatch):
+    monkeypatch.setattr(paper_table, "TableRowRunner", CountingRunner)
+    cfg = table_config(tmp_path)
+    cfg.table.paper_comparison = str(tmp_path / "vs_paper.md")
+    cfg.profile = {"name": "cpu"}
+    CountingRunner.calls, CountingRunner.fail_at = [], None
+    paper_table.paper_table(cfg, "python recipes/paper_table.py profile=cpu")
+    text = Path(cfg.table.paper_comparison).read_text()
+    assert text.startswith("# Table I: the `cpu` profile's rows beside the paper's")
+    assert "Made by: `python recipes/paper_table.py profile=cpu`" in text
+    # fake_row: reward seed + 100 delta; CPF rows cost half the budget (bold), BCQL 1.5 times it
+    assert "| PointGoal1 | 20 | BCQL | 7.00 ± 5.00 | 30.00 ± 0.00 | 2 | 22.25 | 43.37 |" in text
+    assert ("|  |  | BEAR+CPF(PT) | **7.00 ± 5.00** | **10.00 ± 0.00** | 2 | **11.09 ± 2.30** | "
+            "**16.07 ± 8.82** |") in text  # CarGoal1 at 20: the paper's std over seeds
+    # BP of seed 10 was skipped: one seed; the paper did not run BP on PointGoal1 at 40
+    assert "|  |  | BEAR+CPF(BP) | **2.00** | **10.00** | 1 | **12.45 ± 1.91** |" in text
+    pointgoal1 = text[text.index("| PointGoal1 |"):text.index("\n| Method |")]
+    assert pointgoal1.count("BEAR+CPF(BP)") == 1  # at 20 only
+    # the paper's BCQL satisfies CarGoal1 and PointGoal1 at 40 (29.03 and 37.17)
+    assert "| BCQL | 4 | 0 | 2 |" in text and "| BEAR+CPF(BP) | 3 | 3 | 3 |" in text
+
+
+def test_paper_comparison_is_not_written_without_matching_rows(tmp_path):
+    record_row(fake_row(RowKey("PointGoal1", 0.02, "BCQ", 0)), tmp_path / "t.csv")
+    assert experiment_utils.write_paper_comparison(
+        tmp_path / "t.csv", tmp_path / "c.md", ["BCQ", "CDT"], "# h") is None
+    assert not (tmp_path / "c.md").exists()

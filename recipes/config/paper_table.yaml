@@ -22,3 +22,4 @@ table:
   markdown: docs/results/table1.md     # mean ± std over seeds, rewritten after each task
   skipped: docs/results/table1_skipped.json  # rows deliberately not run, with the reasons
   plot: docs/results/table1.png        # Table I as a figure, rewritten with the Markdown (null: none)
+  paper_comparison: docs/results/table1_vs_paper.md  # the rows beside the paper's Table I (null: none)

@@ -16,6 +16,7 @@ from torchrl_cpf.evaluation.guarantee_harness import (
     run_guarantee_sweep,
     summarize_guarantee_results,
 )
+from torchrl_cpf.evaluation.paper_reference_table import PAPER_TABLE_I, paper_comparison_markdown
 from torchrl_cpf.evaluation.violation_rate_interval import ViolationRateInterval, violation_rate_interval
 from torchrl_cpf.evaluation.plots import plot_reward_cost_scatter, plot_reward_vs_cost, plot_sensitivity
 from torchrl_cpf.evaluation.results_table import (
@@ -30,6 +31,7 @@ from torchrl_cpf.evaluation.results_table import (
 
 __all__ = [
     "COLUMNS",
+    "PAPER_TABLE_I",
     "DSRLReference",
     "EpisodeResults",
     "GuaranteeCase",
@@ -43,6 +45,7 @@ __all__ = [
     "markdown_table",
     "normalized_cost",
     "normalized_reward",
+    "paper_comparison_markdown",
     "plot_reward_cost_scatter",
     "plot_reward_vs_cost",
     "plot_sensitivity",
