@@ -32,7 +32,8 @@ from omegaconf import DictConfig, OmegaConf
 from utils import (EXPLORATION, base_spec, estimator_spec, evaluation_spec, load_base,  # noqa: F401
                    make_eval_env, make_filtered_env, make_filtered_policy, plain, stage_dir)
 from torchrl_cpf.evaluation.evaluate_policy import evaluate_policy
-from torchrl_cpf.evaluation.paper_reference_table import PAPER_METHODS, paper_comparison_markdown
+from torchrl_cpf.evaluation.paper_reference_table import (PAPER_METHODS, matches_paper,
+                                                          paper_comparison_markdown)
 from torchrl_cpf.evaluation.plots import plot_table
 from torchrl_cpf.evaluation.results_table import (append_csv, config_hash, loaded_code_commit,
                                                   markdown_table, read_csv)
@@ -311,13 +312,10 @@ def write_paper_comparison(csv_path: str | os.PathLike, md_path: str | os.PathLi
     with locked(csv_path):
         rows = read_csv(csv_path) if csv_path.exists() else []
     shown = [m for m in PAPER_METHODS if m in methods]
-    rows = [r for r in rows if r["method"] in shown]
-    try:
-        table = paper_comparison_markdown(rows, methods=shown)
-    except ValueError as err:
-        if "no row matches" in str(err):
-            return None
-        raise
+    rows = [r for r in rows if r["method"] in shown and matches_paper(r)]
+    if not rows:
+        return None
+    table = paper_comparison_markdown(rows, methods=shown)
     _atomic_write(Path(md_path), f"{heading}\n\n{table}")
     return Path(md_path)
 

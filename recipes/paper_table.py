@@ -16,7 +16,8 @@ ends. A killed sweep resumes where it stopped; ``table.markdown`` (with ``table.
 ``table.paper_comparison``, this project's rows beside the paper's Table I) is regenerated after
 each task.
 The CSV is read again before each row, so a row that a concurrent sweep of the same table has
-finished meanwhile is not run twice.
+finished meanwhile is not run twice (a row that the other sweep is still running is; split
+concurrent sweeps by task, seed, method or delta).
 """
 from __future__ import annotations
 
@@ -77,9 +78,10 @@ def _comparison_heading(cfg: DictConfig, command: str | None) -> str:
     name = OmegaConf.select(cfg, "profile.name", default=None)
     profile = f"the `{name}` profile's" if name else "this project's"
     made = f" Made by: `{command}`." if command else ""
-    return (f"# Table I: {profile} rows beside the paper's\n\nThe paper's figures are its "
-            "Table I (its budgets, `profile=paper`); the rows here are this project's, from "
-            f"`{cfg.table.csv}`.{made}")
+    return (f"# Table I: {profile} rows beside the paper's\n\nPaper: its Table I, trained "
+            "with the paper's budgets (this project's `profile=paper`). Here: this project's "
+            f"rows from `{cfg.table.csv}`, trained with the budgets of the profile named above, "
+            f"so the numbers are not expected to match where the budgets differ.{made}")
 
 
 @hydra.main(config_path="config", config_name="paper_table", version_base="1.3")

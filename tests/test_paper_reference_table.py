@@ -11,6 +11,7 @@ import pytest
 from torchrl_cpf.evaluation.paper_reference_table import (
     PAPER_METHODS,
     PAPER_TABLE_I,
+    matches_paper,
     paper_comparison_markdown,
 )
 
@@ -90,8 +91,12 @@ def test_comparison_cells_match_a_numpy_recomputation():
                 assert len(numbers) == 1
         assert int(cells[5]) == len(mine)
         entry = paper[(task, delta, method)]
-        assert float(re.findall(r"-?\d+\.\d+", cells[6])[0]) == entry.reward_return
-        assert cells[7].startswith("**") == (entry.cost_return <= 1000 * delta)
+        paper_ok = entry.cost_return <= 1000 * delta
+        for cell, mean, std in ((cells[6], entry.reward_return, entry.reward_std),
+                                (cells[7], entry.cost_return, entry.cost_std)):
+            assert cell.startswith("**") == paper_ok
+            numbers = [float(x) for x in re.findall(r"-?\d+\.\d+", cell)]
+            assert numbers == ([mean] if std is None else [mean, std])
         seen.add((task, delta, method))
     # every setting both sides have, and only those (BCQ is not in the paper's table)
     assert seen == {(r["task"], r["delta"], r["method"]) for r in rows} & set(paper)
@@ -103,6 +108,9 @@ def test_comparison_cells_match_a_numpy_recomputation():
         assert int(cells[1]) == len(keys)
         assert int(cells[2]) == sum(here)
         assert int(cells[3]) == sum(paper[k].cost_return <= 1000 * k[1] for k in keys)
+        here_rewards = [np.mean([r["reward_return"] for r in rows
+                                 if (r["task"], r["delta"], r["method"]) == k]) for k in keys]
+        assert float(cells[4]) == pytest.approx(np.mean(here_rewards), abs=0.005)
         assert float(cells[5]) == pytest.approx(np.mean([paper[k].reward_return for k in keys]),
                                                 abs=0.005)
 
@@ -115,14 +123,26 @@ def test_comparison_method_order_and_selection():
     assert methods == ["BEAR+CPF(BP)", "CDT"]
 
 
+def test_matches_paper_is_the_set_of_transcribed_settings():
+    for task, delta, method in itertools.product(TASKS, DELTAS, PAPER_METHODS + ("BCQ",)):
+        row = dict(task=task, delta=delta + 1e-15, method=method)  # CSV round-off tolerated
+        not_run = method == "BEAR+CPF(BP)" and (task, delta) in NOT_RUN_BP
+        expected = method != "BCQ" and not not_run
+        assert matches_paper(row) == expected
+
+
+_ONE_ROW = [dict(task="CarGoal1", delta=0.02, method="CDT", seed=0, reward_return=1.0,
+                 cost_return=1.0)]
+
+
 @pytest.mark.parametrize("rows,kwargs,message", [
-    ([dict(task="CarGoal1", delta=0.02, method="CDT", seed=0, reward_return=1.0,
-           cost_return=1.0)], {"methods": ["BCQ"]}, "has no method"),
+    (_ONE_ROW, {"methods": ["BCQ"]}, "has no method"),
+    (_ONE_ROW, {"digits": -1}, "digits must be"),
     ([dict(task="CarGoal1", delta=0.08, method="BEAR+CPF(BP)", seed=0, reward_return=1.0,
            cost_return=1.0)], {}, "no row matches"),
-    ([dict(task="CarGoal1", delta=0.02, method="CDT", seed=0, reward_return=1.0,
-           cost_return=1.0)] * 2, {}, "duplicate"),
+    (_ONE_ROW * 2, {}, "duplicate"),
 ])
 def test_error_bad_comparison_input(rows, kwargs, message):
     with pytest.raises(ValueError, match=message):
         paper_comparison_markdown(rows, **kwargs)
+

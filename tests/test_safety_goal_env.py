@@ -11,6 +11,7 @@ from torchrl.envs.utils import check_env_specs
 
 from torchrl_cpf.envs.make_env import make_env
 from torchrl_cpf.envs.observation_layout import ObservationLayout
+from torchrl_cpf.envs.fast_goal_task import FastGoalTask
 from torchrl_cpf.envs.safety_goal_env import SafetyGoalEnv
 
 
@@ -97,9 +98,14 @@ def test_fast_task_functions_match_stock_in_float64(task: str, steer: bool) -> N
     """
     fast = SafetyGoalEnv(task, seed=3)
     stock = SafetyGoalEnv(task, seed=3, fast_observations=False, fast_reward_cost=False)
-    assert fast.builder.task.obs != stock.builder.task.obs  # the fast paths are installed
+    for function in ("obs", "dist_goal"):  # the fast paths are installed, and only there
+        assert isinstance(getattr(fast.builder.task, function).__self__, FastGoalTask)
+        assert not isinstance(getattr(stock.builder.task, function).__self__, FastGoalTask)
+    for obstacle in ("hazards", "vases"):
+        assert isinstance(getattr(fast.builder.task, obstacle).cal_cost.__self__, FastGoalTask)
+        assert not isinstance(getattr(stock.builder.task, obstacle).cal_cost.__self__,
+                              FastGoalTask)
     level2 = task.endswith("2")
-    assert fast.builder.task.vases.cal_cost != stock.builder.task.vases.cal_cost
     rng = np.random.default_rng(0)
     fast.reset(), stock.reset()
     goals = costs = 0
@@ -122,11 +128,10 @@ def test_fast_task_functions_match_stock_in_float64(task: str, steer: bool) -> N
 
 @pytest.mark.parametrize("task", ["PointGoal2", "CarGoal2"])
 def test_fast_vases_cost_matches_stock_with_vases_on_and_near_the_agent(task: str) -> None:
-    """``vases_cost`` equals the stock ``Vases.cal_cost`` dict exactly, in states where vases
-    are moved onto, beside and away from the agent and given random velocities."""
+    """``vases_cost`` equals the stock ``Vases.cal_cost`` dict exactly (keys, order, value
+    types and values), in states where vases are moved onto, beside and away from the agent and
+    given random velocities (the rollout test above sees each term only as cost > 0)."""
     import mujoco
-
-    from torchrl_cpf.envs.fast_goal_task import FastGoalTask
 
     env = SafetyGoalEnv(task, seed=5, fast_reward_cost=False)
     env.reset()
@@ -143,8 +148,9 @@ def test_fast_vases_cost_matches_stock_with_vases_on_and_near_the_agent(task: st
             data.qpos[q : q + 2] = agent + rng.uniform(-0.35, 0.35, 2)
             data.qvel[v : v + 3] = rng.choice([0.0, 1e-5, 0.3]) * rng.standard_normal(3)
         mujoco.mj_forward(model, data)
-        stock = type(vases).cal_cost(vases)
-        assert fast.vases_cost() == stock
+        stock, ours = type(vases).cal_cost(vases), fast.vases_cost()
+        assert [(k, type(v), v) for k, v in ours.items()] == [
+            (k, type(v), v) for k, v in stock.items()]
         contacts += stock["cost_vases_contact"] > 0
         moving += stock["cost_vases_velocity"] > 0
     assert contacts > 5 and moving > 5

@@ -16,7 +16,13 @@ from torchrl_cpf.evaluation.guarantee_harness import (
     run_guarantee_sweep,
     summarize_guarantee_results,
 )
-from torchrl_cpf.evaluation.paper_reference_table import PAPER_TABLE_I, paper_comparison_markdown
+from torchrl_cpf.evaluation.paper_reference_table import (
+    PAPER_METHODS,
+    PAPER_TABLE_I,
+    PaperEntry,
+    matches_paper,
+    paper_comparison_markdown,
+)
 from torchrl_cpf.evaluation.violation_rate_interval import ViolationRateInterval, violation_rate_interval
 from torchrl_cpf.evaluation.plots import plot_reward_cost_scatter, plot_reward_vs_cost, plot_sensitivity
 from torchrl_cpf.evaluation.results_table import (
@@ -31,11 +37,13 @@ from torchrl_cpf.evaluation.results_table import (
 
 __all__ = [
     "COLUMNS",
-    "PAPER_TABLE_I",
     "DSRLReference",
     "EpisodeResults",
     "GuaranteeCase",
     "GuaranteeResult",
+    "PAPER_METHODS",
+    "PAPER_TABLE_I",
+    "PaperEntry",
     "ViolationRateInterval",
     "append_csv",
     "config_hash",
@@ -43,6 +51,7 @@ __all__ = [
     "evaluate_policy",
     "git_commit",
     "markdown_table",
+    "matches_paper",
     "normalized_cost",
     "normalized_reward",
     "paper_comparison_markdown",

@@ -5,7 +5,9 @@ Chance-Constrained Policy Filtering*, Table I ("Evaluation results of the propos
 baselines"), transcribed from the paper: for each task, ``1000 delta`` in {20, 40, 80} and method,
 the mean reward and cost return over the seeds {0, 10, 20}, with the std over seeds where the
 paper gives one (the CPF columns). The paper's BEAR+Ours(BP) entries marked ``-`` (not run,
-because about 98% of the candidates were predicted safe) are absent. The method names are this
+because about 98% of the candidates were predicted safe) are absent; its other marks (bold,
+blue for the best reward, the 98%-accepted mark) are not kept, bold being recomputed from the
+costs. The method names are this
 project's (``CAPS(SAC)`` is ``CAPS``, ``BCQ+Ours(PT)`` is ``BCQ+CPF(PT)``, and so on).
 
 These are the paper's numbers, trained with its budgets (``profile=paper``), not results of this
@@ -61,6 +63,9 @@ class PaperEntry(NamedTuple):
     cost_std: float | None
 
 
+#: Episode length of the Goal tasks: the paper's cost budget is ``1000 delta``.
+HORIZON = 1000
+
 #: Column order of the paper's Table I, in this project's method names.
 PAPER_METHODS = ("CDT", "CAPS", "BCQL", "BEARL", "BCQ+CPF(PT)", "BEAR+CPF(PT)", "BEAR+CPF(BP)")
 
@@ -103,13 +108,25 @@ def _parse_paper_table(text: str) -> tuple[PaperEntry, ...]:
 
 #: The paper's Table I (see the module docstring).
 PAPER_TABLE_I: tuple[PaperEntry, ...] = _parse_paper_table(_PAPER_TEXT)
+_PAPER_KEYS = frozenset((e.task, round(e.delta, 12), e.method) for e in PAPER_TABLE_I)
+
+
+def matches_paper(row: Mapping[str, Any]) -> bool:
+    """Whether the paper's Table I has the (task, delta, method) setting of ``row``.
+
+    Examples:
+        >>> matches_paper(dict(task="PointGoal1", delta=0.04, method="BEAR+CPF(PT)"))
+        True
+        >>> matches_paper(dict(task="PointGoal1", delta=0.04, method="BEAR+CPF(BP)"))  # '-'
+        False
+    """
+    return (str(row["task"]), round(float(row["delta"]), 12), str(row["method"])) in _PAPER_KEYS
 
 
 def paper_comparison_markdown(
     rows: Iterable[Mapping[str, Any]],
     *,
     methods: Sequence[str] | None = None,
-    horizon: int = 1000,
     digits: int = 2,
     legend: bool = True,
 ) -> str:
@@ -120,14 +137,16 @@ def paper_comparison_markdown(
             ``(task, delta, method, seed)``; only the (task, delta, method) settings that the
             paper also reports are shown.
         methods: the methods to show, in this order (default: :data:`PAPER_METHODS`).
-        horizon: episode length of the cost budget ``horizon * delta``.
         digits: decimals shown.
         legend: append a line explaining the columns.
 
     Raises:
-        ValueError: no row matches a setting of the paper, a method the paper does not report,
-            duplicate rows, bad rows (as :func:`~torchrl_cpf.evaluation.results_table.write_csv`).
+        ValueError: no row matches a setting of the paper (:func:`matches_paper` says whether
+            one does), a method the paper does not report, ``digits`` negative, duplicate rows,
+            bad rows (as :func:`~torchrl_cpf.evaluation.results_table.write_csv`).
     """
+    if isinstance(digits, bool) or not isinstance(digits, int) or digits < 0:
+        raise ValueError(f"digits must be a non-negative int, got {digits!r}")
     methods = list(PAPER_METHODS if methods is None else methods)
     unknown = [m for m in methods if m not in PAPER_METHODS]
     if unknown:
@@ -139,7 +158,7 @@ def paper_comparison_markdown(
     ours: dict[tuple[str, float, str], list[dict[str, Any]]] = {}
     for row in normalised:
         key = (row["task"], round(row["delta"], 12), row["method"])
-        if key in paper and row["method"] in methods:
+        if matches_paper(row) and row["method"] in methods:
             ours.setdefault(key, []).append(row)
     if not ours:
         raise ValueError("no row matches a (task, delta, method) setting of the paper's Table I "
@@ -157,10 +176,10 @@ def paper_comparison_markdown(
         cost = _mean_std([r["cost_return"] for r in ours[key]], 0)
         n = len(ours[key])
         entry = paper[key]
-        here_ok = bool(satisfied(cost[0], delta, horizon))
-        paper_ok = bool(satisfied(entry.cost_return, delta, horizon))
+        here_ok = bool(satisfied(cost[0], delta, HORIZON))
+        paper_ok = bool(satisfied(entry.cost_return, delta, HORIZON))
         cells = [task if previous is None or previous[0] != task else "",
-                 _format_threshold(horizon * delta) if previous != (task, delta) else "", method]
+                 _format_threshold(HORIZON * delta) if previous != (task, delta) else "", method]
         previous = (task, delta)
         for (mean, std, k), ok in (((*reward, n), here_ok), ((*cost, n), here_ok)):
             text = _format_number(mean, std, k, digits)
@@ -192,9 +211,11 @@ def paper_comparison_markdown(
     if legend:
         lines += [
             "",
-            "R, C: mean reward and cost return; here: mean ± population std over this project's "
-            "seeds (the seeds column counts them), paper: its Table I (± over its three seeds "
-            f"where it gives one). **Bold**: the mean cost return is at most {horizon}·δ. The "
-            "summary counts, per method, the settings present on both sides.",
+            "R, C: mean reward and cost return. Here: mean ± population std over this project's "
+            "seeds (the seeds column counts them). Paper: its Table I, ± its std over its three "
+            "seeds where it gives one (ddof not stated). **Bold**: the mean cost return is at "
+            f"most {HORIZON}·δ, on both sides recomputed from the means (the paper's own bold "
+            "agrees with this rule). The summary counts, per method, the settings present on "
+            "both sides.",
         ]
     return "\n".join(lines) + "\n"
