@@ -22,6 +22,7 @@ import inaccurate_estimator  # noqa: E402
 import paper_table  # noqa: E402
 import sensitivity  # noqa: E402
 import stage_costs  # noqa: E402
+import update_readme_tables  # noqa: E402
 import violation_breakdown  # noqa: E402
 from utils import calibration_min_bias  # noqa: E402
 from experiment_utils import (RowKey, cell_config, completed_keys, planned_rows,  # noqa: E402
@@ -325,7 +326,7 @@ def test_fig3_aggregation_matches_numpy_over_seeds_and_deltas():
 
 
 @pytest.mark.parametrize("module", [experiment_utils, inaccurate_estimator, sensitivity, stage_costs,
-                                    violation_breakdown])
+                                    update_readme_tables, violation_breakdown])
 def test_docstring_examples_run(module):
     result = doctest.testmod(module)
     assert result.attempted > 0 and result.failed == 0
@@ -707,3 +708,32 @@ def test_paper_comparison_is_not_written_without_matching_rows(tmp_path):
     assert experiment_utils.write_paper_comparison(
         tmp_path / "t.csv", tmp_path / "c.md", ["BCQ", "CDT"], "# h") is None
     assert not (tmp_path / "c.md").exists()
+
+
+def test_readme_tables_are_replaced_between_the_markers(tmp_path):
+    readme = tmp_path / "README.md"
+    readme.write_text("intro\n<!-- table1:begin -->\nold table\n<!-- table1:end -->\noutro\n")
+    rows = [fake_row(RowKey("CarGoal2", d, m, s)) for d in (0.02, 0.04)
+            for m in ("CDT", "BEAR+CPF(PT)") for s in (0, 10)]
+    write_csv(rows, tmp_path / "t.csv")
+    write_markdown(tmp_path / "t.csv", tmp_path / "t.md", ["CDT", "BEAR+CPF(PT)"], None, "cmd")
+    experiment_utils.write_paper_comparison(tmp_path / "t.csv", tmp_path / "c.md",
+                                            ["CDT", "BEAR+CPF(PT)"], "# heading")
+    for _ in range(2):  # idempotent
+        update_readme_tables.update_readme(readme, tmp_path / "t.md", tmp_path / "c.md")
+    text = readme.read_text()
+    assert text.startswith("intro\n<!-- table1:begin -->\n| Task | 1000·δ | CDT R |")
+    assert text.endswith("<!-- table1:end -->\noutro\n") and "old table" not in text
+    assert "Seeds per method: CarGoal2: CDT, BEAR+CPF(PT) 0, 10" in text
+    # fake rows: CDT costs 1.5 times the budget, CPF half of it; the paper's CDT violates too
+    assert "| CDT | 2 | 0 | 0 |" in text and "| BEAR+CPF(PT) | 2 | 2 | 2 |" in text
+    assert "git commit(s)" not in text and "cmd" not in text
+
+
+@pytest.mark.parametrize("text", ["no markers\n", "<!-- table1:end -->\n<!-- table1:begin -->\n",
+                                  "<!-- table1:begin -->\n<!-- table1:begin -->\n"])
+def test_error_readme_without_its_markers(tmp_path, text):
+    (tmp_path / "README.md").write_text(text)
+    with pytest.raises(ValueError, match="must hold one"):
+        update_readme_tables.update_readme(tmp_path / "README.md", tmp_path / "t.md",
+                                           tmp_path / "c.md")
