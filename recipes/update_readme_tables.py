@@ -9,15 +9,18 @@ Reads ``docs/results/table1.md`` and ``docs/results/table1_vs_paper.md`` (both w
 from __future__ import annotations
 
 import argparse
+import os
 from pathlib import Path
 
 BEGIN, END = "<!-- table1:begin -->", "<!-- table1:end -->"
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def readme_block(table_md: str, comparison_md: str) -> str:
-    """The README block: Table I's Markdown table, legend and seeds line (without the list of
-    commits), then the summary table of the paper comparison (its last table).
+def readme_block(table_md: str, comparison_md: str,
+                 comparison_name: str = "docs/results/table1_vs_paper.md") -> str:
+    """The README block: Table I's Markdown table, legend, seeds line and rows not run (without
+    the list of commits), then the summary table of the paper comparison (its last table;
+    ``comparison_name``: the file it is pointed to by).
 
     Examples:
         >>> table = ("| Task | R |\\n|---|---:|\\n| A | 1 |\\n\\nR: reward.\\n\\n3 rows; commits: x."
@@ -39,15 +42,18 @@ def readme_block(table_md: str, comparison_md: str) -> str:
         | M | 2 |
     """
     paragraphs = table_md.strip().split("\n\n")
-    if len(paragraphs) < 2 or not paragraphs[0].startswith("|"):
+    if len(paragraphs) < 2 or not paragraphs[0].startswith("|") or not paragraphs[1].startswith(
+            "R:"):
         raise ValueError("table1.md must start with the Markdown table and its legend")
     tables = [p for p in comparison_md.strip().split("\n\n") if p.startswith("| Method |")]
     if not tables:
-        raise ValueError("table1_vs_paper.md has no per-method summary table")
+        raise ValueError(f"{comparison_name} has no per-method summary table")
     seeds = [line for line in table_md.splitlines() if line.startswith("Seeds per method")]
+    skipped = table_md.strip().split("\nNot run:\n", 1)[1:]  # write_markdown's reasons, if any
     return "\n\n".join([paragraphs[0], paragraphs[1], *seeds,
-                        "Beside the paper's Table I (`docs/results/table1_vs_paper.md` has every "
-                        "entry):", tables[-1]])
+                        *(f"Not run:\n{text.rstrip()}" for text in skipped),
+                        f"Beside the paper's Table I (`{comparison_name}` has every entry):",
+                        tables[-1]])
 
 
 def update_readme(readme: Path, table_md: Path, comparison_md: Path) -> None:
@@ -55,10 +61,16 @@ def update_readme(readme: Path, table_md: Path, comparison_md: Path) -> None:
     text = readme.read_text()
     if text.count(BEGIN) != 1 or text.count(END) != 1 or text.index(BEGIN) > text.index(END):
         raise ValueError(f"{readme} must hold one {BEGIN} and, after it, one {END}")
-    block = readme_block(table_md.read_text(), comparison_md.read_text())
+    try:
+        name = comparison_md.resolve().relative_to(readme.resolve().parent).as_posix()
+    except ValueError:  # not under the README's directory
+        name = str(comparison_md)
+    block = readme_block(table_md.read_text(), comparison_md.read_text(), name)
     head, rest = text.split(BEGIN)
     _, tail = rest.split(END)
-    readme.write_text(f"{head}{BEGIN}\n{block}\n{END}{tail}")
+    temporary = readme.with_name(f".{readme.name}.tmp")
+    temporary.write_text(f"{head}{BEGIN}\n{block}\n{END}{tail}")
+    os.replace(temporary, readme)  # atomic: a kill never leaves half a README
 
 
 def main() -> None:

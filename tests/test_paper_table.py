@@ -728,6 +728,19 @@ def test_readme_tables_are_replaced_between_the_markers(tmp_path):
     # fake rows: CDT costs 1.5 times the budget, CPF half of it; the paper's CDT violates too
     assert "| CDT | 2 | 0 | 0 |" in text and "| BEAR+CPF(PT) | 2 | 2 | 2 |" in text
     assert "git commit(s)" not in text and "cmd" not in text
+    assert "(`c.md` has every entry)" in text  # named relative to the README
+
+
+def test_readme_tables_keep_the_rows_not_run(tmp_path):
+    rows = [fake_row(RowKey("CarGoal2", 0.02, "CDT", s)) for s in (0, 10)]
+    write_csv(rows, tmp_path / "t.csv")
+    record_skipped(RowKey("CarGoal2", 0.04, "BEAR+CPF(BP)", 0), "PT accepted 0.99",
+                   tmp_path / "s.json")
+    write_markdown(tmp_path / "t.csv", tmp_path / "t.md", ["CDT"], tmp_path / "s.json", "cmd")
+    experiment_utils.write_paper_comparison(tmp_path / "t.csv", tmp_path / "c.md", ["CDT"], "# h")
+    block = update_readme_tables.readme_block((tmp_path / "t.md").read_text(),
+                                              (tmp_path / "c.md").read_text())
+    assert "Not run:\n\n- CarGoal2, 1000·δ = 40, BEAR+CPF(BP), seed 0: PT accepted 0.99" in block
 
 
 @pytest.mark.parametrize("text", ["no markers\n", "<!-- table1:end -->\n<!-- table1:begin -->\n",
