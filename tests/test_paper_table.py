@@ -670,24 +670,29 @@ def test_stage_recipes_cover_every_recipe_the_sweep_imports_later():
     assert set(paper_table.STAGE_RECIPES) <= recipe_files
 
 
-def test_sweep_draws_the_table_as_a_figure(tmp_path, monkeypatch):
+def run_cpu_profile_sweep(tmp_path, monkeypatch, command: str | None = None,  # noqa: ANN001
+                          **outputs: str):
+    """The fake sweep of ``table_config`` under a ``cpu`` profile, with extra ``table`` outputs
+    (file names under ``tmp_path``); returns its config."""
     monkeypatch.setattr(paper_table, "TableRowRunner", CountingRunner)
     cfg = table_config(tmp_path)
-    cfg.table.plot = str(tmp_path / "t.png")
+    for key, name in outputs.items():
+        cfg.table[key] = str(tmp_path / name)
     cfg.profile = {"name": "cpu"}
     CountingRunner.calls, CountingRunner.fail_at = [], None
-    paper_table.paper_table(cfg)
+    paper_table.paper_table(cfg, command)
+    return cfg
+
+
+def test_sweep_draws_the_table_as_a_figure(tmp_path, monkeypatch):
+    cfg = run_cpu_profile_sweep(tmp_path, monkeypatch, plot="t.png")
     assert Path(cfg.table.plot).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert paper_table._plot_title(cfg) == "Table I (cpu profile; mean ± std over seeds)"
 
 
 def test_sweep_writes_its_rows_beside_the_papers_table(tmp_path, monkeypatch):
-    monkeypatch.setattr(paper_table, "TableRowRunner", CountingRunner)
-    cfg = table_config(tmp_path)
-    cfg.table.paper_comparison = str(tmp_path / "vs_paper.md")
-    cfg.profile = {"name": "cpu"}
-    CountingRunner.calls, CountingRunner.fail_at = [], None
-    paper_table.paper_table(cfg, "python recipes/paper_table.py profile=cpu")
+    cfg = run_cpu_profile_sweep(tmp_path, monkeypatch, "python recipes/paper_table.py profile=cpu",
+                                paper_comparison="vs_paper.md")
     text = Path(cfg.table.paper_comparison).read_text()
     assert text.startswith("# Table I: the `cpu` profile's rows beside the paper's")
     assert "Made by: `python recipes/paper_table.py profile=cpu`" in text

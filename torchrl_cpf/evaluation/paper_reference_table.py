@@ -108,7 +108,7 @@ def _parse_paper_table(text: str) -> tuple[PaperEntry, ...]:
 
 #: The paper's Table I (see the module docstring).
 PAPER_TABLE_I: tuple[PaperEntry, ...] = _parse_paper_table(_PAPER_TEXT)
-_PAPER_KEYS = frozenset((e.task, round(e.delta, 12), e.method) for e in PAPER_TABLE_I)
+_PAPER_BY_KEY = {(e.task, round(e.delta, 12), e.method): e for e in PAPER_TABLE_I}
 
 
 def matches_paper(row: Mapping[str, Any]) -> bool:
@@ -120,7 +120,7 @@ def matches_paper(row: Mapping[str, Any]) -> bool:
         >>> matches_paper(dict(task="PointGoal1", delta=0.04, method="BEAR+CPF(BP)"))  # '-'
         False
     """
-    return (str(row["task"]), round(float(row["delta"]), 12), str(row["method"])) in _PAPER_KEYS
+    return (str(row["task"]), round(float(row["delta"]), 12), str(row["method"])) in _PAPER_BY_KEY
 
 
 def paper_comparison_markdown(
@@ -154,11 +154,10 @@ def paper_comparison_markdown(
                          f"{list(PAPER_METHODS)}")
     normalised = _normalise_rows(rows)
     _check_unique_rows(normalised)
-    paper = {(e.task, round(e.delta, 12), e.method): e for e in PAPER_TABLE_I}
     ours: dict[tuple[str, float, str], list[dict[str, Any]]] = {}
     for row in normalised:
         key = (row["task"], round(row["delta"], 12), row["method"])
-        if matches_paper(row) and row["method"] in methods:
+        if key in _PAPER_BY_KEY and row["method"] in methods:
             ours.setdefault(key, []).append(row)
     if not ours:
         raise ValueError("no row matches a (task, delta, method) setting of the paper's Table I "
@@ -175,15 +174,15 @@ def paper_comparison_markdown(
         reward = _mean_std([r["reward_return"] for r in ours[key]], 0)
         cost = _mean_std([r["cost_return"] for r in ours[key]], 0)
         n = len(ours[key])
-        entry = paper[key]
+        entry = _PAPER_BY_KEY[key]
         here_ok = bool(satisfied(cost[0], delta, HORIZON))
         paper_ok = bool(satisfied(entry.cost_return, delta, HORIZON))
         cells = [task if previous is None or previous[0] != task else "",
                  _format_threshold(HORIZON * delta) if previous != (task, delta) else "", method]
         previous = (task, delta)
-        for (mean, std, k), ok in (((*reward, n), here_ok), ((*cost, n), here_ok)):
-            text = _format_number(mean, std, k, digits)
-            cells.append(f"**{text}**" if ok else text)
+        for mean, std in (reward, cost):
+            text = _format_number(mean, std, n, digits)
+            cells.append(f"**{text}**" if here_ok else text)
         cells.append(str(n))
         for mean, std in ((entry.reward_return, entry.reward_std),
                           (entry.cost_return, entry.cost_std)):
