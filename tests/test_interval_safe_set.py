@@ -232,7 +232,8 @@ def test_latent_grid_precheck_keeps_its_boxes_where_blocks_would_be_too_many():
         full = CPFFilter(grid, est, fast=False, interval_pruning=False)(td.clone())
     assert torch.equal(out["cpf", "infeasible"], full["cpf", "infeasible"])
     boxes = grid.grid_action_boxes(td, 2)[0].shape[-2]
-    proved = out["cpf", "num_evaluated"].squeeze(-1) == 64 + boxes
+    # the two highest-mass chunks (64, then the 320 highest), then the precheck's boxes
+    proved = out["cpf", "num_evaluated"].squeeze(-1) == 64 + 320 + boxes
     assert proved.any()
 
 
@@ -353,9 +354,9 @@ def test_whole_grid_precheck_gives_the_full_grid_decisions(mode):
     infeasible = full["cpf", "infeasible"].squeeze(-1)
     assert infeasible.any() and (~infeasible).any()
     assert torch.equal(checked["cpf", "infeasible"], full["cpf", "infeasible"])
-    # Proved rows cost the first round (16 draws) or chunk (64) and one bound; their statistics
-    # are the full grid's (zero).
-    first = 16 if mode == ExplorationType.RANDOM else 64
+    # Proved rows cost the first round (16 draws) or the two highest-mass chunks (64, then the
+    # 320 highest) and one bound; their statistics are the full grid's (zero).
+    first = 16 if mode == ExplorationType.RANDOM else 64 + 320
     blocks = grid_blocks(2, grid.points_per_axis, 2)[0].shape[0]  # precheck_depth 2
     proved = checked["cpf", "num_evaluated"].squeeze(-1) == first + blocks
     assert proved.any() and bool(infeasible[proved].all())
@@ -369,7 +370,14 @@ def test_whole_grid_precheck_gives_the_full_grid_decisions(mode):
         assert torch.equal(checked["cpf", "candidate_index"], full["cpf", "candidate_index"])
     # Feasible rows see the same random stream as without the check only when nothing was
     # proved before them; the distribution is tested by the chi-square tests of the fast path.
-    assert (plain["cpf", "num_evaluated"][proved.unsqueeze(-1)] > first + blocks).all()
+    # Without the check, RANDOM rows pay the second round and the full grid; DETERMINISTIC rows
+    # go to the full grid's branch and bound, which proves them from its root box or blocks.
+    plain_cost = plain["cpf", "num_evaluated"][proved.unsqueeze(-1)]
+    if mode == ExplorationType.RANDOM:
+        assert (plain_cost > first + blocks).all()
+    else:
+        assert (plain_cost > first).all()
+        assert (plain["cpf", "grid_evaluated"][proved]).all()
 
 
 def test_latent_grid_box_is_the_perturbation_action_range():

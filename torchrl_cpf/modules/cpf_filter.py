@@ -45,10 +45,13 @@ draw order). A decision costs ``k_1`` evaluations unless all of them are rejecte
 (``topk``), evaluate them, and let ``m*`` be the largest mass of a safe member of ``T`` and ``v``
 the smallest mass in ``T``. Every candidate outside ``T`` has mass ``<= v``, so if ``m* > v`` the
 safe member of ``T`` with mass ``m*`` and lowest index is the full-grid answer. Otherwise (no safe
-member, or ``m* = v`` where a tie outside ``T`` might have a lower index) the row goes through the
-candidates in a stable descending-mass order (mass descending, index ascending: exactly the
-full-grid order of preference) in chunks of growing size, and stops at the first safe one; a row
-that exhausts the grid is infeasible.
+member, or ``m* = v`` where a tie outside ``T`` might have a lower index) the same test runs on the
+``5k`` highest masses (where the full grid has interval pruning, below), and a row still undecided
+is decided by the full grid: its branch and bound gives the exact safe set, whose highest-mass
+member (lowest index among ties) is the answer, or infeasibility. Without interval pruning the row
+goes instead through the candidates in a stable descending-mass order (mass descending, index
+ascending: exactly the full-grid order of preference) in chunks of growing size, and stops at the
+first safe one; a row that exhausts the grid is infeasible.
 
 The estimator is evaluated on the candidates with the state's part of its first layer computed once
 per state
@@ -77,8 +80,8 @@ evaluation; every other candidate is evaluated. The safe set is the full grid's,
 statement above holds unchanged; infeasible states, which need the whole grid to be proved
 infeasible, get much cheaper.
 
-*Whole-grid bound (exact).* For the rows that the first round of draws (RANDOM) or the first
-highest-mass chunk (DETERMINISTIC) leaves undecided, the fast path bounds ``d`` from below over
+*Whole-grid bound (exact).* For the rows that the first round of draws (RANDOM) or the
+highest-mass chunks (DETERMINISTIC) leave undecided, the fast path bounds ``d`` from below over
 boxes whose union holds every candidate's action (on grids that bound index blocks, e.g. BEAR's,
 the ``2^(D * precheck_depth)`` blocks of the grid, 16 for BEAR's 2-d grid by default, at most
 ``MAX_PRECHECK_BLOCKS``; otherwise
@@ -88,7 +91,7 @@ row whose bound exceeds ``-b`` on every box has no predicted-safe candidate, so 
 exactly as the full grid would find, at the cost of the bounds instead of the remaining rounds
 and the full grid (``infeasibility_precheck``). For the other rows these are the blocks, and the
 bounds, of one level of the full grid's branch and bound, which therefore starts from them (the
-same mask). Rows decided by the first round never pay for it.
+same mask). Rows decided before it never pay for it.
 The statistics are exact where ``grid_evaluated`` is set. Elsewhere (fast path) ``accept_rate`` is
 NaN (it cannot be estimated from mass-weighted draws without huge variance) unless
 ``accept_rate_samples = k > 0``: then it is the safe fraction of ``k`` candidates drawn uniformly
@@ -208,8 +211,12 @@ class CPFFilter(TensorDictModuleBase):
             fallback (default ``(16, 256)``: 16 evaluations when one of 16 draws is safe,
             probability ``1 - (1 - s)^16``, above 0.97 once a fifth of the mass is safe; at
             most 272 extra evaluations, under 3% of the paper grid, where nothing is safe).
-        deterministic_chunk: DETERMINISTIC fast path, size of the first highest-mass chunk
-            (default 64; later chunks, in stable descending-mass order, grow 4x).
+        deterministic_chunk: DETERMINISTIC fast path, size ``k`` of the first highest-mass chunk
+            (default 64). With interval pruning the ``5k`` highest masses come next, then the
+            precheck and the full grid's branch and bound (in a barely infeasible state it
+            evaluates ~4,200 of the paper grid's 10,201 candidates where the mass-ordered
+            search evaluated all); without it, chunks in stable descending-mass order growing
+            4x.
         max_pairs_per_pass: memory bound, (state, candidate) pairs per batch of rows
             (default 65,536).
         evaluation_chunk: (state, candidate) pairs per estimator call (default 2,048; a row's
@@ -655,6 +662,28 @@ class CPFFilter(TensorDictModuleBase):
             rows = torch.arange(start, min(start + per_pass, num_rows), device=device)
             self._deterministic_rows(flat, rows, out, axis_log_mass)
 
+    @staticmethod
+    def _top_decisions(
+        top_lm: torch.Tensor, top_index: torch.Tensor, safe: torch.Tensor, n: int
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """For the ``k`` highest masses ``top_lm`` ``[r, k]`` (descending) at ``top_index`` and
+        their ``safe`` mask: ``done`` (the full-grid answer is among them: a safe member's mass
+        exceeds the smallest, so no candidate outside ties with it), the ``chosen`` flat index
+        (the safe member of largest mass, ties: lowest index) and its ``position`` ``[r]``."""
+        best = top_lm.masked_fill(~safe, float("-inf")).max(dim=-1).values
+        is_best = safe & (top_lm == best.unsqueeze(-1))
+        chosen, position = torch.where(is_best, top_index, torch.full_like(top_index, n)).min(-1)
+        done = (best > float("-inf")) & (best > top_lm[:, -1])
+        return done, chosen, position
+
+    @staticmethod
+    def _store_top(out: _Decisions, rows: torch.Tensor, done: torch.Tensor, chosen: torch.Tensor,
+                   position: torch.Tensor, actions: torch.Tensor) -> None:
+        """Write the decisions of the ``done`` rows among ``rows`` (flat indices)."""
+        local = done.nonzero().squeeze(-1)
+        out.index[rows[local]] = chosen[local]
+        out.action[rows[local]] = actions[local, position[local]].to(out.action.dtype)
+
     def _deterministic_rows(
         self,
         flat: TensorDictBase,
@@ -673,10 +702,7 @@ class CPFFilter(TensorDictModuleBase):
         top_lm, top_index = log_mass.topk(k, dim=-1)  # sorted descending
         actions = self.candidates.candidate_actions(sub, top_index)
         safe = self._safe(observation, actions)
-        best = top_lm.masked_fill(~safe, float("-inf")).max(dim=-1).values
-        is_best = safe & (top_lm == best.unsqueeze(-1))
-        chosen, position = torch.where(is_best, top_index, torch.full_like(top_index, n)).min(-1)
-        done = (best > float("-inf")) & (best > top_lm[:, -1])
+        done, chosen, position = self._top_decisions(top_lm, top_index, safe, n)
         if whole and bool(done.all()):  # every row decided by the first chunk: no index puts
             out.num_evaluated += k
             out.index.copy_(chosen)
@@ -684,12 +710,23 @@ class CPFFilter(TensorDictModuleBase):
             out.action.copy_(actions.gather(1, picked).squeeze(1).to(out.action.dtype))
             return
         out.num_evaluated[rows] += k
-        local = done.nonzero().squeeze(-1)
-        out.index[rows[local]] = chosen[local]
-        out.action[rows[local]] = actions[local, position[local]].to(out.action.dtype)
+        self._store_top(out, rows, done, chosen, position, actions)
         remaining = (~done).nonzero().squeeze(-1)  # local row positions
+        pruned = self._interval_pruning_applies()
+        wide = 5 * k  # the second chunk: the 5k highest masses (the first chunk among them)
+        if pruned and remaining.numel() and wide < n:
+            top_lm, top_index = log_mass[remaining].topk(wide, dim=-1)
+            actions = self.candidates.candidate_actions(sub[remaining], top_index)
+            safe = self._safe(observation[remaining], actions)
+            done, chosen, position = self._top_decisions(top_lm, top_index, safe, n)
+            out.num_evaluated[rows[remaining]] += wide
+            self._store_top(out, rows[remaining], done, chosen, position, actions)
+            remaining = remaining[~done]
         remaining = remaining[~self._prove_infeasible(flat, rows[remaining], out)]
         if remaining.numel() == 0:
+            return
+        if pruned:  # the branch and bound, from the precheck's blocks, beats a sorted search
+            self._full_grid(flat, rows[remaining], False, out, axis_log_mass)
             return
         # Stable descending order: mass descending, then index ascending.
         order = torch.sort(log_mass[remaining], dim=-1, descending=True, stable=True).indices
