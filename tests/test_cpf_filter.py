@@ -331,10 +331,9 @@ def test_deterministic_fast_equals_full_grid_and_brute_force(chunk):
     with set_exploration_type(DETERMINISTIC):
         make_filter(estimator, fast=True, deterministic_chunk=chunk)(fast)
         make_filter(estimator, fast=False)(full)
-    # rows that the k and 5k highest masses leave are decided by the full grid's branch and bound
-    assert fast["cpf", "grid_evaluated"].any()
+    # some rows get past the k and 5k highest masses (to the precheck and the search after it)
     chunks = chunk + (5 * chunk if 5 * chunk < 17 * 17 else 0)  # no second chunk past the grid
-    assert (fast["cpf", "num_evaluated"] > chunks)[fast["cpf", "grid_evaluated"]].all()
+    assert (fast["cpf", "num_evaluated"] > chunks).any()
     assert torch.equal(fast["cpf", "candidate_index"], full["cpf", "candidate_index"])
     assert torch.equal(fast["cpf", "infeasible"], full["cpf", "infeasible"])
     torch.testing.assert_close(fast["action"], full["action"])

@@ -378,6 +378,7 @@ def test_whole_grid_precheck_gives_the_full_grid_decisions(mode):
     else:
         assert (plain_cost > first).all()
         assert (plain["cpf", "grid_evaluated"][proved]).all()
+        assert torch.equal(plain["cpf", "candidate_index"], full["cpf", "candidate_index"])
 
 
 def test_latent_grid_box_is_the_perturbation_action_range():
@@ -410,11 +411,11 @@ def test_latent_grid_box_is_the_perturbation_action_range():
 
 
 def test_block_mask_equals_brute_force():
-    from torchrl_cpf.modules.interval_safe_set import _block_mask
+    from torchrl_cpf.modules.interval_safe_set import block_mask
 
     lo = torch.tensor([[0, 1, 2], [3, 0, 0]])
     hi = torch.tensor([[2, 4, 3], [5, 5, 1]])
-    mask = _block_mask(lo, hi, 5)
+    mask = block_mask(lo, hi, 5)
     index = torch.stack(torch.meshgrid(*[torch.arange(5)] * 3, indexing="ij"), -1).reshape(-1, 3)
     for k in range(2):
         expected = ((index >= lo[k]) & (index < hi[k])).all(-1)
@@ -467,3 +468,34 @@ def test_bounds_hold_the_float32_network_where_its_rounding_exceeds_the_old_tole
     safe, _ = interval_safe_mask(est, obs, axis, leaf_size=1)
     full = ~est.predicted_unsafe_for_candidates(obs, axis.reshape(1, 3, 1))
     assert torch.equal(safe, full)
+
+
+def test_deterministic_search_skips_the_blocks_the_precheck_proved_unsafe():
+    # Rows that the two highest-mass chunks and the precheck leave are searched in mass order
+    # over the candidates of the blocks not proven unsafe: the full grid's decisions, with
+    # fewer evaluations than the whole-grid search (no interval pruning, no precheck).
+    est = random_estimator(5)
+    grid = GaussianGridCandidates(2, step=0.2)  # 21 x 21, 16 precheck blocks
+    torch.manual_seed(1)
+    obs = torch.randn(64, 6)
+    td = TensorDict({"observation": obs, "loc": torch.randn(64, 2),
+                     "scale": torch.rand(64, 2) * 0.3 + 0.05}, [64])
+    d = est.unsafe_logit_for_candidates(obs, grid.candidate_actions(td)).detach()
+    est.set_calibration_bias(float(-d.min(-1).values.median()))
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        fast = CPFFilter(grid, est, deterministic_chunk=1)(td.clone())
+        whole = CPFFilter(grid, est, deterministic_chunk=1, interval_pruning=False,
+                          infeasibility_precheck=False)(td.clone())
+        full = CPFFilter(grid, est, fast=False, interval_pruning=False)(td.clone())
+    for out in (fast, whole):
+        assert torch.equal(out["cpf", "candidate_index"], full["cpf", "candidate_index"])
+        assert torch.equal(out["cpf", "infeasible"], full["cpf", "infeasible"])
+        torch.testing.assert_close(out["action"], full["action"])
+    evaluated = fast["cpf", "num_evaluated"].squeeze(-1)
+    searched = evaluated > 1 + 5 + 16  # past both chunks and the precheck
+    feasible = ~full["cpf", "infeasible"].squeeze(-1)
+    assert (searched & feasible).any() and (searched & ~feasible).any()
+    # an infeasible row searched to the end skips the proven-unsafe blocks' candidates, where
+    # the whole-grid search evaluates all 441 (after its first chunk)
+    assert (evaluated[searched & ~feasible] < 1 + 5 + 16 + 441).all()
+    assert (whole["cpf", "num_evaluated"].squeeze(-1)[~feasible] == 1 + 441).all()

@@ -46,12 +46,13 @@ draw order). A decision costs ``k_1`` evaluations unless all of them are rejecte
 the smallest mass in ``T``. Every candidate outside ``T`` has mass ``<= v``, so if ``m* > v`` the
 safe member of ``T`` with mass ``m*`` and lowest index is the full-grid answer. Otherwise (no safe
 member, or ``m* = v`` where a tie outside ``T`` might have a lower index) the same test runs on the
-``5k`` highest masses (where the full grid has interval pruning, below), and a row still undecided
-is decided by the full grid: its branch and bound gives the exact safe set, whose highest-mass
-member (lowest index among ties) is the answer, or infeasibility. Without interval pruning the row
-goes instead through the candidates in a stable descending-mass order (mass descending, index
-ascending: exactly the full-grid order of preference) in chunks of growing size, and stops at the
-first safe one; a row that exhausts the grid is infeasible.
+``5k`` highest masses (where the full grid has interval pruning, below). A row still undecided goes
+through the candidates in a stable descending-mass order (mass descending, index ascending:
+exactly the full-grid order of preference) in chunks of growing size, and stops at the first safe
+one; a row that exhausts them is infeasible. The candidates of blocks that the precheck (below)
+proves unsafe are left out of that order: they are predicted unsafe, so the first safe candidate
+is the same. Without blocks to skip, a grid with interval pruning decides the row by the full
+grid's branch and bound instead (the exact safe set, whose highest-mass member is the answer).
 
 The estimator is evaluated on the candidates with the state's part of its first layer computed once
 per state
@@ -136,7 +137,7 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torchrl.envs.utils import ExplorationType, exploration_type
 
-from torchrl_cpf.modules.interval_safe_set import grid_blocks, interval_safe_mask
+from torchrl_cpf.modules.interval_safe_set import block_mask, grid_blocks, interval_safe_mask
 from torchrl_cpf.modules.product_candidate_grid import ProductCandidateGrid
 
 INFEASIBLE_KEY = ("cpf", "infeasible")
@@ -213,10 +214,9 @@ class CPFFilter(TensorDictModuleBase):
             most 272 extra evaluations, under 3% of the paper grid, where nothing is safe).
         deterministic_chunk: DETERMINISTIC fast path, size ``k`` of the first highest-mass chunk
             (default 64). With interval pruning the ``5k`` highest masses come next, then the
-            precheck and the full grid's branch and bound (in a barely infeasible state it
-            evaluates ~4,200 of the paper grid's 10,201 candidates where the mass-ordered
-            search evaluated all); without it, chunks in stable descending-mass order growing
-            4x.
+            precheck; after it, chunks in stable descending-mass order growing 4x, without the
+            candidates of the precheck's blocks proven unsafe (a barely infeasible state of the
+            paper grid evaluates ~4,200 of its 10,201 candidates).
         max_pairs_per_pass: memory bound, (state, candidate) pairs per batch of rows
             (default 65,536).
         evaluation_chunk: (state, candidate) pairs per estimator call (default 2,048; a row's
@@ -725,20 +725,29 @@ class CPFFilter(TensorDictModuleBase):
         remaining = remaining[~self._prove_infeasible(flat, rows[remaining], out)]
         if remaining.numel() == 0:
             return
-        if pruned:  # the branch and bound, from the precheck's blocks, beats a sorted search
+        open_lm = log_mass[remaining]
+        unsafe = self._proven_unsafe_candidates(rows[remaining], out, flat.batch_size[0])
+        if unsafe is not None:  # the precheck's blocks proven unsafe are skipped
+            open_lm = open_lm.masked_fill(unsafe, float("-inf"))
+        elif pruned:  # no blocks to skip: the branch and bound beats a search of the whole grid
             self._full_grid(flat, rows[remaining], False, out, axis_log_mass)
             return
-        # Stable descending order: mass descending, then index ascending.
-        order = torch.sort(log_mass[remaining], dim=-1, descending=True, stable=True).indices
+        # Stable descending order: mass descending, then index ascending. Skipped candidates
+        # (and cells of zero mass, which the full grid never picks) sort last, past ``limit``.
+        order = torch.sort(open_lm, dim=-1, descending=True, stable=True).indices
+        limit = (open_lm > float("-inf")).sum(-1)  # [r]: the candidates left to search
         found = torch.zeros(remaining.numel(), dtype=torch.bool, device=device)
         active = torch.arange(remaining.numel(), device=device)
+        active = active[limit[active] > 0]
         begin, size = 0, 4 * k
-        while active.numel() and begin < n:
-            stop = min(begin + size, n)
+        while active.numel():
+            stop = min(begin + size, int(limit[active].max()))
             index = order[active, begin:stop]
             local_rows = remaining[active]
             sub_actions = self.candidates.candidate_actions(sub[local_rows], index)
+            position = torch.arange(begin, stop, device=device)
             sub_safe = self._safe(observation[local_rows], sub_actions)
+            sub_safe &= position < limit[active].unsqueeze(-1)
             out.num_evaluated[rows[local_rows]] += stop - begin
             hit = sub_safe.any(-1)
             first = sub_safe.to(torch.int8).argmax(-1)
@@ -748,13 +757,31 @@ class CPFFilter(TensorDictModuleBase):
                 out.index[target] = index[hit][arange, first[hit]]
                 out.action[target] = sub_actions[hit][arange, first[hit]].to(out.action.dtype)
                 found[active[hit]] = True
-            active = active[~hit]
+            active = active[~hit & (limit[active] > stop)]
             begin, size = stop, 4 * size
         exhausted = rows[remaining[~found]]
-        if exhausted.numel():  # every candidate evaluated, none safe
+        if exhausted.numel():  # every candidate left evaluated, none safe
             out.mark_infeasible(exhausted)
             if out.least_unsafe_action is not None:
                 self._least_unsafe_rows(flat, exhausted, out)
+
+    def _proven_unsafe_candidates(
+        self, part: torch.Tensor, out: _Decisions, num_rows: int
+    ) -> torch.Tensor | None:
+        """Bool ``[len(part), n]``: the candidates of the precheck's blocks whose lower bound
+        proves them predicted unsafe, for the flat rows ``part``; ``None`` where the precheck
+        kept no blocks for every row of ``part``."""
+        blocks = self._blocks_of(out.bounded_blocks, part, num_rows)
+        if blocks is None:
+            return None
+        local, lo, hi, lower, _ = blocks
+        bias = self.estimator.calibration_bias.to(lower.dtype)
+        proven = lower + bias > _BOUND_TOLERANCE
+        n = self.candidates.num_candidates
+        inside = block_mask(lo[proven], hi[proven], self.candidates.points_per_axis)  # [K, n]
+        counts = torch.zeros(part.numel(), n, dtype=torch.int16, device=part.device)
+        counts.index_add_(0, local[proven], inside.to(torch.int16))
+        return counts > 0
 
     # ------------------------------------------------------------------ forward
     @torch.no_grad()

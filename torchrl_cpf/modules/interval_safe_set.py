@@ -48,7 +48,7 @@ BlockBounds = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], tuple[torch.T
 #: ``(row [L], index [L, M, D]) -> actions [L, M, action_dim]``.
 LeafActions = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
-__all__ = ["interval_safe_mask", "axis_block_bounds", "grid_blocks"]
+__all__ = ["interval_safe_mask", "axis_block_bounds", "block_mask", "grid_blocks"]
 
 
 def _split(lo: torch.Tensor, hi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -115,8 +115,14 @@ def _check_bounded_blocks(blocks: tuple, rows: int, num_axes: int, points: int) 
         raise ValueError(f"bounded_blocks: blocks must satisfy 0 <= lo < hi <= {points}")
 
 
-def _block_mask(lo: torch.Tensor, hi: torch.Tensor, points: int) -> torch.Tensor:
-    """Bool ``[K, points^D]``: the row-major flat indices inside each block ``[lo, hi)``."""
+def block_mask(lo: torch.Tensor, hi: torch.Tensor, points: int) -> torch.Tensor:
+    """Bool ``[K, points^D]``: the row-major flat indices inside each block ``[lo, hi)``.
+
+    Examples:
+        >>> import torch
+        >>> block_mask(torch.tensor([[0, 1]]), torch.tensor([[1, 3]]), 3).int().tolist()
+        [[0, 1, 1, 0, 0, 0, 0, 0, 0]]
+    """
     grid = torch.arange(points, device=lo.device)
     inside = (grid >= lo.unsqueeze(-1)) & (grid < hi.unsqueeze(-1))  # [K, D, P]
     mask = inside[:, 0]
@@ -332,7 +338,7 @@ def interval_safe_mask(
             evaluated.index_add_(0, row, torch.ones_like(row))
         all_safe = upper + bias <= -tolerance  # every candidate of the block is safe
         if bool(all_safe.any()):
-            mask = _block_mask(lo[all_safe], hi[all_safe], points)
+            mask = block_mask(lo[all_safe], hi[all_safe], points)
             safe_blocks.index_add_(0, row[all_safe], mask.to(torch.int32))
         # NaN bounds: kept and split (never dropped, never accepted on a NaN)
         keep = ~(lower + bias > tolerance) & ~all_safe
