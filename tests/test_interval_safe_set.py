@@ -496,6 +496,94 @@ def test_deterministic_search_skips_the_blocks_the_precheck_proved_unsafe():
     feasible = ~full["cpf", "infeasible"].squeeze(-1)
     assert (searched & feasible).any() and (searched & ~feasible).any()
     # an infeasible row searched to the end skips the proven-unsafe blocks' candidates, where
-    # the whole-grid search evaluates all 441 (after its first chunk)
-    assert (evaluated[searched & ~feasible] < 1 + 5 + 16 + 441).all()
-    assert (whole["cpf", "num_evaluated"].squeeze(-1)[~feasible] == 1 + 441).all()
+    # the whole-grid search evaluates each of the 441 once (its first chunk's not again)
+    assert (evaluated[searched & ~feasible] < 1 + 5 + 16 + 441 - 5).all()
+    assert (whole["cpf", "num_evaluated"].squeeze(-1)[~feasible] == 441).all()
+
+
+class ZeroMassCellsGrid(GaussianGridCandidates):
+    """A Gaussian grid with every third cell of axis 0 at zero base mass (log-mass -inf)."""
+
+    def axis_log_mass(self, tensordict):
+        mass = super().axis_log_mass(tensordict).clone()
+        mass[..., 0, ::3] = float("-inf")
+        return mass
+
+
+def _rows_near_their_best(est, grid, td):
+    """A bias halfway between two rows' smallest d: rows barely feasible and barely infeasible."""
+    d = est.unsafe_logit_for_candidates(td["observation"], grid.candidate_actions(td)).detach()
+    best = d.min(-1).values.sort().values
+    middle = best.numel() // 2
+    est.set_calibration_bias(float(-(best[middle - 1] + best[middle]) / 2))
+
+
+@pytest.mark.parametrize("kwargs", [
+    {}, {"infeasibility_precheck": False}, {"interval_pruning": False},
+    {"interval_pruning": False, "infeasibility_precheck": False},
+    {"max_pairs_per_pass": 441 * 5},  # several passes of rows, each with its own precheck
+    {"least_unsafe_fallback": True},
+])
+@pytest.mark.parametrize("zero_mass", [False, True])
+def test_deterministic_fast_path_equals_the_full_grid(kwargs, zero_mass):
+    est = random_estimator(7, residual=True)
+    grid = (ZeroMassCellsGrid if zero_mass else GaussianGridCandidates)(2, step=0.2)  # 21 x 21
+    torch.manual_seed(2)
+    td = TensorDict({"observation": torch.randn(48, 6), "loc": torch.randn(48, 2) * 0.5,
+                     "scale": torch.rand(48, 2) * 0.4 + 0.05}, [48])
+    _rows_near_their_best(est, grid, td)
+    least = kwargs.get("least_unsafe_fallback", False)
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        fast = CPFFilter(grid, est, deterministic_chunk=2, **kwargs)(td.clone())
+        full = CPFFilter(grid, est, fast=False, interval_pruning=False,
+                         least_unsafe_fallback=least)(td.clone())
+    infeasible = full["cpf", "infeasible"].squeeze(-1)
+    assert infeasible.any() and (~infeasible).any()
+    for key in [("cpf", "candidate_index"), ("cpf", "infeasible")]:
+        assert torch.equal(fast[key], full[key]), key
+    torch.testing.assert_close(fast["action"], full["action"])
+    if least:
+        torch.testing.assert_close(fast["cpf", "least_unsafe_action"],
+                                   full["cpf", "least_unsafe_action"])
+    decided = fast["cpf", "grid_evaluated"].squeeze(-1)  # exact statistics where set
+    for key in ["accept_rate", "safe_mass", "accepted_mass_fraction"]:
+        torch.testing.assert_close(fast["cpf", key][decided], full["cpf", key][decided])
+    # infeasible rows have zero safe mass exactly, whether or not every cell was evaluated
+    assert (fast["cpf", "safe_mass"][infeasible] == 0).all()
+
+
+class OneZeroMassCellGrid(GaussianGridCandidates):
+    """A Gaussian grid whose axis-0 cell ``hole`` has zero base mass."""
+
+    def __init__(self, *args, hole: int, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.hole = hole
+
+    def axis_log_mass(self, tensordict):
+        mass = super().axis_log_mass(tensordict).clone()
+        mass[..., 0, self.hole] = float("-inf")
+        return mass
+
+
+@pytest.mark.parametrize("kwargs", [{}, {"interval_pruning": False}])
+def test_a_safe_set_of_zero_mass_is_infeasible_with_its_accept_rate_unknown(kwargs):
+    # Only one candidate is predicted safe and its cell has zero base mass: the full grid finds
+    # the row infeasible with a positive accept rate; the fast path agrees on the decision and,
+    # having never evaluated that cell, leaves the accept rate unknown instead of zero.
+    est = random_estimator(0)
+    td = TensorDict({"observation": torch.randn(1, 6), "loc": torch.zeros(1, 2),
+                     "scale": torch.full((1, 2), 0.3)}, [1])
+    probe = GaussianGridCandidates(2, step=0.5)  # 9 x 9
+    d = est.unsafe_logit_for_candidates(td["observation"], probe.candidate_actions(td))[0]
+    low = d.detach().sort().values
+    est.set_calibration_bias(float(-(low[0] + low[1]) / 2))  # only the argmin is safe
+    grid = OneZeroMassCellGrid(2, step=0.5, hole=int(d.argmin()) // 9)
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        fast = CPFFilter(grid, est, deterministic_chunk=2, **kwargs)(td.clone())
+        full = CPFFilter(grid, est, fast=False, interval_pruning=False)(td.clone())
+    assert bool(full["cpf", "infeasible"]) and bool(fast["cpf", "infeasible"])
+    assert full["cpf", "accept_rate"].item() == pytest.approx(1 / 81)
+    assert fast["cpf", "candidate_index"].item() == -1
+    assert not bool(fast["cpf", "grid_evaluated"])
+    assert torch.isnan(fast["cpf", "accept_rate"]).all()
+    assert fast["cpf", "safe_mass"].item() == 0 == fast["cpf", "accepted_mass_fraction"].item()

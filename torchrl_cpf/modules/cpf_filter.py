@@ -49,9 +49,10 @@ member, or ``m* = v`` where a tie outside ``T`` might have a lower index) the sa
 ``5k`` highest masses (where the full grid has interval pruning, below). A row still undecided goes
 through the candidates in a stable descending-mass order (mass descending, index ascending:
 exactly the full-grid order of preference) in chunks of growing size, and stops at the first safe
-one; a row that exhausts them is infeasible. The candidates of blocks that the precheck (below)
-proves unsafe are left out of that order: they are predicted unsafe, so the first safe candidate
-is the same. Without blocks to skip, a grid with interval pruning decides the row by the full
+one; a row that exhausts them is infeasible. The candidates already found unsafe and those of
+blocks that the precheck (below) proves unsafe are left out of that order: they are predicted
+unsafe, so the first safe candidate is the same. Cells of zero base mass are never the answer,
+as in the full grid (where a safe set of zero mass is infeasible). Without blocks to skip, a grid with interval pruning decides the row by the full
 grid's branch and bound instead (the exact safe set, whose highest-mass member is the answer).
 
 The estimator is evaluated on the candidates with the state's part of its first layer computed once
@@ -92,7 +93,8 @@ row whose bound exceeds ``-b`` on every box has no predicted-safe candidate, so 
 exactly as the full grid would find, at the cost of the bounds instead of the remaining rounds
 and the full grid (``infeasibility_precheck``). For the other rows these are the blocks, and the
 bounds, of one level of the full grid's branch and bound, which therefore starts from them (the
-same mask). Rows decided before it never pay for it.
+same mask), and DETERMINISTIC's search leaves out the blocks proven unsafe. Rows decided before
+it never pay for it.
 The statistics are exact where ``grid_evaluated`` is set. Elsewhere (fast path) ``accept_rate`` is
 NaN (it cannot be estimated from mass-weighted draws without huge variance) unless
 ``accept_rate_samples = k > 0``: then it is the safe fraction of ``k`` candidates drawn uniformly
@@ -175,17 +177,20 @@ class _Decisions:
     least_unsafe_action: torch.Tensor | None = None  # [N, A] when the filter writes it
     # (row [M], lo [M, D], hi [M, D], lower [M], upper [M]): every precheck block of the rows it
     # did not prove infeasible, with its bounds (product grids), for the full grid to start from
+    # and for the DETERMINISTIC search to skip the blocks proven unsafe
     bounded_blocks: tuple[torch.Tensor, ...] | None = None
 
-    def mark_infeasible(self, rows: torch.Tensor) -> None:
-        """``rows`` (indices or a mask) have no predicted-safe candidate: the whole grid is
-        decided, its statistics are exactly zero."""
+    def mark_infeasible(self, rows: torch.Tensor, accept_rate_known: bool = True) -> None:
+        """``rows`` (indices or a mask) have no predicted-safe candidate of positive mass: their
+        mass statistics are exactly zero, and with ``accept_rate_known`` (every candidate
+        decided; not when cells of zero mass were left unevaluated) the accept rate too."""
         self.infeasible[rows] = True
         self.index[rows] = -1
-        self.accept_rate[rows] = 0.0
         self.safe_mass[rows] = 0.0
         self.accepted_mass_fraction[rows] = 0.0
-        self.grid_evaluated[rows] = True
+        if accept_rate_known:
+            self.accept_rate[rows] = 0.0
+            self.grid_evaluated[rows] = True
 
 
 def _check_int_sequence(name: str, values: Sequence[int], allow_empty: bool) -> tuple[int, ...]:
@@ -213,10 +218,11 @@ class CPFFilter(TensorDictModuleBase):
             probability ``1 - (1 - s)^16``, above 0.97 once a fifth of the mass is safe; at
             most 272 extra evaluations, under 3% of the paper grid, where nothing is safe).
         deterministic_chunk: DETERMINISTIC fast path, size ``k`` of the first highest-mass chunk
-            (default 64). With interval pruning the ``5k`` highest masses come next, then the
-            precheck; after it, chunks in stable descending-mass order growing 4x, without the
-            candidates of the precheck's blocks proven unsafe (a barely infeasible state of the
-            paper grid evaluates ~4,200 of its 10,201 candidates).
+            (default 64). With interval pruning the ``5k`` highest masses come next (where
+            ``5k < n``); then the precheck; after it, chunks in stable descending-mass order
+            growing 4x, without the candidates already found unsafe or in the precheck's blocks
+            proven unsafe (a barely infeasible state of the paper grid evaluates 4,175 of its
+            10,201 candidates in ``benchmarks/filter_latency.py``).
         max_pairs_per_pass: memory bound, (state, candidate) pairs per batch of rows
             (default 65,536).
         evaluation_chunk: (state, candidate) pairs per estimator call (default 2,048; a row's
@@ -234,8 +240,8 @@ class CPFFilter(TensorDictModuleBase):
             costs about as much as a thousand exact evaluations on a CPU core (fixed operator
             overhead), so splitting small blocks does not pay: on 2,000 states of a filtered
             BEAR rollout 700 took 19-22 s against 34-41 s with leaves of 16.
-        infeasibility_precheck: on the fast path, prove the rows left after the first round or
-            chunk infeasible with bounds over action boxes that hold every candidate (the
+        infeasibility_precheck: on the fast path, prove the rows left after the first round
+            (RANDOM) or the highest-mass chunks (DETERMINISTIC) infeasible with bounds over action boxes that hold every candidate (the
             ``2^(D * precheck_depth)`` index blocks of a grid with ``supports_action_bounds``,
             e.g. BEAR's, where they are at most ``MAX_PRECHECK_BLOCKS``; else
             ``grid_action_boxes``: 16 latent sub-boxes' for BCQ; default
@@ -712,6 +718,7 @@ class CPFFilter(TensorDictModuleBase):
         out.num_evaluated[rows] += k
         self._store_top(out, rows, done, chosen, position, actions)
         remaining = (~done).nonzero().squeeze(-1)  # local row positions
+        tested_index, tested_safe = top_index[remaining], safe[remaining]  # the last chunk's
         pruned = self._interval_pruning_applies()
         wide = 5 * k  # the second chunk: the 5k highest masses (the first chunk among them)
         if pruned and remaining.numel() and wide < n:
@@ -721,19 +728,28 @@ class CPFFilter(TensorDictModuleBase):
             done, chosen, position = self._top_decisions(top_lm, top_index, safe, n)
             out.num_evaluated[rows[remaining]] += wide
             self._store_top(out, rows[remaining], done, chosen, position, actions)
+            tested_index, tested_safe = top_index[~done], safe[~done]
             remaining = remaining[~done]
-        remaining = remaining[~self._prove_infeasible(flat, rows[remaining], out)]
+        kept = ~self._prove_infeasible(flat, rows[remaining], out)
+        remaining, tested_index, tested_safe = remaining[kept], tested_index[kept], tested_safe[kept]
         if remaining.numel() == 0:
             return
-        open_lm = log_mass[remaining]
         unsafe = self._proven_unsafe_candidates(rows[remaining], out, flat.batch_size[0])
-        if unsafe is not None:  # the precheck's blocks proven unsafe are skipped
-            open_lm = open_lm.masked_fill(unsafe, float("-inf"))
-        elif pruned:  # no blocks to skip: the branch and bound beats a search of the whole grid
+        if unsafe is None and pruned:  # no blocks to skip: the branch and bound beats a search
             self._full_grid(flat, rows[remaining], False, out, axis_log_mass)
             return
+        # Skipped: the candidates the last chunk found unsafe and those of the precheck's blocks
+        # proven unsafe (all predicted unsafe, so the first safe candidate is the same).
+        skipped = torch.zeros_like(log_mass[remaining], dtype=torch.bool)
+        skipped.scatter_(-1, tested_index, ~tested_safe)
+        if unsafe is not None:
+            skipped |= unsafe
+        open_lm = log_mass[remaining]
+        zero_mass = open_lm == float("-inf")  # cells the full grid never picks
+        unevaluated = (zero_mass & ~skipped).any(-1)  # their accept rate stays unknown
+        open_lm = open_lm.masked_fill(skipped, float("-inf"))
         # Stable descending order: mass descending, then index ascending. Skipped candidates
-        # (and cells of zero mass, which the full grid never picks) sort last, past ``limit``.
+        # and cells of zero mass sort last, past ``limit``.
         order = torch.sort(open_lm, dim=-1, descending=True, stable=True).indices
         limit = (open_lm > float("-inf")).sum(-1)  # [r]: the candidates left to search
         found = torch.zeros(remaining.numel(), dtype=torch.bool, device=device)
@@ -761,7 +777,8 @@ class CPFFilter(TensorDictModuleBase):
             begin, size = stop, 4 * size
         exhausted = rows[remaining[~found]]
         if exhausted.numel():  # every candidate left evaluated, none safe
-            out.mark_infeasible(exhausted)
+            out.mark_infeasible(rows[remaining[~found & ~unevaluated]])
+            out.mark_infeasible(rows[remaining[~found & unevaluated]], accept_rate_known=False)
             if out.least_unsafe_action is not None:
                 self._least_unsafe_rows(flat, exhausted, out)
 
