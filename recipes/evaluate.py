@@ -40,7 +40,11 @@ def evaluation_rows(cfg: DictConfig) -> list[dict]:
     rows = [json.loads(p.read_text()) for p in sorted(row_dir.glob("*.json"))]
     done = {(r["method"], r["delta"]) for r in rows}
     base_loss, _ = load_base(cfg)
-    estimator, _ = load_estimator(cfg)
+    if cfg.evaluation.filtered:
+        estimator, _ = load_estimator(cfg)
+        certificates = calibrated_biases(cfg, estimator)
+    else:  # the unfiltered base needs no estimator and no calibration
+        certificates = {delta: None for delta in deltas(cfg)}
     writer = SummaryWriter(out / "tensorboard")
     exploration = EXPLORATION[cfg.evaluation.exploration]
     common = {"task": cfg.task, "seed": cfg.seed, "git_commit": loaded_code_commit(),
@@ -48,7 +52,7 @@ def evaluation_rows(cfg: DictConfig) -> list[dict]:
     method = cfg.base.name.upper()
     unfiltered = None  # the base policy does not depend on delta: run it once
     wanted = [(method, False)] + [(f"{method}+CPF(PT)", True)] * bool(cfg.evaluation.filtered)
-    for delta, cert in calibrated_biases(cfg, estimator).items():
+    for delta, cert in certificates.items():
         for name, filtered in wanted:
             if (name, delta) in done:
                 continue

@@ -190,3 +190,36 @@ def test_bp_recalibration_keeps_the_reject_above_floor():
     assert not bool((margins[accepted] > -floor).any())  # nothing above the cap accepted
     cfg.calibration.reject_above = None  # no cap: the unconstrained optimum
     assert finetune.recalibrate(calibrator, cfg).bias == unconstrained.bias
+
+
+def test_unfiltered_evaluation_needs_no_estimator(tmp_path, monkeypatch):
+    # `recipes/evaluate.py evaluation.filtered=false` evaluates the base alone: it must not
+    # look for a trained estimator or calibrate one (it failed with "no trained estimator").
+    import evaluate
+
+    cfg = pipeline_config()
+    cfg.artifacts = str(tmp_path)
+    cfg.evaluation.filtered = False
+    cfg.evaluation.episodes = 1
+
+    class Actor(torch.nn.Module):
+        pass
+
+    class Base:
+        actor = Actor()
+
+    class Results:
+        def summary(self, task, delta):
+            return {"reward_return": 1.0, "cost_return": 0.0}
+
+    calls = []
+    monkeypatch.setattr(evaluate, "load_base", lambda cfg: (Base(), None))
+    monkeypatch.setattr(evaluate, "make_eval_env", lambda cfg, episodes: type(
+        "Env", (), {"close": lambda self: None})())
+    monkeypatch.setattr(evaluate, "evaluate_policy", lambda *a, **k: calls.append(a) or Results())
+    for name in ("load_estimator", "calibrated_biases"):
+        monkeypatch.setattr(evaluate, name, lambda *a, _n=name: pytest.fail(f"{_n} called"))
+    rows = evaluate.evaluation_rows(cfg)
+    assert sorted(r["delta"] for r in rows) == sorted(cfg.calibration.deltas)
+    assert {r["method"] for r in rows} == {"BEAR"} and len(calls) == 1  # one run for all deltas
+    assert all(r["bias"] is None for r in rows)
