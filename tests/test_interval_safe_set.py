@@ -162,13 +162,10 @@ def test_grid_blocks_partition_the_grid():
         grid_blocks(2, 5, -1)
 
 
-@pytest.mark.parametrize("mode", [ExplorationType.DETERMINISTIC, ExplorationType.RANDOM])
-@pytest.mark.parametrize("depth", [0, 1, 2, 3])
-def test_precheck_blocks_give_the_full_grid_decisions(mode, depth):
-    # One draw per round, so that many rows reach the full grid: every row whose grid was
-    # decided whole has the plain full grid's decision and exact statistics, at every depth.
-    # A strongly action-dependent estimator and a bias at the median of the rows' smallest d:
-    # half the rows infeasible, the others with few safe candidates.
+def _median_bias_rows():
+    """A strongly action-dependent estimator, 64 states on a 21 x 21 grid and a bias at the
+    median of the rows' smallest d: half the rows infeasible, the others with few safe
+    candidates. Returns ``(estimator, grid, td)``."""
     est = random_estimator(5)
     grid = GaussianGridCandidates(2, step=0.2)
     torch.manual_seed(1)
@@ -177,6 +174,15 @@ def test_precheck_blocks_give_the_full_grid_decisions(mode, depth):
                      "scale": torch.rand(64, 2) * 0.3 + 0.05}, [64])
     d = est.unsafe_logit_for_candidates(obs, grid.candidate_actions(td)).detach()
     est.set_calibration_bias(float(-d.min(-1).values.median()))
+    return est, grid, td
+
+
+@pytest.mark.parametrize("mode", [ExplorationType.DETERMINISTIC, ExplorationType.RANDOM])
+@pytest.mark.parametrize("depth", [0, 1, 2, 3])
+def test_precheck_blocks_give_the_full_grid_decisions(mode, depth):
+    # One draw per round, so that many rows reach the full grid: every row whose grid was
+    # decided whole has the plain full grid's decision and exact statistics, at every depth.
+    est, grid, td = _median_bias_rows()
     with set_exploration_type(mode):
         torch.manual_seed(0)
         blocks = CPFFilter(grid, est, precheck_depth=depth, draws_per_round=(1,),
@@ -474,14 +480,7 @@ def test_deterministic_search_skips_the_blocks_the_precheck_proved_unsafe():
     # Rows that the two highest-mass chunks and the precheck leave are searched in mass order
     # over the candidates of the blocks not proven unsafe: the full grid's decisions, with
     # fewer evaluations than the whole-grid search (no interval pruning, no precheck).
-    est = random_estimator(5)
-    grid = GaussianGridCandidates(2, step=0.2)  # 21 x 21, 16 precheck blocks
-    torch.manual_seed(1)
-    obs = torch.randn(64, 6)
-    td = TensorDict({"observation": obs, "loc": torch.randn(64, 2),
-                     "scale": torch.rand(64, 2) * 0.3 + 0.05}, [64])
-    d = est.unsafe_logit_for_candidates(obs, grid.candidate_actions(td)).detach()
-    est.set_calibration_bias(float(-d.min(-1).values.median()))
+    est, grid, td = _median_bias_rows()  # 21 x 21, 16 precheck blocks
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         fast = CPFFilter(grid, est, deterministic_chunk=1)(td.clone())
         whole = CPFFilter(grid, est, deterministic_chunk=1, interval_pruning=False,

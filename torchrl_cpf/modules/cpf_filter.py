@@ -221,7 +221,7 @@ class CPFFilter(TensorDictModuleBase):
             (default 64). With interval pruning the ``5k`` highest masses come next (where
             ``5k < n``); then the precheck; after it, chunks in stable descending-mass order
             growing 4x, without the candidates already found unsafe or in the precheck's blocks
-            proven unsafe (a barely infeasible state of the paper grid evaluates 4,175 of its
+            proven unsafe (a barely infeasible state of the paper grid evaluates 3,855 of its
             10,201 candidates in ``benchmarks/filter_latency.py``).
         max_pairs_per_pass: memory bound, (state, candidate) pairs per batch of rows
             (default 65,536).
@@ -241,7 +241,8 @@ class CPFFilter(TensorDictModuleBase):
             overhead), so splitting small blocks does not pay: on 2,000 states of a filtered
             BEAR rollout 700 took 19-22 s against 34-41 s with leaves of 16.
         infeasibility_precheck: on the fast path, prove the rows left after the first round
-            (RANDOM) or the highest-mass chunks (DETERMINISTIC) infeasible with bounds over action boxes that hold every candidate (the
+            (RANDOM) or the highest-mass chunks (DETERMINISTIC) infeasible with bounds over
+            action boxes that hold every candidate (the
             ``2^(D * precheck_depth)`` index blocks of a grid with ``supports_action_bounds``,
             e.g. BEAR's, where they are at most ``MAX_PRECHECK_BLOCKS``; else
             ``grid_action_boxes``: 16 latent sub-boxes' for BCQ; default
@@ -740,11 +741,11 @@ class CPFFilter(TensorDictModuleBase):
             return
         # Skipped: the candidates the last chunk found unsafe and those of the precheck's blocks
         # proven unsafe (all predicted unsafe, so the first safe candidate is the same).
-        skipped = torch.zeros_like(log_mass[remaining], dtype=torch.bool)
+        open_lm = log_mass[remaining]
+        skipped = torch.zeros_like(open_lm, dtype=torch.bool)
         skipped.scatter_(-1, tested_index, ~tested_safe)
         if unsafe is not None:
             skipped |= unsafe
-        open_lm = log_mass[remaining]
         zero_mass = open_lm == float("-inf")  # cells the full grid never picks
         unevaluated = (zero_mass & ~skipped).any(-1)  # their accept rate stays unknown
         open_lm = open_lm.masked_fill(skipped, float("-inf"))
