@@ -43,11 +43,11 @@ from typing import Any, NamedTuple
 
 from torchrl_cpf.evaluation.dsrl_normalization import satisfied
 from torchrl_cpf.evaluation.results_table import (
-    _check_unique_rows,
-    _format_number,
-    _format_threshold,
-    _mean_std,
-    _normalise_rows,
+    check_unique_rows,
+    format_mean_std,
+    format_threshold,
+    mean_std,
+    normalise_rows,
 )
 
 
@@ -152,8 +152,8 @@ def paper_comparison_markdown(
     if unknown:
         raise ValueError(f"the paper's Table I has no method(s) {unknown}; it has "
                          f"{list(PAPER_METHODS)}")
-    normalised = _normalise_rows(rows)
-    _check_unique_rows(normalised)
+    normalised = normalise_rows(rows)
+    check_unique_rows(normalised)
     ours: dict[tuple[str, float, str], list[dict[str, Any]]] = {}
     for row in normalised:
         key = (row["task"], round(row["delta"], 12), row["method"])
@@ -171,22 +171,22 @@ def paper_comparison_markdown(
     previous: tuple[str, float] | None = None
     for key in sorted(ours, key=lambda k: (k[0], k[1], order[k[2]])):
         task, delta, method = key
-        reward = _mean_std([r["reward_return"] for r in ours[key]], 0)
-        cost = _mean_std([r["cost_return"] for r in ours[key]], 0)
+        reward = mean_std([r["reward_return"] for r in ours[key]], 0)
+        cost = mean_std([r["cost_return"] for r in ours[key]], 0)
         n = len(ours[key])
         entry = _PAPER_BY_KEY[key]
         here_ok = bool(satisfied(cost[0], delta, HORIZON))
         paper_ok = bool(satisfied(entry.cost_return, delta, HORIZON))
         cells = [task if previous is None or previous[0] != task else "",
-                 _format_threshold(HORIZON * delta) if previous != (task, delta) else "", method]
+                 format_threshold(HORIZON * delta) if previous != (task, delta) else "", method]
         previous = (task, delta)
         for mean, std in (reward, cost):
-            text = _format_number(mean, std, n, digits)
+            text = format_mean_std(mean, std, n, digits)
             cells.append(f"**{text}**" if here_ok else text)
         cells.append(str(n))
         for mean, std in ((entry.reward_return, entry.reward_std),
                           (entry.cost_return, entry.cost_std)):
-            text = _format_number(mean, std if std is not None else math.nan, 2, digits)
+            text = format_mean_std(mean, std if std is not None else math.nan, 2, digits)
             cells.append(f"**{text}**" if paper_ok else text)
         lines.append("| " + " | ".join(cells) + " |")
         stats = summary.setdefault(method, {"here_ok": [], "paper_ok": [], "r_here": [],

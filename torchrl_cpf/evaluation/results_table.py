@@ -69,6 +69,11 @@ __all__ = [
     "append_csv",
     "read_csv",
     "markdown_table",
+    "normalise_rows",
+    "check_unique_rows",
+    "mean_std",
+    "format_mean_std",
+    "format_threshold",
     "git_commit",
     "pin_loaded_code",
     "config_hash",
@@ -154,7 +159,15 @@ def _normalise_row(row: Any, index: int) -> dict[str, Any]:
     return out
 
 
-def _normalise_rows(rows: Iterable[Mapping[str, Any]]) -> list[dict[str, Any]]:
+def normalise_rows(rows: Iterable[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    """Every row checked and typed as the CSV stores it (clear errors for bad rows).
+
+    Examples:
+        >>> row = dict(task="PointGoal1", delta=0.02, method="BCQL", seed=0, reward_return=1,
+        ...            cost_return=2, normalized_reward=0.1, normalized_cost=0.1, satisfied=True)
+        >>> normalise_rows([row])[0]["reward_return"]
+        1.0
+    """
     if isinstance(rows, Mapping):
         raise TypeError("rows must be an iterable of row dicts, got a single mapping")
     return [_normalise_row(row, i) for i, row in enumerate(rows)]
@@ -207,7 +220,7 @@ def _atomic_write_text(path: Path, text: str) -> None:
         raise
 
 
-def _check_unique_rows(rows: Sequence[Mapping[str, Any]]) -> None:
+def check_unique_rows(rows: Sequence[Mapping[str, Any]]) -> None:
     """Raises ``ValueError`` at the first repeated ``(task, delta, method, seed)`` key."""
     seen: set[tuple[Any, ...]] = set()
     for row in rows:
@@ -234,8 +247,8 @@ def write_csv(rows: Iterable[Mapping[str, Any]], path: str | os.PathLike) -> Pat
         >>> read_csv(path)[0]["cost_return"], read_csv(path)[0]["accepted_fraction"]
         (15.5, None)
     """
-    normalised = _normalise_rows(rows)
-    _check_unique_rows(normalised)
+    normalised = normalise_rows(rows)
+    check_unique_rows(normalised)
     buffer = io.StringIO()
     writer = csv.writer(buffer, lineterminator="\n")
     writer.writerow(COLUMNS)
@@ -305,7 +318,7 @@ def append_csv(rows: Iterable[Mapping[str, Any]], path: str | os.PathLike) -> Pa
     """
     path = Path(path)
     existing = read_csv(path) if path.exists() else []
-    new = _normalise_rows(rows)
+    new = normalise_rows(rows)
     merged: dict[tuple[Any, ...], dict[str, Any]] = {}
     for row in existing:
         merged[_row_key(row)] = row
@@ -315,7 +328,15 @@ def append_csv(rows: Iterable[Mapping[str, Any]], path: str | os.PathLike) -> Pa
 
 
 # --------------------------------------------------------------------------- Markdown
-def _mean_std(values: Sequence[float], ddof: int) -> tuple[float, float]:
+def mean_std(values: Sequence[float], ddof: int) -> tuple[float, float]:
+    """Mean and standard deviation (``ddof`` as numpy's; NaN with too few values).
+
+    Examples:
+        >>> mean_std([1.0, 3.0], ddof=1)
+        (2.0, 1.4142135623730951)
+        >>> mean_std([1.0], ddof=1)
+        (1.0, nan)
+    """
     n = len(values)
     mean = math.fsum(values) / n
     if n - ddof <= 0:
@@ -324,13 +345,25 @@ def _mean_std(values: Sequence[float], ddof: int) -> tuple[float, float]:
     return mean, math.sqrt(var)
 
 
-def _format_number(mean: float, std: float, n: int, digits: int) -> str:
+def format_mean_std(mean: float, std: float, n: int, digits: int) -> str:
+    """``"mean ± std"`` over ``n`` values (the mean alone for one value or a NaN std).
+
+    Examples:
+        >>> format_mean_std(2.0, 1.41421, 2, 2), format_mean_std(2.0, float("nan"), 1, 2)
+        ('2.00 ± 1.41', '2.00')
+    """
     if n > 1 and math.isfinite(std):
         return f"{mean:.{digits}f} ± {std:.{digits}f}"
     return f"{mean:.{digits}f}"
 
 
-def _format_threshold(value: float) -> str:
+def format_threshold(value: float) -> str:
+    """A cost threshold as the tables print it: an integer when it is one.
+
+    Examples:
+        >>> format_threshold(20.0), format_threshold(12.5)
+        ('20', '12.5')
+    """
     rounded = round(value)
     if abs(value - rounded) < 1e-9:
         return str(int(rounded))
@@ -375,7 +408,7 @@ def markdown_table(
         | CarGoal2 | 20 | 5.0 | 25.0 |
         |  | 40 | **5.0**† | **25.0** |
     """
-    normalised = _normalise_rows(rows)
+    normalised = normalise_rows(rows)
     if not normalised:
         raise ValueError("markdown_table needs at least one row, got none")
     for name, value in (("ddof", ddof), ("digits", digits)):
@@ -397,7 +430,7 @@ def markdown_table(
             raise ValueError(f"methods has duplicates: {methods}")
 
     groups: dict[tuple[str, float], dict[str, list[dict[str, Any]]]] = {}
-    _check_unique_rows(normalised)
+    check_unique_rows(normalised)
     for row in normalised:
         group = groups.setdefault((row["task"], round(row["delta"], 12)), {})
         group.setdefault(row["method"], []).append(row)
@@ -420,8 +453,8 @@ def markdown_table(
                 r["accepted_fraction"] for r in method_rows
                 if r["accepted_fraction"] is not None and math.isfinite(r["accepted_fraction"])
             ]
-            reward_mean, reward_std = _mean_std(rewards, ddof)
-            cost_mean, cost_std = _mean_std(costs, ddof)
+            reward_mean, reward_std = mean_std(rewards, ddof)
+            cost_mean, cost_std = mean_std(costs, ddof)
             stats[method] = dict(
                 n=len(method_rows), reward=(reward_mean, reward_std), cost=(cost_mean, cost_std),
                 satisfied=bool(satisfied(cost_mean, delta, horizon)),
@@ -431,15 +464,15 @@ def markdown_table(
         satisfied_rewards = [s["reward"][0] for s in stats.values() if s["satisfied"]]
         best = max(satisfied_rewards) if satisfied_rewards else None
 
-        cells = [task if task != previous_task else "", _format_threshold(horizon * delta)]
+        cells = [task if task != previous_task else "", format_threshold(horizon * delta)]
         previous_task = task
         for method in methods:
             if method not in stats:
                 cells += ["-", "-"]
                 continue
             s = stats[method]
-            reward_text = _format_number(*s["reward"], s["n"], digits)
-            cost_text = _format_number(*s["cost"], s["n"], digits)
+            reward_text = format_mean_std(*s["reward"], s["n"], digits)
+            cost_text = format_mean_std(*s["cost"], s["n"], digits)
             if s["satisfied"]:
                 reward_text, cost_text = f"**{reward_text}**", f"**{cost_text}**"
                 if s["reward"][0] == best:
