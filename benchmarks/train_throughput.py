@@ -8,6 +8,13 @@ for the first precision in ``--precision``). With ``--cdt``, CDT's training step
 ``results.cdt`` against OSRL's ``CDTTrainer.train_one_step`` at OSRL's CDT sizes
 (``benchmarks/cdt_throughput.py``, which also runs alone), and ``summary.cdt_ratio_min``.
 
+Both steps' matrix-product FLOPs are counted by the same rule (``_matmul_flops.py``: forward
+and backward, 2 per multiply-add; ``gflop_per_step`` and the achieved ``gflop_per_s`` of each
+side, for the first precision), and ``machine.peak_matmul_gflop_s`` is the best rate of a
+1024-cubed float32 product on the same threads. ``ratio_ceiling`` is OSRL's ms per step over
+the time our step's products alone would take at that peak: no implementation of the same
+FLOPs beats it on this machine, and ``summary.ratio_ceiling_min`` is its smallest value.
+
 What one "gradient step" is, on both sides: every network of the algorithm takes one optimiser
 step on one batch (VAE, critic ensemble(s), actor, BEAR's dual variable), the target networks
 take a soft update, and (BCQL/BEARL) the PID Lagrangian advances. Ours is ``loss(batch)``, the
@@ -73,6 +80,7 @@ from torchrl.objectives import SoftUpdate  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _machine import machine_info  # noqa: E402
+from _matmul_flops import matmul_flops, peak_matmul_gflop_s  # noqa: E402
 
 from torchrl_cpf.objectives.bcq_loss import BCQLoss  # noqa: E402
 from torchrl_cpf.objectives.bear_loss import BEARLoss  # noqa: E402
@@ -97,6 +105,8 @@ OSRL_WORKER = textwrap.dedent(
     from osrl.algorithms.bearl import BEARL, BEARLTrainer
 
     cfg = json.loads(sys.argv[1])
+    sys.path.insert(0, sys.argv[2])  # benchmarks/: the same FLOP counter as our side
+    from _matmul_flops import matmul_flops
     B, O, A = cfg["batch_size"], cfg["observation_dim"], cfg["action_dim"]
     torch.manual_seed(0)
     obs, next_obs = torch.randn(B, O), torch.randn(B, O)
@@ -137,6 +147,11 @@ OSRL_WORKER = textwrap.dedent(
     print("@@" + json.dumps({"ready": True, "torch": torch.__version__}), flush=True)
     for line in sys.stdin:
         req = json.loads(line)
+        if "count" in req:  # the matrix-product FLOPs of one step (after one untimed step)
+            step(req["count"])
+            print("@@" + json.dumps({"flops": matmul_flops(lambda: step(req["count"]))}),
+                  flush=True)
+            continue
         torch.set_num_threads(req["threads"])
         for _ in range(req["warmup"]):
             step(req["algo"])
@@ -189,7 +204,7 @@ class OSRLWorker:
     def __init__(self, python: Path, config: dict[str, Any]) -> None:
         self.stderr = tempfile.TemporaryFile(mode="w+")
         self.proc = subprocess.Popen(
-            [str(python), "-c", OSRL_WORKER, json.dumps(config)],
+            [str(python), "-c", OSRL_WORKER, json.dumps(config), str(Path(__file__).parent)],
             stdin=subprocess.PIPE,
             stdout=subprocess.PIPE,
             stderr=self.stderr,
@@ -210,6 +225,12 @@ class OSRLWorker:
         self.proc.stdin.write(json.dumps(request) + "\n")
         self.proc.stdin.flush()
         return self._reply()["ms_per_step"]
+
+    def count_flops(self, algo: str) -> int:
+        """Matrix-product FLOPs of one of OSRL's steps (:mod:`_matmul_flops`)."""
+        self.proc.stdin.write(json.dumps({"count": algo}) + "\n")
+        self.proc.stdin.flush()
+        return self._reply()["flops"]
 
     def close(self) -> None:
         self.proc.stdin.close()
@@ -364,6 +385,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     results: dict[str, Any] = {}
     ratios: dict[str, list[float]] = {p: [] for p in args.precision}
     ratios_by_threads: dict[str, list[float]] = {}
+    ceilings: list[float] = []
+    peak = {t: peak_matmul_gflop_s(t) for t in args.threads}
+    machine["peak_matmul_gflop_s"] = {f"threads_{t}": round(g, 1) for t, g in peak.items()}
     for threads in args.threads:
         per_algo: dict[str, Any] = {}
         for algo in args.algorithms:
@@ -378,6 +402,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             entry: dict[str, Any] = {
                 "ours": {p: summarise(b) for p, b in our_blocks.items()},
             }
+            first = args.precision[0]
+            ours_gflop = matmul_flops(ours[first]) / 1e9
+            entry["ours"][first].update(
+                gflop_per_step=round(ours_gflop, 3),
+                gflop_per_s=round(ours_gflop / entry["ours"][first]["ms_per_step"] * 1e3, 1),
+            )
             if worker is not None:
                 osrl = summarise(osrl_blocks)
                 entry["osrl"] = osrl
@@ -386,6 +416,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                     "BEARLTrainer.train_one_step" if algo == "bearl" else
                     f"{algo.upper()}L step without its cost-critic update"
                 )
+                osrl_gflop = worker.count_flops(algo) / 1e9
+                osrl.update(gflop_per_step=round(osrl_gflop, 3),
+                            gflop_per_s=round(osrl_gflop / osrl["ms_per_step"] * 1e3, 1))
+                # the ratio if our step were nothing but its matrix products at peak rate
+                ceiling = osrl["ms_per_step"] / (ours_gflop / peak[threads] * 1e3)
+                entry["ratio_ceiling"] = round(ceiling, 3)
+                ceilings.append(ceiling)
                 for p in args.precision:
                     ratio = osrl["ms_per_step"] / entry["ours"][p]["ms_per_step"]
                     entry["ours"][p]["ratio"] = round(ratio, 3)
@@ -407,6 +444,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         summary["ratio_min_by_precision"] = {p: round(min(r), 3) for p, r in ratios.items()}
         summary["ratio_min_by_threads"] = {t: round(min(r), 3) for t, r in ratios_by_threads.items()}
         summary["meets_target"] = summary["ratio_min"] >= TARGET_RATIO
+        # the largest ratio_min that our step's matrix products allow on this machine
+        summary["ratio_ceiling_min"] = round(min(ceilings), 3)
     else:
         summary["ratio_min"] = None
         summary["note"] = "OSRL not measured: pass --osrl-venv or --install-osrl"
