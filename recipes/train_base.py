@@ -1,7 +1,9 @@
-"""Train the base offline policy: BCQ, BEAR, or their Lagrangian versions BCQL, BEARL.
+"""Train the base offline policy: BCQ, BEAR, or their Lagrangian versions BCQL, BEARL; and
+the baselines CDT and CAPS (``base=cdt|caps`` hands over to ``train_cdt.py`` / ``train_caps.py``).
 
     python recipes/train_base.py base=bear task=PointGoal1 profile=cpu
     python recipes/train_base.py -m base=bcq,bear,bcql,bearl seed=0,10,20   # a sweep
+    python recipes/train_base.py base=cdt task=CarGoal1 profile=cpu
 
 Resumes from the last checkpoint of the same configuration after a kill; the checkpoint with
 the highest evaluation reward (the paper's rule) is kept as ``best.pt``.
@@ -24,6 +26,14 @@ from torchrl_cpf.utils.checkpoint_manager import CheckpointManager
 
 def train_base(cfg: DictConfig) -> float:
     """Train (or resume, or skip if finished) the base policy; returns the best eval reward."""
+    if cfg.base.name == "cdt":  # a sequence model with its own loop and stage
+        from train_cdt import train_cdt
+
+        return train_cdt(cfg)
+    if cfg.base.name == "caps":
+        from train_caps import train_caps
+
+        return train_caps(cfg)
     with stage_lock(stage_dir(cfg, "base", base_spec(cfg)), f"{cfg.base.name} {cfg.task}"):
         return _train_base(cfg)
 

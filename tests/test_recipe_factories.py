@@ -223,3 +223,17 @@ def test_unfiltered_evaluation_needs_no_estimator(tmp_path, monkeypatch):
     assert sorted(r["delta"] for r in rows) == sorted(cfg.calibration.deltas)
     assert {r["method"] for r in rows} == {"BEAR"} and len(calls) == 1  # one run for all deltas
     assert all(r["bias"] is None for r in rows)
+
+
+@pytest.mark.parametrize("base", ["cdt", "caps"])
+def test_train_base_hands_cdt_and_caps_to_their_recipes(base, monkeypatch):
+    from hydra import compose, initialize_config_dir
+
+    import train_base
+    recipe = __import__(f"train_{base}")
+    calls = []
+    monkeypatch.setattr(recipe, f"train_{base}", lambda cfg: calls.append(cfg.base.name) or 1.5)
+    with initialize_config_dir(str(CONFIG), version_base="1.3"):
+        cfg = compose("pipeline", overrides=[f"base={base}", "task=PointGoal1", "profile=demo"])
+    assert train_base.train_base(cfg) == 1.5
+    assert calls == [base]

@@ -2,7 +2,7 @@
 # demo). Every stage caches its artefact under artifacts/<stage>/<config hash>/ and skips work
 # already done, so a killed run resumes where it stopped.
 defaults:
-  - base: bear            # bcq | bear | bcql | bearl
+  - base: bear            # bcq | bear | bcql | bearl | cdt | caps (the last two: train_base.py hands over to train_cdt.py / train_caps.py)
   - profile: cpu          # budgets: demo | cpu | paper
   - _self_
 
