@@ -501,11 +501,16 @@ def test_deterministic_search_skips_the_blocks_the_precheck_proved_unsafe():
 
 
 class ZeroMassCellsGrid(GaussianGridCandidates):
-    """A Gaussian grid with every third cell of axis 0 at zero base mass (log-mass -inf)."""
+    """A Gaussian grid whose axis-0 cells ``holes`` (an index or a slice) have zero base mass
+    (log-mass -inf)."""
+
+    def __init__(self, *args, holes: int | slice, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.holes = holes
 
     def axis_log_mass(self, tensordict):
         mass = super().axis_log_mass(tensordict).clone()
-        mass[..., 0, ::3] = float("-inf")
+        mass[..., 0, self.holes] = float("-inf")
         return mass
 
 
@@ -526,7 +531,8 @@ def _rows_near_their_best(est, grid, td):
 @pytest.mark.parametrize("zero_mass", [False, True])
 def test_deterministic_fast_path_equals_the_full_grid(kwargs, zero_mass):
     est = random_estimator(7, residual=True)
-    grid = (ZeroMassCellsGrid if zero_mass else GaussianGridCandidates)(2, step=0.2)  # 21 x 21
+    grid = (ZeroMassCellsGrid(2, step=0.2, holes=slice(None, None, 3)) if zero_mass  # 21 x 21
+            else GaussianGridCandidates(2, step=0.2))
     torch.manual_seed(2)
     td = TensorDict({"observation": torch.randn(48, 6), "loc": torch.randn(48, 2) * 0.5,
                      "scale": torch.rand(48, 2) * 0.4 + 0.05}, [48])
@@ -551,19 +557,6 @@ def test_deterministic_fast_path_equals_the_full_grid(kwargs, zero_mass):
     assert (fast["cpf", "safe_mass"][infeasible] == 0).all()
 
 
-class OneZeroMassCellGrid(GaussianGridCandidates):
-    """A Gaussian grid whose axis-0 cell ``hole`` has zero base mass."""
-
-    def __init__(self, *args, hole: int, **kwargs):
-        super().__init__(*args, **kwargs)
-        self.hole = hole
-
-    def axis_log_mass(self, tensordict):
-        mass = super().axis_log_mass(tensordict).clone()
-        mass[..., 0, self.hole] = float("-inf")
-        return mass
-
-
 @pytest.mark.parametrize("kwargs", [{}, {"interval_pruning": False}])
 def test_a_safe_set_of_zero_mass_is_infeasible_with_its_accept_rate_unknown(kwargs):
     # Only one candidate is predicted safe and its cell has zero base mass: the full grid finds
@@ -576,7 +569,7 @@ def test_a_safe_set_of_zero_mass_is_infeasible_with_its_accept_rate_unknown(kwar
     d = est.unsafe_logit_for_candidates(td["observation"], probe.candidate_actions(td))[0]
     low = d.detach().sort().values
     est.set_calibration_bias(float(-(low[0] + low[1]) / 2))  # only the argmin is safe
-    grid = OneZeroMassCellGrid(2, step=0.5, hole=int(d.argmin()) // 9)
+    grid = ZeroMassCellsGrid(2, step=0.5, holes=int(d.argmin()) // 9)
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         fast = CPFFilter(grid, est, deterministic_chunk=2, **kwargs)(td.clone())
         full = CPFFilter(grid, est, fast=False, interval_pruning=False)(td.clone())
