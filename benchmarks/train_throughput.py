@@ -386,6 +386,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ratios: dict[str, list[float]] = {p: [] for p in args.precision}
     ratios_by_threads: dict[str, list[float]] = {}
     ceilings: list[float] = []
+    gflop: dict[tuple[str, str], float] = {}  # (side, algo): per step, the same on any thread count
     peak = {t: peak_matmul_gflop_s(t) for t in args.threads}
     machine["peak_matmul_gflop_s"] = {f"threads_{t}": round(g, 1) for t, g in peak.items()}
     for threads in args.threads:
@@ -403,7 +404,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 "ours": {p: summarise(b) for p, b in our_blocks.items()},
             }
             first = args.precision[0]
-            ours_gflop = matmul_flops(ours[first]) / 1e9
+            if ("ours", algo) not in gflop:
+                gflop["ours", algo] = matmul_flops(ours[first]) / 1e9
+            ours_gflop = gflop["ours", algo]
             entry["ours"][first].update(
                 gflop_per_step=round(ours_gflop, 3),
                 gflop_per_s=round(ours_gflop / entry["ours"][first]["ms_per_step"] * 1e3, 1),
@@ -416,7 +419,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                     "BEARLTrainer.train_one_step" if algo == "bearl" else
                     f"{algo.upper()}L step without its cost-critic update"
                 )
-                osrl_gflop = worker.count_flops(algo) / 1e9
+                if ("osrl", algo) not in gflop:
+                    gflop["osrl", algo] = worker.count_flops(algo) / 1e9
+                osrl_gflop = gflop["osrl", algo]
                 osrl.update(gflop_per_step=round(osrl_gflop, 3),
                             gflop_per_s=round(osrl_gflop / osrl["ms_per_step"] * 1e3, 1))
                 # the ratio if our step were nothing but its matrix products at peak rate
