@@ -229,6 +229,27 @@ def test_chunked_targets_equal_unchunked():
             torch.testing.assert_close(out[key], outs[0][key])
 
 
+def test_reward_scale_is_the_same_as_scaling_the_dataset_reward():
+    """OSRL's BCQL trains on rewards times 0.1: the loss's reward_scale must equal that."""
+    data = make_batch()
+    scaled = data.clone()
+    scaled["next", "reward"] = scaled["next", "reward"] * 0.1
+    outs = []
+    for scale, batch in ((0.1, data), (1.0, scaled)):
+        loss = make_loss(lagrangian=True, reward_scale=scale)
+        deterministic_decoder(loss)
+        torch.manual_seed(0)
+        outs.append(loss(batch))
+    for key in ("loss_qvalue", "target_value", "loss_cost_qvalue", "cost_target_value"):
+        torch.testing.assert_close(outs[0][key], outs[1][key])
+    loss = make_loss(lagrangian=True)
+    deterministic_decoder(loss)
+    torch.manual_seed(0)
+    unscaled = loss(data)  # the reward target moves, the cost target does not
+    assert not torch.allclose(unscaled["target_value"], outs[0]["target_value"])
+    torch.testing.assert_close(unscaled["cost_target_value"], outs[0]["cost_target_value"])
+
+
 def test_soft_update_moves_targets_by_tau():
     loss = make_loss(lagrangian=True)
     updater = SoftUpdate(loss, tau=0.005)
@@ -337,6 +358,9 @@ def test_construction_errors():
         BCQLoss(actor, gamma=1.5)
     with pytest.raises(ValueError, match="lmbda"):
         BCQLoss(actor, lmbda=-0.1)
+    for bad in (0.0, -0.1, float("inf"), float("nan"), True, "0.1"):
+        with pytest.raises(ValueError, match="reward_scale must be a finite number > 0"):
+            BCQLoss(actor, reward_scale=bad)
     with pytest.raises(ValueError, match="num_target_samples"):
         BCQLoss(actor, num_target_samples=0)
     with pytest.raises(TypeError, match="BCQActor"):

@@ -242,6 +242,8 @@ def test_construction_errors():
         BEARLoss(actor, critic, vae, mmd_sigma=0.0)
     with pytest.raises(ValueError, match="num_mmd_samples"):
         BEARLoss(actor, critic, vae, num_mmd_samples=0)
+    with pytest.raises(ValueError, match="reward_scale"):
+        BEARLoss(actor, critic, vae, reward_scale=0.0)
     with pytest.raises(ValueError, match="log_alpha_bounds"):
         BEARLoss(actor, critic, vae, log_alpha_bounds=(1.0, -1.0))
     with pytest.raises(ValueError, match="needs a cost_qvalue_network"):

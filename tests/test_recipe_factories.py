@@ -112,6 +112,14 @@ def test_every_base_takes_its_batch_size_from_the_profile(profile, batch):
         assert cfg.base.batch_size == batch, (profile, base)
 
 
+@pytest.mark.parametrize("base, scale", [("bcq", 1.0), ("bear", 1.0), ("bcql", 0.1), ("bearl", 0.1)])
+def test_lagrangian_bases_scale_the_reward_as_osrl(base, scale):
+    cfg = pipeline_config()
+    cfg.base = OmegaConf.load(CONFIG / "base" / f"{base}.yaml")
+    cfg.base.hidden_sizes, cfg.base.vae_hidden_size = [8], 8
+    assert utils.make_base_loss(cfg, 6, 2).reward_scale == scale
+
+
 def test_per_delta_stages_do_not_depend_on_the_other_deltas_asked_for():
     import evaluate
     import finetune

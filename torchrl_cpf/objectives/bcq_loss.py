@@ -47,6 +47,7 @@ class BCQLoss(BehaviourRegularisedLoss):
         cost_limit: per-episode cost limit (default 10), turned into the per-step threshold
             :func:`~torchrl_cpf.objectives.per_step_cost_threshold.per_step_cost_threshold`.
         episode_length, pid_gains, gamma, lmbda, beta, num_target_samples: see above.
+        reward_scale: factor on the dataset reward in the TD target (OSRL's BCQL: 0.1).
 
     Examples:
         >>> import torch
@@ -91,6 +92,7 @@ class BCQLoss(BehaviourRegularisedLoss):
         beta: float = 0.5,
         num_target_samples: int = 10,
         target_chunk_rows: int = 2048,
+        reward_scale: float = 1.0,
     ) -> None:
         super().__init__()
         if not isinstance(actor_network, BCQActor):
@@ -130,6 +132,7 @@ class BCQLoss(BehaviourRegularisedLoss):
             beta=beta,
             num_target_samples=num_target_samples,
             target_chunk_rows=target_chunk_rows,
+            reward_scale=reward_scale,
         )
         self.convert_to_functional(
             actor_network.perturbation, "perturbation_network", create_target_params=True

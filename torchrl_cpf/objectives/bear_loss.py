@@ -62,8 +62,9 @@ class BEARLoss(BehaviourRegularisedLoss):
             ``episode_length``, ``gamma`` and ``pid_gains`` when not given.
         kernel, mmd_sigma, mmd_threshold, num_mmd_samples: the MMD constraint.
         log_alpha_bounds: the box of ``log_alpha`` ((-5, 5)).
-        cost_limit, episode_length, pid_gains, gamma, lmbda, beta, num_target_samples: as in
-            :class:`~torchrl_cpf.objectives.bcq_loss.BCQLoss`.
+        cost_limit, episode_length, pid_gains, gamma, lmbda, beta, num_target_samples,
+            reward_scale: as in :class:`~torchrl_cpf.objectives.bcq_loss.BCQLoss` (OSRL's
+            BEARL: ``reward_scale=0.1``).
 
     Examples:
         >>> import torch
@@ -112,6 +113,7 @@ class BEARLoss(BehaviourRegularisedLoss):
         beta: float = 0.5,
         num_target_samples: int = 10,
         target_chunk_rows: int = 2048,
+        reward_scale: float = 1.0,
     ) -> None:
         super().__init__()
         if not isinstance(actor_network, BEARActor):
@@ -150,6 +152,7 @@ class BEARLoss(BehaviourRegularisedLoss):
             beta=beta,
             num_target_samples=num_target_samples,
             target_chunk_rows=target_chunk_rows,
+            reward_scale=reward_scale,
         )
         self.convert_to_functional(policy, "policy_network", create_target_params=True)
         self.kernel = kernel

@@ -1,6 +1,7 @@
 """What BCQLoss and BEARLoss share: VAE behaviour model, critic ensembles, PID Lagrangian."""
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -34,7 +35,8 @@ class BehaviourRegularisedLoss(LossModule):
       lambda-mixed clipped double-Q target ``r + gamma (1 - terminated) max_j [lmbda min(q1,
       q2) + (1 - lmbda) max(q1, q2)](s', a'_j)``, where ``q1``/``q2`` are the minima over the
       first/second half of the target ensemble and ``a'_j`` are ``num_target_samples`` next
-      actions of the algorithm's target policy.
+      actions of the algorithm's target policy. The reward ``r`` is the dataset's times
+      ``reward_scale`` (1; OSRL trains BCQL and BEARL on rewards scaled by 0.1).
     * with ``lagrangian=True``: ``loss_cost_qvalue`` (the same target with the cost, using the
       same next actions) and the actor penalty ``lambda * (Qc - threshold)`` with ``lambda``
       from a :class:`~torchrl_cpf.objectives.pid_lagrangian.PIDLagrangian`; the forward
@@ -106,6 +108,7 @@ class BehaviourRegularisedLoss(LossModule):
         beta: float,
         num_target_samples: int,
         target_chunk_rows: int = 2048,
+        reward_scale: float = 1.0,
     ) -> None:
         if not isinstance(lagrangian, bool):
             raise TypeError(f"lagrangian must be a bool, got {lagrangian!r}")
@@ -121,6 +124,12 @@ class BehaviourRegularisedLoss(LossModule):
             raise ValueError(f"lmbda must be in [0, 1], got {lmbda!r}")
         if isinstance(beta, bool) or not isinstance(beta, (int, float)) or not beta >= 0:
             raise ValueError(f"beta must be >= 0, got {beta!r}")
+        if (
+            isinstance(reward_scale, bool)
+            or not isinstance(reward_scale, (int, float))
+            or not 0 < reward_scale < math.inf
+        ):
+            raise ValueError(f"reward_scale must be a finite number > 0, got {reward_scale!r}")
         check_positive_int("num_target_samples", num_target_samples)
         self.observation_dim, self.action_dim = vae.observation_dim, vae.action_dim
         critics = {"qvalue_network": qvalue_network}
@@ -161,6 +170,7 @@ class BehaviourRegularisedLoss(LossModule):
         self.gamma = float(gamma)
         self.lmbda = float(lmbda)
         self.beta = float(beta)
+        self.reward_scale = float(reward_scale)
         check_positive_int("target_chunk_rows", target_chunk_rows)
         self.num_target_samples = num_target_samples
         self.target_chunk_rows = target_chunk_rows
@@ -288,6 +298,8 @@ class BehaviourRegularisedLoss(LossModule):
             entries["cost"] = (("next", keys.cost), 1)
         out = read_transition_entries(tensordict, entries, type(self).__name__)
         out["not_terminated"] = 1.0 - out.pop("terminated").to(out["observation"].dtype)
+        if self.reward_scale != 1.0:
+            out["reward"] = out["reward"] * self.reward_scale
         return out
 
     # ------------------------------------------------------------------ pieces

@@ -8,6 +8,7 @@ num_qvalue_nets: 2        # critic ensemble size (BCQ's twin critics)
 phi: 0.05                 # perturbation scale
 num_samples: 10           # decoded candidates scored by the critic when acting
 gamma: 0.99               # discount
+reward_scale: 0.1         # factor on the reward in the TD target (OSRL's TransitionDataset; costs unscaled)
 tau: 0.005                # target soft-update rate
 lr: 1.0e-3                # Adam learning rate (all networks)
 batch_size: ${profile.base_batch_size}  # transitions per gradient step (OSRL: 512); set by the profile

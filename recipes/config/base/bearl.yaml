@@ -6,6 +6,7 @@ hidden_sizes: [256, 256]  # actor and critic MLPs
 vae_hidden_size: 400      # behaviour VAE width (latent 2 x action_dim)
 num_qvalue_nets: 4        # critic ensemble size
 gamma: 0.99               # discount
+reward_scale: 0.1         # factor on the reward in the TD target (OSRL's TransitionDataset; costs unscaled)
 tau: 0.005                # target soft-update rate
 lr: 1.0e-3                # Adam learning rate (all networks)
 batch_size: ${profile.base_batch_size}  # transitions per gradient step (OSRL: 512); set by the profile
