@@ -112,12 +112,19 @@ def test_every_base_takes_its_batch_size_from_the_profile(profile, batch):
         assert cfg.base.batch_size == batch, (profile, base)
 
 
-@pytest.mark.parametrize("base, scale", [("bcq", 1.0), ("bear", 1.0), ("bcql", 0.1), ("bearl", 0.1)])
-def test_lagrangian_bases_scale_the_reward_as_osrl(base, scale):
+@pytest.mark.parametrize(
+    "base, scale, nets", [("bcq", 1.0, 2), ("bear", 1.0, 4), ("bcql", 0.1, 4), ("bearl", 0.1, 4)]
+)
+def test_lagrangian_bases_have_osrl_reward_scale_and_critics(base, scale, nets):
+    """OSRL's BCQL/BEARL: rewards x 0.1, num_q = 2 double critics (4 nets); BCQ: twin critics."""
     cfg = pipeline_config()
     cfg.base = OmegaConf.load(CONFIG / "base" / f"{base}.yaml")
     cfg.base.hidden_sizes, cfg.base.vae_hidden_size = [8], 8
-    assert utils.make_base_loss(cfg, 6, 2).reward_scale == scale
+    loss = utils.make_base_loss(cfg, 6, 2)
+    assert loss.reward_scale == scale
+    assert loss.qvalue_network.num_nets == nets
+    if loss.lagrangian:
+        assert loss.cost_qvalue_network.num_nets == nets
 
 
 def test_per_delta_stages_do_not_depend_on_the_other_deltas_asked_for():

@@ -4,7 +4,7 @@ lagrangian: true          # cost critic + PID Lagrangian
 cost_limit: 20.0          # episode cost limit (BCQL only), converted to a per-step threshold
 hidden_sizes: [256, 256]  # perturbation and critic MLPs
 vae_hidden_size: 400      # behaviour VAE width (latent 2 x action_dim)
-num_qvalue_nets: 2        # critic ensemble size (BCQ's twin critics)
+num_qvalue_nets: 4        # critic ensemble size: OSRL BCQL's num_q = 2 double critics (BCQ uses twin critics, 2)
 phi: 0.05                 # perturbation scale
 num_samples: 10           # decoded candidates scored by the critic when acting
 gamma: 0.99               # discount
