@@ -62,6 +62,7 @@ def _train_base(cfg: DictConfig) -> float:
         print(f"resuming from checkpoint step {start} ({manager.directory})", flush=True)
     writer = SummaryWriter(out / "tensorboard")
     eval_env = make_eval_env(cfg, episodes=cfg.profile.base_eval_episodes)
+    above, multipliers = 0, []  # BCQL/BEARL, since the last checkpoint: is the constraint acting?
     for step in trange(start, cfg.profile.base_steps, desc=f"{cfg.base.name} {cfg.task}",
                        initial=start, total=cfg.profile.base_steps):
         losses = loss(buffer.sample())
@@ -72,6 +73,8 @@ def _train_base(cfg: DictConfig) -> float:
         updater.step()
         if cfg.base.lagrangian:
             loss.update_lagrangian(losses["cost_value_estimate"])
+            above += bool(losses["cost_value_estimate"] > loss.pid_lagrangian.threshold)
+            multipliers.append(float(losses["lagrange_multiplier"]))
         if step % 100 == 0:
             log_scalars(writer, "train", dict(losses.items()), step)
         if (step + 1) % cfg.profile.base_eval_every == 0 or step + 1 == cfg.profile.base_steps:
@@ -83,8 +86,17 @@ def _train_base(cfg: DictConfig) -> float:
             state = {"loss": loss.state_dict(), "optimizer": optimizer.state_dict(),
                      "rng": torch.get_rng_state(), "eval": summary}
             manager.save(step + 1, state, metric=summary["reward_return"])
-            print(f"step {step + 1}: reward {summary['reward_return']:.2f} "
-                  f"cost {summary['cost_return']:.1f}")
+            line = (f"step {step + 1}: reward {summary['reward_return']:.2f} "
+                    f"cost {summary['cost_return']:.1f}")
+            if cfg.base.lagrangian:  # docs/decisions.md (Base policies): often it is not
+                line += (f"; cost estimate above the threshold on {above}/{len(multipliers)} "
+                         f"steps (now {float(losses['cost_value_estimate']):.3f} vs "
+                         f"{loss.pid_lagrangian.threshold:.3f}), lambda mean "
+                         f"{sum(multipliers) / len(multipliers):.3g} max {max(multipliers):.3g}")
+                writer.add_scalar("train/cost_estimate_above_threshold", above / len(multipliers),
+                                  step + 1)
+                above, multipliers = 0, []
+            print(line, flush=True)
     eval_env.close(raise_if_closed=False)  # never started if no step ran
     best = manager.best()
     print(f"best checkpoint: step {best['step']} reward {best['metric']:.2f} ({out})")
