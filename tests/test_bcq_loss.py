@@ -13,6 +13,7 @@ from torchrl_cpf.modules.conditional_vae import ConditionalVAE
 from torchrl_cpf.modules.q_value_ensemble import QValueEnsemble
 from torchrl_cpf.objectives.bcq_loss import BCQLoss
 from torchrl_cpf.objectives.per_step_cost_threshold import per_step_cost_threshold
+from torchrl_cpf.objectives.pid_lagrangian import PIDLagrangian
 
 OBS, ACT = 5, 2
 # torchrl warns when a loss with target parameters runs without a target updater; several tests
@@ -216,6 +217,55 @@ def test_mixed_target_is_lambda_soft_clipped_max_over_samples():
         assert abs(float(got[i, 0]) - float(best)) < 1e-6
 
 
+def test_pessimistic_mixed_target_is_the_mirror_image():
+    loss = make_loss(lmbda=0.75)
+    q = torch.randn(4, 6, 5, 1)
+    got = loss._mixed_target_value(q, pessimistic=True)
+    for i in range(6):
+        best = -float("inf")
+        for j in range(5):
+            a, b = max(q[0, i, j, 0], q[1, i, j, 0]), max(q[2, i, j, 0], q[3, i, j, 0])
+            best = max(best, 0.75 * max(a, b) + 0.25 * min(a, b))
+        assert abs(float(got[i, 0]) - float(best)) < 1e-6
+
+
+@pytest.mark.parametrize("pessimistic", [False, True])
+def test_cost_estimate_is_the_ensemble_min_or_max_at_the_actor_action(pessimistic):
+    loss = make_loss(lagrangian=True, pessimistic_cost=pessimistic)
+    deterministic_decoder(loss)  # the actor's action no longer depends on the latent draw
+    data = make_batch()
+    obs, vae = data["observation"], loss.actor.vae
+    with torch.no_grad():
+        action = loss.actor.perturbation(obs, vae.decode(obs, torch.zeros(12, vae.latent_dim)))
+        costs = loss.actor.cost_qvalue_network(obs, action)  # [K, N, 1]
+        expected = (costs.amax(0) if pessimistic else costs.amin(0)).mean()
+    torch.testing.assert_close(loss(data)["cost_value_estimate"], expected)
+
+
+def test_pessimistic_cost_raises_only_the_cost_target():
+    data = make_batch()
+    outs = {}
+    for pessimistic in (False, True):
+        loss = make_loss(lagrangian=True, pessimistic_cost=pessimistic)
+        deterministic_decoder(loss)
+        torch.manual_seed(0)
+        outs[pessimistic] = loss(data)
+    torch.testing.assert_close(outs[True]["target_value"], outs[False]["target_value"])
+    assert outs[True]["cost_target_value"] > outs[False]["cost_target_value"]
+
+
+def test_pessimistic_actor_scores_the_cost_by_the_ensemble_max():
+    loss = make_loss(lagrangian=True, pessimistic_cost=True)
+    actor = loss.actor
+    actor.pid_lagrangian.multiplier.fill_(2.0)
+    obs, act = torch.randn(7, OBS), torch.rand(7, ACT) * 2 - 1
+    with torch.no_grad():
+        expected = actor.qvalue_network(obs, act).amin(0) - 2.0 * actor.cost_qvalue_network(
+            obs, act
+        ).amax(0)
+        torch.testing.assert_close(actor.score(obs, act), expected)
+
+
 def test_chunked_targets_equal_unchunked():
     data = make_batch(n=20)
     outs = []
@@ -358,6 +408,15 @@ def test_construction_errors():
         BCQLoss(actor, gamma=1.5)
     with pytest.raises(ValueError, match="lmbda"):
         BCQLoss(actor, lmbda=-0.1)
+    cost_critic = QValueEnsemble(OBS, ACT, 2, (8,))
+    osrl_actor = BCQActor(vae, pert, critic, cost_qvalue_network=cost_critic,
+                          pid_lagrangian=PIDLagrangian(1.0))
+    with pytest.raises(ValueError, match="pessimistic_cost=False but the loss has"):
+        BCQLoss(osrl_actor, lagrangian=True, pessimistic_cost=True)
+    with pytest.raises(TypeError, match="pessimistic_cost must be a bool"):
+        BCQLoss(actor, pessimistic_cost=1)
+    with pytest.raises(TypeError, match="pessimistic_cost must be a bool"):
+        BCQActor(vae, pert, critic, pessimistic_cost="yes")
     for bad in (0.0, -0.1, float("inf"), float("nan"), True, "0.1"):
         with pytest.raises(ValueError, match="reward_scale must be a finite number > 0"):
             BCQLoss(actor, reward_scale=bad)

@@ -46,6 +46,8 @@ class BCQActor(TensorDictModuleBase):
         cost_qvalue_network: optional cost critic ensemble (BCQL).
         pid_lagrangian: the :class:`~torchrl_cpf.objectives.pid_lagrangian.PIDLagrangian`
             whose ``multiplier`` weighs the cost critic (given with ``cost_qvalue_network``).
+        pessimistic_cost: score the cost by the ensemble's largest value, not its smallest
+            (OSRL's); as the loss's ``pessimistic_cost``.
         seed: seed of the fixed ``selection_latents``.
         observation_key, action_key: tensordict keys.
 
@@ -73,6 +75,7 @@ class BCQActor(TensorDictModuleBase):
         num_samples: int = 10,
         cost_qvalue_network: QValueEnsemble | None = None,
         pid_lagrangian: torch.nn.Module | None = None,
+        pessimistic_cost: bool = False,
         seed: int = 0,
         observation_key: NestedKey = "observation",
         action_key: NestedKey = "action",
@@ -96,6 +99,8 @@ class BCQActor(TensorDictModuleBase):
                 f"cost_qvalue_network={type(cost_qvalue_network).__name__}, "
                 f"pid_lagrangian={type(pid_lagrangian).__name__}"
             )
+        if not isinstance(pessimistic_cost, bool):
+            raise TypeError(f"pessimistic_cost must be a bool, got {pessimistic_cost!r}")
         obs_dim, act_dim = vae.observation_dim, vae.action_dim
         parts = {"perturbation": perturbation}
         if qvalue_network is not None:
@@ -113,6 +118,7 @@ class BCQActor(TensorDictModuleBase):
         self.qvalue_network = qvalue_network
         self.cost_qvalue_network = cost_qvalue_network
         self.pid_lagrangian = pid_lagrangian
+        self.pessimistic_cost = pessimistic_cost
         self.num_samples = num_samples
         self.observation_key, self.action_key = observation_key, action_key
         self.in_keys = [observation_key]
@@ -131,12 +137,14 @@ class BCQActor(TensorDictModuleBase):
         )
 
     def score(self, observation: Tensor, action: Tensor) -> Tensor:
-        """The selection score ``min_k Q_k (- lambda * min_k Qc_k)``, shape ``[*batch, 1]``."""
+        """The selection score ``min_k Q_k (- lambda * min_k Qc_k)``, shape ``[*batch, 1]``
+        (``max_k Qc_k`` with ``pessimistic_cost``)."""
         if self.qvalue_network is None:
             raise RuntimeError("BCQActor.score needs a qvalue_network")
         value = self.qvalue_network(observation, action).amin(0)
         if self.cost_qvalue_network is not None:
-            cost = self.cost_qvalue_network(observation, action).amin(0)
+            costs = self.cost_qvalue_network(observation, action)
+            cost = costs.amax(0) if self.pessimistic_cost else costs.amin(0)
             value = value - self.pid_lagrangian.multiplier * cost
         return value
 

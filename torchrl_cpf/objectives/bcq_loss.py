@@ -48,6 +48,10 @@ class BCQLoss(BehaviourRegularisedLoss):
             :func:`~torchrl_cpf.objectives.per_step_cost_threshold.per_step_cost_threshold`.
         episode_length, pid_gains, gamma, lmbda, beta, num_target_samples: see above.
         reward_scale: factor on the dataset reward in the TD target (OSRL's BCQL: 0.1).
+        pessimistic_cost: the cost critic's target, the actor's penalty and the PID estimate take
+            the ensemble's upper side instead of OSRL's lower side (see
+            :class:`~torchrl_cpf.objectives.behaviour_regularised_loss.BehaviourRegularisedLoss`);
+            the actor must score candidates the same way (``BCQActor(pessimistic_cost=)``).
 
     Examples:
         >>> import torch
@@ -93,6 +97,7 @@ class BCQLoss(BehaviourRegularisedLoss):
         num_target_samples: int = 10,
         target_chunk_rows: int = 2048,
         reward_scale: float = 1.0,
+        pessimistic_cost: bool = False,
     ) -> None:
         super().__init__()
         if not isinstance(actor_network, BCQActor):
@@ -118,6 +123,12 @@ class BCQLoss(BehaviourRegularisedLoss):
                 "the cost at deployment: build the BCQActor with cost_qvalue_network= and "
                 "pid_lagrangian= (BCQLoss.make does), or with num_samples=1"
             )
+        if cost_qvalue_network is not None and actor_network.pessimistic_cost != pessimistic_cost:
+            raise ValueError(
+                f"the BCQActor scores the cost with pessimistic_cost="
+                f"{actor_network.pessimistic_cost} but the loss has pessimistic_cost="
+                f"{pessimistic_cost}: build both the same way (BCQLoss.make does)"
+            )
         self._init_shared(
             vae=actor_network.vae,
             qvalue_network=qvalue_network,
@@ -133,6 +144,7 @@ class BCQLoss(BehaviourRegularisedLoss):
             num_target_samples=num_target_samples,
             target_chunk_rows=target_chunk_rows,
             reward_scale=reward_scale,
+            pessimistic_cost=pessimistic_cost,
         )
         self.convert_to_functional(
             actor_network.perturbation, "perturbation_network", create_target_params=True
@@ -156,6 +168,7 @@ class BCQLoss(BehaviourRegularisedLoss):
         num_qvalue_nets: int = 4,
         phi: float = 0.05,
         num_samples: int = 10,
+        pessimistic_cost: bool = False,
         matmul_dtype: torch.dtype | None = None,
         **loss_kwargs,
     ) -> BCQLoss:
@@ -177,8 +190,12 @@ class BCQLoss(BehaviourRegularisedLoss):
             num_samples=num_samples,
             cost_qvalue_network=cost_qvalue,
             pid_lagrangian=pid,
+            pessimistic_cost=pessimistic_cost,
         )
-        return cls(actor, lagrangian=lagrangian, gamma=gamma, **loss_kwargs)
+        return cls(
+            actor, lagrangian=lagrangian, gamma=gamma, pessimistic_cost=pessimistic_cost,
+            **loss_kwargs,
+        )
 
     def _next_actions(self, next_observation: Tensor) -> Tensor:
         obs = next_observation.unsqueeze(-2)  # [N, 1, D]

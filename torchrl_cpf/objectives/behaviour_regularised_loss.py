@@ -38,8 +38,11 @@ class BehaviourRegularisedLoss(LossModule):
       actions of the algorithm's target policy. The reward ``r`` is the dataset's times
       ``reward_scale`` (1; OSRL trains BCQL and BEARL on rewards scaled by 0.1).
     * with ``lagrangian=True``: ``loss_cost_qvalue`` (the same target with the cost, using the
-      same next actions) and the actor penalty ``lambda * (Qc - threshold)`` with ``lambda``
-      from a :class:`~torchrl_cpf.objectives.pid_lagrangian.PIDLagrangian`; the forward
+      same next actions; with ``pessimistic_cost=True`` its mirror image ``max_j [lmbda
+      max(q1, q2) + (1 - lmbda) min(q1, q2)]`` with ``q1``/``q2`` the halves' maxima, since
+      the policy minimises cost), and the actor penalty ``lambda * (Qc - threshold)`` with
+      ``Qc = min_k Qc_k`` (OSRL; ``max_k`` when pessimistic) and ``lambda`` from a
+      :class:`~torchrl_cpf.objectives.pid_lagrangian.PIDLagrangian`; the forward
       outputs ``"cost_value_estimate"`` and the training loop advances the controller with
       :meth:`update_lagrangian` (forward has no side effects).
 
@@ -109,9 +112,12 @@ class BehaviourRegularisedLoss(LossModule):
         num_target_samples: int,
         target_chunk_rows: int = 2048,
         reward_scale: float = 1.0,
+        pessimistic_cost: bool = False,
     ) -> None:
         if not isinstance(lagrangian, bool):
             raise TypeError(f"lagrangian must be a bool, got {lagrangian!r}")
+        if not isinstance(pessimistic_cost, bool):
+            raise TypeError(f"pessimistic_cost must be a bool, got {pessimistic_cost!r}")
         if not isinstance(vae, ConditionalVAE):
             raise TypeError(f"the vae must be a ConditionalVAE, got {type(vae).__name__}")
         if not isinstance(qvalue_network, QValueEnsemble):
@@ -171,6 +177,7 @@ class BehaviourRegularisedLoss(LossModule):
         self.lmbda = float(lmbda)
         self.beta = float(beta)
         self.reward_scale = float(reward_scale)
+        self.pessimistic_cost = pessimistic_cost
         check_positive_int("target_chunk_rows", target_chunk_rows)
         self.num_target_samples = num_target_samples
         self.target_chunk_rows = target_chunk_rows
@@ -309,13 +316,19 @@ class BehaviourRegularisedLoss(LossModule):
         kl = -0.5 * (1.0 + 2.0 * std.log() - mean.square() - std.square()).mean()
         return recon_loss + self.beta * kl, recon_loss.detach(), kl.detach()
 
-    def _mixed_target_value(self, q_next: Tensor) -> Tensor:
-        """``[K, N, n, 1]`` target-critic values -> ``[N, 1]`` soft clipped max over n."""
+    def _mixed_target_value(self, q_next: Tensor, pessimistic: bool = False) -> Tensor:
+        """``[K, N, n, 1]`` target-critic values -> ``[N, 1]`` soft clipped max over n.
+
+        ``pessimistic`` mirrors the clipping (halves' maxima, ``lmbda`` on the larger): the
+        upper side of the ensemble, for a cost the policy minimises."""
         half = q_next.shape[0] // 2
-        q1 = q_next[:half].amin(0)
-        q2 = q_next[half:].amin(0)
-        low, high = torch.minimum(q1, q2), torch.maximum(q1, q2)
-        mixed = self.lmbda * low + (1.0 - self.lmbda) * high
+        if pessimistic:
+            q1, q2 = q_next[:half].amax(0), q_next[half:].amax(0)
+            clipped, other = torch.maximum(q1, q2), torch.minimum(q1, q2)
+        else:
+            q1, q2 = q_next[:half].amin(0), q_next[half:].amin(0)
+            clipped, other = torch.minimum(q1, q2), torch.maximum(q1, q2)
+        mixed = self.lmbda * clipped + (1.0 - self.lmbda) * other
         return mixed.amax(dim=-2)
 
     def _td_target(
@@ -331,7 +344,8 @@ class BehaviourRegularisedLoss(LossModule):
             q_next = network(
                 next_observation.unsqueeze(-2), next_actions, full_precision_output=False
             )
-        return signal + self.gamma * not_terminated * self._mixed_target_value(q_next)
+        pessimistic = self.pessimistic_cost and name == "cost_qvalue_network"
+        return signal + self.gamma * not_terminated * self._mixed_target_value(q_next, pessimistic)
 
     @staticmethod
     def _ensemble_td_loss(q: Tensor, target: Tensor) -> Tensor:
@@ -339,10 +353,14 @@ class BehaviourRegularisedLoss(LossModule):
         return (q - target).square().mean(dim=(1, 2)).sum()
 
     def _frozen_values(self, name: str, observation: Tensor, action: Tensor) -> Tensor:
-        """``min_k Q_k(s, a)`` with the critic's parameters detached (gradient to ``a`` only)."""
+        """``min_k Q_k(s, a)`` with the critic's parameters detached (gradient to ``a`` only);
+        ``max_k`` for the cost critic with ``pessimistic_cost``."""
         network = getattr(self, name)
         with self._detached_params(name).to_module(network):
-            return network(observation, action).amin(0)
+            values = network(observation, action)
+        if self.pessimistic_cost and name == "cost_qvalue_network":
+            return values.amax(0)
+        return values.amin(0)
 
     def _detached_params(self, name: str) -> TensorDictBase:
         """Detached views of a network's parameters, cached (``_apply`` clears the cache)."""
