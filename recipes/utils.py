@@ -163,7 +163,7 @@ def make_base_loss(cfg: DictConfig, observation_dim: int, action_dim: int):  # n
                   gamma=b.gamma, cost_limit=b.cost_limit, pid_gains=tuple(b.pid_gains),
                   episode_length=task_defaults(cfg.task).episode_length,
                   reward_scale=b.get("reward_scale", 1.0),
-                  pessimistic_cost=b.get("pessimistic_cost", False))
+                  cost_ensemble=b.get("cost_ensemble", "min"))
     if b.name in ("bcq", "bcql"):
         return BCQLoss.make(observation_dim, action_dim, phi=b.phi, num_samples=b.num_samples,
                             **common)

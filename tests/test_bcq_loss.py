@@ -217,52 +217,58 @@ def test_mixed_target_is_lambda_soft_clipped_max_over_samples():
         assert abs(float(got[i, 0]) - float(best)) < 1e-6
 
 
-def test_pessimistic_mixed_target_is_the_mirror_image():
+def test_cost_ensemble_targets_match_brute_force():
     loss = make_loss(lmbda=0.75)
     q = torch.randn(4, 6, 5, 1)
-    got = loss._mixed_target_value(q, pessimistic=True)
+    got_max, got_mean = loss._mixed_target_value(q, "max"), loss._mixed_target_value(q, "mean")
     for i in range(6):
-        best = -float("inf")
+        best_max = best_mean = -float("inf")
         for j in range(5):
             a, b = max(q[0, i, j, 0], q[1, i, j, 0]), max(q[2, i, j, 0], q[3, i, j, 0])
-            best = max(best, 0.75 * max(a, b) + 0.25 * min(a, b))
-        assert abs(float(got[i, 0]) - float(best)) < 1e-6
+            best_max = max(best_max, 0.75 * max(a, b) + 0.25 * min(a, b))
+            best_mean = max(best_mean, sum(float(q[k, i, j, 0]) for k in range(4)) / 4)
+        assert abs(float(got_max[i, 0]) - float(best_max)) < 1e-6
+        assert abs(float(got_mean[i, 0]) - best_mean) < 1e-6
 
 
-@pytest.mark.parametrize("pessimistic", [False, True])
-def test_cost_estimate_is_the_ensemble_min_or_max_at_the_actor_action(pessimistic):
-    loss = make_loss(lagrangian=True, pessimistic_cost=pessimistic)
+@pytest.mark.parametrize("reduction", ["min", "mean", "max"])
+def test_cost_estimate_reduces_the_ensemble_at_the_actor_action(reduction):
+    loss = make_loss(lagrangian=True, cost_ensemble=reduction)
     deterministic_decoder(loss)  # the actor's action no longer depends on the latent draw
     data = make_batch()
     obs, vae = data["observation"], loss.actor.vae
     with torch.no_grad():
         action = loss.actor.perturbation(obs, vae.decode(obs, torch.zeros(12, vae.latent_dim)))
         costs = loss.actor.cost_qvalue_network(obs, action)  # [K, N, 1]
-        expected = (costs.amax(0) if pessimistic else costs.amin(0)).mean()
+        expected = {"min": costs.min(0).values, "mean": costs.sum(0) / costs.shape[0],
+                    "max": costs.max(0).values}[reduction].mean()
     torch.testing.assert_close(loss(data)["cost_value_estimate"], expected)
 
 
-def test_pessimistic_cost_raises_only_the_cost_target():
+def test_cost_ensemble_orders_the_cost_target_and_leaves_the_reward_target():
+    """With lmbda >= 0.5 the min-side (OSRL) target <= the mean's <= the max-side's."""
     data = make_batch()
     outs = {}
-    for pessimistic in (False, True):
-        loss = make_loss(lagrangian=True, pessimistic_cost=pessimistic)
+    for reduction in ("min", "mean", "max"):
+        loss = make_loss(lagrangian=True, cost_ensemble=reduction)
         deterministic_decoder(loss)
         torch.manual_seed(0)
-        outs[pessimistic] = loss(data)
-    torch.testing.assert_close(outs[True]["target_value"], outs[False]["target_value"])
-    assert outs[True]["cost_target_value"] > outs[False]["cost_target_value"]
+        outs[reduction] = loss(data)
+    for reduction in ("mean", "max"):
+        torch.testing.assert_close(outs[reduction]["target_value"], outs["min"]["target_value"])
+    low, mid, high = (outs[r]["cost_target_value"] for r in ("min", "mean", "max"))
+    assert low < mid < high
 
 
-def test_pessimistic_actor_scores_the_cost_by_the_ensemble_max():
-    loss = make_loss(lagrangian=True, pessimistic_cost=True)
-    actor = loss.actor
+@pytest.mark.parametrize("reduction", ["min", "mean", "max"])
+def test_actor_scores_the_cost_with_the_same_reduction(reduction):
+    actor = make_loss(lagrangian=True, cost_ensemble=reduction).actor
     actor.pid_lagrangian.multiplier.fill_(2.0)
     obs, act = torch.randn(7, OBS), torch.rand(7, ACT) * 2 - 1
     with torch.no_grad():
-        expected = actor.qvalue_network(obs, act).amin(0) - 2.0 * actor.cost_qvalue_network(
-            obs, act
-        ).amax(0)
+        costs = actor.cost_qvalue_network(obs, act)
+        cost = {"min": costs.min(0).values, "mean": costs.mean(0), "max": costs.max(0).values}
+        expected = actor.qvalue_network(obs, act).min(0).values - 2.0 * cost[reduction]
         torch.testing.assert_close(actor.score(obs, act), expected)
 
 
@@ -411,12 +417,12 @@ def test_construction_errors():
     cost_critic = QValueEnsemble(OBS, ACT, 2, (8,))
     osrl_actor = BCQActor(vae, pert, critic, cost_qvalue_network=cost_critic,
                           pid_lagrangian=PIDLagrangian(1.0))
-    with pytest.raises(ValueError, match="pessimistic_cost=False but the loss has"):
-        BCQLoss(osrl_actor, lagrangian=True, pessimistic_cost=True)
-    with pytest.raises(TypeError, match="pessimistic_cost must be a bool"):
-        BCQLoss(actor, pessimistic_cost=1)
-    with pytest.raises(TypeError, match="pessimistic_cost must be a bool"):
-        BCQActor(vae, pert, critic, pessimistic_cost="yes")
+    with pytest.raises(ValueError, match="cost_ensemble='min' but the loss has cost_ensemble='max'"):
+        BCQLoss(osrl_actor, lagrangian=True, cost_ensemble="max")
+    with pytest.raises(ValueError, match="cost_ensemble must be one of"):
+        BCQLoss(actor, cost_ensemble="median")
+    with pytest.raises(ValueError, match="cost_ensemble must be one of"):
+        BCQActor(vae, pert, critic, cost_ensemble=True)
     for bad in (0.0, -0.1, float("inf"), float("nan"), True, "0.1"):
         with pytest.raises(ValueError, match="reward_scale must be a finite number > 0"):
             BCQLoss(actor, reward_scale=bad)

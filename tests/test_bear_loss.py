@@ -231,17 +231,20 @@ def test_lagrangian_threshold_checkpoint_and_widths():
         actor.load_state_dict(loss.actor.state_dict())
 
 
-def test_pessimistic_cost_raises_only_the_cost_target_and_estimate():
+def test_cost_ensemble_orders_the_cost_target_and_estimate_only():
+    """With lmbda >= 0.5 the min-side (OSRL) values <= the mean's <= the max-side's."""
     data = make_batch()
     outs = {}
-    for pessimistic in (False, True):
-        loss = make_loss(lagrangian=True, pessimistic_cost=pessimistic)
-        torch.manual_seed(0)  # the same next actions and actor samples in both
-        outs[pessimistic] = loss(data)
-    for key in ("target_value", "loss_qvalue", "loss_vae"):
-        torch.testing.assert_close(outs[True][key], outs[False][key])
-    assert outs[True]["cost_target_value"] > outs[False]["cost_target_value"]
-    assert outs[True]["cost_value_estimate"] > outs[False]["cost_value_estimate"]
+    for reduction in ("min", "mean", "max"):
+        loss = make_loss(lagrangian=True, cost_ensemble=reduction)
+        torch.manual_seed(0)  # the same next actions and actor samples in each
+        outs[reduction] = loss(data)
+    for reduction in ("mean", "max"):
+        for key in ("target_value", "loss_qvalue", "loss_vae"):
+            torch.testing.assert_close(outs[reduction][key], outs["min"][key])
+    for key in ("cost_target_value", "cost_value_estimate"):
+        low, mid, high = (outs[r][key] for r in ("min", "mean", "max"))
+        assert low < mid < high, key
 
 
 def test_construction_errors():
@@ -257,8 +260,8 @@ def test_construction_errors():
         BEARLoss(actor, critic, vae, num_mmd_samples=0)
     with pytest.raises(ValueError, match="reward_scale"):
         BEARLoss(actor, critic, vae, reward_scale=0.0)
-    with pytest.raises(TypeError, match="pessimistic_cost must be a bool"):
-        BEARLoss(actor, critic, vae, pessimistic_cost=None)
+    with pytest.raises(ValueError, match="cost_ensemble must be one of"):
+        BEARLoss(actor, critic, vae, cost_ensemble=None)
     with pytest.raises(ValueError, match="log_alpha_bounds"):
         BEARLoss(actor, critic, vae, log_alpha_bounds=(1.0, -1.0))
     with pytest.raises(ValueError, match="needs a cost_qvalue_network"):

@@ -11,7 +11,11 @@ from torch import Tensor
 from torchrl_cpf.modules.bcq_perturbation import BCQPerturbation
 from torchrl_cpf.modules.conditional_vae import ConditionalVAE
 from torchrl_cpf.modules.io_widths import check_io_widths, register_io_widths
-from torchrl_cpf.modules.q_value_ensemble import QValueEnsemble
+from torchrl_cpf.modules.q_value_ensemble import (
+    QValueEnsemble,
+    check_cost_ensemble,
+    reduce_ensemble,
+)
 from torchrl_cpf.utils.argument_checks import check_positive_int
 
 
@@ -46,8 +50,8 @@ class BCQActor(TensorDictModuleBase):
         cost_qvalue_network: optional cost critic ensemble (BCQL).
         pid_lagrangian: the :class:`~torchrl_cpf.objectives.pid_lagrangian.PIDLagrangian`
             whose ``multiplier`` weighs the cost critic (given with ``cost_qvalue_network``).
-        pessimistic_cost: score the cost by the ensemble's largest value, not its smallest
-            (OSRL's); as the loss's ``pessimistic_cost``.
+        cost_ensemble: how the cost critic ensemble is reduced when scoring (``"min"``, OSRL's;
+            ``"mean"``; ``"max"``); the loss's ``cost_ensemble``.
         seed: seed of the fixed ``selection_latents``.
         observation_key, action_key: tensordict keys.
 
@@ -75,7 +79,7 @@ class BCQActor(TensorDictModuleBase):
         num_samples: int = 10,
         cost_qvalue_network: QValueEnsemble | None = None,
         pid_lagrangian: torch.nn.Module | None = None,
-        pessimistic_cost: bool = False,
+        cost_ensemble: str = "min",
         seed: int = 0,
         observation_key: NestedKey = "observation",
         action_key: NestedKey = "action",
@@ -99,8 +103,7 @@ class BCQActor(TensorDictModuleBase):
                 f"cost_qvalue_network={type(cost_qvalue_network).__name__}, "
                 f"pid_lagrangian={type(pid_lagrangian).__name__}"
             )
-        if not isinstance(pessimistic_cost, bool):
-            raise TypeError(f"pessimistic_cost must be a bool, got {pessimistic_cost!r}")
+        check_cost_ensemble(cost_ensemble)
         obs_dim, act_dim = vae.observation_dim, vae.action_dim
         parts = {"perturbation": perturbation}
         if qvalue_network is not None:
@@ -118,7 +121,7 @@ class BCQActor(TensorDictModuleBase):
         self.qvalue_network = qvalue_network
         self.cost_qvalue_network = cost_qvalue_network
         self.pid_lagrangian = pid_lagrangian
-        self.pessimistic_cost = pessimistic_cost
+        self.cost_ensemble = cost_ensemble
         self.num_samples = num_samples
         self.observation_key, self.action_key = observation_key, action_key
         self.in_keys = [observation_key]
@@ -138,13 +141,13 @@ class BCQActor(TensorDictModuleBase):
 
     def score(self, observation: Tensor, action: Tensor) -> Tensor:
         """The selection score ``min_k Q_k (- lambda * min_k Qc_k)``, shape ``[*batch, 1]``
-        (``max_k Qc_k`` with ``pessimistic_cost``)."""
+        (the cost ensemble reduced by ``cost_ensemble``)."""
         if self.qvalue_network is None:
             raise RuntimeError("BCQActor.score needs a qvalue_network")
         value = self.qvalue_network(observation, action).amin(0)
         if self.cost_qvalue_network is not None:
             costs = self.cost_qvalue_network(observation, action)
-            cost = costs.amax(0) if self.pessimistic_cost else costs.amin(0)
+            cost = reduce_ensemble(costs, self.cost_ensemble)
             value = value - self.pid_lagrangian.multiplier * cost
         return value
 

@@ -216,3 +216,29 @@ class QValueEnsemble(nn.Module):
             if i < len(self.weights) - 1:
                 layers.append(act_cls())
         return nn.Sequential(*layers)
+
+
+COST_ENSEMBLE_REDUCTIONS = ("min", "mean", "max")  # how BCQL/BEARL reduce a cost ensemble
+
+
+def check_cost_ensemble(cost_ensemble: str) -> str:
+    """``cost_ensemble`` if it is one of :data:`COST_ENSEMBLE_REDUCTIONS`, else ``ValueError``."""
+    if cost_ensemble not in COST_ENSEMBLE_REDUCTIONS:
+        raise ValueError(
+            f"cost_ensemble must be one of {COST_ENSEMBLE_REDUCTIONS}, got {cost_ensemble!r}"
+        )
+    return cost_ensemble
+
+
+def reduce_ensemble(values: Tensor, reduction: str) -> Tensor:
+    """``[K, ...]`` ensemble values -> their ``min`` / ``mean`` / ``max`` over ``K``.
+
+    Examples:
+        >>> import torch
+        >>> v = torch.tensor([[1.0], [3.0]])
+        >>> [reduce_ensemble(v, r).item() for r in ("min", "mean", "max")]
+        [1.0, 2.0, 3.0]
+    """
+    if reduction == "mean":
+        return values.mean(0)
+    return values.amax(0) if reduction == "max" else values.amin(0)

@@ -48,10 +48,10 @@ class BCQLoss(BehaviourRegularisedLoss):
             :func:`~torchrl_cpf.objectives.per_step_cost_threshold.per_step_cost_threshold`.
         episode_length, pid_gains, gamma, lmbda, beta, num_target_samples: see above.
         reward_scale: factor on the dataset reward in the TD target (OSRL's BCQL: 0.1).
-        pessimistic_cost: the cost critic's target, the actor's penalty and the PID estimate take
-            the ensemble's upper side instead of OSRL's lower side (see
+        cost_ensemble: how the cost critic's target, the actor's penalty and the PID estimate
+            reduce the cost ensemble: ``"min"`` (OSRL), ``"mean"`` or ``"max"`` (see
             :class:`~torchrl_cpf.objectives.behaviour_regularised_loss.BehaviourRegularisedLoss`);
-            the actor must score candidates the same way (``BCQActor(pessimistic_cost=)``).
+            the actor must score candidates the same way (``BCQActor(cost_ensemble=)``).
 
     Examples:
         >>> import torch
@@ -97,7 +97,7 @@ class BCQLoss(BehaviourRegularisedLoss):
         num_target_samples: int = 10,
         target_chunk_rows: int = 2048,
         reward_scale: float = 1.0,
-        pessimistic_cost: bool = False,
+        cost_ensemble: str = "min",
     ) -> None:
         super().__init__()
         if not isinstance(actor_network, BCQActor):
@@ -123,11 +123,11 @@ class BCQLoss(BehaviourRegularisedLoss):
                 "the cost at deployment: build the BCQActor with cost_qvalue_network= and "
                 "pid_lagrangian= (BCQLoss.make does), or with num_samples=1"
             )
-        if cost_qvalue_network is not None and actor_network.pessimistic_cost != pessimistic_cost:
+        if cost_qvalue_network is not None and actor_network.cost_ensemble != cost_ensemble:
             raise ValueError(
-                f"the BCQActor scores the cost with pessimistic_cost="
-                f"{actor_network.pessimistic_cost} but the loss has pessimistic_cost="
-                f"{pessimistic_cost}: build both the same way (BCQLoss.make does)"
+                f"the BCQActor scores the cost with cost_ensemble={actor_network.cost_ensemble!r} "
+                f"but the loss has cost_ensemble={cost_ensemble!r}: build both the same way "
+                "(BCQLoss.make does)"
             )
         self._init_shared(
             vae=actor_network.vae,
@@ -144,7 +144,7 @@ class BCQLoss(BehaviourRegularisedLoss):
             num_target_samples=num_target_samples,
             target_chunk_rows=target_chunk_rows,
             reward_scale=reward_scale,
-            pessimistic_cost=pessimistic_cost,
+            cost_ensemble=cost_ensemble,
         )
         self.convert_to_functional(
             actor_network.perturbation, "perturbation_network", create_target_params=True
@@ -168,7 +168,7 @@ class BCQLoss(BehaviourRegularisedLoss):
         num_qvalue_nets: int = 4,
         phi: float = 0.05,
         num_samples: int = 10,
-        pessimistic_cost: bool = False,
+        cost_ensemble: str = "min",
         matmul_dtype: torch.dtype | None = None,
         **loss_kwargs,
     ) -> BCQLoss:
@@ -190,10 +190,10 @@ class BCQLoss(BehaviourRegularisedLoss):
             num_samples=num_samples,
             cost_qvalue_network=cost_qvalue,
             pid_lagrangian=pid,
-            pessimistic_cost=pessimistic_cost,
+            cost_ensemble=cost_ensemble,
         )
         return cls(
-            actor, lagrangian=lagrangian, gamma=gamma, pessimistic_cost=pessimistic_cost,
+            actor, lagrangian=lagrangian, gamma=gamma, cost_ensemble=cost_ensemble,
             **loss_kwargs,
         )
 

@@ -63,8 +63,8 @@ class BEARLoss(BehaviourRegularisedLoss):
         kernel, mmd_sigma, mmd_threshold, num_mmd_samples: the MMD constraint.
         log_alpha_bounds: the box of ``log_alpha`` ((-5, 5)).
         cost_limit, episode_length, pid_gains, gamma, lmbda, beta, num_target_samples,
-            reward_scale, pessimistic_cost: as in :class:`~torchrl_cpf.objectives.bcq_loss.BCQLoss`
-            (OSRL's BEARL: ``reward_scale=0.1``, ``pessimistic_cost=False``).
+            reward_scale, cost_ensemble: as in :class:`~torchrl_cpf.objectives.bcq_loss.BCQLoss`
+            (OSRL's BEARL: ``reward_scale=0.1``, ``cost_ensemble="min"``).
 
     Examples:
         >>> import torch
@@ -114,7 +114,7 @@ class BEARLoss(BehaviourRegularisedLoss):
         num_target_samples: int = 10,
         target_chunk_rows: int = 2048,
         reward_scale: float = 1.0,
-        pessimistic_cost: bool = False,
+        cost_ensemble: str = "min",
     ) -> None:
         super().__init__()
         if not isinstance(actor_network, BEARActor):
@@ -154,7 +154,7 @@ class BEARLoss(BehaviourRegularisedLoss):
             num_target_samples=num_target_samples,
             target_chunk_rows=target_chunk_rows,
             reward_scale=reward_scale,
-            pessimistic_cost=pessimistic_cost,
+            cost_ensemble=cost_ensemble,
         )
         self.convert_to_functional(policy, "policy_network", create_target_params=True)
         self.kernel = kernel

@@ -15,7 +15,11 @@ from torchrl.objectives import LossModule
 
 from torchrl_cpf.modules.conditional_vae import ConditionalVAE
 from torchrl_cpf.modules.io_widths import check_io_widths, register_io_widths
-from torchrl_cpf.modules.q_value_ensemble import QValueEnsemble
+from torchrl_cpf.modules.q_value_ensemble import (
+    QValueEnsemble,
+    check_cost_ensemble,
+    reduce_ensemble,
+)
 from torchrl_cpf.objectives.per_step_cost_threshold import per_step_cost_threshold
 from torchrl_cpf.objectives.pid_lagrangian import PIDLagrangian
 from torchrl_cpf.objectives.transition_entries import read_transition_entries
@@ -38,10 +42,12 @@ class BehaviourRegularisedLoss(LossModule):
       actions of the algorithm's target policy. The reward ``r`` is the dataset's times
       ``reward_scale`` (1; OSRL trains BCQL and BEARL on rewards scaled by 0.1).
     * with ``lagrangian=True``: ``loss_cost_qvalue`` (the same target with the cost, using the
-      same next actions; with ``pessimistic_cost=True`` its mirror image ``max_j [lmbda
-      max(q1, q2) + (1 - lmbda) min(q1, q2)]`` with ``q1``/``q2`` the halves' maxima, since
-      the policy minimises cost), and the actor penalty ``lambda * (Qc - threshold)`` with
-      ``Qc = min_k Qc_k`` (OSRL; ``max_k`` when pessimistic) and ``lambda`` from a
+      same next actions, with the ensemble reduced as ``cost_ensemble`` says: ``"min"``,
+      OSRL's, the same clipping as the reward's; ``"max"``, its mirror image ``max_j [lmbda
+      max(q1, q2) + (1 - lmbda) min(q1, q2)]`` with ``q1``/``q2`` the halves' maxima, the
+      pessimistic side for a cost the policy minimises; ``"mean"``, ``max_j mean_k Qc_k``), and
+      the actor penalty ``lambda * (Qc - threshold)`` with ``Qc`` the ensemble's ``min_k`` /
+      ``max_k`` / ``mean_k`` at the actor's action and ``lambda`` from a
       :class:`~torchrl_cpf.objectives.pid_lagrangian.PIDLagrangian`; the forward
       outputs ``"cost_value_estimate"`` and the training loop advances the controller with
       :meth:`update_lagrangian` (forward has no side effects).
@@ -112,12 +118,11 @@ class BehaviourRegularisedLoss(LossModule):
         num_target_samples: int,
         target_chunk_rows: int = 2048,
         reward_scale: float = 1.0,
-        pessimistic_cost: bool = False,
+        cost_ensemble: str = "min",
     ) -> None:
         if not isinstance(lagrangian, bool):
             raise TypeError(f"lagrangian must be a bool, got {lagrangian!r}")
-        if not isinstance(pessimistic_cost, bool):
-            raise TypeError(f"pessimistic_cost must be a bool, got {pessimistic_cost!r}")
+        check_cost_ensemble(cost_ensemble)
         if not isinstance(vae, ConditionalVAE):
             raise TypeError(f"the vae must be a ConditionalVAE, got {type(vae).__name__}")
         if not isinstance(qvalue_network, QValueEnsemble):
@@ -177,7 +182,7 @@ class BehaviourRegularisedLoss(LossModule):
         self.lmbda = float(lmbda)
         self.beta = float(beta)
         self.reward_scale = float(reward_scale)
-        self.pessimistic_cost = pessimistic_cost
+        self.cost_ensemble = cost_ensemble
         check_positive_int("target_chunk_rows", target_chunk_rows)
         self.num_target_samples = num_target_samples
         self.target_chunk_rows = target_chunk_rows
@@ -316,13 +321,15 @@ class BehaviourRegularisedLoss(LossModule):
         kl = -0.5 * (1.0 + 2.0 * std.log() - mean.square() - std.square()).mean()
         return recon_loss + self.beta * kl, recon_loss.detach(), kl.detach()
 
-    def _mixed_target_value(self, q_next: Tensor, pessimistic: bool = False) -> Tensor:
+    def _mixed_target_value(self, q_next: Tensor, reduction: str = "min") -> Tensor:
         """``[K, N, n, 1]`` target-critic values -> ``[N, 1]`` soft clipped max over n.
 
-        ``pessimistic`` mirrors the clipping (halves' maxima, ``lmbda`` on the larger): the
-        upper side of the ensemble, for a cost the policy minimises."""
+        ``"max"`` mirrors the clipping (halves' maxima, ``lmbda`` on the larger): the upper side
+        of the ensemble, for a cost the policy minimises; ``"mean"`` averages the ensemble."""
+        if reduction == "mean":
+            return q_next.mean(0).amax(dim=-2)
         half = q_next.shape[0] // 2
-        if pessimistic:
+        if reduction == "max":
             q1, q2 = q_next[:half].amax(0), q_next[half:].amax(0)
             clipped, other = torch.maximum(q1, q2), torch.minimum(q1, q2)
         else:
@@ -344,8 +351,8 @@ class BehaviourRegularisedLoss(LossModule):
             q_next = network(
                 next_observation.unsqueeze(-2), next_actions, full_precision_output=False
             )
-        pessimistic = self.pessimistic_cost and name == "cost_qvalue_network"
-        return signal + self.gamma * not_terminated * self._mixed_target_value(q_next, pessimistic)
+        reduction = self.cost_ensemble if name == "cost_qvalue_network" else "min"
+        return signal + self.gamma * not_terminated * self._mixed_target_value(q_next, reduction)
 
     @staticmethod
     def _ensemble_td_loss(q: Tensor, target: Tensor) -> Tensor:
@@ -354,13 +361,11 @@ class BehaviourRegularisedLoss(LossModule):
 
     def _frozen_values(self, name: str, observation: Tensor, action: Tensor) -> Tensor:
         """``min_k Q_k(s, a)`` with the critic's parameters detached (gradient to ``a`` only);
-        ``max_k`` for the cost critic with ``pessimistic_cost``."""
+        the cost critic's reduction is ``cost_ensemble``'s."""
         network = getattr(self, name)
         with self._detached_params(name).to_module(network):
             values = network(observation, action)
-        if self.pessimistic_cost and name == "cost_qvalue_network":
-            return values.amax(0)
-        return values.amin(0)
+        return reduce_ensemble(values, self.cost_ensemble if name == "cost_qvalue_network" else "min")
 
     def _detached_params(self, name: str) -> TensorDictBase:
         """Detached views of a network's parameters, cached (``_apply`` clears the cache)."""

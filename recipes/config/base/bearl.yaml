@@ -10,5 +10,5 @@ reward_scale: 0.1         # factor on the reward in the TD target (OSRL's Transi
 tau: 0.005                # target soft-update rate
 lr: 1.0e-3                # Adam learning rate (all networks)
 batch_size: ${profile.base_batch_size}  # transitions per gradient step (OSRL: 512); set by the profile
-pessimistic_cost: false   # true: cost critic targets/estimates take the ensemble's max, not OSRL's min (docs/decisions.md)
+cost_ensemble: min        # cost critic ensemble in its target, penalty and PID estimate: min (OSRL), mean, max (docs/decisions.md)
 pid_gains: [0.1, 0.003, 0.001]  # PID Lagrangian (Kp, Ki, Kd), BEARL only
