@@ -32,7 +32,9 @@ class BCQLoss(BehaviourRegularisedLoss):
     Defaults are OSRL's (``BCQLTrainConfig``): 4 critics per ensemble (``num_q = 2`` double
     critics), gamma 0.99, lambda 0.75, KL weight beta 0.5, PID gains (0.1, 0.003, 0.001),
     cost limit 10 per episode, and episode length 1000 (OSRL's Goal-task setting); OSRL's
-    ``lr = 1e-3``, ``batch_size = 512`` and ``tau = 0.005`` belong to the training loop.
+    ``lr = 1e-3``, ``batch_size = 512`` and ``tau = 0.005`` belong to the training loop. Not
+    OSRL's: ``reward_scale`` defaults to 1 (unconstrained BCQ); OSRL's BCQL trains at 0.1, which
+    ``recipes/config/base/bcql.yaml`` sets.
 
     Args:
         actor_network: the :class:`~torchrl_cpf.modules.bcq_actor.BCQActor`; its ``vae``,

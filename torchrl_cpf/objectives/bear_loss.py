@@ -50,7 +50,8 @@ class BEARLoss(BehaviourRegularisedLoss):
     Defaults are OSRL's (``BEARLTrainConfig``): 4 critics per ensemble, gamma 0.99, lambda
     0.75, beta 0.5, Gaussian kernel, sigma 50, MMD threshold 0.05, 10 MMD samples, PID gains
     (0.1, 0.003, 0.001), cost limit 10, episode length 1000, no warm-up
-    (``start_update_policy_step = 0``).
+    (``start_update_policy_step = 0``). Not OSRL's: ``reward_scale`` defaults to 1 (unconstrained
+    BEAR); OSRL's BEARL trains at 0.1, which ``recipes/config/base/bearl.yaml`` sets.
 
     Args:
         actor_network: the :class:`~torchrl_cpf.modules.bear_actor.BEARActor`.
