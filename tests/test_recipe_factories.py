@@ -116,13 +116,16 @@ def test_every_base_takes_its_batch_size_from_the_profile(profile, batch):
     "base, scale, nets", [("bcq", 1.0, 2), ("bear", 1.0, 4), ("bcql", 0.1, 4), ("bearl", 0.1, 4)]
 )
 def test_lagrangian_bases_have_osrl_reward_scale_and_critics(base, scale, nets):
-    """OSRL's BCQL/BEARL: rewards x 0.1, num_q = 2 double critics (4 nets); BCQ: twin critics."""
+    """OSRL's BCQL/BEARL: rewards x 0.1, num_q = 2 double critics (4 nets), BCQL acting on one
+    sample; BCQ: twin critics."""
     cfg = pipeline_config()
     cfg.base = OmegaConf.load(CONFIG / "base" / f"{base}.yaml")
     cfg.base.hidden_sizes, cfg.base.vae_hidden_size = [8], 8
     loss = utils.make_base_loss(cfg, 6, 2)
     assert loss.reward_scale == scale
     assert loss.qvalue_network.num_nets == nets
+    if base.startswith("bcq"):  # OSRL's BCQL acts with one decoded sample; BCQ scores 10
+        assert loss.actor.num_samples == (1 if base == "bcql" else 10)
     if loss.lagrangian:
         assert loss.cost_qvalue_network.num_nets == nets
 

@@ -6,7 +6,7 @@ hidden_sizes: [256, 256]  # perturbation and critic MLPs
 vae_hidden_size: 400      # behaviour VAE width (latent 2 x action_dim)
 num_qvalue_nets: 4        # critic ensemble size: OSRL BCQL's num_q = 2 double critics (BCQ uses twin critics, 2)
 phi: 0.05                 # perturbation scale
-num_samples: 10           # decoded candidates scored by the critic when acting
+num_samples: 1            # decoded candidates scored when acting: OSRL's BCQL acts with one (BCQ: 10)
 gamma: 0.99               # discount
 reward_scale: 0.1         # factor on the reward in the TD target (OSRL's TransitionDataset; costs unscaled)
 tau: 0.005                # target soft-update rate
