@@ -1,7 +1,6 @@
 """BEAR (Kumar et al. 2019) and BEAR-Lagrangian (BEARL, OSRL) as a TorchRL LossModule."""
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 
 import torch
@@ -15,7 +14,11 @@ from torchrl_cpf.modules.q_value_ensemble import QValueEnsemble
 from torchrl_cpf.objectives.behaviour_regularised_loss import BehaviourRegularisedLoss
 from torchrl_cpf.objectives.maximum_mean_discrepancy import KERNELS, maximum_mean_discrepancy
 from torchrl_cpf.objectives.pid_lagrangian import PIDLagrangian
-from torchrl_cpf.utils.argument_checks import check_ordered_bounds, check_positive_int
+from torchrl_cpf.utils.argument_checks import (
+    check_ordered_bounds,
+    check_positive_finite,
+    check_positive_int,
+)
 
 
 class BEARLoss(BehaviourRegularisedLoss):
@@ -124,12 +127,7 @@ class BEARLoss(BehaviourRegularisedLoss):
             )
         if kernel not in KERNELS:
             raise ValueError(f"kernel must be one of {KERNELS}, got {kernel!r}")
-        if (
-            isinstance(mmd_sigma, bool)
-            or not isinstance(mmd_sigma, (int, float))
-            or not 0 < mmd_sigma < math.inf
-        ):
-            raise ValueError(f"mmd_sigma must be a finite number > 0, got {mmd_sigma!r}")
+        check_positive_finite("mmd_sigma", mmd_sigma)
         if isinstance(mmd_threshold, bool) or not isinstance(mmd_threshold, (int, float)):
             raise ValueError(f"mmd_threshold must be a number, got {mmd_threshold!r}")
         check_positive_int("num_mmd_samples", num_mmd_samples)

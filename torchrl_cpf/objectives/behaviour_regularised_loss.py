@@ -1,7 +1,6 @@
 """What BCQLoss and BEARLoss share: VAE behaviour model, critic ensembles, PID Lagrangian."""
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -23,7 +22,7 @@ from torchrl_cpf.modules.q_value_ensemble import (
 from torchrl_cpf.objectives.per_step_cost_threshold import per_step_cost_threshold
 from torchrl_cpf.objectives.pid_lagrangian import PIDLagrangian
 from torchrl_cpf.objectives.transition_entries import read_transition_entries
-from torchrl_cpf.utils.argument_checks import check_positive_int
+from torchrl_cpf.utils.argument_checks import check_positive_finite, check_positive_int
 
 
 class BehaviourRegularisedLoss(LossModule):
@@ -135,12 +134,7 @@ class BehaviourRegularisedLoss(LossModule):
             raise ValueError(f"lmbda must be in [0, 1], got {lmbda!r}")
         if isinstance(beta, bool) or not isinstance(beta, (int, float)) or not beta >= 0:
             raise ValueError(f"beta must be >= 0, got {beta!r}")
-        if (
-            isinstance(reward_scale, bool)
-            or not isinstance(reward_scale, (int, float))
-            or not 0 < reward_scale < math.inf
-        ):
-            raise ValueError(f"reward_scale must be a finite number > 0, got {reward_scale!r}")
+        check_positive_finite("reward_scale", reward_scale)
         check_positive_int("num_target_samples", num_target_samples)
         self.observation_dim, self.action_dim = vae.observation_dim, vae.action_dim
         critics = {"qvalue_network": qvalue_network}

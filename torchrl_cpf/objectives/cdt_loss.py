@@ -61,6 +61,7 @@ from torchrl.objectives import LossModule
 
 from torchrl_cpf.modules.cdt_actor import CDTActor
 from torchrl_cpf.modules.constrained_decision_transformer import ConstrainedDecisionTransformer
+from torchrl_cpf.utils.argument_checks import check_positive_finite
 
 __all__ = ["CDTLoss"]
 
@@ -142,9 +143,7 @@ class CDTLoss(LossModule):
             raise ValueError(f"cost_loss_weight must be a finite number >= 0, got {cost_loss_weight!r}")
         if not isinstance(entropy_regularisation, bool):
             raise TypeError(f"entropy_regularisation must be a bool, got {entropy_regularisation!r}")
-        if (isinstance(init_temperature, bool) or not isinstance(init_temperature, (int, float))
-                or not math.isfinite(init_temperature) or init_temperature <= 0):
-            raise ValueError(f"init_temperature must be a finite number > 0, got {init_temperature!r}")
+        check_positive_finite("init_temperature", init_temperature)
         if target_entropy == "auto":
             target_entropy = -float(actor_network.action_dim)
         elif (isinstance(target_entropy, bool) or not isinstance(target_entropy, (int, float))

@@ -1,6 +1,7 @@
-"""Argument checks (positive ints, ordered bounds) shared across the library."""
+"""Argument checks (positive ints and numbers, ordered bounds) shared across the library."""
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable
 from typing import Any
 
@@ -38,6 +39,27 @@ def check_positive_ints(name: str, values: Iterable[Any]) -> tuple[int, ...]:
     ):
         raise ValueError(f"{name} must be positive ints, got {values!r}")
     return values
+
+
+def check_positive_finite(name: str, value: Any) -> float:
+    """Returns ``value`` as a float if it is a finite number (not a ``bool``) ``> 0``, else
+    raises ``ValueError``.
+
+    Examples:
+        >>> check_positive_finite("reward_scale", 0.1)
+        0.1
+        >>> check_positive_finite("reward_scale", float("inf"))
+        Traceback (most recent call last):
+        ...
+        ValueError: reward_scale must be a finite number > 0, got inf
+    """
+    if (
+        isinstance(value, bool)
+        or not isinstance(value, (int, float))
+        or not 0 < value < math.inf
+    ):
+        raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+    return float(value)
 
 
 def check_ordered_bounds(name: str, bounds: tuple[float, float]) -> tuple[float, float]:
