@@ -345,8 +345,12 @@ class BehaviourRegularisedLoss(LossModule):
             q_next = network(
                 next_observation.unsqueeze(-2), next_actions, full_precision_output=False
             )
-        reduction = self.cost_ensemble if name == "cost_qvalue_network" else "min"
+        reduction = self._ensemble_reduction(name)
         return signal + self.gamma * not_terminated * self._mixed_target_value(q_next, reduction)
+
+    def _ensemble_reduction(self, name: str) -> str:
+        """``cost_ensemble`` for the cost critic, ``"min"`` (clipped double Q) for the reward's."""
+        return self.cost_ensemble if name == "cost_qvalue_network" else "min"
 
     @staticmethod
     def _ensemble_td_loss(q: Tensor, target: Tensor) -> Tensor:
@@ -359,7 +363,7 @@ class BehaviourRegularisedLoss(LossModule):
         network = getattr(self, name)
         with self._detached_params(name).to_module(network):
             values = network(observation, action)
-        return reduce_ensemble(values, self.cost_ensemble if name == "cost_qvalue_network" else "min")
+        return reduce_ensemble(values, self._ensemble_reduction(name))
 
     def _detached_params(self, name: str) -> TensorDictBase:
         """Detached views of a network's parameters, cached (``_apply`` clears the cache)."""
