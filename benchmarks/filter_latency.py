@@ -16,7 +16,7 @@ where it falls back to the whole grid, exact interval pruning.
 Only the filter is timed (the actor's outputs are precomputed). Full-grid and fast calls
 alternate in one process, so machine load affects both alike.
 
-    python benchmarks/filter_latency.py [--threads 1] [--full-reps 40] [--fast-per-full 5]
+    python benchmarks/filter_latency.py [--threads 1] [--full-reps 40] [--fast-per-full 5] [--compile]
 
 Prints one JSON object ending with a "summary" entry: ``speedup_min`` (the smallest
 full/fast ratio of median decision times over both grids, both modes and all four states,
@@ -101,9 +101,11 @@ def _stats(seconds: list[float]) -> dict:
     return {"median": statistics.median(ms), "p99": p99, "n": len(ms)}
 
 
-def _measure(grid, estimator, td, mode, full_reps: int, fast_per_full: int) -> dict:
-    full = CPFFilter(grid, estimator, fast=False, interval_pruning=False)  # the plain eq. (3)
-    fast = CPFFilter(grid, estimator, fast=True)
+def _measure(grid, estimator, td, mode, full_reps: int, fast_per_full: int,
+             compile_kernel: bool = False) -> dict:
+    # the plain eq. (3), and the fast path; both compiled or both eager
+    full = CPFFilter(grid, estimator, fast=False, interval_pruning=False, compile=compile_kernel)
+    fast = CPFFilter(grid, estimator, fast=True, compile=compile_kernel)
     full_times, fast_times, evaluated = [], [], []
     with set_exploration_type(mode), torch.no_grad():
         for _ in range(3):  # warm-up
@@ -183,6 +185,9 @@ def main() -> None:
     parser.add_argument("--eval-delta", type=float, default=0.04)
     parser.add_argument("--bound-method", choices=["linear", "interval"], default="linear",
                         help="the estimator's bounds for interval pruning and the precheck")
+    parser.add_argument("--compile", action="store_true",
+                        help="CPFFilter(compile=True) for both filters of the latency table "
+                             "(the evaluation follows the pipeline's filter.compile)")
     parser.add_argument("--pipeline", nargs="*",
                         default=["task=PointGoal1", "base=bear", "profile=cpu"])
     args = parser.parse_args()
@@ -228,7 +233,8 @@ def main() -> None:
                     "bias": bias,
                     "mode": mode.value,
                 }
-                row.update(_measure(grid, estimator, td, mode, args.full_reps, args.fast_per_full))
+                row.update(_measure(grid, estimator, td, mode, args.full_reps, args.fast_per_full,
+                                    args.compile))
                 results.append(row)
                 print(
                     f"{grid_name:20s} {state:7s} {mode.value:13s} full "
@@ -258,6 +264,7 @@ def main() -> None:
             "batch": "one state per call (unbatched)",
             "threads": args.threads,
             "bound_method": args.bound_method,
+            "compile": args.compile,
             "full_reps": args.full_reps,
             "fast_per_full": args.fast_per_full,
             "command": "python benchmarks/filter_latency.py " + " ".join(sys.argv[1:]),

@@ -219,3 +219,28 @@ def test_grid_action_box_is_on_the_data_device_for_a_tensordict_without_device()
     assert seen == [("meta", "meta")]
     assert low.device.type == "meta" and high.device.type == "meta"
     assert low.shape == high.shape == (3, 2)
+
+
+def test_inputs_fine_agrees_with_validate_inputs_and_one_pass_gives_the_outside_mass():
+    """The one-sync test of the filter's hot path accepts exactly what validate_inputs
+    accepts, and the fused call returns checked_axis_log_mass and grid_outside_mass."""
+    grid = GaussianGridCandidates(2, half_width=1.0, step=0.1)
+    bad_values = [float("nan"), float("inf"), -float("inf"), 0.0, -0.5, 1e-30, 3.0]
+    for key in ("loc", "scale"):
+        for value in bad_values:
+            td = TensorDict({"loc": torch.zeros(4, 2), "scale": torch.full((4, 2), 0.4)}, [4])
+            td[key][2, 1] = value
+            try:
+                grid.validate_inputs(td)
+                valid = True
+            except ValueError:
+                valid = False
+            assert bool(grid.inputs_fine(td)) == valid, (key, value)
+    td = TensorDict({"loc": torch.zeros(4, 2), "scale": torch.full((4, 3), 0.4)}, [4])
+    assert grid.inputs_fine(td) is False
+    with pytest.raises(ValueError, match="'scale' must have last dimension action_dim=2"):
+        grid.checked_axis_log_mass_and_outside(td)
+    td = TensorDict({"loc": torch.randn(5, 2), "scale": torch.rand(5, 2) + 0.1}, [5])
+    axis_log_mass, alpha = grid.checked_axis_log_mass_and_outside(td)
+    torch.testing.assert_close(axis_log_mass, grid.checked_axis_log_mass(td))
+    torch.testing.assert_close(alpha, grid.grid_outside_mass(td))

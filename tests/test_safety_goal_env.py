@@ -223,8 +223,10 @@ def test_reset_seed_keyword_ignores_history() -> None:
     for _ in range(20):
         td = env.step(td.set("action", env.action_spec.rand()))["next"]
     env.reset()  # the env's own stream moved on
-    assert torch.equal(env.reset(seed=3)["observation"], expected)
-    assert not torch.equal(env.reset(seed=4)["observation"], expected)
+    # The same layout; MuJoCo's SIMD kernels may round a near-zero sensor reading (e.g. an
+    # accelerometer axis at 1e-16) differently with the heap's history, so not bit for bit.
+    torch.testing.assert_close(env.reset(seed=3)["observation"], expected, atol=1e-12, rtol=0)
+    assert float((env.reset(seed=4)["observation"] - expected).abs().max()) > 1e-3
     with pytest.raises(TypeError, match="seed must be an int"):
         env.reset(seed=1.5)
     with pytest.raises(TypeError, match="seed must be an int"):

@@ -179,6 +179,9 @@ class _Decisions:
     # did not prove infeasible, with its bounds (product grids), for the full grid to start from
     # and for the DETERMINISTIC search to skip the blocks proven unsafe
     bounded_blocks: tuple[torch.Tensor, ...] | None = None
+    # (rows [M], unsafe [M, K]): the rows the block precheck kept and which of the grid's K
+    # precheck blocks its bounds proved unsafe (the same facts as bounded_blocks, per row)
+    precheck_block_unsafe: tuple[torch.Tensor, torch.Tensor] | None = None
 
     def mark_infeasible(self, rows: torch.Tensor, accept_rate_known: bool = True) -> None:
         """``rows`` (indices or a mask) have no predicted-safe candidate of positive mass: their
@@ -260,6 +263,12 @@ class CPFFilter(TensorDictModuleBase):
         accept_rate_samples: fast path, estimate ``("cpf", "accept_rate")`` from this many
             uniform draws of the grid in the rows it did not evaluate whole (default 0: NaN
             there; see the module docstring).
+        compile: evaluate the candidates with ``torch.compile`` of the estimator's
+            :meth:`~torchrl_cpf.modules.safety_margin_estimator.SafetyMarginEstimator.unchecked_unsafe_logit_for_candidates`
+            (``dynamic=True``: one graph for every batch of candidates), compiled on the first
+            call (seconds; needs a C++ compiler on CPU). The same decisions up to the compiled
+            kernel's float rounding (a candidate with ``d + b`` within a few ulps of 0 may flip;
+            docs/decisions.md). Default ``False``.
         least_unsafe_fallback: also write ``("cpf", "least_unsafe_action")`` ``[*B, A]``: in
             an infeasible state the candidate of smallest raw ``d`` over the whole grid (the
             action the estimator expects to reduce the violation most), elsewhere the chosen
@@ -287,6 +296,7 @@ class CPFFilter(TensorDictModuleBase):
         infeasibility_precheck: bool = True,
         precheck_depth: int = 2,
         accept_rate_samples: int = 0,
+        compile: bool = False,  # noqa: A002 (torch.compile's name, as in TorchRL's options)
         observation_key: NestedKey = "observation",
         action_key: NestedKey = "action",
     ) -> None:
@@ -342,6 +352,20 @@ class CPFFilter(TensorDictModuleBase):
         )
         self.candidates = candidates
         self.estimator = estimator
+        # A SafetyMarginEstimator's inputs are checked once per call, and the candidates are
+        # then evaluated without the per-evaluation checks (the same decisions)
+        self._checks_inputs_once = callable(
+            getattr(estimator, "unchecked_unsafe_logit_for_candidates", None)
+        ) and callable(getattr(estimator, "check_candidate_inputs", None))
+        if not isinstance(compile, bool):
+            raise TypeError(f"compile must be a bool, got {compile!r}")
+        if compile and not self._checks_inputs_once:
+            raise TypeError(
+                "compile=True needs an estimator with unchecked_unsafe_logit_for_candidates and "
+                f"check_candidate_inputs (a SafetyMarginEstimator), got {type(estimator).__name__}"
+            )
+        self.compile = compile
+        self._compiled_kernel = None
         self.fast = bool(fast)
         self.default_interaction_type = ExplorationType(default_interaction_type)
         self.observation_key = observation_key
@@ -399,14 +423,41 @@ class CPFFilter(TensorDictModuleBase):
             ]
         )
 
+    def _logit_kernel(self) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
+        """The estimator's unchecked ``d`` of candidates (the filter checks the inputs once per
+        call), compiled on first use with ``compile=True``."""
+        kernel = self.estimator.unchecked_unsafe_logit_for_candidates
+        if not self.compile:
+            return kernel
+        if self._compiled_kernel is None:
+            # dynamic: the rounds, chunks and leaf batches have many sizes; one graph serves all
+            self._compiled_kernel = torch.compile(kernel, dynamic=True)
+        return self._compiled_kernel
+
+    def _check_candidate_dtype(self, actions: torch.Tensor) -> None:
+        expected = self.estimator.calibration_bias.dtype
+        if actions.dtype != expected:
+            raise TypeError(
+                f"CPFFilter: the candidates have dtype {actions.dtype}, the estimator's "
+                f"parameters are {expected}; cast the actor or the estimator"
+            )
+
     def _safe(self, observation: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """Predicted-safe mask ``[R, k]`` for ``observation [R, obs]``, ``actions [R, k, A]``."""
         estimator = self.estimator
-        return ~self._in_passes(estimator.predicted_unsafe_for_candidates, observation, actions)
+        if not self._checks_inputs_once:
+            return ~self._in_passes(estimator.predicted_unsafe_for_candidates, observation, actions)
+        self._check_candidate_dtype(actions)
+        logit = self._in_passes(self._logit_kernel(), observation, actions)
+        # d + b <= 0, False for a NaN d (predicted unsafe), as estimator.predicted_unsafe
+        return logit + estimator.calibration_bias.to(logit.dtype) <= 0
 
     def _logits(self, observation: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """Raw ``d`` ``[R, k]`` of every candidate."""
-        return self._in_passes(self.estimator.unsafe_logit_for_candidates, observation, actions)
+        if not self._checks_inputs_once:
+            return self._in_passes(self.estimator.unsafe_logit_for_candidates, observation, actions)
+        self._check_candidate_dtype(actions)
+        return self._in_passes(self._logit_kernel(), observation, actions)
 
     def _least_unsafe_rows(
         self, flat: TensorDictBase, rows: torch.Tensor, out: _Decisions
@@ -476,6 +527,7 @@ class CPFFilter(TensorDictModuleBase):
             kept = (~proven).repeat_interleave(num_blocks)
             out.bounded_blocks = (rows[local[kept]], block_lo[kept], block_hi[kept],
                                   lower.reshape(-1)[kept], upper.reshape(-1)[kept])
+            out.precheck_block_unsafe = (rows[~proven], unsafe[~proven])
         else:
             boxes = grid.grid_action_boxes(sub, out.action.shape[-1])
             if boxes is None:
@@ -498,11 +550,20 @@ class CPFFilter(TensorDictModuleBase):
 
     def _precheck_blocks(self, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
         """The grid's index blocks at ``precheck_depth`` (cached per device)."""
+        return self._precheck_block_table(device)[:2]
+
+    def _precheck_block_table(
+        self, device: torch.device
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(lo [K, D], hi [K, D], member [n])``: the precheck's blocks and, for every
+        candidate, the block that holds it (the blocks partition the grid), cached per device."""
         grid = self.candidates
         key = (grid.num_axes, grid.points_per_axis, self.precheck_depth, str(device))
         cached = self._block_cache.get(key)
         if cached is None:
-            cached = grid_blocks(*key[:3], device=device)
+            lo, hi = grid_blocks(*key[:3], device=device)
+            member = block_mask(lo, hi, grid.points_per_axis).to(torch.int8).argmax(0)
+            cached = (lo, hi, member)
             self._block_cache = {key: cached}
         return cached
 
@@ -564,6 +625,7 @@ class CPFFilter(TensorDictModuleBase):
                     max_pairs_per_pass=min(self.max_pairs_per_pass, self.evaluation_chunk),
                     bounded_blocks=self._blocks_of(out.bounded_blocks, part,
                                                    flat.batch_size[0]),
+                    predicted_safe=self._safe,
                 )
                 out.num_evaluated[part] += count - n  # n is added below for every row
             elif out.least_unsafe_action is not None:
@@ -603,10 +665,7 @@ class CPFFilter(TensorDictModuleBase):
         num_rows = observation.shape[0]
         device = observation.device
         remaining = torch.arange(num_rows, device=device)
-        safe_draws = torch.zeros(num_rows, dtype=torch.float64, device=device)
-        total_draws = torch.zeros(num_rows, dtype=torch.float64, device=device)
-        decided = torch.zeros(num_rows, dtype=torch.bool, device=device)
-        all_decided = False
+        safe_draws = total_draws = decided = None
         for round_index, k in enumerate(self.draws_per_round):
             if remaining.numel() == 0:
                 break
@@ -618,6 +677,19 @@ class CPFFilter(TensorDictModuleBase):
             safe = self._safe(observation if whole else observation[remaining], actions)
             hit = safe.any(-1)
             first = safe.to(torch.int8).argmax(-1)  # position of the first safe draw
+            if whole and bool(hit.all()):  # every row decided by its first round (the usual)
+                out.num_evaluated += k
+                out.index.copy_(index.gather(-1, first.unsqueeze(-1)).squeeze(-1))
+                picked = first.reshape(-1, 1, 1).expand(-1, 1, actions.shape[-1])
+                out.action.copy_(actions.gather(1, picked).squeeze(1).to(out.action.dtype))
+                fraction = safe.sum(-1, dtype=torch.float64) / k
+                out.accepted_mass_fraction.copy_(fraction)
+                out.safe_mass.copy_(fraction * (1.0 - alpha.squeeze(-1)))
+                return remaining[:0]
+            if safe_draws is None:
+                safe_draws = torch.zeros(num_rows, dtype=torch.float64, device=device)
+                total_draws = torch.zeros(num_rows, dtype=torch.float64, device=device)
+                decided = torch.zeros(num_rows, dtype=torch.bool, device=device)
             num_hit = int(hit.sum())
             if whole:  # the rows are 0..N-1: whole-tensor updates, no index puts
                 safe_draws += safe.sum(-1).to(torch.float64)
@@ -627,13 +699,6 @@ class CPFFilter(TensorDictModuleBase):
                 safe_draws[remaining] += safe.sum(-1).to(torch.float64)
                 total_draws[remaining] += k
                 out.num_evaluated[remaining] += k
-            if whole and num_hit == num_rows:  # every row decided by its first round
-                out.index.copy_(index.gather(-1, first.unsqueeze(-1)).squeeze(-1))
-                picked = first.reshape(-1, 1, 1).expand(-1, 1, actions.shape[-1])
-                out.action.copy_(actions.gather(1, picked).squeeze(1).to(out.action.dtype))
-                all_decided = True
-                remaining = remaining[:0]
-                break
             if num_hit:
                 rows_hit = remaining[hit]
                 arange = torch.arange(rows_hit.numel(), device=device)
@@ -643,14 +708,12 @@ class CPFFilter(TensorDictModuleBase):
             remaining = remaining[~hit]
             if round_index == 0:  # prove the rows the first round rejected infeasible, if possible
                 remaining = remaining[~self._prove_infeasible(flat, remaining, out)]
+        if safe_draws is None:  # no rounds (draws_per_round=()) or no rows
+            return remaining
         fraction = safe_draws / total_draws.clamp_min(1.0)
         inside = 1.0 - alpha.squeeze(-1)
-        if all_decided:
-            out.accepted_mass_fraction.copy_(fraction)
-            out.safe_mass.copy_(fraction * inside)
-        else:
-            out.accepted_mass_fraction[decided] = fraction[decided]
-            out.safe_mass[decided] = (fraction * inside)[decided]
+        out.accepted_mass_fraction[decided] = fraction[decided]
+        out.safe_mass[decided] = (fraction * inside)[decided]
         return remaining
 
     def _fast_deterministic(
@@ -787,19 +850,19 @@ class CPFFilter(TensorDictModuleBase):
         self, part: torch.Tensor, out: _Decisions, num_rows: int
     ) -> torch.Tensor | None:
         """Bool ``[len(part), n]``: the candidates of the precheck's blocks whose lower bound
-        proves them predicted unsafe, for the flat rows ``part``; ``None`` where the precheck
-        kept no blocks for every row of ``part``."""
-        blocks = self._blocks_of(out.bounded_blocks, part, num_rows)
-        if blocks is None:
+        proves them predicted unsafe, for the flat rows ``part`` (one gather through the table
+        of which block holds each candidate); ``None`` where the block precheck did not bound
+        every row of ``part``."""
+        if out.precheck_block_unsafe is None:
             return None
-        local, lo, hi, lower, _ = blocks
-        bias = self.estimator.calibration_bias.to(lower.dtype)
-        proven = lower + bias > _BOUND_TOLERANCE
-        n = self.candidates.num_candidates
-        inside = block_mask(lo[proven], hi[proven], self.candidates.points_per_axis)  # [K, n]
-        counts = torch.zeros(part.numel(), n, dtype=torch.int16, device=part.device)
-        counts.index_add_(0, local[proven], inside.to(torch.int16))
-        return counts > 0
+        kept_rows, block_unsafe = out.precheck_block_unsafe
+        position = torch.full((num_rows,), -1, dtype=torch.long, device=part.device)
+        position[kept_rows] = torch.arange(kept_rows.numel(), device=part.device)
+        at = position[part]
+        if bool((at < 0).any()):
+            return None  # a row the precheck did not bound
+        member = self._precheck_block_table(part.device)[2]
+        return block_unsafe[at][:, member]
 
     # ------------------------------------------------------------------ forward
     @torch.no_grad()
@@ -829,15 +892,17 @@ class CPFFilter(TensorDictModuleBase):
         if mode is None:
             mode = self.default_interaction_type
         random = ExplorationType(mode) == ExplorationType.RANDOM
-        axis_log_mass = self.candidates.checked_axis_log_mass(flat)  # clear errors first
+        # clear errors first
+        axis_log_mass, alpha = self.candidates.checked_axis_log_mass_and_outside(flat)
         num_rows = observation.shape[0]
         device = observation.device
+        action_dim = self._action_dim(flat)
+        if self._checks_inputs_once:
+            self.estimator.check_candidate_inputs(observation, action_dim)
         nan = torch.full((num_rows,), float("nan"), dtype=torch.float64, device=device)
         out = _Decisions(
             index=torch.full((num_rows,), -1, dtype=torch.long, device=device),
-            action=torch.zeros(
-                num_rows, self._action_dim(flat), dtype=observation.dtype, device=device
-            ),
+            action=torch.zeros(num_rows, action_dim, dtype=observation.dtype, device=device),
             infeasible=torch.zeros(num_rows, dtype=torch.bool, device=device),
             accept_rate=nan.clone(),
             safe_mass=nan.clone(),
@@ -847,7 +912,6 @@ class CPFFilter(TensorDictModuleBase):
         )
         if self.least_unsafe_fallback:
             out.least_unsafe_action = torch.zeros_like(out.action)
-        alpha = self.candidates.grid_outside_mass(flat, axis_log_mass)
         if num_rows:
             if not self.fast:
                 rows = torch.arange(num_rows, device=device)
@@ -953,5 +1017,11 @@ class CPFFilter(TensorDictModuleBase):
             f"interval_pruning={self.interval_pruning}, "
             f"infeasibility_precheck={self.infeasibility_precheck}, "
             f"precheck_depth={self.precheck_depth}, "
-            f"accept_rate_samples={self.accept_rate_samples}"
+            f"accept_rate_samples={self.accept_rate_samples}, compile={self.compile}"
         )
+
+    def __getstate__(self) -> dict:
+        state = super().__getstate__()
+        state = dict(state)
+        state["_compiled_kernel"] = None  # compiled again on first use (not picklable)
+        return state

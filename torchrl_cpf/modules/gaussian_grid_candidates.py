@@ -109,6 +109,16 @@ class GaussianGridCandidates(ProductCandidateGrid):
                 )
         return loc, scale
 
+    def inputs_fine(self, tensordict: TensorDictBase) -> torch.Tensor | bool:
+        """``loc`` and ``scale`` of width ``action_dim``, finite, and ``scale > 0``: a bool
+        tensor (no host sync), or ``False`` for a wrong width."""
+        loc, scale = self._loc_scale(tensordict)
+        if loc.shape[-1:] != (self.action_dim,) or scale.shape[-1:] != (self.action_dim,):
+            return False
+        # loc * 0 == 0 is isfinite(loc) (inf * 0 and NaN are NaN) in two cheap kernels instead
+        # of isfinite's five; 0 < scale < inf also rejects a NaN scale
+        return (loc * 0 == 0).all() & ((scale > 0) & (scale < math.inf)).all()
+
     def validate_inputs(self, tensordict: TensorDictBase) -> None:
         """``loc``/``scale`` must have width ``action_dim``, be finite, and ``scale > 0``."""
         owner = type(self).__name__

@@ -47,6 +47,8 @@ import torch
 BlockBounds = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
 #: ``(row [L], index [L, M, D]) -> actions [L, M, action_dim]``.
 LeafActions = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+#: ``(observation [L, obs], actions [L, M, action_dim]) -> bool [L, M]``: predicted safe.
+PredictedSafe = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
 __all__ = ["interval_safe_mask", "axis_block_bounds", "block_mask", "grid_blocks"]
 
@@ -131,19 +133,19 @@ def block_mask(lo: torch.Tensor, hi: torch.Tensor, points: int) -> torch.Tensor:
     return mask
 
 
-def _safe_in_passes(estimator: torch.nn.Module, observation: torch.Tensor,
+def _safe_in_passes(predicted_safe: "PredictedSafe", observation: torch.Tensor,
                     actions: torch.Tensor, width: int) -> torch.Tensor:
     """``d + b <= 0`` of candidates ``[R, M, A]`` at ``observation [R, obs]``, at most ``width``
     candidates per row in one estimator call."""
     return torch.cat(
-        [~estimator.predicted_unsafe_for_candidates(observation, actions[:, c : c + width])
+        [predicted_safe(observation, actions[:, c : c + width])
          for c in range(0, actions.shape[1], width)],
         dim=-1,
     )
 
 
 def _evaluate_blocks(
-    estimator: torch.nn.Module,
+    predicted_safe: "PredictedSafe",
     observation: torch.Tensor,
     row: torch.Tensor,
     lo: torch.Tensor,
@@ -168,7 +170,7 @@ def _evaluate_blocks(
     index = lo.unsqueeze(1) + offsets.unsqueeze(0)  # [L, M, D]
     valid = (index < hi.unsqueeze(1)).all(-1)  # [L, M]
     if 4 * offsets.shape[0] > max_pairs_per_pass:
-        _evaluate_rows(estimator, observation, row, index, valid, leaf_actions, powers, safe,
+        _evaluate_rows(predicted_safe, observation, row, index, valid, leaf_actions, powers, safe,
                        evaluated, max_pairs_per_pass)
         return
     index = torch.minimum(index, (hi - 1).unsqueeze(1))  # padded entries repeat a valid one
@@ -177,7 +179,7 @@ def _evaluate_blocks(
     def leaves_safe(start: int) -> torch.Tensor:
         part = row[start : start + per_pass]
         actions = leaf_actions(part, index[start : start + per_pass]).to(observation.dtype)
-        return _safe_in_passes(estimator, observation[part], actions, max_pairs_per_pass)
+        return _safe_in_passes(predicted_safe, observation[part], actions, max_pairs_per_pass)
 
     block_safe = torch.cat([leaves_safe(start) for start in range(0, row.numel(), per_pass)])
     flat = (index * powers).sum(-1)  # [L, M]
@@ -187,7 +189,7 @@ def _evaluate_blocks(
 
 
 def _evaluate_rows(
-    estimator: torch.nn.Module,
+    predicted_safe: "PredictedSafe",
     observation: torch.Tensor,
     row: torch.Tensor,
     index: torch.Tensor,
@@ -204,7 +206,7 @@ def _evaluate_rows(
         coords = index[mine][valid[mine]]  # [K, D] every candidate of this row's blocks
         at = torch.tensor([r], device=row.device)
         actions = leaf_actions(at, coords.unsqueeze(0)).to(observation.dtype)  # [1, K, A]
-        row_safe = _safe_in_passes(estimator, observation[at], actions, max_pairs_per_pass)
+        row_safe = _safe_in_passes(predicted_safe, observation[at], actions, max_pairs_per_pass)
         safe[r, (coords * powers).sum(-1)] = row_safe[0]
         evaluated[r] += coords.shape[0]
 
@@ -245,6 +247,7 @@ def interval_safe_mask(
     min_decided_fraction: float = 0.25,
     skip_whole_grid: bool = False,
     bounded_blocks: tuple[torch.Tensor, ...] | None = None,
+    predicted_safe: PredictedSafe | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Predicted-safe mask of every candidate of a product grid (module docstring).
 
@@ -277,6 +280,10 @@ def interval_safe_mask(
             (``unsafe_logit_bounds``, ``[K]`` each), instead of from the whole grid; a state's
             blocks that are left out count as proven unsafe. Their bounds are not counted again
             in ``num_evaluated``.
+        predicted_safe: ``(observation [L, obs], actions [L, M, A]) -> bool [L, M]``, the exact
+            decisions of the leaf candidates (default
+            ``~estimator.predicted_unsafe_for_candidates``; the filter passes its own, which
+            skips the per-call input checks and may be compiled).
 
     Returns:
         ``(safe, num_evaluated)``: bool ``[R, P^D]`` (``d + b <= 0`` exactly where the full grid
@@ -306,6 +313,9 @@ def interval_safe_mask(
     if rows == 0:
         return safe, evaluated
     bias = estimator.calibration_bias.to(torch.float64)
+    if predicted_safe is None:
+        def predicted_safe(o: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+            return ~estimator.predicted_unsafe_for_candidates(o, a)
     powers = points ** torch.arange(num_axes - 1, -1, -1, device=device)
 
     row = torch.arange(rows, device=device)
@@ -363,6 +373,6 @@ def interval_safe_mask(
     safe |= safe_blocks > 0
     for row, lo, hi in leaves:
         if row.numel():
-            _evaluate_blocks(estimator, observation, row, lo, hi, leaf_actions, powers, safe,
+            _evaluate_blocks(predicted_safe, observation, row, lo, hi, leaf_actions, powers, safe,
                              evaluated, max_pairs_per_pass)
     return safe, evaluated

@@ -206,10 +206,32 @@ class ProductCandidateGrid(TensorDictModuleBase, abc.ABC):
         Callers that query a grid several times for the same states (the filter) compute this
         once and pass it as ``axis_log_mass=`` to the methods below.
         """
-        self.validate_inputs(tensordict)
+        return self.checked_axis_log_mass_and_outside(tensordict)[0]
+
+    def checked_axis_log_mass_and_outside(
+        self, tensordict: TensorDictBase
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`checked_axis_log_mass` and :meth:`grid_outside_mass` (``[*B, 1]``) from one
+        log-sum-exp over the cells."""
+        fine = self.inputs_fine(tensordict)
+        if fine is None or fine is False:  # no cheap test, or one that failed on shapes
+            self.validate_inputs(tensordict)
         axis_log_mass = self._expanded(self.axis_log_mass(tensordict), tensordict)
-        self._check_mass(axis_log_mass)
-        return axis_log_mass
+        inside_log = torch.logsumexp(axis_log_mass, dim=-1).sum(-1)
+        ok = (inside_log > float("-inf")).all()  # False for zero mass or NaN
+        if fine is not None:
+            ok = ok & fine
+        if not bool(ok):  # one host sync when all is well; the checks name the problem
+            self.validate_inputs(tensordict)
+            self._check_mass(axis_log_mass)
+        return axis_log_mass, self._outside_mass(inside_log.unsqueeze(-1))
+
+    def inputs_fine(self, tensordict: TensorDictBase) -> torch.Tensor | bool | None:
+        """A bool tensor, ``True`` iff :meth:`validate_inputs` would pass, computed without a
+        host sync; ``False`` where a shape is wrong; ``None`` (the default) where the grid has
+        no such test. In the last two cases :meth:`checked_axis_log_mass` calls
+        ``validate_inputs`` first."""
+        return None
 
     def candidate_log_mass(
         self, tensordict: TensorDictBase, axis_log_mass: torch.Tensor | None = None
@@ -228,7 +250,10 @@ class ProductCandidateGrid(TensorDictModuleBase, abc.ABC):
         """
         if axis_log_mass is None:
             axis_log_mass = self._expanded(self.axis_log_mass(tensordict), tensordict)
-        inside_log = torch.logsumexp(axis_log_mass, dim=-1).sum(-1, keepdim=True)
+        return self._outside_mass(torch.logsumexp(axis_log_mass, dim=-1).sum(-1, keepdim=True))
+
+    @staticmethod
+    def _outside_mass(inside_log: torch.Tensor) -> torch.Tensor:
         return (-torch.expm1(inside_log)).clamp(0.0, 1.0) + 0.0  # + 0.0: no negative zero
 
     def candidate_points(

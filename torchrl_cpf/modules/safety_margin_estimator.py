@@ -261,6 +261,12 @@ class SafetyMarginEstimator(TensorDictModule):
         self.register_buffer("margin_thresholds", thresholds)
         self.register_buffer("calibration_bias", torch.zeros((), dtype=torch.float32))
         self.register_buffer("max_change", torch.full((), math.inf, dtype=torch.float32))
+        # The buffer's value as a Python float, so that the forward pass reads it without a host
+        # sync (and torch.compile captures it as a constant); kept equal to the buffer by
+        # set_max_change and after load_state_dict.
+        self._max_change_value = math.inf
+        self._change_is_bounded = False  # a bool, which torch.compile specialises on
+        self.register_load_state_dict_post_hook(SafetyMarginEstimator._refresh_max_change)
         if max_change is not None:
             self.set_max_change(max_change)
         self.bound_method = bound_method
@@ -327,6 +333,12 @@ class SafetyMarginEstimator(TensorDictModule):
         if not value > 0:  # also rejects NaN
             raise ValueError(f"max_change must be > 0 (or inf), got {max_change!r}")
         self.max_change.fill_(value)
+        self._refresh_max_change(self, None)
+
+    @staticmethod
+    def _refresh_max_change(module: "SafetyMarginEstimator", incompatible_keys) -> None:  # noqa: ANN001
+        module._max_change_value = float(module.max_change)
+        module._change_is_bounded = not math.isinf(module._max_change_value)
 
     @torch.no_grad()
     def fit_max_change(
@@ -352,9 +364,9 @@ class SafetyMarginEstimator(TensorDictModule):
 
     def _bounded_change(self, change: torch.Tensor) -> torch.Tensor:
         """``r * tanh(change / r)`` (the identity when ``max_change`` is inf)."""
-        bound = float(self.max_change)
-        if math.isinf(bound):
+        if not self._change_is_bounded:
             return change
+        bound = self._max_change_value
         return torch.tanh(change / bound) * bound
 
     def set_calibration_bias(self, bias: float | torch.Tensor) -> None:
@@ -448,6 +460,11 @@ class SafetyMarginEstimator(TensorDictModule):
                 f"{tuple(observation.shape[:-1])} must equal the candidates' batch shape "
                 f"{tuple(candidate_actions.shape[:-2])} (candidates are [*B, n, action_dim])"
             )
+        return self._candidate_margins(observation, candidate_actions)
+
+    def _candidate_margins(
+        self, observation: torch.Tensor, candidate_actions: torch.Tensor
+    ) -> torch.Tensor:
         margins = self.module.forward_candidates(observation, candidate_actions)
         if self.residual:
             margins = self._bounded_change(margins)
@@ -459,6 +476,39 @@ class SafetyMarginEstimator(TensorDictModule):
     ) -> torch.Tensor:
         """Raw ``d`` of each candidate, ``[*B, n]``."""
         return self.reduce_margins(self.margins_for_candidates(observation, candidate_actions))
+
+    def unchecked_unsafe_logit_for_candidates(
+        self, observation: torch.Tensor, candidate_actions: torch.Tensor
+    ) -> torch.Tensor:
+        """:meth:`unsafe_logit_for_candidates` without its input checks, for callers that have
+        checked the inputs once (:class:`~torchrl_cpf.modules.cpf_filter.CPFFilter` calls it
+        several times per state). Tensor operations only, no host synchronisation, so
+        ``torch.compile`` captures it as one graph.
+
+        Examples:
+            >>> est = SafetyMarginEstimator(3, 2, [0], hidden_sizes=[8])
+            >>> s, a = torch.rand(4, 3), torch.rand(4, 5, 2)
+            >>> torch.equal(est.unchecked_unsafe_logit_for_candidates(s, a),
+            ...             est.unsafe_logit_for_candidates(s, a))
+            True
+        """
+        return self.reduce_margins(self._candidate_margins(observation, candidate_actions))
+
+    def check_candidate_inputs(self, observation: torch.Tensor, action_width: int) -> None:
+        """The checks :meth:`unsafe_logit_for_candidates` makes, on the observation alone
+        (``[*B, obs_dim]``, the estimator's dtype, finite when ``validate_inputs``) and on the
+        candidates' action width, with the same errors."""
+        self._check_width(observation, self.obs_dim, "observation")
+        if action_width != self.action_dim:
+            raise ValueError(
+                f"SafetyMarginEstimator: action must have last dimension {self.action_dim} "
+                f"(the estimator was built for action_dim={self.action_dim}), got width "
+                f"{action_width}"
+            )
+        self._check_dtype(observation, "observation")
+        # observation * 0 == 0 is isfinite (inf * 0 and NaN are NaN), in two cheap kernels
+        if self.validate_inputs and not bool((observation * 0 == 0).all()):
+            self._check_finite(observation, "observation")
 
     def predicted_unsafe_for_candidates(
         self, observation: torch.Tensor, candidate_actions: torch.Tensor
@@ -559,7 +609,7 @@ class SafetyMarginEstimator(TensorDictModule):
                     lower, upper = monotone_bounds(layer, lower, upper, None if exact else dtype)
         if self.residual:  # r * tanh(. / r) is non-decreasing: it maps the bounds
             current = self._current_margins(obs64).unsqueeze(-2)
-            radius = float(self.max_change)
+            radius = self._max_change_value
             if not math.isinf(radius):
                 # float32 f / r perturbs tanh's argument by u |f / r| (tanh is 1-Lipschitz, and
                 # the change stays within [-r, r]); tanh and the product by r round once more
