@@ -113,7 +113,7 @@ def test_errors_compile_and_checked_inputs():
         CPFFilter(grid, estimator)(td)
     td = gaussian_states(3, seed=2)
     td["loc"], td["scale"] = td["loc"].double(), td["scale"].double()
-    with pytest.raises(TypeError, match="the candidates have dtype torch.float64, the estimator's"):
+    with pytest.raises(TypeError, match="action has dtype torch.float64, the estimator's parameters"):
         CPFFilter(grid, estimator)(td)
     wide = CPFFilter(GaussianGridCandidates(3, half_width=1.0, step=0.5), estimator)
     td = gaussian_states(3, seed=2)

@@ -435,12 +435,8 @@ class CPFFilter(TensorDictModuleBase):
         return self._compiled_kernel
 
     def _check_candidate_dtype(self, actions: torch.Tensor) -> None:
-        expected = self.estimator.calibration_bias.dtype
-        if actions.dtype != expected:
-            raise TypeError(
-                f"CPFFilter: the candidates have dtype {actions.dtype}, the estimator's "
-                f"parameters are {expected}; cast the actor or the estimator"
-            )
+        """The estimator's dtype check of the candidate actions (a Python comparison)."""
+        self.estimator._check_dtype(actions, "action")
 
     def _safe(self, observation: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """Predicted-safe mask ``[R, k]`` for ``observation [R, obs]``, ``actions [R, k, A]``."""
