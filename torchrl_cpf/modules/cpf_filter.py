@@ -296,7 +296,7 @@ class CPFFilter(TensorDictModuleBase):
         infeasibility_precheck: bool = True,
         precheck_depth: int = 2,
         accept_rate_samples: int = 0,
-        compile: bool = False,  # noqa: A002 (torch.compile's name, as in TorchRL's options)
+        compile: bool = False,  # noqa: A002 (named after torch.compile)
         observation_key: NestedKey = "observation",
         action_key: NestedKey = "action",
     ) -> None:
