@@ -434,16 +434,12 @@ class CPFFilter(TensorDictModuleBase):
             self._compiled_kernel = torch.compile(kernel, dynamic=True)
         return self._compiled_kernel
 
-    def _check_candidate_dtype(self, actions: torch.Tensor) -> None:
-        """The estimator's dtype check of the candidate actions (a Python comparison)."""
-        self.estimator._check_dtype(actions, "action")
-
     def _safe(self, observation: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """Predicted-safe mask ``[R, k]`` for ``observation [R, obs]``, ``actions [R, k, A]``."""
         estimator = self.estimator
         if not self._checks_inputs_once:
             return ~self._in_passes(estimator.predicted_unsafe_for_candidates, observation, actions)
-        self._check_candidate_dtype(actions)
+        self.estimator._check_dtype(actions, "action")  # a Python comparison
         logit = self._in_passes(self._logit_kernel(), observation, actions)
         # d + b <= 0, False for a NaN d (predicted unsafe), as estimator.predicted_unsafe
         return logit + estimator.calibration_bias.to(logit.dtype) <= 0
@@ -452,7 +448,7 @@ class CPFFilter(TensorDictModuleBase):
         """Raw ``d`` ``[R, k]`` of every candidate."""
         if not self._checks_inputs_once:
             return self._in_passes(self.estimator.unsafe_logit_for_candidates, observation, actions)
-        self._check_candidate_dtype(actions)
+        self.estimator._check_dtype(actions, "action")  # a Python comparison
         return self._in_passes(self._logit_kernel(), observation, actions)
 
     def _least_unsafe_rows(
@@ -1017,7 +1013,6 @@ class CPFFilter(TensorDictModuleBase):
         )
 
     def __getstate__(self) -> dict:
-        state = super().__getstate__()
-        state = dict(state)
+        state = dict(super().__getstate__())
         state["_compiled_kernel"] = None  # compiled again on first use (not picklable)
         return state

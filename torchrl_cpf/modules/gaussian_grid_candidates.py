@@ -124,7 +124,7 @@ class GaussianGridCandidates(ProductCandidateGrid):
         owner = type(self).__name__
         loc, scale = self._loc_scale(tensordict)
         # one host sync when the values are fine; the checks below name the first bad entry
-        fine = bool(torch.isfinite(loc).all() & torch.isfinite(scale).all() & (scale > 0).all())
+        fine = bool(self.inputs_fine(tensordict))
         for name, value in ((self.loc_key, loc), (self.scale_key, scale)):
             if value.shape[-1:] != (self.action_dim,):
                 raise ValueError(

@@ -222,7 +222,8 @@ class ProductCandidateGrid(TensorDictModuleBase, abc.ABC):
         if fine is not None:
             ok = ok & fine
         if not bool(ok):  # one host sync when all is well; the checks name the problem
-            self.validate_inputs(tensordict)
+            if fine is not None:  # (without a cheap test the inputs were validated above)
+                self.validate_inputs(tensordict)
             self._check_mass(axis_log_mass)
         return axis_log_mass, self._outside_mass(inside_log.unsqueeze(-1))
 
