@@ -303,6 +303,103 @@ def test_accept_rate_samples_estimate_the_exact_accept_rate_without_changing_the
     assert full["cpf", "accept_rate"][0].item() == pytest.approx(safe.mean(), rel=1e-6)
 
 
+# ---------------------------------------------------------------------- RANDOM: the search fallback
+def two_tailed_states(n, mu, sigma, level):
+    """States of :func:`two_tailed_estimator`: predicted safe iff ``|a_x| >= level``."""
+    td = states(n, mu, sigma, (level, 0.0))
+    return td
+
+
+SEARCH_CASES = {
+    # (estimator, state builder, mu, sigma, threshold): the safe set and how spread its mass is
+    "quadrant_half": (quadrant_estimator, states, (0.1, -0.2), (0.6, 0.6), ("x", 8)),
+    "quadrant_tail": (quadrant_estimator, states, (0.1, -0.2), (0.6, 0.6), ("x", 3)),
+    "two_tailed_narrow": (two_tailed_estimator, two_tailed_states, (0.2, 0.0), (0.3, 0.9), 0.3),
+    "two_tailed_wide": (two_tailed_estimator, two_tailed_states, (0.0, 0.1), (1.5, 1.5), 0.5),
+}
+
+
+def _search_case(name, n):
+    make_estimator, build, mu, sigma, threshold = SEARCH_CASES[name]
+    if make_estimator is quadrant_estimator:
+        thresholds = (midpoint_threshold(mu[0], threshold[1]), 5.0)
+        mass, safe = quadrant_reference(mu, sigma, thresholds)
+        return make_estimator(), build(n, mu, sigma, thresholds), mass, safe
+    mx, ax = axis_reference(mu[0], sigma[0])
+    my, _ = axis_reference(mu[1], sigma[1])
+    mass = np.outer(mx, my).reshape(-1)
+    safe = np.outer(np.abs(ax) >= threshold, np.ones(17, dtype=bool)).reshape(-1)
+    return make_estimator(), build(n, mu, sigma, threshold), mass, safe
+
+
+@pytest.mark.parametrize("chunk", [1, 4])
+@pytest.mark.parametrize("case", list(SEARCH_CASES))
+def test_random_search_fallback_is_the_renormalised_safe_mass(case, chunk):
+    """One draw per row, then the mass-order search: most rows are decided by the inverse-CDF
+    draw over several chunks (chunk 1: chunks of 4, 16, 64, 256 of the 289 candidates)."""
+    torch.manual_seed(5)
+    estimator, td, mass, safe = _search_case(case, 12_000)
+    policy = make_filter(estimator, draws_per_round=(1,), deterministic_chunk=chunk)
+    with set_exploration_type(RANDOM):
+        policy(td)
+    chosen = td["cpf", "candidate_index"][:, 0].numpy()
+    assert not td["cpf", "infeasible"].any() and safe[chosen].all()
+    searched = td["cpf", "num_evaluated"][:, 0] > 1
+    assert searched.double().mean() > 0.2  # the search decided a good share of the rows
+    assert not td["cpf", "grid_evaluated"].any()  # none went to the full grid
+    counts = np.bincount(chosen, minlength=mass.size)
+    assert chi_square_pvalue(counts[safe], mass[safe]) > 1e-3
+    # the searched rows alone follow the law too (the rounds' rejections do not bias them)
+    searched_counts = np.bincount(chosen[searched.numpy()], minlength=mass.size)
+    assert chi_square_pvalue(searched_counts[safe], mass[safe]) > 1e-3
+    grid = policy.candidates
+    torch.testing.assert_close(td["action"],
+                               grid.candidate_actions(td, td["cpf", "candidate_index"])[:, 0])
+
+
+def test_search_and_full_grid_fallbacks_are_the_same_law():
+    torch.manual_seed(8)
+    estimator, td_search, mass, safe = _search_case("two_tailed_wide", 12_000)
+    td_grid = td_search.clone()
+    with set_exploration_type(RANDOM):
+        make_filter(estimator, draws_per_round=(1,))(td_search)
+        make_filter(estimator, draws_per_round=(1,), random_fallback="full_grid")(td_grid)
+    assert td_grid["cpf", "grid_evaluated"].any() and not td_search["cpf", "grid_evaluated"].any()
+    a = np.bincount(td_search["cpf", "candidate_index"][:, 0].numpy(), minlength=mass.size)
+    b = np.bincount(td_grid["cpf", "candidate_index"][:, 0].numpy(), minlength=mass.size)
+    used = (a + b) >= 10
+    table = np.stack([np.append(a[used], a[~used].sum()), np.append(b[used], b[~used].sum())])
+    assert stats.chi2_contingency(table[:, table.sum(0) > 0]).pvalue > 1e-3
+
+
+def test_search_fallback_mass_statistics():
+    """With accept_rate_samples, a searched row's accepted mass fraction is unbiased (found safe
+    mass plus the unevaluated mass times the safe fraction of draws from it); without, it is
+    exact where the search evaluated every candidate and NaN elsewhere."""
+    torch.manual_seed(9)
+    estimator, td, mass, safe = _search_case("two_tailed_wide", 4_000)
+    true_fraction = mass[safe].sum() / mass.sum()
+    with set_exploration_type(RANDOM):
+        make_filter(estimator, draws_per_round=(1,), accept_rate_samples=16)(td)
+    searched = td["cpf", "num_evaluated"][:, 0] > 1 + 16
+    estimate = td["cpf", "accepted_mass_fraction"][searched, 0].double()
+    assert searched.sum() > 1000 and bool(torch.isfinite(estimate).all())
+    error = 4 * estimate.std().item() / math.sqrt(estimate.numel())
+    assert abs(estimate.mean().item() - true_fraction) < error + 1e-6
+    plain = td.clone()
+    with set_exploration_type(RANDOM):
+        make_filter(estimator, draws_per_round=(1,))(plain)
+    searched = plain["cpf", "num_evaluated"][:, 0] > 1
+    values = plain["cpf", "accepted_mass_fraction"][searched, 0].double()
+    known = torch.isfinite(values)
+    assert 0 < known.sum() < values.numel()  # some searches stopped early, some ran to the end
+    assert torch.allclose(values[known], torch.full_like(values[known], true_fraction),
+                          rtol=1e-5)
+    np.testing.assert_allclose(
+        plain["cpf", "safe_mass"][searched, 0].double()[known].numpy(), mass[safe].sum(),
+        rtol=1e-5)
+
+
 # ---------------------------------------------------------------------- DETERMINISTIC
 def brute_force_deterministic(log_mass, safe):
     """Index of the safe candidate of largest mass, ties -> lowest index (-1 if none)."""
@@ -554,6 +651,8 @@ def test_errors_constructor():
     for bad in (-1, 1.5, True):
         with pytest.raises(ValueError, match="accept_rate_samples must be a non-negative int"):
             CPFFilter(GaussianGridCandidates(2), estimator, accept_rate_samples=bad)
+    with pytest.raises(ValueError, match=r"random_fallback must be one of \('search', 'full_grid'\), got 'grid'"):
+        CPFFilter(GaussianGridCandidates(2), estimator, random_fallback="grid")
 
 
 def test_errors_bad_observation():

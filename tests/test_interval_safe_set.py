@@ -182,15 +182,19 @@ def _median_bias_rows():
 def test_precheck_blocks_give_the_full_grid_decisions(mode, depth):
     # One draw per round, so that many rows reach the full grid: every row whose grid was
     # decided whole has the plain full grid's decision and exact statistics, at every depth.
+    # RANDOM's rows are decided on the grid with random_fallback="full_grid" (the default
+    # search decides them by mass order; its infeasible flags are checked below too).
     est, grid, td = _median_bias_rows()
+    options = dict(draws_per_round=(1,), deterministic_chunk=1, random_fallback="full_grid")
     with set_exploration_type(mode):
         torch.manual_seed(0)
-        blocks = CPFFilter(grid, est, precheck_depth=depth, draws_per_round=(1,),
-                           deterministic_chunk=1)(td.clone())
+        blocks = CPFFilter(grid, est, precheck_depth=depth, **options)(td.clone())
         torch.manual_seed(0)
-        whole = CPFFilter(grid, est, precheck_depth=0, draws_per_round=(1,),
-                          deterministic_chunk=1)(td.clone())
+        whole = CPFFilter(grid, est, precheck_depth=0, **options)(td.clone())
         full = CPFFilter(grid, est, fast=False, interval_pruning=False)(td.clone())
+        searched = CPFFilter(grid, est, precheck_depth=depth, draws_per_round=(1,),
+                             deterministic_chunk=1)(td.clone())
+    assert torch.equal(searched["cpf", "infeasible"], full["cpf", "infeasible"])
     decided = blocks["cpf", "grid_evaluated"].squeeze(-1)
     feasible = ~full["cpf", "infeasible"].squeeze(-1)
     assert (decided & ~feasible).any()

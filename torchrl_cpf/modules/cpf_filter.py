@@ -25,11 +25,11 @@ probabilistic actors; collectors set ``RANDOM``.
 Exact fast path (``fast=True``, the default; issue 6). Both modes give the same decisions as the
 full-grid rule above while evaluating the estimator on far fewer candidates:
 
-*RANDOM: rejection sampling with a full-grid fallback.* Draw candidates i.i.d. from the normalised
+*RANDOM: rejection sampling with an exact fallback.* Draw candidates i.i.d. from the normalised
 base mass ``p_i / p(grid)`` (one categorical draw per axis, exact for a product grid), evaluate
 them in rounds of ``draws_per_round = (k_1, ..., k_R)`` draws, and return the first predicted-safe
-draw; if all ``K = k_1 + ... + k_R`` draws are rejected, evaluate the full grid and sample from
-``q`` there (or flag infeasibility, which is then decided on the whole grid). *Proof.* Let
+draw; if all ``K = k_1 + ... + k_R`` draws are rejected, the fallback draws from ``q`` exactly (or
+flags infeasibility, which it then decides on every candidate). *Proof.* Let
 ``s = p(S) / p(grid)``, the probability that one draw is safe. The first ``j``-th draw is the first
 safe one and equals ``i in S`` with probability ``(1 - s)^{j-1} p_i / p(grid)``; summing over
 ``j <= K`` gives ``P(first accepted draw = i) = (1 - (1 - s)^K) q_i`` (using
@@ -39,7 +39,24 @@ with probability ``q_i``. In total ``P(i) = (1 - (1 - s)^K) q_i + (1 - s)^K q_i 
 ``i``, and ``S`` empty (``s = 0``) always reaches the fallback, which flags it. Splitting the draws
 into rounds only changes how many are evaluated, not which one is returned (the first safe in
 draw order). A decision costs ``k_1`` evaluations unless all of them are rejected (probability
-``(1 - s)^{k_1}``), and at most ``K + n``.
+``(1 - s)^{k_1}``).
+
+*The fallback: an inverse-CDF draw in mass order* (``random_fallback="search"``, the default).
+Order the candidates ``c_1, c_2, ...`` by a rule that depends on the base masses only (here:
+chunks of the highest masses not yet searched), leave out those known to be predicted unsafe
+(the precheck's blocks proven unsafe, below), let ``C_j = sum_{l <= j} p_{c_l} 1[c_l in S]`` and
+``Z = p(S) = C_last``, draw ``u`` uniform on ``(0, 1]`` and return the first ``c_j`` with
+``C_j >= u Z``: it is ``c_j`` with probability ``P(C_{j-1} < u Z <= C_j) = p_{c_j} 1[c_j in S] / Z =
+q_{c_j}``, independent of the rounds before it. It never needs all of ``S``: after evaluating the
+first ``j`` candidates, with ``T`` the mass of those not yet evaluated, ``Z`` lies in
+``[C_j, C_j + T]``, and the first index with ``C >= t`` is non-decreasing in ``t``; once
+``t = u C_j`` and ``t = u (C_j + T)`` both select the same evaluated index, so does ``t = u Z``,
+and the search stops there. The policy's mode is usually most of the mass, so when the draws
+were all rejected the few safe candidates of highest mass decide the draw: on a filtered PointGoal1
+BEAR evaluation the rows that the draws left took 344 evaluations on average instead of the
+977 of the grid's branch and bound (``docs/results.md``, session 19). ``"full_grid"`` instead
+computes the exact safe set of the grid and draws from ``q`` there (the same law, exact
+statistics).
 
 *DETERMINISTIC: highest mass first.* Take the set ``T`` of the ``k`` candidates of largest mass
 (``topk``), evaluate them, and let ``m*`` be the largest mass of a safe member of ``T`` and ``v``
@@ -101,7 +118,10 @@ NaN (it cannot be estimated from mass-weighted draws without huge variance) unle
 (with replacement) from the grid, an unbiased estimate of the exact accept rate (``k`` more
 evaluations per fast-path row; the draws do not touch the action's), and under RANDOM
 ``accepted_mass_fraction`` is the fraction of safe draws among the evaluated draws (a consistent
-estimate) and ``safe_mass`` that times ``p(grid)``; under DETERMINISTIC they are NaN too.
+estimate) and ``safe_mass`` that times ``p(grid)``; under DETERMINISTIC they are NaN too. A row
+that the RANDOM search decided reports ``C_j + T f`` for ``p(S)``, with ``f`` the safe fraction of
+``accept_rate_samples`` draws by mass from the candidates it did not evaluate (unbiased; exact where
+it evaluated them all, and NaN where it did not and ``k = 0``).
 
 Examples:
     >>> import torch
@@ -160,6 +180,8 @@ _BOUND_TOLERANCE = 0.0
 #: The most index blocks the precheck bounds per state (16 for a 2-d grid at depth 2; a 4-d
 #: latent grid would need 256 there and keeps its ``grid_action_boxes`` instead).
 MAX_PRECHECK_BLOCKS = 64
+#: How the RANDOM fast path decides the rows that every round of draws rejected.
+RANDOM_FALLBACKS = ("search", "full_grid")
 
 
 @dataclass
@@ -263,6 +285,13 @@ class CPFFilter(TensorDictModuleBase):
         accept_rate_samples: fast path, estimate ``("cpf", "accept_rate")`` from this many
             uniform draws of the grid in the rows it did not evaluate whole (default 0: NaN
             there; see the module docstring).
+        random_fallback: RANDOM fast path, how the rows that every round of draws rejected are
+            decided: ``"search"`` (default): the candidates in descending-mass order until the
+            inverse-CDF draw of eq. (3) is fixed (module docstring), or ``"full_grid"``: the
+            exact safe set of the whole grid, then a draw from it. The same law; on 500 recorded
+            10-state batches of a filtered PointGoal1 BEAR evaluation (delta = 0.04) the filter
+            took 13.6-14.0 ms per batch with the search against 18.7-20.6 ms with the full
+            grid.
         compile: evaluate the candidates with ``torch.compile`` of the estimator's
             :meth:`~torchrl_cpf.modules.safety_margin_estimator.SafetyMarginEstimator.unchecked_unsafe_logit_for_candidates`
             (``dynamic=True``: one graph for every batch of candidates), compiled on the first
@@ -296,6 +325,7 @@ class CPFFilter(TensorDictModuleBase):
         infeasibility_precheck: bool = True,
         precheck_depth: int = 2,
         accept_rate_samples: int = 0,
+        random_fallback: str = "search",
         compile: bool = False,  # noqa: A002 (named after torch.compile)
         observation_key: NestedKey = "observation",
         action_key: NestedKey = "action",
@@ -340,6 +370,11 @@ class CPFFilter(TensorDictModuleBase):
                 f"accept_rate_samples must be a non-negative int, got {accept_rate_samples!r}"
             )
         self.accept_rate_samples = accept_rate_samples
+        if random_fallback not in RANDOM_FALLBACKS:
+            raise ValueError(
+                f"random_fallback must be one of {RANDOM_FALLBACKS}, got {random_fallback!r}"
+            )
+        self.random_fallback = random_fallback
         self.draws_per_round = _check_int_sequence("draws_per_round", draws_per_round, True)
         (self.deterministic_chunk,) = _check_int_sequence(
             "deterministic_chunk", [deterministic_chunk], False
@@ -796,47 +831,184 @@ class CPFFilter(TensorDictModuleBase):
             return
         # Skipped: the candidates the last chunk found unsafe and those of the precheck's blocks
         # proven unsafe (all predicted unsafe, so the first safe candidate is the same).
-        open_lm = log_mass[remaining]
-        skipped = torch.zeros_like(open_lm, dtype=torch.bool)
+        skipped = torch.zeros_like(log_mass[remaining], dtype=torch.bool)
         skipped.scatter_(-1, tested_index, ~tested_safe)
         if unsafe is not None:
             skipped |= unsafe
-        zero_mass = open_lm == float("-inf")  # cells the full grid never picks
+        self._first_safe_search(flat, rows[remaining], sub[remaining], observation[remaining],
+                                log_mass[remaining], skipped, out)
+
+    def _search_rows(
+        self, flat: TensorDictBase, rows: torch.Tensor, out: _Decisions, axis_log_mass: torch.Tensor
+    ) -> None:
+        """RANDOM fallback for the flat ``rows`` that the rounds of draws left: the search in
+        mass order (module docstring), without the candidates of the precheck's blocks proven
+        unsafe; the full grid's branch and bound where the precheck bounded no blocks."""
+        unsafe_all = self._proven_unsafe_candidates(rows, out, flat.batch_size[0])
+        if self.random_fallback == "full_grid" or (
+            unsafe_all is None and self._interval_pruning_applies()
+        ):
+            self._full_grid(flat, rows, True, out, axis_log_mass)
+            return
+        observation = flat.get(self.observation_key)
+        per_pass = self._rows_per_pass(self.candidates.num_candidates)
+        for start in range(0, rows.numel(), per_pass):
+            part = rows[start : start + per_pass]
+            sub = flat[part]
+            log_mass = self.candidates.candidate_log_mass(sub, axis_log_mass[part])  # [r, n]
+            skipped = (torch.zeros_like(log_mass, dtype=torch.bool) if unsafe_all is None
+                       else unsafe_all[start : start + per_pass])
+            self._inverse_cdf_search(flat, part, sub, observation[part], log_mass, skipped, out)
+
+    def _first_safe_search(
+        self,
+        flat: TensorDictBase,
+        rows: torch.Tensor,
+        sub: TensorDictBase,
+        observation: torch.Tensor,
+        log_mass: torch.Tensor,
+        skipped: torch.Tensor,
+        out: _Decisions,
+    ) -> None:
+        """DETERMINISTIC: decide the flat ``rows`` (``sub``, ``observation``, ``log_mass [r, n]``
+        theirs) by the first safe candidate in stable descending-mass order (chunks growing
+        4x), without the ``skipped`` ones (all predicted unsafe); a row that exhausts its
+        candidates is infeasible."""
+        device = log_mass.device
+        zero_mass = log_mass == float("-inf")  # cells the full grid never picks
         unevaluated = (zero_mass & ~skipped).any(-1)  # their accept rate stays unknown
-        open_lm = open_lm.masked_fill(skipped, float("-inf"))
+        open_lm = log_mass.masked_fill(skipped, float("-inf"))
         # Stable descending order: mass descending, then index ascending. Skipped candidates
         # and cells of zero mass sort last, past ``limit``.
         order = torch.sort(open_lm, dim=-1, descending=True, stable=True).indices
         limit = (open_lm > float("-inf")).sum(-1)  # [r]: the candidates left to search
-        found = torch.zeros(remaining.numel(), dtype=torch.bool, device=device)
-        active = torch.arange(remaining.numel(), device=device)
+        found = torch.zeros(rows.numel(), dtype=torch.bool, device=device)
+        active = torch.arange(rows.numel(), device=device)
         active = active[limit[active] > 0]
-        begin, size = 0, 4 * k
+        begin, size = 0, 4 * self.deterministic_chunk
         while active.numel():
             stop = min(begin + size, int(limit[active].max()))
             index = order[active, begin:stop]
-            local_rows = remaining[active]
-            sub_actions = self.candidates.candidate_actions(sub[local_rows], index)
+            sub_actions = self.candidates.candidate_actions(sub[active], index)
             position = torch.arange(begin, stop, device=device)
-            sub_safe = self._safe(observation[local_rows], sub_actions)
+            sub_safe = self._safe(observation[active], sub_actions)
             sub_safe &= position < limit[active].unsqueeze(-1)
-            out.num_evaluated[rows[local_rows]] += stop - begin
+            out.num_evaluated[rows[active]] += stop - begin
             hit = sub_safe.any(-1)
             first = sub_safe.to(torch.int8).argmax(-1)
             if bool(hit.any()):
                 arange = torch.arange(int(hit.sum()), device=device)
-                target = rows[local_rows[hit]]
+                target = rows[active[hit]]
                 out.index[target] = index[hit][arange, first[hit]]
                 out.action[target] = sub_actions[hit][arange, first[hit]].to(out.action.dtype)
                 found[active[hit]] = True
             active = active[~hit & (limit[active] > stop)]
             begin, size = stop, 4 * size
-        exhausted = rows[remaining[~found]]
-        if exhausted.numel():  # every candidate left evaluated, none safe
-            out.mark_infeasible(rows[remaining[~found & ~unevaluated]])
-            out.mark_infeasible(rows[remaining[~found & unevaluated]], accept_rate_known=False)
+        self._mark_exhausted(flat, rows, found, unevaluated, out)
+
+    def _mark_exhausted(self, flat: TensorDictBase, rows: torch.Tensor, found: torch.Tensor,
+                        unevaluated: torch.Tensor, out: _Decisions) -> None:
+        """The searched ``rows`` not ``found`` evaluated every candidate left: infeasible."""
+        exhausted = rows[~found]
+        if exhausted.numel():
+            out.mark_infeasible(rows[~found & ~unevaluated])
+            out.mark_infeasible(rows[~found & unevaluated], accept_rate_known=False)
             if out.least_unsafe_action is not None:
                 self._least_unsafe_rows(flat, exhausted, out)
+
+    def _inverse_cdf_search(
+        self,
+        flat: TensorDictBase,
+        rows: torch.Tensor,
+        sub: TensorDictBase,
+        observation: torch.Tensor,
+        log_mass: torch.Tensor,
+        skipped: torch.Tensor,
+        out: _Decisions,
+    ) -> None:
+        """RANDOM: decide the flat ``rows`` by the inverse-CDF draw of eq. (3) over their
+        candidates in chunks of the highest masses not yet searched (``topk``; 4k, then growing
+        2x), without the ``skipped`` ones, stopping as soon as the candidates evaluated fix
+        the draw whatever the others are (module docstring); a row that exhausts its candidates
+        is infeasible. Also writes the rows' mass statistics (:meth:`_tail_mass_estimate`)."""
+        device = log_mass.device
+        num, n = log_mass.shape
+        minus_inf = float("-inf")
+        unevaluated = ((log_mass == minus_inf) & ~skipped).any(-1)
+        # open: the log masses not yet searched (skipped ones and searched ones at -inf)
+        open_lm = log_mass.masked_fill(skipped, minus_inf)
+        limit = (open_lm > minus_inf).sum(-1)  # [r]: the candidates left to search
+        order = torch.zeros(num, n, dtype=torch.long, device=device)  # search position -> index
+        cumulative = torch.full_like(open_lm, minus_inf)  # log C_j at every searched position j
+        log_u = torch.log1p(-torch.rand(num, dtype=open_lm.dtype, device=device))  # u in (0, 1]
+        log_total = torch.logsumexp(log_mass, -1)
+        found = torch.zeros(num, dtype=torch.bool, device=device)
+        active = torch.arange(num, device=device)
+        active = active[limit[active] > 0]
+        begin, size = 0, 4 * self.deterministic_chunk
+        while active.numel():
+            stop = min(begin + size, int(limit[active].max()))
+            chunk_lm, index = open_lm[active].topk(stop - begin, dim=-1)  # [a, w], descending
+            order[active, begin:stop] = index
+            rest = open_lm[active].scatter_(-1, index, minus_inf)  # the candidates not searched
+            open_lm[active] = rest
+            sub_actions = self.candidates.candidate_actions(sub[active], index)
+            position = torch.arange(begin, stop, device=device)
+            sub_safe = self._safe(observation[active], sub_actions)
+            sub_safe &= position < limit[active].unsqueeze(-1)
+            out.num_evaluated[rows[active]] += stop - begin
+            chunk = torch.logcumsumexp(chunk_lm.masked_fill(~sub_safe, minus_inf), -1)
+            if begin:
+                chunk = torch.logaddexp(chunk, cumulative[active, begin - 1].unsqueeze(-1))
+            cumulative[active, begin:stop] = chunk
+            known, log_safe = cumulative[active, :stop], chunk[:, -1]  # C_j, C = C_stop
+            log_rest = torch.logsumexp(rest, -1)  # T, the mass not searched
+            # The draw is the first j with C_j >= u Z, and u Z lies in [u C, u (C + T)]: it is
+            # fixed once both ends pick the same j.
+            high = log_u[active] + torch.logaddexp(log_safe, log_rest)
+            reach_high = known >= high.unsqueeze(-1)
+            pick = (known >= (log_u[active] + log_safe).unsqueeze(-1)).to(torch.int8).argmax(-1)
+            hit = (log_safe > minus_inf) & reach_high[:, -1] & (
+                reach_high.to(torch.int8).argmax(-1) == pick)
+            if bool(hit.any()):
+                local = active[hit]
+                chosen = order[local, pick[hit]]
+                out.index[rows[local]] = chosen
+                action = self.candidates.candidate_actions(sub[local], chosen.unsqueeze(-1))
+                out.action[rows[local]] = action[:, 0].to(out.action.dtype)
+                found[local] = True
+                self._tail_mass_estimate(rows[local], sub[local], observation[local],
+                                         rest[hit], log_safe[hit], log_rest[hit],
+                                         log_total[local], out)
+            active = active[~hit & (limit[active] > stop)]
+            begin, size = stop, 2 * size
+        self._mark_exhausted(flat, rows, found, unevaluated, out)
+
+    def _tail_mass_estimate(
+        self, rows: torch.Tensor, sub: TensorDictBase, observation: torch.Tensor,
+        rest_lm: torch.Tensor, log_safe: torch.Tensor, log_rest: torch.Tensor,
+        log_total: torch.Tensor, out: _Decisions,
+    ) -> None:
+        """``safe_mass`` and ``accepted_mass_fraction`` of rows the inverse-CDF search decided:
+        the safe mass found ``C`` plus the mass ``T`` not searched (log masses ``rest_lm``)
+        times the safe fraction of ``accept_rate_samples`` draws from it by mass (an unbiased
+        estimate of ``p(S)``; exact where ``T = 0``; NaN where ``T > 0`` without draws)."""
+        open_rest = log_rest > float("-inf")
+        k = self.accept_rate_samples
+        if bool(open_rest.any()):
+            if k:
+                at = open_rest.nonzero().squeeze(-1)
+                probs = torch.softmax(rest_lm[at], -1)
+                index = torch.multinomial(probs, k, replacement=True)
+                actions = self.candidates.candidate_actions(sub[at], index)
+                fraction = self._safe(observation[at], actions).sum(-1, dtype=torch.float64) / k
+                log_safe = log_safe.clone()
+                log_safe[at] = torch.logaddexp(log_safe[at], log_rest[at] + fraction.log())
+                out.num_evaluated[rows[at]] += k
+            else:
+                log_safe = log_safe.masked_fill(open_rest, float("nan"))
+        out.safe_mass[rows] = log_safe.exp()
+        out.accepted_mass_fraction[rows] = (log_safe - log_total).exp()
 
     def _proven_unsafe_candidates(
         self, part: torch.Tensor, out: _Decisions, num_rows: int
@@ -944,7 +1116,7 @@ class CPFFilter(TensorDictModuleBase):
         if random:
             remaining = self._fast_random(flat, out, axis_log_mass, alpha)
             if remaining.numel():
-                self._full_grid(flat, remaining, True, out, axis_log_mass)
+                self._search_rows(flat, remaining, out, axis_log_mass)
         else:
             self._fast_deterministic(flat, out, axis_log_mass)
 
@@ -1009,7 +1181,8 @@ class CPFFilter(TensorDictModuleBase):
             f"interval_pruning={self.interval_pruning}, "
             f"infeasibility_precheck={self.infeasibility_precheck}, "
             f"precheck_depth={self.precheck_depth}, "
-            f"accept_rate_samples={self.accept_rate_samples}, compile={self.compile}"
+            f"accept_rate_samples={self.accept_rate_samples}, "
+            f"random_fallback={self.random_fallback!r}, compile={self.compile}"
         )
 
     def __getstate__(self) -> dict:
