@@ -336,7 +336,8 @@ def _search_case(name, n):
 @pytest.mark.parametrize("case", list(SEARCH_CASES))
 def test_random_search_fallback_is_the_renormalised_safe_mass(case, chunk):
     """One draw per row, then the mass-order search: most rows are decided by the inverse-CDF
-    draw over several chunks (chunk 1: chunks of 4, 16, 64, 256 of the 289 candidates)."""
+    draw over several chunks (chunk 1: the 4, then 16 highest masses, then the other 269 of
+    the 289 candidates in index order)."""
     torch.manual_seed(5)
     estimator, td, mass, safe = _search_case(case, 12_000)
     policy = make_filter(estimator, draws_per_round=(1,), deterministic_chunk=chunk)
@@ -372,27 +373,28 @@ def test_search_and_full_grid_fallbacks_are_the_same_law():
     assert stats.chi2_contingency(table[:, table.sum(0) > 0]).pvalue > 1e-3
 
 
-def test_search_fallback_mass_statistics():
+@pytest.mark.parametrize("case", ["quadrant_tail", "two_tailed_narrow"])
+def test_search_fallback_mass_statistics(case):
     """With accept_rate_samples, a searched row's accepted mass fraction is unbiased (found safe
     mass plus the unevaluated mass times the safe fraction of draws from it); without, it is
     exact where the search evaluated every candidate and NaN elsewhere."""
     torch.manual_seed(9)
-    estimator, td, mass, safe = _search_case("two_tailed_wide", 4_000)
+    estimator, td, mass, safe = _search_case(case, 4_000)
     true_fraction = mass[safe].sum() / mass.sum()
+    options = dict(draws_per_round=(1,), deterministic_chunk=4)  # chunks of 16, 64, the rest
+    plain = td.clone()
     with set_exploration_type(RANDOM):
-        make_filter(estimator, draws_per_round=(1,), accept_rate_samples=16)(td)
+        make_filter(estimator, accept_rate_samples=16, **options)(td)
+        make_filter(estimator, **options)(plain)
     searched = td["cpf", "num_evaluated"][:, 0] > 1 + 16
     estimate = td["cpf", "accepted_mass_fraction"][searched, 0].double()
     assert searched.sum() > 1000 and bool(torch.isfinite(estimate).all())
     error = 4 * estimate.std().item() / math.sqrt(estimate.numel())
     assert abs(estimate.mean().item() - true_fraction) < error + 1e-6
-    plain = td.clone()
-    with set_exploration_type(RANDOM):
-        make_filter(estimator, draws_per_round=(1,))(plain)
     searched = plain["cpf", "num_evaluated"][:, 0] > 1
     values = plain["cpf", "accepted_mass_fraction"][searched, 0].double()
     known = torch.isfinite(values)
-    assert 0 < known.sum() < values.numel()  # some searches stopped early, some ran to the end
+    assert 0 < known.sum() < 0.9 * values.numel()  # most searches stopped before the end
     assert torch.allclose(values[known], torch.full_like(values[known], true_fraction),
                           rtol=1e-5)
     np.testing.assert_allclose(

@@ -685,14 +685,15 @@ class CPFFilter(TensorDictModuleBase):
     def _fast_random(
         self, flat: TensorDictBase, out: _Decisions, axis_log_mass: torch.Tensor,
         alpha: torch.Tensor,
-    ) -> torch.Tensor:
-        """Rejection sampling rounds; returns the rows left for the full-grid fallback
-        (``alpha``: the grid's outside mass ``[N, 1]``)."""
+    ) -> tuple[torch.Tensor, list[tuple[torch.Tensor, torch.Tensor]]]:
+        """Rejection sampling rounds; returns the rows left for the fallback and every round's
+        ``(rows, index)`` of draws (``alpha``: the grid's outside mass ``[N, 1]``)."""
         observation = flat.get(self.observation_key)
         num_rows = observation.shape[0]
         device = observation.device
         remaining = torch.arange(num_rows, device=device)
         safe_draws = total_draws = decided = None
+        draws: list[tuple[torch.Tensor, torch.Tensor]] = []
         for round_index, k in enumerate(self.draws_per_round):
             if remaining.numel() == 0:
                 break
@@ -712,7 +713,7 @@ class CPFFilter(TensorDictModuleBase):
                 fraction = safe.sum(-1, dtype=torch.float64) / k
                 out.accepted_mass_fraction.copy_(fraction)
                 out.safe_mass.copy_(fraction * (1.0 - alpha.squeeze(-1)))
-                return remaining[:0]
+                return remaining[:0], draws
             if safe_draws is None:
                 safe_draws = torch.zeros(num_rows, dtype=torch.float64, device=device)
                 total_draws = torch.zeros(num_rows, dtype=torch.float64, device=device)
@@ -732,16 +733,17 @@ class CPFFilter(TensorDictModuleBase):
                 out.index[rows_hit] = index[hit][arange, first[hit]]
                 out.action[rows_hit] = actions[hit][arange, first[hit]].to(out.action.dtype)
                 decided[rows_hit] = True
+            draws.append((remaining, index))
             remaining = remaining[~hit]
             if round_index == 0:  # prove the rows the first round rejected infeasible, if possible
                 remaining = remaining[~self._prove_infeasible(flat, remaining, out)]
         if safe_draws is None:  # no rounds (draws_per_round=()) or no rows
-            return remaining
+            return remaining, draws
         fraction = safe_draws / total_draws.clamp_min(1.0)
         inside = 1.0 - alpha.squeeze(-1)
         out.accepted_mass_fraction[decided] = fraction[decided]
         out.safe_mass[decided] = (fraction * inside)[decided]
-        return remaining
+        return remaining, draws
 
     def _fast_deterministic(
         self, flat: TensorDictBase, out: _Decisions, axis_log_mass: torch.Tensor
@@ -839,11 +841,13 @@ class CPFFilter(TensorDictModuleBase):
                                 log_mass[remaining], skipped, out)
 
     def _search_rows(
-        self, flat: TensorDictBase, rows: torch.Tensor, out: _Decisions, axis_log_mass: torch.Tensor
+        self, flat: TensorDictBase, rows: torch.Tensor, out: _Decisions,
+        axis_log_mass: torch.Tensor, draws: list[tuple[torch.Tensor, torch.Tensor]],
     ) -> None:
         """RANDOM fallback for the flat ``rows`` that the rounds of draws left: the search in
         mass order (module docstring), without the candidates of the precheck's blocks proven
-        unsafe; the full grid's branch and bound where the precheck bounded no blocks."""
+        unsafe and the rounds' ``draws`` (``(rows, index)`` per round: all rejected for these
+        rows); the full grid's branch and bound where the precheck bounded no blocks."""
         unsafe_all = self._proven_unsafe_candidates(rows, out, flat.batch_size[0])
         if self.random_fallback == "full_grid" or (
             unsafe_all is None and self._interval_pruning_applies()
@@ -854,10 +858,18 @@ class CPFFilter(TensorDictModuleBase):
         per_pass = self._rows_per_pass(self.candidates.num_candidates)
         for start in range(0, rows.numel(), per_pass):
             part = rows[start : start + per_pass]
-            sub = flat[part]
-            log_mass = self.candidates.candidate_log_mass(sub, axis_log_mass[part])  # [r, n]
+            whole = part.numel() == flat.batch_size[0]  # rows 0..N-1: no gathers
+            sub = flat if whole else flat[part]
+            log_mass = self.candidates.candidate_log_mass(
+                sub, axis_log_mass if whole else axis_log_mass[part])  # [r, n]
             skipped = (torch.zeros_like(log_mass, dtype=torch.bool) if unsafe_all is None
-                       else unsafe_all[start : start + per_pass])
+                       else unsafe_all[start : start + per_pass].clone())
+            position = torch.full((flat.batch_size[0],), -1, dtype=torch.long, device=rows.device)
+            position[part] = torch.arange(part.numel(), device=rows.device)
+            for drawn_rows, index in draws:  # every draw of these rows was rejected
+                at = position[drawn_rows]
+                mine = at >= 0
+                skipped[at[mine]] = skipped[at[mine]].scatter(-1, index[mine], True)
             self._inverse_cdf_search(flat, part, sub, observation[part], log_mass, skipped, out)
 
     def _first_safe_search(
@@ -927,10 +939,12 @@ class CPFFilter(TensorDictModuleBase):
         out: _Decisions,
     ) -> None:
         """RANDOM: decide the flat ``rows`` by the inverse-CDF draw of eq. (3) over their
-        candidates in chunks of the highest masses not yet searched (``topk``; 4k, then growing
-        2x), without the ``skipped`` ones, stopping as soon as the candidates evaluated fix
-        the draw whatever the others are (module docstring); a row that exhausts its candidates
-        is infeasible. Also writes the rows' mass statistics (:meth:`_tail_mass_estimate`)."""
+        candidates, without the ``skipped`` ones, in the order: the ``4k`` highest masses, the
+        ``16k`` next (``topk``), then every candidate left in index order (an order fixed by
+        the masses alone; ``k = deterministic_chunk``), stopping as soon as the candidates
+        evaluated fix the draw whatever the others are (module docstring); a row that exhausts
+        its candidates is infeasible. Also writes the rows' mass statistics
+        (:meth:`_tail_mass_estimate`)."""
         device = log_mass.device
         num, n = log_mass.shape
         minus_inf = float("-inf")
@@ -943,18 +957,31 @@ class CPFFilter(TensorDictModuleBase):
         log_u = torch.log1p(-torch.rand(num, dtype=open_lm.dtype, device=device))  # u in (0, 1]
         log_total = torch.logsumexp(log_mass, -1)
         found = torch.zeros(num, dtype=torch.bool, device=device)
+        found_safe = torch.full_like(log_total, minus_inf)  # C and T where a row was decided
+        found_rest = torch.full_like(log_total, minus_inf)
         active = torch.arange(num, device=device)
         active = active[limit[active] > 0]
-        begin, size = 0, 4 * self.deterministic_chunk
+        begin, size, ranked = 0, 4 * self.deterministic_chunk, 0
         while active.numel():
-            stop = min(begin + size, int(limit[active].max()))
-            chunk_lm, index = open_lm[active].topk(stop - begin, dim=-1)  # [a, w], descending
+            whole = active.numel() == num  # every row: no gathers
+            left = int((limit[active] - begin).max())
+            active_lm = open_lm if whole else open_lm[active]
+            if ranked < 2 and 2 * size < left:  # the highest masses left (two such chunks)
+                ranked += 1
+                stop = begin + size
+                chunk_lm, index = active_lm.topk(size, dim=-1)  # [a, w], descending
+                rest = active_lm.scatter_(-1, index, minus_inf)  # not searched after it
+                if not whole:
+                    open_lm[active] = rest
+                log_rest = torch.logsumexp(rest, -1)  # T, the mass not searched
+            else:  # every candidate left, in index order (no sort of most of the grid)
+                stop = begin + left
+                index, chunk_lm = self._open_in_index_order(active_lm, left)
+                log_rest = chunk_lm.new_full((active.numel(),), minus_inf)
             order[active, begin:stop] = index
-            rest = open_lm[active].scatter_(-1, index, minus_inf)  # the candidates not searched
-            open_lm[active] = rest
-            sub_actions = self.candidates.candidate_actions(sub[active], index)
+            sub_actions = self.candidates.candidate_actions(sub if whole else sub[active], index)
             position = torch.arange(begin, stop, device=device)
-            sub_safe = self._safe(observation[active], sub_actions)
+            sub_safe = self._safe(observation if whole else observation[active], sub_actions)
             sub_safe &= position < limit[active].unsqueeze(-1)
             out.num_evaluated[rows[active]] += stop - begin
             chunk = torch.logcumsumexp(chunk_lm.masked_fill(~sub_safe, minus_inf), -1)
@@ -962,7 +989,6 @@ class CPFFilter(TensorDictModuleBase):
                 chunk = torch.logaddexp(chunk, cumulative[active, begin - 1].unsqueeze(-1))
             cumulative[active, begin:stop] = chunk
             known, log_safe = cumulative[active, :stop], chunk[:, -1]  # C_j, C = C_stop
-            log_rest = torch.logsumexp(rest, -1)  # T, the mass not searched
             # The draw is the first j with C_j >= u Z, and u Z lies in [u C, u (C + T)]: it is
             # fixed once both ends pick the same j.
             high = log_u[active] + torch.logaddexp(log_safe, log_rest)
@@ -977,12 +1003,27 @@ class CPFFilter(TensorDictModuleBase):
                 action = self.candidates.candidate_actions(sub[local], chosen.unsqueeze(-1))
                 out.action[rows[local]] = action[:, 0].to(out.action.dtype)
                 found[local] = True
-                self._tail_mass_estimate(rows[local], sub[local], observation[local],
-                                         rest[hit], log_safe[hit], log_rest[hit],
-                                         log_total[local], out)
+                found_safe[local], found_rest[local] = log_safe[hit], log_rest[hit]
             active = active[~hit & (limit[active] > stop)]
-            begin, size = stop, 2 * size
+            begin, size = stop, 4 * size
         self._mark_exhausted(flat, rows, found, unevaluated, out)
+        if bool(found.any()):  # a decided row's open_lm holds what it did not search
+            local = found.nonzero().squeeze(-1)
+            self._tail_mass_estimate(rows[local], sub[local], observation[local], open_lm[local],
+                                     found_safe[local], found_rest[local], log_total[local], out)
+
+    @staticmethod
+    def _open_in_index_order(open_lm: torch.Tensor, width: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """The candidates of finite ``open_lm [a, n]`` in index order, padded to ``width``:
+        ``(index [a, width], log_mass [a, width])``, the padding at ``-inf``."""
+        num, n = open_lm.shape
+        is_open = open_lm > float("-inf")
+        slot = (is_open.cumsum(-1) - 1).masked_fill(~is_open, width)  # width: a dump slot
+        index = torch.zeros(num, width + 1, dtype=torch.long, device=open_lm.device)
+        index.scatter_(-1, slot, torch.arange(n, device=open_lm.device).expand(num, n))
+        index = index[:, :width]
+        valid = torch.arange(width, device=open_lm.device) < is_open.sum(-1, keepdim=True)
+        return index, open_lm.gather(-1, index).masked_fill(~valid, float("-inf"))
 
     def _tail_mass_estimate(
         self, rows: torch.Tensor, sub: TensorDictBase, observation: torch.Tensor,
@@ -1114,9 +1155,9 @@ class CPFFilter(TensorDictModuleBase):
     ) -> None:
         """The exact fast path of the module docstring for every row of ``flat``."""
         if random:
-            remaining = self._fast_random(flat, out, axis_log_mass, alpha)
+            remaining, draws = self._fast_random(flat, out, axis_log_mass, alpha)
             if remaining.numel():
-                self._search_rows(flat, remaining, out, axis_log_mass)
+                self._search_rows(flat, remaining, out, axis_log_mass, draws)
         else:
             self._fast_deterministic(flat, out, axis_log_mass)
 
