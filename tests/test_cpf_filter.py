@@ -448,6 +448,27 @@ def test_deterministic_fast_equals_full_grid_and_brute_force(chunk):
     assert full["cpf", "infeasible"].any() and (~full["cpf", "infeasible"]).any()
 
 
+@pytest.mark.parametrize("chunk", [1, 2, 3])
+def test_deterministic_search_breaks_mass_ties_at_chunk_boundaries_by_index(chunk):
+    """Means on the grid's own points and equal scales: masses tie in groups of 4 and 8, and
+    the search's ``topk`` chunks cut through tie groups; the answer is still the full grid's
+    (highest mass, then lowest index)."""
+    g = torch.Generator().manual_seed(0)
+    n = 2000
+    loc = (torch.randint(-2, 3, (n, 2), generator=g) * STEP).float()
+    sigma = torch.rand(n, 1, generator=g) * 1.2 + 0.05
+    threshold = torch.rand(n, 1, generator=g) * 1.6 - 0.5
+    td = TensorDict({"observation": torch.cat([threshold, torch.zeros(n, 2)], -1), "loc": loc,
+                     "scale": sigma.expand(n, 2).clone()}, [n])
+    fast, full = td.clone(), td.clone()
+    with set_exploration_type(DETERMINISTIC):
+        make_filter(two_tailed_estimator(), deterministic_chunk=chunk)(fast)
+        make_filter(two_tailed_estimator(), fast=False)(full)
+    assert (fast["cpf", "num_evaluated"] > 6 * chunk + 16).sum() > 300  # searched rows
+    assert torch.equal(fast["cpf", "candidate_index"], full["cpf", "candidate_index"])
+    assert torch.equal(fast["cpf", "infeasible"], full["cpf", "infeasible"])
+
+
 def test_deterministic_best_mass_against_scipy():
     thresholds = (midpoint_threshold(MU[0], 4), midpoint_threshold(MU[1], 11))
     td = states(1, MU, (0.6, 0.45), thresholds)
