@@ -451,8 +451,8 @@ def test_deterministic_fast_equals_full_grid_and_brute_force(chunk):
 @pytest.mark.parametrize("chunk", [1, 2, 3])
 def test_deterministic_search_breaks_mass_ties_at_chunk_boundaries_by_index(chunk):
     """Means on the grid's own points and equal scales: masses tie in groups of 4 and 8, and
-    the search's ``topk`` chunks cut through tie groups; the answer is still the full grid's
-    (highest mass, then lowest index)."""
+    the chunk boundaries of the highest-mass phases and of the search cut through tie groups;
+    the answer is still the full grid's (highest mass, then lowest index)."""
     g = torch.Generator().manual_seed(0)
     n = 2000
     loc = (torch.randint(-2, 3, (n, 2), generator=g) * STEP).float()

@@ -69,8 +69,9 @@ exactly the full-grid order of preference) in chunks of growing size, and stops 
 one; a row that exhausts them is infeasible. The candidates already found unsafe and those of
 blocks that the precheck (below) proves unsafe are left out of that order: they are predicted
 unsafe, so the first safe candidate is the same. Cells of zero base mass are never the answer,
-as in the full grid (where a safe set of zero mass is infeasible). Without blocks to skip, a grid with interval pruning decides the row by the full
-grid's branch and bound instead (the exact safe set, whose highest-mass member is the answer).
+as in the full grid (where a safe set of zero mass is infeasible). Without blocks to skip, a grid
+with interval pruning decides the row by the full grid's branch and bound instead (the exact safe
+set, whose highest-mass member is the answer).
 
 The estimator is evaluated on the candidates with the state's part of its first layer computed once
 per state
@@ -247,7 +248,8 @@ class CPFFilter(TensorDictModuleBase):
             ``5k < n``); then the precheck; after it, chunks in stable descending-mass order
             growing 4x, without the candidates already found unsafe or in the precheck's blocks
             proven unsafe (a barely infeasible state of the paper grid evaluates 3,855 of its
-            10,201 candidates in ``benchmarks/filter_latency.py``).
+            10,201 candidates in ``benchmarks/filter_latency.py``). The RANDOM search after
+            rejected draws evaluates the ``4k`` and ``16k`` highest masses, then the rest.
         max_pairs_per_pass: memory bound, (state, candidate) pairs per batch of rows
             (default 65,536).
         evaluation_chunk: (state, candidate) pairs per estimator call (default 2,048; a row's
@@ -883,68 +885,38 @@ class CPFFilter(TensorDictModuleBase):
         out: _Decisions,
     ) -> None:
         """DETERMINISTIC: decide the flat ``rows`` (``sub``, ``observation``, ``log_mass [r, n]``
-        theirs) by the safe candidate of highest mass (ties: lowest index), without the
-        ``skipped`` ones (all predicted unsafe), searching the ``4k`` highest masses, the
-        ``16k`` next (``topk``), then every candidate left in index order, and stopping once
-        the best safe candidate found has more mass than every candidate not searched; a row
-        that exhausts its candidates is infeasible."""
+        theirs) by the first safe candidate in stable descending-mass order (chunks growing
+        4x), without the ``skipped`` ones (all predicted unsafe); a row that exhausts its
+        candidates is infeasible."""
         device = log_mass.device
-        num, n = log_mass.shape
-        minus_inf = float("-inf")
-        unevaluated = ((log_mass == minus_inf) & ~skipped).any(-1)  # accept rate unknown
-        open_lm = log_mass.masked_fill(skipped, minus_inf)  # not searched yet
-        limit = (open_lm > minus_inf).sum(-1)  # [r]: the candidates left to search
-        best_lm = torch.full((num,), minus_inf, dtype=open_lm.dtype, device=device)
-        best_index = torch.full((num,), n, dtype=torch.long, device=device)
-        best_action = out.action.new_zeros(num, out.action.shape[-1])
-        found = torch.zeros(num, dtype=torch.bool, device=device)
-        active = torch.arange(num, device=device)
+        zero_mass = log_mass == float("-inf")  # cells the full grid never picks
+        unevaluated = (zero_mass & ~skipped).any(-1)  # their accept rate stays unknown
+        open_lm = log_mass.masked_fill(skipped, float("-inf"))
+        # Stable descending order: mass descending, then index ascending. Skipped candidates
+        # and cells of zero mass sort last, past ``limit``.
+        order = torch.sort(open_lm, dim=-1, descending=True, stable=True).indices
+        limit = (open_lm > float("-inf")).sum(-1)  # [r]: the candidates left to search
+        found = torch.zeros(rows.numel(), dtype=torch.bool, device=device)
+        active = torch.arange(rows.numel(), device=device)
         active = active[limit[active] > 0]
-        begin, size, ranked = 0, 4 * self.deterministic_chunk, 0
+        begin, size = 0, 4 * self.deterministic_chunk
         while active.numel():
-            whole = active.numel() == num  # every row: no gathers
-            left = int((limit[active] - begin).max())
-            active_lm = open_lm if whole else open_lm[active]
-            if ranked < 2 and 2 * size < left:  # the highest masses left (two such chunks)
-                ranked += 1
-                stop = begin + size
-                chunk_lm, index = active_lm.topk(size, dim=-1)
-                rest = active_lm.scatter_(-1, index, minus_inf)
-                if not whole:
-                    open_lm[active] = rest
-                rest_max = rest.amax(-1)  # the most mass a candidate not searched has
-            else:  # every candidate left, in index order (no sort of most of the grid)
-                stop = begin + left
-                index, chunk_lm = self._open_in_index_order(active_lm, left)
-                rest_max = chunk_lm.new_full((active.numel(),), minus_inf)
-            sub_actions = self.candidates.candidate_actions(sub if whole else sub[active], index)
+            stop = min(begin + size, int(limit[active].max()))
+            index = order[active, begin:stop]
+            sub_actions = self.candidates.candidate_actions(sub[active], index)
             position = torch.arange(begin, stop, device=device)
-            sub_safe = self._safe(observation if whole else observation[active], sub_actions)
+            sub_safe = self._safe(observation[active], sub_actions)
             sub_safe &= position < limit[active].unsqueeze(-1)
             out.num_evaluated[rows[active]] += stop - begin
-            # the chunk's best: the safe candidate of highest mass, then of lowest index
-            chunk_best = chunk_lm.masked_fill(~sub_safe, minus_inf).amax(-1)
-            is_best = sub_safe & (chunk_lm == chunk_best.unsqueeze(-1))
-            chunk_index, at = torch.where(is_best, index, n).min(-1)
-            previous_lm, previous_index = best_lm[active], best_index[active]
-            better = (chunk_best > minus_inf) & (
-                (chunk_best > previous_lm)
-                | ((chunk_best == previous_lm) & (chunk_index < previous_index)))
-            arange = torch.arange(active.numel(), device=device)
-            new_lm = torch.where(better, chunk_best, previous_lm)
-            best_lm[active] = new_lm
-            best_index[active] = torch.where(better, chunk_index, previous_index)
-            best_action[active] = torch.where(better.unsqueeze(-1),
-                                              sub_actions[arange, at].to(best_action.dtype),
-                                              best_action[active])
-            # no candidate left can beat it (nor tie it: it would need a lower index)
-            done = (new_lm > minus_inf) & (new_lm > rest_max)
-            if bool(done.any()):
-                local = active[done]
-                out.index[rows[local]] = best_index[local]
-                out.action[rows[local]] = best_action[local]
-                found[local] = True
-            active = active[~done & (limit[active] > stop)]
+            hit = sub_safe.any(-1)
+            first = sub_safe.to(torch.int8).argmax(-1)
+            if bool(hit.any()):
+                arange = torch.arange(int(hit.sum()), device=device)
+                target = rows[active[hit]]
+                out.index[target] = index[hit][arange, first[hit]]
+                out.action[target] = sub_actions[hit][arange, first[hit]].to(out.action.dtype)
+                found[active[hit]] = True
+            active = active[~hit & (limit[active] > stop)]
             begin, size = stop, 4 * size
         self._mark_exhausted(flat, rows, found, unevaluated, out)
 

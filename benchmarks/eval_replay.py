@@ -1,0 +1,146 @@
+"""The filter's cost on the states of a real filtered evaluation, both RANDOM fallbacks on the same
+states (issue 6).
+
+``benchmarks/filter_latency.py``'s ``eval_overhead`` compares whole evaluations, whose episodes
+differ between two filter versions as soon as they draw their random numbers differently, so a
+change of the filter also changes which states it meets. This script instead records the batched
+states of one filtered PointGoal1 evaluation (``--episodes`` episodes, ``evaluation.num_envs``
+envs in a SerialEnv, RANDOM exploration, the trained BEAR base filtered by the calibrated
+estimator at ``--delta``; ``recipes/train_base.py`` and ``recipes/train_estimator.py`` with the
+``--pipeline`` overrides first) and then replays every ``--every``-th recorded batch through a
+fresh ``CPFFilter`` per configuration, alternating the configurations ``--reps`` times:
+
+* ``search``: ``random_fallback="search"`` (the default), the inverse-CDF search in mass order;
+* ``full_grid``: ``random_fallback="full_grid"``, the exact safe set of the grid first.
+
+Both draw from the same law, so their infeasible rows must agree, and they do (checked).
+
+    python benchmarks/eval_replay.py [--episodes 10] [--every 2] [--reps 2] [--threads 1]
+
+Prints one JSON object ending with a ``"summary"`` entry: ``search_ms_per_batch`` and
+``full_grid_ms_per_batch`` (the smallest of the reps), their ratio ``speedup``, and the mean
+``("cpf", "num_evaluated")`` per state of each.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _machine import machine_info  # noqa: E402
+
+from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E402
+
+from torchrl_cpf.modules.cpf_filter import CPFFilter  # noqa: E402
+from torchrl_cpf.modules.gaussian_grid_candidates import GaussianGridCandidates  # noqa: E402
+
+RECIPES = Path(__file__).resolve().parent.parent / "recipes"
+FALLBACKS = ("search", "full_grid")
+
+
+def _record(cfg, base_loss, estimator, episodes: int) -> list[TensorDict]:
+    """The filter's input batches (observation, loc, scale, action) of one filtered evaluation."""
+    import utils as recipe_utils  # recipes/utils.py
+
+    from torchrl_cpf.evaluation.evaluate_policy import evaluate_policy
+
+    batches: list[TensorDict] = []
+
+    def record(td, ended) -> None:  # noqa: ANN001
+        flat = td.reshape(-1)
+        batches.append(flat.select("observation", "loc", "scale", "action").clone())
+
+    env = recipe_utils.make_filtered_env(cfg, episodes=episodes)
+    policy = recipe_utils.make_filtered_policy(cfg, base_loss, estimator)
+    evaluate_policy(env, policy, episodes, seed=cfg.evaluation.seed, progress=False,
+                    step_callback=record)
+    env.close()
+    return batches
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--episodes", type=int, default=10, help="episodes of the recorded run")
+    parser.add_argument("--every", type=int, default=2, help="replay every n-th recorded batch")
+    parser.add_argument("--reps", type=int, default=2, help="alternating passes per config")
+    parser.add_argument("--delta", type=float, default=0.04)
+    parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
+    parser.add_argument("--pipeline", nargs="*", default=["task=PointGoal1", "base=bear",
+                                                          "profile=cpu"])
+    args = parser.parse_args()
+    if args.episodes < 1 or args.every < 1 or args.reps < 1:
+        parser.error("--episodes, --every and --reps must be >= 1")
+    torch.set_num_threads(args.threads)
+
+    from hydra import compose, initialize_config_dir
+
+    sys.path.insert(0, str(RECIPES))
+    import utils as recipe_utils  # recipes/utils.py
+
+    with initialize_config_dir(str(RECIPES / "config"), version_base="1.3"):
+        cfg = compose("pipeline", overrides=args.pipeline + [f"delta={args.delta}"])
+    if cfg.base.name not in ("bear", "bearl"):
+        parser.error("the replay builds BEAR's Gaussian grid: use base=bear or base=bearl")
+    try:
+        base_loss, _ = recipe_utils.load_base(cfg)
+        estimator, _ = recipe_utils.load_estimator(cfg)
+    except FileNotFoundError as err:
+        print(json.dumps({"summary": None, "reason": str(err)}))
+        return
+    estimator.set_calibration_bias(recipe_utils.calibrated_biases(cfg, estimator)[args.delta]["bias"])
+    start = time.perf_counter()
+    batches = _record(cfg, base_loss, estimator, args.episodes)[:: args.every]
+    record_s = time.perf_counter() - start
+    torch.set_num_threads(args.threads)  # the env's close may reset it
+
+    grid = GaussianGridCandidates(recipe_utils.task_defaults(cfg.task).action_dim,
+                                  half_width=cfg.filter.gaussian_half_width,
+                                  step=cfg.filter.gaussian_step)
+    times = {name: [] for name in FALLBACKS}
+    evaluated, infeasible = {}, {}
+    for rep in range(args.reps):
+        for name in FALLBACKS:
+            filt = CPFFilter(grid, estimator, random_fallback=name,
+                             accept_rate_samples=cfg.filter.accept_rate_samples)
+            torch.manual_seed(rep)
+            total, flags = 0, []
+            with set_exploration_type(ExplorationType.RANDOM), torch.no_grad():
+                begin = time.perf_counter()
+                for batch in batches:
+                    out = filt(batch.clone())
+                    total += int(out["cpf", "num_evaluated"].sum())
+                    flags.append(out["cpf", "infeasible"])
+                times[name].append(time.perf_counter() - begin)
+            evaluated[name] = total / sum(b.numel() for b in batches)
+            infeasible[name] = torch.cat(flags)
+    same = bool(torch.equal(infeasible["search"], infeasible["full_grid"]))
+    per_batch = {name: 1e3 * min(times[name]) / len(batches) for name in FALLBACKS}
+    summary = {
+        "search_ms_per_batch": per_batch["search"],
+        "full_grid_ms_per_batch": per_batch["full_grid"],
+        "speedup": per_batch["full_grid"] / per_batch["search"],
+        "search_evaluated_per_state": evaluated["search"],
+        "full_grid_evaluated_per_state": evaluated["full_grid"],
+        "same_infeasible_rows": same,
+    }
+    print(json.dumps({
+        "machine": machine_info(),
+        "batches": len(batches),
+        "states_per_batch": batches[0].numel() if batches else 0,
+        "infeasible_fraction": float(infeasible["search"].double().mean()),
+        "record_s": record_s,
+        "wall_s": times,
+        "overrides": args.pipeline,
+        "delta": args.delta,
+        "summary": summary,
+    }, indent=1))
+
+
+if __name__ == "__main__":
+    main()
