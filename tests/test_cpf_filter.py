@@ -124,7 +124,7 @@ STATE_KINDS = {
     # threshold index on the x axis (the y threshold admits everything): mass of the safe set
     "most": (13, 5.0),  # ~0.99 of the mass is safe
     "few": (2, 5.0),  # ~0.01
-    "very_few": (0, 5.0),  # ~1e-3: most rows reach the full-grid fallback
+    "very_few": (0, 5.0),  # ~1e-3: most rows reach the fallback
 }
 
 

@@ -51,12 +51,12 @@ q_{c_j}``, independent of the rounds before it. It never needs all of ``S``: aft
 first ``j`` candidates, with ``T`` the mass of those not yet evaluated, ``Z`` lies in
 ``[C_j, C_j + T]``, and the first index with ``C >= t`` is non-decreasing in ``t``; once
 ``t = u C_j`` and ``t = u (C_j + T)`` both select the same evaluated index, so does ``t = u Z``,
-and the search stops there. The policy's mode is usually most of the mass, so when the draws
-were all rejected the few safe candidates of highest mass decide the draw: on a filtered PointGoal1
-BEAR evaluation the rows that the draws left took 344 evaluations on average instead of the
-977 of the grid's branch and bound (``docs/results.md``, session 19). ``"full_grid"`` instead
-computes the exact safe set of the grid and draws from ``q`` there (the same law, exact
-statistics).
+and the search stops there. When every draw was rejected, the policy's unsafe mode usually holds
+nearly all the mass, and the few safe candidates of highest mass decide the draw. On the states of
+a filtered PointGoal1 BEAR evaluation (``benchmarks/eval_replay.py``) the filter made 508
+evaluations per state instead of 996 and took 15.1 instead of 19.1 ms per 10-state batch
+(``docs/results.md``, session 19). ``"full_grid"`` instead computes the exact safe set of the grid
+and draws from ``q`` there (the same law, exact statistics).
 
 *DETERMINISTIC: highest mass first.* Take the set ``T`` of the ``k`` candidates of largest mass
 (``topk``), evaluate them, and let ``m*`` be the largest mass of a safe member of ``T`` and ``v``
@@ -239,8 +239,8 @@ class CPFFilter(TensorDictModuleBase):
 
     Keyword Args:
         fast: use the exact fast path (default ``True``; see the module docstring).
-        draws_per_round: RANDOM fast path, draws evaluated per round before the full-grid
-            fallback (default ``(16, 256)``: 16 evaluations when one of 16 draws is safe,
+        draws_per_round: RANDOM fast path, draws evaluated per round before the exact
+            fallback (``random_fallback``; default ``(16, 256)``: 16 evaluations when one of 16 draws is safe,
             probability ``1 - (1 - s)^16``, above 0.97 once a fifth of the mass is safe; at
             most 272 extra evaluations, under 3% of the paper grid, where nothing is safe).
         deterministic_chunk: DETERMINISTIC fast path, size ``k`` of the first highest-mass chunk
@@ -290,10 +290,9 @@ class CPFFilter(TensorDictModuleBase):
         random_fallback: RANDOM fast path, how the rows that every round of draws rejected are
             decided: ``"search"`` (default): the candidates in descending-mass order until the
             inverse-CDF draw of eq. (3) is fixed (module docstring), or ``"full_grid"``: the
-            exact safe set of the whole grid, then a draw from it. The same law; on 500 recorded
-            10-state batches of a filtered PointGoal1 BEAR evaluation (delta = 0.04) the filter
-            took 13.6-14.0 ms per batch with the search against 18.7-20.6 ms with the full
-            grid.
+            exact safe set of the whole grid, then a draw from it. The same law; the search is
+            1.26x faster on the states of a filtered PointGoal1 BEAR evaluation (module
+            docstring).
         compile: evaluate the candidates with ``torch.compile`` of the estimator's
             :meth:`~torchrl_cpf.modules.safety_margin_estimator.SafetyMarginEstimator.unchecked_unsafe_logit_for_candidates`
             (``dynamic=True``: one graph for every batch of candidates), compiled on the first
