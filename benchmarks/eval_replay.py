@@ -93,7 +93,8 @@ def main() -> None:
     except FileNotFoundError as err:
         print(json.dumps({"summary": None, "reason": str(err)}))
         return
-    estimator.set_calibration_bias(recipe_utils.calibrated_biases(cfg, estimator)[args.delta]["bias"])
+    bias = recipe_utils.calibrated_biases(cfg, estimator)[args.delta]["bias"]
+    estimator.set_calibration_bias(bias)
     start = time.perf_counter()
     batches = _record(cfg, base_loss, estimator, args.episodes)[:: args.every]
     record_s = time.perf_counter() - start

@@ -240,9 +240,10 @@ class CPFFilter(TensorDictModuleBase):
     Keyword Args:
         fast: use the exact fast path (default ``True``; see the module docstring).
         draws_per_round: RANDOM fast path, draws evaluated per round before the exact
-            fallback (``random_fallback``; default ``(16, 256)``: 16 evaluations when one of 16 draws is safe,
-            probability ``1 - (1 - s)^16``, above 0.97 once a fifth of the mass is safe; at
-            most 272 extra evaluations, under 3% of the paper grid, where nothing is safe).
+            fallback (``random_fallback``; default ``(16, 256)``: 16 evaluations when one of 16
+            draws is safe, probability ``1 - (1 - s)^16``, above 0.97 once a fifth of the mass
+            is safe; at most 272 extra evaluations, under 3% of the paper grid, where nothing
+            is safe).
         deterministic_chunk: DETERMINISTIC fast path, size ``k`` of the first highest-mass chunk
             (default 64). With interval pruning the ``5k`` highest masses come next (where
             ``5k < n``); then the precheck; after it, chunks in stable descending-mass order
@@ -1014,7 +1015,8 @@ class CPFFilter(TensorDictModuleBase):
                                      found_safe[local], found_rest[local], log_total[local], out)
 
     @staticmethod
-    def _open_in_index_order(open_lm: torch.Tensor, width: int) -> tuple[torch.Tensor, torch.Tensor]:
+    def _open_in_index_order(open_lm: torch.Tensor,
+                             width: int) -> tuple[torch.Tensor, torch.Tensor]:
         """The candidates of finite ``open_lm [a, n]`` in index order, padded to ``width``:
         ``(index [a, width], log_mass [a, width])``, the padding at ``-inf``."""
         num, n = open_lm.shape
