@@ -54,8 +54,8 @@ first ``j`` candidates, with ``T`` the mass of those not yet evaluated, ``Z`` li
 and the search stops there. When every draw was rejected, the policy's unsafe mode usually holds
 nearly all the mass, and the few safe candidates of highest mass decide the draw. On the states of
 a filtered PointGoal1 BEAR evaluation (``benchmarks/eval_replay.py``) the filter made 508
-evaluations per state instead of 996 and took 15.1 instead of 19.1 ms per 10-state batch
-(``docs/results.md``, session 19). ``"full_grid"`` instead computes the exact safe set of the grid
+evaluations per state instead of 996 and took 15.1-15.4 instead of 19.1-20.3 ms per 10-state
+batch (``docs/results.md``, session 19). ``"full_grid"`` instead computes the exact safe set of the grid
 and draws from ``q`` there (the same law, exact statistics).
 
 *DETERMINISTIC: highest mass first.* Take the set ``T`` of the ``k`` candidates of largest mass
@@ -292,7 +292,7 @@ class CPFFilter(TensorDictModuleBase):
             decided: ``"search"`` (default): the candidates in descending-mass order until the
             inverse-CDF draw of eq. (3) is fixed (module docstring), or ``"full_grid"``: the
             exact safe set of the whole grid, then a draw from it. The same law; the search is
-            1.26x faster on the states of a filtered PointGoal1 BEAR evaluation (module
+            1.26-1.32x faster on the states of a filtered PointGoal1 BEAR evaluation (module
             docstring).
         compile: evaluate the candidates with ``torch.compile`` of the estimator's
             :meth:`~torchrl_cpf.modules.safety_margin_estimator.SafetyMarginEstimator.unchecked_unsafe_logit_for_candidates`
