@@ -306,14 +306,14 @@ def test_accept_rate_samples_estimate_the_exact_accept_rate_without_changing_the
 # ---------------------------------------------------------------------- RANDOM: the search fallback
 def two_tailed_states(n, mu, sigma, level):
     """States of :func:`two_tailed_estimator`: predicted safe iff ``|a_x| >= level``."""
-    td = states(n, mu, sigma, (level, 0.0))
-    return td
+    return states(n, mu, sigma, (level, 0.0))
 
 
 SEARCH_CASES = {
-    # (estimator, state builder, mu, sigma, threshold): the safe set and how spread its mass is
-    "quadrant_half": (quadrant_estimator, states, (0.1, -0.2), (0.6, 0.6), ("x", 8)),
-    "quadrant_tail": (quadrant_estimator, states, (0.1, -0.2), (0.6, 0.6), ("x", 3)),
+    # (estimator, state builder, mu, sigma, threshold): the safe set and how spread its mass is;
+    # the quadrant's threshold is an x grid index (midpoint_threshold), the two-tailed one a level
+    "quadrant_half": (quadrant_estimator, states, (0.1, -0.2), (0.6, 0.6), 8),
+    "quadrant_tail": (quadrant_estimator, states, (0.1, -0.2), (0.6, 0.6), 3),
     "two_tailed_narrow": (two_tailed_estimator, two_tailed_states, (0.2, 0.0), (0.3, 0.9), 0.3),
     "two_tailed_wide": (two_tailed_estimator, two_tailed_states, (0.0, 0.1), (1.5, 1.5), 0.5),
 }
@@ -322,7 +322,7 @@ SEARCH_CASES = {
 def _search_case(name, n):
     make_estimator, build, mu, sigma, threshold = SEARCH_CASES[name]
     if make_estimator is quadrant_estimator:
-        thresholds = (midpoint_threshold(mu[0], threshold[1]), 5.0)
+        thresholds = (midpoint_threshold(mu[0], threshold), 5.0)
         mass, safe = quadrant_reference(mu, sigma, thresholds)
         return make_estimator(), build(n, mu, sigma, thresholds), mass, safe
     mx, ax = axis_reference(mu[0], sigma[0])
