@@ -358,6 +358,50 @@ def test_random_search_fallback_is_the_renormalised_safe_mass(case, chunk):
                                grid.candidate_actions(td, td["cpf", "candidate_index"])[:, 0])
 
 
+def band_estimator() -> SafetyMarginEstimator:
+    """Predicted safe iff ``s_0 <= |a_x| <= s_1`` and ``a_y <= s_2`` (three heads)."""
+    units = [([0, 0, 0], [1, 0], 0.0), ([0, 0, 0], [-1, 0], 0.0), ([1, 0, 0], [0, 0], 0.0),
+             ([0, 1, 0], [0, 0], 0.0), ([0, 0, -1], [0, 1], 10.0)]
+    return hand_built_estimator(units, [[-1, -1, 1, 0, 0], [1, 1, 0, -1, 0], [0, 0, 0, 0, 1]],
+                                [0.0, 0.0, -10.0])
+
+
+def test_search_skips_each_rows_own_rejected_draws():
+    """Two kinds of state interleaved in one batch, several passes of 7 rows: the draws that a
+    row of kind A rejected are safe for kind B, so a search that skipped another row's draws
+    would bias B (or call it infeasible)."""
+    kinds = {"A": ((0.3, 5.0, 5.0), (0.15, 1.5)), "B": ((0.05, 0.3, -0.75), (1.5, 1.5))}
+    torch.manual_seed(4)
+    n = 16_000
+    parts = []
+    for observation, sigma in kinds.values():
+        parts.append(TensorDict({
+            "observation": torch.tensor(observation).expand(n, 3).clone(),
+            "loc": torch.zeros(n, 2), "scale": torch.tensor(sigma).expand(n, 2).clone(),
+            "action": torch.zeros(n, 2)}, [n]))
+    perm = torch.randperm(2 * n)
+    td = torch.cat(parts)[perm]
+    kind_b = (perm >= n).numpy()
+    policy = make_filter(band_estimator(), draws_per_round=(64,), deterministic_chunk=1,
+                         max_pairs_per_pass=289 * 7)
+    with set_exploration_type(RANDOM):
+        policy(td)
+    assert not td["cpf", "infeasible"].any()
+    chosen = td["cpf", "candidate_index"][:, 0].numpy()
+    searched = (td["cpf", "num_evaluated"][:, 0] > 64).numpy()
+    for name, rows in (("A", ~kind_b), ("B", kind_b)):
+        (s0, s1, s2), sigma = kinds[name]
+        mx, ax = axis_reference(0.0, sigma[0])
+        my, ay = axis_reference(0.0, sigma[1])
+        grid_x, grid_y = np.meshgrid(ax, ay, indexing="ij")
+        safe = ((np.abs(grid_x) >= s0) & (np.abs(grid_x) <= s1) & (grid_y <= s2)).reshape(-1)
+        mass = np.outer(mx, my).reshape(-1)
+        assert safe[chosen[rows]].all()
+        assert (rows & searched).sum() > 300, name  # both kinds reach the search
+        counts = np.bincount(chosen[rows & searched], minlength=mass.size)
+        assert chi_square_pvalue(counts[safe], mass[safe]) > 1e-3, name
+
+
 def test_search_and_full_grid_fallbacks_are_the_same_law():
     torch.manual_seed(8)
     estimator, td_search, mass, safe = _search_case("two_tailed_wide", 12_000)

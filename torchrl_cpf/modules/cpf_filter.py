@@ -42,9 +42,11 @@ draw order). A decision costs ``k_1`` evaluations unless all of them are rejecte
 ``(1 - s)^{k_1}``).
 
 *The fallback: an inverse-CDF draw in mass order* (``random_fallback="search"``, the default).
-Order the candidates ``c_1, c_2, ...`` by a rule that depends on the base masses only (here:
-chunks of the highest masses not yet searched), leave out those known to be predicted unsafe
-(the precheck's blocks proven unsafe, below), let ``C_j = sum_{l <= j} p_{c_l} 1[c_l in S]`` and
+Order the candidates ``c_1, c_2, ...`` by a rule that never depends on the row's own ``u``
+(here: the ``4k`` highest masses, the ``16k`` next, then the rest in index order; whether a
+batch takes a second ``topk`` chunk depends on the masses and on the other rows), leave out those
+known to be predicted unsafe (the rounds' rejected draws and the precheck's blocks proven unsafe,
+below), let ``C_j = sum_{l <= j} p_{c_l} 1[c_l in S]`` and
 ``Z = p(S) = C_last``, draw ``u`` uniform on ``(0, 1]`` and return the first ``c_j`` with
 ``C_j >= u Z``: it is ``c_j`` with probability ``P(C_{j-1} < u Z <= C_j) = p_{c_j} 1[c_j in S] / Z =
 q_{c_j}``, independent of the rounds before it. It never needs all of ``S``: after evaluating the
@@ -89,7 +91,8 @@ Outputs (all ``[*B, 1]``): ``"action"`` ``[*B, action_dim]``; ``("cpf", "infeasi
 ``alpha``; ``("cpf", "grid_evaluated")`` bool, whether every candidate was decided for this row
 (evaluated, or proved unsafe by interval pruning, below);
 ``("cpf", "num_evaluated")`` int64, how many (state, candidate) evaluations (plus interval
-bounds) the decision took.
+bounds) the decision took (a searched row is charged its chunk's width, padding included, so it
+may exceed ``n`` by the draws and bounds before the search).
 
 *Interval pruning of the full grid (exact).* For BEAR's Gaussian grid the action of a candidate
 is ``tanh`` of its coordinate on each axis, so a block of grid indices is an action box. A
