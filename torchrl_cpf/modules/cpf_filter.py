@@ -600,15 +600,20 @@ class CPFFilter(TensorDictModuleBase):
         return cached
 
     @staticmethod
+    def _positions_in(rows: torch.Tensor, num_rows: int) -> torch.Tensor:
+        """``[num_rows]``: the position of each flat row in ``rows``, -1 for rows not in it."""
+        position = torch.full((num_rows,), -1, dtype=torch.long, device=rows.device)
+        position[rows] = torch.arange(rows.numel(), device=rows.device)
+        return position
+
+    @staticmethod
     def _blocks_of(bounded: tuple[torch.Tensor, ...] | None, part: torch.Tensor,
                    num_rows: int) -> tuple[torch.Tensor, ...] | None:
         """The precheck's bounded blocks of the flat rows ``part``, re-indexed to positions in
         ``part``; ``None`` where the precheck did not bound every row of ``part``."""
         if bounded is None:
             return None
-        position = torch.full((num_rows,), -1, dtype=torch.long, device=part.device)
-        position[part] = torch.arange(part.numel(), device=part.device)
-        local = position[bounded[0]]
+        local = CPFFilter._positions_in(part, num_rows)[bounded[0]]
         mine = local >= 0
         if torch.unique(local[mine]).numel() != part.numel():
             return None  # a row the precheck did not bound
@@ -853,29 +858,32 @@ class CPFFilter(TensorDictModuleBase):
         mass order (module docstring), without the candidates of the precheck's blocks proven
         unsafe and the rounds' ``draws`` (``(rows, index)`` per round: all rejected for these
         rows); the full grid's branch and bound where the precheck bounded no blocks."""
-        unsafe_all = self._proven_unsafe_candidates(rows, out, flat.batch_size[0])
-        if self.random_fallback == "full_grid" or (
-            unsafe_all is None and self._interval_pruning_applies()
-        ):
+        if self.random_fallback == "full_grid":
             self._full_grid(flat, rows, True, out, axis_log_mass)
             return
+        num_rows = flat.batch_size[0]
+        skipped = self._proven_unsafe_candidates(rows, out, num_rows)
+        if skipped is None and self._interval_pruning_applies():
+            self._full_grid(flat, rows, True, out, axis_log_mass)
+            return
+        if skipped is None:
+            skipped = torch.zeros(rows.numel(), self.candidates.num_candidates, dtype=torch.bool,
+                                  device=rows.device)
+        position = self._positions_in(rows, num_rows)
+        for drawn_rows, index in draws:  # every draw of these rows was rejected
+            at = position[drawn_rows]
+            mine = at >= 0
+            skipped[at[mine]] = skipped[at[mine]].scatter(-1, index[mine], True)
         observation = flat.get(self.observation_key)
         per_pass = self._rows_per_pass(self.candidates.num_candidates)
         for start in range(0, rows.numel(), per_pass):
             part = rows[start : start + per_pass]
-            whole = part.numel() == flat.batch_size[0]  # rows 0..N-1: no gathers
+            whole = part.numel() == num_rows  # rows 0..N-1: no gathers
             sub = flat if whole else flat[part]
             log_mass = self.candidates.candidate_log_mass(
                 sub, axis_log_mass if whole else axis_log_mass[part])  # [r, n]
-            skipped = (torch.zeros_like(log_mass, dtype=torch.bool) if unsafe_all is None
-                       else unsafe_all[start : start + per_pass].clone())
-            position = torch.full((flat.batch_size[0],), -1, dtype=torch.long, device=rows.device)
-            position[part] = torch.arange(part.numel(), device=rows.device)
-            for drawn_rows, index in draws:  # every draw of these rows was rejected
-                at = position[drawn_rows]
-                mine = at >= 0
-                skipped[at[mine]] = skipped[at[mine]].scatter(-1, index[mine], True)
-            self._inverse_cdf_search(flat, part, sub, observation[part], log_mass, skipped, out)
+            self._inverse_cdf_search(flat, part, sub, observation[part], log_mass,
+                                     skipped[start : start + per_pass], out)
 
     def _first_safe_search(
         self,
@@ -945,10 +953,10 @@ class CPFFilter(TensorDictModuleBase):
     ) -> None:
         """RANDOM: decide the flat ``rows`` by the inverse-CDF draw of eq. (3) over their
         candidates, without the ``skipped`` ones, in the order: the ``4k`` highest masses, the
-        ``16k`` next (``topk``), then every candidate left in index order (an order fixed by
-        the masses alone; ``k = deterministic_chunk``), stopping as soon as the candidates
-        evaluated fix the draw whatever the others are (module docstring); a row that exhausts
-        its candidates is infeasible. Also writes the rows' mass statistics
+        ``16k`` next (``topk``), then every candidate left in index order (an order that never
+        depends on the row's own ``u``; ``k = deterministic_chunk``), stopping as soon as the
+        candidates evaluated fix the draw whatever the others are (module docstring); a row
+        that exhausts its candidates is infeasible. Also writes the rows' mass statistics
         (:meth:`_tail_mass_estimate`)."""
         device = log_mass.device
         num, n = log_mass.shape
@@ -1067,9 +1075,7 @@ class CPFFilter(TensorDictModuleBase):
         if out.precheck_block_unsafe is None:
             return None
         kept_rows, block_unsafe = out.precheck_block_unsafe
-        position = torch.full((num_rows,), -1, dtype=torch.long, device=part.device)
-        position[kept_rows] = torch.arange(kept_rows.numel(), device=part.device)
-        at = position[part]
+        at = self._positions_in(kept_rows, num_rows)[part]
         if bool((at < 0).any()):
             return None  # a row the precheck did not bound
         member = self._precheck_block_table(part.device)[2]
