@@ -417,6 +417,27 @@ def test_search_and_full_grid_fallbacks_are_the_same_law():
     assert stats.chi2_contingency(table[:, table.sum(0) > 0]).pvalue > 1e-3
 
 
+def test_concentrated_rows_skip_the_later_rounds_and_keep_the_law():
+    """A narrow policy whose mode is unsafe: the 16 first draws hit a few cells, so the rows go
+    to the search without the 256 second-round draws, and the law is still eq. (3)."""
+    mu, sigma = (0.1, -0.2), (0.12, 0.12)
+    thresholds = (midpoint_threshold(mu[0], 6), 5.0)  # safe: x index <= 6, two cells off the mode
+    mass, safe = quadrant_reference(mu, sigma, thresholds)
+    evaluated = {}
+    for fraction in (0.5, 0.0):
+        torch.manual_seed(6)
+        td = states(6_000, mu, sigma, thresholds)
+        with set_exploration_type(RANDOM):
+            make_filter(quadrant_estimator(), concentrated_draws=fraction)(td)
+        chosen = td["cpf", "candidate_index"][:, 0].numpy()
+        assert not td["cpf", "infeasible"].any() and safe[chosen].all()
+        counts = np.bincount(chosen, minlength=mass.size)
+        assert chi_square_pvalue(counts[safe], mass[safe]) > 1e-3, fraction
+        evaluated[fraction] = td["cpf", "num_evaluated"].double().mean().item()
+    # nearly every row rejects its first round; without the second one it saves 256 evaluations
+    assert evaluated[0.5] < evaluated[0.0] - 200
+
+
 @pytest.mark.parametrize("case", ["quadrant_tail", "two_tailed_narrow"])
 def test_search_fallback_mass_statistics(case):
     """With accept_rate_samples, a searched row's accepted mass fraction is unbiased (found safe
@@ -720,6 +741,9 @@ def test_errors_constructor():
             CPFFilter(GaussianGridCandidates(2), estimator, accept_rate_samples=bad)
     with pytest.raises(ValueError, match=r"random_fallback must be one of \('search', 'full_grid'\), got 'grid'"):
         CPFFilter(GaussianGridCandidates(2), estimator, random_fallback="grid")
+    for bad in (-0.1, 1.0, True, "0.5", float("nan")):
+        with pytest.raises(ValueError, match=r"concentrated_draws must be a number in \[0, 1\)"):
+            CPFFilter(GaussianGridCandidates(2), estimator, concentrated_draws=bad)
 
 
 def test_errors_bad_observation():

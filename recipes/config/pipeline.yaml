@@ -49,6 +49,7 @@ filter:
   infeasible_action: retreat    # default (constant a_def) | least_unsafe (grid argmin d) | retreat (drive away from the closest obstacle) | escape (turn, then drive away from all close obstacles)
   accept_rate_samples: 16       # uniform grid draws per fast-path step for an unbiased accepted-candidate fraction (0: exact full-grid steps only)
   random_fallback: search       # RANDOM rows every draw rejected: search (mass order, inverse-CDF draw) | full_grid (exact safe set first); the same law
+  concentrated_draws: 0.5       # RANDOM rows whose 16 first draws were rejected and hit at most this fraction of distinct candidates skip the 256 later draws (0: never); the same law
   compile: false                # torch.compile the estimator's candidate evaluation (seconds to compile on the first step; needs a C++ compiler)
 
 finetune:

@@ -38,8 +38,13 @@ All ``K`` draws are rejected with probability ``(1 - s)^K``, after which the fal
 with probability ``q_i``. In total ``P(i) = (1 - (1 - s)^K) q_i + (1 - s)^K q_i = q_i`` for every
 ``i``, and ``S`` empty (``s = 0``) always reaches the fallback, which flags it. Splitting the draws
 into rounds only changes how many are evaluated, not which one is returned (the first safe in
-draw order). A decision costs ``k_1`` evaluations unless all of them are rejected (probability
-``(1 - s)^{k_1}``).
+draw order). Whether a row takes its ``j``-th draw may even depend on the draws before it (all
+rejected): the ``j``-th draw is independent of them, so ``P(first accepted draw = i) =
+sum_j P(reach j) p_i / p(grid) = A q_i`` with ``A`` the probability that some draw is accepted,
+the fallback returns ``i`` with probability ``q_i`` otherwise, and again ``P(i) = q_i``. A row
+whose first round hit few distinct candidates therefore goes to the fallback at once
+(``concentrated_draws``). A decision costs ``k_1`` evaluations unless all of them are rejected
+(probability ``(1 - s)^{k_1}``).
 
 *The fallback: an inverse-CDF draw in mass order* (``random_fallback="search"``, the default).
 Order the candidates ``c_1, c_2, ...`` by a rule that never depends on the row's own ``u``
@@ -154,6 +159,7 @@ Examples:
 """
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -247,6 +253,14 @@ class CPFFilter(TensorDictModuleBase):
             draws is safe, probability ``1 - (1 - s)^16``, above 0.97 once a fifth of the mass
             is safe; at most 272 extra evaluations, under 3% of the paper grid, where nothing
             is safe).
+        concentrated_draws: RANDOM fast path: a row whose first round was rejected and hit at
+            most this fraction of distinct candidates (default 0.5: at most 8 of 16) skips the
+            later rounds and goes to the fallback at once (exact: module docstring). Its base
+            mass sits on a few unsafe candidates, which later draws would mostly repeat, while
+            the fallback leaves them out: on the states of a filtered PointGoal1 BEAR
+            evaluation the second round decided 4 of the 1,041 rows it was given, and 1,022 of
+            them had at most 8 distinct first draws (``docs/results.md``, session 20). 0: every
+            row takes every round.
         deterministic_chunk: DETERMINISTIC fast path, size ``k`` of the first highest-mass chunk
             (default 64). With interval pruning the ``5k`` highest masses come next (where
             ``5k < n``); then the precheck; after it, chunks in stable descending-mass order
@@ -320,6 +334,7 @@ class CPFFilter(TensorDictModuleBase):
         *,
         fast: bool = True,
         draws_per_round: Sequence[int] = (16, 256),
+        concentrated_draws: float = 0.5,
         deterministic_chunk: int = 64,
         max_pairs_per_pass: int = 65_536,
         evaluation_chunk: int = 2_048,
@@ -381,6 +396,15 @@ class CPFFilter(TensorDictModuleBase):
             )
         self.random_fallback = random_fallback
         self.draws_per_round = _check_int_sequence("draws_per_round", draws_per_round, True)
+        if (
+            isinstance(concentrated_draws, bool)
+            or not isinstance(concentrated_draws, (int, float))
+            or not 0.0 <= concentrated_draws < 1.0
+        ):
+            raise ValueError(
+                f"concentrated_draws must be a number in [0, 1), got {concentrated_draws!r}"
+            )
+        self.concentrated_draws = float(concentrated_draws)
         (self.deterministic_chunk,) = _check_int_sequence(
             "deterministic_chunk", [deterministic_chunk], False
         )
@@ -702,6 +726,7 @@ class CPFFilter(TensorDictModuleBase):
         num_rows = observation.shape[0]
         device = observation.device
         remaining = torch.arange(num_rows, device=device)
+        parked = remaining[:0]  # rows sent to the fallback before the last round
         safe_draws = total_draws = decided = None
         draws: list[tuple[torch.Tensor, torch.Tensor]] = []
         for round_index, k in enumerate(self.draws_per_round):
@@ -747,13 +772,29 @@ class CPFFilter(TensorDictModuleBase):
             remaining = remaining[~hit]
             if round_index == 0:  # prove the rows the first round rejected infeasible, if possible
                 remaining = remaining[~self._prove_infeasible(flat, remaining, out)]
+                if remaining.numel() and len(self.draws_per_round) > 1:
+                    concentrated = self._few_distinct(index[remaining])  # round 0 is whole
+                    parked, remaining = remaining[concentrated], remaining[~concentrated]
         if safe_draws is None:  # no rounds (draws_per_round=()) or no rows
             return remaining, draws
         fraction = safe_draws / total_draws.clamp_min(1.0)
         inside = 1.0 - alpha.squeeze(-1)
         out.accepted_mass_fraction[decided] = fraction[decided]
         out.safe_mass[decided] = (fraction * inside)[decided]
+        if parked.numel():
+            remaining = torch.cat([parked, remaining]).sort().values
         return remaining, draws
+
+    def _few_distinct(self, index: torch.Tensor) -> torch.Tensor:
+        """Bool ``[r]``: the rows of draws ``index [r, k]`` that hit at most
+        ``concentrated_draws * k`` distinct candidates."""
+        k = index.shape[-1]
+        limit = math.floor(self.concentrated_draws * k)
+        if limit < 1:
+            return torch.zeros(index.shape[0], dtype=torch.bool, device=index.device)
+        ordered = index.sort(-1).values
+        distinct = 1 + (ordered[:, 1:] != ordered[:, :-1]).sum(-1)
+        return distinct <= limit
 
     def _fast_deterministic(
         self, flat: TensorDictBase, out: _Decisions, axis_log_mass: torch.Tensor
@@ -1228,6 +1269,7 @@ class CPFFilter(TensorDictModuleBase):
     def extra_repr(self) -> str:
         return (
             f"fast={self.fast}, draws_per_round={self.draws_per_round}, "
+            f"concentrated_draws={self.concentrated_draws}, "
             f"deterministic_chunk={self.deterministic_chunk}, "
             f"default_interaction_type={self.default_interaction_type.value!r}, "
             f"least_unsafe_fallback={self.least_unsafe_fallback}, "
