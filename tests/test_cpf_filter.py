@@ -303,6 +303,26 @@ def test_accept_rate_samples_estimate_the_exact_accept_rate_without_changing_the
     assert full["cpf", "accept_rate"][0].item() == pytest.approx(safe.mean(), rel=1e-6)
 
 
+def test_accept_rate_draws_of_the_first_round_give_way_to_the_exact_rate():
+    """RANDOM evaluates the uniform accept-rate draws with its first round; the rows that the
+    full grid decides afterwards report the exact rate instead, the others the estimate."""
+    torch.manual_seed(9)
+    thresholds = (midpoint_threshold(MU[0], 2), 5.0)  # ~1% of the mass is safe
+    _, safe = quadrant_reference(MU, SIGMA, thresholds)
+    td = states(400, MU, SIGMA, thresholds)
+    policy = make_filter(quadrant_estimator(), accept_rate_samples=16, draws_per_round=(2,),
+                         random_fallback="full_grid")
+    with set_exploration_type(RANDOM):
+        policy(td)
+    rate = td["cpf", "accept_rate"][:, 0].double()
+    on_grid = td["cpf", "grid_evaluated"][:, 0]
+    assert 50 < int(on_grid.sum()) < 400  # both kinds of row
+    torch.testing.assert_close(rate[on_grid], torch.full_like(rate[on_grid], safe.mean()),
+                               rtol=1e-6, atol=0.0)
+    sixteenths = rate[~on_grid] * 16
+    assert torch.equal(sixteenths, sixteenths.round())
+
+
 # ---------------------------------------------------------------------- RANDOM: the search fallback
 def two_tailed_states(n, mu, sigma, level):
     """States of :func:`two_tailed_estimator`: predicted safe iff ``|a_x| >= level``."""

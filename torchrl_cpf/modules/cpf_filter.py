@@ -736,8 +736,14 @@ class CPFFilter(TensorDictModuleBase):
             sub = flat if whole else flat[remaining]
             sub_axis = axis_log_mass if whole else axis_log_mass[remaining]
             index = self.candidates.sample_candidate_index(sub, k, sub_axis)  # [r, k]
-            actions = self.candidates.candidate_actions(sub, index)  # [r, k, A]
+            uniform = round_index == 0 and self.accept_rate_samples > 0
+            if uniform:  # the accept-rate draws join the first round's estimator call
+                index = torch.cat([index, self._uniform_index(num_rows, device)], dim=-1)
+            actions = self.candidates.candidate_actions(sub, index)  # [r, k (+ k_u), A]
             safe = self._safe(observation if whole else observation[remaining], actions)
+            if uniform:
+                self._store_accept_rate(out, safe[:, k:])
+                index, actions, safe = index[:, :k], actions[:, :k], safe[:, :k]
             hit = safe.any(-1)
             first = safe.to(torch.int8).argmax(-1)  # position of the first safe draw
             if whole and bool(hit.all()):  # every row decided by its first round (the usual)
@@ -1176,7 +1182,8 @@ class CPFFilter(TensorDictModuleBase):
                 self._full_grid(flat, rows, random, out, axis_log_mass)
             else:
                 self._fast(flat, out, axis_log_mass, random, alpha)
-                if self.accept_rate_samples:
+                # RANDOM's first round evaluated the uniform draws with its own draws
+                if self.accept_rate_samples and not (random and self.draws_per_round):
                     self._estimate_accept_rate(flat, out)
         action = self._infeasible_action(flat, out, axis_log_mass)
 
@@ -1214,18 +1221,34 @@ class CPFFilter(TensorDictModuleBase):
         else:
             self._fast_deterministic(flat, out, axis_log_mass)
 
+    def _uniform_index(self, num_rows: int, device: torch.device) -> torch.Tensor:
+        """``accept_rate_samples`` flat indices per row, uniform over the grid."""
+        return torch.randint(self.candidates.num_candidates, (num_rows, self.accept_rate_samples),
+                             device=device)
+
+    @staticmethod
+    def _store_accept_rate(out: _Decisions, safe: torch.Tensor, rows: torch.Tensor | None = None
+                           ) -> None:
+        """The safe fraction of the uniform draws ``safe [r, k]`` as the accept rate of
+        ``rows`` (default: every row), charged ``k`` evaluations; rows the full grid decides
+        later overwrite it with the exact rate."""
+        rate = safe.sum(-1, dtype=torch.float64) / safe.shape[-1]
+        if rows is None:
+            out.accept_rate.copy_(rate)
+            out.num_evaluated += safe.shape[-1]
+        else:
+            out.accept_rate[rows] = rate
+            out.num_evaluated[rows] += safe.shape[-1]
+
     def _estimate_accept_rate(self, flat: TensorDictBase, out: _Decisions) -> None:
         """Unbiased ``accept_rate`` from uniform draws where the grid was not evaluated whole."""
         rows = (~out.grid_evaluated).nonzero().squeeze(-1)
         if rows.numel() == 0:
             return
-        k = self.accept_rate_samples
-        sub = flat[rows]
-        index = torch.randint(self.candidates.num_candidates, (rows.numel(), k), device=rows.device)
-        actions = self.candidates.candidate_actions(sub, index)
+        index = self._uniform_index(rows.numel(), rows.device)
+        actions = self.candidates.candidate_actions(flat[rows], index)
         safe = self._safe(flat.get(self.observation_key)[rows], actions)
-        out.accept_rate[rows] = safe.to(torch.float64).mean(-1)
-        out.num_evaluated[rows] += k
+        self._store_accept_rate(out, safe, rows)
 
     def _action_dim(self, flat: TensorDictBase) -> int:
         try:
