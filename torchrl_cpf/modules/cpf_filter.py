@@ -927,9 +927,11 @@ class CPFFilter(TensorDictModuleBase):
             part = rows[start : start + per_pass]
             whole = part.numel() == num_rows  # rows 0..N-1: no gathers
             sub = flat if whole else flat[part]
-            log_mass = self.candidates.candidate_log_mass(
-                sub, axis_log_mass if whole else axis_log_mass[part])  # [r, n]
-            self._inverse_cdf_search(flat, part, sub, observation[part], log_mass,
+            part_axis = axis_log_mass if whole else axis_log_mass[part]
+            log_mass = self.candidates.candidate_log_mass(sub, part_axis)  # [r, n]
+            # the grid's mass is the product of its axes' masses: no pass over [r, n]
+            log_total = torch.logsumexp(part_axis, -1).sum(-1)
+            self._inverse_cdf_search(flat, part, sub, observation[part], log_mass, log_total,
                                      skipped[start : start + per_pass], out)
 
     def _first_safe_search(
@@ -995,6 +997,7 @@ class CPFFilter(TensorDictModuleBase):
         sub: TensorDictBase,
         observation: torch.Tensor,
         log_mass: torch.Tensor,
+        log_total: torch.Tensor,
         skipped: torch.Tensor,
         out: _Decisions,
     ) -> None:
@@ -1003,7 +1006,8 @@ class CPFFilter(TensorDictModuleBase):
         ``16k`` next (``topk``), then every candidate left in index order (an order that never
         depends on the row's own ``u``; ``k = deterministic_chunk``), stopping as soon as the
         candidates evaluated fix the draw whatever the others are (module docstring); a row
-        that exhausts its candidates is infeasible. Also writes the rows' mass statistics
+        that exhausts its candidates is infeasible. Also writes the rows' mass statistics, with
+        ``log_total [r]`` the log mass of their grids
         (:meth:`_tail_mass_estimate`)."""
         device = log_mass.device
         num, n = log_mass.shape
@@ -1015,7 +1019,6 @@ class CPFFilter(TensorDictModuleBase):
         order = torch.zeros(num, n, dtype=torch.long, device=device)  # search position -> index
         cumulative = torch.full_like(open_lm, minus_inf)  # log C_j at every searched position j
         log_u = torch.log1p(-torch.rand(num, dtype=open_lm.dtype, device=device))  # u in (0, 1]
-        log_total = torch.logsumexp(log_mass, -1)
         found = torch.zeros(num, dtype=torch.bool, device=device)
         found_safe = torch.full_like(log_total, minus_inf)  # C and T where a row was decided
         found_rest = torch.full_like(log_total, minus_inf)

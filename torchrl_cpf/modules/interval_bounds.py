@@ -93,7 +93,7 @@ def widen(
         (tensor([-0.5000]), tensor([1.5000]))
     """
     error = torch.as_tensor(error, dtype=lower.dtype, device=lower.device)
-    error = torch.where(torch.isfinite(error), error, torch.full_like(error, math.inf))
+    error = error.nan_to_num(nan=math.inf, posinf=math.inf, neginf=math.inf)  # NaN, -inf: inf
     return lower - error, upper + error
 
 
