@@ -65,8 +65,33 @@ def test_compiled_filter_makes_the_eager_filters_decisions():
         infeasible += int(a["cpf", "infeasible"].sum())
     assert 0 < infeasible < 2 * 64  # the bias leaves both kinds of state
     assert compiled._compiled_kernel is not None  # the compiled kernel did the evaluations
+    assert compiled._compiled_bounds is not None  # and the compiled bounds the precheck
     clone = copy.deepcopy(compiled)  # a compiled filter copies (and compiles again on use)
-    assert clone._compiled_kernel is None and clone.compile
+    assert clone._compiled_kernel is None and clone._compiled_bounds is None and clone.compile
+
+
+def test_compiled_bounds_follow_the_weights_and_hold_the_network():
+    """The compiled precheck bounds read the weights as inputs: after an in-place change of
+    a weight they are the eager bounds of the new network (a stale copy would be unsound)."""
+    estimator = residual_estimator()
+    grid = GaussianGridCandidates(2, half_width=1.0, step=0.1)
+    td = gaussian_states(5, seed=2)
+    compiled = CPFFilter(grid, estimator, compile=True)
+    lo, hi = compiled._precheck_blocks(torch.device("cpu"))
+    low, high = grid.shared_block_action_bounds(td, lo, hi)
+    observation = td["observation"]
+    for step in range(2):
+        if step:
+            with torch.no_grad():
+                estimator.module.trunk[1].weight.mul_(1.5)
+        lower, upper = compiled._bounds(observation, low, high)
+        eager_lower, eager_upper = estimator.unsafe_logit_bounds(observation, low, high)
+        torch.testing.assert_close(lower, eager_lower, rtol=1e-12, atol=1e-12)
+        torch.testing.assert_close(upper, eager_upper, rtol=1e-12, atol=1e-12)
+        with torch.no_grad():  # and they hold every candidate's d
+            d = estimator.unsafe_logit_for_candidates(observation, grid.candidate_actions(td))
+        member = compiled._precheck_block_table(torch.device("cpu"))[2]
+        assert bool((d >= lower[:, member]).all() and (d <= upper[:, member]).all())
 
 
 def test_max_change_survives_a_state_dict_round_trip_into_a_new_estimator():

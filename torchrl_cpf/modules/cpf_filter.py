@@ -313,8 +313,11 @@ class CPFFilter(TensorDictModuleBase):
             docstring).
         compile: evaluate the candidates with ``torch.compile`` of the estimator's
             :meth:`~torchrl_cpf.modules.safety_margin_estimator.SafetyMarginEstimator.unchecked_unsafe_logit_for_candidates`
-            (``dynamic=True``: one graph for every batch of candidates), compiled on the first
-            call (seconds; needs a C++ compiler on CPU). The same decisions up to the compiled
+            (``dynamic=True``: one graph for every batch of candidates), and the precheck's
+            bounds with ``torch.compile`` of its
+            :meth:`~torchrl_cpf.modules.safety_margin_estimator.SafetyMarginEstimator.unchecked_unsafe_logit_bounds`
+            (the weights are inputs of the graph, so it follows every change of them), both
+            compiled on first use (seconds; needs a C++ compiler on CPU). The same decisions up to the compiled
             kernel's float rounding (a candidate with ``d + b`` within a few ulps of 0 may flip;
             docs/decisions.md). Default ``False``.
         least_unsafe_fallback: also write ``("cpf", "least_unsafe_action")`` ``[*B, A]``: in
@@ -430,6 +433,11 @@ class CPFFilter(TensorDictModuleBase):
             )
         self.compile = compile
         self._compiled_kernel = None
+        # the precheck's bounds are compiled too where the estimator separates their checks
+        self._compiles_bounds = callable(
+            getattr(estimator, "unchecked_unsafe_logit_bounds", None)
+        ) and callable(getattr(estimator, "bound_parameters", None))
+        self._compiled_bounds = None
         self.fast = bool(fast)
         self.default_interaction_type = ExplorationType(default_interaction_type)
         self.observation_key = observation_key
@@ -497,6 +505,18 @@ class CPFFilter(TensorDictModuleBase):
             # dynamic: the rounds, chunks and leaf batches have many sizes; one graph serves all
             self._compiled_kernel = torch.compile(kernel, dynamic=True)
         return self._compiled_kernel
+
+    def _bounds(self, observation: torch.Tensor, low: torch.Tensor,
+                high: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The estimator's lower and upper bounds of ``d`` over the action boxes ``[R, m, A]``
+        (the precheck's); with ``compile=True`` its unchecked bounds, compiled on first use."""
+        estimator = self.estimator
+        if not (self.compile and self._compiles_bounds):
+            return estimator.unsafe_logit_bounds(observation, low, high)
+        if self._compiled_bounds is None:
+            self._compiled_bounds = torch.compile(estimator.unchecked_unsafe_logit_bounds,
+                                                  dynamic=True)
+        return self._compiled_bounds(observation, low, high, estimator.bound_parameters())
 
     def _safe(self, observation: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """Predicted-safe mask ``[R, k]`` for ``observation [R, obs]``, ``actions [R, k, A]``."""
@@ -572,7 +592,7 @@ class CPFFilter(TensorDictModuleBase):
             lo, hi = self._precheck_blocks(rows.device)  # [K, D]
             num_rows, num_blocks = rows.numel(), lo.shape[0]
             low, high = grid.shared_block_action_bounds(sub, lo, hi)  # [r, K, A]
-            lower, upper = self.estimator.unsafe_logit_bounds(observation, low, high)  # [r, K]
+            lower, upper = self._bounds(observation, low, high)  # [r, K]
             local = torch.arange(num_rows, device=rows.device).repeat_interleave(num_blocks)
             block_lo, block_hi = lo.repeat(num_rows, 1), hi.repeat(num_rows, 1)
             unsafe = lower + bias > _BOUND_TOLERANCE
@@ -589,7 +609,7 @@ class CPFFilter(TensorDictModuleBase):
             if boxes is None:
                 return proven
             low, high = boxes  # [r, m, A]: every candidate's action lies in one of the m boxes
-            bound = self.estimator.unsafe_logit_lower_bound(observation, low, high)
+            bound = self._bounds(observation, low, high)[0]
             proven = (bound + bias.to(bound.dtype) > _BOUND_TOLERANCE).all(-1)
             out.num_evaluated[rows] += low.shape[-2]
         if bool(proven.any()):
@@ -1309,4 +1329,5 @@ class CPFFilter(TensorDictModuleBase):
     def __getstate__(self) -> dict:
         state = dict(super().__getstate__())
         state["_compiled_kernel"] = None  # compiled again on first use (not picklable)
+        state["_compiled_bounds"] = None
         return state

@@ -172,13 +172,15 @@ def split_linear_error(
     *,
     fixed_radius: torch.Tensor | None = None,
     rounding: bool = True,
+    u: float | None = None,
 ) -> torch.Tensor:
     """How far what a two-input
     :class:`~torchrl_cpf.modules.split_input_linear.SplitInputLinear` computes can be from the
     exact ``W_0 s + W_1 x + b`` at ``s = fixed``, for ``x`` in ``[lower, upper]`` (float64):
     ``|W_0| r`` when the layer sees ``s`` only within ``r = fixed_radius``, plus, with
     ``rounding``, its rounding in its weights' dtype (any order of the two products and the
-    sum: ``gamma_{d_0 + d_1 + 2}``)."""
+    sum: ``gamma_{d_0 + d_1 + 2}``; ``u``: the products' unit roundoff, by default
+    ``unit_roundoff(dtype, matmul=True)`` of the weights' dtype)."""
     weight_fixed, weight_box = layer.weights
     fixed = fixed.to(F64)
     abs_w0 = weight_fixed.to(F64).abs()
@@ -190,7 +192,7 @@ def split_linear_error(
     if not rounding:
         return error
     k = weight_fixed.shape[-1] + weight_box.shape[-1] + 2
-    g = gamma(k, unit_roundoff(weight_box.dtype, matmul=True))
+    g = gamma(k, unit_roundoff(weight_box.dtype, matmul=True) if u is None else u)
     size = F.linear(fixed_magnitude, abs_w0, layer.bias.to(F64).abs()) + F.linear(
         magnitude(lower.to(F64), upper.to(F64)), weight_box.to(F64).abs()
     )

@@ -64,7 +64,7 @@ from torch import nn
 from torchrl_cpf.modules.interval_bounds import (gamma, magnitude, rounding_error, split_linear_error,
                                                  unit_roundoff, widen)
 
-__all__ = ["split_mlp_bounds", "supports_linear_relaxation"]
+__all__ = ["float64_parameters", "split_mlp_bounds", "supports_linear_relaxation"]
 
 F64 = torch.float64
 
@@ -98,6 +98,23 @@ def _read_tensors(layer: nn.Module) -> list[torch.Tensor]:
     """The tensors the bounds read from a layer (weights, then bias)."""
     weights = list(layer.weights) if hasattr(layer, "weights") else [layer.weight]
     return [w.detach() for w in weights] + ([] if layer.bias is None else [layer.bias.detach()])
+
+
+def float64_parameters(first_layer: nn.Module, trunk: nn.Sequential) -> list[dict]:
+    """The float64 weights :func:`split_mlp_bounds` reads, one dict per layer with weights
+    (the first layer, then the trunk's ``nn.Linear`` layers), cached while the layers' tensors
+    are unchanged: pass them as ``parameters=`` to bound without the cache's checks (e.g. inside
+    ``torch.compile``).
+
+    Examples:
+        >>> from torchrl_cpf.modules.split_input_linear import SplitInputLinear
+        >>> first = SplitInputLinear((3, 2), 4)
+        >>> [sorted(p) for p in float64_parameters(first, nn.Sequential(nn.ReLU(), nn.Linear(4, 1)))]
+        [['bias', 'w0', 'w1'], ['abs', 'abs_bias', 'bias', 'w']]
+    """
+    return [_float64_parameters(first_layer)] + [
+        _float64_parameters(layer) for layer in trunk if isinstance(layer, nn.Linear)
+    ]
 
 
 def _float64_parameters(layer: nn.Module) -> dict[str, torch.Tensor]:
@@ -142,6 +159,8 @@ def split_mlp_bounds(
     *,
     fixed_radius: torch.Tensor | None = None,
     rounding: bool = True,
+    parameters: list[dict] | None = None,
+    u: float | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Bounds ``[R, m, out]`` of ``trunk(first_layer(fixed, x))`` for every ``x`` in each box.
 
@@ -156,6 +175,10 @@ def split_mlp_bounds(
         fixed_radius: the network sees the fixed input within this radius of ``fixed``
             (e.g. the rounding of its float32 normalisation).
         rounding: widen by the float32 network's own rounding (module docstring).
+        parameters: :func:`float64_parameters` of the layers (default: read through its cache).
+        u: the float32 products' unit roundoff (default ``unit_roundoff(dtype, matmul=True)``
+            under the current matmul precision). With both given the function makes no host
+            synchronisation and reads no global state, so ``torch.compile`` captures it whole.
 
     Returns:
         ``(low, high)`` in float64: with ``rounding``, they hold the network's output in its
@@ -166,8 +189,11 @@ def split_mlp_bounds(
             "split_mlp_bounds needs a two-input SplitInputLinear then nn.Linear / nn.ReLU "
             f"layers only, got {first_layer} and {trunk}"
         )
-    u = unit_roundoff(first_layer.weights[1].dtype, matmul=True)
-    p = _float64_parameters(first_layer)
+    if u is None:
+        u = unit_roundoff(first_layer.weights[1].dtype, matmul=True)
+    if parameters is None:
+        parameters = float64_parameters(first_layer, trunk)
+    p, layer_parameters = parameters[0], iter(parameters[1:])
     lower, upper = lower.to(F64), upper.to(F64)
     mid, rad = (lower + upper) / 2, (upper - lower) / 2  # [R, m, A]
     fixed = fixed.to(F64)
@@ -181,7 +207,7 @@ def split_mlp_bounds(
     error = None  # bound on |float output - exact output|, per neuron
     if rounding or fixed_radius is not None:
         error = split_linear_error(first_layer, fixed, lower, upper, fixed_radius=fixed_radius,
-                                   rounding=rounding).expand_as(low)
+                                   rounding=rounding, u=u).expand_as(low)
     nonnegative = False  # whether the current values are ReLU outputs (float value >= 0)
     for layer in trunk:
         if isinstance(layer, nn.ReLU):
@@ -198,7 +224,7 @@ def split_mlp_bounds(
             low, high = low.clamp_min(0), high.clamp_min(0)
             nonnegative = True
             continue
-        q = _float64_parameters(layer)
+        q = next(layer_parameters)
         # L' = W+ L + W- U = W C - |W| R and U' = W+ U + W- L = W C + |W| R with C = (L + U) / 2,
         # R = (U - L) / 2 (an identity for any forms L, U): two products of one form's size
         # instead of two of the stacked pair.

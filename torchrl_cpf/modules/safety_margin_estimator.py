@@ -54,7 +54,8 @@ from torchrl_cpf.modules.interval_bounds import (ELEMENTWISE_ULPS, elementwise_e
                                                  linear_bounds, magnitude, monotone_bounds,
                                                  rounding_error, split_linear_bounds, unit_roundoff,
                                                  widen)
-from torchrl_cpf.modules.linear_relaxation_bounds import split_mlp_bounds, supports_linear_relaxation
+from torchrl_cpf.modules.linear_relaxation_bounds import (float64_parameters, split_mlp_bounds,
+                                                           supports_linear_relaxation)
 from torchrl_cpf.modules.split_input_linear import SplitInputLinear
 
 
@@ -578,24 +579,64 @@ class SafetyMarginEstimator(TensorDictModule):
                 f"action_low {tuple(action_low.shape)} and action_high "
                 f"{tuple(action_high.shape)} must have the same shape"
             )
+        return self.unchecked_unsafe_logit_bounds(observation, action_low, action_high,
+                                                  self.bound_parameters())
+
+    def bound_parameters(self) -> dict:
+        """What :meth:`unchecked_unsafe_logit_bounds` reads besides its inputs: the unit
+        roundoffs of the network's dtype (``"u"``; ``"u_matmul"`` under the current
+        ``torch.get_float32_matmul_precision()``) and, for linear relaxation, the layers'
+        float64 weights (``"layers"``, cached while the weights are unchanged).
+
+        Examples:
+            >>> est = SafetyMarginEstimator(3, 2, [0], hidden_sizes=[8])
+            >>> sorted(est.bound_parameters())
+            ['layers', 'u', 'u_matmul']
+        """
+        net = self.module
+        dtype = net.first_layer.weights[0].dtype
+        linear = self.bound_method == "linear" and supports_linear_relaxation(
+            net.first_layer, net.trunk)
+        return {
+            "u": unit_roundoff(dtype),
+            "u_matmul": unit_roundoff(dtype, matmul=True),
+            "layers": float64_parameters(net.first_layer, net.trunk) if linear else None,
+        }
+
+    @torch.no_grad()
+    def unchecked_unsafe_logit_bounds(
+        self, observation: torch.Tensor, action_low: torch.Tensor, action_high: torch.Tensor,
+        parameters: dict,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`unsafe_logit_bounds` without its checks, reading the weights and roundoffs
+        from ``parameters`` (:meth:`bound_parameters`). With linear relaxation it makes no host
+        synchronisation and reads no global state, so ``torch.compile`` captures it whole
+        (:class:`~torchrl_cpf.modules.cpf_filter.CPFFilter` with ``compile=True``).
+
+        Examples:
+            >>> est = SafetyMarginEstimator(3, 2, [0], hidden_sizes=[8])
+            >>> obs, lo, hi = torch.zeros(1, 3), -torch.ones(1, 1, 2), torch.ones(1, 1, 2)
+            >>> bounds = est.unchecked_unsafe_logit_bounds(obs, lo, hi, est.bound_parameters())
+            >>> all(torch.equal(a, b) for a, b in zip(bounds, est.unsafe_logit_bounds(obs, lo, hi)))
+            True
+        """
         # The bounds hold the float32 network's own output (interval_bounds: every layer's box
         # is widened by its rounding error), so a bound that clears -b decides the float32
         # comparison d + b <= 0.
         net = self.module
         f64 = torch.float64
         dtype = net.first_layer.weights[0].dtype
-        u = unit_roundoff(dtype)
+        u = parameters["u"]
         obs64 = observation.to(f64)
         normalized = net.normalize(obs64).unsqueeze(-2)  # [R, 1, obs]
         # float32 (s - loc) / scale: two roundings (relative, or one subnormal spacing each),
         # and no bound at all where it may overflow
         fixed_radius = rounding_error(normalized.abs(), gamma(2, u), 2, dtype)
-        if self.bound_method == "linear" and supports_linear_relaxation(
-            net.first_layer, net.trunk
-        ):
+        if parameters["layers"] is not None:  # linear relaxation
             lower, upper = split_mlp_bounds(
                 net.first_layer, net.trunk, normalized, action_low, action_high,
-                fixed_radius=fixed_radius,
+                fixed_radius=fixed_radius, parameters=parameters["layers"],
+                u=parameters["u_matmul"],
             )
         else:
             lower, upper = split_linear_bounds(
@@ -610,7 +651,7 @@ class SafetyMarginEstimator(TensorDictModule):
         if self.residual:  # r * tanh(. / r) is non-decreasing: it maps the bounds
             current = self._current_margins(obs64).unsqueeze(-2)
             radius = self._max_change_value
-            if not math.isinf(radius):
+            if self._change_is_bounded:
                 # float32 f / r perturbs tanh's argument by u |f / r| (tanh is 1-Lipschitz, and
                 # the change stays within [-r, r]); tanh and the product by r round once more
                 spread = torch.clamp(u * magnitude(lower, upper), max=2 * radius)
