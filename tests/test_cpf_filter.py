@@ -303,6 +303,21 @@ def test_accept_rate_samples_estimate_the_exact_accept_rate_without_changing_the
     assert full["cpf", "accept_rate"][0].item() == pytest.approx(safe.mean(), rel=1e-6)
 
 
+def test_infeasible_rows_with_concentrated_draws_are_proved_before_the_second_round():
+    """Every candidate unsafe by a wide margin: the precheck proves every row. A narrow policy's
+    16 first draws hit one cell, so it is proved at once (16 draws and 16 block bounds); a wide
+    policy's draws are spread, so it takes the second round first (where a feasible state
+    with little safe mass is usually decided, without the bound call)."""
+    torch.manual_seed(2)
+    td = torch.cat([states(20, MU, (0.02, 0.02), (-5.0, -5.0)),
+                    states(20, MU, (1.5, 1.5), (-5.0, -5.0))])
+    with set_exploration_type(RANDOM):
+        make_filter(quadrant_estimator())(td)
+    assert td["cpf", "infeasible"].all() and td["cpf", "grid_evaluated"].all()
+    cost = td["cpf", "num_evaluated"][:, 0]
+    assert (cost[:20] == 16 + 16).all() and (cost[20:] == 16 + 256 + 16).all()
+
+
 def test_accept_rate_draws_of_the_first_round_give_way_to_the_exact_rate():
     """RANDOM evaluates the uniform accept-rate draws with its first round; the rows that the
     full grid decides afterwards report the exact rate instead, the others the estimate."""
@@ -737,8 +752,9 @@ def test_latent_grid_precheck_proves_infeasible_states_from_decoder_bounds(mode)
                 one.clone())
         for out in (full, fast, wide):
             assert out["cpf", "infeasible"].all() and (out["cpf", "candidate_index"] == -1).all()
-        # the first round (16 draws) or chunk (64 candidates), then the 2^4 boxes' bounds
-        first = 16 if mode == RANDOM else 64
+        # the rounds (16 + 256 draws; the draws are spread over the latent grid) or the first
+        # chunk (64 candidates), then the 2^4 boxes' bounds
+        first = 16 + 256 if mode == RANDOM else 64
         assert int(fast["cpf", "num_evaluated"]) == first + 16
         assert int(wide["cpf", "num_evaluated"]) >= n
 

@@ -364,12 +364,15 @@ def test_whole_grid_precheck_gives_the_full_grid_decisions(mode):
     infeasible = full["cpf", "infeasible"].squeeze(-1)
     assert infeasible.any() and (~infeasible).any()
     assert torch.equal(checked["cpf", "infeasible"], full["cpf", "infeasible"])
-    # Proved rows cost the first round (16 draws) or the two highest-mass chunks (64, then the
-    # 320 highest) and one bound; their statistics are the full grid's (zero).
-    first = 16 if mode == ExplorationType.RANDOM else 64 + 320
+    # Proved rows cost the rounds (16 draws, then 256 unless the first 16 hit at most 8
+    # distinct candidates) or the two highest-mass chunks (64, then the 320 highest) and one
+    # bound; their statistics are the full grid's (zero).
+    firsts = (16, 16 + 256) if mode == ExplorationType.RANDOM else (64 + 320,)
     blocks = grid_blocks(2, grid.points_per_axis, 2)[0].shape[0]  # precheck_depth 2
-    proved = checked["cpf", "num_evaluated"].squeeze(-1) == first + blocks
+    cost = checked["cpf", "num_evaluated"].squeeze(-1)
+    proved = torch.isin(cost, torch.tensor([first + blocks for first in firsts]))
     assert proved.any() and bool(infeasible[proved].all())
+    first = cost[proved].min() - blocks
     for key in ["accept_rate", "safe_mass", "accepted_mass_fraction"]:
         assert (checked["cpf", key][proved] == 0).all()
     assert (checked["cpf", "grid_evaluated"][proved]).all()
@@ -384,7 +387,8 @@ def test_whole_grid_precheck_gives_the_full_grid_decisions(mode):
     # go to the full grid's branch and bound, which proves them from its root box or blocks.
     plain_cost = plain["cpf", "num_evaluated"][proved.unsqueeze(-1)]
     if mode == ExplorationType.RANDOM:
-        assert (plain_cost > first + blocks).all()
+        # both rounds, then the branch and bound's proof (here from its root box)
+        assert (plain_cost >= 16 + 256).all()
     else:
         assert (plain_cost > first).all()
         assert (plain["cpf", "grid_evaluated"][proved]).all()

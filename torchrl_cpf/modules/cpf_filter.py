@@ -108,7 +108,8 @@ evaluation; every other candidate is evaluated. The safe set is the full grid's,
 statement above holds unchanged; infeasible states, which need the whole grid to be proved
 infeasible, get much cheaper.
 
-*Whole-grid bound (exact).* For the rows that the first round of draws (RANDOM) or the
+*Whole-grid bound (exact).* For the rows that every round of draws (RANDOM; a row with
+``concentrated_draws`` after its first round) or the
 highest-mass chunks (DETERMINISTIC) leave undecided, the fast path bounds ``d`` from below over
 boxes whose union holds every candidate's action (on grids that bound index blocks, e.g. BEAR's,
 the ``2^(D * precheck_depth)`` blocks of the grid, 16 for BEAR's 2-d grid by default, at most
@@ -285,8 +286,10 @@ class CPFFilter(TensorDictModuleBase):
             costs about as much as a thousand exact evaluations on a CPU core (fixed operator
             overhead), so splitting small blocks does not pay: on 2,000 states of a filtered
             BEAR rollout 700 took 19-22 s against 34-41 s with leaves of 16.
-        infeasibility_precheck: on the fast path, prove the rows left after the first round
-            (RANDOM) or the highest-mass chunks (DETERMINISTIC) infeasible with bounds over
+        infeasibility_precheck: on the fast path, prove the rows left after the rounds of
+            draws (RANDOM; after the second round the 3%-accepted RANDOM state of
+            ``benchmarks/filter_latency.py`` rarely needs it: 3.7 -> 1.5 ms, session 20) or
+            the highest-mass chunks (DETERMINISTIC) infeasible with bounds over
             action boxes that hold every candidate (the
             ``2^(D * precheck_depth)`` index blocks of a grid with ``supports_action_bounds``,
             e.g. BEAR's, where they are at most ``MAX_PRECHECK_BLOCKS``; else
@@ -796,11 +799,9 @@ class CPFFilter(TensorDictModuleBase):
                 decided[rows_hit] = True
             draws.append((remaining, index))
             remaining = remaining[~hit]
-            if round_index == 0:  # prove the rows the first round rejected infeasible, if possible
-                remaining = remaining[~self._prove_infeasible(flat, remaining, out)]
-                if remaining.numel() and len(self.draws_per_round) > 1:
-                    concentrated = self._few_distinct(index[remaining])  # round 0 is whole
-                    parked, remaining = remaining[concentrated], remaining[~concentrated]
+            if round_index == 0 and remaining.numel() and len(self.draws_per_round) > 1:
+                concentrated = self._few_distinct(index[remaining])  # round 0 is whole
+                parked, remaining = remaining[concentrated], remaining[~concentrated]
         if safe_draws is None:  # no rounds (draws_per_round=()) or no rows
             return remaining, draws
         fraction = safe_draws / total_draws.clamp_min(1.0)
@@ -809,7 +810,8 @@ class CPFFilter(TensorDictModuleBase):
         out.safe_mass[decided] = (fraction * inside)[decided]
         if parked.numel():
             remaining = torch.cat([parked, remaining]).sort().values
-        return remaining, draws
+        # prove the rows that every round rejected infeasible, if possible (one bound call)
+        return remaining[~self._prove_infeasible(flat, remaining, out)], draws
 
     def _few_distinct(self, index: torch.Tensor) -> torch.Tensor:
         """Bool ``[r]``: the rows of draws ``index [r, k]`` that hit at most
