@@ -320,9 +320,10 @@ class CPFFilter(TensorDictModuleBase):
             bounds with ``torch.compile`` of its
             :meth:`~torchrl_cpf.modules.safety_margin_estimator.SafetyMarginEstimator.unchecked_unsafe_logit_bounds`
             (the weights are inputs of the graph, so it follows every change of them), both
-            compiled on first use (seconds; needs a C++ compiler on CPU). The same decisions up to the compiled
-            kernel's float rounding (a candidate with ``d + b`` within a few ulps of 0 may flip;
-            docs/decisions.md). Default ``False``.
+            compiled on first use (seconds; needs a C++ compiler on CPU; dynamo compiles again
+            for every new shape or stride, so it pays only in long runs: docs/decisions.md).
+            The same decisions up to the compiled kernel's float rounding (a candidate with
+            ``d + b`` within a few ulps of 0 may flip; docs/decisions.md). Default ``False``.
         least_unsafe_fallback: also write ``("cpf", "least_unsafe_action")`` ``[*B, A]``: in
             an infeasible state the candidate of smallest raw ``d`` over the whole grid (the
             action the estimator expects to reduce the violation most), elsewhere the chosen

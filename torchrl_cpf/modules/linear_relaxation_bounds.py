@@ -109,7 +109,8 @@ def float64_parameters(first_layer: nn.Module, trunk: nn.Sequential) -> list[dic
     Examples:
         >>> from torchrl_cpf.modules.split_input_linear import SplitInputLinear
         >>> first = SplitInputLinear((3, 2), 4)
-        >>> [sorted(p) for p in float64_parameters(first, nn.Sequential(nn.ReLU(), nn.Linear(4, 1)))]
+        >>> trunk = nn.Sequential(nn.ReLU(), nn.Linear(4, 1))
+        >>> [sorted(p) for p in float64_parameters(first, trunk)]
         [['bias', 'w0', 'w1'], ['abs', 'abs_bias', 'bias', 'w']]
     """
     return [_float64_parameters(first_layer)] + [
