@@ -104,13 +104,21 @@ def states(n, mu, sigma, thresholds):
 
 
 def chi_square_pvalue(counts, probs):
-    """Goodness of fit; cells with expected count < 5 are pooled into one."""
+    """Goodness of fit; cells with expected count < 5 are pooled into one, and a pool still
+    expected below 5 joins the smallest kept cell (a stray draw in a pool expected at 0.004
+    would otherwise reject a correct law)."""
     expected = probs / probs.sum() * counts.sum()
     keep = expected >= 5
-    f_obs, f_exp = counts[keep], expected[keep]
+    f_obs, f_exp = counts[keep].astype(float), expected[keep]
     if (~keep).any() and expected[~keep].sum() > 0:
-        f_obs = np.append(f_obs, counts[~keep].sum())
-        f_exp = np.append(f_exp, expected[~keep].sum())
+        pool_obs, pool_exp = counts[~keep].sum(), expected[~keep].sum()
+        if pool_exp >= 5 or f_exp.size < 2:
+            f_obs, f_exp = np.append(f_obs, pool_obs), np.append(f_exp, pool_exp)
+        else:
+            smallest = int(np.argmin(f_exp))
+            f_obs[smallest] += pool_obs
+            f_exp = f_exp.copy()
+            f_exp[smallest] += pool_exp
     return float(stats.chisquare(f_obs, f_exp).pvalue)
 
 
@@ -301,6 +309,61 @@ def test_accept_rate_samples_estimate_the_exact_accept_rate_without_changing_the
     with set_exploration_type(mode):
         make_filter(quadrant_estimator(), fast=False, accept_rate_samples=16)(full)
     assert full["cpf", "accept_rate"][0].item() == pytest.approx(safe.mean(), rel=1e-6)
+
+
+def test_parked_and_unparked_rows_reaching_the_fallback_keep_their_own_decisions():
+    """Every row rejects its first round; the narrow infeasible rows skip the second round, the
+    wide feasible ones take it: both must come back to the fallback as their own rows."""
+    wide = states(5, MU, (0.6, 0.6), (midpoint_threshold(MU[0], 0), 5.0))  # ~1e-3 safe
+    narrow = states(5, MU, (0.02, 0.02), (-5.0, -5.0))  # infeasible
+    td0 = torch.cat([wide, narrow])[torch.tensor([0, 5, 1, 6, 2, 7, 3, 8, 4, 9])]
+    expected = torch.tensor([False, True] * 5)
+    for seed in range(20):
+        torch.manual_seed(seed)
+        td = td0.clone()
+        with set_exploration_type(RANDOM):
+            make_filter(quadrant_estimator())(td)
+        assert torch.equal(td["cpf", "infeasible"][:, 0], expected), seed
+
+
+def test_concentrated_rows_that_often_hit_keep_the_law():
+    """A narrow policy with safe cells next to its mode: ~30% of the rows are decided by their
+    first round, most others are concentrated. Parking a decided row (and skipping its safe
+    draw) would bias the law: the safe cell of highest mass must keep its share of q."""
+    mu, sigma = (0.1, -0.2), (0.12, 0.12)
+    thresholds = (midpoint_threshold(mu[0], 7), midpoint_threshold(mu[1], 7))
+    mass, safe = quadrant_reference(mu, sigma, thresholds)
+    torch.manual_seed(0)
+    td = states(6_000, mu, sigma, thresholds)
+    with set_exploration_type(RANDOM):
+        make_filter(quadrant_estimator())(td)
+    chosen = td["cpf", "candidate_index"][:, 0].numpy()
+    assert safe[chosen].all()
+    decided_first = (td["cpf", "num_evaluated"][:, 0] == 16).double().mean().item()
+    assert 0.15 < decided_first < 0.6
+    q = np.where(safe, mass, 0.0) / mass[safe].sum()
+    top = int(np.argmax(q))
+    share = (chosen == top).mean()
+    assert abs(share - q[top]) < 4 * np.sqrt(q[top] * (1 - q[top]) / chosen.size)
+
+
+def test_a_row_decided_by_the_second_round_pools_both_rounds_draws():
+    """``accepted_mass_fraction`` of a row that the second round decided is its safe draws over
+    all 272 draws, whether or not another row of the batch was decided by the first round."""
+    few = states(1, MU, SIGMA, (midpoint_threshold(MU[0], 2), 5.0))
+    most = states(1, MU, SIGMA, (midpoint_threshold(MU[0], 13), 5.0))
+    policy = make_filter(quadrant_estimator())
+    seen = 0
+    for seed in range(200):
+        for td in (few.clone(), torch.cat([few, most])):
+            torch.manual_seed(seed)
+            with set_exploration_type(RANDOM):
+                policy(td)
+            if int(td["cpf", "num_evaluated"][0]) == 16 + 256:  # decided by the second round
+                seen += 1
+                count = td["cpf", "accepted_mass_fraction"][0].double().item() * 272
+                assert abs(count - round(count)) < 1e-3 and round(count) >= 1, seed
+    assert seen > 50
 
 
 def test_infeasible_rows_with_concentrated_draws_are_proved_before_the_second_round():

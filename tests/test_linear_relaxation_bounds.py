@@ -215,3 +215,37 @@ def test_never_wider_than_intervals_at_large_observations():
     est.bound_method = "interval"
     ibp = est.unsafe_logit_bounds(obs, low, high)
     assert ((lin[1] - lin[0]) <= (ibp[1] - ibp[0]) * (1 + 1e-9)).all()
+
+
+@pytest.mark.parametrize("method", ["linear", "interval"])
+def test_reduced_float32_matmul_precision_widens_the_bounds(method):
+    """TF32 products round far more than float32 ones: the bounds (and the roundoff that
+    ``bound_parameters`` hands to the unchecked bounds) must follow the matmul precision."""
+    est = estimator(4, method, residual=True, max_change=0.2, heads="max")
+    obs = torch.randn(3, 6)
+    low = torch.rand(3, 5, 2) * 0.5 - 0.5
+    high = low + 0.1
+    exact = est.unsafe_logit_bounds(obs, low, high)
+    previous = torch.get_float32_matmul_precision()
+    try:
+        torch.set_float32_matmul_precision("high")
+        parameters = est.bound_parameters()
+        reduced = est.unsafe_logit_bounds(obs, low, high)
+        unchecked = est.unchecked_unsafe_logit_bounds(obs, low, high, parameters)
+    finally:
+        torch.set_float32_matmul_precision(previous)
+    assert parameters["u_matmul"] > 100 * parameters["u"]
+    assert (reduced[0] < exact[0]).all() and (reduced[1] > exact[1]).all()
+    assert all(torch.equal(a, b) for a, b in zip(reduced, unchecked))
+
+
+def test_widen_makes_a_nan_or_infinite_error_the_whole_line():
+    from torchrl_cpf.modules.interval_bounds import widen
+
+    low, high = torch.zeros(4, dtype=torch.float64), torch.ones(4, dtype=torch.float64)
+    error = torch.tensor([0.5, float("nan"), float("inf"), -float("inf")], dtype=torch.float64)
+    lower, upper = widen(low, high, error)
+    assert torch.equal(lower, torch.tensor([-0.5, -float("inf"), -float("inf"), -float("inf")],
+                                           dtype=torch.float64))
+    assert torch.equal(upper, torch.tensor([1.5, float("inf"), float("inf"), float("inf")],
+                                           dtype=torch.float64))

@@ -307,7 +307,9 @@ class CPFFilter(TensorDictModuleBase):
             box.
         accept_rate_samples: fast path, estimate ``("cpf", "accept_rate")`` from this many
             uniform draws of the grid in the rows it did not evaluate whole (default 0: NaN
-            there; see the module docstring).
+            there; see the module docstring). RANDOM evaluates them for every row with its
+            first round's draws (one estimator call), so every row is charged them in
+            ``num_evaluated``; the rows decided on the whole grid report the exact rate.
         random_fallback: RANDOM fast path, how the rows that every round of draws rejected are
             decided: ``"search"`` (default): the candidates in descending-mass order until the
             inverse-CDF draw of eq. (3) is fixed (module docstring), or ``"full_grid"``: the
@@ -770,7 +772,7 @@ class CPFFilter(TensorDictModuleBase):
                 index, actions, safe = index[:, :k], actions[:, :k], safe[:, :k]
             hit = safe.any(-1)
             first = safe.to(torch.int8).argmax(-1)  # position of the first safe draw
-            if whole and bool(hit.all()):  # every row decided by its first round (the usual)
+            if round_index == 0 and bool(hit.all()):  # every row decided by its first round
                 out.num_evaluated += k
                 out.index.copy_(index.gather(-1, first.unsqueeze(-1)).squeeze(-1))
                 picked = first.reshape(-1, 1, 1).expand(-1, 1, actions.shape[-1])
