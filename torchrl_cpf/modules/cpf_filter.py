@@ -819,13 +819,9 @@ class CPFFilter(TensorDictModuleBase):
     def _few_distinct(self, index: torch.Tensor) -> torch.Tensor:
         """Bool ``[r]``: the rows of draws ``index [r, k]`` that hit at most
         ``concentrated_draws * k`` distinct candidates."""
-        k = index.shape[-1]
-        limit = math.floor(self.concentrated_draws * k)
-        if limit < 1:
-            return torch.zeros(index.shape[0], dtype=torch.bool, device=index.device)
         ordered = index.sort(-1).values
-        distinct = 1 + (ordered[:, 1:] != ordered[:, :-1]).sum(-1)
-        return distinct <= limit
+        distinct = 1 + (ordered[:, 1:] != ordered[:, :-1]).sum(-1)  # at least 1
+        return distinct <= math.floor(self.concentrated_draws * index.shape[-1])
 
     def _fast_deterministic(
         self, flat: TensorDictBase, out: _Decisions, axis_log_mass: torch.Tensor
