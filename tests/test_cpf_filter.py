@@ -909,3 +909,59 @@ def test_least_unsafe_fallback_off_writes_nothing_and_needs_logits():
     make_filter(BooleanOnly())  # enough without the fallback
     with pytest.raises(TypeError, match="least_unsafe_fallback=True needs"):
         make_filter(BooleanOnly(), least_unsafe_fallback=True)
+
+
+# ---------------------------------------------------------------------- inference mode
+OUTPUT_KEYS = ["action", ("cpf", "infeasible"), ("cpf", "candidate_index"), ("cpf", "accept_rate"),
+               ("cpf", "safe_mass"), ("cpf", "accepted_mass_fraction"),
+               ("cpf", "grid_outside_mass"), ("cpf", "grid_evaluated"), ("cpf", "num_evaluated"),
+               ("cpf", "least_unsafe_action")]
+
+
+@pytest.mark.parametrize("mode", [RANDOM, DETERMINISTIC])
+@pytest.mark.parametrize("fast", [False, True])
+def test_outputs_are_ordinary_tensors_that_allow_in_place_updates(mode, fast):
+    """The decision runs under inference mode; what it writes must not be inference tensors
+    (an in-place update or a saved-for-backward use outside inference mode would raise)."""
+    estimator = quadrant_estimator()
+    td = states(6, MU, SIGMA, (OFFSETS[2] + STEP / 2, 5.0))
+    filt = make_filter(estimator, fast=fast, least_unsafe_fallback=True)
+    torch.manual_seed(0)
+    with set_exploration_type(mode):
+        filt(td)
+    for key in OUTPUT_KEYS:
+        value = td[key]
+        assert not value.is_inference(), key
+        value.add_(0) if value.dtype != torch.bool else value.logical_or_(value)  # no raise
+    weight = torch.ones(2, requires_grad=True)
+    (td["action"] * weight).sum().backward()  # saved for backward outside inference mode
+    assert torch.equal(weight.grad, td["action"].sum(0))
+
+
+@pytest.mark.parametrize("mode", [RANDOM, DETERMINISTIC])
+def test_inference_mode_gives_the_decisions_of_grad_mode(mode, monkeypatch):
+    """The same seed gives the same decisions and statistics with the decision under
+    ``inference_mode`` (the default) and under plain ``no_grad``."""
+    estimator = quadrant_estimator()
+    td = states(40, MU, SIGMA, (OFFSETS[0] + STEP / 2, 5.0))
+    filt = make_filter(estimator, accept_rate_samples=8)
+    results = []
+    for context in (torch.inference_mode, torch.no_grad):
+        monkeypatch.setattr(torch, "inference_mode", context)  # forward looks it up per call
+        torch.manual_seed(3)
+        with set_exploration_type(mode):
+            results.append(filt(td.clone()))
+    assert not results[1]["action"].is_inference()  # the second really ran without it
+    for key in OUTPUT_KEYS[:-1]:
+        assert torch.equal(results[0][key].nan_to_num(-7.0), results[1][key].nan_to_num(-7.0)), key
+
+
+def test_outputs_inside_a_callers_inference_mode():
+    """Called inside the caller's own ``inference_mode`` it works and writes inference tensors,
+    as any module would there."""
+    estimator = quadrant_estimator()
+    td = states(4, MU, SIGMA, (OFFSETS[13] + STEP / 2, 5.0))
+    with torch.inference_mode(), set_exploration_type(RANDOM):
+        make_filter(estimator)(td)
+        assert td["action"].is_inference()
+    assert not bool(td["cpf", "infeasible"].any())
