@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import contextlib
 import math
 
 import numpy as np
@@ -946,7 +947,10 @@ def test_inference_mode_gives_the_decisions_of_grad_mode(mode, monkeypatch):
     td = states(40, MU, SIGMA, (OFFSETS[0] + STEP / 2, 5.0))
     filt = make_filter(estimator, accept_rate_samples=8)
     results = []
-    for context in (torch.inference_mode, torch.no_grad):
+    def grad_mode_only(mode: bool = True):  # noqa: ANN202
+        return torch.no_grad() if mode else contextlib.nullcontext()
+
+    for context in (torch.inference_mode, grad_mode_only):
         monkeypatch.setattr(torch, "inference_mode", context)  # forward looks it up per call
         torch.manual_seed(3)
         with set_exploration_type(mode):
