@@ -537,6 +537,50 @@ def test_concentrated_rows_skip_the_later_rounds_and_keep_the_law():
     assert evaluated[0.5] < evaluated[0.0] - 200
 
 
+def test_steep_rows_are_searched_in_smaller_chunks_with_the_same_law(monkeypatch):
+    """A policy far narrower than the grid cells (the first chunk holds all but a sliver of the
+    mass) whose mode is unsafe: the search takes chunks of 4k, 8k, 16k instead of 4k, 16k,
+    evaluates less, and the law is eq. (3) either way."""
+    from torchrl_cpf.modules import cpf_filter as cpf_filter_module
+
+    mu, sigma = (0.1, -0.2), (0.05, 0.05)
+    thresholds = (midpoint_threshold(mu[0], 5), 5.0)  # safe: x index <= 5, three cells off
+    mass, safe = quadrant_reference(mu, sigma, thresholds)
+    evaluated = {}
+    for steep in (True, False):
+        if not steep:  # never steep: the standard chunks
+            monkeypatch.setattr(cpf_filter_module, "_LOG_STEEP_REST_FRACTION", float("-inf"))
+        torch.manual_seed(6)
+        td = states(4_000, mu, sigma, thresholds)
+        with set_exploration_type(RANDOM):
+            make_filter(quadrant_estimator(), deterministic_chunk=2)(td)
+        chosen = td["cpf", "candidate_index"][:, 0].numpy()
+        assert not td["cpf", "infeasible"].any() and safe[chosen].all()
+        counts = np.bincount(chosen, minlength=mass.size)
+        assert chi_square_pvalue(counts[safe], mass[safe]) > 1e-3, steep
+        evaluated[steep] = td["cpf", "num_evaluated"].double().mean().item()
+    assert evaluated[True] < evaluated[False] - 10
+
+
+def test_wide_rows_keep_the_standard_search_chunks(monkeypatch):
+    """Where the first chunk leaves much of the mass, the steep schedule never applies: the
+    same seed gives the same decisions and evaluation counts with it disabled."""
+    from torchrl_cpf.modules import cpf_filter as cpf_filter_module
+
+    results = []
+    for disabled in (False, True):
+        if disabled:
+            monkeypatch.setattr(cpf_filter_module, "_LOG_STEEP_REST_FRACTION", float("-inf"))
+        torch.manual_seed(5)
+        estimator, td, _, _ = _search_case("quadrant_tail", 3_000)
+        with set_exploration_type(RANDOM):
+            make_filter(estimator, draws_per_round=(1,), deterministic_chunk=1)(td)
+        results.append(td)
+    assert (results[0]["cpf", "num_evaluated"] > 21).any()  # searches past the second chunk
+    for key in [("cpf", "candidate_index"), ("cpf", "num_evaluated")]:
+        assert torch.equal(results[0][key], results[1][key])
+
+
 @pytest.mark.parametrize("case", ["quadrant_tail", "two_tailed_narrow"])
 def test_search_fallback_mass_statistics(case):
     """With accept_rate_samples, a searched row's accepted mass fraction is unbiased (found safe

@@ -48,8 +48,10 @@ whose first round hit few distinct candidates therefore goes to the fallback at 
 
 *The fallback: an inverse-CDF draw in mass order* (``random_fallback="search"``, the default).
 Order the candidates ``c_1, c_2, ...`` by a rule that never depends on the row's own ``u``
-(here: the ``4k`` highest masses, the ``16k`` next, then the rest in index order; whether a
-batch takes a second ``topk`` chunk depends on the masses and on the other rows), leave out those
+(here: the ``4k`` highest masses, the ``16k`` next, then the rest in index order; where the
+first chunk leaves at most 1% of every searched row's grid mass, the ``4k``, ``8k`` and ``16k``
+highest, then the rest; whether a batch takes more ``topk`` chunks depends on the masses and on
+the other rows), leave out those
 known to be predicted unsafe (the rounds' rejected draws and the precheck's blocks proven unsafe,
 below), let ``C_j = sum_{l <= j} p_{c_l} 1[c_l in S]`` and
 ``Z = p(S) = C_last``, draw ``u`` uniform on ``(0, 1]`` and return the first ``c_j`` with
@@ -188,6 +190,10 @@ LEAST_UNSAFE_ACTION_KEY = ("cpf", "least_unsafe_action")
 _BOUND_TOLERANCE = 0.0
 
 
+#: The RANDOM search takes smaller chunks after its first when the mass left outside that chunk
+#: is at most this fraction of every searched row's grid mass (log; a policy far narrower than
+#: the grid, as a trained BEAR's in most states where every draw was rejected).
+_LOG_STEEP_REST_FRACTION = math.log(1e-2)
 #: The most index blocks the precheck bounds per state (16 for a 2-d grid at depth 2; a 4-d
 #: latent grid would need 256 there and keeps its ``grid_action_boxes`` instead).
 MAX_PRECHECK_BLOCKS = 64
@@ -268,7 +274,8 @@ class CPFFilter(TensorDictModuleBase):
             growing 4x, without the candidates already found unsafe or in the precheck's blocks
             proven unsafe (a barely infeasible state of the paper grid evaluates 3,855 of its
             10,201 candidates in ``benchmarks/filter_latency.py``). The RANDOM search after
-            rejected draws evaluates the ``4k`` and ``16k`` highest masses, then the rest.
+            rejected draws evaluates the ``4k`` and ``16k`` highest masses, then the rest
+            (``4k``, ``8k``, ``16k`` for policies far narrower than the grid).
         max_pairs_per_pass: memory bound, (state, candidate) pairs per batch of rows
             (default 65,536).
         evaluation_chunk: (state, candidate) pairs per estimator call (default 2,048; a row's
@@ -1024,7 +1031,8 @@ class CPFFilter(TensorDictModuleBase):
     ) -> None:
         """RANDOM: decide the flat ``rows`` by the inverse-CDF draw of eq. (3) over their
         candidates, without the ``skipped`` ones, in the order: the ``4k`` highest masses, the
-        ``16k`` next (``topk``), then every candidate left in index order (an order that never
+        ``16k`` next (``topk``; ``8k`` then ``16k`` where the first chunk leaves at most 1% of
+        every row's grid mass), then every candidate left in index order (an order that never
         depends on the row's own ``u``; ``k = deterministic_chunk``), stopping as soon as the
         candidates evaluated fix the draw whatever the others are (module docstring); a row
         that exhausts its candidates is infeasible. Also writes the rows' mass statistics, with
@@ -1046,11 +1054,12 @@ class CPFFilter(TensorDictModuleBase):
         active = torch.arange(num, device=device)
         active = active[limit[active] > 0]
         begin, size, ranked = 0, 4 * self.deterministic_chunk, 0
+        growth, ranked_chunks = 4, 2  # 4k, 16k, then the rest; steep rows: 4k, 8k, 16k
         while active.numel():
             whole = active.numel() == num  # every row: no gathers
             left = int((limit[active] - begin).max())
             active_lm = open_lm if whole else open_lm[active]
-            if ranked < 2 and 2 * size < left:  # the highest masses left (two such chunks)
+            if ranked < ranked_chunks and 2 * size < left:  # the highest masses left
                 ranked += 1
                 stop = begin + size
                 chunk_lm, index = active_lm.topk(size, dim=-1)  # [a, w], descending
@@ -1058,6 +1067,14 @@ class CPFFilter(TensorDictModuleBase):
                 if not whole:
                     open_lm[active] = rest
                 log_rest = torch.logsumexp(rest, -1)  # T, the mass not searched
+                if ranked == 1 and bool(
+                    (log_rest <= log_total[active] + _LOG_STEEP_REST_FRACTION).all()
+                ):
+                    # The first chunk holds all but a sliver of every row's grid mass: masses
+                    # fall steeply past it, and a draw is fixed soon after the first safe
+                    # candidate, so smaller chunks evaluate less (an order of the masses
+                    # alone, never of u: the law is unchanged).
+                    growth, ranked_chunks = 2, 3
             else:  # every candidate left, in index order (no sort of most of the grid)
                 stop = begin + left
                 index, chunk_lm = self._open_in_index_order(active_lm, left)
@@ -1089,7 +1106,7 @@ class CPFFilter(TensorDictModuleBase):
                 found[local] = True
                 found_safe[local], found_rest[local] = log_safe[hit], log_rest[hit]
             active = active[~hit & (limit[active] > stop)]
-            begin, size = stop, 4 * size
+            begin, size = stop, growth * size
         self._mark_exhausted(flat, rows, found, unevaluated, out)
         if bool(found.any()):  # a decided row's open_lm holds what it did not search
             local = found.nonzero().squeeze(-1)
