@@ -562,6 +562,42 @@ def test_steep_rows_are_searched_in_smaller_chunks_with_the_same_law(monkeypatch
     assert evaluated[True] < evaluated[False] - 10
 
 
+def test_steep_rows_report_the_safe_mass_found_without_tail_draws(monkeypatch):
+    """A steep row's unsearched mass is far below the rounding of the safe mass found (the
+    policy's cells fall by ~e^-80 per step), so its statistics take no tail draws: the same
+    numbers as with them, 16 evaluations fewer, and the full grid's exact accepted mass
+    fraction even without ``accept_rate_samples``."""
+    from torchrl_cpf.modules import cpf_filter as cpf_filter_module
+
+    mu, sigma = (0.0, 0.0), (0.01, 0.01)
+    thresholds = (midpoint_threshold(mu[0], 7), 5.0)  # safe: x index <= 7, next to the mode
+    runs = {}
+    for name, samples, negligible, fast in (("skip", 16, None, True),
+                                            ("draw", 16, float("-inf"), True),
+                                            ("none", 0, None, True), ("grid", 0, None, False)):
+        if negligible is not None:
+            monkeypatch.setattr(cpf_filter_module, "_LOG_NEGLIGIBLE_REST", negligible)
+        torch.manual_seed(4)
+        td = states(200, mu, sigma, thresholds)  # one pass of rows: the same u for all runs
+        with set_exploration_type(RANDOM):
+            make_filter(quadrant_estimator(), fast=fast, accept_rate_samples=samples,
+                        deterministic_chunk=1)(td)
+        runs[name] = td
+        monkeypatch.undo()
+    skip, draw = runs["skip"], runs["draw"]
+    assert torch.equal(skip["cpf", "candidate_index"], draw["cpf", "candidate_index"])
+    saved = draw["cpf", "num_evaluated"] - skip["cpf", "num_evaluated"]
+    assert set(saved.unique().tolist()) <= {0, 16} and (saved == 16).float().mean() > 0.5
+    searched = saved[:, 0] == 16
+    for key in [("cpf", "accepted_mass_fraction"), ("cpf", "safe_mass")]:
+        assert torch.equal(skip[key], draw[key]), key
+    exact = runs["grid"]["cpf", "accepted_mass_fraction"][0, 0].item()
+    assert 0 < exact < 1e-30  # representable in float32, and tiny
+    for td in (skip, runs["none"]):
+        fraction = td["cpf", "accepted_mass_fraction"][searched, 0]
+        assert torch.allclose(fraction, torch.full_like(fraction, exact), rtol=1e-5, atol=0.0)
+
+
 def test_wide_rows_keep_the_standard_search_chunks(monkeypatch):
     """Where the first chunk leaves much of the mass, the steep schedule never applies: the
     same seed gives the same decisions and evaluation counts with it disabled."""

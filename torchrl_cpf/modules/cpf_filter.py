@@ -133,7 +133,8 @@ evaluations per fast-path row; the draws do not touch the action's), and under R
 estimate) and ``safe_mass`` that times ``p(grid)``; under DETERMINISTIC they are NaN too. A row
 that the RANDOM search decided reports ``C_j + T f`` for ``p(S)``, with ``f`` the safe fraction of
 ``accept_rate_samples`` draws by mass from the candidates it did not evaluate (unbiased; exact where
-it evaluated them all, and NaN where it did not and ``k = 0``).
+it evaluated them all, and NaN where it did not and ``k = 0``); where ``T`` is below ``e^-50 C`` (a
+steep policy) it reports ``C``, which ``C + T f`` equals in float64 for any ``f``, without draws.
 
 Examples:
     >>> import torch
@@ -194,6 +195,9 @@ _BOUND_TOLERANCE = 0.0
 #: is at most this fraction of every searched row's grid mass (log; a policy far narrower than
 #: the grid, as a trained BEAR's in most states where every draw was rejected).
 _LOG_STEEP_REST_FRACTION = math.log(1e-2)
+#: A searched row's unsearched mass ``T`` below ``e^-50`` times its safe mass found ``C`` cannot
+#: change ``C + T f`` in float64 (relative spacing 2^-52): no tail draws for it.
+_LOG_NEGLIGIBLE_REST = -50.0
 #: The most index blocks the precheck bounds per state (16 for a 2-d grid at depth 2; a 4-d
 #: latent grid would need 256 there and keeps its ``grid_action_boxes`` instead).
 MAX_PRECHECK_BLOCKS = 64
@@ -1101,8 +1105,14 @@ class CPFFilter(TensorDictModuleBase):
                 local = active[hit]
                 chosen = order[local, pick[hit]]
                 out.index[rows[local]] = chosen
-                action = self.candidates.candidate_actions(sub[local], chosen.unsqueeze(-1))
-                out.action[rows[local]] = action[:, 0].to(out.action.dtype)
+                in_chunk = pick[hit] - begin  # where this chunk evaluated the draw, if it did
+                if bool((in_chunk >= 0).all()):  # the usual case: its action is at hand
+                    arange = torch.arange(local.numel(), device=device)
+                    action = sub_actions[hit][arange, in_chunk]
+                else:
+                    action = self.candidates.candidate_actions(
+                        sub[local], chosen.unsqueeze(-1))[:, 0]
+                out.action[rows[local]] = action.to(out.action.dtype)
                 found[local] = True
                 found_safe[local], found_rest[local] = log_safe[hit], log_rest[hit]
             active = active[~hit & (limit[active] > stop)]
@@ -1135,8 +1145,10 @@ class CPFFilter(TensorDictModuleBase):
         """``safe_mass`` and ``accepted_mass_fraction`` of rows the inverse-CDF search decided:
         the safe mass found ``C`` plus the mass ``T`` not searched (log masses ``rest_lm``)
         times the safe fraction of ``accept_rate_samples`` draws from it by mass (an unbiased
-        estimate of ``p(S)``; exact where ``T = 0``; NaN where ``T > 0`` without draws)."""
-        open_rest = log_rest > float("-inf")
+        estimate of ``p(S)``; exact where ``T = 0``; NaN where ``T > 0`` without draws). Where
+        ``T < e^-50 C``, far below float64's rounding of ``C``, ``C + T f`` is ``C`` whatever
+        ``f`` is: no draws are made, and ``C`` is reported with or without them."""
+        open_rest = (log_rest > float("-inf")) & (log_rest > log_safe + _LOG_NEGLIGIBLE_REST)
         k = self.accept_rate_samples
         if bool(open_rest.any()):
             if k:
