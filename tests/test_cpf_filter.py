@@ -598,6 +598,30 @@ def test_steep_rows_report_the_safe_mass_found_without_tail_draws(monkeypatch):
         assert torch.allclose(fraction, torch.full_like(fraction, exact), rtol=1e-5, atol=0.0)
 
 
+def test_small_but_not_negligible_unsearched_mass_still_takes_tail_draws():
+    """The skip compares the unsearched mass ``T`` with the safe mass found ``C``, at ``e^-50``:
+    here ``T ~ e^-38 C`` (and ``~ e^-76`` of the grid's mass), which can move ``C + T f``, so
+    without ``accept_rate_samples`` the searched rows report NaN, and with them they draw."""
+    mu, sigma = (0.0, 0.0), (0.015, 0.015)
+    thresholds = (midpoint_threshold(mu[0], 7), 5.0)  # safe: x index <= 7, next to the mode
+    evaluated = {}
+    for samples in (0, 16):
+        torch.manual_seed(4)
+        td = states(200, mu, sigma, thresholds)
+        with set_exploration_type(RANDOM):
+            make_filter(quadrant_estimator(), accept_rate_samples=samples,
+                        deterministic_chunk=1)(td)
+        assert not td["cpf", "infeasible"].any()
+        fraction = td["cpf", "accepted_mass_fraction"][:, 0]
+        if samples == 0:
+            assert bool(fraction.isnan().all())
+        else:
+            assert bool(torch.isfinite(fraction).all())
+        evaluated[samples] = td["cpf", "num_evaluated"][:, 0]
+    # the uniform draws (16) and the tail draws (16) on every row
+    assert torch.equal(evaluated[16] - evaluated[0], torch.full_like(evaluated[0], 32))
+
+
 def test_wide_rows_keep_the_standard_search_chunks(monkeypatch):
     """Where the first chunk leaves much of the mass, the steep schedule never applies: the
     same seed gives the same decisions and evaluation counts with it disabled."""

@@ -1146,8 +1146,9 @@ class CPFFilter(TensorDictModuleBase):
         the safe mass found ``C`` plus the mass ``T`` not searched (log masses ``rest_lm``)
         times the safe fraction of ``accept_rate_samples`` draws from it by mass (an unbiased
         estimate of ``p(S)``; exact where ``T = 0``; NaN where ``T > 0`` without draws). Where
-        ``T < e^-50 C``, far below float64's rounding of ``C``, ``C + T f`` is ``C`` whatever
-        ``f`` is: no draws are made, and ``C`` is reported with or without them."""
+        ``T < e^-50 C``, far below float64's rounding of ``C``, ``C + T f`` is ``C`` to that
+        rounding whatever ``f`` is (and the float32 outputs are equal): no draws are made, and
+        ``C`` is reported with or without them."""
         open_rest = (log_rest > float("-inf")) & (log_rest > log_safe + _LOG_NEGLIGIBLE_REST)
         k = self.accept_rate_samples
         if bool(open_rest.any()):
@@ -1187,9 +1188,11 @@ class CPFFilter(TensorDictModuleBase):
         """Write the filtered action and the ``("cpf", ...)`` diagnostics (see module docstring).
 
         The decision runs under ``torch.inference_mode()`` (no autograd or version-counter
-        bookkeeping: 20-25% less time per decision where small operators dominate, the same
-        numbers); every output is then copied to an ordinary tensor, so the caller may update it
-        in place or use it in autograd as before."""
+        bookkeeping: the same numbers, less time per decision where small operators dominate);
+        every output is then copied to an ordinary tensor, so the caller may update it in place
+        or use it in autograd as before. A custom estimator or grid must therefore not need
+        autograd inside its evaluation (``torch.enable_grad()`` there fails under inference
+        mode); the project's own never do."""
         batch = tensordict.batch_size
         inputs = tensordict.select(*self.in_keys, self.action_key, strict=False)
         # reshape(numel), not reshape(-1): tensordict maps -1 to 1 for batches like [2, 0]
