@@ -134,7 +134,8 @@ estimate) and ``safe_mass`` that times ``p(grid)``; under DETERMINISTIC they are
 that the RANDOM search decided reports ``C_j + T f`` for ``p(S)``, with ``f`` the safe fraction of
 ``accept_rate_samples`` draws by mass from the candidates it did not evaluate (unbiased; exact where
 it evaluated them all, and NaN where it did not and ``k = 0``); where ``T`` is below ``e^-50 C`` (a
-steep policy) it reports ``C``, which ``C + T f`` equals in float64 for any ``f``, without draws.
+steep policy) it reports ``C``, which ``C + T f`` equals to float64 rounding for any ``f``, without
+draws.
 
 Examples:
     >>> import torch
@@ -195,8 +196,8 @@ _BOUND_TOLERANCE = 0.0
 #: is at most this fraction of every searched row's grid mass (log; a policy far narrower than
 #: the grid, as a trained BEAR's in most states where every draw was rejected).
 _LOG_STEEP_REST_FRACTION = math.log(1e-2)
-#: A searched row's unsearched mass ``T`` below ``e^-50`` times its safe mass found ``C`` cannot
-#: change ``C + T f`` in float64 (relative spacing 2^-52): no tail draws for it.
+#: A searched row's unsearched mass ``T`` below ``e^-50`` times its safe mass found ``C`` changes
+#: ``C + T f`` by less than float64's rounding (relative spacing 2^-52): no tail draws for it.
 _LOG_NEGLIGIBLE_REST = -50.0
 #: The most index blocks the precheck bounds per state (16 for a 2-d grid at depth 2; a 4-d
 #: latent grid would need 256 there and keeps its ``grid_action_boxes`` instead).
