@@ -12,6 +12,7 @@ from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from torchrl_cpf.modules import cpf_filter as cpf_filter_module
 from torchrl_cpf.modules.cpf_filter import CPFFilter
 from torchrl_cpf.modules.gaussian_grid_candidates import GaussianGridCandidates
 from torchrl_cpf.modules.latent_grid_candidates import LatentGridCandidates
@@ -541,8 +542,6 @@ def test_steep_rows_are_searched_in_smaller_chunks_with_the_same_law(monkeypatch
     """A policy far narrower than the grid cells (the first chunk holds all but a sliver of the
     mass) whose mode is unsafe: the search takes chunks of 4k, 8k, 16k instead of 4k, 16k,
     evaluates less, and the law is eq. (3) either way."""
-    from torchrl_cpf.modules import cpf_filter as cpf_filter_module
-
     mu, sigma = (0.1, -0.2), (0.05, 0.05)
     thresholds = (midpoint_threshold(mu[0], 5), 5.0)  # safe: x index <= 5, three cells off
     mass, safe = quadrant_reference(mu, sigma, thresholds)
@@ -567,8 +566,6 @@ def test_steep_rows_report_the_safe_mass_found_without_tail_draws(monkeypatch):
     policy's cells fall by ~e^-80 per step), so its statistics take no tail draws: the same
     numbers as with them, 16 evaluations fewer, and the full grid's exact accepted mass
     fraction even without ``accept_rate_samples``."""
-    from torchrl_cpf.modules import cpf_filter as cpf_filter_module
-
     mu, sigma = (0.0, 0.0), (0.01, 0.01)
     thresholds = (midpoint_threshold(mu[0], 7), 5.0)  # safe: x index <= 7, next to the mode
     runs = {}
@@ -625,8 +622,6 @@ def test_small_but_not_negligible_unsearched_mass_still_takes_tail_draws():
 def test_wide_rows_keep_the_standard_search_chunks(monkeypatch):
     """Where the first chunk leaves much of the mass, the steep schedule never applies: the
     same seed gives the same decisions and evaluation counts with it disabled."""
-    from torchrl_cpf.modules import cpf_filter as cpf_filter_module
-
     results = []
     for disabled in (False, True):
         if disabled:
@@ -1051,8 +1046,8 @@ def test_inference_mode_gives_the_decisions_of_grad_mode(mode, monkeypatch):
     td = states(40, MU, SIGMA, (OFFSETS[0] + STEP / 2, 5.0))
     filt = make_filter(estimator, accept_rate_samples=8)
     results = []
-    def grad_mode_only(mode: bool = True):  # noqa: ANN202
-        return torch.no_grad() if mode else contextlib.nullcontext()
+    def grad_mode_only(enabled: bool = True):  # noqa: ANN202
+        return torch.no_grad() if enabled else contextlib.nullcontext()
 
     for context in (torch.inference_mode, grad_mode_only):
         monkeypatch.setattr(torch, "inference_mode", context)  # forward looks it up per call
