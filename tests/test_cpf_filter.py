@@ -732,6 +732,41 @@ def test_deterministic_search_breaks_mass_ties_at_chunk_boundaries_by_index(chun
     assert torch.equal(fast["cpf", "infeasible"], full["cpf", "infeasible"])
 
 
+
+def test_deterministic_search_sorting_only_the_open_candidates_breaks_ties_by_index(monkeypatch):
+    """Where the precheck and the chunks before it leave at most half of a row's grid open, the
+    search sorts only the open candidates (gathered in index order); mass ties still go to the
+    lowest index, as on the full grid. One state per call, means on grid points (ties)."""
+    g = torch.Generator().manual_seed(1)
+    n = 400
+    loc = (torch.randint(-2, 3, (n, 2), generator=g) * STEP).float()
+    sigma = torch.rand(n, 1, generator=g) * 1.2 + 0.05
+    threshold = torch.rand(n, 1, generator=g) * 0.3 + 0.6
+    td = TensorDict({"observation": torch.cat([threshold, torch.zeros(n, 2)], -1), "loc": loc,
+                     "scale": sigma.expand(n, 2).clone()}, [n])
+    # z = s_0 - |a_x|, s_0 - |a_y|: safe iff |a_x| >= s_0 - b and |a_y| >= s_0 - b, four corners
+    # (mass ties between them where the mean is the grid's centre); the precheck proves every
+    # block inside either band unsafe
+    units = [([0, 0, 0], [1, 0], 0.0), ([0, 0, 0], [-1, 0], 0.0), ([0, 0, 0], [0, 1], 0.0),
+             ([0, 0, 0], [0, -1], 0.0), ([1, 0, 0], [0, 0], 0.0)]
+    corners = hand_built_estimator(units, [[-1, -1, 0, 0, 1], [0, 0, -1, -1, 1]], [0.0, 0.0])
+    full = td.clone()
+    with set_exploration_type(DETERMINISTIC):
+        make_filter(corners, fast=False)(full)
+    compact = []
+    original = CPFFilter._open_in_index_order
+    monkeypatch.setattr(CPFFilter, "_open_in_index_order", staticmethod(
+        lambda open_lm, width: compact.append(width) or original(open_lm, width)))
+    filt = make_filter(corners, deterministic_chunk=2)
+    got = []
+    with set_exploration_type(DETERMINISTIC):
+        for row in range(n):
+            got.append(int(filt(td[row].clone())["cpf", "candidate_index"]))
+    assert len(compact) > 50  # rows that took the open-only sort
+    assert got == full["cpf", "candidate_index"][:, 0].tolist()
+    assert (full["cpf", "candidate_index"] >= 0).sum() > 100  # feasible rows
+
+
 def test_deterministic_best_mass_against_scipy():
     thresholds = (midpoint_threshold(MU[0], 4), midpoint_threshold(MU[1], 11))
     td = states(1, MU, (0.6, 0.45), thresholds)
@@ -1068,3 +1103,61 @@ def test_outputs_inside_a_callers_inference_mode():
         make_filter(estimator)(td)
         assert td["action"].is_inference()
     assert not bool(td["cpf", "infeasible"].any())
+
+
+def _random_residual_setup(n):
+    """A random residual estimator on 5-d states and ``n`` states whose bias leaves ~2% of the
+    grid's candidates predicted safe overall, so that many rows take several whole calls."""
+    torch.manual_seed(11)
+    estimator = SafetyMarginEstimator(5, 2, safety_indices=[2, 3, 4], margins=0.2, residual=True,
+                                      heads="max", max_change=0.3, hidden_sizes=[16, 16])
+    grid = GaussianGridCandidates(2, half_width=HALF_WIDTH, step=STEP)
+    td = TensorDict({"observation": torch.rand(n, 5), "loc": torch.randn(n, 2) * 0.3,
+                     "scale": torch.rand(n, 2) * 0.5 + 0.2}, [n])
+    with torch.no_grad():
+        d = estimator.unsafe_logit_for_candidates(td["observation"], grid.candidate_actions(td))
+    estimator.set_calibration_bias(-float(d.reshape(-1).quantile(0.02)))
+    return estimator, grid, td
+
+
+@pytest.mark.parametrize("mode", [RANDOM, DETERMINISTIC])
+def test_reused_state_parts_give_the_plain_kernels_decisions(mode, monkeypatch):
+    """Evaluations on all of a decision's states reuse their per-state estimator parts; the
+    same seed gives bit-identical outputs with the reuse off, one state or a batch."""
+    estimator, grid, td = _random_residual_setup(8)
+    prepares = []
+    original = estimator.prepare_candidate_states
+    monkeypatch.setattr(estimator, "prepare_candidate_states",
+                        lambda obs: prepares.append(obs.shape[0]) or original(obs))
+    for batch in (td, td[0], td[5]):
+        results = []
+        for reuse in (True, False):
+            filt = CPFFilter(grid, estimator, accept_rate_samples=4)
+            if not reuse:
+                monkeypatch.setattr(filt, "_prepares_states", lambda: False)
+            prepares.clear()
+            torch.manual_seed(5)
+            with set_exploration_type(mode):
+                results.append(filt(batch.clone()))
+            assert filt._prepared_states is None  # nothing kept past the call
+            assert len(prepares) == (1 if reuse else 0)  # once per decision, where reused
+        for key in OUTPUT_KEYS[:-1]:
+            assert torch.equal(results[0][key].nan_to_num(-7.0),
+                               results[1][key].nan_to_num(-7.0)), key
+        if batch.batch_dims == 0:  # a single state searched: reused over several calls
+            assert int(results[0]["cpf", "num_evaluated"]) > 16
+
+
+def test_reused_state_parts_are_dropped_when_a_decision_raises():
+    estimator, grid, td = _random_residual_setup(3)
+    filt = CPFFilter(grid, estimator)
+    bad = td.clone()
+    bad["scale"][1, 0] = float("nan")
+    with pytest.raises(ValueError, match="non-finite"):
+        filt(bad)
+    assert filt._prepared_states is None
+    torch.manual_seed(0)
+    first = filt(td.clone())
+    torch.manual_seed(0)
+    again = CPFFilter(grid, estimator)(td.clone())
+    assert torch.equal(first["action"], again["action"])

@@ -251,6 +251,40 @@ def test_residual_adds_the_current_margins():
     )
 
 
+
+@pytest.mark.parametrize("kwargs", [
+    dict(),
+    dict(residual=True, max_change=0.3),
+    dict(residual=True, heads="max"),
+    dict(residual=True, heads="bins_and_max", component_sizes=[1, 2], max_change=0.5),
+])
+def test_prepared_states_give_the_kernels_numbers(kwargs):
+    """The per-state parts computed once and reused give exactly the plain kernel's ``d``."""
+    estimator = make_estimator(**kwargs)
+    estimator.fit_input_normalization(torch.randn(200, 7) * 3 + 1)
+    observation, candidates = torch.randn(6, 7), torch.rand(6, 11, 2) * 2 - 1
+    prepared = estimator.prepare_candidate_states(observation)
+    assert (prepared[1] is None) == (not estimator.residual)
+    with torch.no_grad():
+        plain = estimator.unchecked_unsafe_logit_for_candidates(observation, candidates)
+        for _ in range(2):  # reused: nothing in the parts is consumed
+            reused = estimator.unchecked_unsafe_logit_for_prepared(prepared, candidates)
+            assert torch.equal(reused, plain)
+    torch.testing.assert_close(  # and against the independent one-Linear evaluation
+        estimator.predict_margins(observation.unsqueeze(1).expand(6, 11, 7), candidates)
+        .max(-1).values, plain, rtol=1e-5, atol=1e-5)
+
+
+def test_one_max_head_is_the_components_maximum():
+    """``heads="max"`` with one component: the head's current margin is the maximum of the
+    safety components minus the threshold (the shortcut past the split)."""
+    estimator = make_estimator(residual=True, heads="max", margins=0.25)
+    observation = torch.randn(30, 7)
+    expected = (observation[:, [4, 5, 6]] - 0.25).max(-1, keepdim=True).values
+    assert torch.equal(estimator._current_margins(observation), expected)
+    assert torch.equal(estimator.target_margins(observation), expected)
+
+
 def test_input_normalization_equals_folded_first_layer_weights():
     estimator = make_estimator()
     data = torch.randn(500, 7) * torch.tensor([1.0, 10.0, 0.1, 3.0, 1.0, 1.0, 1.0]) + 4.0

@@ -240,6 +240,27 @@ class _Decisions:
             self.grid_evaluated[rows] = True
 
 
+def _take(value: torch.Tensor | TensorDictBase, rows: torch.Tensor) -> torch.Tensor | TensorDictBase:
+    """``value[rows]`` for sorted, distinct ``rows`` of its leading dimension: ``value`` itself
+    when they are all of them (the usual one-state call), which saves a tensordict index (tens of
+    microseconds) or a tensor gather. The caller must not write into the result."""
+    size = value.batch_size[0] if isinstance(value, TensorDictBase) else value.shape[0]
+    return value if rows.numel() == size else value[rows]
+
+
+class _PreparedStates:
+    """The estimator's per-state parts (:meth:`SafetyMarginEstimator.prepare_candidate_states`)
+    of a decision's states, sliceable by rows like the observation they came from."""
+
+    __slots__ = ("parts",)
+
+    def __init__(self, parts: tuple[torch.Tensor | None, ...]) -> None:
+        self.parts = parts
+
+    def __getitem__(self, rows: slice) -> _PreparedStates:
+        return _PreparedStates(tuple(None if p is None else p[rows] for p in self.parts))
+
+
 def _check_int_sequence(name: str, values: Sequence[int], allow_empty: bool) -> tuple[int, ...]:
     values = tuple(values)
     if (not values and not allow_empty) or any(
@@ -456,6 +477,8 @@ class CPFFilter(TensorDictModuleBase):
             getattr(estimator, "unchecked_unsafe_logit_bounds", None)
         ) and callable(getattr(estimator, "bound_parameters", None))
         self._compiled_bounds = None
+        # (observation, _PreparedStates | None) during a decision: see _safe
+        self._prepared_states: tuple | None = None
         self.fast = bool(fast)
         self.default_interaction_type = ExplorationType(default_interaction_type)
         self.observation_key = observation_key
@@ -513,6 +536,13 @@ class CPFFilter(TensorDictModuleBase):
             ]
         )
 
+    def _prepares_states(self) -> bool:
+        """The eager kernel is in use and the estimator can split off its per-state parts."""
+        estimator = self.estimator
+        return (self._checks_inputs_once and not self.compile
+                and callable(getattr(estimator, "prepare_candidate_states", None))
+                and callable(getattr(estimator, "unchecked_unsafe_logit_for_prepared", None)))
+
     def _logit_kernel(self) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
         """The estimator's unchecked ``d`` of candidates (the filter checks the inputs once per
         call), compiled on first use with ``compile=True``."""
@@ -542,16 +572,30 @@ class CPFFilter(TensorDictModuleBase):
         if not self._checks_inputs_once:
             return ~self._in_passes(estimator.predicted_unsafe_for_candidates, observation, actions)
         self.estimator._check_dtype(actions, "action")  # a Python comparison
-        logit = self._in_passes(self._logit_kernel(), observation, actions)
+        logit = self._logit_calls(observation, actions)
         # d + b <= 0, False for a NaN d (predicted unsafe), as estimator.predicted_unsafe
         return logit + estimator.calibration_bias.to(logit.dtype) <= 0
+
+    def _logit_calls(self, observation: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """``d`` of the candidates in :meth:`_in_passes` calls. A call on all of the decision's
+        states (the same tensor) reuses their per-state parts, computed on the first such call by
+        the same operations, so the numbers are those of the plain kernel."""
+        prepared = getattr(self, "_prepared_states", None)  # None: a filter pickled before it
+        if prepared is None or observation is not prepared[0]:
+            return self._in_passes(self._logit_kernel(), observation, actions)
+        states = prepared[1]
+        if states is None:
+            states = _PreparedStates(self.estimator.prepare_candidate_states(observation))
+            self.__dict__["_prepared_states"] = (observation, states)
+        kernel = self.estimator.unchecked_unsafe_logit_for_prepared
+        return self._in_passes(lambda part, a: kernel(part.parts, a), states, actions)
 
     def _logits(self, observation: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """Raw ``d`` ``[R, k]`` of every candidate."""
         if not self._checks_inputs_once:
             return self._in_passes(self.estimator.unsafe_logit_for_candidates, observation, actions)
         self.estimator._check_dtype(actions, "action")  # a Python comparison
-        return self._in_passes(self._logit_kernel(), observation, actions)
+        return self._logit_calls(observation, actions)
 
     def _least_unsafe_rows(
         self, flat: TensorDictBase, rows: torch.Tensor, out: _Decisions
@@ -905,9 +949,9 @@ class CPFFilter(TensorDictModuleBase):
         pruned = self._interval_pruning_applies()
         wide = 5 * k  # the second chunk: the 5k highest masses (the first chunk among them)
         if pruned and remaining.numel() and wide < n:
-            top_lm, top_index = log_mass[remaining].topk(wide, dim=-1)
-            actions = self.candidates.candidate_actions(sub[remaining], top_index)
-            safe = self._safe(observation[remaining], actions)
+            top_lm, top_index = _take(log_mass, remaining).topk(wide, dim=-1)
+            actions = self.candidates.candidate_actions(_take(sub, remaining), top_index)
+            safe = self._safe(_take(observation, remaining), actions)
             done, chosen, position = self._top_decisions(top_lm, top_index, safe, n)
             out.num_evaluated[rows[remaining]] += wide
             self._store_top(out, rows[remaining], done, chosen, position, actions)
@@ -923,12 +967,13 @@ class CPFFilter(TensorDictModuleBase):
             return
         # Skipped: the candidates the last chunk found unsafe and those of the precheck's blocks
         # proven unsafe (all predicted unsafe, so the first safe candidate is the same).
-        skipped = torch.zeros_like(log_mass[remaining], dtype=torch.bool)
+        log_mass = _take(log_mass, remaining)
+        skipped = torch.zeros_like(log_mass, dtype=torch.bool)
         skipped.scatter_(-1, tested_index, ~tested_safe)
         if unsafe is not None:
             skipped |= unsafe
-        self._first_safe_search(flat, rows[remaining], sub[remaining], observation[remaining],
-                                log_mass[remaining], skipped, out)
+        self._first_safe_search(flat, rows[remaining], _take(sub, remaining),
+                                _take(observation, remaining), log_mass, skipped, out)
 
     def _search_rows(
         self, flat: TensorDictBase, rows: torch.Tensor, out: _Decisions,
@@ -964,8 +1009,8 @@ class CPFFilter(TensorDictModuleBase):
             log_mass = self.candidates.candidate_log_mass(sub, part_axis)  # [r, n]
             # the grid's mass is the product of its axes' masses: no pass over [r, n]
             log_total = torch.logsumexp(part_axis, -1).sum(-1)
-            self._inverse_cdf_search(flat, part, sub, observation[part], log_mass, log_total,
-                                     skipped[start : start + per_pass], out)
+            self._inverse_cdf_search(flat, part, sub, _take(observation, part), log_mass,
+                                     log_total, skipped[start : start + per_pass], out)
 
     def _first_safe_search(
         self,
@@ -987,8 +1032,15 @@ class CPFFilter(TensorDictModuleBase):
         open_lm = log_mass.masked_fill(skipped, float("-inf"))
         # Stable descending order: mass descending, then index ascending. Skipped candidates
         # and cells of zero mass sort last, past ``limit``.
-        order = torch.sort(open_lm, dim=-1, descending=True, stable=True).indices
         limit = (open_lm > float("-inf")).sum(-1)  # [r]: the candidates left to search
+        width = int(limit.max()) if limit.numel() else 0
+        if 2 * width <= open_lm.shape[-1]:  # most are skipped: sort only the open ones,
+            # gathered in index order, so that the stable sort breaks ties as above
+            index, compact_lm = self._open_in_index_order(open_lm, width)
+            order = index.gather(
+                -1, torch.sort(compact_lm, dim=-1, descending=True, stable=True).indices)
+        else:
+            order = torch.sort(open_lm, dim=-1, descending=True, stable=True).indices
         found = torch.zeros(rows.numel(), dtype=torch.bool, device=device)
         active = torch.arange(rows.numel(), device=device)
         active = active[limit[active] > 0]
@@ -996,9 +1048,9 @@ class CPFFilter(TensorDictModuleBase):
         while active.numel():
             stop = min(begin + size, int(limit[active].max()))
             index = order[active, begin:stop]
-            sub_actions = self.candidates.candidate_actions(sub[active], index)
+            sub_actions = self.candidates.candidate_actions(_take(sub, active), index)
             position = torch.arange(begin, stop, device=device)
-            sub_safe = self._safe(observation[active], sub_actions)
+            sub_safe = self._safe(_take(observation, active), sub_actions)
             sub_safe &= position < limit[active].unsqueeze(-1)
             out.num_evaluated[rows[active]] += stop - begin
             hit = sub_safe.any(-1)
@@ -1112,7 +1164,7 @@ class CPFFilter(TensorDictModuleBase):
                     action = sub_actions[hit][arange, in_chunk]
                 else:
                     action = self.candidates.candidate_actions(
-                        sub[local], chosen.unsqueeze(-1))[:, 0]
+                        _take(sub, local), chosen.unsqueeze(-1))[:, 0]
                 out.action[rows[local]] = action.to(out.action.dtype)
                 found[local] = True
                 found_safe[local], found_rest[local] = log_safe[hit], log_rest[hit]
@@ -1121,8 +1173,9 @@ class CPFFilter(TensorDictModuleBase):
         self._mark_exhausted(flat, rows, found, unevaluated, out)
         if bool(found.any()):  # a decided row's open_lm holds what it did not search
             local = found.nonzero().squeeze(-1)
-            self._tail_mass_estimate(rows[local], sub[local], observation[local], open_lm[local],
-                                     found_safe[local], found_rest[local], log_total[local], out)
+            self._tail_mass_estimate(rows[local], _take(sub, local), _take(observation, local),
+                                     _take(open_lm, local), found_safe[local], found_rest[local],
+                                     log_total[local], out)
 
     @staticmethod
     def _open_in_index_order(open_lm: torch.Tensor,
@@ -1157,8 +1210,9 @@ class CPFFilter(TensorDictModuleBase):
                 at = open_rest.nonzero().squeeze(-1)
                 probs = torch.softmax(rest_lm[at], -1)
                 index = torch.multinomial(probs, k, replacement=True)
-                actions = self.candidates.candidate_actions(sub[at], index)
-                fraction = self._safe(observation[at], actions).sum(-1, dtype=torch.float64) / k
+                actions = self.candidates.candidate_actions(_take(sub, at), index)
+                fraction = self._safe(_take(observation, at), actions).sum(
+                    -1, dtype=torch.float64) / k
                 log_safe = log_safe.clone()
                 log_safe[at] = torch.logaddexp(log_safe[at], log_rest[at] + fraction.log())
                 out.num_evaluated[rows[at]] += k
@@ -1219,7 +1273,14 @@ class CPFFilter(TensorDictModuleBase):
             mode = self.default_interaction_type
         random = ExplorationType(mode) == ExplorationType.RANDOM
         with torch.inference_mode():
-            out, action, alpha = self._decide(flat, observation, random)
+            # the states' per-state estimator parts, computed once (see _logit_calls)
+            # (through __dict__: nn.Module's __setattr__ costs microseconds per call)
+            self.__dict__["_prepared_states"] = (
+                (observation, None) if self._prepares_states() else None)
+            try:
+                out, action, alpha = self._decide(flat, observation, random)
+            finally:
+                self.__dict__["_prepared_states"] = None
 
         def shaped(value: torch.Tensor, dtype: torch.dtype | None = None) -> torch.Tensor:
             # outside inference mode a conversion gives an ordinary tensor; a clone does otherwise
@@ -1320,8 +1381,8 @@ class CPFFilter(TensorDictModuleBase):
         if rows.numel() == 0:
             return
         index = self._uniform_index(rows.numel(), rows.device)
-        actions = self.candidates.candidate_actions(flat[rows], index)
-        safe = self._safe(flat.get(self.observation_key)[rows], actions)
+        actions = self.candidates.candidate_actions(_take(flat, rows), index)
+        safe = self._safe(_take(flat.get(self.observation_key), rows), actions)
         self._store_accept_rate(out, safe, rows)
 
     def _action_dim(self, flat: TensorDictBase) -> int:
@@ -1356,8 +1417,8 @@ class CPFFilter(TensorDictModuleBase):
                 )
             action[rows] = existing[rows].to(action.dtype)
         else:
-            sub = flat[rows]
-            log_mass = self.candidates.candidate_log_mass(sub, axis_log_mass[rows])
+            sub = _take(flat, rows)
+            log_mass = self.candidates.candidate_log_mass(sub, _take(axis_log_mass, rows))
             mode_index = log_mass.argmax(-1, keepdim=True)
             candidates = self.candidates.candidate_actions(sub, mode_index)
             action[rows] = candidates[:, 0].to(action.dtype)

@@ -113,6 +113,20 @@ class _SplitInputMLP(nn.Module):
         state_part = state_part.unsqueeze(-2)
         return self.trunk(F.linear(candidate_actions, layer.weights[1]).add_(state_part))
 
+    def state_part(self, observation: torch.Tensor) -> torch.Tensor:
+        """``W_s s + b`` of normalised states ``[*B, obs] -> [*B, 1, hidden]``, as in
+        :meth:`forward_candidates`."""
+        layer = self.first_layer
+        return F.linear(self.normalize(observation), layer.weights[0], layer.bias).unsqueeze(-2)
+
+    def candidates_from_state_part(
+        self, state_part: torch.Tensor, candidate_actions: torch.Tensor
+    ) -> torch.Tensor:
+        """The output for candidates ``[*B, n, act]`` given :meth:`state_part` ``[*B, 1, h]``
+        (the rest of :meth:`forward_candidates`)."""
+        layer = self.first_layer
+        return self.trunk(F.linear(candidate_actions, layer.weights[1]).add_(state_part))
+
 
 class SafetyMarginEstimator(TensorDictModule):
     """Multi-head MLP predicting the signed safety margins ``z^h = o_h(s') - m_h`` from ``(s, a)``.
@@ -443,6 +457,8 @@ class SafetyMarginEstimator(TensorDictModule):
         margins = components - self.margin_thresholds.to(components.dtype)
         if self.heads == "bins":
             return margins
+        if self.heads == "max" and len(self.component_sizes) == 1:  # one head: no split, no cat
+            return margins.amax(-1, keepdim=True)
         maxima = [part.amax(-1, keepdim=True) for part in margins.split(self.component_sizes, -1)]
         return torch.cat(maxima if self.heads == "max" else [margins, *maxima], dim=-1)
 
@@ -471,6 +487,46 @@ class SafetyMarginEstimator(TensorDictModule):
             margins = self._bounded_change(margins)
             margins = margins + self._current_margins(observation).unsqueeze(-2)
         return margins
+
+    def prepare_candidate_states(
+        self, observation: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """What the candidates of states ``observation [*B, obs]`` share: the state's part of the
+        first layer ``W_s s + b`` ``[*B, 1, hidden]`` and, with ``residual``, the current margins
+        ``[*B, 1, num_heads]`` (else ``None``). No input checks.
+
+        A caller that evaluates the same states several times computes this once and calls
+        :meth:`unchecked_unsafe_logit_for_prepared`, which gives exactly the numbers of
+        :meth:`unchecked_unsafe_logit_for_candidates` on them (the same operations).
+
+        Examples:
+            >>> est = SafetyMarginEstimator(3, 2, [0], hidden_sizes=[8], residual=True)
+            >>> s, a = torch.rand(4, 3), torch.rand(4, 5, 2)
+            >>> prepared = est.prepare_candidate_states(s)
+            >>> torch.equal(est.unchecked_unsafe_logit_for_prepared(prepared, a),
+            ...             est.unchecked_unsafe_logit_for_candidates(s, a))
+            True
+        """
+        state_part = self.module.state_part(observation)
+        current = self._current_margins(observation).unsqueeze(-2) if self.residual else None
+        return state_part, current
+
+    def _prepared_margins(
+        self, prepared: tuple[torch.Tensor, torch.Tensor | None], candidate_actions: torch.Tensor
+    ) -> torch.Tensor:
+        state_part, current = prepared
+        margins = self.module.candidates_from_state_part(state_part, candidate_actions)
+        if self.residual:
+            margins = self._bounded_change(margins)
+            margins = margins + current
+        return margins
+
+    def unchecked_unsafe_logit_for_prepared(
+        self, prepared: tuple[torch.Tensor, torch.Tensor | None], candidate_actions: torch.Tensor
+    ) -> torch.Tensor:
+        """Raw ``d`` ``[*B, n]`` of candidates ``[*B, n, act]`` of states prepared by
+        :meth:`prepare_candidate_states` (no input checks)."""
+        return self.reduce_margins(self._prepared_margins(prepared, candidate_actions))
 
     def unsafe_logit_for_candidates(
         self, observation: torch.Tensor, candidate_actions: torch.Tensor
