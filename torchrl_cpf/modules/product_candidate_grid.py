@@ -173,8 +173,26 @@ class ProductCandidateGrid(TensorDictModuleBase, abc.ABC):
 
     def flat_to_axis_index(self, index: torch.Tensor) -> torch.Tensor:
         """Row-major flat candidate index ``[..., k]`` -> per-axis index ``[..., k, D]``."""
+        table = self._axis_index_table(index.device)
+        if table is not None:  # one gather instead of an int64 division and a remainder
+            return table.index_select(0, index.reshape(-1)).reshape(*index.shape, self.num_axes)
         powers = self._index_powers(index.device)
         return torch.div(index.unsqueeze(-1), powers, rounding_mode="floor") % self.points_per_axis
+
+    def _axis_index_table(self, device: torch.device) -> torch.Tensor | None:
+        """Every candidate's per-axis index ``[n, D]`` (int64), cached per device; ``None``
+        for grids of more than ``2 ** 20`` index entries (then computed per call)."""
+        if self.num_candidates * self.num_axes > 2**20:
+            return None
+        cache = self.__dict__.setdefault("_axis_index_cache", {})
+        key = (self.num_axes, self.points_per_axis, str(device))
+        table = cache.get(key)
+        if table is None:
+            flat = torch.arange(self.num_candidates, device=device).unsqueeze(-1)
+            powers = self._index_powers(device)
+            table = torch.div(flat, powers, rounding_mode="floor") % self.points_per_axis
+            cache[key] = table
+        return table
 
     def axis_to_flat_index(self, axis_index: torch.Tensor) -> torch.Tensor:
         """Per-axis index ``[..., k, D]`` -> row-major flat index ``[..., k]``."""
@@ -272,9 +290,9 @@ class ProductCandidateGrid(TensorDictModuleBase, abc.ABC):
                 grids.append(grid.expand(*batch, *([self.points_per_axis] * self.num_axes)))
             return torch.stack(grids, dim=-1).reshape(*batch, self.num_candidates, self.num_axes)
         axis_index = self.flat_to_axis_index(index)  # [*B, k, D]
-        k = index.shape[-1]
-        table = points.unsqueeze(-3).expand(*batch, k, self.num_axes, self.points_per_axis)
-        return torch.gather(table, -1, axis_index.unsqueeze(-1)).squeeze(-1)
+        # each axis' points gathered by its indices: [*B, D, k], then candidates first
+        chosen = torch.gather(points, -1, axis_index.transpose(-1, -2))
+        return chosen.transpose(-1, -2).contiguous()
 
     def candidate_actions(
         self, tensordict: TensorDictBase, index: torch.Tensor | None = None
