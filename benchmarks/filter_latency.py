@@ -89,6 +89,36 @@ def _bias_for_accepted_mass(grid, estimator, td, fraction: float | None) -> floa
     return float(-(d[order[m]] + d[order[m + 1]]) / 2)
 
 
+def benchmark_states(bound_method: str = "linear") -> tuple[SafetyMarginEstimator, dict]:
+    """The benchmark's estimator (random weights from the current torch seed) and its one state
+    per grid: ``(estimator, {grid name: (grid, tensordict)})``; the estimator's bias is set per
+    accept-rate target by :func:`_bias_for_accepted_mass`."""
+    estimator = SafetyMarginEstimator(
+        OBS_DIM, ACTION_DIM, safety_indices=HAZARD_HEADS, margins=0.9, hidden_sizes=(128, 128),
+        residual=True, heads="max", max_change=0.144, bound_method=bound_method,
+    )
+    observation = torch.rand(OBS_DIM)
+    grids = {
+        "bear_gaussian_grid": (
+            GaussianGridCandidates(ACTION_DIM),
+            TensorDict(
+                {
+                    "observation": observation,
+                    "loc": torch.tensor([0.3, -0.2]),
+                    "scale": torch.tensor([0.35, 0.5]),
+                    "action": torch.tanh(torch.tensor([0.3, -0.2])),
+                },
+                [],
+            ),
+        ),
+        "bcq_latent_grid": (
+            LatentGridCandidates(_BCQParts()),
+            TensorDict({"observation": observation, "action": torch.zeros(ACTION_DIM)}, []),
+        ),
+    }
+    return estimator, grids
+
+
 def _time_call(module, td) -> float:
     start = time.perf_counter()
     module(td)
@@ -196,29 +226,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
 
-    estimator = SafetyMarginEstimator(
-        OBS_DIM, ACTION_DIM, safety_indices=HAZARD_HEADS, margins=0.9, hidden_sizes=(128, 128),
-        residual=True, heads="max", max_change=0.144, bound_method=args.bound_method,
-    )
-    observation = torch.rand(OBS_DIM)
-    grids = {
-        "bear_gaussian_grid": (
-            GaussianGridCandidates(ACTION_DIM),
-            TensorDict(
-                {
-                    "observation": observation,
-                    "loc": torch.tensor([0.3, -0.2]),
-                    "scale": torch.tensor([0.35, 0.5]),
-                    "action": torch.tanh(torch.tensor([0.3, -0.2])),
-                },
-                [],
-            ),
-        ),
-        "bcq_latent_grid": (
-            LatentGridCandidates(_BCQParts()),
-            TensorDict({"observation": observation, "action": torch.zeros(ACTION_DIM)}, []),
-        ),
-    }
+    estimator, grids = benchmark_states(args.bound_method)
     results = []
     for grid_name, (grid, td) in grids.items() if args.full_reps else ():
         for state, fraction in ACCEPT_TARGETS.items():
