@@ -1,13 +1,15 @@
 """Before/after latency of the filter against another checkout, call by call on one machine.
 
 This machine's speed swings by up to 2x within minutes, so two benchmark runs made one after
-the other can differ more than the change being measured. Here two worker processes, one per
-checkout (``--against`` and this one), build the same states as
-``benchmarks/filter_latency.py`` (same seed, same construction, checked by a fingerprint of the
-estimator's weights and bias) and take turns: every round times one decision of each fast path
-and one of this checkout's full grid, in a fresh random order, so that both versions see the
-same machine and the same cache history. Only one process runs at a time (the others wait on a
-pipe), and each process uses ``--threads`` intra-op threads.
+the other can differ more than the change being measured. Here three worker processes build the
+same states as ``benchmarks/filter_latency.py`` (same seed, same construction, checked by a
+fingerprint of the estimator's weights and bias): one fast path per checkout (``--against`` and
+this one) and this checkout's full grid. They take turns: every round times one decision of
+each, in a fresh random order, so that both versions see the same machine and, with equal
+shares of the rounds, the same cache history. Only one process runs at a time (the others wait
+on a pipe); all are pinned to one core (``--cpu``: two cores of a VM can differ in speed), each
+with ``--threads`` intra-op threads. Against a copy of itself it reads 0.95-1.06 (100 rounds,
+a noisy hour); with the full grid in a fast path's process instead, 0.89-1.43.
 
     python benchmarks/filter_ab.py --against /path/to/other/checkout [--reps 150] [--grids bear]
 
@@ -33,8 +35,10 @@ STATES = ("high", "medium", "low", "none")
 GRIDS = {"bear": "bear_gaussian_grid", "bcq": "bcq_latent_grid"}
 
 
-def _worker(threads: int, seed: int, bound_method: str) -> None:
+def _worker(threads: int, seed: int, bound_method: str, cpu: int | None) -> None:
     """Answer one JSON command per stdin line (``setup``, ``time``) with one JSON line."""
+    if cpu is not None:  # both workers on one core: two cores of a VM can differ in speed
+        os.sched_setaffinity(0, {cpu})
     import torch
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
@@ -87,7 +91,8 @@ class _Worker:
         self.process = subprocess.Popen(
             [sys.executable, str(Path(__file__).resolve()), "--worker",
              "--threads", str(args.threads), "--seed", str(args.seed),
-             "--bound-method", args.bound_method],
+             "--bound-method", args.bound_method]
+            + ([] if args.cpu is None else ["--cpu", str(args.cpu)]),
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env)
         package = Path(self._read()["package"])
         if package != root.resolve():
@@ -125,11 +130,18 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--bound-method", choices=["linear", "interval"], default="linear")
+    parser.add_argument("--cpu", type=int, default=None,
+                        help="pin both workers to this core (default: the lowest core this "
+                             "process may use; -1: no pinning)")
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker:
-        _worker(args.threads, args.seed, args.bound_method)
+        _worker(args.threads, args.seed, args.bound_method, args.cpu)
         return
+    if args.cpu is None and hasattr(os, "sched_getaffinity"):
+        args.cpu = min(os.sched_getaffinity(0))
+    elif args.cpu == -1:
+        args.cpu = None
     grids = [g.strip() for g in args.grids.split(",") if g.strip()]
     states = [s.strip() for s in args.states.split(",") if s.strip()]
     if args.against is None or not (args.against / "torchrl_cpf" / "__init__.py").is_file():
@@ -143,8 +155,11 @@ def main() -> None:
     sys.path.insert(0, str(HERE))
     from _machine import machine_info
 
+    # a third process runs the full grid, so that the two fast paths' processes take equal
+    # shares of the rounds (a process that runs more often finds more of its state in cache)
     this = _Worker(HERE.parent, args)
     against = _Worker(args.against, args)
+    reference = _Worker(HERE.parent, args)
     order = random.Random(args.seed)
     results = []
     try:
@@ -152,12 +167,12 @@ def main() -> None:
             for state in states:
                 for mode in ("random", "deterministic"):
                     setup = dict(cmd="setup", grid=GRIDS[grid], state=state, mode=mode)
-                    prints = {name: w.ask(**setup)["fingerprint"]
-                              for name, w in (("this", this), ("against", against))}
-                    if prints["this"] != prints["against"]:
+                    prints = {name: w.ask(**setup)["fingerprint"] for name, w in
+                              (("this", this), ("against", against), ("full", reference))}
+                    if len({json.dumps(p) for p in prints.values()}) != 1:
                         raise SystemExit(f"the checkouts built different states: {prints}")
                     timed = [("this", this, "fast"), ("against", against, "fast"),
-                             ("full", this, "full")]
+                             ("full", reference, "full")]
                     seconds = {name: [] for name, _, _ in timed}
                     evaluated = {name: [] for name, _, _ in timed}
                     for _ in range(args.reps):
@@ -180,8 +195,8 @@ def main() -> None:
                           f"{ms['against']:7.3f} ms full {ms['full']:7.3f} ms "
                           f"against/this {row['ratio_against_over_this']:.3f}", file=sys.stderr)
     finally:
-        this.close()
-        against.close()
+        for worker in (this, against, reference):
+            worker.close()
     high = [r for r in results if r["state"] == "high"]
     summary = {
         "ratio_min": min(r["ratio_against_over_this"] for r in results),
@@ -197,6 +212,7 @@ def main() -> None:
         "machine": machine_info(),
         "config": {"against": str(args.against.resolve()), "this": str(HERE.parent),
                    "reps": args.reps, "threads": args.threads, "seed": args.seed,
+                   "cpu": args.cpu,
                    "bound_method": args.bound_method,
                    "command": "python benchmarks/filter_ab.py " + " ".join(sys.argv[1:])},
         "results": results,
