@@ -127,13 +127,28 @@ def test_other_action_dims(action_dim):
     assert torch.equal(grid.axis_to_flat_index(grid.flat_to_axis_index(index)), index)
 
 
+
+@pytest.mark.parametrize("action_dim, step", [(2, 0.04), (3, 0.04)])
+def test_flat_to_axis_index_against_numpy(action_dim, step):
+    """Row-major per-axis indices, from the cached table (101 x 101) and, for a grid too large
+    for one (101^3 candidates x 3 axes > 2^20 entries), by division; batched index shapes."""
+    grid = GaussianGridCandidates(action_dim, step=step)
+    assert (grid._axis_index_table(torch.device("cpu")) is None) == (action_dim == 3)
+    index = torch.randint(0, grid.num_candidates, (3, 5, 7))
+    expected = np.stack(np.unravel_index(index.numpy(), (grid.points_per_axis,) * action_dim), -1)
+    got = grid.flat_to_axis_index(index)
+    assert got.shape == (3, 5, 7, action_dim) and got.dtype == torch.long
+    np.testing.assert_array_equal(got.numpy(), expected)
+    assert grid.flat_to_axis_index(index[:, :, :0]).shape == (3, 5, 0, action_dim)
+
+
 def test_selected_candidates_equal_the_full_grid_rows():
     grid = GaussianGridCandidates(2)
     td = bear_td(torch.randn(4, 2), torch.rand(4, 2) + 0.1)
     full = grid.candidate_actions(td)
     index = torch.randint(0, grid.num_candidates, (4, 17))
     picked = grid.candidate_actions(td, index)
-    torch.testing.assert_close(picked, torch.gather(full, 1, index.unsqueeze(-1).expand(4, 17, 2)))
+    assert torch.equal(picked, torch.gather(full, 1, index.unsqueeze(-1).expand(4, 17, 2)))
 
 
 def test_sampling_follows_the_normalised_masses_chi_square():
