@@ -9,7 +9,10 @@ each, in a fresh random order, so that both versions see the same machine and, w
 shares of the rounds, the same cache history. Only one process runs at a time (the others wait
 on a pipe); all are pinned to one core (``--cpu``: two cores of a VM can differ in speed), each
 with ``--threads`` intra-op threads. Against a copy of itself it reads 0.95-1.06 (100 rounds,
-a noisy hour); with the full grid in a fast path's process instead, 0.89-1.43.
+a noisy hour); with the full grid in a fast path's process instead, 0.89-1.43. Every worker
+builds the states with this checkout's ``filter_latency.py``, so the other checkout needs the
+same public constructors (``CPFFilter``, the two grids, ``SafetyMarginEstimator``); a worker
+that cannot import them stops the run with its traceback.
 
     python benchmarks/filter_ab.py --against /path/to/other/checkout [--reps 150] [--grids bear]
 
@@ -37,7 +40,7 @@ GRIDS = {"bear": "bear_gaussian_grid", "bcq": "bcq_latent_grid"}
 
 def _worker(threads: int, seed: int, bound_method: str, cpu: int | None) -> None:
     """Answer one JSON command per stdin line (``setup``, ``time``) with one JSON line."""
-    if cpu is not None:  # both workers on one core: two cores of a VM can differ in speed
+    if cpu is not None:  # all workers on one core: two cores of a VM can differ in speed
         os.sched_setaffinity(0, {cpu})
     import torch
     from torchrl.envs.utils import ExplorationType, set_exploration_type
@@ -51,7 +54,11 @@ def _worker(threads: int, seed: int, bound_method: str, cpu: int | None) -> None
     torch.manual_seed(seed)
     estimator, grids = fl.benchmark_states(bound_method)
     filters, td = {}, None
-    reply = {"package": str(Path(torchrl_cpf.__file__).resolve().parent.parent)}
+    import torchrl_cpf.modules.cpf_filter as filter_module  # where the filter itself came from
+
+    # (an editable install supplies submodules a package lacks, so check the filter's own file)
+    reply = {"package": str(Path(torchrl_cpf.__file__).resolve().parent.parent),
+             "filter": str(Path(filter_module.__file__).resolve())}
     print(json.dumps(reply), flush=True)
     for line in sys.stdin:
         command = json.loads(line)
@@ -94,10 +101,12 @@ class _Worker:
              "--bound-method", args.bound_method]
             + ([] if args.cpu is None else ["--cpu", str(args.cpu)]),
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env)
-        package = Path(self._read()["package"])
-        if package != root.resolve():
+        found = self._read()
+        package, module = Path(found["package"]), Path(found["filter"])
+        if package != root.resolve() or not module.is_relative_to(root.resolve()):
             self.close()
-            raise SystemExit(f"the worker for {root} imported torchrl_cpf from {package}")
+            raise SystemExit(f"the worker for {root} imported torchrl_cpf from {package} and its "
+                             f"filter from {module}")
 
     def _read(self) -> dict:
         line = self.process.stdout.readline()
@@ -131,7 +140,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--bound-method", choices=["linear", "interval"], default="linear")
     parser.add_argument("--cpu", type=int, default=None,
-                        help="pin both workers to this core (default: the lowest core this "
+                        help="pin the workers to this core (default: the lowest core this "
                              "process may use; -1: no pinning)")
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -157,9 +166,15 @@ def main() -> None:
 
     # a third process runs the full grid, so that the two fast paths' processes take equal
     # shares of the rounds (a process that runs more often finds more of its state in cache)
-    this = _Worker(HERE.parent, args)
-    against = _Worker(args.against, args)
-    reference = _Worker(HERE.parent, args)
+    workers: list[_Worker] = []
+    try:
+        for root in (HERE.parent, args.against, HERE.parent):
+            workers.append(_Worker(root, args))
+    except BaseException:
+        for worker in workers:
+            worker.close()
+        raise
+    this, against, reference = workers
     order = random.Random(args.seed)
     results = []
     try:

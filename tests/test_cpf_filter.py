@@ -19,7 +19,6 @@ from torchrl_cpf.modules.latent_grid_candidates import LatentGridCandidates
 from torchrl_cpf.modules.safety_margin_estimator import SafetyMarginEstimator
 
 
-
 @pytest.fixture(autouse=True, scope="module")
 def single_thread():
     """Large batched evaluations here; intra-op threads only oversubscribe the shared cores."""
@@ -732,7 +731,6 @@ def test_deterministic_search_breaks_mass_ties_at_chunk_boundaries_by_index(chun
     assert torch.equal(fast["cpf", "infeasible"], full["cpf", "infeasible"])
 
 
-
 def test_deterministic_search_sorting_only_the_open_candidates_breaks_ties_by_index(monkeypatch):
     """Where the precheck and the chunks before it leave at most half of a row's grid open, the
     search sorts only the open candidates (gathered in index order); mass ties still go to the
@@ -1121,43 +1119,85 @@ def _random_residual_setup(n):
 
 
 @pytest.mark.parametrize("mode", [RANDOM, DETERMINISTIC])
-def test_reused_state_parts_give_the_plain_kernels_decisions(mode, monkeypatch):
-    """Evaluations on all of a decision's states reuse their per-state estimator parts; the
-    same seed gives bit-identical outputs with the reuse off, one state or a batch."""
+@pytest.mark.parametrize("options", [
+    dict(accept_rate_samples=4),
+    dict(evaluation_chunk=100),  # calls split by rows and by candidates
+    dict(fast=False, interval_pruning=False),  # whole-grid calls on several rows, split
+])
+def test_reused_state_parts_give_the_plain_kernels_numbers(mode, options, monkeypatch):
+    """Evaluations on all of a decision's states reuse their per-state estimator parts; with
+    the same seed every ``d`` the filter computes, and so every output, is bit-identical with
+    the reuse off, for one state or a batch, also where calls are split into passes."""
     estimator, grid, td = _random_residual_setup(8)
-    prepares = []
+    prepares, reused = [], []
     original = estimator.prepare_candidate_states
     monkeypatch.setattr(estimator, "prepare_candidate_states",
                         lambda obs: prepares.append(obs.shape[0]) or original(obs))
-    for batch in (td, td[0], td[5]):
-        results = []
+    original_prepared = estimator.unchecked_unsafe_logit_for_prepared
+    monkeypatch.setattr(estimator, "unchecked_unsafe_logit_for_prepared",
+                        lambda parts, a: reused.append(1) or original_prepared(parts, a))
+    original_calls = CPFFilter._logit_calls
+    with set_exploration_type(mode):  # the state that costs the most evaluations
+        hardest = int(CPFFilter(grid, estimator, **options)(td.clone())[
+            "cpf", "num_evaluated"].argmax())
+    single_calls = []
+    for batch in (td, td[hardest], td[5]):
+        results, logits, reused_passes = [], [], 0
         for reuse in (True, False):
-            filt = CPFFilter(grid, estimator, accept_rate_samples=4)
+            filt = CPFFilter(grid, estimator, **options)
             if not reuse:
                 monkeypatch.setattr(filt, "_prepares_states", lambda: False)
+            seen = []
+            monkeypatch.setattr(filt, "_logit_calls", lambda obs, a, filt=filt, seen=seen:
+                                seen.append(original_calls(filt, obs, a)) or seen[-1])
             prepares.clear()
+            reused.clear()
             torch.manual_seed(5)
             with set_exploration_type(mode):
                 results.append(filt(batch.clone()))
+            logits.append(seen)
             assert filt._prepared_states is None  # nothing kept past the call
-            assert len(prepares) == (1 if reuse else 0)  # once per decision, where reused
+            assert len(prepares) <= (1 if reuse else 0)  # at most once per decision
+            reused_passes = len(reused) if reuse else reused_passes
+            if not reuse:
+                assert not reused
+        assert len(logits[0]) == len(logits[1])
+        for with_reuse, without in zip(*logits):
+            assert torch.equal(with_reuse.nan_to_num(-7.0), without.nan_to_num(-7.0))
         for key in OUTPUT_KEYS[:-1]:
             assert torch.equal(results[0][key].nan_to_num(-7.0),
                                results[1][key].nan_to_num(-7.0)), key
-        if batch.batch_dims == 0:  # a single state searched: reused over several calls
-            assert int(results[0]["cpf", "num_evaluated"]) > 16
+        if batch.batch_dims == 0:  # one state: every call reuses the parts (each pass)
+            assert reused_passes >= len(logits[0]) >= 1
+            single_calls.append(len(logits[0]))
+    if options.get("fast", True):
+        assert max(single_calls) > 1  # a state decided in several calls
 
 
-def test_reused_state_parts_are_dropped_when_a_decision_raises():
+def test_reused_state_parts_are_dropped_when_a_decision_raises(monkeypatch):
+    """The parts are cleared also when the decision fails after computing them."""
     estimator, grid, td = _random_residual_setup(3)
     filt = CPFFilter(grid, estimator)
-    bad = td.clone()
-    bad["scale"][1, 0] = float("nan")
-    with pytest.raises(ValueError, match="non-finite"):
-        filt(bad)
+
+    def fail(parts, actions):  # noqa: ARG001
+        assert filt._prepared_states[1] is not None  # the parts exist at this point
+        raise RuntimeError("estimator failed")
+
+    monkeypatch.setattr(estimator, "unchecked_unsafe_logit_for_prepared", fail)
+    with pytest.raises(RuntimeError, match="estimator failed"), set_exploration_type(RANDOM):
+        filt(td.clone())
     assert filt._prepared_states is None
-    torch.manual_seed(0)
-    first = filt(td.clone())
-    torch.manual_seed(0)
-    again = CPFFilter(grid, estimator)(td.clone())
-    assert torch.equal(first["action"], again["action"])
+
+
+def test_a_pickled_filter_keeps_no_decision_state():
+    import pickle
+
+    estimator, grid, td = _random_residual_setup(2)
+    filt = CPFFilter(grid, estimator)
+    filt.__dict__["_prepared_states"] = (td["observation"], None)  # as during a decision
+    copy = pickle.loads(pickle.dumps(filt))
+    assert copy._prepared_states is None
+    torch.manual_seed(1)
+    with set_exploration_type(RANDOM):
+        out = copy(td.clone())
+    assert out["cpf", "num_evaluated"].min() > 0

@@ -30,6 +30,17 @@ def test_bad_arguments_are_named(args, message):
     assert message in result.stderr
 
 
+def test_a_checkout_without_the_filter_stops_the_run(tmp_path):
+    (tmp_path / "torchrl_cpf").mkdir()
+    (tmp_path / "torchrl_cpf" / "__init__.py").write_text("")  # a package, but not this one
+    result = run("--against", str(tmp_path), "--reps", "1", "--states", "high")
+    assert result.returncode != 0
+    # the package is the fake one; an editable install supplies its missing modules from this
+    # checkout, and the run stops rather than time that filter (without one the import fails)
+    assert (f"the worker for {tmp_path} imported torchrl_cpf" in result.stderr
+            or "a worker exited" in result.stderr), result.stderr
+
+
 def test_a_short_run_against_this_checkout():
     result = run("--against", str(ROOT), "--reps", "3", "--states", "high", "--grids", "bear")
     assert result.returncode == 0, result.stderr

@@ -127,7 +127,6 @@ def test_other_action_dims(action_dim):
     assert torch.equal(grid.axis_to_flat_index(grid.flat_to_axis_index(index)), index)
 
 
-
 @pytest.mark.parametrize("action_dim, step", [(2, 0.04), (3, 0.04)])
 def test_flat_to_axis_index_against_numpy(action_dim, step):
     """Row-major per-axis indices, from the cached table (101 x 101) and, for a grid too large
@@ -259,3 +258,18 @@ def test_inputs_fine_agrees_with_validate_inputs_and_one_pass_gives_the_outside_
     axis_log_mass, alpha = grid.checked_axis_log_mass_and_outside(td)
     torch.testing.assert_close(axis_log_mass, grid.checked_axis_log_mass(td))
     torch.testing.assert_close(alpha, grid.grid_outside_mass(td))
+
+
+def test_pickled_and_copied_grids_rebuild_their_index_caches():
+    import copy
+    import pickle
+
+    grid = GaussianGridCandidates(2)
+    td = bear_td(torch.randn(3, 2), torch.rand(3, 2) + 0.1)
+    index = torch.randint(0, grid.num_candidates, (3, 9))
+    actions = grid.candidate_actions(td, index)  # fills the caches
+    assert "_axis_index_cache" in grid.__dict__
+    for other in (pickle.loads(pickle.dumps(grid)), copy.deepcopy(grid)):
+        assert "_axis_index_cache" not in other.__dict__
+        assert "_index_powers_cache" not in other.__dict__
+        assert torch.equal(other.candidate_actions(td, index), actions)

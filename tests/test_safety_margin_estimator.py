@@ -251,7 +251,6 @@ def test_residual_adds_the_current_margins():
     )
 
 
-
 @pytest.mark.parametrize("kwargs", [
     dict(),
     dict(residual=True, max_change=0.3),

@@ -240,7 +240,8 @@ class _Decisions:
             self.grid_evaluated[rows] = True
 
 
-def _take(value: torch.Tensor | TensorDictBase, rows: torch.Tensor) -> torch.Tensor | TensorDictBase:
+def _take(value: torch.Tensor | TensorDictBase,
+          rows: torch.Tensor) -> torch.Tensor | TensorDictBase:
     """``value[rows]`` for sorted, distinct ``rows`` of its leading dimension: ``value`` itself
     when they are all of them (the usual one-state call), which saves a tensordict index (tens of
     microseconds) or a tensor gather. The caller must not write into the result."""
@@ -477,8 +478,8 @@ class CPFFilter(TensorDictModuleBase):
             getattr(estimator, "unchecked_unsafe_logit_bounds", None)
         ) and callable(getattr(estimator, "bound_parameters", None))
         self._compiled_bounds = None
-        # (observation, _PreparedStates | None) during a decision: see _safe
-        self._prepared_states: tuple | None = None
+        # (observation, _PreparedStates | None) during a decision: see _logit_calls
+        self._prepared_states: tuple[torch.Tensor, _PreparedStates | None] | None = None
         self.fast = bool(fast)
         self.default_interaction_type = ExplorationType(default_interaction_type)
         self.observation_key = observation_key
@@ -578,10 +579,19 @@ class CPFFilter(TensorDictModuleBase):
 
     def _logit_calls(self, observation: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """``d`` of the candidates in :meth:`_in_passes` calls. A call on all of the decision's
-        states (the same tensor) reuses their per-state parts, computed on the first such call by
-        the same operations, so the numbers are those of the plain kernel."""
+        states (the same tensor) that :meth:`_in_passes` does not split by rows reuses their
+        per-state parts, computed on the first such call by the same operations on the same rows,
+        so the numbers are those of the plain kernel bit for bit. A split call (more than one row
+        and more than ``evaluation_chunk`` pairs) computes them per pass as before: a slice of a
+        matrix product over all rows need not round like the product over the slice.
+
+        The parts live on the module for the duration of one :meth:`forward` (identity-checked,
+        cleared in ``finally``). Threads sharing one filter, or a nested call, stay correct (a
+        mismatched entry falls back to the plain kernel) but may lose the reuse."""
         prepared = getattr(self, "_prepared_states", None)  # None: a filter pickled before it
-        if prepared is None or observation is not prepared[0]:
+        rows, k = actions.shape[:2]
+        if (prepared is None or observation is not prepared[0]
+                or (rows > 1 and rows * k > self.evaluation_chunk)):
             return self._in_passes(self._logit_kernel(), observation, actions)
         states = prepared[1]
         if states is None:
@@ -1442,4 +1452,5 @@ class CPFFilter(TensorDictModuleBase):
         state = dict(super().__getstate__())
         state["_compiled_kernel"] = None  # compiled again on first use (not picklable)
         state["_compiled_bounds"] = None
+        state["_prepared_states"] = None  # a decision's own, never kept
         return state

@@ -171,8 +171,16 @@ class ProductCandidateGrid(TensorDictModuleBase, abc.ABC):
             cache[key] = powers
         return powers
 
+    def __getstate__(self) -> dict:
+        state = dict(super().__getstate__())
+        for cache in ("_index_powers_cache", "_axis_index_cache"):  # rebuilt on first use
+            state.pop(cache, None)
+        return state
+
     def flat_to_axis_index(self, index: torch.Tensor) -> torch.Tensor:
-        """Row-major flat candidate index ``[..., k]`` -> per-axis index ``[..., k, D]``."""
+        """Row-major flat candidate index ``[..., k]`` -> per-axis index ``[..., k, D]``;
+        ``index`` must lie in ``[0, num_candidates)`` (out of range: an ``IndexError`` for grids
+        with a table, undefined for larger ones)."""
         table = self._axis_index_table(index.device)
         if table is not None:  # one gather instead of an int64 division and a remainder
             return table.index_select(0, index.reshape(-1)).reshape(*index.shape, self.num_axes)
