@@ -107,7 +107,9 @@ class _SplitInputMLP(nn.Module):
     def forward_candidates(
         self, observation: torch.Tensor, candidate_actions: torch.Tensor
     ) -> torch.Tensor:
-        # W_s s + b once per state, broadcast over the n candidates' W_a a.
+        # W_s s + b once per state, broadcast over the n candidates' W_a a. The same operations
+        # as candidates_from_state_part(state_part(.)), written out: delegating costs 7 us per
+        # 16-candidate call on the filter's hot path (session 22); tests hold them bit-equal.
         layer = self.first_layer
         state_part = F.linear(self.normalize(observation), layer.weights[0], layer.bias)
         state_part = state_part.unsqueeze(-2)
@@ -482,6 +484,7 @@ class SafetyMarginEstimator(TensorDictModule):
     def _candidate_margins(
         self, observation: torch.Tensor, candidate_actions: torch.Tensor
     ) -> torch.Tensor:
+        # _prepared_margins(prepare_candidate_states(.)) written out, as forward_candidates
         margins = self.module.forward_candidates(observation, candidate_actions)
         if self.residual:
             margins = self._bounded_change(margins)
