@@ -656,7 +656,7 @@ class CPFFilter(TensorDictModuleBase):
         proven = torch.zeros(rows.numel(), dtype=torch.bool, device=rows.device)
         if not (rows.numel() and self._precheck_applies()):
             return proven
-        sub = flat if rows.numel() == flat.batch_size[0] else flat[rows]
+        sub = _take(flat, rows)
         observation = sub.get(self.observation_key)
         bias = self.estimator.calibration_bias.to(torch.float64)
         grid = self.candidates
@@ -753,11 +753,10 @@ class CPFFilter(TensorDictModuleBase):
         observation = flat.get(self.observation_key)
         for start in range(0, rows.numel(), per_pass):
             part = rows[start : start + per_pass]
-            whole = part.numel() == flat.batch_size[0]
-            sub = flat if whole else flat[part]
+            sub = _take(flat, part)
             lm = self.candidates.candidate_log_mass(sub, axis_log_mass[part])  # [r, n]
             actions = self.candidates.candidate_actions(sub)  # [r, n, A]
-            obs_part = observation if whole else observation[part]
+            obs_part = _take(observation, part)
             if self._interval_pruning_applies():
                 grid = self.candidates
 
@@ -825,14 +824,13 @@ class CPFFilter(TensorDictModuleBase):
             if remaining.numel() == 0:
                 break
             whole = remaining.numel() == num_rows  # first round: no indexing needed
-            sub = flat if whole else flat[remaining]
-            sub_axis = axis_log_mass if whole else axis_log_mass[remaining]
+            sub, sub_axis = _take(flat, remaining), _take(axis_log_mass, remaining)
             index = self.candidates.sample_candidate_index(sub, k, sub_axis)  # [r, k]
             uniform = round_index == 0 and self.accept_rate_samples > 0
             if uniform:  # the accept-rate draws join the first round's estimator call
                 index = torch.cat([index, self._uniform_index(num_rows, device)], dim=-1)
             actions = self.candidates.candidate_actions(sub, index)  # [r, k (+ k_u), A]
-            safe = self._safe(observation if whole else observation[remaining], actions)
+            safe = self._safe(_take(observation, remaining), actions)
             if uniform:
                 self._store_accept_rate(out, safe[:, k:])
                 index, actions, safe = index[:, :k], actions[:, :k], safe[:, :k]
@@ -938,10 +936,9 @@ class CPFFilter(TensorDictModuleBase):
         k = self.deterministic_chunk
         device = rows.device
         whole = rows.numel() == flat.batch_size[0]  # rows are 0..N-1
-        sub = flat if whole else flat[rows]
+        sub = _take(flat, rows)
         observation = sub.get(self.observation_key)
-        log_mass = self.candidates.candidate_log_mass(
-            sub, axis_log_mass if whole else axis_log_mass[rows])  # [r, n]
+        log_mass = self.candidates.candidate_log_mass(sub, _take(axis_log_mass, rows))  # [r, n]
         top_lm, top_index = log_mass.topk(k, dim=-1)  # sorted descending
         actions = self.candidates.candidate_actions(sub, top_index)
         safe = self._safe(observation, actions)
@@ -1013,9 +1010,7 @@ class CPFFilter(TensorDictModuleBase):
         per_pass = self._rows_per_pass(self.candidates.num_candidates)
         for start in range(0, rows.numel(), per_pass):
             part = rows[start : start + per_pass]
-            whole = part.numel() == num_rows  # rows 0..N-1: no gathers
-            sub = flat if whole else flat[part]
-            part_axis = axis_log_mass if whole else axis_log_mass[part]
+            sub, part_axis = _take(flat, part), _take(axis_log_mass, part)
             log_mass = self.candidates.candidate_log_mass(sub, part_axis)  # [r, n]
             # the grid's mass is the product of its axes' masses: no pass over [r, n]
             log_total = torch.logsumexp(part_axis, -1).sum(-1)
@@ -1055,8 +1050,9 @@ class CPFFilter(TensorDictModuleBase):
         active = torch.arange(rows.numel(), device=device)
         active = active[limit[active] > 0]
         begin, size = 0, 4 * self.deterministic_chunk
+        most = width  # int(limit[active].max()): active holds every row with limit > 0
         while active.numel():
-            stop = min(begin + size, int(limit[active].max()))
+            stop = min(begin + size, most)
             index = order[active, begin:stop]
             sub_actions = self.candidates.candidate_actions(_take(sub, active), index)
             position = torch.arange(begin, stop, device=device)
@@ -1073,6 +1069,8 @@ class CPFFilter(TensorDictModuleBase):
                 found[active[hit]] = True
             active = active[~hit & (limit[active] > stop)]
             begin, size = stop, 4 * size
+            if active.numel():
+                most = int(limit[active].max())
         self._mark_exhausted(flat, rows, found, unevaluated, out)
 
     def _mark_exhausted(self, flat: TensorDictBase, rows: torch.Tensor, found: torch.Tensor,
@@ -1147,9 +1145,9 @@ class CPFFilter(TensorDictModuleBase):
                 index, chunk_lm = self._open_in_index_order(active_lm, left)
                 log_rest = chunk_lm.new_full((active.numel(),), minus_inf)
             order[active, begin:stop] = index
-            sub_actions = self.candidates.candidate_actions(sub if whole else sub[active], index)
+            sub_actions = self.candidates.candidate_actions(_take(sub, active), index)
             position = torch.arange(begin, stop, device=device)
-            sub_safe = self._safe(observation if whole else observation[active], sub_actions)
+            sub_safe = self._safe(_take(observation, active), sub_actions)
             sub_safe &= position < limit[active].unsqueeze(-1)
             out.num_evaluated[rows[active]] += stop - begin
             chunk = torch.logcumsumexp(chunk_lm.masked_fill(~sub_safe, minus_inf), -1)
