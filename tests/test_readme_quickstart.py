@@ -38,7 +38,7 @@ def test_readme_quickstart_runs_and_recalibrates(tmp_path):
     components = list(defaults.safety_components)
     estimator = SafetyMarginEstimator(
         defaults.obs_dim, defaults.action_dim, layout.indices(components), 0.9,
-        hidden_sizes=(32, 32), residual=True, heads="max",
+        hidden_sizes=(32, 32), residual=True, heads="max", max_change=0.144,
         component_sizes=[len(layout.indices(name)) for name in components])
     path = tmp_path / "PointGoal1.hdf5"
     write_dsrl_hdf5(path, generate_dataset("PointGoal1", 2, seed=0, max_steps=500, workers=1,
