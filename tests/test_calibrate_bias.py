@@ -391,7 +391,7 @@ def test_bad_bias_for_certify():
 
 def test_min_bias_gives_the_best_feasible_bias_above_it():
     rng = np.random.default_rng(77)
-    n_bound = 0
+    n_bound = n_inside = 0
     for _ in range(200):
         d, unsafe, delta, eps, w_bar, xi, prior = random_case(rng)
         resolved = empirical_prior(unsafe) if prior is None else (1 - prior, prior)
@@ -406,16 +406,48 @@ def test_min_bias_gives_the_best_feasible_bias_above_it():
             cert = table.calibrate(delta=delta, epsilon=eps, w_bar=w_bar, prior=prior,
                                    min_bias=min_bias)
         assert cert.feasible and cert.bound <= delta and cert.bias >= min_bias
-        if free.interval[0] >= min_bias:  # the constraint does not bind: the same answer
-            assert cert.bias == free.bias
+        assert np.float32(cert.bias) == cert.bias  # deployable exactly
+        if free.bias >= min_bias:  # the floor does not bind: the same answer
+            assert cert.bias == free.bias and cert.n_accept == free.n_accept
         n_bound += free.bias < min_bias
-        # Brute force: the most accepting feasible interval lying wholly above min_bias (an
-        # interval that holds min_bias is skipped: conservative), or reject-all.
+        n_inside += free.interval[0] < min_bias <= free.interval[1]
+        # Brute force: the most accepting feasible interval with a float32 value v strictly
+        # inside and v >= min_bias (its part at or above the floor), or reject-all.
         intervals = brute_force_intervals(d, unsafe, delta, eps, w_bar, xi, resolved)
-        allowed = [iv for iv in intervals if iv["float32_inside"] and iv["feasible"]
-                   and (iv["low"] >= min_bias or math.isinf(iv["high"]))]
+        allowed = [iv for iv in intervals if iv["feasible"]
+                   and (math.isinf(iv["high"]) or float32_above(max(iv["low"], min_bias),
+                                                               iv["low"]) < iv["high"])]
         assert cert.n_accept == max(iv["counts"]["acc"] for iv in allowed)
-    assert n_bound > 50
+    assert n_bound > 50 and n_inside > 20
+
+
+def float32_above(value: float, low: float) -> float:
+    """The smallest float32 that is >= value and > low."""
+    point = np.float32(value)
+    while float(point) < value or float(point) <= low:
+        point = np.nextafter(point, np.float32(np.inf))
+    return float(point)
+
+
+def test_a_floor_inside_the_best_interval_keeps_it():
+    # The unconstrained answer accepts all six samples at bias -2.414 (its interval reaches
+    # down to -3.62); a floor of -3.5 lies inside that interval and does not bind. Skipping
+    # the floor's interval would drop to the next feasible interval, here reject-all.
+    d = torch.tensor([0.0, -0.5, 0.0, 0.5, 0.5, -1.0])
+    c = torch.tensor([0, 1, 0, 0, 0, 1])
+    table = ConservativeCounts(d, c, xi=0.5)
+    delta = 0.33333366666666664
+    free = table.calibrate(delta, 0.0, 1.0)
+    assert free.n_accept == 6 and free.interval[0] < -3.5 < free.bias
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RejectAllWarning)
+        floored = table.calibrate(delta, 0.0, 1.0, min_bias=-3.5)
+    assert (floored.bias, floored.n_accept) == (free.bias, 6)
+    # a floor above the interval's own point but inside it: a point of [floor, p) instead
+    floor = free.bias + 0.5 * (free.interval[1] - free.bias)
+    floored = table.calibrate(delta, 0.0, 1.0, min_bias=floor)
+    assert floored.n_accept == 6 and floor <= floored.bias < free.interval[1]
+    assert np.float32(floored.bias) == floored.bias
 
 
 def test_error_min_bias_not_a_number():

@@ -206,6 +206,31 @@ class ConservativeCounts:
         valid[-1] = True
         return valid
 
+    def _floor_point(self, min_bias: float, index: int) -> float | None:
+        """A float32 bias ``>= min_bias`` strictly inside interval ``index`` (which holds
+        ``min_bias``, ``index`` not the last): the interval's own interior point (the one
+        :meth:`calibrate` picks without a floor) where that is ``>= min_bias``, else the
+        midpoint of ``[min_bias, p_index]`` rounded to float32, else the smallest float32
+        ``>= min_bias``, whichever first lies in ``[min_bias, p_index)``; ``None`` where none
+        does."""
+        high = self._breakpoints[index : index + 1]
+        top = float(high)
+        if index == 0:
+            own, bottom = float(self._first_interior_point(high)), -_INF
+        else:
+            bottom = float(self._breakpoints[index - 1])
+            own = float(self._interior_points(self._breakpoints[index - 1 : index], high))
+        if min_bias <= own < top and own > bottom:
+            return own
+        mid = float(self._interior_points(torch.tensor([min_bias], dtype=torch.float64), high))
+        if min_bias <= mid < top:
+            return mid
+        ceil = torch.tensor([min_bias], dtype=torch.float32)
+        if float(ceil) < min_bias:
+            ceil = torch.nextafter(ceil, torch.tensor([_INF], dtype=torch.float32))
+        point = float(ceil)
+        return point if min_bias <= point < top else None
+
     def _interval_bounds(self, index: int) -> tuple[float, float]:
         low = -_INF if index == 0 else float(self._breakpoints[index - 1])
         high = _INF if index == self._num_intervals - 1 else float(self._breakpoints[index])
@@ -384,9 +409,12 @@ class ConservativeCounts:
         ``prior`` is ``None`` (empirical), ``prior(c=1)`` or ``(prior(c=0), prior(c=1))``.
         ``min_bias``: only biases ``>= min_bias`` are considered (a deployment rule such as
         "never accept a margin above ``-min_bias``"); the result is the maximum-acceptance
-        feasible bias among the intervals of constant counts that lie wholly above it (the one
-        holding ``min_bias`` is skipped, a conservative choice), with its own certificate
-        (``None``: no constraint).
+        feasible bias among them, with its own certificate (``None``: no constraint). In the
+        interval of constant counts that holds ``min_bias`` only its part at or above the floor
+        counts: its bias is a float32 point of ``[min_bias, p)`` (``p`` the interval's upper
+        breakpoint), so a floor that does not bind gives the unconstrained answer. (A floor
+        exactly on a breakpoint leaves that range empty, and the interval below it is skipped:
+        conservative, by the samples at that breakpoint.)
         Warns with :class:`RejectAllWarning` when only ``bias = inf`` is feasible.
 
         Examples:
@@ -406,13 +434,27 @@ class ConservativeCounts:
         # exactly feasible interval passes this loose test, so verifying the candidates in order
         # finds the first exactly feasible one.
         start = int(torch.searchsorted(prefix_min_neg, query, side="left"))
+        floor_bias = None  # the bias in the interval that holds min_bias, where it is chosen
         if min_bias is not None:
             min_bias = check_real_number("min_bias", min_bias)
-            # interval j holds the biases in (p_{j-1}, p_j]: allowed once p_{j-1} >= min_bias
+            # interval j holds the biases in (p_{j-1}, p_j]; `first` is the one holding min_bias
             first = int(torch.searchsorted(
                 self._breakpoints, torch.tensor([min_bias], dtype=torch.float64), side="left"))
-            start = max(start, min(first + 1, self._num_intervals - 1))
+            if start <= first < self._num_intervals - 1:
+                # its part at or above the floor, [min_bias, p_first], has the interval's counts:
+                # a float32 point of it strictly below p_first (as every chosen bias) will do
+                floor_bias = self._floor_point(min_bias, first)
+                if floor_bias is not None:
+                    terms = self._terms(torch.tensor([first]), p_safe, p_unsafe)
+                    if not bool(self._feasible(terms, delta, epsilon, w_bar)[0][0]):
+                        floor_bias = None
+            if floor_bias is not None:
+                start = first
+            else:
+                start = max(start, min(first + 1, self._num_intervals - 1))
         chosen = None
+        if floor_bias is not None:
+            chosen = start
         width = 1  # the first candidate almost always verifies; otherwise scan growing chunks
         while chosen is None:
             stop = min(start + width, self._num_intervals)
@@ -451,6 +493,8 @@ class ConservativeCounts:
                 stacklevel=2,
             )
             return self._certificate(index, _INF, delta, epsilon, w_bar, p_safe, p_unsafe)
+        if floor_bias is not None:
+            return self._certificate(chosen, floor_bias, delta, epsilon, w_bar, p_safe, p_unsafe)
         high = self._breakpoints[chosen : chosen + 1]
         if chosen == 0:
             bias = float(self._first_interior_point(high))
