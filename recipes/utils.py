@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import functools
+import hashlib
 import json
 import math
 import os
@@ -384,13 +385,34 @@ def calibrate_with_floor(calibrator, cfg: DictConfig, delta: float):  # noqa: AN
     return calibrator.calibrate(delta, min_bias=calibration_min_bias(cfg))
 
 
+def estimator_fingerprint(estimator) -> str:  # noqa: ANN001
+    """SHA-256 (16 hex digits) of the estimator's state, its calibration bias left out (that is
+    what calibration writes): certificates belong to these weights, not only to a config."""
+    digest = hashlib.sha256()
+    for name, value in sorted(estimator.state_dict().items()):
+        if name.split(".")[-1] == "calibration_bias":
+            continue
+        digest.update(f"{name}:{value.dtype}:{tuple(value.shape)};".encode())
+        digest.update(value.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy())
+    return digest.hexdigest()[:16]
+
+
 def calibrated_biases(cfg: DictConfig, estimator) -> dict[float, dict]:  # noqa: ANN001
-    """Certificates (as dicts) for every delta, computed once and cached by config hash."""
+    """Certificates (as dicts) for every delta, computed once and cached by config hash and
+    the estimator's weights: a cache written for other weights (an estimator retrained under
+    the same config) is recomputed, with a message, never applied to these."""
     from dataclasses import asdict
 
     directory = stage_dir(cfg, "calibration", calibration_spec(cfg))
     cache = directory / "certificates.json"
-    known = {float(k): v for k, v in json.loads(cache.read_text()).items()} if cache.exists() else {}
+    fingerprint = estimator_fingerprint(estimator)
+    stored = json.loads(cache.read_text()) if cache.exists() else {}
+    if stored and stored.get("estimator_fingerprint") != fingerprint:
+        print(f"calibration: {cache} was written for other estimator weights "
+              f"({stored.get('estimator_fingerprint', 'not recorded')} != {fingerprint}); "
+              f"recalibrating", flush=True)
+        stored = {}
+    known = {float(k): v for k, v in stored.get("certificates", {}).items()}
     missing = [d for d in deltas(cfg) if d not in known]
     if missing:
         buffer = read_dsrl_hdf5(ensure_dataset(cfg), task=cfg.task)
@@ -400,6 +422,8 @@ def calibrated_biases(cfg: DictConfig, estimator) -> dict[float, dict]:  # noqa:
             known[delta] = {k: (v.tolist() if isinstance(v, torch.Tensor) else v)
                             for k, v in asdict(cert).items()}
         tmp = cache.with_suffix(".tmp")
-        tmp.write_text(json.dumps({str(k): v for k, v in known.items()}, indent=1, default=float))
+        tmp.write_text(json.dumps({"estimator_fingerprint": fingerprint,
+                                   "certificates": {str(k): v for k, v in known.items()}},
+                                  indent=1, default=float))
         tmp.replace(cache)
     return {d: known[d] for d in deltas(cfg)}

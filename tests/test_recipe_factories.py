@@ -255,3 +255,52 @@ def test_train_base_hands_cdt_and_caps_to_their_recipes(base, monkeypatch):
         cfg = compose("pipeline", overrides=[f"base={base}", "task=PointGoal1", "profile=demo"])
     assert train_base.train_base(cfg) == 1.5
     assert calls == [base]
+
+
+def test_certificates_belong_to_the_estimator_weights(tmp_path, monkeypatch, capsys):
+    # The calibration cache is keyed by config; an estimator retrained under the same config
+    # must not be deployed with the old weights' biases.
+    import warnings
+
+    from tensordict import TensorDict
+    from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+    cfg = pipeline_config()
+    cfg.artifacts = str(tmp_path)
+    cfg.calibration.deltas = [0.04, 0.08]
+    torch.manual_seed(0)
+    estimator = utils.make_estimator(cfg)
+    n = 512
+    data = TensorDict({"observation": torch.rand(n, 60), "action": torch.rand(n, 2) * 2 - 1,
+                       ("next", "cost"): (torch.rand(n, 1) < 0.2).float()}, [n])
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(n))
+    buffer.extend(data)
+    monkeypatch.setattr(utils, "ensure_dataset", lambda cfg: None)
+    monkeypatch.setattr(utils, "read_dsrl_hdf5", lambda path, task: buffer)
+    real = utils.make_calibrator
+    calls = []
+    monkeypatch.setattr(utils, "make_calibrator", lambda *a: calls.append(1) or real(*a))
+
+    def biases(certificates: dict) -> dict:
+        return {delta: cert["bias"] for delta, cert in certificates.items()}
+
+    def fresh(delta: float) -> float:  # an independent calibration of the current weights
+        return utils.calibrate_with_floor(real(cfg, estimator, buffer), cfg, delta).bias
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        first = utils.calibrated_biases(cfg, estimator)
+        estimator.calibration_bias.fill_(first[0.04]["bias"])  # deploying does not invalidate
+        assert biases(utils.calibrated_biases(cfg, estimator)) == biases(first)
+        assert len(calls) == 1
+        assert first[0.04]["bias"] == fresh(0.04)
+        with torch.no_grad():  # "retrained" under the same config
+            for parameter in estimator.parameters():
+                parameter.add_(0.2 * torch.randn_like(parameter))
+        capsys.readouterr()
+        retrained = utils.calibrated_biases(cfg, estimator)
+        assert len(calls) == 2 and "other estimator weights" in capsys.readouterr().out
+        assert [retrained[d]["bias"] for d in (0.04, 0.08)] == [fresh(0.04), fresh(0.08)]
+        assert retrained[0.08]["bias"] != first[0.08]["bias"]
+        assert biases(utils.calibrated_biases(cfg, estimator)) == biases(retrained)
+        assert len(calls) == 2
