@@ -19,7 +19,8 @@ class CalibrationCertificate:
         bias: the bias ``b`` (a float; ``math.inf`` rejects everything).
         feasible: whether (8) holds, ``posterior_xi <= delta_prime`` (and, equivalently,
             ``bound <= delta``; both are checked in float64).
-        reject_all: ``True`` when no sample of the dataset is accepted (``bias = inf``).
+        reject_all: ``True`` when no sample of the dataset is accepted (``calibrate`` then
+            returns ``bias = inf``; ``certify`` of a large finite bias can give it too).
         p_accept: ``P_Doff[c_hat=0] = n_accept / n_total`` (no ball).
         posterior_xi: ``P^xi[c=1 | c_hat=0]`` of eq. (7), ``+inf`` where its denominator is 0.
         delta_prime: ``(delta - epsilon) / (w_bar * p_accept)``, ``+inf`` when ``p_accept = 0``.
@@ -35,7 +36,8 @@ class CalibrationCertificate:
         posterior_numerator: ``P+xi[c_hat=0|c=1] * prior(c=1)``.
         posterior_denominator: ``sum_q P-xi[c_hat=0|c=q] * prior(c=q)``.
         interval: ``(low, high)``: every count above is constant for biases in ``(low, high]``;
-            ``bias`` lies strictly inside.
+            a finite ``bias`` that ``calibrate`` returns lies strictly inside (``certify``'s
+            may be ``high`` itself).
 
     Examples:
         >>> import torch
