@@ -401,9 +401,17 @@ def calibrated_biases(cfg: DictConfig, estimator) -> dict[float, dict]:  # noqa:
     """Certificates (as dicts) for every delta, computed once and cached by config hash and
     the estimator's weights: a cache written for other weights (an estimator retrained under
     the same config) is recomputed, with a message, never applied to these."""
+    directory = stage_dir(cfg, "calibration", calibration_spec(cfg))
+    # concurrent runs (e.g. evaluate.py for other deltas) read, merge and write one cache file:
+    # one at a time, so none reads a half-written file or loses another's certificates
+    with stage_lock(directory, "calibration"):
+        return _calibrated_biases_in(directory, cfg, estimator)
+
+
+def _calibrated_biases_in(directory: Path, cfg: DictConfig, estimator) -> dict[float, dict]:  # noqa: ANN001
+    """The body of :func:`calibrated_biases`, under the calibration stage's lock."""
     from dataclasses import asdict
 
-    directory = stage_dir(cfg, "calibration", calibration_spec(cfg))
     cache = directory / "certificates.json"
     fingerprint = estimator_fingerprint(estimator)
     stored = json.loads(cache.read_text()) if cache.exists() else {}

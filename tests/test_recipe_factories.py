@@ -260,6 +260,7 @@ def test_train_base_hands_cdt_and_caps_to_their_recipes(base, monkeypatch):
 def test_certificates_belong_to_the_estimator_weights(tmp_path, monkeypatch, capsys):
     # The calibration cache is keyed by config; an estimator retrained under the same config
     # must not be deployed with the old weights' biases.
+    import fcntl
     import warnings
 
     from tensordict import TensorDict
@@ -279,7 +280,16 @@ def test_certificates_belong_to_the_estimator_weights(tmp_path, monkeypatch, cap
     monkeypatch.setattr(utils, "read_dsrl_hdf5", lambda path, task: buffer)
     real = utils.make_calibrator
     calls = []
-    monkeypatch.setattr(utils, "make_calibrator", lambda *a: calls.append(1) or real(*a))
+
+    def counted(*args):  # noqa: ANN002, ANN202
+        # calibration runs under the calibration stage's lock (concurrent runs share the cache)
+        lock = utils.stage_dir(cfg, "calibration", utils.calibration_spec(cfg)) / ".lock"
+        with open(lock, "a") as other, pytest.raises(BlockingIOError):
+            fcntl.flock(other, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        calls.append(1)
+        return real(*args)
+
+    monkeypatch.setattr(utils, "make_calibrator", counted)
 
     def biases(certificates: dict) -> dict:
         return {delta: cert["bias"] for delta, cert in certificates.items()}
