@@ -54,9 +54,11 @@ def test_readme_quickstart_runs_and_recalibrates(tmp_path):
     rollout, calibrator = namespace["rollout"], namespace["calibrator"]
     assert rollout.ndim == 1 and 0 < rollout.shape[0] <= 1000
     bias_08 = float(estimator.calibration_bias)
-    assert bias_08 >= -0.02  # the floor the snippet passes
+    assert bias_08 >= -0.02  # the floor the snippet passes (here it binds at both deltas)
+    # without the floor a smaller delta is strictly more conservative on these data
+    assert calibrator.calibrate(delta=0.02).bias > calibrator.calibrate(delta=0.08).bias
     calibrator.calibrate(delta=0.02, min_bias=-0.02)
-    assert float(estimator.calibration_bias) >= bias_08  # a smaller delta is more conservative
+    assert float(estimator.calibration_bias) >= bias_08
     # every step the filter called feasible applied a candidate that is predicted safe under
     # the delta = 0.02 bias it was deployed with (checked again by the estimator itself)
     feasible = ~rollout[INFEASIBLE_KEY].squeeze(-1)
