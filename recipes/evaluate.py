@@ -18,8 +18,9 @@ from omegaconf import DictConfig
 from torch.utils.tensorboard import SummaryWriter
 
 from utils import (EXPLORATION, base_spec, calibrated_biases, calibration_settings, deltas,
-                   estimator_spec, evaluation_spec, load_base, load_estimator, log_scalars,
-                   make_eval_env, make_filtered_env, make_filtered_policy, plain, stage_dir)
+                   estimator_fingerprint, estimator_spec, evaluation_spec, load_base,
+                   load_estimator, log_scalars, make_eval_env, make_filtered_env,
+                   make_filtered_policy, plain, stage_dir, weights_fingerprint)
 from torchrl_cpf.evaluation.evaluate_policy import evaluate_policy
 from torchrl_cpf.evaluation.results_table import config_hash, loaded_code_commit, pin_loaded_code
 
@@ -32,19 +33,35 @@ def evaluation_rows_spec(cfg: DictConfig) -> dict:
             "filter": plain(cfg.filter)}
 
 
+def current_weights(row: dict, weights: dict, row_dir: object) -> bool:
+    """Whether a cached row was made with the weights loaded now: a row that records other
+    weights (a base or estimator retrained under the same config) is evaluated again, with a
+    message; rows from before the fingerprints were recorded are kept."""
+    stale = [key for key in ("base_fingerprint", "estimator_fingerprint")
+             if key in row and key in weights and row[key] != weights[key]]
+    if stale:
+        print(f"evaluation: the cached row {row['method']} delta={row['delta']} in {row_dir} "
+              f"was made with other weights ({', '.join(stale)}); evaluating it again",
+              flush=True)
+    return not stale
+
+
 def evaluation_rows(cfg: DictConfig) -> list[dict]:
     spec = evaluation_rows_spec(cfg)
     out = stage_dir(cfg, "evaluation", spec)
     row_dir = out / "rows"  # one file per (method, delta): concurrent runs of other deltas are safe
     row_dir.mkdir(exist_ok=True)
-    rows = [json.loads(p.read_text()) for p in sorted(row_dir.glob("*.json"))]
-    done = {(r["method"], r["delta"]) for r in rows}
     base_loss, _ = load_base(cfg)
+    weights = {"base_fingerprint": weights_fingerprint(base_loss.actor)}
     if cfg.evaluation.filtered:
         estimator, _ = load_estimator(cfg)
+        weights["estimator_fingerprint"] = estimator_fingerprint(estimator)
         certificates = calibrated_biases(cfg, estimator)
     else:  # the unfiltered base needs no estimator and no calibration
         certificates = {delta: None for delta in deltas(cfg)}
+    rows = [row for row in (json.loads(p.read_text()) for p in sorted(row_dir.glob("*.json")))
+            if current_weights(row, weights, row_dir)]
+    done = {(r["method"], r["delta"]) for r in rows}
     writer = SummaryWriter(out / "tensorboard")
     exploration = EXPLORATION[cfg.evaluation.exploration]
     common = {"task": cfg.task, "seed": cfg.seed, "git_commit": loaded_code_commit(),
@@ -74,7 +91,10 @@ def evaluation_rows(cfg: DictConfig) -> list[dict]:
             summary = results.summary(task=cfg.task, delta=delta)
             row = {**common, **summary, "method": name, "delta": delta,
                    "bias": cert["bias"] if filtered else None,
-                   "bound": cert["bound"] if filtered else None}
+                   "bound": cert["bound"] if filtered else None,
+                   "base_fingerprint": weights["base_fingerprint"]}
+            if filtered:
+                row["estimator_fingerprint"] = weights["estimator_fingerprint"]
             rows.append(row)
             log_scalars(writer, f"{name}/delta_{delta}", summary, 0)
             path = row_dir / f"{name}_{delta}.json"

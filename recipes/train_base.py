@@ -18,7 +18,8 @@ from torchrl.objectives import SoftUpdate
 from tqdm.auto import trange
 
 from utils import (EXPLORATION, base_spec, ensure_dataset, finished_run, load_replay_buffer,
-                   log_scalars, make_base_loss, make_eval_env, stage_dir, stage_lock)
+                   log_scalars, make_base_loss, make_base_optimizers, make_eval_env, stage_dir,
+                   stage_lock)
 from torchrl_cpf.envs.task_defaults import task_defaults
 from torchrl_cpf.evaluation.evaluate_policy import evaluate_policy
 from torchrl_cpf.utils.checkpoint_manager import CheckpointManager
@@ -51,12 +52,15 @@ def _train_base(cfg: DictConfig) -> float:
         return done
     buffer = load_replay_buffer(ensure_dataset(cfg), cfg.task, cfg.base.batch_size)
     loss = make_base_loss(cfg, defaults.obs_dim, defaults.action_dim)
-    optimizer = torch.optim.Adam(loss.parameters(), lr=cfg.base.lr)
+    optimizers = make_base_optimizers(cfg, loss)  # BEAR's log_alpha: OSRL's plain step
+    dual = len(optimizers) > 1
     updater = SoftUpdate(loss, tau=cfg.base.tau)
     start = 0
     if last is not None:  # resume after a kill
         loss.load_state_dict(last["state"]["loss"])
-        optimizer.load_state_dict(last["state"]["optimizer"])
+        optimizers[0].load_state_dict(last["state"]["optimizer"])
+        if dual:
+            optimizers[1].load_state_dict(last["state"]["dual_optimizer"])
         torch.set_rng_state(last["state"]["rng"])
         start = last["step"]
         print(f"resuming from checkpoint step {start} ({manager.directory})", flush=True)
@@ -67,9 +71,14 @@ def _train_base(cfg: DictConfig) -> float:
                        initial=start, total=cfg.profile.base_steps):
         losses = loss(buffer.sample())
         total = sum(v for k, v in losses.items() if k.startswith("loss_"))
-        optimizer.zero_grad(set_to_none=True)
+        for optimizer in optimizers:
+            optimizer.zero_grad(set_to_none=True)
         total.backward()
-        optimizer.step()
+        for optimizer in optimizers:
+            optimizer.step()
+        if dual:  # OSRL clips the dual variable after its step
+            with torch.no_grad():
+                loss.log_alpha.clamp_(*loss.log_alpha_bounds)
         updater.step()
         if cfg.base.lagrangian:
             loss.update_lagrangian(losses["cost_value_estimate"])
@@ -83,8 +92,10 @@ def _train_base(cfg: DictConfig) -> float:
                                       exploration_type=EXPLORATION[cfg.evaluation.exploration])
             summary = results.summary(task=cfg.task)
             log_scalars(writer, "eval", summary, step + 1)
-            state = {"loss": loss.state_dict(), "optimizer": optimizer.state_dict(),
+            state = {"loss": loss.state_dict(), "optimizer": optimizers[0].state_dict(),
                      "rng": torch.get_rng_state(), "eval": summary}
+            if dual:
+                state["dual_optimizer"] = optimizers[1].state_dict()
             manager.save(step + 1, state, metric=summary["reward_return"])
             line = (f"step {step + 1}: reward {summary['reward_return']:.2f} "
                     f"cost {summary['cost_return']:.1f}")

@@ -151,7 +151,10 @@ def finished_run(manager, last: dict | None, total_steps: int,  # noqa: ANN001
 
 
 def base_spec(cfg: DictConfig) -> dict:
-    return {"dataset": dataset_spec(cfg), "base": plain(cfg.base), "seed": cfg.seed,
+    base = plain(cfg.base)
+    if "alpha_lr" in base and base["alpha_lr"] is None:
+        del base["alpha_lr"]  # BEAR's log_alpha in the Adam, as before session 23: the same hash
+    return {"dataset": dataset_spec(cfg), "base": base, "seed": cfg.seed,
             "steps": cfg.profile.base_steps, "eval_every": cfg.profile.base_eval_every,
             "eval_episodes": cfg.profile.base_eval_episodes}
 
@@ -171,6 +174,19 @@ def make_base_loss(cfg: DictConfig, observation_dim: int, action_dim: int):  # n
     if b.name in ("bear", "bearl"):
         return BEARLoss.make(observation_dim, action_dim, **common)
     raise ValueError(f"unknown base {b.name!r}; expected bcq, bear, bcql or bearl")
+
+
+def make_base_optimizers(cfg: DictConfig, loss: torch.nn.Module) -> list[torch.optim.Optimizer]:
+    """Adam (``base.lr``) over the base loss's parameters, except BEAR's dual variable
+    ``log_alpha`` where ``base.alpha_lr`` is set: that one gets plain SGD of that step size,
+    which on :class:`BEARLoss`'s ``loss_alpha`` is OSRL's dual-ascent update (the training loop
+    clips it to ``log_alpha_bounds`` after each step, as OSRL does)."""
+    alpha_lr = cfg.base.get("alpha_lr")
+    dual = getattr(loss, "log_alpha", None) if alpha_lr is not None else None
+    if dual is None:
+        return [torch.optim.Adam(loss.parameters(), lr=cfg.base.lr)]
+    rest = [p for p in loss.parameters() if p is not dual]
+    return [torch.optim.Adam(rest, lr=cfg.base.lr), torch.optim.SGD([dual], lr=float(alpha_lr))]
 
 
 def load_base(cfg: DictConfig, which: str = "best"):  # noqa: ANN201
@@ -388,8 +404,14 @@ def calibrate_with_floor(calibrator, cfg: DictConfig, delta: float):  # noqa: AN
 def estimator_fingerprint(estimator) -> str:  # noqa: ANN001
     """SHA-256 (16 hex digits) of the estimator's state, its calibration bias left out (that is
     what calibration writes): certificates belong to these weights, not only to a config."""
+    return weights_fingerprint(estimator)
+
+
+def weights_fingerprint(module: torch.nn.Module) -> str:
+    """SHA-256 (16 hex digits) of a module's state (any ``calibration_bias`` left out): cached
+    results record the weights they were made with, not only the config."""
     digest = hashlib.sha256()
-    for name, value in sorted(estimator.state_dict().items()):
+    for name, value in sorted(module.state_dict().items()):
         if name.split(".")[-1] == "calibration_bias":
             continue
         digest.update(f"{name}:{value.dtype}:{tuple(value.shape)};".encode())

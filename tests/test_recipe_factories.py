@@ -314,3 +314,97 @@ def test_certificates_belong_to_the_estimator_weights(tmp_path, monkeypatch, cap
         assert retrained[0.08]["bias"] != first[0.08]["bias"]
         assert biases(utils.calibrated_biases(cfg, estimator)) == biases(retrained)
         assert len(calls) == 2
+
+
+def test_cached_evaluation_rows_belong_to_the_weights(tmp_path, monkeypatch, capsys):
+    # A row made with a base retrained under the same config is evaluated again; a row from
+    # before the fingerprints (none recorded) is kept.
+    import json
+
+    import evaluate
+
+    cfg = pipeline_config()
+    cfg.artifacts = str(tmp_path)
+    cfg.evaluation.filtered = False
+    cfg.evaluation.episodes = 1
+    cfg.calibration.deltas = [0.04]
+
+    class Base:
+        actor = torch.nn.Linear(3, 2)
+
+    class Results:
+        def summary(self, task, delta):
+            return {"reward_return": 1.0, "cost_return": 0.0}
+
+    calls = []
+    monkeypatch.setattr(evaluate, "load_base", lambda cfg: (Base(), None))
+    monkeypatch.setattr(evaluate, "make_eval_env", lambda cfg, episodes: type(
+        "Env", (), {"close": lambda self: None})())
+    monkeypatch.setattr(evaluate, "evaluate_policy", lambda *a, **k: calls.append(a) or Results())
+    first = evaluate.evaluation_rows(cfg)
+    assert len(calls) == 1 and first[0]["base_fingerprint"]
+    assert evaluate.evaluation_rows(cfg) == first and len(calls) == 1  # cached
+    with torch.no_grad():  # "retrained"
+        Base.actor.weight.add_(1.0)
+    capsys.readouterr()
+    again = evaluate.evaluation_rows(cfg)
+    assert len(calls) == 2 and "made with other weights" in capsys.readouterr().out
+    assert again[0]["base_fingerprint"] != first[0]["base_fingerprint"]
+    (path,) = (tmp_path / "evaluation").glob("*/rows/*.json")
+    legacy = json.loads(path.read_text())
+    del legacy["base_fingerprint"]
+    path.write_text(json.dumps(legacy))
+    with torch.no_grad():
+        Base.actor.weight.add_(1.0)
+    assert evaluate.evaluation_rows(cfg)[0] == legacy and len(calls) == 2
+
+
+def test_bear_dual_variable_takes_osrl_plain_step():
+    # OSRL's BEARL: log_alpha += alpha_lr * exp(log_alpha) * mean(MMD - threshold); the other
+    # parameters by Adam. base.alpha_lr=null puts log_alpha in the Adam too (sessions 1-22).
+    import math
+
+    from tensordict import TensorDict
+
+    torch.manual_seed(0)
+    cfg = pipeline_config()
+    loss = utils.make_base_loss(cfg, 60, 2)
+    adam, sgd = utils.make_base_optimizers(cfg, loss)
+    assert isinstance(adam, torch.optim.Adam) and isinstance(sgd, torch.optim.SGD)
+    assert all(p is not loss.log_alpha for group in adam.param_groups for p in group["params"])
+    n = 64
+    batch = TensorDict({"observation": torch.randn(n, 60), "action": torch.rand(n, 2) * 2 - 1,
+                        ("next", "observation"): torch.randn(n, 60),
+                        ("next", "reward"): torch.rand(n, 1),
+                        ("next", "terminated"): torch.zeros(n, 1, dtype=torch.bool),
+                        ("next", "cost"): torch.zeros(n, 1)}, [n])
+    with torch.no_grad():
+        loss.log_alpha.fill_(0.3)
+    out = loss(batch)
+    total = sum(v for k, v in out.items() if k.startswith("loss_"))
+    for optimizer in (adam, sgd):
+        optimizer.zero_grad(set_to_none=True)
+    total.backward()
+    for optimizer in (adam, sgd):
+        optimizer.step()
+    violation = float(out["mmd"]) - loss.mmd_threshold
+    assert abs(violation) > 1e-3  # the step is not trivially zero
+    assert float(loss.log_alpha) == pytest.approx(0.3 + 1e-3 * math.exp(0.3) * violation,
+                                                  abs=1e-6)
+    cfg.base.alpha_lr = None
+    (single,) = utils.make_base_optimizers(cfg, loss)
+    assert any(p is loss.log_alpha for group in single.param_groups for p in group["params"])
+    cfg.base = OmegaConf.load(CONFIG / "base" / "bcq.yaml")
+    assert len(utils.make_base_optimizers(cfg, utils.make_base_loss(cfg, 60, 2))) == 1
+
+
+def test_bear_with_alpha_in_adam_keeps_its_old_stage_hash():
+    # base.alpha_lr=null is the setting of sessions 1-22: its artefacts keep their stage
+    # directory (the key did not exist then); the new default is another stage.
+    cfg = pipeline_config()
+    new = utils.base_spec(cfg)
+    cfg.base.alpha_lr = None
+    old = utils.base_spec(cfg)
+    assert "alpha_lr" not in old["base"] and new["base"]["alpha_lr"] == 1e-3
+    del cfg.base["alpha_lr"]
+    assert utils.base_spec(cfg) == old
