@@ -52,7 +52,7 @@ def _train_base(cfg: DictConfig) -> float:
         return done
     buffer = load_replay_buffer(ensure_dataset(cfg), cfg.task, cfg.base.batch_size)
     loss = make_base_loss(cfg, defaults.obs_dim, defaults.action_dim)
-    optimizers = make_base_optimizers(cfg, loss)  # BEAR's log_alpha: OSRL's plain step
+    optimizers = make_base_optimizers(cfg, loss)  # + BEAR's log_alpha by OSRL's step (alpha_lr)
     dual = len(optimizers) > 1
     updater = SoftUpdate(loss, tau=cfg.base.tau)
     start = 0

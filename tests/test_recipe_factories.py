@@ -368,6 +368,8 @@ def test_bear_dual_variable_takes_osrl_plain_step():
 
     torch.manual_seed(0)
     cfg = pipeline_config()
+    assert cfg.base.alpha_lr is None  # the default: log_alpha in the Adam (Table I's setting)
+    cfg.base.alpha_lr = 1e-3  # OSRL's
     loss = utils.make_base_loss(cfg, 60, 2)
     adam, sgd = utils.make_base_optimizers(cfg, loss)
     assert isinstance(adam, torch.optim.Adam) and isinstance(sgd, torch.optim.SGD)
@@ -399,9 +401,10 @@ def test_bear_dual_variable_takes_osrl_plain_step():
 
 
 def test_bear_with_alpha_in_adam_keeps_its_old_stage_hash():
-    # base.alpha_lr=null is the setting of sessions 1-22: its artefacts keep their stage
-    # directory (the key did not exist then); the new default is another stage.
+    # base.alpha_lr=null (the default) is the setting of sessions 1-22: its artefacts keep
+    # their stage directory (the key did not exist then); OSRL's step is another stage.
     cfg = pipeline_config()
+    cfg.base.alpha_lr = 1e-3
     new = utils.base_spec(cfg)
     cfg.base.alpha_lr = None
     old = utils.base_spec(cfg)

@@ -8,6 +8,6 @@ num_qvalue_nets: 4        # critic ensemble size
 gamma: 0.99               # discount
 tau: 0.005                # target soft-update rate
 lr: 1.0e-3                # Adam learning rate (all networks)
-alpha_lr: 1.0e-3          # log_alpha (MMD dual) by OSRL's plain step log_alpha += alpha_lr * alpha * (MMD - 0.05), then clipped to [-5, 5]; null: in the networks' Adam (sessions 1-22, Table I)
+alpha_lr: null            # log_alpha (MMD dual): null = in the networks' Adam (Table I); 1.0e-3 = OSRL's plain step log_alpha += alpha_lr * alpha * (MMD - 0.05), clipped to [-5, 5] (much weaker policies at the cpu budget: docs/decisions.md)
 batch_size: ${profile.base_batch_size}  # transitions per gradient step (OSRL: 512); set by the profile
 pid_gains: [0.1, 0.003, 0.001]  # PID Lagrangian (Kp, Ki, Kd), BEARL only
