@@ -39,8 +39,10 @@ class BEARLoss(BehaviourRegularisedLoss):
 
         loss_alpha = -exp(log_alpha) * mean(MMD - mmd_threshold)
 
-    whose gradient is OSRL's dual-ascent step (plain SGD with ``lr = 1e-3`` on it reproduces
-    OSRL's update exactly). The box is enforced without side effects: the value used is
+    whose gradient is OSRL's dual-ascent step (plain SGD with ``lr = 1e-3`` on it, and a clip of
+    the parameter to the box after the step, reproduce OSRL's update exactly:
+    ``recipes/train_base.py`` with ``base.alpha_lr=1e-3``; by default the recipe puts it in the
+    networks' Adam, docs/decisions.md). The box is enforced without side effects: the value used is
     ``clamp(log_alpha, -5, 5)`` and the gradient is dropped when it would push ``log_alpha``
     further out of the box.
 
