@@ -1,4 +1,4 @@
-# The smallest budgets that still run every stage end to end (make demo, ~10 min on 2 cores).
+# The smallest budgets that still run every stage end to end (make demo, ~5 min on 2 cores).
 name: demo
 base_steps: 1500          # gradient steps of the base policy
 base_batch_size: 128      # transitions per gradient step of the base policies
