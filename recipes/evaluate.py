@@ -18,9 +18,9 @@ from omegaconf import DictConfig
 from torch.utils.tensorboard import SummaryWriter
 
 from utils import (EXPLORATION, base_spec, calibrated_biases, calibration_settings, deltas,
-                   estimator_fingerprint, estimator_spec, evaluation_spec, load_base,
-                   load_estimator, log_scalars, make_eval_env, make_filtered_env,
-                   make_filtered_policy, plain, stage_dir, weights_fingerprint)
+                   estimator_spec, evaluation_spec, load_base, load_estimator, log_scalars,
+                   make_eval_env, make_filtered_env, make_filtered_policy, plain, stage_dir,
+                   weights_fingerprint)
 from torchrl_cpf.evaluation.evaluate_policy import evaluate_policy
 from torchrl_cpf.evaluation.results_table import config_hash, loaded_code_commit, pin_loaded_code
 
@@ -55,7 +55,7 @@ def evaluation_rows(cfg: DictConfig) -> list[dict]:
     weights = {"base_fingerprint": weights_fingerprint(base_loss.actor)}
     if cfg.evaluation.filtered:
         estimator, _ = load_estimator(cfg)
-        weights["estimator_fingerprint"] = estimator_fingerprint(estimator)
+        weights["estimator_fingerprint"] = weights_fingerprint(estimator)
         certificates = calibrated_biases(cfg, estimator)
     else:  # the unfiltered base needs no estimator and no calibration
         certificates = {delta: None for delta in deltas(cfg)}

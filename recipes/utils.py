@@ -401,15 +401,10 @@ def calibrate_with_floor(calibrator, cfg: DictConfig, delta: float):  # noqa: AN
     return calibrator.calibrate(delta, min_bias=calibration_min_bias(cfg))
 
 
-def estimator_fingerprint(estimator) -> str:  # noqa: ANN001
-    """SHA-256 (16 hex digits) of the estimator's state, its calibration bias left out (that is
-    what calibration writes): certificates belong to these weights, not only to a config."""
-    return weights_fingerprint(estimator)
-
-
 def weights_fingerprint(module: torch.nn.Module) -> str:
-    """SHA-256 (16 hex digits) of a module's state (any ``calibration_bias`` left out): cached
-    results record the weights they were made with, not only the config."""
+    """SHA-256 (16 hex digits) of a module's state, any ``calibration_bias`` left out (that is
+    what calibration writes): cached certificates and results record the weights they were made
+    with, not only the config."""
     digest = hashlib.sha256()
     for name, value in sorted(module.state_dict().items()):
         if name.split(".")[-1] == "calibration_bias":
@@ -435,7 +430,7 @@ def _calibrated_biases_in(directory: Path, cfg: DictConfig, estimator) -> dict[f
     from dataclasses import asdict
 
     cache = directory / "certificates.json"
-    fingerprint = estimator_fingerprint(estimator)
+    fingerprint = weights_fingerprint(estimator)
     stored = json.loads(cache.read_text()) if cache.exists() else {}
     if stored and stored.get("estimator_fingerprint") != fingerprint:
         print(f"calibration: {cache} was written for other estimator weights "
