@@ -206,6 +206,14 @@ class ConservativeCounts:
         valid[-1] = True
         return valid
 
+    def _interior_point(self, index: int) -> float:
+        """The bias :meth:`calibrate` returns for interval ``index`` (not the last): its
+        float32 interior point (:meth:`_first_interior_point` for the first interval)."""
+        high = self._breakpoints[index : index + 1]
+        if index == 0:
+            return float(self._first_interior_point(high))
+        return float(self._interior_points(self._breakpoints[index - 1 : index], high))
+
     def _floor_point(self, min_bias: float, index: int) -> float | None:
         """A float32 bias ``>= min_bias`` strictly inside interval ``index`` (which holds
         ``min_bias``, ``index`` not the last): the interval's own interior point (the one
@@ -215,11 +223,8 @@ class ConservativeCounts:
         does."""
         high = self._breakpoints[index : index + 1]
         top = float(high)
-        if index == 0:
-            own, bottom = float(self._first_interior_point(high)), -_INF
-        else:
-            bottom = float(self._breakpoints[index - 1])
-            own = float(self._interior_points(self._breakpoints[index - 1 : index], high))
+        bottom = -_INF if index == 0 else float(self._breakpoints[index - 1])
+        own = self._interior_point(index)
         if min_bias <= own < top and own > bottom:
             return own
         mid = float(self._interior_points(torch.tensor([min_bias], dtype=torch.float64), high))
@@ -448,13 +453,9 @@ class ConservativeCounts:
                     terms = self._terms(torch.tensor([first]), p_safe, p_unsafe)
                     if not bool(self._feasible(terms, delta, epsilon, w_bar)[0][0]):
                         floor_bias = None
-            if floor_bias is not None:
-                start = first
-            else:
+            if floor_bias is None:
                 start = max(start, min(first + 1, self._num_intervals - 1))
-        chosen = None
-        if floor_bias is not None:
-            chosen = start
+        chosen = None if floor_bias is None else first
         width = 1  # the first candidate almost always verifies; otherwise scan growing chunks
         while chosen is None:
             stop = min(start + width, self._num_intervals)
@@ -493,13 +494,7 @@ class ConservativeCounts:
                 stacklevel=2,
             )
             return self._certificate(index, _INF, delta, epsilon, w_bar, p_safe, p_unsafe)
-        if floor_bias is not None:
-            return self._certificate(chosen, floor_bias, delta, epsilon, w_bar, p_safe, p_unsafe)
-        high = self._breakpoints[chosen : chosen + 1]
-        if chosen == 0:
-            bias = float(self._first_interior_point(high))
-        else:
-            bias = float(self._interior_points(self._breakpoints[chosen - 1 : chosen], high))
+        bias = self._interior_point(chosen) if floor_bias is None else floor_bias
         return self._certificate(chosen, bias, delta, epsilon, w_bar, p_safe, p_unsafe)
 
     def _best_finite_bound(self, prefix_min_neg: torch.Tensor, epsilon: float, w_bar: float) -> float:
