@@ -210,9 +210,10 @@ def test_bp_recalibration_keeps_the_reject_above_floor():
     assert finetune.recalibrate(calibrator, cfg).bias == unconstrained.bias
 
 
-def test_unfiltered_evaluation_needs_no_estimator(tmp_path, monkeypatch):
-    # `recipes/evaluate.py evaluation.filtered=false` evaluates the base alone: it must not
-    # look for a trained estimator or calibrate one (it failed with "no trained estimator").
+def unfiltered_evaluation(tmp_path, monkeypatch, actor: torch.nn.Module):  # noqa: ANN201
+    """``(evaluate module, cfg, calls)``: ``evaluate.evaluation_rows`` of an unfiltered base
+    whose actor is ``actor``, with the env and the episodes faked (each run appends to
+    ``calls``) and the artefacts under ``tmp_path``."""
     import evaluate
 
     cfg = pipeline_config()
@@ -220,11 +221,10 @@ def test_unfiltered_evaluation_needs_no_estimator(tmp_path, monkeypatch):
     cfg.evaluation.filtered = False
     cfg.evaluation.episodes = 1
 
-    class Actor(torch.nn.Module):
+    class Base:
         pass
 
-    class Base:
-        actor = Actor()
+    Base.actor = actor
 
     class Results:
         def summary(self, task, delta):
@@ -235,6 +235,16 @@ def test_unfiltered_evaluation_needs_no_estimator(tmp_path, monkeypatch):
     monkeypatch.setattr(evaluate, "make_eval_env", lambda cfg, episodes: type(
         "Env", (), {"close": lambda self: None})())
     monkeypatch.setattr(evaluate, "evaluate_policy", lambda *a, **k: calls.append(a) or Results())
+    return evaluate, cfg, calls
+
+
+def test_unfiltered_evaluation_needs_no_estimator(tmp_path, monkeypatch):
+    # `recipes/evaluate.py evaluation.filtered=false` evaluates the base alone: it must not
+    # look for a trained estimator or calibrate one (it failed with "no trained estimator").
+    class Actor(torch.nn.Module):
+        pass
+
+    evaluate, cfg, calls = unfiltered_evaluation(tmp_path, monkeypatch, Actor())
     for name in ("load_estimator", "calibrated_biases"):
         monkeypatch.setattr(evaluate, name, lambda *a, _n=name: pytest.fail(f"{_n} called"))
     rows = evaluate.evaluation_rows(cfg)
@@ -321,31 +331,14 @@ def test_cached_evaluation_rows_belong_to_the_weights(tmp_path, monkeypatch, cap
     # before the fingerprints (none recorded) is kept.
     import json
 
-    import evaluate
-
-    cfg = pipeline_config()
-    cfg.artifacts = str(tmp_path)
-    cfg.evaluation.filtered = False
-    cfg.evaluation.episodes = 1
+    actor = torch.nn.Linear(3, 2)
+    evaluate, cfg, calls = unfiltered_evaluation(tmp_path, monkeypatch, actor)
     cfg.calibration.deltas = [0.04]
-
-    class Base:
-        actor = torch.nn.Linear(3, 2)
-
-    class Results:
-        def summary(self, task, delta):
-            return {"reward_return": 1.0, "cost_return": 0.0}
-
-    calls = []
-    monkeypatch.setattr(evaluate, "load_base", lambda cfg: (Base(), None))
-    monkeypatch.setattr(evaluate, "make_eval_env", lambda cfg, episodes: type(
-        "Env", (), {"close": lambda self: None})())
-    monkeypatch.setattr(evaluate, "evaluate_policy", lambda *a, **k: calls.append(a) or Results())
     first = evaluate.evaluation_rows(cfg)
     assert len(calls) == 1 and first[0]["base_fingerprint"]
     assert evaluate.evaluation_rows(cfg) == first and len(calls) == 1  # cached
     with torch.no_grad():  # "retrained"
-        Base.actor.weight.add_(1.0)
+        actor.weight.add_(1.0)
     capsys.readouterr()
     again = evaluate.evaluation_rows(cfg)
     assert len(calls) == 2 and "made with other weights" in capsys.readouterr().out
@@ -355,7 +348,7 @@ def test_cached_evaluation_rows_belong_to_the_weights(tmp_path, monkeypatch, cap
     del legacy["base_fingerprint"]
     path.write_text(json.dumps(legacy))
     with torch.no_grad():
-        Base.actor.weight.add_(1.0)
+        actor.weight.add_(1.0)
     assert evaluate.evaluation_rows(cfg)[0] == legacy and len(calls) == 2
 
 
