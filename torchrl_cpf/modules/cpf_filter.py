@@ -754,7 +754,7 @@ class CPFFilter(TensorDictModuleBase):
         for start in range(0, rows.numel(), per_pass):
             part = rows[start : start + per_pass]
             sub = _take(flat, part)
-            lm = self.candidates.candidate_log_mass(sub, axis_log_mass[part])  # [r, n]
+            lm = self.candidates.candidate_log_mass(sub, _take(axis_log_mass, part))  # [r, n]
             actions = self.candidates.candidate_actions(sub)  # [r, n, A]
             obs_part = _take(observation, part)
             if self._interval_pruning_applies():
