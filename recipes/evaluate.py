@@ -20,7 +20,7 @@ from torch.utils.tensorboard import SummaryWriter
 from utils import (EXPLORATION, base_spec, calibrated_biases, calibration_settings, deltas,
                    estimator_spec, evaluation_spec, load_base, load_estimator, log_scalars,
                    make_eval_env, make_filtered_env, make_filtered_policy, plain, stage_dir,
-                   weights_fingerprint)
+                   stale_fingerprints, weights_fingerprint)
 from torchrl_cpf.evaluation.evaluate_policy import evaluate_policy
 from torchrl_cpf.evaluation.results_table import config_hash, loaded_code_commit, pin_loaded_code
 
@@ -37,8 +37,7 @@ def current_weights(row: dict, weights: dict, row_dir: object) -> bool:
     """Whether a cached row was made with the weights loaded now: a row that records other
     weights (a base or estimator retrained under the same config) is evaluated again, with a
     message; rows from before the fingerprints were recorded are kept."""
-    stale = [key for key in ("base_fingerprint", "estimator_fingerprint")
-             if key in row and key in weights and row[key] != weights[key]]
+    stale = stale_fingerprints(row, weights)
     if stale:
         print(f"evaluation: the cached row {row['method']} delta={row['delta']} in {row_dir} "
               f"was made with other weights ({', '.join(stale)}); evaluating it again",

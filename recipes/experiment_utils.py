@@ -30,7 +30,8 @@ from typing import Any, NamedTuple
 from omegaconf import DictConfig, OmegaConf
 
 from utils import (EXPLORATION, base_spec, estimator_spec, evaluation_spec, load_base,  # noqa: F401
-                   make_eval_env, make_filtered_env, make_filtered_policy, plain, stage_dir)
+                   make_eval_env, make_filtered_env, make_filtered_policy, plain, stage_dir,
+                   stale_fingerprints)
 from torchrl_cpf.evaluation.evaluate_policy import evaluate_policy
 from torchrl_cpf.evaluation.paper_reference_table import (PAPER_METHODS, matches_paper,
                                                           paper_comparison_markdown)
@@ -538,10 +539,20 @@ def read_points_csv(path: str | os.PathLike) -> list[dict[str, str]]:
         return list(csv.DictReader(handle))
 
 
-def cached_json(path: Path, compute) -> dict:  # noqa: ANN001
-    """``compute()``'s dict, stored at ``path`` once (atomic) and read back afterwards."""
+def cached_json(path: Path, compute, weights: Mapping[str, str] | None = None) -> dict:  # noqa: ANN001
+    """``compute()``'s dict, stored at ``path`` once (atomic) and read back afterwards.
+
+    ``weights`` (fingerprints of the weights the value is computed with, e.g.
+    ``{"estimator_fingerprint": ...}``) are stored in the value; a stored value that records
+    other weights (a stage retrained under the same config) is computed again, with a message.
+    """
+    weights = dict(weights or {})
     if path.exists():
-        return json.loads(path.read_text())
-    value = compute()
+        value = json.loads(path.read_text())
+        if not (stale := stale_fingerprints(value, weights)):
+            return value
+        print(f"{path} was computed with other weights ({', '.join(stale)}); computing it again",
+              flush=True)
+    value = {**compute(), **weights}
     _atomic_write(path, json.dumps(value, indent=1, default=float))
     return value

@@ -27,7 +27,7 @@ from tqdm.auto import tqdm
 from experiment_utils import (cached_json, cell_config, ensure_trained, evaluate_filtered,
                               evaluation_spec, mean_std, write_points_csv)
 from utils import (base_spec, calibrated_biases, calibration_min_bias, estimator_spec, load_base,
-                   load_estimator, plain, stage_dir)
+                   load_estimator, plain, stage_dir, weights_fingerprint)
 from torchrl_cpf.evaluation.plots import plot_sensitivity
 
 COLUMNS = ("w_bar_numerator", "epsilon", "num_values", "reward_mean", "reward_std",
@@ -123,8 +123,11 @@ def grid_records(cfg: DictConfig) -> list[dict]:
             "calibration.w_bar_numerator": cell.w_bar_numerator})
         if cell.seed not in loaded:
             ensure_trained(c)
-            loaded = {cell.seed: (load_base(c)[0], load_estimator(c)[0])}
-        base_loss, estimator = loaded[cell.seed]
+            base_loss, estimator = load_base(c)[0], load_estimator(c)[0]
+            weights = {"base_fingerprint": weights_fingerprint(base_loss.actor),
+                       "estimator_fingerprint": weights_fingerprint(estimator)}
+            loaded = {cell.seed: (base_loss, estimator, weights)}
+        base_loss, estimator, weights = loaded[cell.seed]
         spec = {"base": base_spec(c), "estimator": estimator_spec(c),
                 "xi": c.calibration.xi, "episodes": int(s.episodes),
                 "evaluation": evaluation_spec(c), "filter": plain(c.filter)}
@@ -139,10 +142,11 @@ def grid_records(cfg: DictConfig) -> list[dict]:
             # reject_above floor): evaluated once per (bias, delta)
             same_filter = path.parent / f"bias{float(cert['bias']).hex()}_delta{cell.delta:g}.json"
             summary = cached_json(same_filter, lambda: evaluate_filtered(
-                c, base_loss, estimator, cert["bias"], int(s.episodes), cell.delta))
+                c, base_loss, estimator, cert["bias"], int(s.episodes), cell.delta), weights)
             return {**cell._asdict(), "bias": cert["bias"], "bound": cert["bound"], **summary}
 
-        records.append(cached_json(path, evaluate))
+        # a cell cached for other weights (a stage retrained under the same config) is redone
+        records.append(cached_json(path, evaluate, weights))
     return records
 
 

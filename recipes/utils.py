@@ -7,6 +7,7 @@ import json
 import math
 import os
 import sys
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -412,6 +413,20 @@ def weights_fingerprint(module: torch.nn.Module) -> str:
         digest.update(f"{name}:{value.dtype}:{tuple(value.shape)};".encode())
         digest.update(value.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy())
     return digest.hexdigest()[:16]
+
+
+def stale_fingerprints(stored: Mapping, weights: Mapping[str, str]) -> list[str]:
+    """The keys of ``weights`` (fingerprints of the weights loaded now) that a cached result
+    ``stored`` records with another value: that result was made with other weights (a stage
+    retrained under the same config). Results that record no fingerprint are not stale.
+
+    Examples:
+        >>> stale_fingerprints({"estimator_fingerprint": "a"}, {"estimator_fingerprint": "b"})
+        ['estimator_fingerprint']
+        >>> stale_fingerprints({"reward": 1.0}, {"estimator_fingerprint": "b"})
+        []
+    """
+    return [key for key, value in weights.items() if key in stored and stored[key] != value]
 
 
 def calibrated_biases(cfg: DictConfig, estimator) -> dict[float, dict]:  # noqa: ANN001

@@ -614,6 +614,30 @@ def test_figure_recipes_on_a_tiny_pipeline(tmp_path, monkeypatch):
     sensitivity.sensitivity(fig3)
     inaccurate_estimator.inaccurate_estimator(fig2)
     assert read_points_csv(tmp_path / "f3.csv") == grid
+    # a point cached for other weights (a stage retrained under the same config) is redone
+    tampered = 0
+    for path in [*(tmp_path / "artifacts").glob("sensitivity/*/*.json"),
+                 *(tmp_path / "artifacts").glob("inaccurate_estimator/*/*.json")]:
+        value = json.loads(path.read_text())
+        if "estimator_fingerprint" in value:
+            path.write_text(json.dumps({**value, "estimator_fingerprint": "0" * 16}))
+            tampered += 1
+    distinct_filters = {(r["bias"], r["delta"]) for r in records}
+    assert tampered == len(records) + len(distinct_filters) + len(points)
+    redone = []
+    for module in (sensitivity, inaccurate_estimator):
+        monkeypatch.setattr(module, "evaluate_filtered", lambda *a: redone.append(a[3:])
+                            or experiment_utils.evaluate_filtered(*a))
+    def episodes(rows: list[dict]) -> list[dict]:
+        return [{k: v for k, v in r.items() if k != "wall_time_s"} for r in rows]
+
+    assert episodes(sensitivity.grid_records(fig3)) == episodes(records)  # the same weights
+    assert len(redone) == len(distinct_filters)
+    inaccurate_estimator.inaccurate_estimator(fig2)
+    assert len(redone) == len(distinct_filters) + len(points)
+    assert read_points_csv(tmp_path / "f2.csv") == points
+    forbid(monkeypatch, (sensitivity, "evaluate_filtered"),
+           (inaccurate_estimator, "evaluate_filtered"))
     # the reject_above floor is part of both caches: another floor is another point
     for module, config in ((sensitivity, fig3), (inaccurate_estimator, fig2)):
         config.calibration.reject_above = 0.95
@@ -646,6 +670,27 @@ def test_paper_table_cdt_and_caps_rows_on_a_tiny_pipeline(tmp_path, monkeypatch)
     assert len(list((tmp_path / "artifacts" / "cdt").iterdir())) == 1
     assert len(list((tmp_path / "artifacts" / "base").iterdir())) == 1  # CAPS's base stage
     assert len({r["config_hash"] for r in rows}) == 4
+
+
+def test_cached_json_recomputes_a_value_cached_for_other_weights(tmp_path, capsys):
+    calls = []
+
+    def compute() -> dict:
+        calls.append(None)
+        return {"reward": float(len(calls))}
+
+    path, weights = tmp_path / "point.json", {"estimator_fingerprint": "aaaa"}
+    first = experiment_utils.cached_json(path, compute, weights)
+    assert first == {"reward": 1.0, "estimator_fingerprint": "aaaa"}
+    assert experiment_utils.cached_json(path, compute, weights) == first and len(calls) == 1
+    again = experiment_utils.cached_json(path, compute, {"estimator_fingerprint": "bbbb"})
+    assert again == {"reward": 2.0, "estimator_fingerprint": "bbbb"}
+    assert "other weights (estimator_fingerprint); computing it again" in capsys.readouterr().out
+    assert json.loads(path.read_text()) == again
+    # a value cached before fingerprints were recorded is kept
+    path.write_text(json.dumps({"reward": 7.0}))
+    assert experiment_utils.cached_json(path, compute, weights) == {"reward": 7.0}
+    assert experiment_utils.cached_json(path, compute) == {"reward": 7.0} and len(calls) == 2
 
 
 def test_stage_recipes_cover_every_recipe_the_sweep_imports_later():
