@@ -32,6 +32,29 @@ def test_lookahead_equals_brute_force(horizon):
     torch.testing.assert_close(got[:, [0, 2, 4]], nxt[:, [0, 2, 4]])  # other entries untouched
 
 
+@pytest.mark.parametrize("horizon", [2, 5, 40])
+def test_lookahead_ends_episodes_where_the_observation_chain_breaks(horizon):
+    """Episodes chained s'_t == s_{t+1}, with only some of their ends flagged done: the chain's
+    breaks end the others (the brute force is given every end)."""
+    g = torch.Generator().manual_seed(horizon)
+    ends = torch.rand(60, generator=g) < 0.1
+    ends[-1] = True
+    states = torch.rand(61, 5, generator=g)
+    obs, nxt = states[:-1].clone(), states[1:].clone()
+    starts = torch.nonzero(ends[:-1]).reshape(-1) + 1
+    obs[starts] = torch.rand(len(starts), 5, generator=g)  # a new episode's first state
+    flagged = ends & (torch.rand(60, generator=g) < 0.5)
+    flagged[-1] = True
+    data = TensorDict({"observation": obs,
+                       "next": {"observation": nxt, "done": flagged.unsqueeze(-1)}}, [60])
+    assert int(ends.sum()) > int(flagged.sum())  # some ends are flagged by the chain alone
+    got = lookahead_next_observation(data, horizon, [1, 3])
+    torch.testing.assert_close(got, brute_force(nxt, ends, horizon, [1, 3]))
+    # the done flags alone: the unflagged ends are crossed
+    alone = lookahead_next_observation(data, horizon, [1, 3], observation_key=None)
+    torch.testing.assert_close(alone, brute_force(nxt, flagged, horizon, [1, 3]))
+
+
 @pytest.mark.parametrize(
     "kwargs, match",
     [

@@ -42,13 +42,18 @@ def lookahead_next_observation(
     *,
     next_observation_key: NestedKey = ("next", "observation"),
     done_key: NestedKey = ("next", "done"),
+    observation_key: NestedKey | None = "observation",
 ) -> torch.Tensor:
     """``("next", "observation")`` with the entries ``indices`` replaced by their maximum over
     the next ``horizon`` steps of the same episode (module docstring).
 
     Args:
         data: transitions ``[N]`` stored in time order, episode after episode, with
-            ``done_key`` set at the last step of each episode.
+            ``done_key`` set at the last step of each episode. Where ``data`` also holds
+            ``observation_key``, an episode also ends where the next observation is not the
+            following row's observation (a file whose ``timeouts`` are not set at the episodes'
+            ends would otherwise run one episode's lookahead into the next); ``None`` uses the
+            done flags alone.
         horizon: ``k >= 1`` (``1`` returns the next observation unchanged).
         indices: the safety components (e.g. ``ObservationLayout.indices("hazards_lidar")``).
 
@@ -72,9 +77,12 @@ def lookahead_next_observation(
         raise ValueError(
             f"indices must lie in [0, {nxt.shape[-1]}), got {index.tolist()}"
         )
-    done = data.get(done_key).reshape(-1).bool()
-    # Episode id of every step: a new episode starts after each done.
-    episode = torch.cumsum(done.long(), 0) - done.long()
+    last = data.get(done_key).reshape(-1).bool().clone()
+    if observation_key is not None and observation_key in data.keys(include_nested=True):
+        # a break in the chain s'_t == s_{t+1} ends an episode whether or not it is flagged
+        last[:-1] |= (nxt[:-1] != data.get(observation_key)[1:]).any(-1)
+    # Episode id of every step: a new episode starts after each last step.
+    episode = torch.cumsum(last.long(), 0) - last.long()
     safety = nxt[:, index]
     best = safety.clone()
     n = safety.shape[0]
