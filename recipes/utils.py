@@ -151,24 +151,47 @@ def finished_run(manager, last: dict | None, total_steps: int,  # noqa: ANN001
     return float(best["metric"])
 
 
+# base settings added after artefacts existed: their null (the earlier behaviour) is left out
+# of the stage hash, so those artefacts and Table I's rows keep their hash
+_HASH_NEUTRAL_NULLS = ("alpha_lr",  # BEAR's log_alpha in the Adam (before session 23)
+                       "matmul_dtype")  # float32 products (before session 24)
+MATMUL_DTYPES = {None: None, "bfloat16": torch.bfloat16}  # base.matmul_dtype
+
+
 def base_spec(cfg: DictConfig) -> dict:
     base = plain(cfg.base)
-    if "alpha_lr" in base and base["alpha_lr"] is None:
-        del base["alpha_lr"]  # BEAR's log_alpha in the Adam, as before session 23: the same hash
+    for key in _HASH_NEUTRAL_NULLS:
+        if key in base and base[key] is None:
+            del base[key]
     return {"dataset": dataset_spec(cfg), "base": base, "seed": cfg.seed,
             "steps": cfg.profile.base_steps, "eval_every": cfg.profile.base_eval_every,
             "eval_episodes": cfg.profile.base_eval_episodes}
 
 
-def make_base_loss(cfg: DictConfig, observation_dim: int, action_dim: int):  # noqa: ANN201
-    """BCQLoss or BEARLoss (Lagrangian per ``base.lagrangian``) from the ``base`` config."""
+def base_matmul_dtype(cfg: DictConfig) -> torch.dtype | None:
+    """``base.matmul_dtype`` as a dtype (``None``: float32 products)."""
+    name = cfg.base.get("matmul_dtype")
+    if name not in MATMUL_DTYPES:
+        raise ValueError(f"base.matmul_dtype must be null (float32 products) or bfloat16, "
+                         f"got {name!r}")
+    return MATMUL_DTYPES[name]
+
+
+def make_base_loss(cfg: DictConfig, observation_dim: int, action_dim: int,  # noqa: ANN201
+                   deploy: bool = False):
+    """BCQLoss or BEARLoss (Lagrangian per ``base.lagrangian``) from the ``base`` config.
+
+    ``base.matmul_dtype`` is a training setting: the weights are float32 either way, and with
+    ``deploy=True`` (the trained policy, :func:`load_base`) the products are float32 too, so
+    the filter's grids and its float32/float64 bounds see the network they bound."""
     b = cfg.base
     common = dict(lagrangian=b.lagrangian, hidden_sizes=tuple(b.hidden_sizes),
                   vae_hidden_size=b.vae_hidden_size, num_qvalue_nets=b.num_qvalue_nets,
                   gamma=b.gamma, cost_limit=b.cost_limit, pid_gains=tuple(b.pid_gains),
                   episode_length=task_defaults(cfg.task).episode_length,
                   reward_scale=b.get("reward_scale", 1.0),
-                  cost_ensemble=b.get("cost_ensemble", "min"))
+                  cost_ensemble=b.get("cost_ensemble", "min"),
+                  matmul_dtype=None if deploy else base_matmul_dtype(cfg))
     if b.name in ("bcq", "bcql"):
         return BCQLoss.make(observation_dim, action_dim, phi=b.phi, num_samples=b.num_samples,
                             **common)
@@ -196,7 +219,7 @@ def load_base(cfg: DictConfig, which: str = "best"):  # noqa: ANN201
                               "run recipes/train_base.py with the same "
                               "task/base/dataset/seed/profile first")
     defaults = task_defaults(cfg.task)
-    loss = make_base_loss(cfg, defaults.obs_dim, defaults.action_dim)
+    loss = make_base_loss(cfg, defaults.obs_dim, defaults.action_dim, deploy=True)
     loss.load_state_dict(record["state"]["loss"])
     return loss, record
 

@@ -404,3 +404,44 @@ def test_bear_with_alpha_in_adam_keeps_its_old_stage_hash():
     assert "alpha_lr" not in old["base"] and new["base"]["alpha_lr"] == 1e-3
     del cfg.base["alpha_lr"]
     assert utils.base_spec(cfg) == old
+
+
+@pytest.mark.parametrize("name", ["bcq", "bcql", "bear", "bearl"])
+def test_base_matmul_dtype_bfloat16_products_and_hash(name):
+    # base.matmul_dtype=null (the default) is the float32 setting of sessions 1-23: its
+    # artefacts keep their stage hash; bfloat16 runs the same weights in bfloat16 products
+    cfg = pipeline_config()
+    cfg.base = OmegaConf.load(CONFIG / "base" / f"{name}.yaml")
+    cfg.base.batch_size = 8
+    assert cfg.base.matmul_dtype is None
+    old = utils.base_spec(cfg)
+    assert "matmul_dtype" not in old["base"]
+    del cfg.base["matmul_dtype"]
+    assert utils.base_spec(cfg) == old
+    torch.manual_seed(0)
+    full = utils.make_base_loss(cfg, 60, 2)
+    cfg.base.matmul_dtype = "bfloat16"
+    assert utils.base_spec(cfg)["base"]["matmul_dtype"] == "bfloat16"
+    reduced = utils.make_base_loss(cfg, 60, 2)
+    reduced.load_state_dict(full.state_dict())
+    from tensordict import TensorDict
+
+    td = TensorDict({"observation": torch.randn(32, 60)}, [32])
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        a = full.actor(td.clone())["action"]
+        b = reduced.actor(td.clone())["action"]
+    assert not torch.equal(a, b)  # the products did run in bfloat16
+    torch.testing.assert_close(b, a, atol=0.05, rtol=0)  # ... on the same weights
+    # the trained policy is deployed (load_base) with float32 products
+    deployed = utils.make_base_loss(cfg, 60, 2, deploy=True)
+    deployed.load_state_dict(reduced.state_dict())
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        assert torch.equal(deployed.actor(td.clone())["action"], a)
+
+
+def test_error_unknown_base_matmul_dtype():
+    cfg = pipeline_config()
+    cfg.base.matmul_dtype = "float16"
+    with pytest.raises(ValueError, match=r"base.matmul_dtype must be null \(float32 products\) "
+                                         r"or bfloat16, got 'float16'"):
+        utils.make_base_loss(cfg, 60, 2)
