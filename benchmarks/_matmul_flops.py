@@ -51,12 +51,14 @@ def matmul_flops(fn: Callable[[], Any]) -> int:
     return counter.flops
 
 
-def peak_matmul_gflop_s(threads: int, size: int = 1024, repeats: int = 10) -> float:
-    """The best of ``repeats`` float32 ``size``-cubed products, in GFLOP/s, on ``threads``."""
+def peak_matmul_gflop_s(threads: int, size: int = 1024, repeats: int = 10,
+                        dtype: torch.dtype = torch.float32) -> float:
+    """The best of ``repeats`` ``size``-cubed products in ``dtype``, in GFLOP/s, on
+    ``threads``."""
     previous = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
-        a, b = torch.randn(size, size), torch.randn(size, size)
+        a, b = torch.randn(size, size, dtype=dtype), torch.randn(size, size, dtype=dtype)
         a @ b  # warm-up
         best = float("inf")
         for _ in range(repeats):

@@ -11,9 +11,13 @@ for the first precision in ``--precision``). With ``--cdt``, CDT's training step
 Both steps' matrix-product FLOPs are counted by the same rule (``_matmul_flops.py``: forward
 and backward, 2 per multiply-add; ``gflop_per_step`` and the achieved ``gflop_per_s`` of each
 side, for the first precision), and ``machine.peak_matmul_gflop_s`` is the best rate of a
-1024-cubed float32 product on the same threads. ``ratio_ceiling`` is OSRL's ms per step over
-the time our step's products alone would take at that peak: no implementation of the same
-FLOPs beats it on this machine, and ``summary.ratio_ceiling_min`` is its smallest value.
+1024-cubed float32 product on the same threads (``peak_matmul_gflop_s_bfloat16`` too when
+bfloat16 is the first precision). ``ratio_ceiling`` is OSRL's ms per step over the time our
+step's products alone would take at the first precision's peak: no implementation of the same
+FLOPs in that precision beats it on this machine, and ``summary.ratio_ceiling_min`` is its
+smallest value. ``machine.cpu_reduced_precision_flags`` says whether the CPU has bfloat16
+instructions (``avx512_bf16``, ``amx_bf16``): without them bfloat16 products are emulated and
+far slower than float32.
 
 What one "gradient step" is, on both sides: every network of the algorithm takes one optimiser
 step on one batch (VAE, critic ensemble(s), actor, BEAR's dual variable), the target networks
@@ -389,6 +393,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     gflop: dict[tuple[str, str], float] = {}  # (side, algo): per step, the same on any thread count
     peak = {t: peak_matmul_gflop_s(t) for t in args.threads}
     machine["peak_matmul_gflop_s"] = {f"threads_{t}": round(g, 1) for t, g in peak.items()}
+    if PRECISIONS[args.precision[0]] is not None:  # the ceiling of the headline precision
+        dtype = PRECISIONS[args.precision[0]]
+        peak = {t: peak_matmul_gflop_s(t, dtype=dtype) for t in args.threads}
+        machine[f"peak_matmul_gflop_s_{args.precision[0]}"] = {
+            f"threads_{t}": round(g, 1) for t, g in peak.items()}
     for threads in args.threads:
         per_algo: dict[str, Any] = {}
         for algo in args.algorithms:

@@ -29,4 +29,5 @@ def test_batched_product_and_elementwise_ops():
 def test_peak_rate_is_positive_and_keeps_the_thread_count():
     before = torch.get_num_threads()
     assert peak_matmul_gflop_s(1, size=128, repeats=2) > 0
+    assert peak_matmul_gflop_s(1, size=64, repeats=1, dtype=torch.bfloat16) > 0
     assert torch.get_num_threads() == before
