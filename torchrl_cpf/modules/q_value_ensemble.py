@@ -181,14 +181,20 @@ class QValueEnsemble(nn.Module):
                     weight, bias = weight.to(dtype), bias.to(dtype)
                 hidden = act_fn(torch.bmm(hidden, weight).add_(bias))
             else:
-                # Output layer as [K, 1, H] @ [K, H, N] (a faster kernel than the
-                # [K, N, H] @ [K, H, 1] GEMV), in float32 unless told otherwise.
+                # Output layer, in float32 unless told otherwise.
                 if dtype is None or full_precision_output:
                     hidden = hidden.to(weight.dtype)
                 else:
                     weight = weight.to(dtype)
-                out = torch.bmm(weight.transpose(1, 2), hidden.transpose(1, 2))
-                hidden = out.transpose(1, 2).to(bias.dtype).add_(bias)
+                if torch.is_grad_enabled() and (hidden.requires_grad or weight.requires_grad):
+                    # [K, N, H] @ [K, H, 1]: its backward gives the hidden layers contiguous
+                    # gradients (the transposed product's made the ReLU backward and the
+                    # hidden products' backward strided, several times slower)
+                    out = torch.bmm(hidden, weight)
+                else:  # [K, 1, H] @ [K, H, N]: a faster forward than the GEMV
+                    out = torch.bmm(weight.transpose(1, 2), hidden.transpose(1, 2))
+                    out = out.transpose(1, 2)
+                hidden = out.to(bias.dtype).add_(bias)
         return hidden.view(k, *batch, 1)
 
     def member(self, index: int) -> nn.Sequential:
