@@ -103,3 +103,32 @@ def test_reduced_precision_linear():
     y = reduced_precision_linear(x, w, b, torch.bfloat16)
     assert y.dtype == torch.bfloat16
     torch.testing.assert_close(y.float(), x @ w.T + b, rtol=0.05, atol=0.05)
+
+
+@pytest.mark.parametrize("needs", [(True, True), (True, False), (False, True)])
+def test_value_head_gradients_match_autograd_of_the_plain_product(needs):
+    from torchrl_cpf.modules.q_value_ensemble import _ValueHead
+
+    g = torch.Generator().manual_seed(0)
+    hidden = torch.randn(3, 7, 5, generator=g, dtype=torch.float64, requires_grad=needs[0])
+    weight = torch.randn(3, 5, 1, generator=g, dtype=torch.float64, requires_grad=needs[1])
+    upstream = torch.randn(3, 7, 1, generator=g, dtype=torch.float64)
+    inputs = [x for x in (hidden, weight) if x.requires_grad]
+    ours = torch.autograd.grad((_ValueHead.apply(hidden, weight) * upstream).sum(), inputs)
+    plain = torch.autograd.grad((torch.bmm(hidden, weight) * upstream).sum(), inputs)
+    for a, b in zip(ours, plain):
+        assert a.is_contiguous() or a.shape[-1] == 1
+        torch.testing.assert_close(a, b)
+    torch.autograd.gradcheck(_ValueHead.apply, (hidden, weight))
+
+
+def test_forward_with_grad_gives_the_values_of_the_no_grad_forward():
+    torch.manual_seed(0)
+    q = QValueEnsemble(6, 2, num_nets=4, hidden_sizes=(16, 16))
+    obs, act = torch.randn(9, 6), torch.randn(9, 2, requires_grad=True)
+    with torch.no_grad():
+        reference = q(obs, act)
+    values = q(obs, act)  # the output layer's other product (_ValueHead)
+    torch.testing.assert_close(values, reference, rtol=1e-6, atol=1e-6)
+    values.sum().backward()
+    assert act.grad is not None and torch.isfinite(act.grad).all()

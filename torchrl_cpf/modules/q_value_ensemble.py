@@ -14,6 +14,29 @@ from torchrl_cpf.utils.argument_checks import check_positive_int, check_positive
 _ACTIVATIONS = {"relu": torch.relu_, "tanh": torch.tanh_}
 
 
+class _ValueHead(torch.autograd.Function):
+    """``hidden [K, N, H] @ weight [K, H, 1]`` whose backward writes contiguous gradients: the
+    hidden layers' ReLU backward and products run several times slower on the strided
+    gradient of the transposed product ``[K, 1, H] @ [K, H, N]``, and autograd's weight
+    gradient of this one is a strided GEMV. The gradients are an elementwise product and one
+    ``[K, 1, N] @ [K, N, H]`` product."""
+
+    @staticmethod
+    def forward(ctx, hidden: Tensor, weight: Tensor) -> Tensor:  # noqa: ANN001
+        ctx.save_for_backward(hidden, weight)
+        return torch.bmm(hidden, weight)
+
+    @staticmethod
+    def backward(ctx, grad: Tensor) -> tuple[Tensor | None, Tensor | None]:  # noqa: ANN001
+        hidden, weight = ctx.saved_tensors
+        grad_hidden = grad_weight = None
+        if ctx.needs_input_grad[0]:
+            grad_hidden = grad * weight.transpose(1, 2)  # [K, N, 1] * [K, 1, H]
+        if ctx.needs_input_grad[1]:
+            grad_weight = torch.bmm(grad.transpose(1, 2), hidden).transpose(1, 2)
+        return grad_hidden, grad_weight
+
+
 class QValueEnsemble(nn.Module):
     """K independent MLP critics ``Q_k(s, a)`` with stacked weights.
 
@@ -187,10 +210,8 @@ class QValueEnsemble(nn.Module):
                 else:
                     weight = weight.to(dtype)
                 if torch.is_grad_enabled() and (hidden.requires_grad or weight.requires_grad):
-                    # [K, N, H] @ [K, H, 1]: its backward gives the hidden layers contiguous
-                    # gradients (the transposed product's made the ReLU backward and the
-                    # hidden products' backward strided, several times slower)
-                    out = torch.bmm(hidden, weight)
+                    # [K, N, H] @ [K, H, 1] with contiguous gradients (_ValueHead)
+                    out = _ValueHead.apply(hidden, weight)
                 else:  # [K, 1, H] @ [K, H, N]: a faster forward than the GEMV
                     out = torch.bmm(weight.transpose(1, 2), hidden.transpose(1, 2))
                     out = out.transpose(1, 2)
