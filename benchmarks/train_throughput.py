@@ -137,16 +137,17 @@ OSRL_WORKER = textwrap.dedent(
             trainers[algo] = t
         return trainers[algo]
 
-    def step(algo):
+    def step(algo, autocast=False):
         t = trainer(algo)
-        if algo.endswith("l"):
-            t.train_one_step(obs, next_obs, act, rew, cost, done)
-        else:  # unconstrained: train_one_step without the cost-critic update
-            m = t.model
-            m.vae_loss(obs, act)
-            m.critic_loss(obs, next_obs, act, rew, done)
-            m.actor_loss(obs)
-            m.sync_weight()
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
+            if algo.endswith("l"):
+                t.train_one_step(obs, next_obs, act, rew, cost, done)
+            else:  # unconstrained: train_one_step without the cost-critic update
+                m = t.model
+                m.vae_loss(obs, act)
+                m.critic_loss(obs, next_obs, act, rew, done)
+                m.actor_loss(obs)
+                m.sync_weight()
 
     print("@@" + json.dumps({"ready": True, "torch": torch.__version__}), flush=True)
     for line in sys.stdin:
@@ -157,11 +158,19 @@ OSRL_WORKER = textwrap.dedent(
                   flush=True)
             continue
         torch.set_num_threads(req["threads"])
-        for _ in range(req["warmup"]):
-            step(req["algo"])
-        t0 = time.perf_counter()
-        for _ in range(req["steps"]):
-            step(req["algo"])
+        try:
+            for _ in range(req["warmup"]):
+                step(req["algo"], req["autocast"])
+            t0 = time.perf_counter()
+            for _ in range(req["steps"]):
+                step(req["algo"], req["autocast"])
+        except Exception as error:  # e.g. a NaN under autocast: reported, not fatal
+            if not req["autocast"]:
+                raise
+            trainers.pop(req["algo"], None)  # its networks may hold NaNs now
+            print("@@" + json.dumps({"error": f"{type(error).__name__}: {error}"[:300]}),
+                  flush=True)
+            continue
         ms = (time.perf_counter() - t0) / req["steps"] * 1e3
         print("@@" + json.dumps({"ms_per_step": ms}), flush=True)
     '''
@@ -224,11 +233,16 @@ class OSRLWorker:
         self.stderr.seek(0)
         raise RuntimeError(f"the OSRL worker stopped: {self.stderr.read()[-4000:]}")
 
-    def time_block(self, algo: str, threads: int, steps: int, warmup: int) -> float:
-        request = {"algo": algo, "threads": threads, "steps": steps, "warmup": warmup}
+    def time_block(self, algo: str, threads: int, steps: int, warmup: int,
+                   autocast: bool = False) -> float | str:
+        """ms per step; ``autocast``: under ``torch.autocast("cpu", dtype=torch.bfloat16)``,
+        where a failure (OSRL's step producing NaNs) comes back as its message."""
+        request = {"algo": algo, "threads": threads, "steps": steps, "warmup": warmup,
+                   "autocast": autocast}
         self.proc.stdin.write(json.dumps(request) + "\n")
         self.proc.stdin.flush()
-        return self._reply()["ms_per_step"]
+        reply = self._reply()
+        return reply.get("ms_per_step", reply.get("error"))
 
     def count_flops(self, algo: str) -> int:
         """Matrix-product FLOPs of one of OSRL's steps (:mod:`_matmul_flops`)."""
@@ -342,6 +356,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         help="our matmul precision(s); the first one is the headline (summary.ratio_min)",
     )
     parser.add_argument("--blocks", type=int, default=3, help="timed blocks per side")
+    parser.add_argument(
+        "--osrl-autocast", action="store_true",
+        help="also time OSRL's step under torch.autocast('cpu', dtype=torch.bfloat16), the "
+             "reduced precision OSRL's code can get without changes (osrl_autocast_bfloat16)")
     parser.add_argument("--steps", type=int, default=5, help="gradient steps per block")
     parser.add_argument("--warmup", type=int, default=2, help="untimed steps before a block")
     parser.add_argument(
@@ -388,6 +406,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
     results: dict[str, Any] = {}
     ratios: dict[str, list[float]] = {p: [] for p in args.precision}
+    autocast_ratios: dict[str, list[float]] = {p: [] for p in args.precision}
+    autocast_failures: list[str] = []  # algorithms whose OSRL step failed under autocast
     ratios_by_threads: dict[str, list[float]] = {}
     ceilings: list[float] = []
     gflop: dict[tuple[str, str], float] = {}  # (side, algo): per step, the same on any thread count
@@ -404,9 +424,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             ours = {p: OurStep(algo, config, PRECISIONS[p]) for p in args.precision}
             our_blocks: dict[str, list[float]] = {p: [] for p in args.precision}
             osrl_blocks: list[float] = []
+            autocast_blocks: list[float] = []
             for _ in range(args.blocks):  # alternate the sides: the machine's load drifts
                 if worker is not None:
                     osrl_blocks.append(worker.time_block(algo, threads, args.steps, args.warmup))
+                    if args.osrl_autocast:
+                        autocast_blocks.append(worker.time_block(
+                            algo, threads, args.steps, args.warmup, autocast=True))
                 for p in args.precision:
                     our_blocks[p].append(ours[p].time_block(threads, args.steps, args.warmup))
             entry: dict[str, Any] = {
@@ -437,9 +461,20 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 ceiling = osrl["ms_per_step"] / (ours_gflop / peak[threads] * 1e3)
                 entry["ratio_ceiling"] = round(ceiling, 3)
                 ceilings.append(ceiling)
+                failed = [b for b in autocast_blocks if isinstance(b, str)]
+                if failed:  # OSRL's step under bfloat16 autocast did not run through
+                    entry["osrl_autocast_bfloat16"] = {"error": failed[0]}
+                    autocast_failures.append(algo)
+                elif autocast_blocks:  # OSRL's step under bfloat16 autocast: a second reference
+                    entry["osrl_autocast_bfloat16"] = summarise(autocast_blocks)
                 for p in args.precision:
                     ratio = osrl["ms_per_step"] / entry["ours"][p]["ms_per_step"]
                     entry["ours"][p]["ratio"] = round(ratio, 3)
+                    if autocast_blocks and not failed:
+                        ratio_ac = (entry["osrl_autocast_bfloat16"]["ms_per_step"]
+                                    / entry["ours"][p]["ms_per_step"])
+                        entry["ours"][p]["ratio_vs_osrl_autocast"] = round(ratio_ac, 3)
+                        autocast_ratios[p].append(ratio_ac)
                     ratios[p].append(ratio)
                     if p == args.precision[0]:
                         ratios_by_threads.setdefault(f"threads_{threads}", []).append(ratio)
@@ -460,6 +495,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         summary["meets_target"] = summary["ratio_min"] >= TARGET_RATIO
         # the largest ratio_min that our step's matrix products allow on this machine
         summary["ratio_ceiling_min"] = round(min(ceilings), 3)
+        if args.osrl_autocast:  # over the algorithms whose OSRL step ran under autocast
+            summary["ratio_min_vs_osrl_autocast_by_precision"] = {
+                p: round(min(r), 3) if r else None for p, r in autocast_ratios.items()}
+            summary["osrl_autocast_failed"] = autocast_failures
     else:
         summary["ratio_min"] = None
         summary["note"] = "OSRL not measured: pass --osrl-venv or --install-osrl"
