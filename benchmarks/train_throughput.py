@@ -13,8 +13,8 @@ and backward, 2 per multiply-add; ``gflop_per_step`` and the achieved ``gflop_pe
 side, for the first precision), and ``machine.peak_matmul_gflop_s`` is the best rate of a
 1024-cubed float32 product on the same threads (``peak_matmul_gflop_s_bfloat16`` too when
 bfloat16 is the first precision). ``ratio_ceiling`` is OSRL's ms per step over the time our
-step's products alone would take at the first precision's peak: no implementation of the same
-FLOPs in that precision beats it on this machine, and ``summary.ratio_ceiling_min`` is its
+step's products alone would take at that peak (with bfloat16 first, the larger of the two
+peaks): no implementation of the same FLOPs beats it on this machine, and ``summary.ratio_ceiling_min`` is its
 smallest value. ``machine.cpu_reduced_precision_flags`` says whether the CPU has bfloat16
 instructions (``avx512_bf16``, ``amx_bf16``): without them bfloat16 products are emulated and
 far slower than float32.
@@ -118,8 +118,10 @@ OSRL_WORKER = textwrap.dedent(
     rew, cost, done = torch.rand(B), (torch.rand(B) < 0.1).float(), torch.zeros(B)
     trainers = {}
 
-    def trainer(algo):
-        if algo not in trainers:
+    def trainer(algo, autocast=False):
+        # one trainer per (algorithm, autocast): an autocast run that diverges never touches
+        # the float32 reference's networks
+        if (algo, autocast) not in trainers:
             hidden, nq = list(cfg["hidden_sizes"]), cfg["num_qvalue_nets"] // 2
             common = dict(state_dim=O, action_dim=A, max_action=1.0,
                           a_hidden_sizes=hidden, c_hidden_sizes=hidden,
@@ -134,11 +136,11 @@ OSRL_WORKER = textwrap.dedent(
                               kernel="gaussian", start_update_policy_step=0, **common)
                 t = BEARLTrainer(model, env=None, actor_lr=1e-3, critic_lr=1e-3,
                                  alpha_lr=1e-3, vae_lr=1e-3)
-            trainers[algo] = t
-        return trainers[algo]
+            trainers[algo, autocast] = t
+        return trainers[algo, autocast]
 
     def step(algo, autocast=False):
-        t = trainer(algo)
+        t = trainer(algo, autocast)
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
             if algo.endswith("l"):
                 t.train_one_step(obs, next_obs, act, rew, cost, done)
@@ -167,7 +169,7 @@ OSRL_WORKER = textwrap.dedent(
         except Exception as error:  # e.g. a NaN under autocast: reported, not fatal
             if not req["autocast"]:
                 raise
-            trainers.pop(req["algo"], None)  # its networks may hold NaNs now
+            trainers.pop((req["algo"], True), None)  # its networks may hold NaNs now
             print("@@" + json.dumps({"error": f"{type(error).__name__}: {error}"[:300]}),
                   flush=True)
             continue
@@ -242,6 +244,8 @@ class OSRLWorker:
         self.proc.stdin.write(json.dumps(request) + "\n")
         self.proc.stdin.flush()
         reply = self._reply()
+        if "ms_per_step" not in reply and "error" not in reply:
+            raise RuntimeError(f"unexpected reply of the OSRL worker: {reply}")
         return reply.get("ms_per_step", reply.get("error"))
 
     def count_flops(self, algo: str) -> int:
@@ -415,9 +419,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     machine["peak_matmul_gflop_s"] = {f"threads_{t}": round(g, 1) for t, g in peak.items()}
     if PRECISIONS[args.precision[0]] is not None:  # the ceiling of the headline precision
         dtype = PRECISIONS[args.precision[0]]
-        peak = {t: peak_matmul_gflop_s(t, dtype=dtype) for t in args.threads}
+        reduced = {t: peak_matmul_gflop_s(t, dtype=dtype) for t in args.threads}
         machine[f"peak_matmul_gflop_s_{args.precision[0]}"] = {
-            f"threads_{t}": round(g, 1) for t, g in peak.items()}
+            f"threads_{t}": round(g, 1) for t, g in reduced.items()}
+        # its steps keep some float32 products (the regressed outputs): the faster peak of the
+        # two bounds every product, so the ceiling stays an upper bound on any CPU
+        peak = {t: max(peak[t], reduced[t]) for t in args.threads}
     for threads in args.threads:
         per_algo: dict[str, Any] = {}
         for algo in args.algorithms:
@@ -464,7 +471,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 failed = [b for b in autocast_blocks if isinstance(b, str)]
                 if failed:  # OSRL's step under bfloat16 autocast did not run through
                     entry["osrl_autocast_bfloat16"] = {"error": failed[0]}
-                    autocast_failures.append(algo)
+                    if algo not in autocast_failures:
+                        autocast_failures.append(algo)
                 elif autocast_blocks:  # OSRL's step under bfloat16 autocast: a second reference
                     entry["osrl_autocast_bfloat16"] = summarise(autocast_blocks)
                 for p in args.precision:

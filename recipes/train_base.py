@@ -17,9 +17,9 @@ from torch.utils.tensorboard import SummaryWriter
 from torchrl.objectives import SoftUpdate
 from tqdm.auto import trange
 
-from utils import (EXPLORATION, base_spec, ensure_dataset, finished_run, load_replay_buffer,
-                   log_scalars, make_base_loss, make_base_optimizers, make_eval_env, stage_dir,
-                   stage_lock)
+from utils import (EXPLORATION, base_matmul_dtype, base_spec, ensure_dataset, finished_run,
+                   load_replay_buffer, log_scalars, make_base_loss, make_base_optimizers,
+                   make_eval_env, stage_dir, stage_lock)
 from torchrl_cpf.envs.task_defaults import task_defaults
 from torchrl_cpf.evaluation.evaluate_policy import evaluate_policy
 from torchrl_cpf.utils.checkpoint_manager import CheckpointManager
@@ -52,6 +52,10 @@ def _train_base(cfg: DictConfig) -> float:
         return done
     buffer = load_replay_buffer(ensure_dataset(cfg), cfg.task, cfg.base.batch_size)
     loss = make_base_loss(cfg, defaults.obs_dim, defaults.action_dim)
+    # checkpoints are judged as deployed: with bfloat16 training products (base.matmul_dtype),
+    # a float32-product copy of the current weights runs the evaluation episodes
+    judged = (loss if base_matmul_dtype(cfg) is None
+              else make_base_loss(cfg, defaults.obs_dim, defaults.action_dim, deploy=True))
     optimizers = make_base_optimizers(cfg, loss)  # + BEAR's log_alpha by OSRL's step (alpha_lr)
     dual = len(optimizers) > 1
     updater = SoftUpdate(loss, tau=cfg.base.tau)
@@ -87,7 +91,9 @@ def _train_base(cfg: DictConfig) -> float:
         if step % 100 == 0:
             log_scalars(writer, "train", dict(losses.items()), step)
         if (step + 1) % cfg.profile.base_eval_every == 0 or step + 1 == cfg.profile.base_steps:
-            results = evaluate_policy(eval_env, loss.actor, cfg.profile.base_eval_episodes,
+            if judged is not loss:
+                judged.load_state_dict(loss.state_dict())
+            results = evaluate_policy(eval_env, judged.actor, cfg.profile.base_eval_episodes,
                                       seed=cfg.evaluation.seed, progress=False,
                                       exploration_type=EXPLORATION[cfg.evaluation.exploration])
             summary = results.summary(task=cfg.task)

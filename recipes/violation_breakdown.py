@@ -127,13 +127,16 @@ TRACE_KEYS = ("observation", "action", ("next", "observation"), ("next", "cost")
 
 
 def realised_targets(next_observation: torch.Tensor, done: torch.Tensor, estimator,  # noqa: ANN001
-                     horizon: int) -> torch.Tensor:
+                     horizon: int, observation: torch.Tensor | None = None) -> torch.Tensor:
     """``d_true``: the estimator's score (its ``reduce_margins``: the max over the heads, or
     BP's log-sum-exp, like for like with the prediction) of the margins of the closest reading
-    over the next ``horizon`` steps of each transition's episode (its training target)."""
+    over the next ``horizon`` steps of each transition's episode (its training target; with
+    ``observation``, episodes also end where the observations do not chain, as in training)."""
     data = TensorDict({"next": {"observation": next_observation,
                                 "done": done.reshape(-1, 1).to(torch.bool)}},
                       [next_observation.shape[0]])
+    if observation is not None:
+        data["observation"] = observation
     target = lookahead_next_observation(data, horizon, estimator.safety_indices)
     with torch.no_grad():
         return estimator.reduce_margins(estimator.target_margins(target)).double()
@@ -296,7 +299,8 @@ def violation_breakdown(cfg: DictConfig) -> list[dict]:
                 base_loss, _ = load_base(cell)
                 buffer = read_dsrl_hdf5(ensure_dataset(cell), task=task)
                 if trace and data is None:
-                    data = buffer.storage[:].select(("next", "observation"), ("next", "done"))
+                    data = buffer.storage[:].select("observation", ("next", "observation"),
+                                                    ("next", "done"))
                 calibrators = {}  # one per estimator: its margins are computed once
                 for delta, estimator, bias, source in deployed_estimators(
                         cell, method, [float(d) for d in cfg.deltas]):
@@ -320,7 +324,7 @@ def violation_breakdown(cfg: DictConfig) -> list[dict]:
                         if dataset_d_true is None:  # the same targets for every estimator
                             dataset_d_true = realised_targets(
                                 data["next", "observation"], data["next", "done"], estimator,
-                                horizon)
+                                horizon, observation=data["observation"])
                         episodes = [steps for *_, steps in recorder.kept(results)]
                         row.update(trace_terms(episodes, estimator, bias, horizon, boundary))
                         row.update(dataset_trace_terms(calibrator.margins, dataset_d_true, bias,

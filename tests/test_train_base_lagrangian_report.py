@@ -64,3 +64,40 @@ def test_report_counts_the_steps_above_the_threshold(tmp_path, capsys, monkeypat
 def test_unconstrained_bases_print_no_report(tmp_path, capsys, monkeypatch, data_dir):
     monkeypatch.setenv("TQDM_DISABLE", "1")
     assert reports(tmp_path, capsys, data_dir, ["base=bcq"]) == []
+
+
+def test_bfloat16_training_judges_checkpoints_with_float32_products(tmp_path, capsys,
+                                                                     monkeypatch, data_dir):
+    # base.matmul_dtype=bfloat16 trains with bfloat16 products; every checkpoint's evaluation
+    # runs the current weights with float32 products, as load_base deploys them
+    import torch
+
+    import train_base
+
+    monkeypatch.setenv("TQDM_DISABLE", "1")
+    evaluated, trained = [], []
+    make, evaluate = train_base.make_base_loss, train_base.evaluate_policy
+
+    def recording_make(*args, **kwargs):  # noqa: ANN002, ANN003, ANN202
+        loss = make(*args, **kwargs)
+        (evaluated if kwargs.get("deploy") else trained).append(loss)
+        return loss
+
+    def recording_evaluate(env, actor, *args, **kwargs):  # noqa: ANN001, ANN002, ANN003, ANN202
+        (deployed,) = evaluated
+        assert actor is deployed.actor
+        for a, b in zip(deployed.state_dict().values(), trained[0].state_dict().values()):
+            assert torch.equal(a, b)  # the weights trained so far
+        return evaluate(env, actor, *args, **kwargs)
+
+    monkeypatch.setattr(train_base, "make_base_loss", recording_make)
+    monkeypatch.setattr(train_base, "evaluate_policy", recording_evaluate)
+    cfg = tiny(tmp_path, "pipeline", [*SMALL, "base=bear", "base.matmul_dtype=bfloat16"])
+    cfg.dataset.dir = data_dir
+    train_base.train_base(cfg)
+    assert len(trained) == 1 and len(evaluated) == 1
+
+    def dtypes(loss) -> set:  # noqa: ANN001
+        return {m.matmul_dtype for m in loss.actor.modules() if hasattr(m, "matmul_dtype")}
+
+    assert dtypes(trained[0]) == {torch.bfloat16} and dtypes(evaluated[0]) == {None}

@@ -22,9 +22,12 @@ class _ValueHead(torch.autograd.Function):
     ``[K, 1, N] @ [K, N, H]`` product."""
 
     @staticmethod
-    def forward(ctx, hidden: Tensor, weight: Tensor) -> Tensor:  # noqa: ANN001
-        ctx.save_for_backward(hidden, weight)
+    def forward(hidden: Tensor, weight: Tensor) -> Tensor:
         return torch.bmm(hidden, weight)
+
+    @staticmethod
+    def setup_context(ctx, inputs: tuple[Tensor, Tensor], output: Tensor) -> None:  # noqa: ANN001
+        ctx.save_for_backward(*inputs)  # (separate from forward: torch.func compatible)
 
     @staticmethod
     def backward(ctx, grad: Tensor) -> tuple[Tensor | None, Tensor | None]:  # noqa: ANN001
