@@ -445,3 +445,16 @@ def test_error_unknown_base_matmul_dtype():
     with pytest.raises(ValueError, match=r"base.matmul_dtype must be null \(float32 products\) "
                                          r"or bfloat16, got 'float16'"):
         utils.make_base_loss(cfg, 60, 2)
+
+
+def test_load_base_deploys_a_bfloat16_trained_policy_with_float32_products(monkeypatch):
+    cfg = pipeline_config()
+    cfg.base.matmul_dtype = "bfloat16"
+    trained = utils.make_base_loss(cfg, 60, 2)
+    monkeypatch.setattr(utils, "stage_checkpoint",
+                        lambda *args, **kwargs: {"state": {"loss": trained.state_dict()}})
+    loss, _ = utils.load_base(cfg)
+    dtypes = {m.matmul_dtype for m in loss.actor.modules() if hasattr(m, "matmul_dtype")}
+    assert dtypes == {None}
+    assert all(torch.equal(a, b) for a, b in zip(loss.state_dict().values(),
+                                                 trained.state_dict().values()))
