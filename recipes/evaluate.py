@@ -20,7 +20,7 @@ from torch.utils.tensorboard import SummaryWriter
 from utils import (EXPLORATION, base_spec, calibrated_biases, calibration_settings, deltas,
                    estimator_spec, evaluation_spec, load_base, load_estimator, log_scalars,
                    make_eval_env, make_filtered_env, make_filtered_policy, plain, stage_dir,
-                   stale_fingerprints, weights_fingerprint)
+                   result_fingerprints, stale_fingerprints)
 from torchrl_cpf.evaluation.evaluate_policy import evaluate_policy
 from torchrl_cpf.evaluation.results_table import config_hash, loaded_code_commit, pin_loaded_code
 
@@ -51,13 +51,12 @@ def evaluation_rows(cfg: DictConfig) -> list[dict]:
     row_dir = out / "rows"  # one file per (method, delta): concurrent runs of other deltas are safe
     row_dir.mkdir(exist_ok=True)
     base_loss, _ = load_base(cfg)
-    weights = {"base_fingerprint": weights_fingerprint(base_loss.actor)}
     if cfg.evaluation.filtered:
         estimator, _ = load_estimator(cfg)
-        weights["estimator_fingerprint"] = weights_fingerprint(estimator)
         certificates = calibrated_biases(cfg, estimator)
     else:  # the unfiltered base needs no estimator and no calibration
-        certificates = {delta: None for delta in deltas(cfg)}
+        estimator, certificates = None, {delta: None for delta in deltas(cfg)}
+    weights = result_fingerprints(base_loss, estimator)
     rows = [row for row in (json.loads(p.read_text()) for p in sorted(row_dir.glob("*.json")))
             if current_weights(row, weights, row_dir)]
     done = {(r["method"], r["delta"]) for r in rows}

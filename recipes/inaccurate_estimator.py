@@ -27,8 +27,8 @@ from experiment_utils import (cached_json, cell_config, ensure_trained, evaluate
                               evaluation_spec, mean_std, stage_finished, write_points_csv)
 from utils import (base_spec, calibrate_with_floor, calibrated_biases, calibration_min_bias,
                    calibration_parameters, ensure_dataset, estimator_spec, load_base,
-                   load_estimator, make_calibrator, make_estimator, plain, stage_dir,
-                   weights_fingerprint)
+                   load_estimator, make_calibrator, make_estimator, plain,
+                   result_fingerprints, stage_dir)
 from torchrl_cpf.data.dsrl_hdf5 import read_dsrl_hdf5
 from torchrl_cpf.evaluation.plots import plot_reward_vs_cost
 
@@ -124,13 +124,6 @@ def checkpoint_records(cfg: DictConfig, seed: int) -> list[dict]:
         cert = calibrate_with_floor(make_calibrator(cell, estimator, buffer), cell, float(f.delta))
         return {**evaluate(estimator, cert.bias, EARLY, step), "bound": cert.bound}
 
-    base_fingerprint = weights_fingerprint(base_loss.actor)
-
-    def fingerprints(estimator) -> dict[str, str]:  # noqa: ANN001
-        # a point cached for other weights (a stage retrained under the same config) is redone
-        return {"base_fingerprint": base_fingerprint,
-                "estimator_fingerprint": weights_fingerprint(estimator)}
-
     records = []
     for path in tqdm(evenly_spaced(files, f.get("max_points")), desc=f"Fig. 2 seed {seed}"):
         record = torch.load(path, map_location="cpu", weights_only=False)
@@ -138,7 +131,7 @@ def checkpoint_records(cfg: DictConfig, seed: int) -> list[dict]:
         estimator.load_state_dict(record["state"]["estimator"])
         records.append(cached_json(out / f"{path.stem}.json",
                                    lambda e=estimator, r=record: early_point(e, r["step"]),
-                                   fingerprints(estimator)))
+                                   result_fingerprints(base_loss, estimator)))
     if f.include_selected:
         estimator, record = load_estimator(cell)
 
@@ -147,7 +140,7 @@ def checkpoint_records(cfg: DictConfig, seed: int) -> list[dict]:
             return {**evaluate(estimator, cert["bias"], SELECTED, record["step"]),
                     "bound": cert["bound"], "estimator_spec": estimator_spec(cell)}
         records.append(cached_json(out / f"selected_{cell.profile.estimator_steps}.json",
-                                   selected_point, fingerprints(estimator)))
+                                   selected_point, result_fingerprints(base_loss, estimator)))
     return records
 
 

@@ -27,7 +27,7 @@ from tqdm.auto import tqdm
 from experiment_utils import (cached_json, cell_config, ensure_trained, evaluate_filtered,
                               evaluation_spec, mean_std, write_points_csv)
 from utils import (base_spec, calibrated_biases, calibration_min_bias, estimator_spec, load_base,
-                   load_estimator, plain, stage_dir, weights_fingerprint)
+                   load_estimator, plain, result_fingerprints, stage_dir)
 from torchrl_cpf.evaluation.plots import plot_sensitivity
 
 COLUMNS = ("w_bar_numerator", "epsilon", "num_values", "reward_mean", "reward_std",
@@ -124,9 +124,8 @@ def grid_records(cfg: DictConfig) -> list[dict]:
         if cell.seed not in loaded:
             ensure_trained(c)
             base_loss, estimator = load_base(c)[0], load_estimator(c)[0]
-            weights = {"base_fingerprint": weights_fingerprint(base_loss.actor),
-                       "estimator_fingerprint": weights_fingerprint(estimator)}
-            loaded = {cell.seed: (base_loss, estimator, weights)}
+            loaded = {cell.seed: (base_loss, estimator,
+                                  result_fingerprints(base_loss, estimator))}
         base_loss, estimator, weights = loaded[cell.seed]
         spec = {"base": base_spec(c), "estimator": estimator_spec(c),
                 "xi": c.calibration.xi, "episodes": int(s.episodes),

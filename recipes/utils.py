@@ -452,6 +452,15 @@ def stale_fingerprints(stored: Mapping, weights: Mapping[str, str]) -> list[str]
     return [key for key, value in weights.items() if key in stored and stored[key] != value]
 
 
+def result_fingerprints(base_loss, estimator=None) -> dict[str, str]:  # noqa: ANN001
+    """The fingerprints a cached result records (:func:`stale_fingerprints` compares them):
+    the deployed base policy's (its actor) and, when given, the estimator's."""
+    weights = {"base_fingerprint": weights_fingerprint(base_loss.actor)}
+    if estimator is not None:
+        weights["estimator_fingerprint"] = weights_fingerprint(estimator)
+    return weights
+
+
 def calibrated_biases(cfg: DictConfig, estimator) -> dict[float, dict]:  # noqa: ANN001
     """Certificates (as dicts) for every delta, computed once and cached by config hash and
     the estimator's weights: a cache written for other weights (an estimator retrained under
