@@ -297,7 +297,9 @@ def test_accept_rate_samples_estimate_the_exact_accept_rate_without_changing_the
     torch.manual_seed(3)
     plain = states(3000, MU, SIGMA, thresholds)
     with set_exploration_type(mode):
-        make_filter(quadrant_estimator())(plain)
+        # native=False: the eager first round, as the accept-rate draws take (the native one
+        # evaluates DETERMINISTIC's chunk 16 at a time, so it counts fewer evaluations)
+        make_filter(quadrant_estimator(), native=False)(plain)
     if mode == DETERMINISTIC:
         assert torch.equal(td["cpf", "candidate_index"], plain["cpf", "candidate_index"])
     else:

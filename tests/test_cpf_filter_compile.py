@@ -51,7 +51,9 @@ def test_compiled_filter_makes_the_eager_filters_decisions():
     with torch.no_grad():
         d = estimator.unsafe_logit_for_candidates(td["observation"], grid.candidate_actions(td))
     estimator.set_calibration_bias(-float(d.median()))
-    eager, compiled = CPFFilter(grid, estimator), CPFFilter(grid, estimator, compile=True)
+    # native=False: the native first round draws with its own random stream (same law)
+    eager = CPFFilter(grid, estimator, native=False)
+    compiled = CPFFilter(grid, estimator, compile=True)
     infeasible = 0
     for mode in (ExplorationType.RANDOM, ExplorationType.DETERMINISTIC):
         with set_exploration_type(mode):

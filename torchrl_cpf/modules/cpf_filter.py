@@ -360,6 +360,14 @@ class CPFFilter(TensorDictModuleBase):
             for every new shape or stride, so it pays only in long runs: docs/decisions.md).
             The same decisions up to the compiled kernel's float rounding (a candidate with
             ``d + b`` within a few ulps of 0 may flip; docs/decisions.md). Default ``False``.
+        native: on a :class:`~torchrl_cpf.modules.gaussian_grid_candidates.GaussianGridCandidates`
+            grid with a ReLU :class:`~torchrl_cpf.modules.safety_margin_estimator.SafetyMarginEstimator`,
+            run the fast path's first round (RANDOM's first draws, DETERMINISTIC's first chunk)
+            as one native call (:mod:`~torchrl_cpf.modules.native_first_round`, compiled with the
+            C compiler on first use); where it leaves a row undecided the batch takes the eager
+            path from scratch. The same law of decisions (exact: that module's docstring);
+            about 10x less time in states where the first round decides. Default ``True``; it
+            falls back to the eager path where the kernel cannot be built or does not apply.
         least_unsafe_fallback: also write ``("cpf", "least_unsafe_action")`` ``[*B, A]``: in
             an infeasible state the candidate of smallest raw ``d`` over the whole grid (the
             action the estimator expects to reduce the violation most), elsewhere the chosen
@@ -390,6 +398,7 @@ class CPFFilter(TensorDictModuleBase):
         accept_rate_samples: int = 0,
         random_fallback: str = "search",
         compile: bool = False,  # noqa: A002 (named after torch.compile)
+        native: bool = True,
         observation_key: NestedKey = "observation",
         action_key: NestedKey = "action",
     ) -> None:
@@ -473,6 +482,10 @@ class CPFFilter(TensorDictModuleBase):
             )
         self.compile = compile
         self._compiled_kernel = None
+        if not isinstance(native, bool):
+            raise TypeError(f"native must be a bool, got {native!r}")
+        self.native = native
+        self._native_round = None  # (grid, estimator, GaussianFirstRound), built on first use
         # the precheck's bounds are compiled too where the estimator separates their checks
         self._compiles_bounds = callable(
             getattr(estimator, "unchecked_unsafe_logit_bounds", None)
@@ -1257,6 +1270,12 @@ class CPFFilter(TensorDictModuleBase):
         autograd inside its evaluation (``torch.enable_grad()`` there fails under inference
         mode); the project's own never do."""
         batch = tensordict.batch_size
+        mode = exploration_type()
+        if mode is None:
+            mode = self.default_interaction_type
+        random = ExplorationType(mode) == ExplorationType.RANDOM
+        if self._native_decision(tensordict, random):
+            return tensordict
         inputs = tensordict.select(*self.in_keys, self.action_key, strict=False)
         # reshape(numel), not reshape(-1): tensordict maps -1 to 1 for batches like [2, 0]
         if len(batch) == 1:
@@ -1276,10 +1295,6 @@ class CPFFilter(TensorDictModuleBase):
                 f"CPFFilter: {self.observation_key!r} must have shape [*batch, obs_dim] with "
                 f"batch {tuple(batch)}, got {tuple(tensordict.get(self.observation_key).shape)}"
             )
-        mode = exploration_type()
-        if mode is None:
-            mode = self.default_interaction_type
-        random = ExplorationType(mode) == ExplorationType.RANDOM
         with torch.inference_mode():
             # the states' per-state estimator parts, computed once (see _logit_calls)
             # (through __dict__: nn.Module's __setattr__ costs microseconds per call)
@@ -1310,6 +1325,63 @@ class CPFFilter(TensorDictModuleBase):
         if out.least_unsafe_action is not None:
             tensordict.set(LEAST_UNSAFE_ACTION_KEY, shaped(out.least_unsafe_action))
         return tensordict
+
+    def _native_decision(self, tensordict: TensorDictBase, random: bool) -> bool:
+        """Decide ``tensordict``'s batch with the native first round (``native``) and write
+        the outputs, where it applies and decides every row; ``False`` leaves the batch to the
+        eager path (which also raises the clear errors for bad inputs: the kernel declines
+        anything it does not check)."""
+        if not (getattr(self, "native", False) and self.fast and not self.compile
+                and not self.least_unsafe_fallback and self.accept_rate_samples == 0):
+            return False
+        grid = self.candidates
+        if random:
+            if not self.draws_per_round:
+                return False
+            k = self.draws_per_round[0]
+        else:
+            k = self.deterministic_chunk
+            if k >= grid.num_candidates:
+                return False
+        cached = self.__dict__.get("_native_round")
+        if cached is None or cached[0] is not grid or cached[1] is not self.estimator:
+            from torchrl_cpf.modules.native_first_round import GaussianFirstRound
+
+            cached = (grid, self.estimator, GaussianFirstRound(grid, self.estimator))
+            self.__dict__["_native_round"] = cached
+        first_round = cached[2]
+        if not first_round.supported:
+            return False
+        batch = tensordict.batch_size
+        observation = tensordict.get(self.observation_key, None)
+        loc = tensordict.get(grid.loc_key, None)
+        scale = tensordict.get(grid.scale_key, None)
+        existing = tensordict.get(self.action_key, None)
+        if (not isinstance(observation, torch.Tensor) or not isinstance(loc, torch.Tensor)
+                or not isinstance(scale, torch.Tensor)
+                or observation.shape[:-1] != batch or loc.shape[:-1] != batch
+                or scale.shape[:-1] != batch or observation.ndim != len(batch) + 1
+                or (existing is not None and existing.shape != (*batch, grid.action_dim))):
+            return False  # the eager path names the problem
+        rows = batch.numel()
+        if len(batch) != 1:
+            observation = observation.reshape(rows, observation.shape[-1])
+            loc, scale = loc.reshape(rows, loc.shape[-1]), scale.reshape(rows, scale.shape[-1])
+        decided = first_round(observation, loc, scale, random, k)
+        if decided is None:
+            return False
+        index, action, fraction, safe_mass, alpha, evaluated = decided
+        column = (*batch, 1)
+        tensordict.set(self.action_key, action.reshape(*batch, action.shape[-1]))
+        tensordict.set(INFEASIBLE_KEY, torch.zeros(column, dtype=torch.bool))
+        tensordict.set(CANDIDATE_INDEX_KEY, index.reshape(column))
+        tensordict.set(ACCEPT_RATE_KEY, torch.full(column, float("nan")))
+        tensordict.set(SAFE_MASS_KEY, safe_mass.reshape(column))
+        tensordict.set(ACCEPTED_MASS_FRACTION_KEY, fraction.reshape(column))
+        tensordict.set(GRID_OUTSIDE_MASS_KEY, alpha.reshape(column))
+        tensordict.set(GRID_EVALUATED_KEY, torch.zeros(column, dtype=torch.bool))
+        tensordict.set(NUM_EVALUATED_KEY, evaluated.reshape(column))
+        return True
 
     def _decide(
         self, flat: TensorDictBase, observation: torch.Tensor, random: bool
@@ -1443,7 +1515,8 @@ class CPFFilter(TensorDictModuleBase):
             f"infeasibility_precheck={self.infeasibility_precheck}, "
             f"precheck_depth={self.precheck_depth}, "
             f"accept_rate_samples={self.accept_rate_samples}, "
-            f"random_fallback={self.random_fallback!r}, compile={self.compile}"
+            f"random_fallback={self.random_fallback!r}, compile={self.compile}, "
+            f"native={self.native}"
         )
 
     def __getstate__(self) -> dict:
@@ -1451,4 +1524,5 @@ class CPFFilter(TensorDictModuleBase):
         state["_compiled_kernel"] = None  # compiled again on first use (not picklable)
         state["_compiled_bounds"] = None
         state["_prepared_states"] = None  # a decision's own, never kept
+        state["_native_round"] = None  # holds ctypes pointers: rebuilt on first use
         return state

@@ -140,18 +140,28 @@ class GaussianGridCandidates(ProductCandidateGrid):
 
     def axis_log_mass(self, tensordict: TensorDictBase) -> torch.Tensor:
         """Log Gaussian mass of each axis cell, ``[*B, D, P]`` float64."""
-        _, scale = self._loc_scale(tensordict)
+        return self.axis_log_mass_of_scale(self._loc_scale(tensordict)[1])
+
+    def axis_log_mass_of_scale(self, scale: torch.Tensor) -> torch.Tensor:
+        """:meth:`axis_log_mass` from the ``scale`` tensor ``[*B, D]`` itself."""
         sigma = scale.to(torch.float64).unsqueeze(-1)  # [*B, D, 1]
         half = 0.5 * self.step
         return log_normal_cell_mass((self.offsets - half) / sigma, (self.offsets + half) / sigma)
 
     def axis_points(self, tensordict: TensorDictBase) -> torch.Tensor:
         """Pre-squash coordinates ``loc + offset`` of the grid points, ``[*B, D, P]``."""
-        loc, _ = self._loc_scale(tensordict)
+        return self.axis_points_of_loc(self._loc_scale(tensordict)[0])
+
+    def axis_points_of_loc(self, loc: torch.Tensor) -> torch.Tensor:
+        """:meth:`axis_points` from the ``loc`` tensor ``[*B, D]`` itself."""
         return loc.unsqueeze(-1) + self.offsets.to(loc.dtype)
 
     def points_to_actions(self, tensordict: TensorDictBase, points: torch.Tensor) -> torch.Tensor:
         """Squash the pre-squash grid points: ``tanh(x)`` (or ``x`` when ``squash=None``)."""
+        return self.squashed(points)
+
+    def squashed(self, points: torch.Tensor) -> torch.Tensor:
+        """:meth:`points_to_actions` of a points tensor: ``tanh`` or the identity."""
         return torch.tanh(points) if self.squash == "tanh" else points
 
     @property

@@ -1,0 +1,276 @@
+r"""The first round of :class:`~torchrl_cpf.modules.cpf_filter.CPFFilter`'s fast path on a
+Gaussian grid as one native call.
+
+In a state where most of the base mass is predicted safe the fast path decides with its first
+round: 16 draws from the grid's mass (RANDOM) or the 64 highest masses (DETERMINISTIC), one
+estimator evaluation of them, the first safe one. In PyTorch that is about 400 small operators,
+each a few microseconds of dispatch around almost no arithmetic, so the decision costs about
+1 ms against 10-12 ms for the whole 10,201-candidate grid. This module does the round in one C
+function (``native/gaussian_first_round.c``) called through :mod:`ctypes` with the tensors'
+pointers: the per-axis masses and squashed points come from the grid's own methods, the draws
+from ``torch.rand``, the estimator's layers are read in place (float32, the module's order of
+operations), and the statistics are those of the eager round.
+
+Exactness: the kernel either decides every row of the batch exactly as the eager first round
+would (RANDOM: the first predicted-safe draw of ``k`` i.i.d. draws from the renormalised base
+mass, by inverse CDF per axis; DETERMINISTIC: the highest-mass safe candidate of the ``k``
+highest masses, when its mass exceeds the ``k``-th, ties to the lowest index), or it reports
+that some row is undecided and the filter decides the whole batch again with its eager path,
+from scratch. The second case keeps the law of the decisions: for a row the kernel decided, the
+answer given that its round hit is the renormalised ``q`` whatever the other rows did, and the
+eager path's answer is ``q`` too, so ``P(answer = i) = P(all hit) q_i + P(not all hit) q_i``.
+The estimator's float32 sums run in another order than PyTorch's matrix products, so ``d``
+may differ in its last bits (as it does in PyTorch between batch sizes); the calibration's
+biases lie strictly between breakpoints and the filter's interval bounds hold for any order.
+
+The library is compiled once per machine with the C compiler (``cc``, ``-O3
+-march=native``) into ``$TORCHRL_CPF_NATIVE_DIR`` (default ``~/.cache/torchrl_cpf``), in
+about a second; without a compiler, or with ``TORCHRL_CPF_NATIVE=0``, :func:`native_library`
+returns ``None`` and the filter stays on its eager path (the same decisions).
+
+Examples:
+    >>> import torch
+    >>> from tensordict import TensorDict
+    >>> from torchrl_cpf.modules.gaussian_grid_candidates import GaussianGridCandidates
+    >>> from torchrl_cpf.modules.safety_margin_estimator import SafetyMarginEstimator
+    >>> from torchrl_cpf.modules.native_first_round import GaussianFirstRound
+    >>> _ = torch.manual_seed(0)
+    >>> est = SafetyMarginEstimator(4, 2, [0, 1], hidden_sizes=[16, 16])
+    >>> est.set_calibration_bias(10.0)  # every candidate predicted unsafe
+    >>> grid = GaussianGridCandidates(2)
+    >>> td = TensorDict({"observation": torch.rand(3, 4), "loc": torch.zeros(3, 2),
+    ...                  "scale": torch.ones(3, 2)}, [3])
+    >>> round1 = GaussianFirstRound(grid, est)
+    >>> round1.supported
+    True
+    >>> inputs = td["observation"], td["loc"], td["scale"]
+    >>> round1(*inputs, random=True, k=16) is None  # undecided: the eager path decides
+    True
+    >>> est.set_calibration_bias(-10.0)  # every candidate predicted safe
+    >>> index, action, fraction, safe_mass, alpha, evaluated = round1(*inputs, random=True, k=16)
+    >>> bool(torch.equal(action, grid.candidate_actions(td, index.unsqueeze(-1))[:, 0]))
+    True
+    >>> fraction.tolist()
+    [1.0, 1.0, 1.0]
+"""
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+import warnings
+from pathlib import Path
+
+import torch
+from torch import nn
+
+__all__ = ["GaussianFirstRound", "native_library"]
+
+_SOURCE = Path(__file__).with_name("native") / "gaussian_first_round.c"
+_FLAGS = ["-O3", "-march=native", "-fopenmp-simd", "-fPIC", "-shared"]
+_LIBRARY: ctypes.CDLL | None | bool = False  # False: not tried yet
+
+
+class _Estimator(ctypes.Structure):
+    _fields_ = [
+        ("obs_dim", ctypes.c_int64), ("action_dim", ctypes.c_int64),
+        ("num_layers", ctypes.c_int64), ("widths", ctypes.c_void_p),
+        ("obs_loc", ctypes.c_void_p), ("obs_scale", ctypes.c_void_p),
+        ("w_state", ctypes.c_void_p), ("w_action", ctypes.c_void_p), ("b_first", ctypes.c_void_p),
+        ("weights", ctypes.c_void_p), ("biases", ctypes.c_void_p),
+        ("max_change", ctypes.c_float), ("bias", ctypes.c_void_p),
+    ]
+
+
+def _machine_key() -> str:
+    """What the compiled code depends on: the source, the flags and this CPU's features."""
+    flags = ""
+    try:
+        with open("/proc/cpuinfo") as cpuinfo:
+            flags = next((line for line in cpuinfo if line.startswith("flags")), "")
+    except OSError:
+        pass
+    digest = hashlib.sha256(_SOURCE.read_bytes() + " ".join(_FLAGS).encode() + flags.encode())
+    return digest.hexdigest()[:16]
+
+
+def _build(target: Path) -> None:
+    compiler = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+    if compiler is None:
+        raise RuntimeError("no C compiler (cc or gcc) on PATH")
+    target.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=target.parent) as scratch:
+        built = Path(scratch) / target.name
+        subprocess.run([compiler, *_FLAGS, str(_SOURCE), "-o", str(built), "-lm"],
+                       check=True, capture_output=True, text=True)
+        os.replace(built, target)  # atomic: concurrent builders leave one complete library
+
+
+def native_library() -> ctypes.CDLL | None:
+    """The compiled kernel (built on first use), or ``None`` where it is disabled
+    (``TORCHRL_CPF_NATIVE=0``) or cannot be built (a warning says why, once).
+
+    Examples:
+        >>> lib = native_library()
+        >>> lib is None or hasattr(lib, "cpf_gaussian_first_round")
+        True
+    """
+    global _LIBRARY
+    if _LIBRARY is not False:
+        return _LIBRARY
+    _LIBRARY = None
+    if os.environ.get("TORCHRL_CPF_NATIVE", "1") == "0":
+        return None
+    root = Path(os.environ.get("TORCHRL_CPF_NATIVE_DIR", Path.home() / ".cache" / "torchrl_cpf"))
+    target = root / f"gaussian_first_round-{_machine_key()}.so"
+    try:
+        if not target.exists():
+            _build(target)
+        library = ctypes.CDLL(str(target))
+    except (OSError, RuntimeError, subprocess.CalledProcessError) as error:
+        detail = getattr(error, "stderr", "") or error
+        warnings.warn(f"torchrl_cpf: the native filter kernel is unavailable ({detail}); the "
+                      "filter uses its eager path (the same decisions, slower)", stacklevel=2)
+        return None
+    function = library.cpf_gaussian_first_round
+    function.restype = ctypes.c_int
+    function.argtypes = [ctypes.c_int64] * 4 + [ctypes.POINTER(_Estimator)] + [
+        ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int64, ctypes.c_void_p, ctypes.c_double,
+        ctypes.c_void_p, ctypes.c_void_p] + [ctypes.c_void_p] * 9
+    _LIBRARY = library
+    return library
+
+
+def _pointer(tensor: torch.Tensor | None) -> int | None:
+    return None if tensor is None else tensor.data_ptr()
+
+
+class GaussianFirstRound:
+    """The fast path's first round for a :class:`GaussianGridCandidates` grid and a
+    :class:`SafetyMarginEstimator` with a ReLU trunk and ``output_mode="max"`` (module
+    docstring); :attr:`supported` says whether this pair qualifies and the kernel is built.
+
+    Args:
+        grid: the filter's candidate grid.
+        estimator: the filter's estimator.
+    """
+
+    def __init__(self, grid: nn.Module, estimator: nn.Module) -> None:
+        self.grid = grid
+        self.estimator = estimator
+        self._struct: tuple | None = None
+        self.supported = self._qualifies() and native_library() is not None
+
+    def _qualifies(self) -> bool:
+        from torchrl_cpf.modules.gaussian_grid_candidates import GaussianGridCandidates
+        from torchrl_cpf.modules.safety_margin_estimator import SafetyMarginEstimator
+
+        est = self.estimator
+        if type(self.grid) is not GaussianGridCandidates or type(est) is not SafetyMarginEstimator:
+            return False
+        if est.output_mode != "max" or self.grid.action_dim != est.action_dim:
+            return False
+        trunk = list(est.module.trunk)
+        kinds = [type(layer) for layer in trunk]
+        # ReLU, (Linear, ReLU)*, Linear
+        expected = [nn.ReLU] + [nn.Linear, nn.ReLU] * ((len(trunk) - 2) // 2) + [nn.Linear]
+        return kinds == expected
+
+    def _slots(self) -> list[tuple[dict, str]]:
+        """Where the kernel's tensors live: ``(module._parameters or _buffers, name)``."""
+        est = self.estimator
+        net = est.module
+        linears = [layer for layer in net.trunk if isinstance(layer, nn.Linear)]
+        first = net.first_layer
+        weights = [(first.weights._parameters, name) for name in first.weights._parameters]
+        return ([(net._buffers, "observation_loc"), (net._buffers, "observation_scale")]
+                + weights + [(first._parameters, "bias")]
+                + [(layer._parameters, name) for layer in linears for name in ("weight", "bias")]
+                + [(est._buffers, "calibration_bias")])
+
+    def _estimator_struct(self) -> _Estimator | None:
+        """The kernel's view of the estimator; ``None`` where a tensor is not a contiguous
+        float32 CPU tensor. Rebuilt when a tensor is replaced or reallocated (in-place updates,
+        e.g. ``load_state_dict`` or a new calibration bias, are read through the same
+        pointers)."""
+        cached = self._struct
+        if cached is not None:
+            slots, tensors, pointers, change = cached[:4]
+            if (change == self.estimator._max_change_value
+                    and all(slot[0].get(slot[1]) is t for slot, t in zip(slots, tensors))
+                    and all(t.data_ptr() == p for t, p in zip(tensors, pointers))):
+                return cached[4]
+        slots = self._slots()
+        tensors = [slot[0].get(slot[1]) for slot in slots]
+        pointers = [None if t is None else t.data_ptr() for t in tensors]
+        change = self.estimator._max_change_value
+        if any(t is None or t.dtype != torch.float32 or t.device.type != "cpu"
+               or not t.is_contiguous() for t in tensors) or len(tensors) < 7:
+            self._struct = (slots, tensors, pointers, change, None)
+            return None
+        est = self.estimator
+        loc, scale, w_state, w_action, b_first, *layers, bias = tensors
+        weights, biases = layers[0::2], layers[1::2]
+        widths = torch.tensor([w_state.shape[0]] + [w.shape[0] for w in weights],
+                              dtype=torch.int64)
+        weight_array = (ctypes.c_void_p * len(weights))(*[w.data_ptr() for w in weights])
+        bias_array = (ctypes.c_void_p * len(biases))(*[b.data_ptr() for b in biases])
+        struct = _Estimator(
+            est.obs_dim, est.action_dim, len(weights), widths.data_ptr(), loc.data_ptr(),
+            scale.data_ptr(), w_state.data_ptr(), w_action.data_ptr(), b_first.data_ptr(),
+            ctypes.cast(weight_array, ctypes.c_void_p), ctypes.cast(bias_array, ctypes.c_void_p),
+            float(change), bias.data_ptr(),
+        )
+        # the tensors and arrays the pointers point into live as long as the struct
+        self._struct = (slots, tensors, pointers, change, struct, widths, weight_array,
+                        bias_array)
+        return struct
+
+    def __call__(
+        self, observation: torch.Tensor, loc: torch.Tensor, scale: torch.Tensor, random: bool,
+        k: int,
+    ) -> tuple[torch.Tensor, ...] | None:
+        """``(index [N], action [N, A], accepted_mass_fraction [N], safe_mass [N],
+        alpha [N], num_evaluated [N])`` (float32 statistics as the filter reports them: the
+        safe share of the draws and that times ``1 - alpha``, NaN under DETERMINISTIC, which
+        evaluates the ``k`` highest masses 16 at a time and stops once the answer is fixed)
+        for the flat batch
+        ``observation [N, obs]``, ``loc``, ``scale`` ``[N, D]`` where the round decides every
+        row, else ``None`` (also for inputs the eager path must check: other shapes or dtypes,
+        non-finite values)."""
+        if not self.supported:
+            return None
+        grid, est = self.grid, self.estimator
+        rows = observation.shape[0]
+        shape = (rows, grid.action_dim)
+        if (observation.dtype != torch.float32 or observation.device.type != "cpu"
+                or observation.shape != (rows, est.obs_dim) or rows == 0
+                or loc.shape != shape or scale.shape != shape
+                or loc.dtype != torch.float32 or scale.dtype != torch.float32):
+            return None
+        struct = self._estimator_struct()
+        if struct is None:
+            return None
+        loc, scale, observation = loc.contiguous(), scale.contiguous(), observation.contiguous()
+        # DETERMINISTIC compares masses with the full grid's: the grid's own float64 log masses
+        axis_log_mass = None if random else grid.axis_log_mass_of_scale(scale).contiguous()
+        table = grid.squashed(grid.axis_points_of_loc(loc)).contiguous()  # [N, D, P]
+        current = est._current_margins(observation).contiguous() if est.residual else None
+        uniforms = torch.rand(rows, grid.num_axes, k, dtype=torch.float64) if random else None
+        index, evaluated = torch.empty(2, rows, dtype=torch.int64)
+        action = torch.empty(rows, grid.action_dim, dtype=torch.float32)
+        fraction, safe_mass, alpha = torch.empty(3, rows, dtype=torch.float32)
+        status = native_library().cpf_gaussian_first_round(
+            rows, grid.num_axes, grid.points_per_axis, k, ctypes.byref(struct),
+            observation.data_ptr(), _pointer(current),
+            0 if current is None else current.shape[-1], grid.offsets.data_ptr(),
+            0.5 * grid.step, loc.data_ptr(), scale.data_ptr(), _pointer(axis_log_mass),
+            table.data_ptr(), _pointer(uniforms), index.data_ptr(), action.data_ptr(),
+            fraction.data_ptr(), safe_mass.data_ptr(), alpha.data_ptr(), evaluated.data_ptr(),
+        )
+        if status != 1:
+            return None
+        return index, action, fraction, safe_mass, alpha, evaluated
