@@ -1,0 +1,340 @@
+"""The filter's native first round (torchrl_cpf/modules/native_first_round.py, issue 6).
+
+Checked against the full-grid filter (eq. 3 computed on every candidate): the RANDOM law by a
+chi-square test on a fixed seed, DETERMINISTIC decisions exactly, the statistics against their
+definitions, and every input the kernel declines against the eager path's error.
+"""
+from __future__ import annotations
+
+import copy
+import pickle
+
+import numpy as np
+import pytest
+import torch
+from scipy import stats
+from tensordict import TensorDict
+from torch import nn
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+import torchrl_cpf.modules.native_first_round as native_module
+from torchrl_cpf.modules.cpf_filter import CPFFilter
+from torchrl_cpf.modules.gaussian_grid_candidates import GaussianGridCandidates
+from torchrl_cpf.modules.native_first_round import GaussianFirstRound, native_library
+from torchrl_cpf.modules.safety_margin_estimator import SafetyMarginEstimator
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+OBS_DIM = 6
+RANDOM, DETERMINISTIC = ExplorationType.RANDOM, ExplorationType.DETERMINISTIC
+needs_kernel = pytest.mark.skipif(native_library() is None, reason="no C compiler here")
+
+
+def estimator(seed: int = 0, **kwargs) -> SafetyMarginEstimator:
+    torch.manual_seed(seed)
+    options = dict(margins=0.5, hidden_sizes=(32, 32), residual=True, heads="max",
+                   max_change=0.3)
+    options.update(kwargs)
+    return SafetyMarginEstimator(OBS_DIM, 2, safety_indices=[2, 3, 4], **options)
+
+
+def grid() -> GaussianGridCandidates:
+    return GaussianGridCandidates(2, half_width=1.0, step=0.1)  # 21 x 21 = 441
+
+
+def states(n: int, seed: int, scale: tuple[float, float] | None = None) -> TensorDict:
+    generator = torch.Generator().manual_seed(seed)
+    loc = torch.randn(n, 2, generator=generator) * 0.5
+    scales = (torch.tensor(scale).expand(n, 2).clone() if scale is not None
+              else 0.2 + torch.rand(n, 2, generator=generator) * 0.5)
+    return TensorDict({"observation": torch.rand(n, OBS_DIM, generator=generator), "loc": loc,
+                       "scale": scales, "action": torch.tanh(loc)}, [n])
+
+
+def full_grid_law(est, g, td) -> tuple[np.ndarray, np.ndarray]:
+    """(q, safe) of one state: eq. (3) on every candidate."""
+    with torch.no_grad():
+        d = est.unsafe_logit_for_candidates(td["observation"], g.candidate_actions(td))
+        safe = (d + est.calibration_bias <= 0)[0].numpy()
+        mass = torch.softmax(g.candidate_log_mass(td), -1)[0].double().numpy()
+    q = np.where(safe, mass, 0.0)
+    return q / q.sum(), safe
+
+
+def bias_for_safe_mass(est, g, td, fraction: float) -> float:
+    """The bias whose predicted-safe set holds ``fraction`` of the state's grid mass."""
+    with torch.no_grad():
+        d = est.unsafe_logit_for_candidates(td["observation"], g.candidate_actions(td))[0]
+        mass = torch.softmax(g.candidate_log_mass(td), -1)[0]
+    order = torch.argsort(d)
+    m = int((mass[order].cumsum(0) < fraction).sum())
+    return float(-(d[order[m]] + d[order[m + 1]]) / 2)
+
+
+def count_native(filt: CPFFilter) -> list[bool]:
+    """Record, per call, whether the native round decided it."""
+    decided: list[bool] = []
+    original = filt._native_decision
+
+    def spy(tensordict, random):  # noqa: ANN001, ANN202
+        result = original(tensordict, random)
+        decided.append(result)
+        return result
+
+    filt._native_decision = spy
+    return decided
+
+
+def chi_square_pvalue(counts: np.ndarray, probs: np.ndarray) -> float:
+    expected = probs * counts.sum()
+    keep = expected >= 5
+    f_obs = np.append(counts[keep], counts[~keep].sum()).astype(float)
+    f_exp = np.append(expected[keep], expected[~keep].sum())
+    if f_exp[-1] < 5:  # pool too small: fold it into the smallest kept cell
+        f_obs[np.argmin(f_exp[:-1])] += f_obs[-1]
+        f_exp[np.argmin(f_exp[:-1])] += f_exp[-1]
+        f_obs, f_exp = f_obs[:-1], f_exp[:-1]
+    return float(stats.chisquare(f_obs, f_exp).pvalue)
+
+
+@needs_kernel
+@pytest.mark.parametrize("safe_fraction", [0.9, 0.3])
+def test_random_decisions_follow_the_full_grid_law(safe_fraction):
+    """One state decided 3000 times: the candidate counts fit eq. (3)'s renormalised law, in a
+    state the native round decides almost always (0.9 of the mass safe) and in one where the
+    eager path often takes over (0.3)."""
+    est, g = estimator(), grid()
+    td = states(1, seed=1)
+    est.set_calibration_bias(bias_for_safe_mass(est, g, td, safe_fraction))
+    q, _ = full_grid_law(est, g, td)
+    filt = CPFFilter(g, est)
+    decided = count_native(filt)
+    torch.manual_seed(0)
+    picks = []
+    with set_exploration_type(RANDOM):
+        for _ in range(3000):
+            out = filt(td.clone())
+            picks.append(int(out["cpf", "candidate_index"]))
+    counts = np.bincount(picks, minlength=q.size)
+    assert counts[q == 0].sum() == 0  # never an unsafe candidate
+    assert chi_square_pvalue(counts, q) > 1e-3
+    share = np.mean(decided)
+    assert share > (0.95 if safe_fraction == 0.9 else 0.3), share  # the kernel did decide
+    assert share < 1.0 or safe_fraction == 0.9
+
+
+@needs_kernel
+def test_random_statistics_are_the_first_rounds():
+    """The outputs of a natively decided batch: the chosen candidate's action, the safe share
+    of the 16 draws, that times 1 - alpha, alpha of the grid, 16 evaluations, no grid."""
+    est, g = estimator(), grid()
+    td = states(32, seed=2)
+    est.set_calibration_bias(-10.0)  # every candidate safe: the kernel decides every row
+    filt = CPFFilter(g, est)
+    decided = count_native(filt)
+    with set_exploration_type(RANDOM):
+        out = filt(td.clone())
+    assert decided == [True]
+    index = out["cpf", "candidate_index"]
+    torch.testing.assert_close(out["action"], g.candidate_actions(td, index)[:, 0])
+    torch.testing.assert_close(out["cpf", "accepted_mass_fraction"], torch.ones(32, 1))
+    alpha = g.grid_outside_mass(td).float()
+    torch.testing.assert_close(out["cpf", "grid_outside_mass"], alpha, rtol=1e-5, atol=1e-9)
+    torch.testing.assert_close(out["cpf", "safe_mass"], 1 - alpha)
+    assert (out["cpf", "num_evaluated"] == 16).all()
+    assert not out["cpf", "grid_evaluated"].any() and not out["cpf", "infeasible"].any()
+    assert torch.isnan(out["cpf", "accept_rate"]).all()
+    # a fraction strictly between 0 and 1: the share of the draws
+    est.set_calibration_bias(bias_for_safe_mass(est, g, td[:1], 0.6))
+    with set_exploration_type(RANDOM):
+        torch.manual_seed(1)
+        shares = torch.cat([filt(td[:1].clone())["cpf", "accepted_mass_fraction"]
+                            for _ in range(200)])
+    assert set((shares * 16).round().flatten().tolist()) <= set(range(1, 17))
+    assert 0.3 < float(shares.mean()) < 0.95
+
+
+@needs_kernel
+@pytest.mark.parametrize("options", [
+    {},  # residual, bounded change
+    {"max_change": None},  # unbounded change
+    {"residual": False, "heads": "bins", "max_change": None},
+])
+def test_deterministic_decisions_are_the_full_grids(options):
+    """Every state and bias: the native decision (or the eager one it hands over to) is the
+    full grid's highest-mass safe candidate, ties to the lowest index; the equal-scale states
+    have exactly tied mirror masses."""
+    est, g = estimator(**options), grid()
+    native, full = CPFFilter(g, est), CPFFilter(g, est, fast=False)
+    decided = count_native(native)
+    for seed, scale in ((3, None), (4, (0.3, 0.3))):
+        td = states(40, seed=seed, scale=scale)
+        with torch.no_grad():
+            d = est.unsafe_logit_for_candidates(td["observation"], g.candidate_actions(td))
+        for quantile in (0.05, 0.5, 0.95):
+            est.set_calibration_bias(-float(d.quantile(quantile)))
+            for rows in (slice(0, 1), slice(1, 2), slice(2, 40)):
+                with set_exploration_type(DETERMINISTIC):
+                    a, b = native(td[rows].clone()), full(td[rows].clone())
+                assert torch.equal(a["cpf", "candidate_index"], b["cpf", "candidate_index"])
+                assert torch.equal(a["action"], b["action"])
+                assert torch.equal(a["cpf", "infeasible"], b["cpf", "infeasible"])
+    assert any(decided) and not all(decided)
+
+
+@needs_kernel
+def test_deterministic_ties_go_to_the_lowest_index():
+    """Equal scales on both axes: candidates (i, j) and (j, i), and mirror images, have exactly
+    equal masses. Rows whose best safe mass is tied, decided alone by the kernel, take the
+    lowest index as the full grid does (a row whose best safe candidate lies beyond the
+    first 64 masses goes to the eager path)."""
+    est, g = estimator(), grid()
+    native, full = CPFFilter(g, est), CPFFilter(g, est, fast=False)
+    decided = count_native(native)
+    td = states(200, seed=12, scale=(0.15, 0.15))
+    lm = g.candidate_log_mass(td)
+    with torch.no_grad():
+        d = est.unsafe_logit_for_candidates(td["observation"], g.candidate_actions(td))
+    for quantile in (0.5, 0.7, 0.8, 0.9):
+        est.set_calibration_bias(-float(d.quantile(quantile)))
+        safe_lm = lm.masked_fill(~(d + est.calibration_bias <= 0), float("-inf"))
+        tied = ((safe_lm == safe_lm.max(-1, keepdim=True).values).sum(-1) > 1).nonzero()[:, 0]
+        for row in tied.tolist():
+            with set_exploration_type(DETERMINISTIC):
+                a, b = native(td[row : row + 1].clone()), full(td[row : row + 1].clone())
+            assert torch.equal(a["cpf", "candidate_index"], b["cpf", "candidate_index"]), row
+    assert sum(decided) >= 6, (len(decided), sum(decided))  # tied rows the kernel decided
+
+
+@needs_kernel
+def test_deterministic_counts_the_candidates_it_evaluated():
+    est, g = estimator(), grid()
+    td = states(8, seed=5)
+    est.set_calibration_bias(-10.0)  # the highest-mass candidate is safe: one block of 16
+    with set_exploration_type(DETERMINISTIC):
+        out = CPFFilter(g, est)(td.clone())
+    assert (out["cpf", "num_evaluated"] == 16).all()
+    assert torch.isnan(out["cpf", "accepted_mass_fraction"]).all()
+    assert torch.isnan(out["cpf", "safe_mass"]).all()
+
+
+@needs_kernel
+@pytest.mark.parametrize("batch", [(), (2, 3)])
+def test_batch_shapes_match_the_eager_path(batch):
+    est, g = estimator(), grid()
+    est.set_calibration_bias(-10.0)
+    td = states(6, seed=6).reshape(batch) if batch else states(1, seed=6)[0]
+    with set_exploration_type(DETERMINISTIC):
+        a = CPFFilter(g, est)(td.clone())
+        b = CPFFilter(g, est, native=False)(td.clone())
+    for key in b.keys(True, True):
+        assert a[key].shape == b[key].shape and a[key].dtype == b[key].dtype, key
+    assert torch.equal(a["cpf", "candidate_index"], b["cpf", "candidate_index"])
+
+
+@needs_kernel
+def test_the_kernel_follows_every_change_of_the_estimator():
+    """In-place changes are read through the same pointers, replaced tensors rebuild the
+    kernel's view: after each change the decisions are the full grid's."""
+    est, g = estimator(), grid()
+    td = states(30, seed=7)
+    native, full = CPFFilter(g, est), CPFFilter(g, est, fast=False)
+
+    def same() -> None:
+        with set_exploration_type(DETERMINISTIC):
+            a, b = native(td.clone()), full(td.clone())
+        assert torch.equal(a["cpf", "candidate_index"], b["cpf", "candidate_index"])
+
+    est.set_calibration_bias(0.05)
+    same()
+    est.load_state_dict(estimator(seed=1).state_dict())  # copied in place
+    same()
+    est.set_calibration_bias(-0.02)  # the buffer, in place
+    same()
+    trunk_linear = est.module.trunk[1]
+    trunk_linear.weight = nn.Parameter(torch.randn_like(trunk_linear.weight))  # replaced
+    same()
+    est.set_max_change(0.05)
+    same()
+    with torch.no_grad():
+        est.module.observation_scale.mul_(2.0)
+    same()
+
+
+@needs_kernel
+@pytest.mark.parametrize("bad", ["nan_observation", "zero_scale", "inf_loc", "obs_width",
+                                 "action_width", "loc_width"])
+def test_inputs_the_kernel_declines_raise_the_eager_error(bad):
+    est, g = estimator(validate_inputs=True), grid()
+    est.set_calibration_bias(-10.0)
+    td = states(4, seed=8)
+    if bad == "nan_observation":
+        td["observation"][1, 0] = float("nan")
+    elif bad == "zero_scale":
+        td["scale"][2, 1] = 0.0
+    elif bad == "inf_loc":
+        td["loc"][0, 0] = float("inf")
+    elif bad == "obs_width":
+        td["observation"] = torch.rand(4, OBS_DIM + 1)
+    elif bad == "action_width":
+        td["action"] = torch.rand(4, 3)
+    else:
+        td["loc"] = torch.rand(4, 3)
+    errors = []
+    for native in (True, False):
+        with set_exploration_type(RANDOM), pytest.raises((ValueError, KeyError)) as info:
+            CPFFilter(g, est, native=native)(td.clone())
+        errors.append((info.type, str(info.value)))
+    assert errors[0] == errors[1]
+
+
+@needs_kernel
+@pytest.mark.parametrize("options", [
+    {"activation_class": nn.Tanh}, {"output_mode": "logsumexp"},
+])
+def test_other_estimators_take_the_eager_path(options):
+    """The kernel computes a ReLU trunk with a max over the heads only: anything else is the
+    eager filter, random stream included."""
+    est, g = estimator(**options), grid()
+    est.set_calibration_bias(-10.0)
+    assert not GaussianFirstRound(g, est).supported
+    td = states(5, seed=9)
+    with set_exploration_type(RANDOM):
+        torch.manual_seed(2)
+        a = CPFFilter(g, est)(td.clone())
+        torch.manual_seed(2)
+        b = CPFFilter(g, est, native=False)(td.clone())
+    assert torch.equal(a["cpf", "candidate_index"], b["cpf", "candidate_index"])
+    double = estimator().double()
+    assert GaussianFirstRound(g, double)._estimator_struct() is None  # float64: declined
+
+
+@needs_kernel
+def test_a_filter_copies_and_pickles_after_a_native_decision():
+    est, g = estimator(), grid()
+    est.set_calibration_bias(-10.0)
+    filt = CPFFilter(g, est)
+    td = states(3, seed=10)
+    with set_exploration_type(DETERMINISTIC):
+        expected = filt(td.clone())["cpf", "candidate_index"]
+        for other in (copy.deepcopy(filt), pickle.loads(pickle.dumps(filt))):
+            assert torch.equal(other(td.clone())["cpf", "candidate_index"], expected)
+
+
+def test_native_must_be_a_bool():
+    with pytest.raises(TypeError, match="native must be a bool"):
+        CPFFilter(grid(), estimator(), native="yes")
+
+
+def test_without_a_compiler_the_filter_warns_once_and_stays_eager(monkeypatch, tmp_path):
+    monkeypatch.setattr(native_module, "_LIBRARY", False)
+    monkeypatch.setenv("TORCHRL_CPF_NATIVE_DIR", str(tmp_path))
+    monkeypatch.setenv("CC", str(tmp_path / "no-such-compiler"))
+    with pytest.warns(UserWarning, match="native filter kernel is unavailable"):
+        assert native_library() is None
+    assert native_library() is None  # decided once
+    est, g = estimator(), grid()
+    assert not GaussianFirstRound(g, est).supported
+    monkeypatch.setattr(native_module, "_LIBRARY", False)
+    monkeypatch.setenv("TORCHRL_CPF_NATIVE", "0")
+    assert native_library() is None  # switched off
