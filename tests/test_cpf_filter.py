@@ -1129,7 +1129,9 @@ def _random_residual_setup(n):
 def test_reused_state_parts_give_the_plain_kernels_numbers(mode, options, monkeypatch):
     """Evaluations on all of a decision's states reuse their per-state estimator parts; with
     the same seed every ``d`` the filter computes, and so every output, is bit-identical with
-    the reuse off, for one state or a batch, also where calls are split into passes."""
+    the reuse off, for one state or a batch, also where calls are split into passes (the eager
+    path: ``native=False``)."""
+    options = dict(options, native=False)
     estimator, grid, td = _random_residual_setup(8)
     prepares, reused = [], []
     original = estimator.prepare_candidate_states

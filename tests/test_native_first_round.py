@@ -78,7 +78,7 @@ def count_native(filt: CPFFilter) -> list[bool]:
 
     def spy(tensordict, random):  # noqa: ANN001, ANN202
         result = original(tensordict, random)
-        decided.append(result)
+        decided.append(result is True)  # else a round the eager path continues from, or None
         return result
 
     filt._native_decision = spy
@@ -121,6 +121,34 @@ def test_random_decisions_follow_the_full_grid_law(safe_fraction):
     share = np.mean(decided)
     assert share > (0.95 if safe_fraction == 0.9 else 0.3), share  # the kernel did decide
     assert share < 1.0 or safe_fraction == 0.9
+
+
+@needs_kernel
+def test_a_mixed_batch_continues_from_the_native_round():
+    """Row 0 almost always decided by the native round, row 1 rarely (0.01 of its mass safe),
+    row 2 infeasible: the eager path continues from the native draws for the batch, and each
+    row's counts fit its own eq. (3) law; the infeasible row is flagged as the full grid does."""
+    est, g = estimator(), grid()
+    td = states(3, seed=23)[torch.tensor([0, 2, 1])]
+    est.set_calibration_bias(bias_for_safe_mass(est, g, td[:1], 0.9))
+    laws = [full_grid_law(est, g, td[i : i + 1]) for i in range(2)]
+    mass = torch.softmax(g.candidate_log_mass(td), -1).double().numpy()
+    with torch.no_grad():
+        d = est.unsafe_logit_for_candidates(td["observation"], g.candidate_actions(td))
+    safe_mass = (mass * (d + est.calibration_bias <= 0).numpy()).sum(-1)
+    assert safe_mass[0] > 0.89 and 0 < safe_mass[1] < 0.02 and safe_mass[2] == 0
+    filt = CPFFilter(g, est)
+    torch.manual_seed(0)
+    picks = [[], [], []]
+    with set_exploration_type(RANDOM):
+        for _ in range(1200):
+            out = filt(td.clone())
+            for i in range(3):
+                picks[i].append(int(out["cpf", "candidate_index"][i]))
+            assert bool(out["cpf", "infeasible"][2]) and not out["cpf", "infeasible"][:2].any()
+    for i in range(2):
+        counts = np.bincount(picks[i], minlength=laws[i][0].size)
+        assert chi_square_pvalue(counts, laws[i][0]) > 1e-3, i
 
 
 @needs_kernel

@@ -167,6 +167,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from tensordict import TensorDictBase
@@ -822,10 +823,11 @@ class CPFFilter(TensorDictModuleBase):
 
     def _fast_random(
         self, flat: TensorDictBase, out: _Decisions, axis_log_mass: torch.Tensor,
-        alpha: torch.Tensor,
+        alpha: torch.Tensor, first_round: Any = None,
     ) -> tuple[torch.Tensor, list[tuple[torch.Tensor, torch.Tensor]]]:
         """Rejection sampling rounds; returns the rows left for the fallback and every round's
-        ``(rows, index)`` of draws (``alpha``: the grid's outside mass ``[N, 1]``)."""
+        ``(rows, index)`` of draws (``alpha``: the grid's outside mass ``[N, 1]``). The native
+        ``first_round`` (its draws and their decisions, of every row) replaces round 0."""
         observation = flat.get(self.observation_key)
         num_rows = observation.shape[0]
         device = observation.device
@@ -838,12 +840,18 @@ class CPFFilter(TensorDictModuleBase):
                 break
             whole = remaining.numel() == num_rows  # first round: no indexing needed
             sub, sub_axis = _take(flat, remaining), _take(axis_log_mass, remaining)
-            index = self.candidates.sample_candidate_index(sub, k, sub_axis)  # [r, k]
-            uniform = round_index == 0 and self.accept_rate_samples > 0
-            if uniform:  # the accept-rate draws join the first round's estimator call
-                index = torch.cat([index, self._uniform_index(num_rows, device)], dim=-1)
-            actions = self.candidates.candidate_actions(sub, index)  # [r, k (+ k_u), A]
-            safe = self._safe(_take(observation, remaining), actions)
+            if round_index == 0 and first_round is not None:  # the native round, every row
+                index = first_round.candidates
+                actions = self.candidates.candidate_actions(sub, index)
+                safe = first_round.safe
+                uniform = False
+            else:
+                index = self.candidates.sample_candidate_index(sub, k, sub_axis)  # [r, k]
+                uniform = round_index == 0 and self.accept_rate_samples > 0
+                if uniform:  # the accept-rate draws join the first round's estimator call
+                    index = torch.cat([index, self._uniform_index(num_rows, device)], dim=-1)
+                actions = self.candidates.candidate_actions(sub, index)  # [r, k (+ k_u), A]
+                safe = self._safe(_take(observation, remaining), actions)
             if uniform:
                 self._store_accept_rate(out, safe[:, k:])
                 index, actions, safe = index[:, :k], actions[:, :k], safe[:, :k]
@@ -901,7 +909,8 @@ class CPFFilter(TensorDictModuleBase):
         return distinct <= math.floor(self.concentrated_draws * index.shape[-1])
 
     def _fast_deterministic(
-        self, flat: TensorDictBase, out: _Decisions, axis_log_mass: torch.Tensor
+        self, flat: TensorDictBase, out: _Decisions, axis_log_mass: torch.Tensor,
+        first_round: Any = None,
     ) -> None:
         """Highest-mass-first search (exact; see the module docstring), in row chunks."""
         n = self.candidates.num_candidates
@@ -914,7 +923,7 @@ class CPFFilter(TensorDictModuleBase):
         per_pass = self._rows_per_pass(n)  # bounds the [r, n] log-mass and sort buffers
         for start in range(0, num_rows, per_pass):
             rows = torch.arange(start, min(start + per_pass, num_rows), device=device)
-            self._deterministic_rows(flat, rows, out, axis_log_mass)
+            self._deterministic_rows(flat, rows, out, axis_log_mass, first_round)
 
     @staticmethod
     def _top_decisions(
@@ -944,6 +953,7 @@ class CPFFilter(TensorDictModuleBase):
         rows: torch.Tensor,
         out: _Decisions,
         axis_log_mass: torch.Tensor,
+        first_round: Any = None,
     ) -> None:
         n = self.candidates.num_candidates
         k = self.deterministic_chunk
@@ -952,9 +962,15 @@ class CPFFilter(TensorDictModuleBase):
         sub = _take(flat, rows)
         observation = sub.get(self.observation_key)
         log_mass = self.candidates.candidate_log_mass(sub, _take(axis_log_mass, rows))  # [r, n]
-        top_lm, top_index = log_mass.topk(k, dim=-1)  # sorted descending
+        if first_round is not None:  # the native round: the k highest masses, descending
+            top_index = _take(first_round.candidates, rows)
+            top_lm = log_mass.gather(-1, top_index)
+            safe = _take(first_round.safe, rows)
+        else:
+            top_lm, top_index = log_mass.topk(k, dim=-1)  # sorted descending
         actions = self.candidates.candidate_actions(sub, top_index)
-        safe = self._safe(observation, actions)
+        if first_round is None:
+            safe = self._safe(observation, actions)
         done, chosen, position = self._top_decisions(top_lm, top_index, safe, n)
         if whole and bool(done.all()):  # every row decided by the first chunk: no index puts
             out.num_evaluated += k
@@ -1274,7 +1290,8 @@ class CPFFilter(TensorDictModuleBase):
         if mode is None:
             mode = self.default_interaction_type
         random = ExplorationType(mode) == ExplorationType.RANDOM
-        if self._native_decision(tensordict, random):
+        first_round = self._native_decision(tensordict, random)
+        if first_round is True:  # every row decided and written
             return tensordict
         inputs = tensordict.select(*self.in_keys, self.action_key, strict=False)
         # reshape(numel), not reshape(-1): tensordict maps -1 to 1 for batches like [2, 0]
@@ -1301,7 +1318,7 @@ class CPFFilter(TensorDictModuleBase):
             self.__dict__["_prepared_states"] = (
                 (observation, None) if self._prepares_states() else None)
             try:
-                out, action, alpha = self._decide(flat, observation, random)
+                out, action, alpha = self._decide(flat, observation, random, first_round)
             finally:
                 self.__dict__["_prepared_states"] = None
 
@@ -1326,23 +1343,25 @@ class CPFFilter(TensorDictModuleBase):
             tensordict.set(LEAST_UNSAFE_ACTION_KEY, shaped(out.least_unsafe_action))
         return tensordict
 
-    def _native_decision(self, tensordict: TensorDictBase, random: bool) -> bool:
-        """Decide ``tensordict``'s batch with the native first round (``native``) and write
-        the outputs, where it applies and decides every row; ``False`` leaves the batch to the
-        eager path (which also raises the clear errors for bad inputs: the kernel declines
+    def _native_decision(self, tensordict: TensorDictBase, random: bool) -> Any:
+        """The native first round (``native``) of ``tensordict``'s flattened batch: ``True``
+        where it decided every row (the outputs are written), its
+        :class:`~torchrl_cpf.modules.native_first_round.FirstRound` where some rows are left
+        for the eager path to continue from, ``None`` where it does not apply (the eager path
+        decides from scratch and raises the clear errors for bad inputs: the kernel declines
         anything it does not check)."""
         if not (getattr(self, "native", False) and self.fast and not self.compile
                 and not self.least_unsafe_fallback and self.accept_rate_samples == 0):
-            return False
+            return None
         grid = self.candidates
         if random:
             if not self.draws_per_round:
-                return False
+                return None
             k = self.draws_per_round[0]
         else:
             k = self.deterministic_chunk
             if k >= grid.num_candidates:
-                return False
+                return None
         cached = self.__dict__.get("_native_round")
         if cached is None or cached[0] is not grid or cached[1] is not self.estimator:
             from torchrl_cpf.modules.native_first_round import GaussianFirstRound
@@ -1351,7 +1370,7 @@ class CPFFilter(TensorDictModuleBase):
             self.__dict__["_native_round"] = cached
         first_round = cached[2]
         if not first_round.supported:
-            return False
+            return None
         batch = tensordict.batch_size
         observation = tensordict.get(self.observation_key, None)
         loc = tensordict.get(grid.loc_key, None)
@@ -1362,33 +1381,35 @@ class CPFFilter(TensorDictModuleBase):
                 or observation.shape[:-1] != batch or loc.shape[:-1] != batch
                 or scale.shape[:-1] != batch or observation.ndim != len(batch) + 1
                 or (existing is not None and existing.shape != (*batch, grid.action_dim))):
-            return False  # the eager path names the problem
+            return None  # the eager path names the problem
         rows = batch.numel()
         if len(batch) != 1:
             observation = observation.reshape(rows, observation.shape[-1])
             loc, scale = loc.reshape(rows, loc.shape[-1]), scale.reshape(rows, scale.shape[-1])
-        decided = first_round(observation, loc, scale, random, k)
-        if decided is None:
-            return False
-        index, action, fraction, safe_mass, alpha, evaluated = decided
+        result = first_round(observation, loc, scale, random, k)
+        if result is None or not bool(result.decided.all()):
+            return result
         column = (*batch, 1)
+        action = result.action
         tensordict.set(self.action_key, action.reshape(*batch, action.shape[-1]))
         tensordict.set(INFEASIBLE_KEY, torch.zeros(column, dtype=torch.bool))
-        tensordict.set(CANDIDATE_INDEX_KEY, index.reshape(column))
+        tensordict.set(CANDIDATE_INDEX_KEY, result.index.reshape(column))
         tensordict.set(ACCEPT_RATE_KEY, torch.full(column, float("nan")))
-        tensordict.set(SAFE_MASS_KEY, safe_mass.reshape(column))
-        tensordict.set(ACCEPTED_MASS_FRACTION_KEY, fraction.reshape(column))
-        tensordict.set(GRID_OUTSIDE_MASS_KEY, alpha.reshape(column))
+        tensordict.set(SAFE_MASS_KEY, result.safe_mass.reshape(column))
+        tensordict.set(ACCEPTED_MASS_FRACTION_KEY, result.accepted_mass_fraction.reshape(column))
+        tensordict.set(GRID_OUTSIDE_MASS_KEY, result.alpha.reshape(column))
         tensordict.set(GRID_EVALUATED_KEY, torch.zeros(column, dtype=torch.bool))
-        tensordict.set(NUM_EVALUATED_KEY, evaluated.reshape(column))
+        tensordict.set(NUM_EVALUATED_KEY, result.num_evaluated.reshape(column))
         return True
 
     def _decide(
-        self, flat: TensorDictBase, observation: torch.Tensor, random: bool
+        self, flat: TensorDictBase, observation: torch.Tensor, random: bool,
+        first_round: Any = None,
     ) -> tuple[_Decisions, torch.Tensor, torch.Tensor]:
         """The decisions for the flat batch: ``(out, action [N, A], alpha [N, 1])``; with
         ``least_unsafe_fallback``, ``out.least_unsafe_action`` is the action for feasible rows
-        too."""
+        too. ``first_round``: the native round (``FirstRound``) that the fast path continues
+        from instead of its own first round."""
         # clear errors first
         axis_log_mass, alpha = self.candidates.checked_axis_log_mass_and_outside(flat)
         num_rows = observation.shape[0]
@@ -1414,7 +1435,10 @@ class CPFFilter(TensorDictModuleBase):
                 rows = torch.arange(num_rows, device=device)
                 self._full_grid(flat, rows, random, out, axis_log_mass)
             else:
-                self._fast(flat, out, axis_log_mass, random, alpha)
+                self._fast(flat, out, axis_log_mass, random, alpha, first_round)
+                if first_round is not None:  # the rows it decided evaluated what it says
+                    decided = first_round.decided
+                    out.num_evaluated[decided] = first_round.num_evaluated[decided]
                 # RANDOM's first round evaluated the uniform draws with its own draws
                 if self.accept_rate_samples and not (random and self.draws_per_round):
                     self._estimate_accept_rate(flat, out)
@@ -1426,15 +1450,16 @@ class CPFFilter(TensorDictModuleBase):
 
     def _fast(
         self, flat: TensorDictBase, out: _Decisions, axis_log_mass: torch.Tensor, random: bool,
-        alpha: torch.Tensor,
+        alpha: torch.Tensor, first_round: Any = None,
     ) -> None:
-        """The exact fast path of the module docstring for every row of ``flat``."""
+        """The exact fast path of the module docstring for every row of ``flat``, from the
+        native ``first_round`` where given."""
         if random:
-            remaining, draws = self._fast_random(flat, out, axis_log_mass, alpha)
+            remaining, draws = self._fast_random(flat, out, axis_log_mass, alpha, first_round)
             if remaining.numel():
                 self._search_rows(flat, remaining, out, axis_log_mass, draws)
         else:
-            self._fast_deterministic(flat, out, axis_log_mass)
+            self._fast_deterministic(flat, out, axis_log_mass, first_round)
 
     def _uniform_index(self, num_rows: int, device: torch.device) -> torch.Tensor:
         """``accept_rate_samples`` flat indices per row, uniform over the grid."""

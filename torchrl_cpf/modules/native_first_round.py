@@ -11,14 +11,13 @@ pointers: the per-axis masses and squashed points come from the grid's own metho
 from ``torch.rand``, the estimator's layers are read in place (float32, the module's order of
 operations), and the statistics are those of the eager round.
 
-Exactness: the kernel either decides every row of the batch exactly as the eager first round
-would (RANDOM: the first predicted-safe draw of ``k`` i.i.d. draws from the renormalised base
-mass, by inverse CDF per axis; DETERMINISTIC: the highest-mass safe candidate of the ``k``
-highest masses, when its mass exceeds the ``k``-th, ties to the lowest index), or it reports
-that some row is undecided and the filter decides the whole batch again with its eager path,
-from scratch. The second case keeps the law of the decisions: for a row the kernel decided, the
-answer given that its round hit is the renormalised ``q`` whatever the other rows did, and the
-eager path's answer is ``q`` too, so ``P(answer = i) = P(all hit) q_i + P(not all hit) q_i``.
+Exactness: the kernel computes the eager first round itself (RANDOM: ``k`` i.i.d. draws from
+the renormalised base mass, by inverse CDF per axis, the first predicted-safe one is the
+answer; DETERMINISTIC: the highest-mass safe candidate of the ``k`` highest masses, when its
+mass exceeds the ``k``-th, ties to the lowest index, evaluated 16 candidates at a time in
+descending mass until that is settled). Where it leaves rows undecided, the filter's eager path
+continues from this round instead of drawing its own: the same steps on the same kind of draws,
+so the law of the decisions is eq. (3)'s, and nothing is evaluated twice.
 The estimator's float32 sums run in another order than PyTorch's matrix products, so ``d``
 may differ in its last bits (as it does in PyTorch between batch sizes); the calibration's
 biases lie strictly between breakpoints and the filter's interval bounds hold for any order.
@@ -44,14 +43,16 @@ Examples:
     >>> round1.supported
     True
     >>> inputs = td["observation"], td["loc"], td["scale"]
-    >>> round1(*inputs, random=True, k=16) is None  # undecided: the eager path decides
-    True
+    >>> result = round1(*inputs, random=True, k=16)
+    >>> result.decided.tolist(), result.safe.any().item()  # the eager rounds continue
+    ([False, False, False], False)
     >>> est.set_calibration_bias(-10.0)  # every candidate predicted safe
-    >>> index, action, fraction, safe_mass, alpha, evaluated = round1(*inputs, random=True, k=16)
-    >>> bool(torch.equal(action, grid.candidate_actions(td, index.unsqueeze(-1))[:, 0]))
+    >>> result = round1(*inputs, random=True, k=16)
+    >>> result.decided.tolist(), result.accepted_mass_fraction.tolist()
+    ([True, True, True], [1.0, 1.0, 1.0])
+    >>> actions = grid.candidate_actions(td, result.index.unsqueeze(-1))[:, 0]
+    >>> bool(torch.equal(result.action, actions))
     True
-    >>> fraction.tolist()
-    [1.0, 1.0, 1.0]
 """
 from __future__ import annotations
 
@@ -62,12 +63,13 @@ import shutil
 import subprocess
 import tempfile
 import warnings
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 from torch import nn
 
-__all__ = ["GaussianFirstRound", "native_library"]
+__all__ = ["FirstRound", "GaussianFirstRound", "native_library"]
 
 _SOURCE = Path(__file__).with_name("native") / "gaussian_first_round.c"
 _FLAGS = ["-O3", "-march=native", "-fopenmp-simd", "-fPIC", "-shared"]
@@ -139,13 +141,37 @@ def native_library() -> ctypes.CDLL | None:
     function.restype = ctypes.c_int
     function.argtypes = [ctypes.c_int64] * 4 + [ctypes.POINTER(_Estimator)] + [
         ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int64, ctypes.c_void_p, ctypes.c_double,
-        ctypes.c_void_p, ctypes.c_void_p] + [ctypes.c_void_p] * 9
+        ctypes.c_void_p, ctypes.c_void_p] + [ctypes.c_void_p] * 12
     _LIBRARY = library
     return library
 
 
 def _pointer(tensor: torch.Tensor | None) -> int | None:
     return None if tensor is None else tensor.data_ptr()
+
+
+@dataclass
+class FirstRound:
+    """The native first round of a flat batch of ``N`` states (``k`` candidates each).
+
+    ``decided`` (bool ``[N]``) says which rows it decided; for those, ``index`` ``[N]``,
+    ``action`` ``[N, A]`` and the float32 statistics as the filter reports them
+    (``accepted_mass_fraction``, ``safe_mass``: the safe share of the draws and that times
+    ``1 - alpha``, NaN under DETERMINISTIC), ``alpha`` ``[N]`` for every row, and
+    ``num_evaluated`` ``[N]``. ``candidates`` ``[N, k]`` (flat indices: RANDOM's draws in
+    order, DETERMINISTIC's ``k`` highest masses in descending order) and ``safe`` ``[N, k]``
+    are the round itself, from which the eager path continues for the other rows
+    (DETERMINISTIC's candidates that a decided row did not need read unsafe)."""
+
+    decided: torch.Tensor
+    index: torch.Tensor
+    action: torch.Tensor
+    accepted_mass_fraction: torch.Tensor
+    safe_mass: torch.Tensor
+    alpha: torch.Tensor
+    num_evaluated: torch.Tensor
+    candidates: torch.Tensor
+    safe: torch.Tensor
 
 
 class GaussianFirstRound:
@@ -232,15 +258,12 @@ class GaussianFirstRound:
     def __call__(
         self, observation: torch.Tensor, loc: torch.Tensor, scale: torch.Tensor, random: bool,
         k: int,
-    ) -> tuple[torch.Tensor, ...] | None:
-        """``(index [N], action [N, A], accepted_mass_fraction [N], safe_mass [N],
-        alpha [N], num_evaluated [N])`` (float32 statistics as the filter reports them: the
-        safe share of the draws and that times ``1 - alpha``, NaN under DETERMINISTIC, which
-        evaluates the ``k`` highest masses 16 at a time and stops once the answer is fixed)
-        for the flat batch
-        ``observation [N, obs]``, ``loc``, ``scale`` ``[N, D]`` where the round decides every
-        row, else ``None`` (also for inputs the eager path must check: other shapes or dtypes,
-        non-finite values)."""
+    ) -> FirstRound | None:
+        """The round (:class:`FirstRound`) of the flat batch ``observation [N, obs]``,
+        ``loc``, ``scale`` ``[N, D]``: RANDOM's ``k`` draws, or DETERMINISTIC's ``k`` highest
+        masses evaluated 16 at a time until the answer is fixed. ``None`` for inputs the eager
+        path must check (other shapes or dtypes, non-finite values) or a grid of fewer than
+        about ``k`` candidates."""
         if not self.supported:
             return None
         grid, est = self.grid, self.estimator
@@ -260,7 +283,10 @@ class GaussianFirstRound:
         table = grid.squashed(grid.axis_points_of_loc(loc)).contiguous()  # [N, D, P]
         current = est._current_margins(observation).contiguous() if est.residual else None
         uniforms = torch.rand(rows, grid.num_axes, k, dtype=torch.float64) if random else None
-        index, evaluated = torch.empty(2, rows, dtype=torch.int64)
+        index, evaluated = torch.full((2, rows), -1, dtype=torch.int64)
+        candidates = torch.empty(rows, k, dtype=torch.int64)
+        safe = torch.empty(rows, k, dtype=torch.bool)
+        decided = torch.empty(rows, dtype=torch.bool)
         action = torch.empty(rows, grid.action_dim, dtype=torch.float32)
         fraction, safe_mass, alpha = torch.empty(3, rows, dtype=torch.float32)
         status = native_library().cpf_gaussian_first_round(
@@ -270,7 +296,9 @@ class GaussianFirstRound:
             0.5 * grid.step, loc.data_ptr(), scale.data_ptr(), _pointer(axis_log_mass),
             table.data_ptr(), _pointer(uniforms), index.data_ptr(), action.data_ptr(),
             fraction.data_ptr(), safe_mass.data_ptr(), alpha.data_ptr(), evaluated.data_ptr(),
+            candidates.data_ptr(), safe.data_ptr(), decided.data_ptr(),
         )
-        if status != 1:
+        if status not in (0, 1):
             return None
-        return index, action, fraction, safe_mass, alpha, evaluated
+        return FirstRound(decided, index, action, fraction, safe_mass, alpha, evaluated,
+                          candidates, safe)

@@ -9,8 +9,11 @@
  * current = 0), f = trunk(W_a a + (W_s (s - mu) / sigma + b)), trunk = ReLU, (Linear, ReLU)*,
  * Linear, all float32, in the order of operations of the PyTorch module.
  *
- * Returns 1 if every row was decided, 0 if some row was not (the caller discards the
- * outputs), -1 on a non-finite input (the caller's eager path raises the clear error).
+ * Returns 1 if every row was decided; 0 if some row was not: then every row's k candidates
+ * (flat indices, in draw order or by descending mass) and their decisions are in out_draws /
+ * out_safe for the eager path to continue from (DETERMINISTIC: candidates it did not need to
+ * evaluate read unsafe); 2 where the grid is too small for the chunk, -1 on a non-finite
+ * input (both: the eager path decides from scratch and raises the clear error).
  */
 #include <math.h>
 #include <stdint.h>
@@ -226,7 +229,8 @@ int cpf_gaussian_first_round(
     const double *offsets, double half_step, const float *loc, const float *scale,
     const double *axis_log_mass, const float *axis_actions, const double *uniforms,
     int64_t *out_index, float *out_action, float *out_fraction, float *out_safe_mass,
-    float *out_alpha, int64_t *out_evaluated) {
+    float *out_alpha, int64_t *out_evaluated, int64_t *out_draws, unsigned char *out_safe,
+    unsigned char *out_decided) {
     const int64_t A = e->action_dim, width = max_width(e);
     float *work = (float *)malloc(sizeof(float) * (size_t)(2 * width * ((k + BLOCK - 1) / BLOCK * BLOCK)));
     float *scratch = (float *)malloc(sizeof(float) * (size_t)(e->obs_dim + e->widths[0]));
@@ -239,7 +243,7 @@ int cpf_gaussian_first_round(
     int64_t *top_index = (int64_t *)malloc(sizeof(int64_t) * (size_t)k);
     int64_t *order = (int64_t *)malloc(sizeof(int64_t) * (size_t)(num_axes * points));
     int64_t *rank = (int64_t *)malloc(sizeof(int64_t) * (size_t)num_axes);
-    int status = 1;
+    int status = 1, all_decided = 1;
     for (int64_t r = 0; r < rows && status == 1; ++r) {
         const float *obs = observation + r * e->obs_dim;
         const float *table = axis_actions + r * num_axes * points;
@@ -299,7 +303,7 @@ int cpf_gaussian_first_round(
             if (status != 1) break;
             int64_t count = 0;
             enumerate_top(num_axes, points, k, lm, order, rank, top, top_index, &count);
-            if (count < k) { status = 0; break; }
+            if (count < k) { status = 2; break; } /* a grid this small: the eager path */
             for (int64_t c = 0; c < k; ++c) {
                 int64_t rest = top_index[c];
                 for (int64_t d = num_axes - 1; d >= 0; --d) {
@@ -315,19 +319,27 @@ int cpf_gaussian_first_round(
         for (int64_t c = 0; c < k; ++c)
             for (int64_t d = 0; d < num_axes; ++d)
                 actions[c * A + d] = table[d * points + chosen[c * num_axes + d]];
+        for (int64_t c = 0; c < k; ++c) {
+            int64_t flat = 0;
+            for (int64_t d = 0; d < num_axes; ++d) flat = flat * points + chosen[c * num_axes + d];
+            out_draws[r * k + c] = flat;
+        }
+        unsigned char *row_safe = out_safe + r * k;
+        out_decided[r] = 0;
         const float *row_current = current ? current + r * num_current : NULL;
         state_part_of(e, obs, scratch, scratch + e->obs_dim);
         const float *state_part = scratch + e->obs_dim;
         int64_t pick = -1;
         if (uniforms) {
             const int64_t num_safe = evaluate(e, state_part, row_current, actions, k, logit,
-                                              safe, work, width);
-            if (num_safe == 0) { status = 0; break; }
+                                              row_safe, work, width);
+            out_evaluated[r] = k;
+            if (num_safe == 0) { all_decided = 0; continue; } /* handed to the eager rounds */
+            const unsigned char *safe = row_safe;
             for (int64_t c = 0; c < k; ++c) if (safe[c]) { pick = c; break; }
             const double fraction = (double)num_safe / (double)k;
             out_fraction[r] = (float)fraction;
             out_safe_mass[r] = (float)(fraction * (1.0 - alpha));
-            out_evaluated[r] = k;
         } else {
             /* highest masses first, BLOCK at a time: once the best safe mass so far exceeds
              * the smallest mass evaluated, no later candidate can beat it (the same answer
@@ -342,20 +354,21 @@ int cpf_gaussian_first_round(
                 for (int64_t c = start; c < end; ++c) if (safe[c] && top[c] > best) best = top[c];
                 if (best > -INFINITY && best > top[end - 1]) break;
             }
-            if (!(best > -INFINITY && best > top[end - 1])) { status = 0; break; }
+            out_evaluated[r] = end;
+            /* the candidates not evaluated count as unsafe: none of them can be the answer */
+            for (int64_t c = 0; c < k; ++c) row_safe[c] = c < end ? safe[c] : 0;
+            if (!(best > -INFINITY && best > top[end - 1])) { all_decided = 0; continue; }
             for (int64_t c = 0; c < end; ++c)
                 if (safe[c] && top[c] == best && (pick < 0 || top_index[c] < top_index[pick]))
                     pick = c;
             out_fraction[r] = NAN;
             out_safe_mass[r] = NAN;
-            out_evaluated[r] = end;
         }
-        int64_t flat = 0;
-        for (int64_t d = 0; d < num_axes; ++d) flat = flat * points + chosen[pick * num_axes + d];
-        out_index[r] = flat;
+        out_decided[r] = 1;
+        out_index[r] = out_draws[r * k + pick];
         for (int64_t d = 0; d < A; ++d) out_action[r * A + d] = actions[pick * A + d];
     }
     free(work); free(scratch); free(actions); free(logit); free(safe); free(chosen); free(cdf);
     free(top); free(top_index); free(order); free(rank);
-    return status;
+    return status == 1 && !all_decided ? 0 : status;
 }
