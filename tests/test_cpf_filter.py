@@ -1181,7 +1181,7 @@ def test_reused_state_parts_give_the_plain_kernels_numbers(mode, options, monkey
 def test_reused_state_parts_are_dropped_when_a_decision_raises(monkeypatch):
     """The parts are cleared also when the decision fails after computing them."""
     estimator, grid, td = _random_residual_setup(3)
-    filt = CPFFilter(grid, estimator)
+    filt = CPFFilter(grid, estimator, native=False)  # the eager kernel's parts
 
     def fail(parts, actions):  # noqa: ARG001
         assert filt._prepared_states[1] is not None  # the parts exist at this point

@@ -203,6 +203,9 @@ _LOG_NEGLIGIBLE_REST = -50.0
 #: The most index blocks the precheck bounds per state (16 for a 2-d grid at depth 2; a 4-d
 #: latent grid would need 256 there and keeps its ``grid_action_boxes`` instead).
 MAX_PRECHECK_BLOCKS = 64
+#: With more than one torch thread, the native kernel (one thread) evaluates at most this many
+#: (state, candidate) pairs per call; larger calls take torch's threaded matrix products.
+_NATIVE_PAIRS_WITH_THREADS = 4096
 #: How the RANDOM fast path decides the rows that every round of draws rejected.
 RANDOM_FALLBACKS = ("search", "full_grid")
 
@@ -587,6 +590,10 @@ class CPFFilter(TensorDictModuleBase):
         if not self._checks_inputs_once:
             return ~self._in_passes(estimator.predicted_unsafe_for_candidates, observation, actions)
         self.estimator._check_dtype(actions, "action")  # a Python comparison
+        if self._uses_native_evaluation(actions.shape[0] * actions.shape[1]):
+            safe = self._native_kernel().predicted_safe(observation, actions)
+            if safe is not None:
+                return safe
         logit = self._logit_calls(observation, actions)
         # d + b <= 0, False for a NaN d (predicted unsafe), as estimator.predicted_unsafe
         return logit + estimator.calibration_bias.to(logit.dtype) <= 0
@@ -1343,6 +1350,25 @@ class CPFFilter(TensorDictModuleBase):
             tensordict.set(LEAST_UNSAFE_ACTION_KEY, shaped(out.least_unsafe_action))
         return tensordict
 
+    def _native_kernel(self) -> Any:
+        """The native kernels for this grid and estimator (``GaussianFirstRound``, built on
+        first use and again when either is replaced)."""
+        cached = self.__dict__.get("_native_round")
+        if cached is None or cached[0] is not self.candidates or cached[1] is not self.estimator:
+            from torchrl_cpf.modules.native_first_round import GaussianFirstRound
+
+            cached = (self.candidates, self.estimator,
+                      GaussianFirstRound(self.candidates, self.estimator))
+            self.__dict__["_native_round"] = cached
+        return cached[2]
+
+    def _uses_native_evaluation(self, pairs: int) -> bool:
+        """The fast path's estimator evaluations run in the native kernel (``native``): one
+        thread, or few enough (state, candidate) pairs that torch's threads would not pay."""
+        return (getattr(self, "native", False) and self.fast and not self.compile
+                and (pairs <= _NATIVE_PAIRS_WITH_THREADS or torch.get_num_threads() == 1)
+                and self._native_kernel().estimator_supported)
+
     def _native_decision(self, tensordict: TensorDictBase, random: bool) -> Any:
         """The native first round (``native``) of ``tensordict``'s flattened batch: ``True``
         where it decided every row (the outputs are written), its
@@ -1362,13 +1388,7 @@ class CPFFilter(TensorDictModuleBase):
             k = self.deterministic_chunk
             if k >= grid.num_candidates:
                 return None
-        cached = self.__dict__.get("_native_round")
-        if cached is None or cached[0] is not grid or cached[1] is not self.estimator:
-            from torchrl_cpf.modules.native_first_round import GaussianFirstRound
-
-            cached = (grid, self.estimator, GaussianFirstRound(grid, self.estimator))
-            self.__dict__["_native_round"] = cached
-        first_round = cached[2]
+        first_round = self._native_kernel()
         if not first_round.supported:
             return None
         batch = tensordict.batch_size

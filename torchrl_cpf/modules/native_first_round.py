@@ -142,6 +142,11 @@ def native_library() -> ctypes.CDLL | None:
     function.argtypes = [ctypes.c_int64] * 4 + [ctypes.POINTER(_Estimator)] + [
         ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int64, ctypes.c_void_p, ctypes.c_double,
         ctypes.c_void_p, ctypes.c_void_p] + [ctypes.c_void_p] * 12
+    safe = library.cpf_predicted_safe
+    safe.restype = ctypes.c_int
+    safe.argtypes = [ctypes.c_int64, ctypes.c_int64, ctypes.POINTER(_Estimator),
+                     ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int64, ctypes.c_void_p,
+                     ctypes.c_void_p]
     _LIBRARY = library
     return library
 
@@ -177,7 +182,8 @@ class FirstRound:
 class GaussianFirstRound:
     """The fast path's first round for a :class:`GaussianGridCandidates` grid and a
     :class:`SafetyMarginEstimator` with a ReLU trunk and ``output_mode="max"`` (module
-    docstring); :attr:`supported` says whether this pair qualifies and the kernel is built.
+    docstring), and the same estimator's decisions on any candidates (:meth:`predicted_safe`,
+    for every grid); :attr:`supported` and :attr:`estimator_supported` say which applies.
 
     Args:
         grid: the filter's candidate grid.
@@ -188,16 +194,22 @@ class GaussianFirstRound:
         self.grid = grid
         self.estimator = estimator
         self._struct: tuple | None = None
-        self.supported = self._qualifies() and native_library() is not None
+        #: the estimator qualifies (:meth:`predicted_safe` applies) and the kernel is built
+        self.estimator_supported = self._estimator_qualifies() and native_library() is not None
+        #: the round applies too: the grid is a ``GaussianGridCandidates`` of its action width
+        self.supported = self.estimator_supported and self._grid_qualifies()
 
-    def _qualifies(self) -> bool:
+    def _grid_qualifies(self) -> bool:
         from torchrl_cpf.modules.gaussian_grid_candidates import GaussianGridCandidates
+
+        return (type(self.grid) is GaussianGridCandidates
+                and self.grid.action_dim == self.estimator.action_dim)
+
+    def _estimator_qualifies(self) -> bool:
         from torchrl_cpf.modules.safety_margin_estimator import SafetyMarginEstimator
 
         est = self.estimator
-        if type(self.grid) is not GaussianGridCandidates or type(est) is not SafetyMarginEstimator:
-            return False
-        if est.output_mode != "max" or self.grid.action_dim != est.action_dim:
+        if type(est) is not SafetyMarginEstimator or est.output_mode != "max":
             return False
         trunk = list(est.module.trunk)
         kinds = [type(layer) for layer in trunk]
@@ -254,6 +266,45 @@ class GaussianFirstRound:
         self._struct = (slots, tensors, pointers, change, struct, widths, weight_array,
                         bias_array)
         return struct
+
+    def predicted_safe(self, observation: torch.Tensor, actions: torch.Tensor
+                       ) -> torch.Tensor | None:
+        """``d + b <= 0`` (bool ``[R, m]``) of candidates ``actions [R, m, A]`` at
+        ``observation [R, obs]``, computed by the kernel's estimator (the filter's other
+        evaluations on the fast path); ``None`` where it declines (dtypes, shapes, a
+        non-finite observation: the eager evaluation decides and checks).
+
+        Examples:
+            >>> import torch
+            >>> from torchrl_cpf.modules.gaussian_grid_candidates import GaussianGridCandidates
+            >>> from torchrl_cpf.modules.safety_margin_estimator import SafetyMarginEstimator
+            >>> est = SafetyMarginEstimator(4, 2, [0, 1], hidden_sizes=[16, 16])
+            >>> kernel = GaussianFirstRound(GaussianGridCandidates(2), est)
+            >>> s, a = torch.rand(3, 4), torch.rand(3, 50, 2) * 2 - 1
+            >>> safe = kernel.predicted_safe(s, a)
+            >>> safe is None or bool(torch.equal(safe, ~est.predicted_unsafe_for_candidates(s, a)))
+            True
+        """
+        if not self.estimator_supported:
+            return None
+        est = self.estimator
+        if (observation.dtype != torch.float32 or actions.dtype != torch.float32
+                or observation.device.type != "cpu" or actions.device.type != "cpu"
+                or observation.ndim != 2 or actions.ndim != 3
+                or observation.shape[-1] != est.obs_dim or actions.shape[-1] != est.action_dim
+                or actions.shape[0] != observation.shape[0]):
+            return None
+        struct = self._estimator_struct()
+        if struct is None:
+            return None
+        observation, actions = observation.contiguous(), actions.contiguous()
+        current = est._current_margins(observation).contiguous() if est.residual else None
+        safe = torch.empty(actions.shape[:2], dtype=torch.bool)
+        status = native_library().cpf_predicted_safe(
+            actions.shape[0], actions.shape[1], ctypes.byref(struct), observation.data_ptr(),
+            _pointer(current), 0 if current is None else current.shape[-1], actions.data_ptr(),
+            safe.data_ptr())
+        return safe if status == 0 else None
 
     def __call__(
         self, observation: torch.Tensor, loc: torch.Tensor, scale: torch.Tensor, random: bool,

@@ -372,3 +372,31 @@ int cpf_gaussian_first_round(
     free(top); free(top_index); free(order); free(rank);
     return status == 1 && !all_decided ? 0 : status;
 }
+
+/* d + b <= 0 of m candidates per state (actions [rows, m, A]) into out_safe [rows, m]; the
+ * estimator as in the first round, BLOCK * 16 candidates per pass. Returns 0, or -1 for a
+ * non-finite observation (the caller's eager path raises the clear error). */
+int cpf_predicted_safe(int64_t rows, int64_t m, const Estimator *e, const float *observation,
+                       const float *current, int64_t num_current, const float *actions,
+                       unsigned char *out_safe) {
+    const int64_t A = e->action_dim, width = max_width(e), pass = BLOCK * 16;
+    float *work = (float *)malloc(sizeof(float) * (size_t)(2 * width * pass));
+    float *scratch = (float *)malloc(sizeof(float) * (size_t)(e->obs_dim + e->widths[0]));
+    float *logit = (float *)malloc(sizeof(float) * (size_t)pass);
+    int status = 0;
+    for (int64_t r = 0; r < rows && status == 0; ++r) {
+        const float *obs = observation + r * e->obs_dim;
+        for (int64_t i = 0; i < e->obs_dim; ++i)
+            if (!isfinite(obs[i])) status = -1;
+        if (status) break;
+        state_part_of(e, obs, scratch, scratch + e->obs_dim);
+        const float *row_current = current ? current + r * num_current : NULL;
+        for (int64_t start = 0; start < m; start += pass) {
+            const int64_t count = m - start < pass ? m - start : pass;
+            evaluate(e, scratch + e->obs_dim, row_current, actions + (r * m + start) * A, count,
+                     logit, out_safe + r * m + start, work, width);
+        }
+    }
+    free(work); free(scratch); free(logit);
+    return status;
+}
