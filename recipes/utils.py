@@ -338,7 +338,8 @@ def make_filtered_policy(cfg: DictConfig, base_loss, estimator):  # noqa: ANN001
                    accept_rate_samples=cfg.filter.get("accept_rate_samples", 0),
                    random_fallback=cfg.filter.get("random_fallback", "search"),
                    concentrated_draws=cfg.filter.get("concentrated_draws", 0.5),
-                   compile=bool(cfg.filter.get("compile", False)))
+                   compile=bool(cfg.filter.get("compile", False)),
+                   native=bool(cfg.filter.get("native", True)))
     if cfg.base.name in ("bear", "bearl"):
         candidates = GaussianGridCandidates(action_dim, half_width=cfg.filter.gaussian_half_width,
                                             step=cfg.filter.gaussian_step)

@@ -284,8 +284,8 @@ def test_accept_rate_samples_estimate_the_exact_accept_rate_without_changing_the
     thresholds = (midpoint_threshold(MU[0], 7), midpoint_threshold(MU[1], 11))
     mass, safe = quadrant_reference(MU, SIGMA, thresholds)
     td = states(3000, MU, SIGMA, thresholds)
-    with set_exploration_type(mode):
-        make_filter(quadrant_estimator(), accept_rate_samples=16)(td)
+    with set_exploration_type(mode):  # the eager path (the native round: its own test file)
+        make_filter(quadrant_estimator(), accept_rate_samples=16, native=False)(td)
     fast_rows = ~td["cpf", "grid_evaluated"][:, 0]
     assert fast_rows.all()
     estimate = td["cpf", "accept_rate"][:, 0].double()
@@ -297,8 +297,6 @@ def test_accept_rate_samples_estimate_the_exact_accept_rate_without_changing_the
     torch.manual_seed(3)
     plain = states(3000, MU, SIGMA, thresholds)
     with set_exploration_type(mode):
-        # native=False: the eager first round, as the accept-rate draws take (the native one
-        # evaluates DETERMINISTIC's chunk 16 at a time, so it counts fewer evaluations)
         make_filter(quadrant_estimator(), native=False)(plain)
     if mode == DETERMINISTIC:
         assert torch.equal(td["cpf", "candidate_index"], plain["cpf", "candidate_index"])
@@ -645,7 +643,9 @@ def test_search_fallback_mass_statistics(case):
     torch.manual_seed(9)
     estimator, td, mass, safe = _search_case(case, 4_000)
     true_fraction = mass[safe].sum() / mass.sum()
-    options = dict(draws_per_round=(1,), deterministic_chunk=4)  # chunks of 16, 64, the rest
+    # chunks of 16, 64, the rest; the eager rounds (native=False), whose random stream this
+    # seed was chosen with
+    options = dict(draws_per_round=(1,), deterministic_chunk=4, native=False)
     plain = td.clone()
     with set_exploration_type(RANDOM):
         make_filter(estimator, accept_rate_samples=16, **options)(td)

@@ -152,6 +152,30 @@ def test_a_mixed_batch_continues_from_the_native_round():
 
 
 @needs_kernel
+@pytest.mark.parametrize("mode", [RANDOM, DETERMINISTIC])
+def test_accept_rate_samples_in_the_native_round(mode):
+    """With ``accept_rate_samples`` the kernel also evaluates the uniform grid draws: the mean
+    estimate is the exact accept rate of the full grid, and each row is charged them once."""
+    est, g = estimator(), grid()
+    td = states(1, seed=1)
+    est.set_calibration_bias(bias_for_safe_mass(est, g, td, 0.9))
+    with set_exploration_type(mode):
+        exact = float(CPFFilter(g, est, fast=False)(td.clone())["cpf", "accept_rate"])
+        filt = CPFFilter(g, est, accept_rate_samples=16)
+        decided = count_native(filt)
+        torch.manual_seed(0)
+        outs = [filt(td.clone()) for _ in range(1500)]
+    native = torch.tensor(decided)
+    rates = torch.cat([o["cpf", "accept_rate"] for o in outs]).flatten().double()
+    evaluated = torch.cat([o["cpf", "num_evaluated"] for o in outs]).flatten()
+    assert native.float().mean() > 0.9
+    assert abs(rates.mean().item() - exact) < 4 * (exact * (1 - exact) / (16 * 1500)) ** 0.5
+    round_sizes = set((evaluated[native] - 16).tolist())  # without the 16 uniform draws
+    # RANDOM: its 16 draws; DETERMINISTIC: the highest masses, 16 at a time, at most 64
+    assert round_sizes == {16} if mode == RANDOM else round_sizes <= {16, 32, 48, 64}
+
+
+@needs_kernel
 def test_random_statistics_are_the_first_rounds():
     """The outputs of a natively decided batch: the chosen candidate's action, the safe share
     of the 16 draws, that times 1 - alpha, alpha of the grid, 16 evaluations, no grid."""

@@ -852,6 +852,9 @@ class CPFFilter(TensorDictModuleBase):
                 actions = self.candidates.candidate_actions(sub, index)
                 safe = first_round.safe
                 uniform = False
+                if first_round.accept_rate is not None:  # its uniform draws' safe share
+                    out.accept_rate.copy_(first_round.accept_rate)
+                    out.num_evaluated += self.accept_rate_samples
             else:
                 index = self.candidates.sample_candidate_index(sub, k, sub_axis)  # [r, k]
                 uniform = round_index == 0 and self.accept_rate_samples > 0
@@ -1377,7 +1380,7 @@ class CPFFilter(TensorDictModuleBase):
         decides from scratch and raises the clear errors for bad inputs: the kernel declines
         anything it does not check)."""
         if not (getattr(self, "native", False) and self.fast and not self.compile
-                and not self.least_unsafe_fallback and self.accept_rate_samples == 0):
+                and not self.least_unsafe_fallback):
             return None
         grid = self.candidates
         if random:
@@ -1406,7 +1409,7 @@ class CPFFilter(TensorDictModuleBase):
         if len(batch) != 1:
             observation = observation.reshape(rows, observation.shape[-1])
             loc, scale = loc.reshape(rows, loc.shape[-1]), scale.reshape(rows, scale.shape[-1])
-        result = first_round(observation, loc, scale, random, k)
+        result = first_round(observation, loc, scale, random, k, self.accept_rate_samples)
         if result is None or not bool(result.decided.all()):
             return result
         column = (*batch, 1)
@@ -1414,12 +1417,14 @@ class CPFFilter(TensorDictModuleBase):
         tensordict.set(self.action_key, action.reshape(*batch, action.shape[-1]))
         tensordict.set(INFEASIBLE_KEY, torch.zeros(column, dtype=torch.bool))
         tensordict.set(CANDIDATE_INDEX_KEY, result.index.reshape(column))
-        tensordict.set(ACCEPT_RATE_KEY, torch.full(column, float("nan")))
+        tensordict.set(ACCEPT_RATE_KEY, torch.full(column, float("nan"))
+                       if result.accept_rate is None else result.accept_rate.reshape(column))
         tensordict.set(SAFE_MASS_KEY, result.safe_mass.reshape(column))
         tensordict.set(ACCEPTED_MASS_FRACTION_KEY, result.accepted_mass_fraction.reshape(column))
         tensordict.set(GRID_OUTSIDE_MASS_KEY, result.alpha.reshape(column))
         tensordict.set(GRID_EVALUATED_KEY, torch.zeros(column, dtype=torch.bool))
-        tensordict.set(NUM_EVALUATED_KEY, result.num_evaluated.reshape(column))
+        tensordict.set(NUM_EVALUATED_KEY,
+                       (result.num_evaluated + self.accept_rate_samples).reshape(column))
         return True
 
     def _decide(
@@ -1456,7 +1461,7 @@ class CPFFilter(TensorDictModuleBase):
                 self._full_grid(flat, rows, random, out, axis_log_mass)
             else:
                 self._fast(flat, out, axis_log_mass, random, alpha, first_round)
-                if first_round is not None:  # the rows it decided evaluated what it says
+                if first_round is not None and not random:  # its decided rows needed fewer
                     decided = first_round.decided
                     out.num_evaluated[decided] = first_round.num_evaluated[decided]
                 # RANDOM's first round evaluated the uniform draws with its own draws

@@ -141,7 +141,8 @@ def native_library() -> ctypes.CDLL | None:
     function.restype = ctypes.c_int
     function.argtypes = [ctypes.c_int64] * 4 + [ctypes.POINTER(_Estimator)] + [
         ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int64, ctypes.c_void_p, ctypes.c_double,
-        ctypes.c_void_p, ctypes.c_void_p] + [ctypes.c_void_p] * 12
+        ctypes.c_void_p, ctypes.c_void_p] + [ctypes.c_void_p] * 12 + [
+        ctypes.c_int64, ctypes.c_void_p, ctypes.c_void_p]
     safe = library.cpf_predicted_safe
     safe.restype = ctypes.c_int
     safe.argtypes = [ctypes.c_int64, ctypes.c_int64, ctypes.POINTER(_Estimator),
@@ -166,7 +167,9 @@ class FirstRound:
     ``num_evaluated`` ``[N]``. ``candidates`` ``[N, k]`` (flat indices: RANDOM's draws in
     order, DETERMINISTIC's ``k`` highest masses in descending order) and ``safe`` ``[N, k]``
     are the round itself, from which the eager path continues for the other rows
-    (DETERMINISTIC's candidates that a decided row did not need read unsafe)."""
+    (DETERMINISTIC's candidates that a decided row did not need read unsafe). With
+    ``accept_rate_samples`` uniform grid draws, ``accept_rate`` is their safe share per row
+    (``num_evaluated`` does not count them)."""
 
     decided: torch.Tensor
     index: torch.Tensor
@@ -177,6 +180,7 @@ class FirstRound:
     num_evaluated: torch.Tensor
     candidates: torch.Tensor
     safe: torch.Tensor
+    accept_rate: torch.Tensor | None = None  # float32 [N]: the uniform draws' safe share
 
 
 class GaussianFirstRound:
@@ -308,7 +312,7 @@ class GaussianFirstRound:
 
     def __call__(
         self, observation: torch.Tensor, loc: torch.Tensor, scale: torch.Tensor, random: bool,
-        k: int,
+        k: int, accept_rate_samples: int = 0,
     ) -> FirstRound | None:
         """The round (:class:`FirstRound`) of the flat batch ``observation [N, obs]``,
         ``loc``, ``scale`` ``[N, D]``: RANDOM's ``k`` draws, or DETERMINISTIC's ``k`` highest
@@ -338,6 +342,10 @@ class GaussianFirstRound:
         candidates = torch.empty(rows, k, dtype=torch.int64)
         safe = torch.empty(rows, k, dtype=torch.bool)
         decided = torch.empty(rows, dtype=torch.bool)
+        uniform = accept_rate = None
+        if accept_rate_samples:  # as the eager filter's uniform draws
+            uniform = torch.randint(grid.num_candidates, (rows, accept_rate_samples))
+            accept_rate = torch.empty(rows, dtype=torch.float32)
         action = torch.empty(rows, grid.action_dim, dtype=torch.float32)
         fraction, safe_mass, alpha = torch.empty(3, rows, dtype=torch.float32)
         status = native_library().cpf_gaussian_first_round(
@@ -347,9 +355,10 @@ class GaussianFirstRound:
             0.5 * grid.step, loc.data_ptr(), scale.data_ptr(), _pointer(axis_log_mass),
             table.data_ptr(), _pointer(uniforms), index.data_ptr(), action.data_ptr(),
             fraction.data_ptr(), safe_mass.data_ptr(), alpha.data_ptr(), evaluated.data_ptr(),
-            candidates.data_ptr(), safe.data_ptr(), decided.data_ptr(),
+            candidates.data_ptr(), safe.data_ptr(), decided.data_ptr(), accept_rate_samples,
+            _pointer(uniform), _pointer(accept_rate),
         )
         if status not in (0, 1):
             return None
         return FirstRound(decided, index, action, fraction, safe_mass, alpha, evaluated,
-                          candidates, safe)
+                          candidates, safe, accept_rate)

@@ -222,7 +222,8 @@ static void enumerate_top(int64_t num_axes, int64_t points, int64_t k, const dou
  * axis log masses, row-major), decided iff the best safe mass exceeds the k-th largest; the
  * answer is the lowest index among the safe ones of that mass. Both: alpha = 1 - grid mass.
  * The statistics are written in float32 as the filter reports them (RANDOM: the safe share of
- * the draws and that times 1 - alpha; NaN under DETERMINISTIC). */
+ * the draws and that times 1 - alpha; NaN under DETERMINISTIC). With num_uniform > 0 every
+ * row also evaluates the given uniform grid draws: their safe share is out_accept_rate. */
 int cpf_gaussian_first_round(
     int64_t rows, int64_t num_axes, int64_t points, int64_t k, const Estimator *e,
     const float *observation, const float *current, int64_t num_current,
@@ -230,9 +231,14 @@ int cpf_gaussian_first_round(
     const double *axis_log_mass, const float *axis_actions, const double *uniforms,
     int64_t *out_index, float *out_action, float *out_fraction, float *out_safe_mass,
     float *out_alpha, int64_t *out_evaluated, int64_t *out_draws, unsigned char *out_safe,
-    unsigned char *out_decided) {
+    unsigned char *out_decided, int64_t num_uniform, const int64_t *uniform_index,
+    float *out_accept_rate) {
     const int64_t A = e->action_dim, width = max_width(e);
-    float *work = (float *)malloc(sizeof(float) * (size_t)(2 * width * ((k + BLOCK - 1) / BLOCK * BLOCK)));
+    const int64_t most = k > num_uniform ? k : num_uniform;
+    float *work = (float *)malloc(sizeof(float) * (size_t)(2 * width * ((most + BLOCK - 1) / BLOCK * BLOCK)));
+    float *uniform_actions = (float *)malloc(sizeof(float) * (size_t)(num_uniform * A + 1));
+    unsigned char *uniform_safe = (unsigned char *)malloc((size_t)num_uniform + 1);
+    float *uniform_logit = (float *)malloc(sizeof(float) * (size_t)(num_uniform + 1));
     float *scratch = (float *)malloc(sizeof(float) * (size_t)(e->obs_dim + e->widths[0]));
     float *actions = (float *)malloc(sizeof(float) * (size_t)(k * A));
     float *logit = (float *)malloc(sizeof(float) * (size_t)k);
@@ -329,6 +335,19 @@ int cpf_gaussian_first_round(
         const float *row_current = current ? current + r * num_current : NULL;
         state_part_of(e, obs, scratch, scratch + e->obs_dim);
         const float *state_part = scratch + e->obs_dim;
+        if (num_uniform > 0) { /* the accept rate's uniform draws, for every row */
+            for (int64_t c = 0; c < num_uniform; ++c) {
+                int64_t rest = uniform_index[r * num_uniform + c];
+                for (int64_t d = num_axes - 1; d >= 0; --d) {
+                    uniform_actions[c * A + d] = table[d * points + rest % points];
+                    rest /= points;
+                }
+            }
+            const int64_t num_safe = evaluate(e, state_part, row_current, uniform_actions,
+                                              num_uniform, uniform_logit, uniform_safe, work,
+                                              width);
+            out_accept_rate[r] = (float)((double)num_safe / (double)num_uniform);
+        }
         int64_t pick = -1;
         if (uniforms) {
             const int64_t num_safe = evaluate(e, state_part, row_current, actions, k, logit,
@@ -370,6 +389,7 @@ int cpf_gaussian_first_round(
     }
     free(work); free(scratch); free(actions); free(logit); free(safe); free(chosen); free(cdf);
     free(top); free(top_index); free(order); free(rank);
+    free(uniform_actions); free(uniform_safe); free(uniform_logit);
     return status == 1 && !all_decided ? 0 : status;
 }
 
