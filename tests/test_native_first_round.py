@@ -7,6 +7,7 @@ definitions, and every input the kernel declines against the eager path's error.
 from __future__ import annotations
 
 import copy
+import shutil
 import pickle
 
 import numpy as np
@@ -390,3 +391,82 @@ def test_without_a_compiler_the_filter_warns_once_and_stays_eager(monkeypatch, t
     monkeypatch.setattr(native_module, "_LIBRARY", False)
     monkeypatch.setenv("TORCHRL_CPF_NATIVE", "0")
     assert native_library() is None  # switched off
+
+
+@needs_kernel
+def test_structural_changes_of_the_estimator_are_seen():
+    """A layer replaced, another activation or reduction set after the first decision: the
+    kernel checks the estimator's layout at every call (declining what it cannot compute), so
+    the decisions stay the full grid's (found by the session-25 review)."""
+    est, g = estimator(), grid()
+    td = states(30, seed=13)
+    native, full = CPFFilter(g, est), CPFFilter(g, est, fast=False)
+
+    def same() -> None:
+        with set_exploration_type(DETERMINISTIC):
+            a, b = native(td.clone()), full(td.clone())
+        assert torch.equal(a["cpf", "candidate_index"], b["cpf", "candidate_index"])
+
+    est.set_calibration_bias(0.0)
+    same()
+    est.module.trunk[-1] = nn.Linear(32, est.num_heads)  # a new output layer
+    same()
+    est.output_mode = "logsumexp"
+    same()
+    assert not native._native_kernel().estimator_supported
+    est.output_mode = "max"
+    est.module.trunk[0] = nn.Tanh()
+    same()
+    assert not native._native_kernel().estimator_supported
+
+
+@needs_kernel
+def test_a_non_residual_estimator_ignores_a_loaded_change_bound():
+    """A bound on the change loaded from a residual checkpoint does not apply without the
+    residual, in the kernel as in the eager estimator."""
+    plain = estimator(residual=False, heads="bins", max_change=None)
+    bounded = estimator(residual=True, heads="bins", max_change=0.01)
+    plain.load_state_dict(bounded.state_dict())
+    assert plain._max_change_value == pytest.approx(0.01)
+    plain.set_calibration_bias(0.0)
+    kernel = GaussianFirstRound(grid(), plain)
+    s, a = torch.rand(20, OBS_DIM), torch.rand(20, 50, 2) * 2 - 1
+    with torch.no_grad():
+        d = plain.unsafe_logit_for_candidates(s, a)
+    plain.set_calibration_bias(-float(d.median()))
+    assert torch.equal(kernel.predicted_safe(s, a), ~plain.predicted_unsafe_for_candidates(s, a))
+
+
+@needs_kernel
+def test_float32_grid_offsets_and_default_dtype():
+    """A grid cast to float32 is declined (its offsets are read as float64); under a float64
+    default dtype the native outputs keep the eager dtypes."""
+    est = estimator()
+    assert not GaussianFirstRound(grid().float(), est).supported
+    est.set_calibration_bias(-10.0)
+    td = states(4, seed=14)
+    default = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    try:
+        with set_exploration_type(RANDOM):
+            a = CPFFilter(grid(), est)(td.clone())
+            b = CPFFilter(grid(), est, native=False)(td.clone())
+    finally:
+        torch.set_default_dtype(default)
+    for key in b.keys(True, True):
+        assert a[key].dtype == b[key].dtype, key
+
+
+def test_no_home_directory_warns_instead_of_failing(monkeypatch, tmp_path):
+    def no_home():
+        raise RuntimeError("Could not determine home directory.")
+
+    monkeypatch.setattr(native_module, "_LIBRARY", False)
+    monkeypatch.delenv("TORCHRL_CPF_NATIVE_DIR", raising=False)
+    monkeypatch.setattr(native_module.Path, "home", staticmethod(no_home))
+    with pytest.warns(UserWarning, match="home directory"):
+        assert native_library() is None
+    monkeypatch.setattr(native_module, "_LIBRARY", False)
+    monkeypatch.setenv("TORCHRL_CPF_NATIVE_DIR", str(tmp_path))  # no home needed then
+    if shutil.which("cc") or shutil.which("gcc"):
+        assert native_library() is not None

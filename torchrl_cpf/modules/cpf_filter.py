@@ -368,10 +368,11 @@ class CPFFilter(TensorDictModuleBase):
             grid with a ReLU :class:`~torchrl_cpf.modules.safety_margin_estimator.SafetyMarginEstimator`,
             run the fast path's first round (RANDOM's first draws, DETERMINISTIC's first chunk)
             as one native call (:mod:`~torchrl_cpf.modules.native_first_round`, compiled with the
-            C compiler on first use); where it leaves a row undecided the batch takes the eager
-            path from scratch. The same law of decisions (exact: that module's docstring);
-            about 10x less time in states where the first round decides. Default ``True``; it
-            falls back to the eager path where the kernel cannot be built or does not apply.
+            C compiler on first use), and the fast path's other estimator evaluations there too;
+            where the round leaves rows undecided the eager path continues from it. The same
+            law of decisions (exact: that module's docstring); 20-40x less time than the full
+            grid in states where the first round decides. Default ``True``; it falls back to
+            the eager path where the kernel cannot be built or does not apply.
         least_unsafe_fallback: also write ``("cpf", "least_unsafe_action")`` ``[*B, A]``: in
             an infeasible state the candidate of smallest raw ``d`` over the whole grid (the
             action the estimator expects to reduce the violation most), elsewhere the chosen
@@ -1417,7 +1418,7 @@ class CPFFilter(TensorDictModuleBase):
         tensordict.set(self.action_key, action.reshape(*batch, action.shape[-1]))
         tensordict.set(INFEASIBLE_KEY, torch.zeros(column, dtype=torch.bool))
         tensordict.set(CANDIDATE_INDEX_KEY, result.index.reshape(column))
-        tensordict.set(ACCEPT_RATE_KEY, torch.full(column, float("nan"))
+        tensordict.set(ACCEPT_RATE_KEY, torch.full(column, float("nan"), dtype=torch.float32)
                        if result.accept_rate is None else result.accept_rate.reshape(column))
         tensordict.set(SAFE_MASS_KEY, result.safe_mass.reshape(column))
         tensordict.set(ACCEPTED_MASS_FRACTION_KEY, result.accepted_mass_fraction.reshape(column))
@@ -1466,7 +1467,13 @@ class CPFFilter(TensorDictModuleBase):
                     out.num_evaluated[decided] = first_round.num_evaluated[decided]
                 # RANDOM's first round evaluated the uniform draws with its own draws
                 if self.accept_rate_samples and not (random and self.draws_per_round):
-                    self._estimate_accept_rate(flat, out)
+                    if first_round is not None and first_round.accept_rate is not None:
+                        # the native round's uniform draws, where the grid was not evaluated
+                        rows = ~out.grid_evaluated
+                        out.accept_rate[rows] = first_round.accept_rate[rows].to(torch.float64)
+                        out.num_evaluated[rows] += self.accept_rate_samples
+                    else:
+                        self._estimate_accept_rate(flat, out)
         action = self._infeasible_action(flat, out, axis_log_mass)
         if out.least_unsafe_action is not None:
             feasible = ~out.infeasible.unsqueeze(-1)

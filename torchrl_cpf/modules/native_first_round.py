@@ -59,9 +59,11 @@ from __future__ import annotations
 import ctypes
 import hashlib
 import os
+import platform
 import shutil
 import subprocess
 import tempfile
+import threading
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -72,8 +74,10 @@ from torch import nn
 __all__ = ["FirstRound", "GaussianFirstRound", "native_library"]
 
 _SOURCE = Path(__file__).with_name("native") / "gaussian_first_round.c"
-_FLAGS = ["-O3", "-march=native", "-fopenmp-simd", "-fPIC", "-shared"]
+_FLAGS = ["-O3", "-march=native", "-fPIC", "-shared"]
+_CPU_FIELDS = ("flags", "Features", "model name", "vendor_id", "CPU part", "CPU implementer")
 _LIBRARY: ctypes.CDLL | None | bool = False  # False: not tried yet
+_BUILD_LOCK = threading.Lock()
 
 
 class _Estimator(ctypes.Structure):
@@ -87,22 +91,30 @@ class _Estimator(ctypes.Structure):
     ]
 
 
-def _machine_key() -> str:
-    """What the compiled code depends on: the source, the flags and this CPU's features."""
-    flags = ""
-    try:
-        with open("/proc/cpuinfo") as cpuinfo:
-            flags = next((line for line in cpuinfo if line.startswith("flags")), "")
-    except OSError:
-        pass
-    digest = hashlib.sha256(_SOURCE.read_bytes() + " ".join(_FLAGS).encode() + flags.encode())
-    return digest.hexdigest()[:16]
-
-
-def _build(target: Path) -> None:
+def _compiler() -> str:
     compiler = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
     if compiler is None:
         raise RuntimeError("no C compiler (cc or gcc) on PATH")
+    return compiler
+
+
+def _machine_key(compiler: str) -> str:
+    """What the compiled code depends on: the source, the compiler and its flags, and this
+    CPU (``-march=native``: its architecture, model and feature lines)."""
+    cpu = [platform.machine(), platform.processor()]
+    try:
+        with open("/proc/cpuinfo") as cpuinfo:
+            lines = [line for line in cpuinfo if line.split(":")[0].strip() in _CPU_FIELDS]
+        cpu += sorted(set(lines))
+    except OSError:
+        pass
+    version = subprocess.run([compiler, "--version"], check=True, capture_output=True,
+                             text=True).stdout
+    text = "\n".join([compiler, version, " ".join(_FLAGS), *cpu])
+    return hashlib.sha256(_SOURCE.read_bytes() + text.encode()).hexdigest()[:16]
+
+
+def _build(compiler: str, target: Path) -> None:
     target.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=target.parent) as scratch:
         built = Path(scratch) / target.name
@@ -123,19 +135,27 @@ def native_library() -> ctypes.CDLL | None:
     global _LIBRARY
     if _LIBRARY is not False:
         return _LIBRARY
-    _LIBRARY = None
+    with _BUILD_LOCK:
+        if _LIBRARY is False:
+            _LIBRARY = _load()
+    return _LIBRARY
+
+
+def _load() -> ctypes.CDLL | None:
     if os.environ.get("TORCHRL_CPF_NATIVE", "1") == "0":
         return None
-    root = Path(os.environ.get("TORCHRL_CPF_NATIVE_DIR", Path.home() / ".cache" / "torchrl_cpf"))
-    target = root / f"gaussian_first_round-{_machine_key()}.so"
     try:
+        compiler = _compiler()
+        directory = os.environ.get("TORCHRL_CPF_NATIVE_DIR")
+        root = Path(directory) if directory else Path.home() / ".cache" / "torchrl_cpf"
+        target = root / f"gaussian_first_round-{_machine_key(compiler)}.so"
         if not target.exists():
-            _build(target)
+            _build(compiler, target)
         library = ctypes.CDLL(str(target))
     except (OSError, RuntimeError, subprocess.CalledProcessError) as error:
         detail = getattr(error, "stderr", "") or error
         warnings.warn(f"torchrl_cpf: the native filter kernel is unavailable ({detail}); the "
-                      "filter uses its eager path (the same decisions, slower)", stacklevel=2)
+                      "filter uses its eager path (the same decisions, slower)", stacklevel=3)
         return None
     function = library.cpf_gaussian_first_round
     function.restype = ctypes.c_int
@@ -148,7 +168,6 @@ def native_library() -> ctypes.CDLL | None:
     safe.argtypes = [ctypes.c_int64, ctypes.c_int64, ctypes.POINTER(_Estimator),
                      ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int64, ctypes.c_void_p,
                      ctypes.c_void_p]
-    _LIBRARY = library
     return library
 
 
@@ -198,16 +217,48 @@ class GaussianFirstRound:
         self.grid = grid
         self.estimator = estimator
         self._struct: tuple | None = None
-        #: the estimator qualifies (:meth:`predicted_safe` applies) and the kernel is built
-        self.estimator_supported = self._estimator_qualifies() and native_library() is not None
-        #: the round applies too: the grid is a ``GaussianGridCandidates`` of its action width
-        self.supported = self.estimator_supported and self._grid_qualifies()
+        self._layout: tuple | None = None
+        self._built = native_library() is not None
+        self._grid_fits = self._grid_qualifies()
+
+    @property
+    def estimator_supported(self) -> bool:
+        """The estimator qualifies now (:meth:`predicted_safe` applies) and the kernel is
+        built; checked again when the estimator's layers or settings change."""
+        layout = self._estimator_layout()
+        if self._layout is None or self._layout[0] != layout:
+            self._layout = (layout, self._built and self._estimator_qualifies())
+            self._struct = None
+        return self._layout[1]
+
+    @property
+    def supported(self) -> bool:
+        """The round applies: :attr:`estimator_supported`, and the grid is a
+        ``GaussianGridCandidates`` of the estimator's action width (float64 CPU offsets)."""
+        if not self._grid_fits:
+            return False
+        offsets = self.grid.offsets
+        return (offsets.dtype == torch.float64 and offsets.device.type == "cpu"
+                and self.estimator_supported)
+
+    def _estimator_layout(self) -> tuple:
+        """What the kernel's view of the estimator depends on besides the tensors' values:
+        its settings and the identity of its modules (a layer replaced, or the activation)."""
+        from torchrl_cpf.modules.safety_margin_estimator import SafetyMarginEstimator
+
+        est = self.estimator
+        if type(est) is not SafetyMarginEstimator:
+            return (type(est),)
+        net = est.module
+        return (type(est), est.output_mode, est.residual, est._change_is_bounded,
+                est._max_change_value, id(net), type(net), id(net.first_layer),
+                tuple(map(id, net.trunk)))
 
     def _grid_qualifies(self) -> bool:
         from torchrl_cpf.modules.gaussian_grid_candidates import GaussianGridCandidates
 
         return (type(self.grid) is GaussianGridCandidates
-                and self.grid.action_dim == self.estimator.action_dim)
+                and self.grid.action_dim == getattr(self.estimator, "action_dim", None))
 
     def _estimator_qualifies(self) -> bool:
         from torchrl_cpf.modules.safety_margin_estimator import SafetyMarginEstimator
@@ -215,6 +266,9 @@ class GaussianFirstRound:
         est = self.estimator
         if type(est) is not SafetyMarginEstimator or est.output_mode != "max":
             return False
+        if est.residual and est._change_is_bounded and not (
+                0 < est._max_change_value < float("inf")):
+            return False  # a NaN bound: the eager path's NaN margins
         trunk = list(est.module.trunk)
         kinds = [type(layer) for layer in trunk]
         # ReLU, (Linear, ReLU)*, Linear
@@ -239,21 +293,23 @@ class GaussianFirstRound:
         e.g. ``load_state_dict`` or a new calibration bias, are read through the same
         pointers)."""
         cached = self._struct
+        est = self.estimator
+        # the bounded change applies to residual estimators only (as the eager path)
+        change = (est._max_change_value if est.residual and est._change_is_bounded
+                  else float("inf"))
         if cached is not None:
-            slots, tensors, pointers, change = cached[:4]
-            if (change == self.estimator._max_change_value
+            slots, tensors, pointers, cached_change = cached[:4]
+            if (change == cached_change
                     and all(slot[0].get(slot[1]) is t for slot, t in zip(slots, tensors))
                     and all(t.data_ptr() == p for t, p in zip(tensors, pointers))):
                 return cached[4]
         slots = self._slots()
         tensors = [slot[0].get(slot[1]) for slot in slots]
         pointers = [None if t is None else t.data_ptr() for t in tensors]
-        change = self.estimator._max_change_value
         if any(t is None or t.dtype != torch.float32 or t.device.type != "cpu"
                or not t.is_contiguous() for t in tensors) or len(tensors) < 7:
             self._struct = (slots, tensors, pointers, change, None)
             return None
-        est = self.estimator
         loc, scale, w_state, w_action, b_first, *layers, bias = tensors
         weights, biases = layers[0::2], layers[1::2]
         widths = torch.tensor([w_state.shape[0]] + [w.shape[0] for w in weights],
@@ -301,6 +357,7 @@ class GaussianFirstRound:
         struct = self._estimator_struct()
         if struct is None:
             return None
+        keep = self._struct  # the arrays the struct points into stay alive during the call
         observation, actions = observation.contiguous(), actions.contiguous()
         current = est._current_margins(observation).contiguous() if est.residual else None
         safe = torch.empty(actions.shape[:2], dtype=torch.bool)
@@ -308,6 +365,7 @@ class GaussianFirstRound:
             actions.shape[0], actions.shape[1], ctypes.byref(struct), observation.data_ptr(),
             _pointer(current), 0 if current is None else current.shape[-1], actions.data_ptr(),
             safe.data_ptr())
+        del keep
         return safe if status == 0 else None
 
     def __call__(
@@ -327,11 +385,13 @@ class GaussianFirstRound:
         if (observation.dtype != torch.float32 or observation.device.type != "cpu"
                 or observation.shape != (rows, est.obs_dim) or rows == 0
                 or loc.shape != shape or scale.shape != shape
-                or loc.dtype != torch.float32 or scale.dtype != torch.float32):
+                or loc.dtype != torch.float32 or scale.dtype != torch.float32
+                or loc.device.type != "cpu" or scale.device.type != "cpu"):
             return None
         struct = self._estimator_struct()
         if struct is None:
             return None
+        keep = self._struct  # the arrays the struct points into stay alive during the call
         loc, scale, observation = loc.contiguous(), scale.contiguous(), observation.contiguous()
         # DETERMINISTIC compares masses with the full grid's: the grid's own float64 log masses
         axis_log_mass = None if random else grid.axis_log_mass_of_scale(scale).contiguous()
@@ -358,6 +418,7 @@ class GaussianFirstRound:
             candidates.data_ptr(), safe.data_ptr(), decided.data_ptr(), accept_rate_samples,
             _pointer(uniform), _pointer(accept_rate),
         )
+        del keep
         if status not in (0, 1):
             return None
         return FirstRound(decided, index, action, fraction, safe_mass, alpha, evaluated,

@@ -3,7 +3,8 @@
  * Built at first use by torchrl_cpf/modules/native_first_round.py (gcc -O3 -shared) and
  * called through ctypes with raw pointers to contiguous CPU tensors; no Python or torch
  * headers, so it builds in about a second. The Python side keeps the exact semantics: every
- * row that this kernel does not decide is decided again by the eager filter from scratch.
+ * row that this kernel does not decide is decided by the eager filter, continuing from this
+ * round (its candidates and their decisions).
  *
  * Estimator: d(s, a) = max_h [ r tanh(f_h / r) + current_h ]  (r = inf: f_h; no residual:
  * current = 0), f = trunk(W_a a + (W_s (s - mu) / sigma + b)), trunk = ReLU, (Linear, ReLU)*,
@@ -73,11 +74,6 @@ static void linear_layer(const float *restrict w, const float *restrict bias, in
     }
 }
 
-/* d + b <= 0 for count candidates (actions [count, A]) of one state given its state part;
- * d into logit [count]. The
- * activations are kept feature-major ([width][m]) so that every product is a scalar weight
- * times a contiguous row of candidates (vectorised, no reductions to reorder).
- * work holds 2 * max_width * (count rounded up to BLOCK) floats. Returns the number of safe candidates. */
 /* The state's part of the first layer, W_s (s - mu) / sigma + b, into state_part [h0]
  * (normalized [obs_dim] is scratch). */
 static void state_part_of(const Estimator *e, const float *restrict observation,
@@ -93,6 +89,11 @@ static void state_part_of(const Estimator *e, const float *restrict observation,
     }
 }
 
+/* d + b <= 0 for count candidates (actions [count, A]) of one state given its state part;
+ * d into logit [count]. The activations are kept feature-major ([width][m]) so that every
+ * product is a scalar weight times a contiguous row of candidates (vectorised, no reductions
+ * to reorder). work holds 2 * max_width * (count rounded up to BLOCK) floats. Returns the
+ * number of safe candidates. */
 static int64_t evaluate(const Estimator *e, const float *restrict state_part,
                         const float *restrict current, const float *restrict actions,
                         int64_t count, float *restrict logit, unsigned char *restrict safe,
@@ -250,6 +251,9 @@ int cpf_gaussian_first_round(
     int64_t *order = (int64_t *)malloc(sizeof(int64_t) * (size_t)(num_axes * points));
     int64_t *rank = (int64_t *)malloc(sizeof(int64_t) * (size_t)num_axes);
     int status = 1, all_decided = 1;
+    if (!work || !uniform_actions || !uniform_safe || !uniform_logit || !scratch || !actions
+        || !logit || !safe || !chosen || !cdf || !top || !top_index || !order || !rank)
+        status = 2; /* out of memory: the eager path */
     for (int64_t r = 0; r < rows && status == 1; ++r) {
         const float *obs = observation + r * e->obs_dim;
         const float *table = axis_actions + r * num_axes * points;
@@ -258,6 +262,8 @@ int cpf_gaussian_first_round(
         for (int64_t d = 0; d < num_axes; ++d) {
             const float s = scale[r * num_axes + d];
             if (!isfinite(loc[r * num_axes + d]) || !(s > 0.0f && isfinite(s))) status = -1;
+            /* scales far outside a policy's: the grid's own float64 log masses decide */
+            else if (s < 1e-6f || s > 1e4f) status = 2;
         }
         if (status != 1) break;
         double inside = 0.0;
@@ -403,7 +409,7 @@ int cpf_predicted_safe(int64_t rows, int64_t m, const Estimator *e, const float 
     float *work = (float *)malloc(sizeof(float) * (size_t)(2 * width * pass));
     float *scratch = (float *)malloc(sizeof(float) * (size_t)(e->obs_dim + e->widths[0]));
     float *logit = (float *)malloc(sizeof(float) * (size_t)pass);
-    int status = 0;
+    int status = (!work || !scratch || !logit) ? -1 : 0;
     for (int64_t r = 0; r < rows && status == 0; ++r) {
         const float *obs = observation + r * e->obs_dim;
         for (int64_t i = 0; i < e->obs_dim; ++i)
