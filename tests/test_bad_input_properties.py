@@ -420,12 +420,17 @@ def filter_cases(draw):
 
 
 def all_candidate_decisions(grid, estimator, td):
-    """Brute force: every candidate of every row, predicted safe or not, and its log mass."""
+    """Brute force: every candidate of every row, predicted safe or not, its log mass, and
+    whether ``d + b`` is within float32 rounding of 0 (where another summation order, e.g. the
+    filter's native kernel, may decide the other way)."""
     flat = td.reshape(td.batch_size.numel())  # not reshape(-1): tensordict maps it to 1 if empty
     observation = flat["observation"]
     actions = grid.candidate_actions(flat)
     safe = ~estimator.predicted_unsafe_for_candidates(observation, actions)
-    return actions, safe, grid.candidate_log_mass(flat)
+    d = estimator.unsafe_logit_for_candidates(observation, actions).double()
+    total = d + estimator.calibration_bias.double()
+    tie = total.abs() <= 1e-5 * d.abs().clamp_min(1.0)
+    return actions, safe, grid.candidate_log_mass(flat), tie
 
 
 @SETTINGS
@@ -456,14 +461,18 @@ def test_filter_action_is_a_predicted_safe_candidate_unless_infeasible(
                                                    draws_per_round=(4, 8)))
     with torch.no_grad(), set_exploration_type(mode):
         out = policy(td.clone())
-        actions, safe, log_mass = all_candidate_decisions(grid, estimator, td)
+        actions, safe, log_mass, tie = all_candidate_decisions(grid, estimator, td)
     rows = math.prod(batch)
     infeasible = out["cpf", "infeasible"].reshape(rows)
     index = out["cpf", "candidate_index"].reshape(rows)
     action = out["action"].reshape(rows, 2)
     assert out["action"].shape == (*batch, 2) and out["cpf", "infeasible"].shape == (*batch, 1)
-    assert torch.equal(infeasible, ~safe.any(-1))
+    exact = ~tie.any(-1)  # rows with a candidate at d + b = 0 up to rounding: checked below
+    assert torch.equal(infeasible[exact], ~safe.any(-1)[exact])
     for row in range(rows):
+        if not exact[row]:  # decided within rounding: a safe or tied candidate, or none
+            assert infeasible[row] or bool(safe[row, index[row]] | tie[row, index[row]])
+            continue
         if infeasible[row]:
             assert index[row] == -1
             assert torch.equal(action[row], td["action"].reshape(rows, 2)[row])
