@@ -172,8 +172,8 @@ def test_accept_rate_samples_in_the_native_round(mode):
     assert native.float().mean() > 0.9
     assert abs(rates.mean().item() - exact) < 4 * (exact * (1 - exact) / (16 * 1500)) ** 0.5
     round_sizes = set((evaluated[native] - 16).tolist())  # without the 16 uniform draws
-    # RANDOM: its 16 draws; DETERMINISTIC: the highest masses, 16 at a time, at most 64
-    assert round_sizes == {16} if mode == RANDOM else round_sizes <= {16, 32, 48, 64}
+    # RANDOM: its 16 draws; DETERMINISTIC: the centre, else the highest masses 16 at a time
+    assert round_sizes == {16} if mode == RANDOM else round_sizes <= {1, 16, 32, 48, 64}
 
 
 @needs_kernel
@@ -263,10 +263,14 @@ def test_deterministic_ties_go_to_the_lowest_index():
 def test_deterministic_counts_the_candidates_it_evaluated():
     est, g = estimator(), grid()
     td = states(8, seed=5)
-    est.set_calibration_bias(-10.0)  # the highest-mass candidate is safe: one block of 16
+    est.set_calibration_bias(-10.0)  # the centre cell, the heaviest, is safe: one evaluation
     with set_exploration_type(DETERMINISTIC):
         out = CPFFilter(g, est)(td.clone())
-    assert (out["cpf", "num_evaluated"] == 16).all()
+        assert (out["cpf", "num_evaluated"] == 1).all()
+        assert (out["cpf", "candidate_index"] == 220).all()  # the centre of the 21 x 21 grid
+        even = GaussianGridCandidates(2, half_width=1.0, step=2.0 / 19)  # 20 x 20: no centre
+        out = CPFFilter(even, est)(td.clone())
+    assert (out["cpf", "num_evaluated"] == 16).all()  # the 16 heaviest, one block
     assert torch.isnan(out["cpf", "accepted_mass_fraction"]).all()
     assert torch.isnan(out["cpf", "safe_mass"]).all()
 

@@ -15,7 +15,8 @@ Exactness: the kernel computes the eager first round itself (RANDOM: ``k`` i.i.d
 the renormalised base mass, by inverse CDF per axis, the first predicted-safe one is the
 answer; DETERMINISTIC: the highest-mass safe candidate of the ``k`` highest masses, when its
 mass exceeds the ``k``-th, ties to the lowest index, evaluated 16 candidates at a time in
-descending mass until that is settled). Where it leaves rows undecided, the filter's eager path
+descending mass until that is settled; first the centre cell alone, the grid's strictly heaviest,
+which needs no other mass when it is safe). Where it leaves rows undecided, the filter's eager path
 continues from this round instead of drawing its own: the same steps on the same kind of draws,
 so the law of the decisions is eq. (3)'s, and nothing is evaluated twice.
 The estimator's float32 sums run in another order than PyTorch's matrix products, so ``d``
@@ -220,6 +221,15 @@ class GaussianFirstRound:
         self._layout: tuple | None = None
         self._built = native_library() is not None
         self._grid_fits = self._grid_qualifies()
+        # DETERMINISTIC tries the centre cell first where the grid has one: an odd number of
+        # points whose middle offset is the unique smallest in magnitude (the strictly
+        # heaviest cell of a Gaussian centred on it)
+        self._has_centre = False
+        if self._grid_fits and self.grid.points_per_axis % 2 == 1:
+            magnitude = self.grid.offsets.abs()
+            middle = self.grid.points_per_axis // 2
+            self._has_centre = bool((magnitude > magnitude[middle]).sum()
+                                    == magnitude.numel() - 1)
 
     @property
     def estimator_supported(self) -> bool:
@@ -393,8 +403,6 @@ class GaussianFirstRound:
             return None
         keep = self._struct  # the arrays the struct points into stay alive during the call
         loc, scale, observation = loc.contiguous(), scale.contiguous(), observation.contiguous()
-        # DETERMINISTIC compares masses with the full grid's: the grid's own float64 log masses
-        axis_log_mass = None if random else grid.axis_log_mass_of_scale(scale).contiguous()
         table = grid.squashed(grid.axis_points_of_loc(loc)).contiguous()  # [N, D, P]
         current = est._current_margins(observation).contiguous() if est.residual else None
         uniforms = torch.rand(rows, grid.num_axes, k, dtype=torch.float64) if random else None
@@ -408,16 +416,24 @@ class GaussianFirstRound:
             accept_rate = torch.empty(rows, dtype=torch.float32)
         action = torch.empty(rows, grid.action_dim, dtype=torch.float32)
         fraction, safe_mass, alpha = torch.empty(3, rows, dtype=torch.float32)
-        status = native_library().cpf_gaussian_first_round(
-            rows, grid.num_axes, grid.points_per_axis, k, ctypes.byref(struct),
-            observation.data_ptr(), _pointer(current),
-            0 if current is None else current.shape[-1], grid.offsets.data_ptr(),
-            0.5 * grid.step, loc.data_ptr(), scale.data_ptr(), _pointer(axis_log_mass),
-            table.data_ptr(), _pointer(uniforms), index.data_ptr(), action.data_ptr(),
-            fraction.data_ptr(), safe_mass.data_ptr(), alpha.data_ptr(), evaluated.data_ptr(),
-            candidates.data_ptr(), safe.data_ptr(), decided.data_ptr(), accept_rate_samples,
-            _pointer(uniform), _pointer(accept_rate),
-        )
+
+        def call(axis_log_mass: torch.Tensor | None) -> int:
+            return native_library().cpf_gaussian_first_round(
+                rows, grid.num_axes, grid.points_per_axis, k, ctypes.byref(struct),
+                observation.data_ptr(), _pointer(current),
+                0 if current is None else current.shape[-1], grid.offsets.data_ptr(),
+                0.5 * grid.step, loc.data_ptr(), scale.data_ptr(), _pointer(axis_log_mass),
+                table.data_ptr(), _pointer(uniforms), index.data_ptr(), action.data_ptr(),
+                fraction.data_ptr(), safe_mass.data_ptr(), alpha.data_ptr(),
+                evaluated.data_ptr(), candidates.data_ptr(), safe.data_ptr(), decided.data_ptr(),
+                accept_rate_samples, _pointer(uniform), _pointer(accept_rate),
+            )
+
+        # DETERMINISTIC compares masses with the full grid's, so beyond the centre cell it
+        # reads the grid's own float64 log masses
+        status = 3 if not random and not self._has_centre else call(None)
+        if status == 3:
+            status = call(grid.axis_log_mass_of_scale(scale).contiguous())
         del keep
         if status not in (0, 1):
             return None

@@ -14,7 +14,9 @@
  * (flat indices, in draw order or by descending mass) and their decisions are in out_draws /
  * out_safe for the eager path to continue from (DETERMINISTIC: candidates it did not need to
  * evaluate read unsafe); 2 where the grid is too small for the chunk, -1 on a non-finite
- * input (both: the eager path decides from scratch and raises the clear error).
+ * input (both: the eager path decides from scratch and raises the clear error); 3 when
+ * DETERMINISTIC was called without the axis log masses (centre first) and some centre is
+ * unsafe (the caller calls again with them).
  */
 #include <math.h>
 #include <stdint.h>
@@ -182,6 +184,14 @@ static double cell_mass(double lo, double hi) {
     return normal_cdf(hi) - normal_cdf(lo);
 }
 
+/* log of the grid's mass on one axis, log(1 - outside), from the two tails. */
+static double inside_log_mass(const double *offsets, int64_t points, double half_step,
+                              double sigma) {
+    const double outside = normal_cdf((offsets[0] - half_step) / sigma)
+                           + normal_cdf(-(offsets[points - 1] + half_step) / sigma);
+    return log1p(-outside);
+}
+
 /* Rank tuples r with prod_d (r_d + 1) <= k over the axes sorted by descending log mass: every
  * other candidate has at least k of them with a mass at least its own, so the k largest of
  * these are k largest of the grid. Inserts each into the descending list top[0..count). */
@@ -277,9 +287,7 @@ int cpf_gaussian_first_round(
                     cdf[j] = total;
                 }
                 if (!(total > 0.0) || !isfinite(total)) { status = -1; break; }
-                const double outside = normal_cdf((offsets[0] - half_step) / sigma)
-                                       + normal_cdf(-(offsets[points - 1] + half_step) / sigma);
-                inside += log1p(-outside);
+                inside += inside_log_mass(offsets, points, half_step, sigma);
                 int64_t last = points - 1;
                 while (last > 0 && cdf[last] == cdf[last - 1]) --last; /* last cell of mass */
                 const double *u = uniforms + (r * num_axes + d) * k;
@@ -293,6 +301,15 @@ int cpf_gaussian_first_round(
                     chosen[c * num_axes + d] = lo;
                 }
             }
+        } else if (!axis_log_mass) {
+            /* DETERMINISTIC, centre first: the centre cell (offset 0 on every axis) has the
+             * strictly largest mass of a centred Gaussian grid, so if it is safe it is the
+             * answer, and no other mass is needed */
+            for (int64_t d = 0; d < num_axes; ++d)
+                inside += inside_log_mass(offsets, points, half_step,
+                                          (double)scale[r * num_axes + d]);
+            for (int64_t c = 0; c < k; ++c)
+                for (int64_t d = 0; d < num_axes; ++d) chosen[c * num_axes + d] = points / 2;
         } else {
             const double *lm = axis_log_mass + r * num_axes * points;
             for (int64_t d = 0; d < num_axes && status == 1; ++d) {
@@ -365,6 +382,13 @@ int cpf_gaussian_first_round(
             const double fraction = (double)num_safe / (double)k;
             out_fraction[r] = (float)fraction;
             out_safe_mass[r] = (float)(fraction * (1.0 - alpha));
+        } else if (!axis_log_mass) {
+            evaluate(e, state_part, row_current, actions, 1, logit, safe, work, width);
+            out_evaluated[r] = 1;
+            if (!safe[0]) { status = 3; break; } /* the caller passes the masses and calls again */
+            pick = 0;
+            out_fraction[r] = NAN;
+            out_safe_mass[r] = NAN;
         } else {
             /* highest masses first, BLOCK at a time: once the best safe mass so far exceeds
              * the smallest mass evaluated, no later candidate can beat it (the same answer
