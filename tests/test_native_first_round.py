@@ -271,6 +271,11 @@ def test_deterministic_counts_the_candidates_it_evaluated():
         even = GaussianGridCandidates(2, half_width=1.0, step=2.0 / 19)  # 20 x 20: no centre
         out = CPFFilter(even, est)(td.clone())
     assert (out["cpf", "num_evaluated"] == 16).all()  # the 16 heaviest, one block
+    wide = states(4, seed=5, scale=(200.0, 200.0))  # 2,000 grid steps: masses, not the centre
+    with set_exploration_type(DETERMINISTIC):
+        a, b = CPFFilter(g, est)(wide.clone()), CPFFilter(g, est, fast=False)(wide.clone())
+    assert (a["cpf", "num_evaluated"] == 16).all()
+    assert torch.equal(a["cpf", "candidate_index"], b["cpf", "candidate_index"])
     assert torch.isnan(out["cpf", "accepted_mass_fraction"]).all()
     assert torch.isnan(out["cpf", "safe_mass"]).all()
 

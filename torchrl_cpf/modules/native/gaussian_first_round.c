@@ -305,9 +305,14 @@ int cpf_gaussian_first_round(
             /* DETERMINISTIC, centre first: the centre cell (offset 0 on every axis) has the
              * strictly largest mass of a centred Gaussian grid, so if it is safe it is the
              * answer, and no other mass is needed */
-            for (int64_t d = 0; d < num_axes; ++d)
-                inside += inside_log_mass(offsets, points, half_step,
-                                          (double)scale[r * num_axes + d]);
+            for (int64_t d = 0; d < num_axes; ++d) {
+                const double sigma = (double)scale[r * num_axes + d];
+                /* beyond 1000 grid steps the centre's lead (about step^2 / 2 sigma^2 in log
+                 * mass, >= 5e-7 here) could come near the masses' rounding: use them */
+                if (sigma > 2000.0 * half_step) status = 3;
+                inside += inside_log_mass(offsets, points, half_step, sigma);
+            }
+            if (status != 1) break;
             for (int64_t c = 0; c < k; ++c)
                 for (int64_t d = 0; d < num_axes; ++d) chosen[c * num_axes + d] = points / 2;
         } else {
