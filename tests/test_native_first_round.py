@@ -441,8 +441,8 @@ def test_a_non_residual_estimator_ignores_a_loaded_change_bound():
     kernel = GaussianFirstRound(grid(), plain)
     s, a = torch.rand(20, OBS_DIM), torch.rand(20, 50, 2) * 2 - 1
     with torch.no_grad():
-        d = plain.unsafe_logit_for_candidates(s, a)
-    plain.set_calibration_bias(-float(d.median()))
+        d = plain.unsafe_logit_for_candidates(s, a).flatten().sort().values
+    plain.set_calibration_bias(-float(d[499] + d[500]) / 2)  # between two margins
     assert torch.equal(kernel.predicted_safe(s, a), ~plain.predicted_unsafe_for_candidates(s, a))
 
 
@@ -479,3 +479,28 @@ def test_no_home_directory_warns_instead_of_failing(monkeypatch, tmp_path):
     monkeypatch.setenv("TORCHRL_CPF_NATIVE_DIR", str(tmp_path))  # no home needed then
     if shutil.which("cc") or shutil.which("gcc"):
         assert native_library() is not None
+
+
+@needs_kernel
+def test_replaced_weight_lists_and_reused_slots_are_seen():
+    """The first layer's weight list replaced, and a trunk slot replaced twice (whose new
+    module could take the old one's id): the kernel's view follows (found by a review)."""
+    est = estimator()
+    kernel = GaussianFirstRound(grid(), est)
+    s, a = torch.rand(10, OBS_DIM), torch.rand(10, 30, 2) * 2 - 1
+
+    def same() -> None:
+        with torch.no_grad():
+            d = est.unsafe_logit_for_candidates(s, a).flatten().sort().values
+        est.set_calibration_bias(-float(d[149] + d[150]) / 2)  # between two margins
+        assert torch.equal(kernel.predicted_safe(s, a),
+                           ~est.predicted_unsafe_for_candidates(s, a))
+
+    same()
+    first = est.module.first_layer
+    first.weights = nn.ParameterList([nn.Parameter(torch.randn_like(w)) for w in first.weights])
+    same()
+    for _ in range(5):
+        est.module.trunk[1] = nn.Identity()
+        est.module.trunk[1] = nn.Linear(32, 32)
+        same()

@@ -260,9 +260,11 @@ class GaussianFirstRound:
         if type(est) is not SafetyMarginEstimator:
             return (type(est),)
         net = est.module
+        # the objects themselves, not their ids: held here, no replaced module can reuse an
+        # id, and the first layer's weight list is checked too (found by a review)
         return (type(est), est.output_mode, est.residual, est._change_is_bounded,
-                est._max_change_value, id(net), type(net), id(net.first_layer),
-                tuple(map(id, net.trunk)))
+                est._max_change_value, net, type(net), net.first_layer,
+                net.first_layer.weights, tuple(net.trunk))
 
     def _grid_qualifies(self) -> bool:
         from torchrl_cpf.modules.gaussian_grid_candidates import GaussianGridCandidates
