@@ -86,6 +86,20 @@ def count_native(filt: CPFFilter) -> list[bool]:
     return decided
 
 
+def deterministic_as_full_grid(est, g, td):  # noqa: ANN001, ANN201
+    """A check, to call after each change of ``est``: a native filter's DETERMINISTIC decisions
+    of ``td`` are the full grid's (the filter is ``check.native``)."""
+    native, full = CPFFilter(g, est), CPFFilter(g, est, fast=False)
+
+    def check() -> None:
+        with set_exploration_type(DETERMINISTIC):
+            a, b = native(td.clone()), full(td.clone())
+        assert torch.equal(a["cpf", "candidate_index"], b["cpf", "candidate_index"])
+
+    check.native = native
+    return check
+
+
 def chi_square_pvalue(counts: np.ndarray, probs: np.ndarray) -> float:
     expected = probs * counts.sum()
     keep = expected >= 5
@@ -299,13 +313,7 @@ def test_the_kernel_follows_every_change_of_the_estimator():
     """In-place changes are read through the same pointers, replaced tensors rebuild the
     kernel's view: after each change the decisions are the full grid's."""
     est, g = estimator(), grid()
-    td = states(30, seed=7)
-    native, full = CPFFilter(g, est), CPFFilter(g, est, fast=False)
-
-    def same() -> None:
-        with set_exploration_type(DETERMINISTIC):
-            a, b = native(td.clone()), full(td.clone())
-        assert torch.equal(a["cpf", "candidate_index"], b["cpf", "candidate_index"])
+    same = deterministic_as_full_grid(est, g, states(30, seed=7))
 
     est.set_calibration_bias(0.05)
     same()
@@ -408,13 +416,8 @@ def test_structural_changes_of_the_estimator_are_seen():
     kernel checks the estimator's layout at every call (declining what it cannot compute), so
     the decisions stay the full grid's (found by the session-25 review)."""
     est, g = estimator(), grid()
-    td = states(30, seed=13)
-    native, full = CPFFilter(g, est), CPFFilter(g, est, fast=False)
-
-    def same() -> None:
-        with set_exploration_type(DETERMINISTIC):
-            a, b = native(td.clone()), full(td.clone())
-        assert torch.equal(a["cpf", "candidate_index"], b["cpf", "candidate_index"])
+    same = deterministic_as_full_grid(est, g, states(30, seed=13))
+    native = same.native
 
     est.set_calibration_bias(0.0)
     same()

@@ -1367,11 +1367,11 @@ class CPFFilter(TensorDictModuleBase):
         return cached[2]
 
     def _uses_native_evaluation(self, pairs: int) -> bool:
-        """The fast path's estimator evaluations run in the native kernel (``native``): one
-        thread, or few enough (state, candidate) pairs that torch's threads would not pay."""
+        """The fast path's estimator evaluations try the native kernel (``native``): one
+        thread, or few enough (state, candidate) pairs that torch's threads would not pay
+        (the kernel itself declines an estimator it cannot compute)."""
         return (getattr(self, "native", False) and self.fast and not self.compile
-                and (pairs <= _NATIVE_PAIRS_WITH_THREADS or torch.get_num_threads() == 1)
-                and self._native_kernel().estimator_supported)
+                and (pairs <= _NATIVE_PAIRS_WITH_THREADS or torch.get_num_threads() == 1))
 
     def _native_decision(self, tensordict: TensorDictBase, random: bool) -> Any:
         """The native first round (``native``) of ``tensordict``'s flattened batch: ``True``
@@ -1393,7 +1393,7 @@ class CPFFilter(TensorDictModuleBase):
             if k >= grid.num_candidates:
                 return None
         first_round = self._native_kernel()
-        if not first_round.supported:
+        if not first_round.grid_supported:  # the round checks the estimator itself
             return None
         batch = tensordict.batch_size
         observation = tensordict.get(self.observation_key, None)

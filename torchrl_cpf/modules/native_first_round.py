@@ -242,14 +242,18 @@ class GaussianFirstRound:
         return self._layout[1]
 
     @property
-    def supported(self) -> bool:
-        """The round applies: :attr:`estimator_supported`, and the grid is a
-        ``GaussianGridCandidates`` of the estimator's action width (float64 CPU offsets)."""
+    def grid_supported(self) -> bool:
+        """The grid is a ``GaussianGridCandidates`` of the estimator's action width with
+        float64 CPU offsets (a cheap check, without the estimator's)."""
         if not self._grid_fits:
             return False
         offsets = self.grid.offsets
-        return (offsets.dtype == torch.float64 and offsets.device.type == "cpu"
-                and self.estimator_supported)
+        return offsets.dtype == torch.float64 and offsets.device.type == "cpu"
+
+    @property
+    def supported(self) -> bool:
+        """The round applies: :attr:`grid_supported` and :attr:`estimator_supported`."""
+        return self.grid_supported and self.estimator_supported
 
     def _estimator_layout(self) -> tuple:
         """What the kernel's view of the estimator depends on besides the tensors' values:
@@ -277,6 +281,8 @@ class GaussianFirstRound:
 
         est = self.estimator
         if type(est) is not SafetyMarginEstimator or est.output_mode != "max":
+            return False
+        if len(est.module.first_layer.weights) != 2:  # the state's and the action's
             return False
         if est.residual and est._change_is_bounded and not (
                 0 < est._max_change_value < float("inf")):
@@ -319,7 +325,7 @@ class GaussianFirstRound:
         tensors = [slot[0].get(slot[1]) for slot in slots]
         pointers = [None if t is None else t.data_ptr() for t in tensors]
         if any(t is None or t.dtype != torch.float32 or t.device.type != "cpu"
-               or not t.is_contiguous() for t in tensors) or len(tensors) < 7:
+               or not t.is_contiguous() for t in tensors):
             self._struct = (slots, tensors, pointers, change, None)
             return None
         loc, scale, w_state, w_action, b_first, *layers, bias = tensors
@@ -338,6 +344,19 @@ class GaussianFirstRound:
         self._struct = (slots, tensors, pointers, change, struct, widths, weight_array,
                         bias_array)
         return struct
+
+    def _prepared(self, observation: torch.Tensor) -> tuple | None:
+        """``(struct, keep, observation, current)`` for a kernel call on ``observation``
+        ``[R, obs]``: the estimator's struct, what its pointers point into (held during the
+        call), the contiguous observation and its current margins (``None`` without the
+        residual); ``None`` where a tensor is not a contiguous float32 CPU tensor."""
+        struct = self._estimator_struct()
+        if struct is None:
+            return None
+        observation = observation.contiguous()
+        current = (self.estimator._current_margins(observation).contiguous()
+                   if self.estimator.residual else None)
+        return struct, self._struct, observation, current
 
     def predicted_safe(self, observation: torch.Tensor, actions: torch.Tensor
                        ) -> torch.Tensor | None:
@@ -366,12 +385,11 @@ class GaussianFirstRound:
                 or observation.shape[-1] != est.obs_dim or actions.shape[-1] != est.action_dim
                 or actions.shape[0] != observation.shape[0]):
             return None
-        struct = self._estimator_struct()
-        if struct is None:
+        prepared = self._prepared(observation)
+        if prepared is None:
             return None
-        keep = self._struct  # the arrays the struct points into stay alive during the call
-        observation, actions = observation.contiguous(), actions.contiguous()
-        current = est._current_margins(observation).contiguous() if est.residual else None
+        struct, keep, observation, current = prepared
+        actions = actions.contiguous()
         safe = torch.empty(actions.shape[:2], dtype=torch.bool)
         status = native_library().cpf_predicted_safe(
             actions.shape[0], actions.shape[1], ctypes.byref(struct), observation.data_ptr(),
@@ -400,13 +418,12 @@ class GaussianFirstRound:
                 or loc.dtype != torch.float32 or scale.dtype != torch.float32
                 or loc.device.type != "cpu" or scale.device.type != "cpu"):
             return None
-        struct = self._estimator_struct()
-        if struct is None:
+        prepared = self._prepared(observation)
+        if prepared is None:
             return None
-        keep = self._struct  # the arrays the struct points into stay alive during the call
-        loc, scale, observation = loc.contiguous(), scale.contiguous(), observation.contiguous()
+        struct, keep, observation, current = prepared
+        loc, scale = loc.contiguous(), scale.contiguous()
         table = grid.squashed(grid.axis_points_of_loc(loc)).contiguous()  # [N, D, P]
-        current = est._current_margins(observation).contiguous() if est.residual else None
         uniforms = torch.rand(rows, grid.num_axes, k, dtype=torch.float64) if random else None
         index, evaluated = torch.full((2, rows), -1, dtype=torch.int64)
         candidates = torch.empty(rows, k, dtype=torch.int64)
