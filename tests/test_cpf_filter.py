@@ -128,6 +128,17 @@ def make_filter(estimator, fast=True, grid=None, **kwargs):
     return CPFFilter(grid, estimator, fast=fast, **kwargs)
 
 
+def eager_filter(estimator, fast=True, grid=None, **kwargs):
+    """:func:`make_filter` on the PyTorch path (``native=False``): for the tests of its rounds,
+    searches and prechecks, which the native kernel's sweep of the whole grid replaces."""
+    return make_filter(estimator, fast=fast, grid=grid, native=False, **kwargs)
+
+
+def EagerCPFFilter(*args, **kwargs):  # noqa: N802 (reads as the class it builds)
+    """``CPFFilter(..., native=False)`` (see :func:`eager_filter`)."""
+    return CPFFilter(*args, native=False, **kwargs)
+
+
 MU, SIGMA = (0.1, -0.2), (0.6, 0.6)
 STATE_KINDS = {
     # threshold index on the x axis (the y threshold admits everything): mass of the safe set
@@ -180,14 +191,17 @@ def test_fast_and_full_grid_samples_are_the_same_law():
     assert stats.chi2_contingency(table).pvalue > 1e-3
 
 
-def test_random_on_the_paper_grid_fast_path():
+@pytest.mark.parametrize("native", [False, True])
+def test_random_on_the_paper_grid_fast_path(native):
+    """The law on the paper's grid in a state with ~1% of the mass safe: the PyTorch path's
+    rounds and search evaluate a fraction of the grid; the native path sweeps it."""
     torch.manual_seed(3)
     grid = GaussianGridCandidates(2)  # 101 x 101, step 0.04
     offsets = np.linspace(-2, 2, 101)
     mu, sigma = (0.3, 0.0), (0.5, 0.7)
     actions_x = np.tanh(mu[0] + offsets)
     tx = float(0.5 * (actions_x[20] + actions_x[21]))  # safe: x offsets <= -1.2 (~1% of mass)
-    policy = CPFFilter(grid, quadrant_estimator())
+    policy = CPFFilter(grid, quadrant_estimator(), native=native)
     td = states(10_000, mu, sigma, (tx, 5.0))
     with set_exploration_type(RANDOM):
         policy(td)
@@ -199,7 +213,8 @@ def test_random_on_the_paper_grid_fast_path():
     counts = np.bincount(column, minlength=101)[:21]
     target = mass.reshape(101, 101).sum(1)[:21]
     assert chi_square_pvalue(counts, target) > 1e-3
-    assert td["cpf", "num_evaluated"].double().mean().item() < 0.2 * grid.num_candidates
+    if not native:
+        assert td["cpf", "num_evaluated"].double().mean().item() < 0.2 * grid.num_candidates
 
 
 def test_all_safe_bias_gives_the_base_distribution():
@@ -353,7 +368,7 @@ def test_a_row_decided_by_the_second_round_pools_both_rounds_draws():
     all 272 draws, whether or not another row of the batch was decided by the first round."""
     few = states(1, MU, SIGMA, (midpoint_threshold(MU[0], 2), 5.0))
     most = states(1, MU, SIGMA, (midpoint_threshold(MU[0], 13), 5.0))
-    policy = make_filter(quadrant_estimator())
+    policy = eager_filter(quadrant_estimator())
     seen = 0
     for seed in range(200):
         for td in (few.clone(), torch.cat([few, most])):
@@ -376,7 +391,7 @@ def test_infeasible_rows_with_concentrated_draws_are_proved_before_the_second_ro
     td = torch.cat([states(20, MU, (0.02, 0.02), (-5.0, -5.0)),
                     states(20, MU, (1.5, 1.5), (-5.0, -5.0))])
     with set_exploration_type(RANDOM):
-        make_filter(quadrant_estimator())(td)
+        eager_filter(quadrant_estimator())(td)
     assert td["cpf", "infeasible"].all() and td["cpf", "grid_evaluated"].all()
     cost = td["cpf", "num_evaluated"][:, 0]
     assert (cost[:20] == 16 + 16).all() and (cost[20:] == 16 + 256 + 16).all()
@@ -439,7 +454,7 @@ def test_random_search_fallback_is_the_renormalised_safe_mass(case, chunk):
     the 289 candidates in index order)."""
     torch.manual_seed(5)
     estimator, td, mass, safe = _search_case(case, 12_000)
-    policy = make_filter(estimator, draws_per_round=(1,), deterministic_chunk=chunk)
+    policy = eager_filter(estimator, draws_per_round=(1,), deterministic_chunk=chunk)
     with set_exploration_type(RANDOM):
         policy(td)
     chosen = td["cpf", "candidate_index"][:, 0].numpy()
@@ -506,8 +521,8 @@ def test_search_and_full_grid_fallbacks_are_the_same_law():
     estimator, td_search, mass, safe = _search_case("two_tailed_wide", 12_000)
     td_grid = td_search.clone()
     with set_exploration_type(RANDOM):
-        make_filter(estimator, draws_per_round=(1,))(td_search)
-        make_filter(estimator, draws_per_round=(1,), random_fallback="full_grid")(td_grid)
+        eager_filter(estimator, draws_per_round=(1,))(td_search)
+        eager_filter(estimator, draws_per_round=(1,), random_fallback="full_grid")(td_grid)
     assert td_grid["cpf", "grid_evaluated"].any() and not td_search["cpf", "grid_evaluated"].any()
     a = np.bincount(td_search["cpf", "candidate_index"][:, 0].numpy(), minlength=mass.size)
     b = np.bincount(td_grid["cpf", "candidate_index"][:, 0].numpy(), minlength=mass.size)
@@ -527,7 +542,7 @@ def test_concentrated_rows_skip_the_later_rounds_and_keep_the_law():
         torch.manual_seed(6)
         td = states(6_000, mu, sigma, thresholds)
         with set_exploration_type(RANDOM):
-            make_filter(quadrant_estimator(), concentrated_draws=fraction)(td)
+            eager_filter(quadrant_estimator(), concentrated_draws=fraction)(td)
         chosen = td["cpf", "candidate_index"][:, 0].numpy()
         assert not td["cpf", "infeasible"].any() and safe[chosen].all()
         counts = np.bincount(chosen, minlength=mass.size)
@@ -551,7 +566,7 @@ def test_steep_rows_are_searched_in_smaller_chunks_with_the_same_law(monkeypatch
         torch.manual_seed(6)
         td = states(4_000, mu, sigma, thresholds)
         with set_exploration_type(RANDOM):
-            make_filter(quadrant_estimator(), deterministic_chunk=2)(td)
+            eager_filter(quadrant_estimator(), deterministic_chunk=2)(td)
         chosen = td["cpf", "candidate_index"][:, 0].numpy()
         assert not td["cpf", "infeasible"].any() and safe[chosen].all()
         counts = np.bincount(chosen, minlength=mass.size)
@@ -576,7 +591,7 @@ def test_steep_rows_report_the_safe_mass_found_without_tail_draws(monkeypatch):
         torch.manual_seed(4)
         td = states(200, mu, sigma, thresholds)  # one pass of rows: the same u for all runs
         with set_exploration_type(RANDOM):
-            make_filter(quadrant_estimator(), fast=fast, accept_rate_samples=samples,
+            eager_filter(quadrant_estimator(), fast=fast, accept_rate_samples=samples,
                         deterministic_chunk=1)(td)
         runs[name] = td
         monkeypatch.undo()
@@ -605,7 +620,7 @@ def test_small_but_not_negligible_unsearched_mass_still_takes_tail_draws():
         torch.manual_seed(4)
         td = states(200, mu, sigma, thresholds)
         with set_exploration_type(RANDOM):
-            make_filter(quadrant_estimator(), accept_rate_samples=samples,
+            eager_filter(quadrant_estimator(), accept_rate_samples=samples,
                         deterministic_chunk=1)(td)
         assert not td["cpf", "infeasible"].any()
         fraction = td["cpf", "accepted_mass_fraction"][:, 0]
@@ -752,12 +767,12 @@ def test_deterministic_search_sorting_only_the_open_candidates_breaks_ties_by_in
     corners = hand_built_estimator(units, [[-1, -1, 0, 0, 1], [0, 0, -1, -1, 1]], [0.0, 0.0])
     full = td.clone()
     with set_exploration_type(DETERMINISTIC):
-        make_filter(corners, fast=False)(full)
+        eager_filter(corners, fast=False)(full)
     compact = []
     original = CPFFilter._open_in_index_order
     monkeypatch.setattr(CPFFilter, "_open_in_index_order", staticmethod(
         lambda open_lm, width: compact.append(width) or original(open_lm, width)))
-    filt = make_filter(corners, deterministic_chunk=2)
+    filt = eager_filter(corners, deterministic_chunk=2)
     got = []
     with set_exploration_type(DETERMINISTIC):
         for row in range(n):

@@ -15,6 +15,12 @@ from torchrl_cpf.modules.latent_grid_candidates import LatentGridCandidates
 from torchrl_cpf.modules.safety_margin_estimator import SafetyMarginEstimator
 
 
+
+def EagerCPFFilter(*args, **kwargs):  # noqa: N802 (reads as the class it builds)
+    """``CPFFilter(..., native=False)``: the tests of the PyTorch path's precheck and search,
+    which the native kernel's sweep of the whole grid replaces."""
+    return CPFFilter(*args, native=False, **kwargs)
+
 def small_bcq_actor(seed: int) -> BCQActor:
     """A BCQ actor with small real networks (6-d observation, 2-d action), seeded."""
     torch.manual_seed(seed)
@@ -357,10 +363,10 @@ def test_whole_grid_precheck_gives_the_full_grid_decisions(mode):
     est.set_calibration_bias(float(0.5 - obs[:, 3:].max(-1).values.median()))
     with set_exploration_type(mode):
         torch.manual_seed(0)
-        checked = CPFFilter(grid, est)(td.clone())
+        checked = EagerCPFFilter(grid, est)(td.clone())
         torch.manual_seed(0)
-        plain = CPFFilter(grid, est, infeasibility_precheck=False)(td.clone())
-        full = CPFFilter(grid, est, fast=False, interval_pruning=False)(td.clone())
+        plain = EagerCPFFilter(grid, est, infeasibility_precheck=False)(td.clone())
+        full = EagerCPFFilter(grid, est, fast=False, interval_pruning=False)(td.clone())
     infeasible = full["cpf", "infeasible"].squeeze(-1)
     assert infeasible.any() and (~infeasible).any()
     assert torch.equal(checked["cpf", "infeasible"], full["cpf", "infeasible"])
@@ -490,10 +496,10 @@ def test_deterministic_search_skips_the_blocks_the_precheck_proved_unsafe():
     # fewer evaluations than the whole-grid search (no interval pruning, no precheck).
     est, grid, td = _median_bias_rows()  # 21 x 21, 16 precheck blocks
     with set_exploration_type(ExplorationType.DETERMINISTIC):
-        fast = CPFFilter(grid, est, deterministic_chunk=1)(td.clone())
-        whole = CPFFilter(grid, est, deterministic_chunk=1, interval_pruning=False,
+        fast = EagerCPFFilter(grid, est, deterministic_chunk=1)(td.clone())
+        whole = EagerCPFFilter(grid, est, deterministic_chunk=1, interval_pruning=False,
                           infeasibility_precheck=False)(td.clone())
-        full = CPFFilter(grid, est, fast=False, interval_pruning=False)(td.clone())
+        full = EagerCPFFilter(grid, est, fast=False, interval_pruning=False)(td.clone())
     for out in (fast, whole):
         assert torch.equal(out["cpf", "candidate_index"], full["cpf", "candidate_index"])
         assert torch.equal(out["cpf", "infeasible"], full["cpf", "infeasible"])

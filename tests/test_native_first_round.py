@@ -73,17 +73,28 @@ def bias_for_safe_mass(est, g, td, fraction: float) -> float:
 
 
 def count_native(filt: CPFFilter) -> list[bool]:
-    """Record, per call, whether the native round decided it."""
+    """Record, per call, whether the native first round alone decided it (no row went on to
+    the sweep of the whole grid or to the eager path)."""
     decided: list[bool] = []
     original = filt._native_decision
 
     def spy(tensordict, random):  # noqa: ANN001, ANN202
         result = original(tensordict, random)
-        decided.append(result is True)  # else a round the eager path continues from, or None
+        swept = result is True and bool(tensordict.get(("cpf", "grid_evaluated")).any())
+        decided.append(result is True and not swept)
         return result
 
     filt._native_decision = spy
     return decided
+
+
+@pytest.fixture(params=["sweep", "eager"])
+def after_round(request, monkeypatch):
+    """Where the rows that the first round leaves go: the kernel's sweep of the whole grid (the
+    default), or, where the sweep declines, the eager path continuing from the round."""
+    if request.param == "eager":
+        monkeypatch.setattr(GaussianFirstRound, "grid_decide", lambda *args, **kwargs: None)
+    return request.param
 
 
 def deterministic_as_full_grid(est, g, td):  # noqa: ANN001, ANN201
@@ -114,7 +125,7 @@ def chi_square_pvalue(counts: np.ndarray, probs: np.ndarray) -> float:
 
 @needs_kernel
 @pytest.mark.parametrize("safe_fraction", [0.9, 0.3])
-def test_random_decisions_follow_the_full_grid_law(safe_fraction):
+def test_random_decisions_follow_the_full_grid_law(safe_fraction, after_round):
     """One state decided 3000 times: the candidate counts fit eq. (3)'s renormalised law, in a
     state the native round decides almost always (0.9 of the mass safe) and in one where the
     eager path often takes over (0.3)."""
@@ -139,7 +150,7 @@ def test_random_decisions_follow_the_full_grid_law(safe_fraction):
 
 
 @needs_kernel
-def test_a_mixed_batch_continues_from_the_native_round():
+def test_a_mixed_batch_continues_from_the_native_round(after_round):
     """Row 0 almost always decided by the native round, row 1 rarely (0.01 of its mass safe),
     row 2 infeasible: the eager path continues from the native draws for the batch, and each
     row's counts fit its own eq. (3) law; the infeasible row is flagged as the full grid does."""
@@ -227,7 +238,7 @@ def test_random_statistics_are_the_first_rounds():
     {"max_change": None},  # unbounded change
     {"residual": False, "heads": "bins", "max_change": None},
 ])
-def test_deterministic_decisions_are_the_full_grids(options):
+def test_deterministic_decisions_are_the_full_grids(options, after_round):
     """Every state and bias: the native decision (or the eager one it hands over to) is the
     full grid's highest-mass safe candidate, ties to the lowest index; the equal-scale states
     have exactly tied mirror masses."""
@@ -250,7 +261,7 @@ def test_deterministic_decisions_are_the_full_grids(options):
 
 
 @needs_kernel
-def test_deterministic_ties_go_to_the_lowest_index():
+def test_deterministic_ties_go_to_the_lowest_index(after_round):
     """Equal scales on both axes: candidates (i, j) and (j, i), and mirror images, have exactly
     equal masses. Rows whose best safe mass is tied, decided alone by the kernel, take the
     lowest index as the full grid does (a row whose best safe candidate lies beyond the
@@ -507,3 +518,105 @@ def test_replaced_weight_lists_and_reused_slots_are_seen():
         est.module.trunk[1] = nn.Identity()
         est.module.trunk[1] = nn.Linear(32, 32)
         same()
+
+
+def margin_gap_bias(d: torch.Tensor, quantile: float) -> float:
+    """A bias between two of the margins ``d`` near ``quantile`` that lie at least 1e-4 apart,
+    so that no candidate's ``d + b`` is within float32 rounding of 0 (the kernel's sums run in
+    another order than PyTorch's)."""
+    values = d.flatten().double().sort().values
+    start = int(quantile * (values.numel() - 1))
+    for at in list(range(start, values.numel() - 1)) + list(range(start - 1, -1, -1)):
+        if values[at + 1] - values[at] > 1e-4:
+            return -float(values[at] + values[at + 1]) / 2
+    raise AssertionError("no gap between the margins")
+
+
+def estimator_for(action_dim: int, **kwargs) -> SafetyMarginEstimator:
+    torch.manual_seed(action_dim)
+    options = dict(margins=0.5, hidden_sizes=(32, 32), residual=True, heads="max",
+                   max_change=0.3)
+    options.update(kwargs)
+    return SafetyMarginEstimator(OBS_DIM, action_dim, safety_indices=[2, 3, 4], **options)
+
+
+def states_for(n: int, action_dim: int, seed: int) -> TensorDict:
+    generator = torch.Generator().manual_seed(seed)
+    loc = torch.randn(n, action_dim, generator=generator) * 0.5
+    scale = 0.2 + torch.rand(n, action_dim, generator=generator) * 0.5
+    return TensorDict({"observation": torch.rand(n, OBS_DIM, generator=generator), "loc": loc,
+                       "scale": scale, "action": torch.tanh(loc)}, [n])
+
+
+@needs_kernel
+@pytest.mark.parametrize("action_dim, options", [
+    (2, {}),  # residual, bounded change, two trunk layers: the heads in float64
+    (2, {"max_change": None}),
+    (2, {"residual": False, "heads": "bins", "max_change": None}),  # three heads
+    (2, {"hidden_sizes": (32,)}),  # one trunk layer: the sweep's layer is the heads
+    (2, {"hidden_sizes": (16, 24, 8)}),  # three: float32 layers after the sweep's
+    (1, {}),  # a single line
+    (3, {}),  # lines over two fixed axes
+])
+def test_the_sweep_computes_the_estimator_on_every_candidate(action_dim, options):
+    """The sweep along the grid's last axis (units switching between points, the second layer
+    affine in between) gives every candidate's ``d`` to float32 accuracy and the eager safe
+    set, for every trunk depth, head reduction and number of axes."""
+    est = estimator_for(action_dim, **options)
+    g = GaussianGridCandidates(action_dim, half_width=1.0, step=0.25 if action_dim == 3 else 0.1)
+    td = states_for(5, action_dim, seed=15)
+    kernel = GaussianFirstRound(g, est)
+    with torch.no_grad():
+        eager = est.unsafe_logit_for_candidates(td["observation"], g.candidate_actions(td))
+    for quantile in (0.1, 0.5, 0.9):
+        est.set_calibration_bias(margin_gap_bias(eager, quantile))
+        safe, d = kernel.grid_predicted_safe(td["observation"], td["loc"], logit=True)
+        torch.testing.assert_close(d, eager, atol=2e-6, rtol=2e-6)
+        assert torch.equal(safe, eager + est.calibration_bias <= 0)
+        assert 0 < int(safe.sum()) < safe.numel()
+
+
+@needs_kernel
+@pytest.mark.parametrize("mode", [RANDOM, DETERMINISTIC])
+def test_swept_rows_report_the_full_grids_statistics(mode):
+    """Rows the first round leaves are decided over the whole grid: their accept rate, safe
+    mass, accepted fraction, infeasibility and grid flag are the full grid's, and infeasible
+    rows keep the actor's action as there."""
+    est, g = estimator(), grid()
+    td = states(40, seed=16)
+    with torch.no_grad():
+        d = est.unsafe_logit_for_candidates(td["observation"], g.candidate_actions(td))
+    est.set_calibration_bias(margin_gap_bias(d, 0.1))  # 10% of the candidates safe
+    with set_exploration_type(mode):
+        a = CPFFilter(g, est, accept_rate_samples=8)(td.clone())
+        b = CPFFilter(g, est, fast=False)(td.clone())
+    swept = a["cpf", "grid_evaluated"].squeeze(-1)
+    infeasible = b["cpf", "infeasible"].squeeze(-1)
+    assert 5 <= int(swept.sum()) < 40 and 0 < int(infeasible.sum()) < int(swept.sum())
+    assert torch.equal(a["cpf", "infeasible"], b["cpf", "infeasible"])
+    for key in ("accept_rate", "safe_mass", "accepted_mass_fraction"):
+        torch.testing.assert_close(a["cpf", key][swept], b["cpf", key][swept], rtol=1e-5,
+                                   atol=1e-30)
+    torch.testing.assert_close(a["action"][infeasible], td["action"][infeasible])
+    assert (a["cpf", "candidate_index"][infeasible] == -1).all()
+    assert (a["cpf", "num_evaluated"][swept] >= g.num_candidates).all()
+    if mode == DETERMINISTIC:
+        assert torch.equal(a["cpf", "candidate_index"], b["cpf", "candidate_index"])
+
+
+@needs_kernel
+def test_the_sweep_declines_non_finite_weights():
+    """A NaN weight in the second layer: PyTorch's products spread it through inactive units
+    too (NaN * 0), which the sweep skips, so it declines and the eager path decides (every
+    margin NaN: every candidate unsafe, as the full grid)."""
+    est, g = estimator(), grid()
+    td = states(3, seed=17)
+    est.set_calibration_bias(0.0)
+    with torch.no_grad():
+        est.module.trunk[1].weight[0, 0] = float("nan")
+    lm = g.axis_log_mass_of_scale(td["scale"])
+    assert GaussianFirstRound(g, est).grid_decide(td["observation"], td["loc"], lm, True) is None
+    with set_exploration_type(RANDOM):
+        a = CPFFilter(g, est)(td.clone())
+        b = CPFFilter(g, est, fast=False)(td.clone())
+    assert a["cpf", "infeasible"].all() and b["cpf", "infeasible"].all()

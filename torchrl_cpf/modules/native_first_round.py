@@ -169,6 +169,14 @@ def _load() -> ctypes.CDLL | None:
     safe.argtypes = [ctypes.c_int64, ctypes.c_int64, ctypes.POINTER(_Estimator),
                      ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int64, ctypes.c_void_p,
                      ctypes.c_void_p]
+    grid_safe = library.cpf_grid_predicted_safe
+    grid_safe.restype = ctypes.c_int
+    grid_safe.argtypes = [ctypes.c_int64, ctypes.c_int64, ctypes.POINTER(_Estimator)] + [
+        ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int64] + [ctypes.c_void_p] * 3
+    decide = library.cpf_grid_decide
+    decide.restype = ctypes.c_int
+    decide.argtypes = [ctypes.c_int64, ctypes.c_int64, ctypes.POINTER(_Estimator)] + [
+        ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int64] + [ctypes.c_void_p] * 9
     return library
 
 
@@ -397,6 +405,118 @@ class GaussianFirstRound:
             safe.data_ptr())
         del keep
         return safe if status == 0 else None
+
+    def grid_predicted_safe(
+        self, observation: torch.Tensor, loc: torch.Tensor, logit: bool = False
+    ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor] | None:
+        """``d + b <= 0`` (bool ``[R, n]``) of every candidate of the grid at ``observation
+        [R, obs]`` with pre-squash means ``loc [R, D]``, by the kernel's sweep along the grid's
+        last axis (module docstring); with ``logit``, also ``d`` (float32 ``[R, n]``). ``None``
+        where it declines (see :attr:`supported`; dtypes, shapes, non-finite inputs or weights:
+        the eager evaluation decides and checks).
+
+        Examples:
+            >>> import torch
+            >>> from tensordict import TensorDict
+            >>> from torchrl_cpf.modules.gaussian_grid_candidates import GaussianGridCandidates
+            >>> from torchrl_cpf.modules.safety_margin_estimator import SafetyMarginEstimator
+            >>> est = SafetyMarginEstimator(4, 2, [0, 1], hidden_sizes=[16, 16])
+            >>> grid = GaussianGridCandidates(2)
+            >>> kernel = GaussianFirstRound(grid, est)
+            >>> td = TensorDict({"observation": torch.rand(3, 4), "loc": torch.zeros(3, 2),
+            ...                  "scale": torch.ones(3, 2)}, [3])
+            >>> result = kernel.grid_predicted_safe(td["observation"], td["loc"], logit=True)
+            >>> if result is not None:  # no compiler: None
+            ...     safe, d = result
+            ...     eager = est.unsafe_logit_for_candidates(td["observation"],
+            ...                                             grid.candidate_actions(td))
+            ...     assert safe.shape == (3, grid.num_candidates)
+            ...     assert torch.allclose(d, eager, atol=1e-5)
+        """
+        if not self.supported:
+            return None
+        grid, est = self.grid, self.estimator
+        rows = observation.shape[0]
+        if (observation.dtype != torch.float32 or observation.device.type != "cpu"
+                or observation.shape != (rows, est.obs_dim) or rows == 0
+                or loc.shape != (rows, grid.action_dim) or loc.dtype != torch.float32
+                or loc.device.type != "cpu"):
+            return None
+        prepared = self._prepared(observation)
+        if prepared is None:
+            return None
+        struct, keep, observation, current = prepared
+        table = grid.squashed(grid.axis_points_of_loc(loc.contiguous())).contiguous()  # [R, D, P]
+        safe = torch.empty(rows, grid.num_candidates, dtype=torch.bool)
+        d = torch.empty(rows, grid.num_candidates, dtype=torch.float32) if logit else None
+        status = native_library().cpf_grid_predicted_safe(
+            rows, grid.points_per_axis, ctypes.byref(struct), observation.data_ptr(),
+            _pointer(current), 0 if current is None else current.shape[-1], table.data_ptr(),
+            safe.data_ptr(), _pointer(d))
+        del keep
+        if status != 0:
+            return None
+        return (safe, d) if logit else safe
+
+    def grid_decide(
+        self, observation: torch.Tensor, loc: torch.Tensor, axis_log_mass: torch.Tensor,
+        random: bool,
+    ) -> tuple[torch.Tensor, ...] | None:
+        """The full grid's decision (eq. 3) of each state from the kernel's sweep:
+        ``(index [R], action [R, A], accept_rate, safe_mass, accepted_mass_fraction)`` (the
+        statistics float64 ``[R]``, exact over the grid; an infeasible row has index -1, the
+        highest-mass candidate's action and zero safe mass). ``axis_log_mass [R, D, P]``: the
+        grid's own float64 log masses, so DETERMINISTIC's ties and order are the full grid's
+        bit for bit; RANDOM draws one ``torch.rand`` per row and takes the first candidate
+        whose running safe mass exceeds it times the total. ``None`` where the kernel declines.
+
+        Examples:
+            >>> import torch
+            >>> from tensordict import TensorDict
+            >>> from torchrl_cpf.modules.gaussian_grid_candidates import GaussianGridCandidates
+            >>> from torchrl_cpf.modules.safety_margin_estimator import SafetyMarginEstimator
+            >>> est = SafetyMarginEstimator(4, 2, [0, 1], hidden_sizes=[16, 16])
+            >>> est.set_calibration_bias(-10.0)  # every candidate predicted safe
+            >>> grid = GaussianGridCandidates(2)
+            >>> kernel = GaussianFirstRound(grid, est)
+            >>> td = TensorDict({"observation": torch.rand(1, 4), "loc": torch.zeros(1, 2),
+            ...                  "scale": torch.ones(1, 2)}, [1])
+            >>> lm = grid.axis_log_mass_of_scale(td["scale"])
+            >>> result = kernel.grid_decide(td["observation"], td["loc"], lm, random=False)
+            >>> result is None or result[0].tolist() == [grid.num_candidates // 2]  # the mode
+            True
+        """
+        if not self.supported:
+            return None
+        grid, est = self.grid, self.estimator
+        rows = observation.shape[0]
+        shape = (rows, grid.num_axes, grid.points_per_axis)
+        if (observation.dtype != torch.float32 or observation.device.type != "cpu"
+                or observation.shape != (rows, est.obs_dim) or rows == 0
+                or loc.shape != (rows, grid.action_dim) or loc.dtype != torch.float32
+                or loc.device.type != "cpu" or axis_log_mass.shape != shape
+                or axis_log_mass.dtype != torch.float64 or axis_log_mass.device.type != "cpu"):
+            return None
+        prepared = self._prepared(observation)
+        if prepared is None:
+            return None
+        struct, keep, observation, current = prepared
+        table = grid.squashed(grid.axis_points_of_loc(loc.contiguous())).contiguous()  # [R, D, P]
+        axis_log_mass = axis_log_mass.contiguous()
+        uniforms = torch.rand(rows, dtype=torch.float64) if random else None
+        index = torch.empty(rows, dtype=torch.int64)
+        action = torch.empty(rows, grid.action_dim, dtype=torch.float32)
+        accept_rate, safe_mass, fraction = torch.empty(3, rows, dtype=torch.float64)
+        safe = torch.empty(rows, grid.num_candidates, dtype=torch.bool)
+        status = native_library().cpf_grid_decide(
+            rows, grid.points_per_axis, ctypes.byref(struct), observation.data_ptr(),
+            _pointer(current), 0 if current is None else current.shape[-1], table.data_ptr(),
+            axis_log_mass.data_ptr(), _pointer(uniforms), index.data_ptr(), action.data_ptr(),
+            accept_rate.data_ptr(), safe_mass.data_ptr(), fraction.data_ptr(), safe.data_ptr())
+        del keep
+        if status != 0:
+            return None
+        return index, action, accept_rate, safe_mass, fraction
 
     def __call__(
         self, observation: torch.Tensor, loc: torch.Tensor, scale: torch.Tensor, random: bool,

@@ -91,41 +91,26 @@ static void state_part_of(const Estimator *e, const float *restrict observation,
     }
 }
 
-/* d + b <= 0 for count candidates (actions [count, A]) of one state given its state part;
- * d into logit [count]. The activations are kept feature-major ([width][m]) so that every
- * product is a scalar weight times a contiguous row of candidates (vectorised, no reductions
- * to reorder). work holds 2 * max_width * (count rounded up to BLOCK) floats. Returns the
- * number of safe candidates. */
-static int64_t evaluate(const Estimator *e, const float *restrict state_part,
-                        const float *restrict current, const float *restrict actions,
-                        int64_t count, float *restrict logit, unsigned char *restrict safe,
-                        float *work, int64_t max_width) {
-    const int64_t h0 = e->widths[0], A = e->action_dim;
-    const int64_t m = (count + BLOCK - 1) / BLOCK * BLOCK; /* padded: the last action repeats */
-    float *in = work, *out = work + max_width * m;
-    /* first layer: relu(W_a a + state_part), feature-major */
-    for (int64_t j = 0; j < h0; ++j) {
-        float *restrict o = in + j * m;
-        for (int64_t c = 0; c < m; ++c) o[c] = 0.0f;
-        for (int64_t k = 0; k < A; ++k) {
-            const float w = e->w_action[j * A + k];
-            for (int64_t c = 0; c < m; ++c)
-                o[c] += w * actions[(c < count ? c : count - 1) * A + k];
-        }
-        const float sp = state_part[j];
-        for (int64_t c = 0; c < m; ++c) {
-            const float v = o[c] + sp;
-            o[c] = v > 0.0f ? v : (v != v ? v : 0.0f); /* ReLU, NaN kept */
-        }
-    }
-    int64_t width = h0;
-    for (int64_t l = 0; l < e->num_layers; ++l) {
+/* The trunk's Linear layers from layer `first` on feature-major activations ([width][m] in
+ * *in, *out the other buffer; ReLU between them, none after the last). On return *in holds the
+ * heads [heads][m] and *width their number. */
+static void trunk_from(const Estimator *e, int64_t first, float **in, float **out,
+                       int64_t *width, int64_t m) {
+    for (int64_t l = first; l < e->num_layers; ++l) {
         const int64_t next = e->widths[l + 1];
         const int last = l == e->num_layers - 1;
-        linear_layer(e->weights[l], e->biases[l], width, next, in, out, m, !last);
-        float *t = in; in = out; out = t;
-        width = next;
+        linear_layer(e->weights[l], e->biases[l], *width, next, *in, *out, m, !last);
+        float *t = *in; *in = *out; *out = t;
+        *width = next;
     }
+}
+
+/* d = max_h [r tanh(f_h / r) + current_h] of count candidates from their head values f
+ * (feature-major [width][m]), d into logit [count] and d + b <= 0 into safe [count]. Returns
+ * the number of safe candidates. */
+static int64_t heads_decide(const Estimator *e, const float *restrict in, int64_t width,
+                            int64_t m, const float *restrict current, int64_t count,
+                            float *restrict logit, unsigned char *restrict safe) {
     int64_t num_safe = 0;
     const float bias = e->bias[0];
     const float r = e->max_change;
@@ -168,6 +153,38 @@ static int64_t evaluate(const Estimator *e, const float *restrict state_part,
         num_safe += safe[c];
     }
     return num_safe;
+}
+
+/* d + b <= 0 for count candidates (actions [count, A]) of one state given its state part;
+ * d into logit [count]. The activations are kept feature-major ([width][m]) so that every
+ * product is a scalar weight times a contiguous row of candidates (vectorised, no reductions
+ * to reorder). work holds 2 * max_width * (count rounded up to BLOCK) floats. Returns the
+ * number of safe candidates. */
+static int64_t evaluate(const Estimator *e, const float *restrict state_part,
+                        const float *restrict current, const float *restrict actions,
+                        int64_t count, float *restrict logit, unsigned char *restrict safe,
+                        float *work, int64_t max_width) {
+    const int64_t h0 = e->widths[0], A = e->action_dim;
+    const int64_t m = (count + BLOCK - 1) / BLOCK * BLOCK; /* padded: the last action repeats */
+    float *in = work, *out = work + max_width * m;
+    /* first layer: relu(W_a a + state_part), feature-major */
+    for (int64_t j = 0; j < h0; ++j) {
+        float *restrict o = in + j * m;
+        for (int64_t c = 0; c < m; ++c) o[c] = 0.0f;
+        for (int64_t k = 0; k < A; ++k) {
+            const float w = e->w_action[j * A + k];
+            for (int64_t c = 0; c < m; ++c)
+                o[c] += w * actions[(c < count ? c : count - 1) * A + k];
+        }
+        const float sp = state_part[j];
+        for (int64_t c = 0; c < m; ++c) {
+            const float v = o[c] + sp;
+            o[c] = v > 0.0f ? v : (v != v ? v : 0.0f); /* ReLU, NaN kept */
+        }
+    }
+    int64_t width = h0;
+    trunk_from(e, 0, &in, &out, &width, m);
+    return heads_decide(e, in, width, m, current, count, logit, safe);
 }
 
 static int64_t max_width(const Estimator *e) {
@@ -453,5 +470,341 @@ int cpf_predicted_safe(int64_t rows, int64_t m, const Estimator *e, const float 
         }
     }
     free(work); free(scratch); free(logit);
+    return status;
+}
+
+#define LANES 8 /* float64 partial sums per reduction (one AVX-512 register) */
+
+/* The first index i of xs[0..n) (non-decreasing) where a * xs[i] + b > 0 is `want` (n if
+ * none); the predicate is monotone in i for a fixed sign of a (rounding is monotone). A
+ * branch-free bisection: the switch points are unpredictable. */
+static int64_t first_with(double a, double b, const float *xs, int64_t n, int want) {
+    const float *base = xs;
+    int64_t len = n;
+    while (len > 1) {
+        const int64_t half = len / 2;
+        base += (((a * (double)base[half - 1] + b) > 0.0) != want) ? half : 0;
+        len -= half;
+    }
+    return (base - xs) + (n > 0 && (((a * (double)base[0] + b) > 0.0) != want));
+}
+
+/* The sweep's per-call state: W2's columns and the heads' weights in float64, scratch. */
+typedef struct {
+    const Estimator *e;
+    int64_t A, h0, h1, heads, direct, P, m, width, lines;
+    double *w2t, *w3, *alpha, *beta, *pv, *qv, *base, *gamma, *s0, *qy0, *qx0;
+    int64_t *change, *bucket, *sorted;
+    unsigned char *active0;
+    float *work, *scratch, *logit;
+} Sweep;
+
+static void sweep_free(Sweep *w) {
+    free(w->w2t); free(w->w3); free(w->alpha); free(w->beta); free(w->pv); free(w->qv);
+    free(w->change); free(w->bucket); free(w->sorted); free(w->work); free(w->scratch);
+    free(w->logit); free(w->base); free(w->gamma); free(w->s0); free(w->qy0); free(w->qx0);
+    free(w->active0);
+}
+
+/* 0, or 2 where the kernel declines: a non-finite first-layer action weight or second-layer
+ * weight (the eager network propagates their NaN products through inactive units), fewer
+ * than one trunk layer after the first, or out of memory. */
+static int sweep_init(Sweep *w, const Estimator *e, int64_t points) {
+    memset(w, 0, sizeof(*w));
+    w->e = e;
+    const int64_t A = e->action_dim, h0 = e->widths[0], P = points;
+    if (e->num_layers < 1 || P < 1 || A < 1) return 2;
+    w->A = A; w->h0 = h0; w->P = P;
+    w->h1 = e->widths[1];
+    w->direct = e->num_layers == 2; /* ReLU, W2, ReLU, heads: the heads in float64 too */
+    w->heads = e->widths[e->num_layers];
+    w->m = (P + BLOCK - 1) / BLOCK * BLOCK;
+    w->width = max_width(e);
+    w->lines = 1;
+    for (int64_t d = 0; d + 1 < A; ++d) w->lines *= P;
+    const int64_t h1 = w->h1;
+    w->w2t = (double *)malloc(sizeof(double) * (size_t)(h0 * h1));
+    w->w3 = (double *)malloc(sizeof(double) * (size_t)(w->direct ? w->heads * h1 : 1));
+    w->alpha = (double *)malloc(sizeof(double) * (size_t)h0);
+    w->beta = (double *)malloc(sizeof(double) * (size_t)h0);
+    w->pv = (double *)malloc(sizeof(double) * (size_t)h1);
+    w->qv = (double *)malloc(sizeof(double) * (size_t)h1);
+    w->change = (int64_t *)malloc(sizeof(int64_t) * (size_t)h0);
+    w->bucket = (int64_t *)malloc(sizeof(int64_t) * (size_t)(P + 1));
+    w->sorted = (int64_t *)malloc(sizeof(int64_t) * (size_t)h0);
+    w->work = (float *)malloc(sizeof(float) * (size_t)(2 * w->width * w->m));
+    w->scratch = (float *)malloc(sizeof(float) * (size_t)(e->obs_dim + h0));
+    w->logit = (float *)malloc(sizeof(float) * (size_t)w->m);
+    w->base = (double *)malloc(sizeof(double) * (size_t)h0);
+    w->gamma = (double *)malloc(sizeof(double) * (size_t)h0);
+    w->s0 = (double *)malloc(sizeof(double) * (size_t)h1);
+    w->qy0 = (double *)malloc(sizeof(double) * (size_t)h1);
+    w->qx0 = (double *)malloc(sizeof(double) * (size_t)h1);
+    w->active0 = (unsigned char *)malloc((size_t)h0);
+    if (!w->base || !w->gamma || !w->s0 || !w->qy0 || !w->qx0 || !w->active0) return 2;
+    if (!w->w2t || !w->w3 || !w->alpha || !w->beta || !w->pv || !w->qv || !w->change
+        || !w->bucket || !w->sorted || !w->work || !w->scratch || !w->logit)
+        return 2;
+    for (int64_t i = 0; i < h0 * A; ++i)
+        if (!isfinite(e->w_action[i])) return 2;
+    const float *w2 = e->weights[0];
+    for (int64_t j = 0; j < h1; ++j)
+        for (int64_t k = 0; k < h0; ++k) {
+            const float v = w2[j * h0 + k];
+            if (!isfinite(v)) return 2;
+            w->w2t[k * h1 + j] = (double)v;
+        }
+    if (w->direct)
+        for (int64_t i = 0; i < w->heads * h1; ++i) w->w3[i] = (double)e->weights[1][i];
+    return 0;
+}
+
+/* d + b <= 0 of every candidate of one state (flat index row-major, the last axis fastest)
+ * into safe [P^A], d into logit [P^A] where it is not NULL (table [A, P]: each axis's
+ * squashed points, the last non-decreasing). Returns the number of safe candidates; -1 for a
+ * non-finite observation; -2 where the kernel declines (a non-finite point or state part, an
+ * unsorted last axis).
+ *
+ * Along a line of the grid (every axis fixed but the last, which takes its P points x_i) the
+ * first layer is z_k(x) = alpha_k x + beta_k, so a ReLU unit is active on one interval of i
+ * (found by bisection) and the second Linear layer is affine in x between the points where a
+ * unit switches: W2 relu(z(x)) = x Q + P with Q = sum_{k active} alpha_k W2[:, k] and
+ * P = sum_{k active} beta_k W2[:, k]. Each line costs one update of (P, Q) per unit active at
+ * its start or switching on it and one vector per point, instead of a product by the whole of
+ * W2 per candidate. P, Q and (with two trunk layers) the heads run in float64 where the eager
+ * network runs float32: d is at least as accurate (it can differ from PyTorch's in its
+ * float32 last bits, as PyTorch's does between batch sizes). */
+static int64_t sweep_row(Sweep *w, const float *obs, const float *row_current,
+                         const float *table, unsigned char *safe_out, float *logit_out) {
+    const Estimator *e = w->e;
+    const int64_t A = w->A, h0 = w->h0, h1 = w->h1, heads = w->heads, P = w->P, m = w->m;
+    const float *xs = table + (A - 1) * P;
+    for (int64_t i = 0; i < e->obs_dim; ++i)
+        if (!isfinite(obs[i])) return -1;
+    for (int64_t i = 0; i < A * P; ++i) if (!isfinite(table[i])) return -2;
+    for (int64_t i = 1; i < P; ++i) if (xs[i] < xs[i - 1]) return -2;
+    state_part_of(e, obs, w->scratch, w->scratch + e->obs_dim);
+    const float *sp = w->scratch + e->obs_dim;
+    for (int64_t k = 0; k < h0; ++k) if (!isfinite(sp[k])) return -2;
+    double *alpha = w->alpha, *beta = w->beta, *pv = w->pv, *qv = w->qv;
+    int64_t *change = w->change, *bucket = w->bucket, *sorted = w->sorted;
+    int64_t num_safe = 0;
+    /* Consecutive lines differ in the second-to-last axis's point y only: the units active at
+     * a line's first point change little from line to line, so their sums (S = sum beta0_k
+     * W2[:, k], Qy = sum gamma_k W2[:, k], Qx = sum alpha_k W2[:, k], with
+     * beta_k = beta0_k + gamma_k y) are kept and updated where a unit's activity at the first
+     * point (the bisection's own) changed; a line starts with P = b2 + y Qy + S, Q = Qx. */
+    double *base = w->base, *gamma = w->gamma, *s0 = w->s0, *qy0 = w->qy0, *qx0 = w->qx0;
+    unsigned char *active0 = w->active0;
+    for (int64_t k = 0; k < h0; ++k) alpha[k] = (double)e->w_action[k * A + A - 1];
+    for (int64_t line = 0; line < w->lines; ++line) {
+        const int64_t inner = A >= 2 ? line % P : 0; /* the second-to-last axis's index */
+        if (inner == 0) { /* a new block of lines: the other fixed axes' points */
+            for (int64_t k = 0; k < h0; ++k) {
+                double b = (double)sp[k];
+                int64_t rest = line / P;
+                for (int64_t d = A - 3; d >= 0; --d) {
+                    b += (double)e->w_action[k * A + d] * (double)table[d * P + rest % P];
+                    rest /= P;
+                }
+                base[k] = b;
+                gamma[k] = A >= 2 ? (double)e->w_action[k * A + A - 2] : 0.0;
+                active0[k] = 0;
+            }
+            for (int64_t j = 0; j < h1; ++j) { s0[j] = 0.0; qy0[j] = 0.0; qx0[j] = 0.0; }
+        }
+        const double y = A >= 2 ? (double)table[(A - 2) * P + inner] : 0.0;
+        for (int64_t i = 0; i <= P; ++i) bucket[i] = 0;
+        for (int64_t k = 0; k < h0; ++k) {
+            const double a = alpha[k], b = base[k] + gamma[k] * y;
+            beta[k] = b;
+            int active; /* at i = 0 */
+            int64_t t = -1;
+            if (a > 0.0) { t = first_with(a, b, xs, P, 1); active = t == 0; }
+            else if (a < 0.0) { t = first_with(a, b, xs, P, 0); active = t > 0; }
+            else active = b > 0.0;
+            change[k] = t > 0 && t < P ? t : -1;
+            if (change[k] >= 0) bucket[t + 1] += 1;
+            if (active != active0[k]) {
+                active0[k] = (unsigned char)active;
+                const double sign = active ? 1.0 : -1.0;
+                const double sb = sign * base[k], sg = sign * gamma[k], sa = sign * a;
+                const double *c = w->w2t + k * h1;
+                for (int64_t j = 0; j < h1; ++j) {
+                    s0[j] += sb * c[j]; qy0[j] += sg * c[j]; qx0[j] += sa * c[j];
+                }
+            }
+        }
+        for (int64_t j = 0; j < h1; ++j) {
+            pv[j] = (double)e->biases[0][j] + (y * qy0[j] + s0[j]);
+            qv[j] = qx0[j];
+        }
+        for (int64_t i = 1; i <= P; ++i) bucket[i] += bucket[i - 1]; /* starts by index */
+        for (int64_t k = 0; k < h0; ++k)
+            if (change[k] >= 0) sorted[bucket[change[k]]++] = k;
+        /* bucket[i] is now the end of index i's switches (they start where i - 1's end) */
+        float *in = w->work, *out = w->work + w->width * m;
+        int64_t next = 0;
+        for (int64_t i = 0; i < P; ++i) {
+            for (; next < bucket[i]; ++next) {
+                const int64_t k = sorted[next];
+                /* a unit of positive slope switches on, of negative slope off */
+                const double sign = alpha[k] > 0.0 ? 1.0 : -1.0;
+                const double a = sign * alpha[k], b = sign * beta[k];
+                const double *c = w->w2t + k * h1;
+                for (int64_t j = 0; j < h1; ++j) { pv[j] += b * c[j]; qv[j] += a * c[j]; }
+            }
+            const double x = (double)xs[i];
+            if (w->direct) {
+                for (int64_t h = 0; h < heads; ++h) {
+                    const double *wh = w->w3 + h * h1;
+                    double acc[LANES] = {0.0}; /* independent sums: vectorised */
+                    int64_t j = 0;
+                    for (; j + LANES <= h1; j += LANES)
+                        for (int l = 0; l < LANES; ++l) {
+                            const double z = pv[j + l] + x * qv[j + l];
+                            acc[l] += wh[j + l] * (z > 0.0 ? z : 0.0);
+                        }
+                    for (; j < h1; ++j) {
+                        const double z = pv[j] + x * qv[j];
+                        acc[0] += wh[j] * (z > 0.0 ? z : 0.0);
+                    }
+                    double total = (double)e->biases[1][h];
+                    for (int l = 0; l < LANES; ++l) total += acc[l];
+                    in[h * m + i] = (float)total;
+                }
+            } else {
+                const int relu = e->num_layers > 1;
+                for (int64_t j = 0; j < h1; ++j) {
+                    const double z = pv[j] + x * qv[j];
+                    in[j * m + i] = (float)(relu && !(z > 0.0) ? 0.0 : z);
+                }
+            }
+        }
+        int64_t width = w->direct ? heads : h1;
+        for (int64_t f = 0; f < width; ++f) /* the padding repeats the last point */
+            for (int64_t i = P; i < m; ++i) in[f * m + i] = in[f * m + P - 1];
+        if (!w->direct) trunk_from(e, 1, &in, &out, &width, m);
+        num_safe += heads_decide(e, in, width, m, row_current, P, logit_out ? logit_out + line * P
+                                 : w->logit, safe_out + line * P);
+    }
+    return num_safe;
+}
+
+/* d + b <= 0 of every candidate of a product grid for each state (axis_actions [rows, A, P])
+ * into out_safe [rows, P^A], and d into out_logit where it is not NULL (sweep_row). Returns 0;
+ * -1 for a non-finite observation; 2 where the kernel declines. */
+int cpf_grid_predicted_safe(int64_t rows, int64_t points, const Estimator *e,
+                            const float *observation, const float *current, int64_t num_current,
+                            const float *axis_actions, unsigned char *out_safe,
+                            float *out_logit) {
+    Sweep w;
+    int status = sweep_init(&w, e, points);
+    const int64_t n = w.lines * points;
+    for (int64_t r = 0; r < rows && status == 0; ++r) {
+        const int64_t found = sweep_row(&w, observation + r * e->obs_dim,
+                                        current ? current + r * num_current : NULL,
+                                        axis_actions + r * w.A * points, out_safe + r * n,
+                                        out_logit ? out_logit + r * n : NULL);
+        if (found < 0) status = found == -1 ? -1 : 2;
+    }
+    sweep_free(&w);
+    return status;
+}
+
+/* The full grid's decision of each state from the sweep's safe set (eq. 3): candidate log
+ * masses lm = sum_d axis_log_mass[d][i_d] (left to right, as the grid's outer sum); RANDOM
+ * (uniforms [rows] not NULL) the first index whose running sum of exp(lm - M) over the safe
+ * candidates exceeds u times their total (M: their largest lm), DETERMINISTIC the safe index
+ * of the largest lm, the lowest of equals. Infeasible rows (no safe candidate): index -1 and
+ * the highest-mass candidate's action. Writes out_index, out_action [rows, A], the safe share
+ * of the n candidates, the safe mass exp(M) * total and its fraction of the grid's mass
+ * (float64), and the safe set into safe [rows, n]. Returns as cpf_grid_predicted_safe. */
+int cpf_grid_decide(int64_t rows, int64_t points, const Estimator *e, const float *observation,
+                    const float *current, int64_t num_current, const float *axis_actions,
+                    const double *axis_log_mass, const double *uniforms, int64_t *out_index,
+                    float *out_action, double *out_accept_rate, double *out_safe_mass,
+                    double *out_fraction, unsigned char *safe) {
+    Sweep w;
+    int status = sweep_init(&w, e, points);
+    const int64_t A = w.A, P = points, n = w.lines * points;
+    double *lm = (double *)malloc(sizeof(double) * (size_t)(n > 0 ? n : 1));
+    if (!lm) status = 2;
+    for (int64_t r = 0; r < rows && status == 0; ++r) {
+        const float *table = axis_actions + r * A * P;
+        unsigned char *row_safe = safe + r * n;
+        const int64_t found = sweep_row(&w, observation + r * e->obs_dim,
+                                        current ? current + r * num_current : NULL, table,
+                                        row_safe, NULL);
+        if (found < 0) { status = found == -1 ? -1 : 2; break; }
+        const double *alm = axis_log_mass + r * A * P;
+        double top = -INFINITY, top_safe = -INFINITY;
+        int64_t mode = 0, best = -1;
+        for (int64_t line = 0; line < n / P && status == 0; ++line) {
+            /* the fixed axes' log masses left to right (the first axis slowest), then the last */
+            double part = 0.0;
+            int64_t rest = line, power = n / P;
+            for (int64_t d = 0; d + 1 < A; ++d) {
+                power /= P;
+                const int64_t i = rest / power;
+                rest -= i * power;
+                part = d == 0 ? alm[i] : part + alm[d * P + i];
+            }
+            const double *last = alm + (A - 1) * P;
+            for (int64_t i = 0; i < P; ++i) {
+                const int64_t c = line * P + i;
+                const double v = A == 1 ? last[i] : part + last[i];
+                lm[c] = v;
+                if (v != v) { status = 2; break; } /* the eager path's check names it */
+                if (v > top) { top = v; mode = c; }
+                if (row_safe[c] && v > top_safe) { top_safe = v; best = c; }
+            }
+        }
+        if (status != 0 || top == -INFINITY) { status = 2; break; } /* no mass: eager */
+        /* the grid's log mass from its axes (a product), the safe weights over the safe set */
+        double log_total = 0.0, safe_total = 0.0;
+        for (int64_t d = 0; d < A; ++d) {
+            double most = -INFINITY, sum = 0.0;
+            for (int64_t i = 0; i < P; ++i) most = alm[d * P + i] > most ? alm[d * P + i] : most;
+            for (int64_t i = 0; i < P; ++i) sum += exp(alm[d * P + i] - most);
+            log_total += most + log(sum);
+        }
+        if (best >= 0)
+            for (int64_t c = 0; c < n; ++c)
+                if (row_safe[c]) { lm[c] = exp(lm[c] - top_safe); safe_total += lm[c]; }
+        int64_t pick = best;
+        if (best >= 0 && uniforms) {
+            const double target = uniforms[r] * safe_total;
+            double running = 0.0;
+            int64_t last = best;
+            pick = -1;
+            for (int64_t c = 0; c < n; ++c) {
+                if (!row_safe[c]) continue;
+                if (lm[c] > 0.0) last = c;
+                running += lm[c];
+                if (running > target) { pick = c; break; }
+            }
+            if (pick < 0) pick = last; /* rounding: the last safe candidate of weight */
+        }
+        const int64_t chosen = best >= 0 ? pick : mode;
+        out_index[r] = best >= 0 ? pick : -1;
+        int64_t rest = chosen, power = n / P;
+        for (int64_t d = 0; d < A; ++d) {
+            const int64_t i = rest / power;
+            rest -= i * power;
+            power = d + 1 < A ? power / P : 1;
+            out_action[r * A + d] = table[d * P + i];
+        }
+        out_accept_rate[r] = (double)found / (double)n;
+        if (best >= 0) {
+            out_safe_mass[r] = exp(top_safe + log(safe_total));
+            out_fraction[r] = exp(top_safe + log(safe_total) - log_total);
+        } else {
+            out_safe_mass[r] = 0.0;
+            out_fraction[r] = 0.0;
+        }
+    }
+    free(lm);
+    sweep_free(&w);
     return status;
 }
