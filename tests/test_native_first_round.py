@@ -573,6 +573,8 @@ def test_the_sweep_computes_the_estimator_on_every_candidate(action_dim, options
         safe, d = kernel.grid_predicted_safe(td["observation"], td["loc"], logit=True)
         torch.testing.assert_close(d, eager, atol=2e-6, rtol=2e-6)
         assert torch.equal(safe, eager + est.calibration_bias <= 0)
+        # without d: each head's threshold instead of every candidate's tanh
+        assert torch.equal(kernel.grid_predicted_safe(td["observation"], td["loc"]), safe)
         assert 0 < int(safe.sum()) < safe.numel()
 
 

@@ -495,7 +495,10 @@ typedef struct {
     int64_t A, h0, h1, heads, direct, P, m, width, lines;
     double *w2t, *w3, *alpha, *beta, *pv, *qv, *base, *gamma, *s0, *qy0, *qx0;
     int64_t *change, *bucket, *sorted;
-    unsigned char *active0;
+    unsigned char *active0, *act2; /* activity at a line's first point; at a run's */
+    int64_t *change2, *bucket2, *sorted2, *at2; /* the second layer's switches on a run */
+    unsigned char *differs;
+    double *ah, *bh; /* the heads' slope and offset on a run */
     float *work, *scratch, *logit;
 } Sweep;
 
@@ -503,7 +506,8 @@ static void sweep_free(Sweep *w) {
     free(w->w2t); free(w->w3); free(w->alpha); free(w->beta); free(w->pv); free(w->qv);
     free(w->change); free(w->bucket); free(w->sorted); free(w->work); free(w->scratch);
     free(w->logit); free(w->base); free(w->gamma); free(w->s0); free(w->qy0); free(w->qx0);
-    free(w->active0);
+    free(w->active0); free(w->act2); free(w->change2); free(w->bucket2); free(w->sorted2);
+    free(w->ah); free(w->bh); free(w->at2); free(w->differs);
 }
 
 /* 0, or 2 where the kernel declines: a non-finite first-layer action weight or second-layer
@@ -541,7 +545,18 @@ static int sweep_init(Sweep *w, const Estimator *e, int64_t points) {
     w->qy0 = (double *)malloc(sizeof(double) * (size_t)h1);
     w->qx0 = (double *)malloc(sizeof(double) * (size_t)h1);
     w->active0 = (unsigned char *)malloc((size_t)h0);
-    if (!w->base || !w->gamma || !w->s0 || !w->qy0 || !w->qx0 || !w->active0) return 2;
+    w->act2 = (unsigned char *)malloc((size_t)h1);
+    w->change2 = (int64_t *)malloc(sizeof(int64_t) * (size_t)h1);
+    w->bucket2 = (int64_t *)malloc(sizeof(int64_t) * (size_t)(P + 1));
+    w->sorted2 = (int64_t *)malloc(sizeof(int64_t) * (size_t)h1);
+    w->at2 = (int64_t *)malloc(sizeof(int64_t) * (size_t)h1);
+    w->differs = (unsigned char *)malloc((size_t)h1);
+    w->ah = (double *)malloc(sizeof(double) * (size_t)w->heads);
+    w->bh = (double *)malloc(sizeof(double) * (size_t)w->heads);
+    if (!w->base || !w->gamma || !w->s0 || !w->qy0 || !w->qx0 || !w->active0 || !w->act2
+        || !w->change2 || !w->bucket2 || !w->sorted2 || !w->ah || !w->bh || !w->at2
+        || !w->differs)
+        return 2;
     if (!w->w2t || !w->w3 || !w->alpha || !w->beta || !w->pv || !w->qv || !w->change
         || !w->bucket || !w->sorted || !w->work || !w->scratch || !w->logit)
         return 2;
@@ -557,6 +572,137 @@ static int sweep_init(Sweep *w, const Estimator *e, int64_t points) {
     if (w->direct)
         for (int64_t i = 0; i < w->heads * h1; ++i) w->w3[i] = (double)e->weights[1][i];
     return 0;
+}
+
+/* d + b <= 0 of count candidates from their head values f (feature-major [width][m]) without
+ * computing d: r tanh(f_h / r) + current_h + b <= 0 iff f_h <= r atanh((-b - current_h) / r),
+ * a threshold per head computed once (in float64; every f_h when the ratio is >= 1, none
+ * when it is <= -1; f_h <= -b - current_h for an unbounded change), so the tanh of every
+ * candidate is skipped. It decides as heads_decide except where d + b is within float32
+ * rounding of 0 (heads_decide rounds tanh and the sums in float32). NaN: unsafe. Returns the
+ * number of safe candidates. */
+static int64_t heads_safe(const Estimator *e, const float *restrict in, int64_t width,
+                          int64_t m, const float *restrict current, int64_t count,
+                          unsigned char *restrict safe) {
+    const double bias = (double)e->bias[0], r = (double)e->max_change;
+    const int bounded = isfinite(e->max_change);
+    float limit[width];
+    for (int64_t h = 0; h < width; ++h) {
+        const double rest = -bias - (current ? (double)current[h] : 0.0);
+        double value;
+        if (!bounded) value = rest;
+        else if (rest / r >= 1.0) value = INFINITY;
+        else if (rest / r <= -1.0) value = -INFINITY;
+        else value = r * atanh(rest / r);
+        /* f (float32) <= value iff f <= the largest float32 not above value */
+        float f = (float)value;
+        if ((double)f > value) f = nextafterf(f, -INFINITY);
+        limit[h] = (value == INFINITY || value != value) ? (value != value ? -INFINITY : INFINITY) : f;
+    }
+    for (int64_t c = 0; c < count; ++c) safe[c] = 1;
+    for (int64_t h = 0; h < width; ++h) {
+        const float *row = in + h * m, bound = limit[h];
+        for (int64_t c = 0; c < count; ++c) safe[c] &= (unsigned char)(row[c] <= bound);
+    }
+    int64_t num_safe = 0;
+    for (int64_t c = 0; c < count; ++c) num_safe += safe[c];
+    return num_safe;
+}
+
+#define RUN_MIN 4 /* points from which a run is cheaper through its second-layer switches */
+
+/* One point's second layer from (P, Q) into in[:, i]: with two trunk layers the heads, in
+ * float64; else the second layer's output (ReLU unless it is the last). */
+static void heads_of_point(Sweep *w, double x, int64_t i, float *in) {
+    const Estimator *e = w->e;
+    const int64_t h1 = w->h1, m = w->m;
+    const double *pv = w->pv, *qv = w->qv;
+    if (w->direct) {
+        for (int64_t h = 0; h < w->heads; ++h) {
+            const double *wh = w->w3 + h * h1;
+            double acc[LANES] = {0.0}; /* independent sums: vectorised */
+            int64_t j = 0;
+            for (; j + LANES <= h1; j += LANES)
+                for (int l = 0; l < LANES; ++l) {
+                    const double z = pv[j + l] + x * qv[j + l];
+                    acc[l] += wh[j + l] * (z > 0.0 ? z : 0.0);
+                }
+            for (; j < h1; ++j) {
+                const double z = pv[j] + x * qv[j];
+                acc[0] += wh[j] * (z > 0.0 ? z : 0.0);
+            }
+            double total = (double)e->biases[1][h];
+            for (int l = 0; l < LANES; ++l) total += acc[l];
+            in[h * m + i] = (float)total;
+        }
+    } else {
+        const int relu = e->num_layers > 1;
+        for (int64_t j = 0; j < h1; ++j) {
+            const double z = pv[j] + x * qv[j];
+            in[j * m + i] = (float)(relu && !(z > 0.0) ? 0.0 : z);
+        }
+    }
+}
+
+/* The heads of the points i0..i1 of a run (P and Q fixed; two trunk layers) into in[:, i]:
+ * the second layer's units z_j(x) = P_j + x Q_j switch at most once on the run, so each head
+ * f_h(x) = x A_h + B_h between switches (A_h = sum_{j active} W3[h, j] Q_j, B_h = b3_h +
+ * sum_{j active} W3[h, j] P_j): the run's ends settle the units that do not switch, a
+ * bisection places the others, and each point then costs one product per head. */
+static void heads_of_run(Sweep *w, const float *xs, int64_t i0, int64_t i1, float *in) {
+    const Estimator *e = w->e;
+    const int64_t h1 = w->h1, heads = w->heads, m = w->m, L = i1 - i0;
+    const double *pv = w->pv, *qv = w->qv;
+    const double xa = (double)xs[i0], xb = (double)xs[i1 - 1];
+    unsigned char *act = w->act2;
+    int64_t *bucket = w->bucket2, *sorted = w->sorted2, *change = w->change2;
+    unsigned char *differs = w->differs;
+    for (int64_t j = 0; j < h1; ++j) { /* branch-free, vectorised: the run's two ends */
+        const int a = qv[j] * xa + pv[j] > 0.0, b = qv[j] * xb + pv[j] > 0.0;
+        act[j] = (unsigned char)a;
+        differs[j] = (unsigned char)(a != b);
+    }
+    int64_t count = 0; /* the units that switch on the run, listed without branches */
+    for (int64_t j = 0; j < h1; ++j) { change[count] = j; count += differs[j]; }
+    for (int64_t q = 0; q <= L; ++q) bucket[q] = 0;
+    int64_t kept = 0;
+    for (int64_t c = 0; c < count; ++c) { /* the first point of the other activity */
+        const int64_t j = change[c];
+        const int64_t t = first_with(qv[j], pv[j], xs + i0, L, !act[j]);
+        if (t < L) { change[kept] = j; w->at2[kept++] = t; bucket[t + 1] += 1; } /* L: rounding */
+    }
+    for (int64_t q = 1; q <= L; ++q) bucket[q] += bucket[q - 1];
+    for (int64_t c = 0; c < kept; ++c) sorted[bucket[w->at2[c]]++] = change[c];
+    for (int64_t h = 0; h < heads; ++h) {
+        const double *wh = w->w3 + h * h1;
+        double sa[LANES] = {0.0}, sb[LANES] = {0.0};
+        int64_t j = 0;
+        for (; j + LANES <= h1; j += LANES)
+            for (int l = 0; l < LANES; ++l) {
+                const double on = act[j + l] ? wh[j + l] : 0.0;
+                sa[l] += on * qv[j + l]; sb[l] += on * pv[j + l];
+            }
+        for (; j < h1; ++j) {
+            const double on = act[j] ? wh[j] : 0.0;
+            sa[0] += on * qv[j]; sb[0] += on * pv[j];
+        }
+        double ah = 0.0, bh = (double)e->biases[1][h];
+        for (int l = 0; l < LANES; ++l) { ah += sa[l]; bh += sb[l]; }
+        w->ah[h] = ah; w->bh[h] = bh;
+    }
+    int64_t next = 0;
+    for (int64_t q = 0; q < L; ++q) {
+        for (; next < bucket[q]; ++next) {
+            const int64_t j = sorted[next];
+            const double sign = act[j] ? -1.0 : 1.0; /* it switches off, or on */
+            for (int64_t h = 0; h < heads; ++h) {
+                const double wj = sign * w->w3[h * h1 + j];
+                w->ah[h] += wj * qv[j]; w->bh[h] += wj * pv[j];
+            }
+        }
+        const double x = (double)xs[i0 + q];
+        for (int64_t h = 0; h < heads; ++h) in[h * m + i0 + q] = (float)(w->ah[h] * x + w->bh[h]);
+    }
 }
 
 /* d + b <= 0 of every candidate of one state (flat index row-major, the last axis fastest)
@@ -620,9 +766,16 @@ static int64_t sweep_row(Sweep *w, const float *obs, const float *row_current,
             beta[k] = b;
             int active; /* at i = 0 */
             int64_t t = -1;
-            if (a > 0.0) { t = first_with(a, b, xs, P, 1); active = t == 0; }
-            else if (a < 0.0) { t = first_with(a, b, xs, P, 0); active = t > 0; }
-            else active = b > 0.0;
+            /* the line's two ends first: a unit whose hyperplane misses the line is settled
+             * without a bisection (most units of a trained estimator on most lines) */
+            const int first = a * (double)xs[0] + b > 0.0, last = a * (double)xs[P - 1] + b > 0.0;
+            if (a > 0.0) {
+                t = first ? 0 : (!last ? P : first_with(a, b, xs, P, 1));
+                active = t == 0;
+            } else if (a < 0.0) {
+                t = !first ? 0 : (last ? P : first_with(a, b, xs, P, 0));
+                active = t > 0;
+            } else active = b > 0.0;
             change[k] = t > 0 && t < P ? t : -1;
             if (change[k] >= 0) bucket[t + 1] += 1;
             if (active != active0[k]) {
@@ -645,7 +798,7 @@ static int64_t sweep_row(Sweep *w, const float *obs, const float *row_current,
         /* bucket[i] is now the end of index i's switches (they start where i - 1's end) */
         float *in = w->work, *out = w->work + w->width * m;
         int64_t next = 0;
-        for (int64_t i = 0; i < P; ++i) {
+        for (int64_t i = 0; i < P;) {
             for (; next < bucket[i]; ++next) {
                 const int64_t k = sorted[next];
                 /* a unit of positive slope switches on, of negative slope off */
@@ -654,39 +807,22 @@ static int64_t sweep_row(Sweep *w, const float *obs, const float *row_current,
                 const double *c = w->w2t + k * h1;
                 for (int64_t j = 0; j < h1; ++j) { pv[j] += b * c[j]; qv[j] += a * c[j]; }
             }
-            const double x = (double)xs[i];
-            if (w->direct) {
-                for (int64_t h = 0; h < heads; ++h) {
-                    const double *wh = w->w3 + h * h1;
-                    double acc[LANES] = {0.0}; /* independent sums: vectorised */
-                    int64_t j = 0;
-                    for (; j + LANES <= h1; j += LANES)
-                        for (int l = 0; l < LANES; ++l) {
-                            const double z = pv[j + l] + x * qv[j + l];
-                            acc[l] += wh[j + l] * (z > 0.0 ? z : 0.0);
-                        }
-                    for (; j < h1; ++j) {
-                        const double z = pv[j] + x * qv[j];
-                        acc[0] += wh[j] * (z > 0.0 ? z : 0.0);
-                    }
-                    double total = (double)e->biases[1][h];
-                    for (int l = 0; l < LANES; ++l) total += acc[l];
-                    in[h * m + i] = (float)total;
-                }
+            int64_t end = i + 1; /* the run of points up to the next switch of the first layer */
+            while (end < P && bucket[end] == bucket[end - 1]) ++end;
+            if (w->direct && end - i >= RUN_MIN) {
+                heads_of_run(w, xs, i, end, in);
             } else {
-                const int relu = e->num_layers > 1;
-                for (int64_t j = 0; j < h1; ++j) {
-                    const double z = pv[j] + x * qv[j];
-                    in[j * m + i] = (float)(relu && !(z > 0.0) ? 0.0 : z);
-                }
+                for (int64_t q = i; q < end; ++q) heads_of_point(w, (double)xs[q], q, in);
             }
+            i = end;
         }
         int64_t width = w->direct ? heads : h1;
         for (int64_t f = 0; f < width; ++f) /* the padding repeats the last point */
             for (int64_t i = P; i < m; ++i) in[f * m + i] = in[f * m + P - 1];
         if (!w->direct) trunk_from(e, 1, &in, &out, &width, m);
-        num_safe += heads_decide(e, in, width, m, row_current, P, logit_out ? logit_out + line * P
-                                 : w->logit, safe_out + line * P);
+        num_safe += logit_out
+            ? heads_decide(e, in, width, m, row_current, P, logit_out + line * P, safe_out + line * P)
+            : heads_safe(e, in, width, m, row_current, P, safe_out + line * P);
     }
     return num_safe;
 }
