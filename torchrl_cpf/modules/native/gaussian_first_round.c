@@ -497,7 +497,8 @@ typedef struct {
     int64_t *change, *bucket, *sorted;
     unsigned char *active0, *act2; /* activity at a line's first point; at a run's */
     int64_t *change2, *bucket2, *sorted2, *at2; /* the second layer's switches on a run */
-    unsigned char *differs;
+    unsigned char *differs, *first, *crosses, *toggled; /* per unit of a line */
+    int64_t *at1; /* the first layer's switch points on a line */
     double *ah, *bh; /* the heads' slope and offset on a run */
     float *work, *scratch, *logit;
 } Sweep;
@@ -507,7 +508,8 @@ static void sweep_free(Sweep *w) {
     free(w->change); free(w->bucket); free(w->sorted); free(w->work); free(w->scratch);
     free(w->logit); free(w->base); free(w->gamma); free(w->s0); free(w->qy0); free(w->qx0);
     free(w->active0); free(w->act2); free(w->change2); free(w->bucket2); free(w->sorted2);
-    free(w->ah); free(w->bh); free(w->at2); free(w->differs);
+    free(w->ah); free(w->bh); free(w->at2); free(w->differs); free(w->first);
+    free(w->crosses); free(w->toggled); free(w->at1);
 }
 
 /* 0, or 2 where the kernel declines: a non-finite first-layer action weight or second-layer
@@ -551,11 +553,15 @@ static int sweep_init(Sweep *w, const Estimator *e, int64_t points) {
     w->sorted2 = (int64_t *)malloc(sizeof(int64_t) * (size_t)h1);
     w->at2 = (int64_t *)malloc(sizeof(int64_t) * (size_t)h1);
     w->differs = (unsigned char *)malloc((size_t)h1);
+    w->first = (unsigned char *)malloc((size_t)h0);
+    w->crosses = (unsigned char *)malloc((size_t)h0);
+    w->toggled = (unsigned char *)malloc((size_t)h0);
+    w->at1 = (int64_t *)malloc(sizeof(int64_t) * (size_t)h0);
     w->ah = (double *)malloc(sizeof(double) * (size_t)w->heads);
     w->bh = (double *)malloc(sizeof(double) * (size_t)w->heads);
     if (!w->base || !w->gamma || !w->s0 || !w->qy0 || !w->qx0 || !w->active0 || !w->act2
         || !w->change2 || !w->bucket2 || !w->sorted2 || !w->ah || !w->bh || !w->at2
-        || !w->differs)
+        || !w->differs || !w->first || !w->crosses || !w->toggled || !w->at1)
         return 2;
     if (!w->w2t || !w->w3 || !w->alpha || !w->beta || !w->pv || !w->qv || !w->change
         || !w->bucket || !w->sorted || !w->work || !w->scratch || !w->logit)
@@ -760,32 +766,41 @@ static int64_t sweep_row(Sweep *w, const float *obs, const float *row_current,
             for (int64_t j = 0; j < h1; ++j) { s0[j] = 0.0; qy0[j] = 0.0; qx0[j] = 0.0; }
         }
         const double y = A >= 2 ? (double)table[(A - 2) * P + inner] : 0.0;
-        for (int64_t i = 0; i <= P; ++i) bucket[i] = 0;
+        /* every unit at the line's two ends, branch-free (vectorised): a unit whose hyperplane
+         * misses the line (the same activity at both ends: most units of a trained estimator
+         * on most lines) is settled without a bisection; its activity at the first point is
+         * the predicate there whatever the slope's sign */
+        const double x_first = (double)xs[0], x_last = (double)xs[P - 1];
+        unsigned char *first = w->first, *crosses = w->crosses, *toggled = w->toggled;
         for (int64_t k = 0; k < h0; ++k) {
             const double a = alpha[k], b = base[k] + gamma[k] * y;
             beta[k] = b;
-            int active; /* at i = 0 */
-            int64_t t = -1;
-            /* the line's two ends first: a unit whose hyperplane misses the line is settled
-             * without a bisection (most units of a trained estimator on most lines) */
-            const int first = a * (double)xs[0] + b > 0.0, last = a * (double)xs[P - 1] + b > 0.0;
-            if (a > 0.0) {
-                t = first ? 0 : (!last ? P : first_with(a, b, xs, P, 1));
-                active = t == 0;
-            } else if (a < 0.0) {
-                t = !first ? 0 : (last ? P : first_with(a, b, xs, P, 0));
-                active = t > 0;
-            } else active = b > 0.0;
-            change[k] = t > 0 && t < P ? t : -1;
-            if (change[k] >= 0) bucket[t + 1] += 1;
-            if (active != active0[k]) {
-                active0[k] = (unsigned char)active;
-                const double sign = active ? 1.0 : -1.0;
-                const double sb = sign * base[k], sg = sign * gamma[k], sa = sign * a;
-                const double *c = w->w2t + k * h1;
-                for (int64_t j = 0; j < h1; ++j) {
-                    s0[j] += sb * c[j]; qy0[j] += sg * c[j]; qx0[j] += sa * c[j];
-                }
+            const int f = a * x_first + b > 0.0, l = a * x_last + b > 0.0;
+            first[k] = (unsigned char)f;
+            crosses[k] = (unsigned char)(f != l);
+        }
+        int64_t count = 0; /* the units that cross the line, listed without branches */
+        for (int64_t k = 0; k < h0; ++k) { sorted[count] = k; count += crosses[k]; }
+        for (int64_t i = 0; i <= P; ++i) bucket[i] = 0;
+        int64_t kept = 0;
+        for (int64_t c = 0; c < count; ++c) { /* the first point of the other activity */
+            const int64_t k = sorted[c];
+            const int64_t t = first_with(alpha[k], beta[k], xs, P, !first[k]);
+            if (t == 0) first[k] = !first[k]; /* rounding between the two evaluations: */
+            else if (t < P) { change[kept] = k; w->at1[kept++] = t; bucket[t + 1] += 1; }
+        }
+        /* the units active at the first point, where they changed since the last line */
+        for (int64_t k = 0; k < h0; ++k) toggled[k] = (unsigned char)(first[k] != active0[k]);
+        count = 0;
+        for (int64_t k = 0; k < h0; ++k) { sorted[count] = k; count += toggled[k]; }
+        for (int64_t c = 0; c < count; ++c) {
+            const int64_t k = sorted[c];
+            active0[k] = first[k];
+            const double sign = first[k] ? 1.0 : -1.0;
+            const double sb = sign * base[k], sg = sign * gamma[k], sa = sign * alpha[k];
+            const double *col = w->w2t + k * h1;
+            for (int64_t j = 0; j < h1; ++j) {
+                s0[j] += sb * col[j]; qy0[j] += sg * col[j]; qx0[j] += sa * col[j];
             }
         }
         for (int64_t j = 0; j < h1; ++j) {
@@ -793,16 +808,14 @@ static int64_t sweep_row(Sweep *w, const float *obs, const float *row_current,
             qv[j] = qx0[j];
         }
         for (int64_t i = 1; i <= P; ++i) bucket[i] += bucket[i - 1]; /* starts by index */
-        for (int64_t k = 0; k < h0; ++k)
-            if (change[k] >= 0) sorted[bucket[change[k]]++] = k;
+        for (int64_t c = 0; c < kept; ++c) sorted[bucket[w->at1[c]]++] = change[c];
         /* bucket[i] is now the end of index i's switches (they start where i - 1's end) */
         float *in = w->work, *out = w->work + w->width * m;
         int64_t next = 0;
         for (int64_t i = 0; i < P;) {
             for (; next < bucket[i]; ++next) {
                 const int64_t k = sorted[next];
-                /* a unit of positive slope switches on, of negative slope off */
-                const double sign = alpha[k] > 0.0 ? 1.0 : -1.0;
+                const double sign = active0[k] ? -1.0 : 1.0; /* it switches off, or on */
                 const double a = sign * alpha[k], b = sign * beta[k];
                 const double *c = w->w2t + k * h1;
                 for (int64_t j = 0; j < h1; ++j) { pv[j] += b * c[j]; qv[j] += a * c[j]; }
