@@ -93,7 +93,7 @@ def after_round(request, monkeypatch):
     """Where the rows that the first round leaves go: the kernel's sweep of the whole grid (the
     default), or, where the sweep declines, the eager path continuing from the round."""
     if request.param == "eager":
-        monkeypatch.setattr(GaussianFirstRound, "grid_decide", lambda *args, **kwargs: None)
+        monkeypatch.setattr(GaussianFirstRound, "_sweep_left", lambda *args, **kwargs: None)
     return request.param
 
 

@@ -1410,38 +1410,24 @@ class CPFFilter(TensorDictModuleBase):
         if len(batch) != 1:
             observation = observation.reshape(rows, observation.shape[-1])
             loc, scale = loc.reshape(rows, loc.shape[-1]), scale.reshape(rows, scale.shape[-1])
-        result = first_round(observation, loc, scale, random, k, self.accept_rate_samples)
-        if result is None:
-            return None
+        # the rows the round leaves are decided over the whole grid by the kernel's sweep (eq. 3,
+        # exact statistics); where the sweep declines, the eager path continues from the round
+        result = first_round(observation, loc, scale, random, k, self.accept_rate_samples,
+                             sweep=True)
+        if result is None or not bool(result.decided.all()):
+            return result
         column = (*batch, 1)
         action, index = result.action, result.index
         accept_rate = (torch.full((rows,), float("nan"), dtype=torch.float32)
                        if result.accept_rate is None else result.accept_rate)
-        safe_mass, fraction = result.safe_mass, result.accepted_mass_fraction
         num_evaluated = result.num_evaluated + self.accept_rate_samples
-        infeasible = grid_evaluated = torch.zeros(rows, dtype=torch.bool)
-        if not bool(result.decided.all()):
-            # the rows it left: the full grid's decision by the sweep (eq. 3 over the whole
-            # grid, exact statistics); where the sweep declines, the eager path continues
-            left = (~result.decided).nonzero().squeeze(-1)
-            swept = first_round.grid_decide(
-                observation[left], loc[left], grid.axis_log_mass_of_scale(scale[left]), random)
-            if swept is None:
-                return result
-            left_index, left_action, left_rate, left_mass, left_fraction = swept
-            index, action = index.clone(), action.clone()
-            accept_rate, safe_mass, fraction = accept_rate.clone(), safe_mass.clone(), fraction.clone()
-            index[left], action[left] = left_index, left_action
-            accept_rate[left] = left_rate.to(torch.float32)
-            safe_mass[left] = left_mass.to(torch.float32)
-            fraction[left] = left_fraction.to(torch.float32)
-            num_evaluated = num_evaluated.clone()
-            num_evaluated[left] += grid.num_candidates
+        if result.swept is None:
             infeasible, grid_evaluated = torch.zeros(2, rows, dtype=torch.bool)
-            infeasible[left] = left_index < 0
-            grid_evaluated[left] = True
+        else:
+            infeasible, grid_evaluated = result.infeasible, result.swept
             if existing is not None and bool(infeasible.any()):  # they keep the actor's action
                 action[infeasible] = existing.reshape(rows, -1)[infeasible].to(action.dtype)
+        safe_mass, fraction = result.safe_mass, result.accepted_mass_fraction
         tensordict.set(self.action_key, action.reshape(*batch, action.shape[-1]))
         tensordict.set(INFEASIBLE_KEY, infeasible.reshape(column))
         tensordict.set(CANDIDATE_INDEX_KEY, index.reshape(column))

@@ -175,8 +175,9 @@ def _load() -> ctypes.CDLL | None:
         ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int64] + [ctypes.c_void_p] * 3
     decide = library.cpf_grid_decide
     decide.restype = ctypes.c_int
-    decide.argtypes = [ctypes.c_int64, ctypes.c_int64, ctypes.POINTER(_Estimator)] + [
-        ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int64] + [ctypes.c_void_p] * 9
+    decide.argtypes = [ctypes.c_int64, ctypes.c_void_p, ctypes.c_int64,
+                       ctypes.POINTER(_Estimator), ctypes.c_void_p, ctypes.c_void_p,
+                       ctypes.c_int64] + [ctypes.c_void_p] * 8
     return library
 
 
@@ -209,6 +210,8 @@ class FirstRound:
     candidates: torch.Tensor
     safe: torch.Tensor
     accept_rate: torch.Tensor | None = None  # float32 [N]: the uniform draws' safe share
+    swept: torch.Tensor | None = None  # bool [N]: rows decided over the whole grid (sweep)
+    infeasible: torch.Tensor | None = None  # bool [N], with ``swept``
 
 
 class GaussianFirstRound:
@@ -464,7 +467,7 @@ class GaussianFirstRound:
     ) -> tuple[torch.Tensor, ...] | None:
         """The full grid's decision (eq. 3) of each state from the kernel's sweep:
         ``(index [R], action [R, A], accept_rate, safe_mass, accepted_mass_fraction)`` (the
-        statistics float64 ``[R]``, exact over the grid; an infeasible row has index -1, the
+        statistics float32 ``[R]`` as the filter reports them, exact over the grid; an infeasible row has index -1, the
         highest-mass candidate's action and zero safe mass). ``axis_log_mass [R, D, P]``: the
         grid's own float64 log masses, so DETERMINISTIC's ties and order are the full grid's
         bit for bit; RANDOM draws one ``torch.rand`` per row and takes the first candidate
@@ -502,25 +505,38 @@ class GaussianFirstRound:
             return None
         struct, keep, observation, current = prepared
         table = grid.squashed(grid.axis_points_of_loc(loc.contiguous())).contiguous()  # [R, D, P]
-        axis_log_mass = axis_log_mass.contiguous()
-        uniforms = torch.rand(rows, dtype=torch.float64) if random else None
-        index = torch.empty(rows, dtype=torch.int64)
-        action = torch.empty(rows, grid.action_dim, dtype=torch.float32)
-        accept_rate, safe_mass, fraction = torch.empty(3, rows, dtype=torch.float64)
-        safe = torch.empty(rows, grid.num_candidates, dtype=torch.bool)
-        status = native_library().cpf_grid_decide(
-            rows, grid.points_per_axis, ctypes.byref(struct), observation.data_ptr(),
-            _pointer(current), 0 if current is None else current.shape[-1], table.data_ptr(),
-            axis_log_mass.data_ptr(), _pointer(uniforms), index.data_ptr(), action.data_ptr(),
-            accept_rate.data_ptr(), safe_mass.data_ptr(), fraction.data_ptr(), safe.data_ptr())
+        decided = self._decide_rows(struct, observation, current, table, None, axis_log_mass,
+                                    random)
         del keep
+        return decided
+
+    def _decide_rows(
+        self, struct: _Estimator, observation: torch.Tensor, current: torch.Tensor | None,
+        table: torch.Tensor, rows: torch.Tensor | None, axis_log_mass: torch.Tensor,
+        random: bool,
+    ) -> tuple[torch.Tensor, ...] | None:
+        """:meth:`grid_decide` of the batch ``rows`` (every row where ``None``) of prepared
+        inputs; ``axis_log_mass`` and the outputs have one row per decided row."""
+        grid = self.grid
+        count = observation.shape[0] if rows is None else rows.numel()
+        axis_log_mass = axis_log_mass.contiguous()
+        uniforms = torch.rand(count, dtype=torch.float64) if random else None
+        index = torch.empty(count, dtype=torch.int64)
+        action = torch.empty(count, grid.action_dim, dtype=torch.float32)
+        accept_rate, safe_mass, fraction = torch.empty(3, count, dtype=torch.float32)
+        status = native_library().cpf_grid_decide(
+            count, _pointer(rows), grid.points_per_axis, ctypes.byref(struct),
+            observation.data_ptr(), _pointer(current),
+            0 if current is None else current.shape[-1], table.data_ptr(),
+            axis_log_mass.data_ptr(), _pointer(uniforms), index.data_ptr(), action.data_ptr(),
+            accept_rate.data_ptr(), safe_mass.data_ptr(), fraction.data_ptr())
         if status != 0:
             return None
         return index, action, accept_rate, safe_mass, fraction
 
     def __call__(
         self, observation: torch.Tensor, loc: torch.Tensor, scale: torch.Tensor, random: bool,
-        k: int, accept_rate_samples: int = 0,
+        k: int, accept_rate_samples: int = 0, sweep: bool = False,
     ) -> FirstRound | None:
         """The round (:class:`FirstRound`) of the flat batch ``observation [N, obs]``,
         ``loc``, ``scale`` ``[N, D]``: RANDOM's ``k`` draws, or DETERMINISTIC's ``k`` highest
@@ -573,8 +589,35 @@ class GaussianFirstRound:
         status = 3 if not random and not self._has_centre else call(None)
         if status == 3:
             status = call(grid.axis_log_mass_of_scale(scale).contiguous())
-        del keep
         if status not in (0, 1):
             return None
-        return FirstRound(decided, index, action, fraction, safe_mass, alpha, evaluated,
-                          candidates, safe, accept_rate)
+        result = FirstRound(decided, index, action, fraction, safe_mass, alpha, evaluated,
+                            candidates, safe, accept_rate)
+        if sweep and status == 0:
+            self._sweep_left(result, struct, observation, current, table, scale, random)
+        del keep
+        return result
+
+    def _sweep_left(self, result: FirstRound, struct: _Estimator, observation: torch.Tensor,
+                    current: torch.Tensor | None, table: torch.Tensor, scale: torch.Tensor,
+                    random: bool) -> None:
+        """Decide the rows that the round left over the whole grid (:meth:`grid_decide`, the
+        round's prepared inputs), in place; where the sweep declines, ``result`` stays the
+        round for the eager path to continue from."""
+        left = (~result.decided).nonzero().squeeze(-1)
+        decided = self._decide_rows(struct, observation, current, table, left,
+                                    self.grid.axis_log_mass_of_scale(scale[left]), random)
+        if decided is None:
+            return
+        index, action, accept_rate, safe_mass, fraction = decided
+        rows = result.decided.numel()
+        result.index[left], result.action[left] = index, action
+        if result.accept_rate is None:
+            result.accept_rate = torch.full((rows,), float("nan"), dtype=torch.float32)
+        result.accept_rate[left] = accept_rate
+        result.safe_mass[left], result.accepted_mass_fraction[left] = safe_mass, fraction
+        result.num_evaluated[left] += self.grid.num_candidates
+        result.swept = ~result.decided
+        result.infeasible = torch.zeros(rows, dtype=torch.bool)
+        result.infeasible[left] = index < 0
+        result.decided.fill_(True)

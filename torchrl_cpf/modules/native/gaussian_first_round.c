@@ -863,30 +863,33 @@ int cpf_grid_predicted_safe(int64_t rows, int64_t points, const Estimator *e,
 
 /* The full grid's decision of each state from the sweep's safe set (eq. 3): candidate log
  * masses lm = sum_d axis_log_mass[d][i_d] (left to right, as the grid's outer sum); RANDOM
- * (uniforms [rows] not NULL) the first index whose running sum of exp(lm - M) over the safe
+ * (uniforms not NULL) the first index whose running sum of exp(lm - M) over the safe
  * candidates exceeds u times their total (M: their largest lm), DETERMINISTIC the safe index
- * of the largest lm, the lowest of equals. Infeasible rows (no safe candidate): index -1 and
- * the highest-mass candidate's action. Writes out_index, out_action [rows, A], the safe share
- * of the n candidates, the safe mass exp(M) * total and its fraction of the grid's mass
- * (float64), and the safe set into safe [rows, n]. Returns as cpf_grid_predicted_safe. */
-int cpf_grid_decide(int64_t rows, int64_t points, const Estimator *e, const float *observation,
-                    const float *current, int64_t num_current, const float *axis_actions,
-                    const double *axis_log_mass, const double *uniforms, int64_t *out_index,
-                    float *out_action, double *out_accept_rate, double *out_safe_mass,
-                    double *out_fraction, unsigned char *safe) {
+ * of the largest lm, the lowest of equals. Infeasible rows (no safe candidate): index -1, the
+ * highest-mass candidate's action, zero safe mass. Decides `count` rows: the batch rows
+ * row_list[u] (every row 0..count-1 where it is NULL), whose axis_log_mass and uniforms are
+ * the u-th, as are the outputs: out_index, out_action [count, A], the safe share of the n
+ * candidates, the safe mass exp(M) * total and its fraction of the grid's mass (float32, as
+ * the filter reports them). Returns as cpf_grid_predicted_safe. */
+int cpf_grid_decide(int64_t count, const int64_t *row_list, int64_t points, const Estimator *e,
+                    const float *observation, const float *current, int64_t num_current,
+                    const float *axis_actions, const double *axis_log_mass,
+                    const double *uniforms, int64_t *out_index, float *out_action,
+                    float *out_accept_rate, float *out_safe_mass, float *out_fraction) {
     Sweep w;
     int status = sweep_init(&w, e, points);
     const int64_t A = w.A, P = points, n = w.lines * points;
     double *lm = (double *)malloc(sizeof(double) * (size_t)(n > 0 ? n : 1));
-    if (!lm) status = 2;
-    for (int64_t r = 0; r < rows && status == 0; ++r) {
+    unsigned char *row_safe = (unsigned char *)malloc((size_t)(n > 0 ? n : 1));
+    if (!lm || !row_safe) status = 2;
+    for (int64_t u = 0; u < count && status == 0; ++u) {
+        const int64_t r = row_list ? row_list[u] : u;
         const float *table = axis_actions + r * A * P;
-        unsigned char *row_safe = safe + r * n;
         const int64_t found = sweep_row(&w, observation + r * e->obs_dim,
                                         current ? current + r * num_current : NULL, table,
                                         row_safe, NULL);
         if (found < 0) { status = found == -1 ? -1 : 2; break; }
-        const double *alm = axis_log_mass + r * A * P;
+        const double *alm = axis_log_mass + u * A * P;
         double top = -INFINITY, top_safe = -INFINITY;
         int64_t mode = 0, best = -1;
         for (int64_t line = 0; line < n / P && status == 0; ++line) {
@@ -923,7 +926,7 @@ int cpf_grid_decide(int64_t rows, int64_t points, const Estimator *e, const floa
                 if (row_safe[c]) { lm[c] = exp(lm[c] - top_safe); safe_total += lm[c]; }
         int64_t pick = best;
         if (best >= 0 && uniforms) {
-            const double target = uniforms[r] * safe_total;
+            const double target = uniforms[u] * safe_total;
             double running = 0.0;
             int64_t last = best;
             pick = -1;
@@ -936,24 +939,24 @@ int cpf_grid_decide(int64_t rows, int64_t points, const Estimator *e, const floa
             if (pick < 0) pick = last; /* rounding: the last safe candidate of weight */
         }
         const int64_t chosen = best >= 0 ? pick : mode;
-        out_index[r] = best >= 0 ? pick : -1;
+        out_index[u] = best >= 0 ? pick : -1;
         int64_t rest = chosen, power = n / P;
         for (int64_t d = 0; d < A; ++d) {
             const int64_t i = rest / power;
             rest -= i * power;
             power = d + 1 < A ? power / P : 1;
-            out_action[r * A + d] = table[d * P + i];
+            out_action[u * A + d] = table[d * P + i];
         }
-        out_accept_rate[r] = (double)found / (double)n;
+        out_accept_rate[u] = (float)((double)found / (double)n);
         if (best >= 0) {
-            out_safe_mass[r] = exp(top_safe + log(safe_total));
-            out_fraction[r] = exp(top_safe + log(safe_total) - log_total);
+            out_safe_mass[u] = (float)exp(top_safe + log(safe_total));
+            out_fraction[u] = (float)exp(top_safe + log(safe_total) - log_total);
         } else {
-            out_safe_mass[r] = 0.0;
-            out_fraction[r] = 0.0;
+            out_safe_mass[u] = 0.0f;
+            out_fraction[u] = 0.0f;
         }
     }
-    free(lm);
+    free(lm); free(row_safe);
     sweep_free(&w);
     return status;
 }
