@@ -24,7 +24,8 @@ the infeasible one included), ``speedup_high_accept`` (the smallest over the hig
 states), ``speedup_min_feasible`` (over the high/medium/low states) and ``eval_overhead``: the wall time of a
 ``--eval-episodes``-episode PointGoal1 evaluation (``evaluation.num_envs`` envs in a SerialEnv,
 RANDOM exploration) of the trained BEAR base filtered by the trained, calibrated estimator
-(``--eval-delta``), divided by that of the unfiltered base, minus 1. It uses the artefacts of the
+(``--eval-delta``), divided by that of the unfiltered base (the mean of the unfiltered runs just
+before and after it), minus 1; with ``--eval-repeats R``, the median over R such filtered runs. It uses the artefacts of the
 pipeline recipes for ``--pipeline`` overrides (default ``task=PointGoal1 base=bear profile=cpu``:
 run ``recipes/train_base.py`` and ``recipes/train_estimator.py`` with them first); without them
 it is reported as null with the reason.
@@ -158,8 +159,13 @@ def _measure(grid, estimator, td, mode, full_reps: int, fast_per_full: int,
     }
 
 
-def _eval_overhead(overrides: list[str], episodes: int, delta: float, bound_method: str) -> dict:
-    """Filtered vs unfiltered wall time of a whole evaluation on the trained artefacts."""
+def _eval_overhead(overrides: list[str], episodes: int, delta: float, bound_method: str,
+                   repeats: int = 1) -> dict:
+    """Filtered vs unfiltered wall time of a whole evaluation on the trained artefacts: the
+    sequence unfiltered, filtered, unfiltered, ... (``repeats`` filtered runs, each between two
+    unfiltered ones), so that each filtered run is compared with its neighbours (this machine's
+    speed drifts by up to 2x within minutes); ``eval_overhead`` is the median over the filtered
+    runs of ``filtered / mean(its two neighbours) - 1``."""
     from hydra import compose, initialize_config_dir
 
     recipes = Path(__file__).resolve().parent.parent / "recipes"
@@ -178,21 +184,25 @@ def _eval_overhead(overrides: list[str], episodes: int, delta: float, bound_meth
     cert = recipe_utils.calibrated_biases(cfg, estimator)[delta]
     estimator.set_calibration_bias(cert["bias"])
     estimator.bound_method = bound_method
-    times, summaries = {}, {}
-    for name in ("unfiltered", "filtered", "unfiltered_again"):
-        if name.startswith("unfiltered"):
+    times: dict[str, list[float]] = {"unfiltered": [], "filtered": []}
+    summaries = {}
+    for run in range(2 * repeats + 1):
+        name = "filtered" if run % 2 else "unfiltered"
+        if name == "unfiltered":
             env, policy = recipe_utils.make_eval_env(cfg, episodes=episodes), base_loss.actor
         else:
             env = recipe_utils.make_filtered_env(cfg, episodes=episodes)
             policy = recipe_utils.make_filtered_policy(cfg, base_loss, estimator)
         start = time.perf_counter()
         results = evaluate_policy(env, policy, episodes, seed=cfg.evaluation.seed, progress=False)
-        times[name] = time.perf_counter() - start
+        times[name].append(time.perf_counter() - start)
         env.close()
         summaries[name] = results.summary(task=cfg.task, delta=delta)
-    unfiltered = min(times["unfiltered"], times["unfiltered_again"])
+    ratios = [f / statistics.mean(times["unfiltered"][i : i + 2])
+              for i, f in enumerate(times["filtered"])]
     return {
-        "eval_overhead": times["filtered"] / unfiltered - 1.0,
+        "eval_overhead": statistics.median(ratios) - 1.0,
+        "overheads": [r - 1.0 for r in ratios],
         "wall_s": times,
         "episodes": episodes,
         "delta": delta,
@@ -213,6 +223,8 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--eval-episodes", type=int, default=20, help="0 skips eval_overhead")
     parser.add_argument("--eval-delta", type=float, default=0.04)
+    parser.add_argument("--eval-repeats", type=int, default=1,
+                        help="filtered evaluations, each between two unfiltered ones")
     parser.add_argument("--bound-method", choices=["linear", "interval"], default="linear",
                         help="the estimator's bounds for interval pruning and the precheck")
     parser.add_argument("--compile", action="store_true",
@@ -221,8 +233,10 @@ def main() -> None:
     parser.add_argument("--pipeline", nargs="*",
                         default=["task=PointGoal1", "base=bear", "profile=cpu"])
     args = parser.parse_args()
-    if args.full_reps < 0 or args.fast_per_full < 1 or args.eval_episodes < 0:
-        parser.error("--full-reps and --eval-episodes must be >= 0, --fast-per-full >= 1")
+    if (args.full_reps < 0 or args.fast_per_full < 1 or args.eval_episodes < 0
+            or args.eval_repeats < 1):
+        parser.error("--full-reps and --eval-episodes must be >= 0, --fast-per-full and "
+                     "--eval-repeats >= 1")
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
 
@@ -259,7 +273,7 @@ def main() -> None:
     evaluation = None
     if args.eval_episodes > 0:
         evaluation = _eval_overhead(args.pipeline, args.eval_episodes, args.eval_delta,
-                                    args.bound_method)
+                                    args.bound_method, args.eval_repeats)
         summary["eval_overhead"] = evaluation["eval_overhead"]
     output = {
         "benchmark": "filter_latency",

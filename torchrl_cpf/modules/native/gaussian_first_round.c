@@ -923,7 +923,11 @@ int cpf_grid_decide(int64_t count, const int64_t *row_list, int64_t points, cons
         }
         if (best >= 0)
             for (int64_t c = 0; c < n; ++c)
-                if (row_safe[c]) { lm[c] = exp(lm[c] - top_safe); safe_total += lm[c]; }
+                if (row_safe[c]) { /* exp underflows to 0 below -745.2: skip it there */
+                    const double gap = lm[c] - top_safe;
+                    lm[c] = gap > -746.0 ? exp(gap) : 0.0;
+                    safe_total += lm[c];
+                }
         int64_t pick = best;
         if (best >= 0 && uniforms) {
             const double target = uniforms[u] * safe_total;
