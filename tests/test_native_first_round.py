@@ -607,18 +607,67 @@ def test_swept_rows_report_the_full_grids_statistics(mode):
 
 
 @needs_kernel
-def test_the_sweep_declines_non_finite_weights():
-    """A NaN weight in the second layer: PyTorch's products spread it through inactive units
-    too (NaN * 0), which the sweep skips, so it declines and the eager path decides (every
-    margin NaN: every candidate unsafe, as the full grid)."""
+@pytest.mark.parametrize("where", ["action_weight", "second_weight", "second_bias", "head_weight",
+                                   "head_bias"])
+@pytest.mark.parametrize("value", [float("nan"), float("inf")])
+def test_the_sweep_declines_non_finite_weights(where, value):
+    """A non-finite weight or bias anywhere in the trunk: PyTorch's products spread it through
+    inactive units and zero weights too (NaN * 0, ReLU(NaN)), which the sweep skips, so it
+    declines and the eager path decides, as the full grid (found by the session-26 review:
+    the heads' weights and the second layer's bias were not checked)."""
     est, g = estimator(), grid()
     td = states(3, seed=17)
-    est.set_calibration_bias(0.0)
     with torch.no_grad():
-        est.module.trunk[1].weight[0, 0] = float("nan")
+        d = est.unsafe_logit_for_candidates(td["observation"], g.candidate_actions(td))
+    est.set_calibration_bias(margin_gap_bias(d, 0.5))
+    parameter = {"action_weight": est.module.first_layer.weights[1],
+                 "second_weight": est.module.trunk[1].weight,
+                 "second_bias": est.module.trunk[1].bias,
+                 "head_weight": est.module.trunk[3].weight,
+                 "head_bias": est.module.trunk[3].bias}[where]
+    with torch.no_grad():
+        parameter.view(-1)[0] = value
     lm = g.axis_log_mass_of_scale(td["scale"])
     assert GaussianFirstRound(g, est).grid_decide(td["observation"], td["loc"], lm, True) is None
-    with set_exploration_type(RANDOM):
+    for mode in (RANDOM, DETERMINISTIC):
+        with set_exploration_type(mode):
+            a = CPFFilter(g, est)(td.clone())
+            b = CPFFilter(g, est, fast=False)(td.clone())
+        assert torch.equal(a["cpf", "infeasible"], b["cpf", "infeasible"]), mode
+        if mode == DETERMINISTIC:
+            assert torch.equal(a["cpf", "candidate_index"], b["cpf", "candidate_index"])
+
+
+@needs_kernel
+def test_the_sweep_declines_values_beyond_float32_range():
+    """Weights so large that PyTorch's float32 sums could overflow (to inf, or NaN from
+    inf - inf) where the sweep's float64 stays finite: the sweep declines (found by the
+    session-26 review)."""
+    est, g = estimator(), grid()
+    td = states(3, seed=18)
+    first = est.module.first_layer
+    with torch.no_grad():  # each layer x 3e13: the heads near 1e40, beyond float32
+        for weight in (*first.weights, first.bias, est.module.trunk[1].weight,
+                       est.module.trunk[3].weight):
+            weight.mul_(3e13)
+    lm = g.axis_log_mass_of_scale(td["scale"])
+    assert GaussianFirstRound(g, est).grid_decide(td["observation"], td["loc"], lm, True) is None
+
+
+@needs_kernel
+def test_grids_above_the_sweep_limit_go_to_the_eager_path():
+    """A grid of more than ``SWEEP_MAX_CANDIDATES`` candidates is not swept (memory and time
+    per row grow with it; found by the session-26 review on a 101^4 grid): the rows the first
+    round leaves are continued by the eager path, with the full grid's decisions."""
+    est = estimator_for(3)
+    g = GaussianGridCandidates(3, half_width=1.0, step=0.05)  # 41^3 = 68,921
+    assert g.num_candidates > native_module.SWEEP_MAX_CANDIDATES
+    td = states_for(2, 3, seed=19)
+    est.set_calibration_bias(10.0)  # nothing safe: the first round decides no row
+    with set_exploration_type(DETERMINISTIC):
         a = CPFFilter(g, est)(td.clone())
         b = CPFFilter(g, est, fast=False)(td.clone())
     assert a["cpf", "infeasible"].all() and b["cpf", "infeasible"].all()
+    small = GaussianGridCandidates(3, half_width=1.0, step=0.25)  # 9^3: swept
+    with set_exploration_type(DETERMINISTIC):
+        assert CPFFilter(small, est)(td.clone())["cpf", "grid_evaluated"].all()

@@ -72,12 +72,15 @@ from pathlib import Path
 import torch
 from torch import nn
 
-__all__ = ["FirstRound", "GaussianFirstRound", "native_library"]
+__all__ = ["FirstRound", "GaussianFirstRound", "SWEEP_MAX_CANDIDATES", "native_library"]
 
 _SOURCE = Path(__file__).with_name("native") / "gaussian_first_round.c"
 _FLAGS = ["-O3", "-march=native", "-fPIC", "-shared"]
 _CPU_FIELDS = ("flags", "Features", "model name", "vendor_id", "CPU part", "CPU implementer")
 _LIBRARY: ctypes.CDLL | None | bool = False  # False: not tried yet
+# the filter sweeps grids of at most this many candidates (the paper's BEAR grid has 10,201):
+# a larger grid's sweep needs O(n) memory per row and costs more than the eager path's proofs
+SWEEP_MAX_CANDIDATES = 65_536
 _BUILD_LOCK = threading.Lock()
 
 
@@ -593,7 +596,7 @@ class GaussianFirstRound:
             return None
         result = FirstRound(decided, index, action, fraction, safe_mass, alpha, evaluated,
                             candidates, safe, accept_rate)
-        if sweep and status == 0:
+        if sweep and status == 0 and grid.num_candidates <= SWEEP_MAX_CANDIDATES:
             self._sweep_left(result, struct, observation, current, table, scale, random)
         del keep
         return result

@@ -500,6 +500,7 @@ typedef struct {
     unsigned char *differs, *first, *crosses, *toggled; /* per unit of a line */
     int64_t *at1; /* the first layer's switch points on a line */
     double *ah, *bh; /* the heads' slope and offset on a run */
+    int out_of_range; /* a value beyond SWEEP_RANGE: the row is declined */
     float *work, *scratch, *logit;
 } Sweep;
 
@@ -577,8 +578,22 @@ static int sweep_init(Sweep *w, const Estimator *e, int64_t points) {
         }
     if (w->direct)
         for (int64_t i = 0; i < w->heads * h1; ++i) w->w3[i] = (double)e->weights[1][i];
+    /* every other weight and bias finite too: the sweep skips inactive units and zero
+     * weights, through which PyTorch's products would spread a NaN (NaN * 0, or ReLU(NaN)) */
+    for (int64_t l = 0; l < e->num_layers; ++l) {
+        const int64_t rows_l = e->widths[l + 1], cols_l = e->widths[l];
+        for (int64_t i = 0; i < rows_l * cols_l; ++i)
+            if (!isfinite(e->weights[l][i])) return 2;
+        for (int64_t i = 0; i < rows_l; ++i)
+            if (!isfinite(e->biases[l][i])) return 2;
+    }
     return 0;
 }
+
+/* Where the sweep's float64 values leave the range in which PyTorch's float32 network computes
+ * the same numbers (|value| > 1e30: a float32 product or sum could overflow to inf or NaN),
+ * it declines the row. */
+#define SWEEP_RANGE 1e30
 
 /* d + b <= 0 of count candidates from their head values f (feature-major [width][m]) without
  * computing d: r tanh(f_h / r) + current_h + b <= 0 iff f_h <= r atanh((-b - current_h) / r),
@@ -639,12 +654,15 @@ static void heads_of_point(Sweep *w, double x, int64_t i, float *in) {
             }
             double total = (double)e->biases[1][h];
             for (int l = 0; l < LANES; ++l) total += acc[l];
+            w->out_of_range |= !(fabs(total) <= SWEEP_RANGE);
             in[h * m + i] = (float)total;
         }
+        for (int64_t j = 0; j < h1; ++j) w->out_of_range |= !(fabs(pv[j] + x * qv[j]) <= SWEEP_RANGE);
     } else {
         const int relu = e->num_layers > 1;
         for (int64_t j = 0; j < h1; ++j) {
             const double z = pv[j] + x * qv[j];
+            w->out_of_range |= !(fabs(z) <= SWEEP_RANGE);
             in[j * m + i] = (float)(relu && !(z > 0.0) ? 0.0 : z);
         }
     }
@@ -663,11 +681,16 @@ static void heads_of_run(Sweep *w, const float *xs, int64_t i0, int64_t i1, floa
     unsigned char *act = w->act2;
     int64_t *bucket = w->bucket2, *sorted = w->sorted2, *change = w->change2;
     unsigned char *differs = w->differs;
+    double largest = 0.0; /* |z| on the run is largest at one of its ends (z is affine) */
     for (int64_t j = 0; j < h1; ++j) { /* branch-free, vectorised: the run's two ends */
-        const int a = qv[j] * xa + pv[j] > 0.0, b = qv[j] * xb + pv[j] > 0.0;
+        const double za = qv[j] * xa + pv[j], zb = qv[j] * xb + pv[j];
+        const int a = za > 0.0, b = zb > 0.0;
         act[j] = (unsigned char)a;
         differs[j] = (unsigned char)(a != b);
+        const double big = fabs(za) > fabs(zb) ? fabs(za) : fabs(zb);
+        largest = big > largest ? big : largest;
     }
+    w->out_of_range |= !(largest <= SWEEP_RANGE);
     int64_t count = 0; /* the units that switch on the run, listed without branches */
     for (int64_t j = 0; j < h1; ++j) { change[count] = j; count += differs[j]; }
     for (int64_t q = 0; q <= L; ++q) bucket[q] = 0;
@@ -707,7 +730,11 @@ static void heads_of_run(Sweep *w, const float *xs, int64_t i0, int64_t i1, floa
             }
         }
         const double x = (double)xs[i0 + q];
-        for (int64_t h = 0; h < heads; ++h) in[h * m + i0 + q] = (float)(w->ah[h] * x + w->bh[h]);
+        for (int64_t h = 0; h < heads; ++h) {
+            const double value = w->ah[h] * x + w->bh[h];
+            w->out_of_range |= !(fabs(value) <= SWEEP_RANGE);
+            in[h * m + i0 + q] = (float)value;
+        }
     }
 }
 
@@ -741,6 +768,7 @@ static int64_t sweep_row(Sweep *w, const float *obs, const float *row_current,
     double *alpha = w->alpha, *beta = w->beta, *pv = w->pv, *qv = w->qv;
     int64_t *change = w->change, *bucket = w->bucket, *sorted = w->sorted;
     int64_t num_safe = 0;
+    w->out_of_range = 0;
     /* Consecutive lines differ in the second-to-last axis's point y only: the units active at
      * a line's first point change little from line to line, so their sums (S = sum beta0_k
      * W2[:, k], Qy = sum gamma_k W2[:, k], Qx = sum alpha_k W2[:, k], with
@@ -771,14 +799,19 @@ static int64_t sweep_row(Sweep *w, const float *obs, const float *row_current,
          * on most lines) is settled without a bisection; its activity at the first point is
          * the predicate there whatever the slope's sign */
         const double x_first = (double)xs[0], x_last = (double)xs[P - 1];
+        double largest = 0.0; /* |z| on the line is largest at one of its ends */
         unsigned char *first = w->first, *crosses = w->crosses, *toggled = w->toggled;
         for (int64_t k = 0; k < h0; ++k) {
             const double a = alpha[k], b = base[k] + gamma[k] * y;
             beta[k] = b;
-            const int f = a * x_first + b > 0.0, l = a * x_last + b > 0.0;
+            const double zf = a * x_first + b, zl = a * x_last + b;
+            const int f = zf > 0.0, l = zl > 0.0;
             first[k] = (unsigned char)f;
             crosses[k] = (unsigned char)(f != l);
+            largest = fabs(zf) > largest ? fabs(zf) : largest;
+            largest = fabs(zl) > largest ? fabs(zl) : largest;
         }
+        w->out_of_range |= !(largest <= SWEEP_RANGE);
         int64_t count = 0; /* the units that cross the line, listed without branches */
         for (int64_t k = 0; k < h0; ++k) { sorted[count] = k; count += crosses[k]; }
         for (int64_t i = 0; i <= P; ++i) bucket[i] = 0;
@@ -832,12 +865,16 @@ static int64_t sweep_row(Sweep *w, const float *obs, const float *row_current,
         int64_t width = w->direct ? heads : h1;
         for (int64_t f = 0; f < width; ++f) /* the padding repeats the last point */
             for (int64_t i = P; i < m; ++i) in[f * m + i] = in[f * m + P - 1];
-        if (!w->direct) trunk_from(e, 1, &in, &out, &width, m);
+        if (!w->direct) { /* float32 layers as PyTorch's: decline where they overflowed */
+            trunk_from(e, 1, &in, &out, &width, m);
+            for (int64_t f = 0; f < width; ++f)
+                for (int64_t i = 0; i < P; ++i) w->out_of_range |= !isfinite(in[f * m + i]);
+        }
         num_safe += logit_out
             ? heads_decide(e, in, width, m, row_current, P, logit_out + line * P, safe_out + line * P)
             : heads_safe(e, in, width, m, row_current, P, safe_out + line * P);
     }
-    return num_safe;
+    return w->out_of_range ? -2 : num_safe;
 }
 
 /* d + b <= 0 of every candidate of a product grid for each state (axis_actions [rows, A, P])
