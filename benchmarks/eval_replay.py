@@ -10,15 +10,22 @@ estimator at ``--delta``; ``recipes/train_base.py`` and ``recipes/train_estimato
 ``--pipeline`` overrides first) and then replays every ``--every``-th recorded batch through a
 fresh ``CPFFilter`` per configuration, alternating the configurations ``--reps`` times:
 
-* ``search``: ``random_fallback="search"`` (the default), the inverse-CDF search in mass order;
-* ``full_grid``: ``random_fallback="full_grid"``, the exact safe set of the grid first.
+* ``native``: the default filter (``native=True``): the native first round, and the native
+  sweep of the whole grid for the rows it leaves (session 26);
+* ``search``: the PyTorch path (``native=False``) with ``random_fallback="search"``, the
+  inverse-CDF search in mass order;
+* ``full_grid``: the PyTorch path with ``random_fallback="full_grid"``, the exact safe set of the
+  grid first.
 
-Both draw from the same law, so their infeasible rows must agree, and they do (checked).
+All three draw from the same law, so their infeasible rows must agree (checked; the native
+kernel's float32 sums may decide a candidate with ``d + b`` within rounding of 0 the other
+way).
 
     python benchmarks/eval_replay.py [--episodes 10] [--every 2] [--reps 2] [--threads 1]
 
-Prints one JSON object ending with a ``"summary"`` entry: ``search_ms_per_batch`` and
-``full_grid_ms_per_batch`` (the smallest of the reps), their ratio ``speedup``, and the mean
+Prints one JSON object ending with a ``"summary"`` entry: ``native_ms_per_batch``,
+``search_ms_per_batch`` and ``full_grid_ms_per_batch`` (the smallest of the reps), ``speedup``
+(full grid over search), ``native_speedup`` (search over native), and the mean
 ``("cpf", "num_evaluated")`` per state of each.
 """
 from __future__ import annotations
@@ -41,7 +48,7 @@ from torchrl_cpf.modules.cpf_filter import CPFFilter  # noqa: E402
 from torchrl_cpf.modules.gaussian_grid_candidates import GaussianGridCandidates  # noqa: E402
 
 RECIPES = Path(__file__).resolve().parent.parent / "recipes"
-FALLBACKS = ("search", "full_grid")
+FALLBACKS = ("native", "search", "full_grid")
 
 
 def _record(cfg, base_loss, estimator, episodes: int) -> list[TensorDict]:
@@ -107,7 +114,8 @@ def main() -> None:
     evaluated, infeasible = {}, {}
     for rep in range(args.reps):
         for name in FALLBACKS:
-            filt = CPFFilter(grid, estimator, random_fallback=name,
+            filt = CPFFilter(grid, estimator, native=name == "native",
+                             random_fallback="search" if name == "native" else name,
                              accept_rate_samples=cfg.filter.accept_rate_samples)
             torch.manual_seed(rep)
             total, flags = 0, []
@@ -120,12 +128,15 @@ def main() -> None:
                 times[name].append(time.perf_counter() - begin)
             evaluated[name] = total / sum(b.numel() for b in batches)
             infeasible[name] = torch.cat(flags)
-    same = bool(torch.equal(infeasible["search"], infeasible["full_grid"]))
+    same = all(bool(torch.equal(infeasible["search"], infeasible[name])) for name in FALLBACKS)
     per_batch = {name: 1e3 * min(times[name]) / len(batches) for name in FALLBACKS}
     summary = {
+        "native_ms_per_batch": per_batch["native"],
         "search_ms_per_batch": per_batch["search"],
         "full_grid_ms_per_batch": per_batch["full_grid"],
         "speedup": per_batch["full_grid"] / per_batch["search"],
+        "native_speedup": per_batch["search"] / per_batch["native"],
+        "native_evaluated_per_state": evaluated["native"],
         "search_evaluated_per_state": evaluated["search"],
         "full_grid_evaluated_per_state": evaluated["full_grid"],
         "same_infeasible_rows": same,

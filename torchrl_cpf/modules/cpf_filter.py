@@ -369,9 +369,11 @@ class CPFFilter(TensorDictModuleBase):
             run the fast path's first round (RANDOM's first draws, DETERMINISTIC's first chunk)
             as one native call (:mod:`~torchrl_cpf.modules.native_first_round`, compiled with the
             C compiler on first use), and the fast path's other estimator evaluations there too;
-            where the round leaves rows undecided the eager path continues from it. The same
-            law of decisions (exact: that module's docstring); 20-40x less time than the full
-            grid in states where the first round decides. Default ``True``; it falls back to
+            the rows the round leaves undecided are decided in the same call over the whole grid
+            by the kernel's sweep (grids of at most ``SWEEP_MAX_CANDIDATES``; exact statistics),
+            else the eager path continues from the round. The same law of decisions (exact:
+            that module's docstring); about 30x less time than the full grid in states where
+            the first round decides, 5-7x in the others. Default ``True``; it falls back to
             the eager path where the kernel cannot be built or does not apply.
         least_unsafe_fallback: also write ``("cpf", "least_unsafe_action")`` ``[*B, A]``: in
             an infeasible state the candidate of smallest raw ``d`` over the whole grid (the

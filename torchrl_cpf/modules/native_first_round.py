@@ -23,6 +23,22 @@ The estimator's float32 sums run in another order than PyTorch's matrix products
 may differ in its last bits (as it does in PyTorch between batch sizes); the calibration's
 biases lie strictly between breakpoints and the filter's interval bounds hold for any order.
 
+Rows the round leaves undecided (every draw rejected, or a first chunk that did not settle the
+answer: infeasible states, states near the rejection boundary, little mass on the safe set)
+are decided in the same call over the whole grid (``sweep=True``, :meth:`GaussianFirstRound.
+grid_decide`): along each line of the grid (every action axis fixed but the last) the first
+layer is affine in the last coordinate, so each ReLU unit switches at most once on the line,
+the second layer is affine between switches, and with two trunk layers each head is affine
+between the second layer's switches. A candidate then costs a few products instead of a
+forward pass (the paper's 10,201 candidates in about 0.1-0.5 ms against 6-17 ms for PyTorch's
+products here). The decision is eq. (3) over the whole grid from the grid's own float64 log
+masses (DETERMINISTIC's order and ties exactly the full grid's), the statistics exact; the
+rejected first round followed by the full grid's law is eq. (3)'s law. The sweep runs the
+second layer and the heads in float64 and compares each head with a threshold instead of
+computing its ``tanh``, so, as above, a candidate with ``d + b`` within float32 rounding of 0
+may go the other way. It declines (the eager path continues from the round) non-finite trunk
+weights or biases, values beyond float32's range, and grids above ``SWEEP_MAX_CANDIDATES``.
+
 The library is compiled once per machine with the C compiler (``cc``, ``-O3
 -march=native``) into ``$TORCHRL_CPF_NATIVE_DIR`` (default ``~/.cache/torchrl_cpf``), in
 about a second; without a compiler, or with ``TORCHRL_CPF_NATIVE=0``, :func:`native_library`
