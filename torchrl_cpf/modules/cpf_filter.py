@@ -373,7 +373,7 @@ class CPFFilter(TensorDictModuleBase):
             by the kernel's sweep (grids of at most ``SWEEP_MAX_CANDIDATES``; exact statistics),
             else the eager path continues from the round. The same law of decisions (exact:
             that module's docstring); about 30x less time than the full grid in states where
-            the first round decides, 5-7x in the others. Default ``True``; it falls back to
+            the first round decides, 5-10x in the others. Default ``True``; it falls back to
             the eager path where the kernel cannot be built or does not apply.
         least_unsafe_fallback: also write ``("cpf", "least_unsafe_action")`` ``[*B, A]``: in
             an infeasible state the candidate of smallest raw ``d`` over the whole grid (the

@@ -30,14 +30,16 @@ grid_decide`): along each line of the grid (every action axis fixed but the last
 layer is affine in the last coordinate, so each ReLU unit switches at most once on the line,
 the second layer is affine between switches, and with two trunk layers each head is affine
 between the second layer's switches. A candidate then costs a few products instead of a
-forward pass (the paper's 10,201 candidates in about 0.1-0.5 ms against 6-17 ms for PyTorch's
-products here). The decision is eq. (3) over the whole grid from the grid's own float64 log
+forward pass (the benchmark's barely infeasible BEAR state, 10,201 candidates: 1.4-2.8 ms for
+the whole decision against 8.6-14.4 ms for PyTorch's full grid, ``benchmarks/filter_latency.py``,
+session 26). The decision is eq. (3) over the whole grid from the grid's own float64 log
 masses (DETERMINISTIC's order and ties exactly the full grid's), the statistics exact; the
 rejected first round followed by the full grid's law is eq. (3)'s law. The sweep runs the
 second layer and the heads in float64 and compares each head with a threshold instead of
 computing its ``tanh``, so, as above, a candidate with ``d + b`` within float32 rounding of 0
 may go the other way. It declines (the eager path continues from the round) non-finite trunk
-weights or biases, values beyond float32's range, and grids above ``SWEEP_MAX_CANDIDATES``.
+weights or biases, values beyond 1e30 (where PyTorch's float32 sums could overflow), and grids
+above ``SWEEP_MAX_CANDIDATES``.
 
 The library is compiled once per machine with the C compiler (``cc``, ``-O3
 -march=native``) into ``$TORCHRL_CPF_NATIVE_DIR`` (default ``~/.cache/torchrl_cpf``), in
