@@ -390,6 +390,30 @@ class GaussianFirstRound:
                    if self.estimator.residual else None)
         return struct, self._struct, observation, current
 
+    def _grid_inputs(self, observation: torch.Tensor, loc: torch.Tensor,
+                     scale: torch.Tensor | None = None) -> tuple | None:
+        """``(struct, keep, observation, current, table)`` for a call on the grid at
+        ``observation [R, obs]`` with pre-squash means ``loc`` (and ``scale``) ``[R, D]``:
+        :meth:`_prepared`'s parts and the squashed points of each axis ``[R, D, P]``. ``None``
+        where the kernel declines (see :attr:`supported`; other shapes, dtypes or devices, an
+        empty batch)."""
+        if not self.supported:
+            return None
+        rows = observation.shape[0]
+        shape = (rows, self.grid.action_dim)
+        if (observation.dtype != torch.float32 or observation.device.type != "cpu"
+                or observation.shape != (rows, self.estimator.obs_dim) or rows == 0):
+            return None
+        for tensor in (loc,) if scale is None else (loc, scale):
+            if (tensor.shape != shape or tensor.dtype != torch.float32
+                    or tensor.device.type != "cpu"):
+                return None
+        prepared = self._prepared(observation)
+        if prepared is None:
+            return None
+        table = self.grid.squashed(self.grid.axis_points_of_loc(loc.contiguous())).contiguous()
+        return (*prepared, table)
+
     def predicted_safe(self, observation: torch.Tensor, actions: torch.Tensor
                        ) -> torch.Tensor | None:
         """``d + b <= 0`` (bool ``[R, m]``) of candidates ``actions [R, m, A]`` at
@@ -457,20 +481,11 @@ class GaussianFirstRound:
             ...     assert safe.shape == (3, grid.num_candidates)
             ...     assert torch.allclose(d, eager, atol=1e-5)
         """
-        if not self.supported:
+        inputs = self._grid_inputs(observation, loc)
+        if inputs is None:
             return None
-        grid, est = self.grid, self.estimator
-        rows = observation.shape[0]
-        if (observation.dtype != torch.float32 or observation.device.type != "cpu"
-                or observation.shape != (rows, est.obs_dim) or rows == 0
-                or loc.shape != (rows, grid.action_dim) or loc.dtype != torch.float32
-                or loc.device.type != "cpu"):
-            return None
-        prepared = self._prepared(observation)
-        if prepared is None:
-            return None
-        struct, keep, observation, current = prepared
-        table = grid.squashed(grid.axis_points_of_loc(loc.contiguous())).contiguous()  # [R, D, P]
+        struct, keep, observation, current, table = inputs
+        grid, rows = self.grid, observation.shape[0]
         safe = torch.empty(rows, grid.num_candidates, dtype=torch.bool)
         d = torch.empty(rows, grid.num_candidates, dtype=torch.float32) if logit else None
         status = native_library().cpf_grid_predicted_safe(
@@ -510,22 +525,15 @@ class GaussianFirstRound:
             >>> result is None or result[0].tolist() == [grid.num_candidates // 2]  # the mode
             True
         """
-        if not self.supported:
+        grid = self.grid
+        shape = (observation.shape[0], grid.num_axes, grid.points_per_axis)
+        if (axis_log_mass.shape != shape or axis_log_mass.dtype != torch.float64
+                or axis_log_mass.device.type != "cpu"):
             return None
-        grid, est = self.grid, self.estimator
-        rows = observation.shape[0]
-        shape = (rows, grid.num_axes, grid.points_per_axis)
-        if (observation.dtype != torch.float32 or observation.device.type != "cpu"
-                or observation.shape != (rows, est.obs_dim) or rows == 0
-                or loc.shape != (rows, grid.action_dim) or loc.dtype != torch.float32
-                or loc.device.type != "cpu" or axis_log_mass.shape != shape
-                or axis_log_mass.dtype != torch.float64 or axis_log_mass.device.type != "cpu"):
+        inputs = self._grid_inputs(observation, loc)
+        if inputs is None:
             return None
-        prepared = self._prepared(observation)
-        if prepared is None:
-            return None
-        struct, keep, observation, current = prepared
-        table = grid.squashed(grid.axis_points_of_loc(loc.contiguous())).contiguous()  # [R, D, P]
+        struct, keep, observation, current, table = inputs
         decided = self._decide_rows(struct, observation, current, table, None, axis_log_mass,
                                     random)
         del keep
@@ -564,23 +572,12 @@ class GaussianFirstRound:
         masses evaluated 16 at a time until the answer is fixed. ``None`` for inputs the eager
         path must check (other shapes or dtypes, non-finite values) or a grid of fewer than
         about ``k`` candidates."""
-        if not self.supported:
+        inputs = self._grid_inputs(observation, loc, scale)
+        if inputs is None:
             return None
-        grid, est = self.grid, self.estimator
-        rows = observation.shape[0]
-        shape = (rows, grid.action_dim)
-        if (observation.dtype != torch.float32 or observation.device.type != "cpu"
-                or observation.shape != (rows, est.obs_dim) or rows == 0
-                or loc.shape != shape or scale.shape != shape
-                or loc.dtype != torch.float32 or scale.dtype != torch.float32
-                or loc.device.type != "cpu" or scale.device.type != "cpu"):
-            return None
-        prepared = self._prepared(observation)
-        if prepared is None:
-            return None
-        struct, keep, observation, current = prepared
+        struct, keep, observation, current, table = inputs
+        grid, rows = self.grid, observation.shape[0]
         loc, scale = loc.contiguous(), scale.contiguous()
-        table = grid.squashed(grid.axis_points_of_loc(loc)).contiguous()  # [N, D, P]
         uniforms = torch.rand(rows, grid.num_axes, k, dtype=torch.float64) if random else None
         index, evaluated = torch.full((2, rows), -1, dtype=torch.int64)
         candidates = torch.empty(rows, k, dtype=torch.int64)
