@@ -187,6 +187,14 @@ static int64_t evaluate(const Estimator *e, const float *restrict state_part,
     return heads_decide(e, in, width, m, current, count, logit, safe);
 }
 
+/* The per-axis indices of a row-major flat index (the last axis fastest) into index[num_axes]. */
+static void axis_indices(int64_t flat, int64_t num_axes, int64_t points, int64_t *index) {
+    for (int64_t d = num_axes - 1; d >= 0; --d) {
+        index[d] = flat % points;
+        flat /= points;
+    }
+}
+
 static int64_t max_width(const Estimator *e) {
     int64_t w = e->widths[0];
     for (int64_t l = 1; l <= e->num_layers; ++l) w = e->widths[l] > w ? e->widths[l] : w;
@@ -355,13 +363,8 @@ int cpf_gaussian_first_round(
             int64_t count = 0;
             enumerate_top(num_axes, points, k, lm, order, rank, top, top_index, &count);
             if (count < k) { status = 2; break; } /* a grid this small: the eager path */
-            for (int64_t c = 0; c < k; ++c) {
-                int64_t rest = top_index[c];
-                for (int64_t d = num_axes - 1; d >= 0; --d) {
-                    chosen[c * num_axes + d] = rest % points;
-                    rest /= points;
-                }
-            }
+            for (int64_t c = 0; c < k; ++c)
+                axis_indices(top_index[c], num_axes, points, chosen + c * num_axes);
         }
         if (status != 1) break;
         double alpha = -expm1(inside);
@@ -382,11 +385,10 @@ int cpf_gaussian_first_round(
         const float *state_part = scratch + e->obs_dim;
         if (num_uniform > 0) { /* the accept rate's uniform draws, for every row */
             for (int64_t c = 0; c < num_uniform; ++c) {
-                int64_t rest = uniform_index[r * num_uniform + c];
-                for (int64_t d = num_axes - 1; d >= 0; --d) {
-                    uniform_actions[c * A + d] = table[d * points + rest % points];
-                    rest /= points;
-                }
+                int64_t index[num_axes];
+                axis_indices(uniform_index[r * num_uniform + c], num_axes, points, index);
+                for (int64_t d = 0; d < num_axes; ++d)
+                    uniform_actions[c * A + d] = table[d * points + index[d]];
             }
             const int64_t num_safe = evaluate(e, state_part, row_current, uniform_actions,
                                               num_uniform, uniform_logit, uniform_safe, work,
@@ -501,13 +503,13 @@ typedef struct {
     int64_t *at1; /* the first layer's switch points on a line */
     double *ah, *bh; /* the heads' slope and offset on a run */
     int out_of_range; /* a value beyond SWEEP_RANGE: the row is declined */
-    float *work, *scratch, *logit;
+    float *work, *scratch;
 } Sweep;
 
 static void sweep_free(Sweep *w) {
     free(w->w2t); free(w->w3); free(w->alpha); free(w->beta); free(w->pv); free(w->qv);
     free(w->change); free(w->bucket); free(w->sorted); free(w->work); free(w->scratch);
-    free(w->logit); free(w->base); free(w->gamma); free(w->s0); free(w->qy0); free(w->qx0);
+    free(w->base); free(w->gamma); free(w->s0); free(w->qy0); free(w->qx0);
     free(w->active0); free(w->act2); free(w->change2); free(w->bucket2); free(w->sorted2);
     free(w->ah); free(w->bh); free(w->at2); free(w->differs); free(w->first);
     free(w->crosses); free(w->toggled); free(w->at1);
@@ -541,7 +543,6 @@ static int sweep_init(Sweep *w, const Estimator *e, int64_t points) {
     w->sorted = (int64_t *)malloc(sizeof(int64_t) * (size_t)h0);
     w->work = (float *)malloc(sizeof(float) * (size_t)(2 * w->width * w->m));
     w->scratch = (float *)malloc(sizeof(float) * (size_t)(e->obs_dim + h0));
-    w->logit = (float *)malloc(sizeof(float) * (size_t)w->m);
     w->base = (double *)malloc(sizeof(double) * (size_t)h0);
     w->gamma = (double *)malloc(sizeof(double) * (size_t)h0);
     w->s0 = (double *)malloc(sizeof(double) * (size_t)h1);
@@ -565,7 +566,7 @@ static int sweep_init(Sweep *w, const Estimator *e, int64_t points) {
         || !w->differs || !w->first || !w->crosses || !w->toggled || !w->at1)
         return 2;
     if (!w->w2t || !w->w3 || !w->alpha || !w->beta || !w->pv || !w->qv || !w->change
-        || !w->bucket || !w->sorted || !w->work || !w->scratch || !w->logit)
+        || !w->bucket || !w->sorted || !w->work || !w->scratch)
         return 2;
     for (int64_t i = 0; i < h0 * A; ++i)
         if (!isfinite(e->w_action[i])) return 2;
@@ -932,13 +933,10 @@ int cpf_grid_decide(int64_t count, const int64_t *row_list, int64_t points, cons
         for (int64_t line = 0; line < n / P && status == 0; ++line) {
             /* the fixed axes' log masses left to right (the first axis slowest), then the last */
             double part = 0.0;
-            int64_t rest = line, power = n / P;
-            for (int64_t d = 0; d + 1 < A; ++d) {
-                power /= P;
-                const int64_t i = rest / power;
-                rest -= i * power;
-                part = d == 0 ? alm[i] : part + alm[d * P + i];
-            }
+            int64_t index[A];
+            axis_indices(line, A - 1, P, index);
+            for (int64_t d = 0; d + 1 < A; ++d)
+                part = d == 0 ? alm[index[0]] : part + alm[d * P + index[d]];
             const double *last = alm + (A - 1) * P;
             for (int64_t i = 0; i < P; ++i) {
                 const int64_t c = line * P + i;
@@ -981,13 +979,9 @@ int cpf_grid_decide(int64_t count, const int64_t *row_list, int64_t points, cons
         }
         const int64_t chosen = best >= 0 ? pick : mode;
         out_index[u] = best >= 0 ? pick : -1;
-        int64_t rest = chosen, power = n / P;
-        for (int64_t d = 0; d < A; ++d) {
-            const int64_t i = rest / power;
-            rest -= i * power;
-            power = d + 1 < A ? power / P : 1;
-            out_action[u * A + d] = table[d * P + i];
-        }
+        int64_t index[A];
+        axis_indices(chosen, A, P, index);
+        for (int64_t d = 0; d < A; ++d) out_action[u * A + d] = table[d * P + index[d]];
         out_accept_rate[u] = (float)((double)found / (double)n);
         if (best >= 0) {
             out_safe_mass[u] = (float)exp(top_safe + log(safe_total));
