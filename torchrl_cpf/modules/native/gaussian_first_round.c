@@ -504,7 +504,13 @@ typedef struct {
     double *ah, *bh; /* the heads' slope and offset on a run */
     int out_of_range; /* a value beyond SWEEP_RANGE: the row is declined */
     float *work, *scratch;
+    struct BoxLevel *levels; /* the boxes' per-level state (two trunk layers) */
+    int64_t box_depth;
+    double *wa, *u; /* W_a in float64 [h0][A]; a leaf point's ReLUs [h0 + h1] */
 } Sweep;
+
+static int box_levels_init(Sweep *w);
+static void box_levels_free(Sweep *w);
 
 static void sweep_free(Sweep *w) {
     free(w->w2t); free(w->w3); free(w->alpha); free(w->beta); free(w->pv); free(w->qv);
@@ -513,6 +519,7 @@ static void sweep_free(Sweep *w) {
     free(w->active0); free(w->act2); free(w->change2); free(w->bucket2); free(w->sorted2);
     free(w->ah); free(w->bh); free(w->at2); free(w->differs); free(w->first);
     free(w->crosses); free(w->toggled); free(w->at1);
+    box_levels_free(w);
 }
 
 /* 0, or 2 where the kernel declines: a non-finite first-layer action weight or second-layer
@@ -588,7 +595,7 @@ static int sweep_init(Sweep *w, const Estimator *e, int64_t points) {
         for (int64_t i = 0; i < rows_l; ++i)
             if (!isfinite(e->biases[l][i])) return 2;
     }
-    return 0;
+    return w->direct ? box_levels_init(w) : 0;
 }
 
 /* Where the sweep's float64 values leave the range in which PyTorch's float32 network computes
@@ -596,19 +603,12 @@ static int sweep_init(Sweep *w, const Estimator *e, int64_t points) {
  * it declines the row. */
 #define SWEEP_RANGE 1e30
 
-/* d + b <= 0 of count candidates from their head values f (feature-major [width][m]) without
- * computing d: r tanh(f_h / r) + current_h + b <= 0 iff f_h <= r atanh((-b - current_h) / r),
- * a threshold per head computed once (in float64; every f_h when the ratio is >= 1, none
- * when it is <= -1; f_h <= -b - current_h for an unbounded change), so the tanh of every
- * candidate is skipped. It decides as heads_decide except where d + b is within float32
- * rounding of 0 (heads_decide rounds tanh and the sums in float32). NaN: unsafe. Returns the
- * number of safe candidates. */
-static int64_t heads_safe(const Estimator *e, const float *restrict in, int64_t width,
-                          int64_t m, const float *restrict current, int64_t count,
-                          unsigned char *restrict safe) {
+/* Each head's float32 threshold: r tanh(f_h / r) + current_h + b <= 0 iff f_h <= limit_h
+ * (heads_safe). */
+static void head_limits(const Estimator *e, const float *restrict current, int64_t width,
+                        float *restrict limit) {
     const double bias = (double)e->bias[0], r = (double)e->max_change;
     const int bounded = isfinite(e->max_change);
-    float limit[width];
     for (int64_t h = 0; h < width; ++h) {
         const double rest = -bias - (current ? (double)current[h] : 0.0);
         double value;
@@ -621,6 +621,20 @@ static int64_t heads_safe(const Estimator *e, const float *restrict in, int64_t 
         if ((double)f > value) f = nextafterf(f, -INFINITY);
         limit[h] = (value == INFINITY || value != value) ? (value != value ? -INFINITY : INFINITY) : f;
     }
+}
+
+/* d + b <= 0 of count candidates from their head values f (feature-major [width][m]) without
+ * computing d: r tanh(f_h / r) + current_h + b <= 0 iff f_h <= r atanh((-b - current_h) / r),
+ * a threshold per head computed once (in float64; every f_h when the ratio is >= 1, none
+ * when it is <= -1; f_h <= -b - current_h for an unbounded change), so the tanh of every
+ * candidate is skipped. It decides as heads_decide except where d + b is within float32
+ * rounding of 0 (heads_decide rounds tanh and the sums in float32). NaN: unsafe. Returns the
+ * number of safe candidates. */
+static int64_t heads_safe(const Estimator *e, const float *restrict in, int64_t width,
+                          int64_t m, const float *restrict current, int64_t count,
+                          unsigned char *restrict safe) {
+    float limit[width];
+    head_limits(e, current, width, limit);
     for (int64_t c = 0; c < count; ++c) safe[c] = 1;
     for (int64_t h = 0; h < width; ++h) {
         const float *row = in + h * m, bound = limit[h];
@@ -739,6 +753,362 @@ static void heads_of_run(Sweep *w, const float *xs, int64_t i0, int64_t i1, floa
     }
 }
 
+/* ---- Boxes: the safe set of a grid's sub-boxes from bounds (two trunk layers, no d) ----
+ *
+ * Over a box of the action space (per axis an interval of grid indices) a first-layer unit
+ * z_k(a) = sp_k + alpha_k . a is affine, so its range is exact: units active on the whole box
+ * fold into an affine part of the second layer, L(a) = L0 + Lg a (the inactive ones drop),
+ * and only the units that cross the box (C1) stay ReLUs. Each second-layer unit is then
+ * bounded by L's exact range plus W2[j, k] [0, max z_k] for k in C1; units active on the whole
+ * box fold into each head's affine part F0 + Fg a and coefficients v_k of relu(z_k), the
+ * others that may switch (C2) are bounded by [0, max z2_j]. A box whose heads' bounds put
+ * every point beyond a threshold (by a guard of float32 rounding) is unsafe without visiting a
+ * point; one within every threshold is safe; otherwise it is split in two along every axis
+ * longer than BOX_LEAF points, and a leaf's points are evaluated through its reduced network
+ * (C1 and C2 only). A child inherits its parent's settled units (a sub-box of the same
+ * signs), so each level costs O(h1 (A + |C1|)) and the root O(h0 h1 A). In float64 as the
+ * sweep; the same decisions as the sweep except within float32 rounding of a threshold. */
+#define BOX_LEAF 16 /* points per axis below which a box is evaluated point by point */
+
+typedef struct BoxLevel {
+    double *l0, *lg;   /* the second layer's affine part: [h1], [A][h1] */
+    int64_t *c1, n1;   /* the first-layer units crossing the box */
+    double *zmax1;     /* their largest value on it, by position in c1 */
+    int64_t *c2, n2;   /* the second-layer units that may switch on it */
+    double *z2max;     /* their largest value, by position in c2 */
+    int64_t *on2, non2; /* the second-layer units active on the whole box */
+    double *f0, *fg, *v; /* per head: affine part [heads], [heads][A]; relu(z_k) coefficients [heads][h0] */
+} BoxLevel;
+
+static int box_levels_init(Sweep *w) {
+    const int64_t A = w->A, h0 = w->h0, h1 = w->h1, heads = w->heads;
+    int64_t depth = 2;
+    for (int64_t len = w->P; len > BOX_LEAF; len = (len + 1) / 2) ++depth;
+    w->box_depth = depth;
+    w->levels = (BoxLevel *)calloc((size_t)depth, sizeof(BoxLevel));
+    w->wa = (double *)malloc(sizeof(double) * (size_t)(h0 * A));
+    w->u = (double *)malloc(sizeof(double) * (size_t)(2 * h1 + (h0 + h1 + 1) * BOX_LEAF));
+    if (!w->levels || !w->wa || !w->u) return 2;
+    for (int64_t k = 0; k < h0 * A; ++k) w->wa[k] = (double)w->e->w_action[k];
+    for (int64_t l = 0; l < depth; ++l) {
+        BoxLevel *b = w->levels + l;
+        b->l0 = (double *)malloc(sizeof(double) * (size_t)h1);
+        b->lg = (double *)malloc(sizeof(double) * (size_t)(h1 * A));
+        b->c1 = (int64_t *)malloc(sizeof(int64_t) * (size_t)h0);
+        b->zmax1 = (double *)malloc(sizeof(double) * (size_t)h0);
+        b->c2 = (int64_t *)malloc(sizeof(int64_t) * (size_t)h1);
+        b->z2max = (double *)malloc(sizeof(double) * (size_t)h1);
+        b->on2 = (int64_t *)malloc(sizeof(int64_t) * (size_t)h1);
+        b->f0 = (double *)malloc(sizeof(double) * (size_t)heads);
+        b->fg = (double *)malloc(sizeof(double) * (size_t)(heads * A));
+        b->v = (double *)malloc(sizeof(double) * (size_t)(heads * h0));
+        if (!b->l0 || !b->lg || !b->c1 || !b->zmax1 || !b->c2 || !b->z2max || !b->on2
+            || !b->f0 || !b->fg || !b->v)
+            return 2;
+    }
+    return 0;
+}
+
+static void box_levels_free(Sweep *w) {
+    if (w->levels)
+        for (int64_t l = 0; l < w->box_depth; ++l) {
+            BoxLevel *b = w->levels + l;
+            free(b->l0); free(b->lg); free(b->c1); free(b->zmax1); free(b->c2); free(b->z2max);
+            free(b->on2); free(b->f0); free(b->fg); free(b->v);
+        }
+    free(w->levels); free(w->wa); free(w->u);
+}
+
+/* Every point of the box [lo, hi) (grid indices per axis) set to value in safe. */
+static void box_fill(const Sweep *w, const int64_t *lo, const int64_t *hi, unsigned char value,
+                     unsigned char *safe) {
+    const int64_t A = w->A, P = w->P;
+    int64_t index[A];
+    for (int64_t d = 0; d < A; ++d) index[d] = lo[d];
+    for (;;) {
+        int64_t flat = 0;
+        for (int64_t d = 0; d + 1 < A; ++d) flat = flat * P + index[d];
+        memset(safe + flat * P + lo[A - 1], value, (size_t)(hi[A - 1] - lo[A - 1]));
+        int64_t d = A - 2;
+        for (; d >= 0; --d) {
+            if (++index[d] < hi[d]) break;
+            index[d] = lo[d];
+        }
+        if (d < 0) return;
+    }
+}
+
+/* The points of a leaf box through its level's reduced network, line by line (every axis
+ * fixed but the last), BOX_LEAF points of the line at a time, feature-major (vectorised). */
+static void box_points(Sweep *w, const BoxLevel *b, const double *sp, const float *table,
+                       const float *limit, const int64_t *lo, const int64_t *hi,
+                       unsigned char *safe) {
+    const int64_t A = w->A, P = w->P, h0 = w->h0, heads = w->heads, h1 = w->h1;
+    const int64_t n1 = b->n1, n2 = b->n2, L = BOX_LEAF;
+    const double *w2t = w->w2t, *w3 = w->w3;
+    double *u = w->u + 2 * h1, *r = u + h0 * L, *f = r + h1 * L;
+    double x[BOX_LEAF];
+    int64_t index[A];
+    for (int64_t d = 0; d < A; ++d) index[d] = lo[d];
+    for (;;) {
+        /* the fixed axes' part of every unit on this line */
+        double base1[n1 > 0 ? n1 : 1], base2[n2 > 0 ? n2 : 1], basef[heads];
+        for (int64_t p = 0; p < n1; ++p) {
+            const int64_t k = b->c1[p];
+            double z = sp[k];
+            for (int64_t d = 0; d + 1 < A; ++d) z += w->wa[k * A + d] * (double)table[d * P + index[d]];
+            base1[p] = z;
+        }
+        for (int64_t q = 0; q < n2; ++q) {
+            const int64_t j = b->c2[q];
+            double z = b->l0[j];
+            for (int64_t d = 0; d + 1 < A; ++d) z += b->lg[d * h1 + j] * (double)table[d * P + index[d]];
+            base2[q] = z;
+        }
+        for (int64_t h = 0; h < heads; ++h) {
+            double z = b->f0[h];
+            for (int64_t d = 0; d + 1 < A; ++d) z += b->fg[h * A + d] * (double)table[d * P + index[d]];
+            basef[h] = z;
+        }
+        int64_t flat = 0;
+        for (int64_t d = 0; d + 1 < A; ++d) flat = flat * P + index[d];
+        for (int64_t i0 = lo[A - 1]; i0 < hi[A - 1]; i0 += L) {
+            const int64_t m = hi[A - 1] - i0 < L ? hi[A - 1] - i0 : L;
+            for (int64_t i = 0; i < L; ++i) x[i] = (double)table[(A - 1) * P + i0 + (i < m ? i : m - 1)];
+            for (int64_t p = 0; p < n1; ++p) {
+                const double g = w->wa[b->c1[p] * A + A - 1], z0 = base1[p];
+                double *up = u + p * L;
+                for (int64_t i = 0; i < L; ++i) { const double z = z0 + g * x[i]; up[i] = z > 0.0 ? z : 0.0; }
+            }
+            for (int64_t q = 0; q < n2; ++q) {
+                const int64_t j = b->c2[q];
+                const double g = b->lg[(A - 1) * h1 + j], z0 = base2[q];
+                double *rq = r + q * L;
+                for (int64_t i = 0; i < L; ++i) rq[i] = z0 + g * x[i];
+                for (int64_t p = 0; p < n1; ++p) {
+                    const double wjk = w2t[b->c1[p] * h1 + j];
+                    const double *up = u + p * L;
+                    for (int64_t i = 0; i < L; ++i) rq[i] += wjk * up[i];
+                }
+                for (int64_t i = 0; i < L; ++i) {
+                    w->out_of_range |= !(fabs(rq[i]) <= SWEEP_RANGE);
+                    rq[i] = rq[i] > 0.0 ? rq[i] : 0.0;
+                }
+            }
+            unsigned char ok[BOX_LEAF];
+            for (int64_t i = 0; i < L; ++i) ok[i] = 1;
+            for (int64_t h = 0; h < heads; ++h) {
+                const double g = b->fg[h * A + A - 1], z0 = basef[h];
+                for (int64_t i = 0; i < L; ++i) f[i] = z0 + g * x[i];
+                for (int64_t p = 0; p < n1; ++p) {
+                    const double v = b->v[h * h0 + p];
+                    const double *up = u + p * L;
+                    for (int64_t i = 0; i < L; ++i) f[i] += v * up[i];
+                }
+                for (int64_t q = 0; q < n2; ++q) {
+                    const double v = w3[h * h1 + b->c2[q]];
+                    const double *rq = r + q * L;
+                    for (int64_t i = 0; i < L; ++i) f[i] += v * rq[i];
+                }
+                const float bound = limit[h];
+                for (int64_t i = 0; i < L; ++i) {
+                    w->out_of_range |= !(fabs(f[i]) <= SWEEP_RANGE);
+                    ok[i] &= (unsigned char)((float)f[i] <= bound);
+                }
+            }
+            memcpy(safe + flat * P + i0, ok, (size_t)m);
+        }
+        int64_t d = A - 2;
+        for (; d >= 0; --d) {
+            if (++index[d] < hi[d]) break;
+            index[d] = lo[d];
+        }
+        if (d < 0) return;
+    }
+}
+
+/* The box [lo, hi) at `level` (its parent's settled units at level - 1; level 0: the grid):
+ * classify, bound, then fill, evaluate or split. */
+static void box_node(Sweep *w, int64_t level, const double *sp, const float *table,
+                     const float *limit, const int64_t *lo, const int64_t *hi,
+                     unsigned char *safe) {
+    const Estimator *e = w->e;
+    const int64_t A = w->A, P = w->P, h0 = w->h0, h1 = w->h1, heads = w->heads;
+    const double *w2t = w->w2t, *w3 = w->w3;
+    BoxLevel *b = w->levels + level;
+    double c[A], half[A];
+    for (int64_t d = 0; d < A; ++d) {
+        const double x0 = (double)table[d * P + lo[d]], x1 = (double)table[d * P + hi[d] - 1];
+        c[d] = 0.5 * (x0 + x1);
+        half[d] = 0.5 * (x1 - x0);
+    }
+    /* the first layer: the parent's crossing units (every unit at the root) settle or stay */
+    b->n1 = 0;
+    if (level == 0) {
+        for (int64_t j = 0; j < h1; ++j) b->l0[j] = (double)e->biases[0][j];
+        for (int64_t i = 0; i < h1 * A; ++i) b->lg[i] = 0.0;
+    } else {
+        const BoxLevel *parent = b - 1;
+        memcpy(b->l0, parent->l0, sizeof(double) * (size_t)h1);
+        memcpy(b->lg, parent->lg, sizeof(double) * (size_t)(h1 * A));
+    }
+    const int64_t n1_parent = level == 0 ? h0 : (b - 1)->n1;
+    double largest = 0.0;
+    for (int64_t p = 0; p < n1_parent; ++p) {
+        const int64_t k = level == 0 ? p : (b - 1)->c1[p];
+        double zc = sp[k], zr = 0.0;
+        for (int64_t d = 0; d < A; ++d) {
+            zc += w->wa[k * A + d] * c[d];
+            zr += fabs(w->wa[k * A + d]) * half[d];
+        }
+        largest = fabs(zc) + zr > largest ? fabs(zc) + zr : largest;
+        if (zc - zr > 0.0) { /* active on the whole box: into L */
+            const double *col = w2t + k * h1;
+            const double s = sp[k];
+            for (int64_t j = 0; j < h1; ++j) b->l0[j] += s * col[j];
+            for (int64_t d = 0; d < A; ++d) {
+                const double g = w->wa[k * A + d];
+                double *restrict lg = b->lg + d * h1;
+                for (int64_t j = 0; j < h1; ++j) lg[j] += g * col[j];
+            }
+        } else if (zc + zr > 0.0) {
+            b->c1[b->n1] = k;
+            b->zmax1[b->n1++] = zc + zr;
+        }
+    }
+    /* the second layer: the parent's undecided units (every unit at the root) */
+    b->n2 = 0;
+    b->non2 = 0;
+    if (level > 0) {
+        memcpy(b->on2, (b - 1)->on2, sizeof(int64_t) * (size_t)(b - 1)->non2);
+        b->non2 = (b - 1)->non2;
+    }
+    const int64_t n2_parent = level == 0 ? h1 : (b - 1)->n2;
+    const int64_t *c2_parent = level == 0 ? NULL : (b - 1)->c2;
+    double *zlo = w->u, *zhi = w->u + h1; /* by position among the parent's undecided units */
+    for (int64_t q = 0; q < n2_parent; ++q) {
+        const int64_t j = c2_parent ? c2_parent[q] : q;
+        double zc = b->l0[j], zr = 0.0;
+        for (int64_t d = 0; d < A; ++d) {
+            zc += b->lg[d * h1 + j] * c[d];
+            zr += fabs(b->lg[d * h1 + j]) * half[d];
+        }
+        zlo[q] = zc - zr;
+        zhi[q] = zc + zr;
+    }
+    for (int64_t p = 0; p < b->n1; ++p) { /* W2[j, k] [0, max z_k] of each crossing unit */
+        const double *col = w2t + b->c1[p] * h1, top = b->zmax1[p];
+        if (!c2_parent)
+            for (int64_t j = 0; j < h1; ++j) {
+                const double t = col[j] * top;
+                zlo[j] += t < 0.0 ? t : 0.0;
+                zhi[j] += t > 0.0 ? t : 0.0;
+            }
+        else
+            for (int64_t q = 0; q < n2_parent; ++q) {
+                const double t = col[c2_parent[q]] * top;
+                zlo[q] += t < 0.0 ? t : 0.0;
+                zhi[q] += t > 0.0 ? t : 0.0;
+            }
+    }
+    for (int64_t q = 0; q < n2_parent; ++q) {
+        const int64_t j = c2_parent ? c2_parent[q] : q;
+        const double zmin = zlo[q], zmax = zhi[q];
+        largest = fabs(zmin) > largest ? fabs(zmin) : largest;
+        largest = fabs(zmax) > largest ? fabs(zmax) : largest;
+        if (zmin > 0.0) b->on2[b->non2++] = j;
+        else if (zmax > 0.0) { b->c2[b->n2] = j; b->z2max[b->n2++] = zmax; }
+    }
+    /* the heads: affine part and coefficients from the active units, then the bounds */
+    int unsafe = 0, all_safe = 1;
+    for (int64_t h = 0; h < heads; ++h) {
+        const double *wh = w3 + h * h1;
+        double f0 = (double)e->biases[1][h];
+        double *fg = b->fg + h * A, *v = b->v + h * h0;
+        for (int64_t d = 0; d < A; ++d) fg[d] = 0.0;
+        for (int64_t p = 0; p < b->n1; ++p) v[p] = 0.0;
+        for (int64_t q = 0; q < b->non2; ++q) {
+            const int64_t j = b->on2[q];
+            f0 += wh[j] * b->l0[j];
+            for (int64_t d = 0; d < A; ++d) fg[d] += wh[j] * b->lg[d * h1 + j];
+            for (int64_t p = 0; p < b->n1; ++p) v[p] += wh[j] * w2t[b->c1[p] * h1 + j];
+        }
+        b->f0[h] = f0;
+        double fc = f0, fr = 0.0, up = 0.0, down = 0.0, size = fabs(f0);
+        for (int64_t d = 0; d < A; ++d) {
+            fc += fg[d] * c[d];
+            fr += fabs(fg[d]) * half[d];
+            size += fabs(fg[d]) * (fabs(c[d]) + half[d]);
+        }
+        for (int64_t p = 0; p < b->n1; ++p) {
+            const double t = v[p] * b->zmax1[p];
+            if (t > 0.0) up += t; else down += t;
+        }
+        for (int64_t q = 0; q < b->n2; ++q) {
+            const double t = wh[b->c2[q]] * b->z2max[q];
+            if (t > 0.0) up += t; else down += t;
+        }
+        const double fmin = fc - fr + down, fmax = fc + fr + up;
+        largest = fabs(fmin) > largest ? fabs(fmin) : largest;
+        largest = fabs(fmax) > largest ? fabs(fmax) : largest;
+        /* the guard: float64 rounding of these sums (far below 1e-9 of their size) and the
+         * float32 rounding of a point's value before its comparison with the threshold */
+        const double lim = (double)limit[h];
+        if (lim == INFINITY) continue; /* this head never rejects */
+        if (lim == -INFINITY) { unsafe = 1; continue; }
+        const double guard = 1e-9 * (size + up - down + fr) + 4.0 * 1.1920929e-7 * fabs(lim) + 1e-30;
+        if (fmin > lim + guard) unsafe = 1;
+        if (!(fmax <= lim - guard)) all_safe = 0;
+    }
+    if (level == 0 && !(largest <= SWEEP_RANGE)) { w->out_of_range = 1; return; }
+    if (unsafe || all_safe) { box_fill(w, lo, hi, (unsigned char)(!unsafe), safe); return; }
+    int split = 0;
+    for (int64_t d = 0; d < A; ++d) split |= hi[d] - lo[d] > BOX_LEAF;
+    if (!split || level + 1 >= w->box_depth) {
+        box_points(w, b, sp, table, limit, lo, hi, safe);
+        return;
+    }
+    /* the children in row-major order of their halves */
+    int64_t mid[A], clo[A], chi[A], choice[A];
+    for (int64_t d = 0; d < A; ++d) {
+        mid[d] = hi[d] - lo[d] > BOX_LEAF ? lo[d] + (hi[d] - lo[d]) / 2 : hi[d];
+        choice[d] = 0;
+    }
+    for (;;) {
+        for (int64_t d = 0; d < A; ++d) {
+            clo[d] = choice[d] ? mid[d] : lo[d];
+            chi[d] = choice[d] ? hi[d] : mid[d];
+        }
+        box_node(w, level + 1, sp, table, limit, clo, chi, safe);
+        if (w->out_of_range) return;
+        int64_t d = A - 1;
+        for (; d >= 0; --d) {
+            if (!choice[d] && mid[d] < hi[d]) { choice[d] = 1; break; }
+            choice[d] = 0;
+        }
+        if (d < 0) return;
+    }
+}
+
+/* sweep_row's result for two trunk layers without d, from boxes: the number of safe
+ * candidates; -2 where the values leave SWEEP_RANGE. */
+static int64_t boxes_row(Sweep *w, const float *sp32, const float *row_current,
+                         const float *table, unsigned char *safe_out) {
+    const int64_t A = w->A, P = w->P, h0 = w->h0, heads = w->heads;
+    double sp[h0];
+    for (int64_t k = 0; k < h0; ++k) sp[k] = (double)sp32[k];
+    float limit[heads];
+    head_limits(w->e, row_current, heads, limit);
+    int64_t lo[A], hi[A];
+    for (int64_t d = 0; d < A; ++d) { lo[d] = 0; hi[d] = P; }
+    w->out_of_range = 0;
+    box_node(w, 0, sp, table, limit, lo, hi, safe_out);
+    if (w->out_of_range) return -2;
+    int64_t num_safe = 0;
+    for (int64_t i = 0; i < w->lines * P; ++i) num_safe += safe_out[i];
+    return num_safe;
+}
+
 /* d + b <= 0 of every candidate of one state (flat index row-major, the last axis fastest)
  * into safe [P^A], d into logit [P^A] where it is not NULL (table [A, P]: each axis's
  * squashed points, the last non-decreasing). Returns the number of safe candidates; -1 for a
@@ -766,6 +1136,11 @@ static int64_t sweep_row(Sweep *w, const float *obs, const float *row_current,
     state_part_of(e, obs, w->scratch, w->scratch + e->obs_dim);
     const float *sp = w->scratch + e->obs_dim;
     for (int64_t k = 0; k < h0; ++k) if (!isfinite(sp[k])) return -2;
+    int sorted_axes = 1; /* the boxes read each axis's range from its end points */
+    for (int64_t d = 0; d + 1 < A; ++d)
+        for (int64_t i = 1; i < P; ++i) sorted_axes &= table[d * P + i] >= table[d * P + i - 1];
+    if (w->direct && !logit_out && w->levels && sorted_axes)
+        return boxes_row(w, sp, row_current, table, safe_out);
     double *alpha = w->alpha, *beta = w->beta, *pv = w->pv, *qv = w->qv;
     int64_t *change = w->change, *bucket = w->bucket, *sorted = w->sorted;
     int64_t num_safe = 0;
@@ -899,6 +1274,16 @@ int cpf_grid_predicted_safe(int64_t rows, int64_t points, const Estimator *e,
     return status;
 }
 
+/* The fixed axes' part of a candidate's log mass on a line: their log masses summed left to
+ * right (the first axis slowest), as the grid's outer sum; 0 for one axis. */
+static double line_part(const double *alm, int64_t line, int64_t A, int64_t P) {
+    int64_t index[A > 1 ? A - 1 : 1];
+    axis_indices(line, A - 1, P, index);
+    double part = 0.0;
+    for (int64_t d = 0; d + 1 < A; ++d) part = d == 0 ? alm[index[0]] : part + alm[d * P + index[d]];
+    return part;
+}
+
 /* The full grid's decision of each state from the sweep's safe set (eq. 3): candidate log
  * masses lm = sum_d axis_log_mass[d][i_d] (left to right, as the grid's outer sum); RANDOM
  * (uniforms not NULL) the first index whose running sum of exp(lm - M) over the safe
@@ -927,24 +1312,37 @@ int cpf_grid_decide(int64_t count, const int64_t *row_list, int64_t points, cons
                                         current ? current + r * num_current : NULL, table,
                                         row_safe, NULL);
         if (found < 0) { status = found == -1 ? -1 : 2; break; }
-        const double *alm = axis_log_mass + u * A * P;
-        double top = -INFINITY, top_safe = -INFINITY;
-        int64_t mode = 0, best = -1;
-        for (int64_t line = 0; line < n / P && status == 0; ++line) {
-            /* the fixed axes' log masses left to right (the first axis slowest), then the last */
-            double part = 0.0;
-            int64_t index[A];
-            axis_indices(line, A - 1, P, index);
-            for (int64_t d = 0; d + 1 < A; ++d)
-                part = d == 0 ? alm[index[0]] : part + alm[d * P + index[d]];
-            const double *last = alm + (A - 1) * P;
+        const double *alm = axis_log_mass + u * A * P, *last = alm + (A - 1) * P;
+        /* a NaN (or +inf, which a log mass cannot be) goes to the eager path, whose check
+         * names it */
+        for (int64_t i = 0; i < A * P; ++i)
+            if (alm[i] != alm[i] || alm[i] == INFINITY) status = 2;
+        if (status != 0) break;
+        /* the mode: a candidate's log mass is fl(part + last[i]) (the fixed axes' part summed
+         * left to right, the first axis slowest), monotone in last[i], so each line's largest
+         * is fl(part + max last) and the grid's largest M is the first line's that reaches
+         * it; the mode is that line's first index of value M (the lowest flat index of M, as
+         * a pass over every candidate finds) */
+        double last_max = -INFINITY;
+        for (int64_t i = 0; i < P; ++i) last_max = last[i] > last_max ? last[i] : last_max;
+        double top = -INFINITY, top_part = 0.0, top_safe = -INFINITY;
+        int64_t mode = 0, best = -1, mode_line = 0;
+        for (int64_t line = 0; line < n / P; ++line) {
+            const double part = line_part(alm, line, A, P);
+            const double v = A == 1 ? last_max : part + last_max;
+            if (v > top) { top = v; top_part = part; mode_line = line; }
+        }
+        for (int64_t i = 0; i < P; ++i)
+            if ((A == 1 ? last[i] : top_part + last[i]) == top) { mode = mode_line * P + i; break; }
+        /* the safe candidates' log masses and the safe mode (DETERMINISTIC's choice) */
+        for (int64_t line = 0; line < n / P && found > 0; ++line) {
+            const double part = line_part(alm, line, A, P);
+            const unsigned char *line_safe = row_safe + line * P;
             for (int64_t i = 0; i < P; ++i) {
-                const int64_t c = line * P + i;
+                if (!line_safe[i]) continue;
                 const double v = A == 1 ? last[i] : part + last[i];
-                lm[c] = v;
-                if (v != v) { status = 2; break; } /* the eager path's check names it */
-                if (v > top) { top = v; mode = c; }
-                if (row_safe[c] && v > top_safe) { top_safe = v; best = c; }
+                lm[line * P + i] = v;
+                if (v > top_safe) { top_safe = v; best = line * P + i; }
             }
         }
         if (status != 0 || top == -INFINITY) { status = 2; break; } /* no mass: eager */
