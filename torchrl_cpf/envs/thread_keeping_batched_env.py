@@ -25,6 +25,8 @@ from __future__ import annotations
 import torch
 from torchrl.envs import ParallelEnv, SerialEnv
 
+from torchrl_cpf.envs.sub_env_input_selection import SubEnvInputSelection
+
 __all__ = ["ThreadKeepingParallelEnv", "ThreadKeepingSerialEnv"]
 
 
@@ -40,8 +42,10 @@ class _KeepThreadsOnClose:
                 torch.set_num_threads(threads)
 
 
-class ThreadKeepingSerialEnv(_KeepThreadsOnClose, SerialEnv):
-    """A ``SerialEnv`` whose ``close()`` leaves ``torch.get_num_threads()`` as it was."""
+class ThreadKeepingSerialEnv(_KeepThreadsOnClose, SubEnvInputSelection, SerialEnv):
+    """A ``SerialEnv`` whose ``close()`` leaves ``torch.get_num_threads()`` as it was (and
+    whose step hands its sub-envs only their input keys:
+    :mod:`~torchrl_cpf.envs.sub_env_input_selection`)."""
 
 
 class ThreadKeepingParallelEnv(_KeepThreadsOnClose, ParallelEnv):
