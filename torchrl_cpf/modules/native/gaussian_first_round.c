@@ -260,6 +260,20 @@ static void enumerate_top(int64_t num_axes, int64_t points, int64_t k, const dou
  * The statistics are written in float32 as the filter reports them (RANDOM: the safe share of
  * the draws and that times 1 - alpha; NaN under DETERMINISTIC). With num_uniform > 0 every
  * row also evaluates the given uniform grid draws: their safe share is out_accept_rate. */
+struct Sweep;
+static struct Sweep *root_box_new(const Estimator *e, int64_t points);
+static void root_box_free(struct Sweep *w);
+static int root_box_of_row(struct Sweep *w, const float *sp32, const float *row_current,
+                           const float *table);
+static int64_t root_box_evaluate(struct Sweep *w, const float *actions, int64_t count,
+                                 unsigned char *safe);
+
+/* d + b <= 0 of count candidates: through the row's root box where it applies (root
+ * non-NULL), else (or where its values leave SWEEP_RANGE) through the trunk (evaluate). */
+static int64_t row_evaluate(const Estimator *e, struct Sweep *root, const float *state_part,
+                            const float *current, const float *actions, int64_t count,
+                            float *logit, unsigned char *safe, float *work, int64_t width);
+
 int cpf_gaussian_first_round(
     int64_t rows, int64_t num_axes, int64_t points, int64_t k, const Estimator *e,
     const float *observation, const float *current, int64_t num_current,
@@ -286,6 +300,7 @@ int cpf_gaussian_first_round(
     int64_t *order = (int64_t *)malloc(sizeof(int64_t) * (size_t)(num_axes * points));
     int64_t *rank = (int64_t *)malloc(sizeof(int64_t) * (size_t)num_axes);
     int status = 1, all_decided = 1;
+    struct Sweep *root = root_box_new(e, points);
     if (!work || !uniform_actions || !uniform_safe || !uniform_logit || !scratch || !actions
         || !logit || !safe || !chosen || !cdf || !top || !top_index || !order || !rank)
         status = 2; /* out of memory: the eager path */
@@ -383,6 +398,8 @@ int cpf_gaussian_first_round(
         const float *row_current = current ? current + r * num_current : NULL;
         state_part_of(e, obs, scratch, scratch + e->obs_dim);
         const float *state_part = scratch + e->obs_dim;
+        struct Sweep *row_root = root && root_box_of_row(root, state_part, row_current, table) == 0
+                                     ? root : NULL;
         if (num_uniform > 0) { /* the accept rate's uniform draws, for every row */
             for (int64_t c = 0; c < num_uniform; ++c) {
                 int64_t index[num_axes];
@@ -390,15 +407,15 @@ int cpf_gaussian_first_round(
                 for (int64_t d = 0; d < num_axes; ++d)
                     uniform_actions[c * A + d] = table[d * points + index[d]];
             }
-            const int64_t num_safe = evaluate(e, state_part, row_current, uniform_actions,
-                                              num_uniform, uniform_logit, uniform_safe, work,
-                                              width);
+            const int64_t num_safe = row_evaluate(e, row_root, state_part, row_current,
+                                                  uniform_actions, num_uniform, uniform_logit,
+                                                  uniform_safe, work, width);
             out_accept_rate[r] = (float)((double)num_safe / (double)num_uniform);
         }
         int64_t pick = -1;
         if (uniforms) {
-            const int64_t num_safe = evaluate(e, state_part, row_current, actions, k, logit,
-                                              row_safe, work, width);
+            const int64_t num_safe = row_evaluate(e, row_root, state_part, row_current, actions,
+                                                  k, logit, row_safe, work, width);
             out_evaluated[r] = k;
             if (num_safe == 0) { all_decided = 0; continue; } /* handed to the eager rounds */
             const unsigned char *safe = row_safe;
@@ -407,7 +424,8 @@ int cpf_gaussian_first_round(
             out_fraction[r] = (float)fraction;
             out_safe_mass[r] = (float)(fraction * (1.0 - alpha));
         } else if (!axis_log_mass) {
-            evaluate(e, state_part, row_current, actions, 1, logit, safe, work, width);
+            row_evaluate(e, row_root, state_part, row_current, actions, 1, logit, safe, work,
+                         width);
             out_evaluated[r] = 1;
             if (!safe[0]) { status = 3; break; } /* the caller passes the masses and calls again */
             pick = 0;
@@ -422,7 +440,7 @@ int cpf_gaussian_first_round(
             while (end < k) {
                 const int64_t start = end;
                 end = start + BLOCK < k ? start + BLOCK : k;
-                evaluate(e, state_part, row_current, actions + start * A, end - start,
+                row_evaluate(e, row_root, state_part, row_current, actions + start * A, end - start,
                          logit + start, safe + start, work, width);
                 for (int64_t c = start; c < end; ++c) if (safe[c] && top[c] > best) best = top[c];
                 if (best > -INFINITY && best > top[end - 1]) break;
@@ -444,6 +462,7 @@ int cpf_gaussian_first_round(
     free(work); free(scratch); free(actions); free(logit); free(safe); free(chosen); free(cdf);
     free(top); free(top_index); free(order); free(rank);
     free(uniform_actions); free(uniform_safe); free(uniform_logit);
+    root_box_free(root);
     return status == 1 && !all_decided ? 0 : status;
 }
 
@@ -492,7 +511,7 @@ static int64_t first_with(double a, double b, const float *xs, int64_t n, int wa
 }
 
 /* The sweep's per-call state: W2's columns and the heads' weights in float64, scratch. */
-typedef struct {
+typedef struct Sweep {
     const Estimator *e;
     int64_t A, h0, h1, heads, direct, P, m, width, lines;
     double *w2t, *w3, *alpha, *beta, *pv, *qv, *base, *gamma, *s0, *qy0, *qx0;
@@ -506,7 +525,9 @@ typedef struct {
     float *work, *scratch;
     struct BoxLevel *levels; /* the boxes' per-level state (two trunk layers) */
     int64_t box_depth;
-    double *wa, *u; /* W_a in float64 [h0][A]; a leaf point's ReLUs [h0 + h1] */
+    double *wa, *u; /* W_a in float64 [h0][A]; scratch of the boxes */
+    double *spd; /* a row's state part in float64 [h0] (the first round's root box) */
+    float *limit; /* its heads' thresholds [heads] */
 } Sweep;
 
 static int box_levels_init(Sweep *w);
@@ -788,7 +809,9 @@ static int box_levels_init(Sweep *w) {
     w->levels = (BoxLevel *)calloc((size_t)depth, sizeof(BoxLevel));
     w->wa = (double *)malloc(sizeof(double) * (size_t)(h0 * A));
     w->u = (double *)malloc(sizeof(double) * (size_t)(2 * h1 + (h0 + h1 + 1) * BOX_LEAF));
-    if (!w->levels || !w->wa || !w->u) return 2;
+    w->spd = (double *)malloc(sizeof(double) * (size_t)h0);
+    w->limit = (float *)malloc(sizeof(float) * (size_t)heads);
+    if (!w->levels || !w->wa || !w->u || !w->spd || !w->limit) return 2;
     for (int64_t k = 0; k < h0 * A; ++k) w->wa[k] = (double)w->e->w_action[k];
     for (int64_t l = 0; l < depth; ++l) {
         BoxLevel *b = w->levels + l;
@@ -816,7 +839,7 @@ static void box_levels_free(Sweep *w) {
             free(b->l0); free(b->lg); free(b->c1); free(b->zmax1); free(b->c2); free(b->z2max);
             free(b->on2); free(b->f0); free(b->fg); free(b->v);
         }
-    free(w->levels); free(w->wa); free(w->u);
+    free(w->levels); free(w->wa); free(w->u); free(w->spd); free(w->limit);
 }
 
 /* Every point of the box [lo, hi) (grid indices per axis) set to value in safe. */
@@ -927,11 +950,51 @@ static void box_points(Sweep *w, const BoxLevel *b, const double *sp, const floa
     }
 }
 
-/* The box [lo, hi) at `level` (its parent's settled units at level - 1; level 0: the grid):
- * classify, bound, then fill, evaluate or split. */
-static void box_node(Sweep *w, int64_t level, const double *sp, const float *table,
-                     const float *limit, const int64_t *lo, const int64_t *hi,
-                     unsigned char *safe) {
+/* d + b <= 0 of count candidates (actions [count, A], inside the box of `b`) through the
+ * level's reduced network, as box_points decides a point. Returns the number safe. */
+static int64_t box_evaluate(Sweep *w, const BoxLevel *b, const double *sp, const float *limit,
+                            const float *actions, int64_t count, unsigned char *safe) {
+    const int64_t A = w->A, h0 = w->h0, h1 = w->h1, heads = w->heads;
+    const double *w2t = w->w2t, *w3 = w->w3;
+    double *u = w->u, *r = w->u + h0;
+    int64_t num_safe = 0;
+    for (int64_t c = 0; c < count; ++c) {
+        const float *a = actions + c * A;
+        for (int64_t p = 0; p < b->n1; ++p) {
+            const int64_t k = b->c1[p];
+            double z = sp[k];
+            for (int64_t d = 0; d < A; ++d) z += w->wa[k * A + d] * (double)a[d];
+            u[p] = z > 0.0 ? z : 0.0;
+        }
+        for (int64_t q = 0; q < b->n2; ++q) {
+            const int64_t j = b->c2[q];
+            double z = b->l0[j];
+            for (int64_t d = 0; d < A; ++d) z += b->lg[d * h1 + j] * (double)a[d];
+            for (int64_t p = 0; p < b->n1; ++p) z += w2t[b->c1[p] * h1 + j] * u[p];
+            w->out_of_range |= !(fabs(z) <= SWEEP_RANGE);
+            r[q] = z > 0.0 ? z : 0.0;
+        }
+        unsigned char ok = 1;
+        for (int64_t h = 0; h < heads; ++h) {
+            double f = b->f0[h];
+            for (int64_t d = 0; d < A; ++d) f += b->fg[h * A + d] * (double)a[d];
+            for (int64_t p = 0; p < b->n1; ++p) f += b->v[h * h0 + p] * u[p];
+            for (int64_t q = 0; q < b->n2; ++q) f += w3[h * h1 + b->c2[q]] * r[q];
+            w->out_of_range |= !(fabs(f) <= SWEEP_RANGE);
+            ok &= (unsigned char)((float)f <= limit[h]);
+        }
+        safe[c] = ok;
+        num_safe += ok;
+    }
+    return num_safe;
+}
+
+/* The box [lo, hi)'s level data (its parent's settled units at level - 1; level 0: the
+ * grid): the units classified and the heads bounded. Returns 1 where every point is unsafe,
+ * 2 where every point is safe, 0 otherwise; out_of_range set at level 0 where a bound leaves
+ * SWEEP_RANGE. */
+static int box_level(Sweep *w, int64_t level, const double *sp, const float *table,
+                     const float *limit, const int64_t *lo, const int64_t *hi) {
     const Estimator *e = w->e;
     const int64_t A = w->A, P = w->P, h0 = w->h0, h1 = w->h1, heads = w->heads;
     const double *w2t = w->w2t, *w3 = w->w3;
@@ -1060,8 +1123,19 @@ static void box_node(Sweep *w, int64_t level, const double *sp, const float *tab
         if (fmin > lim + guard) unsafe = 1;
         if (!(fmax <= lim - guard)) all_safe = 0;
     }
-    if (level == 0 && !(largest <= SWEEP_RANGE)) { w->out_of_range = 1; return; }
-    if (unsafe || all_safe) { box_fill(w, lo, hi, (unsigned char)(!unsafe), safe); return; }
+    if (level == 0 && !(largest <= SWEEP_RANGE)) w->out_of_range = 1;
+    return unsafe ? 1 : (all_safe ? 2 : 0);
+}
+
+/* The box [lo, hi) at `level`: its level data, then filled, evaluated or split. */
+static void box_node(Sweep *w, int64_t level, const double *sp, const float *table,
+                     const float *limit, const int64_t *lo, const int64_t *hi,
+                     unsigned char *safe) {
+    const int64_t A = w->A;
+    const int settled = box_level(w, level, sp, table, limit, lo, hi);
+    if (w->out_of_range) return;
+    if (settled) { box_fill(w, lo, hi, (unsigned char)(settled == 2), safe); return; }
+    const BoxLevel *b = w->levels + level;
     int split = 0;
     for (int64_t d = 0; d < A; ++d) split |= hi[d] - lo[d] > BOX_LEAF;
     if (!split || level + 1 >= w->box_depth) {
@@ -1107,6 +1181,58 @@ static int64_t boxes_row(Sweep *w, const float *sp32, const float *row_current,
     int64_t num_safe = 0;
     for (int64_t i = 0; i < w->lines * P; ++i) num_safe += safe_out[i];
     return num_safe;
+}
+
+/* The first round's evaluations through the grid's root box (two trunk layers, finite
+ * weights): the grid's first-layer units active on the whole grid fold into the second layer
+ * and the settled second-layer units into the heads (box_level), so a candidate costs its
+ * reduced network (the crossing units) instead of the whole trunk. NULL where it does not
+ * apply (the first round then evaluates the trunk, as PyTorch). */
+static Sweep *root_box_new(const Estimator *e, int64_t points) {
+    if (e->num_layers != 2) return NULL;
+    Sweep *w = (Sweep *)malloc(sizeof(Sweep));
+    if (!w) return NULL;
+    if (sweep_init(w, e, points) != 0 || !w->levels) { sweep_free(w); free(w); return NULL; }
+    return w;
+}
+
+static void root_box_free(Sweep *w) {
+    if (w) { sweep_free(w); free(w); }
+}
+
+/* The root box of one row (state part sp32 [h0], the grid's squashed points table [A, P],
+ * each axis non-decreasing); 0 where its values stay within SWEEP_RANGE, else -1 (the row's
+ * candidates then go through the trunk). */
+static int root_box_of_row(Sweep *w, const float *sp32, const float *row_current,
+                           const float *table) {
+    const int64_t A = w->A, P = w->P;
+    for (int64_t d = 0; d < A; ++d)
+        for (int64_t i = 1; i < P; ++i) if (table[d * P + i] < table[d * P + i - 1]) return -1;
+    for (int64_t k = 0; k < w->h0; ++k) w->spd[k] = (double)sp32[k];
+    head_limits(w->e, row_current, w->heads, w->limit);
+    int64_t lo[A], hi[A];
+    for (int64_t d = 0; d < A; ++d) { lo[d] = 0; hi[d] = P; }
+    w->out_of_range = 0;
+    box_level(w, 0, w->spd, table, w->limit, lo, hi);
+    return w->out_of_range ? -1 : 0;
+}
+
+/* The candidates' decisions through the row's root box; -1 where a value left SWEEP_RANGE
+ * (the caller evaluates them through the trunk instead). */
+static int64_t root_box_evaluate(Sweep *w, const float *actions, int64_t count,
+                                 unsigned char *safe) {
+    const int64_t found = box_evaluate(w, w->levels, w->spd, w->limit, actions, count, safe);
+    return w->out_of_range ? -1 : found;
+}
+
+static int64_t row_evaluate(const Estimator *e, struct Sweep *root, const float *state_part,
+                            const float *current, const float *actions, int64_t count,
+                            float *logit, unsigned char *safe, float *work, int64_t width) {
+    if (root) {
+        const int64_t found = root_box_evaluate(root, actions, count, safe);
+        if (found >= 0) return found;
+    }
+    return evaluate(e, state_part, current, actions, count, logit, safe, work, width);
 }
 
 /* d + b <= 0 of every candidate of one state (flat index row-major, the last axis fastest)
