@@ -264,22 +264,36 @@ def _flat(value: torch.Tensor, batch: int) -> torch.Tensor:
 
 
 class _Accumulator:
-    """Running per-row sums of one optional per-step quantity (finite values only)."""
+    """Running per-row sums of ``K`` optional per-step quantities (finite values only), added
+    together: one ``[B, K]`` update per step instead of one per quantity (each torch call costs
+    microseconds, and an evaluation steps thousands of times). A quantity absent at a step is
+    passed as ``None``; ``seen[k]`` says whether quantity ``k`` ever appeared."""
 
-    def __init__(self, batch: int) -> None:
-        self.sum = torch.zeros(batch, dtype=torch.float64)
-        self.count = torch.zeros(batch, dtype=torch.int64)
-        self.seen = False
+    def __init__(self, batch: int, quantities: int) -> None:
+        self.sum = torch.zeros(batch, quantities, dtype=torch.float64)
+        self.count = torch.zeros(batch, quantities, dtype=torch.int64)
+        self.seen = [False] * quantities
+        self._missing = torch.full((batch, 1), math.nan, dtype=torch.float64)
 
-    def add(self, value: torch.Tensor) -> None:
-        self.seen = True
-        value = value.mean(-1)
-        finite = torch.isfinite(value)
-        self.sum += torch.where(finite, value, torch.zeros_like(value))
-        self.count += finite.long()
+    def add(self, values: list[torch.Tensor | None]) -> None:
+        """``values``: per quantity ``[B, k]`` float64 (its mean over ``k`` is added) or
+        ``None``."""
+        if all(v is None for v in values):
+            return
+        columns = []
+        for k, value in enumerate(values):
+            if value is None:
+                columns.append(self._missing)
+                continue
+            self.seen[k] = True
+            columns.append(value if value.shape[-1] == 1 else value.mean(-1, keepdim=True))
+        stacked = torch.cat(columns, -1)
+        self.sum += stacked.nan_to_num(nan=0.0, posinf=0.0, neginf=0.0)
+        self.count += stacked.isfinite()
 
-    def pop(self, row: int) -> tuple[float, int]:
-        total, count = float(self.sum[row]), int(self.count[row])
+    def pop(self, row: int) -> tuple[list[float], list[int]]:
+        """Row ``row``'s sums and counts (one per quantity), then zeroed."""
+        total, count = self.sum[row].tolist(), self.count[row].tolist()
         self.sum[row] = 0.0
         self.count[row] = 0
         return total, count
@@ -410,11 +424,8 @@ def _run(
     reward_sum = torch.zeros(batch, dtype=torch.float64)
     cost_sum = torch.zeros(batch, dtype=torch.float64)
     steps = torch.zeros(batch, dtype=torch.int64)
-    accept = _Accumulator(batch)
-    mass = _Accumulator(batch)
-    infeasible = _Accumulator(batch)
-    infeasible_cost = _Accumulator(batch)
-    default_used = _Accumulator(batch)
+    # per step: accept rate, accepted mass fraction, infeasible flag, its cost, default used
+    diagnostics = _Accumulator(batch, 5)
     records: list[dict[str, Any]] = []
     mdp_keys = dict(
         reward_keys=env.reward_keys, done_keys=env.done_keys, action_keys=env.action_keys
@@ -440,31 +451,31 @@ def _run(
             cost_sum += step_cost
             done = _flat(required(td, done_key), batch).any(-1)
             steps += 1
-            for key, acc in ((ACCEPT_RATE_KEY, accept), (ACCEPTED_MASS_FRACTION_KEY, mass)):
+            values: list[torch.Tensor | None] = [None] * 5
+            for k, key in enumerate((ACCEPT_RATE_KEY, ACCEPTED_MASS_FRACTION_KEY)):
                 value = td.get(key, None)
                 if value is not None:
-                    acc.add(_flat(value, batch))
+                    values[k] = _flat(value, batch)
             flagged = td.get(INFEASIBLE_KEY, None)
             if flagged is not None:
                 flagged = _flat(flagged, batch)
-                infeasible.add(flagged)
-                infeasible_cost.add(flagged.mean(-1, keepdim=True) * step_cost.unsqueeze(-1))
+                values[2] = flagged
+                values[3] = flagged.mean(-1, keepdim=True) * step_cost.unsqueeze(-1)
             used = td.get(("next", *DEFAULT_ACTION_USED_KEY), None)
             if used is None:
                 used = td.get(DEFAULT_ACTION_USED_KEY, None)
             if used is not None:
-                default_used.add(_flat(used, batch))
+                values[4] = _flat(used, batch)
+            diagnostics.add(values)
 
             cut = ~done & (steps >= max_steps)
             ended = done | cut
             if step_callback is not None:
                 step_callback(td, ended)
             for row in ended.nonzero().squeeze(-1).tolist():
-                a_sum, a_count = accept.pop(row)
-                m_sum, m_count = mass.pop(row)
-                i_sum, _ = infeasible.pop(row)
-                ic_sum, _ = infeasible_cost.pop(row)
-                d_sum, _ = default_used.pop(row)
+                (a_sum, m_sum, i_sum, ic_sum, d_sum), (a_count, m_count, *_) = (
+                    diagnostics.pop(row))
+                seen_accept, seen_mass, seen_infeasible, _, seen_default = diagnostics.seen
                 length = int(steps[row])
                 if started[row] < quota[row]:
                     records.append({
@@ -475,13 +486,13 @@ def _run(
                         "env_index": row,
                         "episode_in_env": int(started[row]),
                         "accept_rate": (a_sum / a_count if a_count else math.nan)
-                        if accept.seen else None,
-                        "accept_rate_steps": a_count if accept.seen else None,
+                        if seen_accept else None,
+                        "accept_rate_steps": a_count if seen_accept else None,
                         "accepted_mass_fraction": (m_sum / m_count if m_count else math.nan)
-                        if mass.seen else None,
-                        "infeasible_fraction": i_sum / length if infeasible.seen else None,
-                        "infeasible_cost_return": ic_sum if infeasible.seen else None,
-                        "default_action_count": round(d_sum) if default_used.seen else None,
+                        if seen_mass else None,
+                        "infeasible_fraction": i_sum / length if seen_infeasible else None,
+                        "infeasible_cost_return": ic_sum if seen_infeasible else None,
+                        "default_action_count": round(d_sum) if seen_default else None,
                     })
                     bar.update(1)
                 started[row] += 1

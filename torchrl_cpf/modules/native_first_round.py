@@ -198,7 +198,8 @@ def _load() -> ctypes.CDLL | None:
     decide.restype = ctypes.c_int
     decide.argtypes = [ctypes.c_int64, ctypes.c_void_p, ctypes.c_int64,
                        ctypes.POINTER(_Estimator), ctypes.c_void_p, ctypes.c_void_p,
-                       ctypes.c_int64] + [ctypes.c_void_p] * 8
+                       ctypes.c_int64] + [ctypes.c_void_p] * 3 + [ctypes.c_double] + [
+                       ctypes.c_void_p] * 7
     return library
 
 
@@ -535,20 +536,24 @@ class GaussianFirstRound:
             return None
         struct, keep, observation, current, table = inputs
         decided = self._decide_rows(struct, observation, current, table, None, axis_log_mass,
-                                    random)
+                                    None, random)
         del keep
         return decided
 
     def _decide_rows(
         self, struct: _Estimator, observation: torch.Tensor, current: torch.Tensor | None,
-        table: torch.Tensor, rows: torch.Tensor | None, axis_log_mass: torch.Tensor,
-        random: bool,
+        table: torch.Tensor, rows: torch.Tensor | None, axis_log_mass: torch.Tensor | None,
+        scale: torch.Tensor | None, random: bool,
     ) -> tuple[torch.Tensor, ...] | None:
         """:meth:`grid_decide` of the batch ``rows`` (every row where ``None``) of prepared
-        inputs; ``axis_log_mass`` and the outputs have one row per decided row."""
+        inputs; ``axis_log_mass`` and the outputs have one row per decided row. Without
+        ``axis_log_mass`` (RANDOM), the kernel computes the cells' log masses from ``scale``
+        ``[N, D]`` (every batch row) as the grid's ``log_normal_cell_mass`` does, to float64
+        rounding."""
         grid = self.grid
         count = observation.shape[0] if rows is None else rows.numel()
-        axis_log_mass = axis_log_mass.contiguous()
+        if axis_log_mass is not None:
+            axis_log_mass = axis_log_mass.contiguous()
         uniforms = torch.rand(count, dtype=torch.float64) if random else None
         index = torch.empty(count, dtype=torch.int64)
         action = torch.empty(count, grid.action_dim, dtype=torch.float32)
@@ -557,7 +562,8 @@ class GaussianFirstRound:
             count, _pointer(rows), grid.points_per_axis, ctypes.byref(struct),
             observation.data_ptr(), _pointer(current),
             0 if current is None else current.shape[-1], table.data_ptr(),
-            axis_log_mass.data_ptr(), _pointer(uniforms), index.data_ptr(), action.data_ptr(),
+            _pointer(axis_log_mass), grid.offsets.data_ptr(), 0.5 * grid.step, _pointer(scale),
+            _pointer(uniforms), index.data_ptr(), action.data_ptr(),
             accept_rate.data_ptr(), safe_mass.data_ptr(), fraction.data_ptr())
         if status != 0:
             return None
@@ -623,8 +629,11 @@ class GaussianFirstRound:
         round's prepared inputs), in place; where the sweep declines, ``result`` stays the
         round for the eager path to continue from."""
         left = (~result.decided).nonzero().squeeze(-1)
-        decided = self._decide_rows(struct, observation, current, table, left,
-                                    self.grid.axis_log_mass_of_scale(scale[left]), random)
+        # DETERMINISTIC compares masses with the full grid's bit for bit: the grid's own; RANDOM
+        # only draws by them: the kernel's, from the scales
+        axis_log_mass = None if random else self.grid.axis_log_mass_of_scale(scale[left])
+        decided = self._decide_rows(struct, observation, current, table, left, axis_log_mass,
+                                    scale, random)
         if decided is None:
             return
         index, action, accept_rate, safe_mass, fraction = decided

@@ -217,6 +217,26 @@ static double inside_log_mass(const double *offsets, int64_t points, double half
     return log1p(-outside);
 }
 
+/* log Phi(x), accurate in the lower tail: log(Phi) from erfc down to x = -37 (erfc stays a
+ * normal float64 there), the asymptotic series below (its first omitted term is below 1e-15
+ * there); log1p(-Phi(-x)) above 1. */
+static double log_ndtr(double x) {
+    if (x > 1.0) return log1p(-normal_cdf(-x));
+    if (x > -37.0) return log(normal_cdf(x));
+    const double y = 1.0 / (x * x);
+    const double series = 1.0 + y * (-1.0 + y * (3.0 + y * (-15.0 + y * (105.0 + y * -945.0))));
+    return -0.5 * x * x - log(-x) - 0.5 * log(2.0 * M_PI) + log(series);
+}
+
+/* log(Phi(upper) - Phi(lower)) of a cell, as the grid's log_normal_cell_mass computes it:
+ * cells right of zero mirrored to the left, log Phi(hi) + log(-expm1(log Phi(lo) - log Phi(hi))). */
+static double log_cell_mass(double lower, double upper) {
+    const int flip = lower > 0.0;
+    const double lo = flip ? -upper : lower, hi = flip ? -lower : upper;
+    const double log_hi = log_ndtr(hi), log_lo = log_ndtr(lo);
+    return log_hi + log(-expm1(log_lo - log_hi));
+}
+
 /* Rank tuples r with prod_d (r_d + 1) <= k over the axes sorted by descending log mass: every
  * other candidate has at least k of them with a mass at least its own, so the k largest of
  * these are k largest of the grid. Inserts each into the descending list top[0..count). */
@@ -1423,6 +1443,7 @@ static double line_part(const double *alm, int64_t line, int64_t A, int64_t P) {
 int cpf_grid_decide(int64_t count, const int64_t *row_list, int64_t points, const Estimator *e,
                     const float *observation, const float *current, int64_t num_current,
                     const float *axis_actions, const double *axis_log_mass,
+                    const double *offsets, double half_step, const float *scale,
                     const double *uniforms, int64_t *out_index, float *out_action,
                     float *out_accept_rate, float *out_safe_mass, float *out_fraction) {
     Sweep w;
@@ -1430,7 +1451,8 @@ int cpf_grid_decide(int64_t count, const int64_t *row_list, int64_t points, cons
     const int64_t A = w.A, P = points, n = w.lines * points;
     double *lm = (double *)malloc(sizeof(double) * (size_t)(n > 0 ? n : 1));
     unsigned char *row_safe = (unsigned char *)malloc((size_t)(n > 0 ? n : 1));
-    if (!lm || !row_safe) status = 2;
+    double *own_mass = (double *)malloc(sizeof(double) * (size_t)(A * P > 0 ? A * P : 1));
+    if (!lm || !row_safe || !own_mass) status = 2;
     for (int64_t u = 0; u < count && status == 0; ++u) {
         const int64_t r = row_list ? row_list[u] : u;
         const float *table = axis_actions + r * A * P;
@@ -1438,7 +1460,17 @@ int cpf_grid_decide(int64_t count, const int64_t *row_list, int64_t points, cons
                                         current ? current + r * num_current : NULL, table,
                                         row_safe, NULL);
         if (found < 0) { status = found == -1 ? -1 : 2; break; }
-        const double *alm = axis_log_mass + u * A * P, *last = alm + (A - 1) * P;
+        if (!axis_log_mass) /* the cells' log masses from the row's scales (RANDOM) */
+            for (int64_t d = 0; d < A; ++d) {
+                const double sigma = (double)scale[r * A + d];
+                if (!(sigma > 0.0) || !isfinite(sigma)) { status = 2; break; }
+                for (int64_t j = 0; j < P; ++j)
+                    own_mass[d * P + j] = log_cell_mass((offsets[j] - half_step) / sigma,
+                                                        (offsets[j] + half_step) / sigma);
+            }
+        if (status != 0) break;
+        const double *alm = axis_log_mass ? axis_log_mass + u * A * P : own_mass;
+        const double *last = alm + (A - 1) * P;
         /* a NaN (or +inf, which a log mass cannot be) goes to the eager path, whose check
          * names it */
         for (int64_t i = 0; i < A * P; ++i)
@@ -1515,7 +1547,7 @@ int cpf_grid_decide(int64_t count, const int64_t *row_list, int64_t points, cons
             out_fraction[u] = 0.0f;
         }
     }
-    free(lm); free(row_safe);
+    free(lm); free(row_safe); free(own_mass);
     sweep_free(&w);
     return status;
 }
