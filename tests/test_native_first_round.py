@@ -671,3 +671,34 @@ def test_grids_above_the_sweep_limit_go_to_the_eager_path():
     small = GaussianGridCandidates(3, half_width=1.0, step=0.25)  # 9^3: swept
     with set_exploration_type(DETERMINISTIC):
         assert CPFFilter(small, est)(td.clone())["cpf", "grid_evaluated"].all()
+
+
+@needs_kernel
+@pytest.mark.parametrize("scale", [0.004, 0.05, 0.4, 30.0])
+def test_the_kernels_log_masses_draw_as_the_grids(scale):
+    """RANDOM's sweep reads the cells' log masses from the kernel (log Phi from erfc, its
+    asymptotic series beyond 37 standard deviations) instead of the grid's
+    ``log_normal_cell_mass``: with the same uniforms it picks the same candidates and reports
+    the same statistics, from scales that put nearly every cell hundreds of standard
+    deviations out (where the safe cell nearest the centre takes nearly all the mass, so the
+    series' last digits cannot show) to one that flattens the grid (a 0.1% error in log Phi
+    there fails this test)."""
+    est, g = estimator(), grid()
+    td = states(30, seed=21, scale=(scale, scale * 0.7))
+    with torch.no_grad():
+        d = est.unsafe_logit_for_candidates(td["observation"], g.candidate_actions(td))
+    kernel = GaussianFirstRound(g, est)
+    for quantile in (0.05, 0.5):
+        est.set_calibration_bias(margin_gap_bias(d, quantile))
+        inputs = kernel._grid_inputs(td["observation"], td["loc"], td["scale"])
+        struct, keep, observation, current, table = inputs
+        lm = g.axis_log_mass_of_scale(td["scale"])
+        torch.manual_seed(3)
+        grids = kernel._decide_rows(struct, observation, current, table, None, lm, None, True)
+        torch.manual_seed(3)
+        own = kernel._decide_rows(struct, observation, current, table, None, None,
+                                  td["scale"].contiguous(), True)
+        assert torch.equal(own[0], grids[0]) and torch.equal(own[1], grids[1])
+        for mine, theirs in zip(own[2:], grids[2:]):
+            torch.testing.assert_close(mine, theirs, rtol=1e-6, atol=0)
+        assert bool((own[0] >= 0).any())  # some row feasible: the draws were compared
