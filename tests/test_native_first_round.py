@@ -702,3 +702,65 @@ def test_the_kernels_log_masses_draw_as_the_grids(scale):
         for mine, theirs in zip(own[2:], grids[2:]):
             torch.testing.assert_close(mine, theirs, rtol=1e-6, atol=0)
         assert bool((own[0] >= 0).any())  # some row feasible: the draws were compared
+
+
+@needs_kernel
+def test_the_cached_sweep_state_follows_in_place_updates():
+    """The kernel keeps its float64 copy of the weights across calls; an in-place update (a
+    fine-tuning step, ``load_state_dict``) moves the tensors' version counters, so the next
+    call sees the new weights, and a NaN written in place makes it decline as a fresh
+    kernel does."""
+    est, g = estimator(), grid()
+    td = states(6, seed=22)
+    kernel = GaussianFirstRound(g, est)
+
+    def check() -> None:
+        with torch.no_grad():
+            d = est.unsafe_logit_for_candidates(td["observation"], g.candidate_actions(td))
+        est.set_calibration_bias(margin_gap_bias(d, 0.5))
+        safe = kernel.grid_predicted_safe(td["observation"], td["loc"])
+        assert torch.equal(safe, d + est.calibration_bias <= 0)
+
+    check()
+    first = kernel._sweep
+    linears = [layer for layer in est.module.trunk if isinstance(layer, torch.nn.Linear)]
+    with torch.no_grad():
+        linears[0].weight.mul_(-0.5)
+        est.module.first_layer.weights[1].add_(0.3)
+    check()
+    assert kernel._sweep is not first  # rebuilt
+    state = kernel._sweep
+    check()
+    assert kernel._sweep is state  # kept while nothing changed (the bias is read in place)
+    with torch.no_grad():
+        linears[1].weight[0, 0] = float("nan")
+    assert kernel.grid_predicted_safe(td["observation"], td["loc"]) is None
+
+
+@needs_kernel
+def test_concurrent_calls_share_no_scratch():
+    """One thread at a time uses the cached state; the others set up their own for the call
+    (the kernel runs without the GIL), so concurrent calls give the same safe sets."""
+    import threading
+
+    est, g = estimator(), grid()
+    td = states(8, seed=23)
+    kernel = GaussianFirstRound(g, est)
+    with torch.no_grad():
+        d = est.unsafe_logit_for_candidates(td["observation"], g.candidate_actions(td))
+    est.set_calibration_bias(margin_gap_bias(d, 0.5))
+    expected = d + est.calibration_bias <= 0
+    failures = []
+
+    def work() -> None:
+        for _ in range(30):
+            safe = kernel.grid_predicted_safe(td["observation"], td["loc"])
+            if safe is None or not torch.equal(safe, expected):
+                failures.append(safe)
+
+    threads = [threading.Thread(target=work) for _ in range(4)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert not failures

@@ -75,6 +75,7 @@ Examples:
 """
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import hashlib
 import os
@@ -84,6 +85,7 @@ import subprocess
 import tempfile
 import threading
 import warnings
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -184,7 +186,7 @@ def _load() -> ctypes.CDLL | None:
     function.argtypes = [ctypes.c_int64] * 4 + [ctypes.POINTER(_Estimator)] + [
         ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int64, ctypes.c_void_p, ctypes.c_double,
         ctypes.c_void_p, ctypes.c_void_p] + [ctypes.c_void_p] * 12 + [
-        ctypes.c_int64, ctypes.c_void_p, ctypes.c_void_p]
+        ctypes.c_int64, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p]
     safe = library.cpf_predicted_safe
     safe.restype = ctypes.c_int
     safe.argtypes = [ctypes.c_int64, ctypes.c_int64, ctypes.POINTER(_Estimator),
@@ -193,13 +195,17 @@ def _load() -> ctypes.CDLL | None:
     grid_safe = library.cpf_grid_predicted_safe
     grid_safe.restype = ctypes.c_int
     grid_safe.argtypes = [ctypes.c_int64, ctypes.c_int64, ctypes.POINTER(_Estimator)] + [
-        ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int64] + [ctypes.c_void_p] * 3
+        ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int64] + [ctypes.c_void_p] * 4
     decide = library.cpf_grid_decide
     decide.restype = ctypes.c_int
     decide.argtypes = [ctypes.c_int64, ctypes.c_void_p, ctypes.c_int64,
                        ctypes.POINTER(_Estimator), ctypes.c_void_p, ctypes.c_void_p,
                        ctypes.c_int64] + [ctypes.c_void_p] * 3 + [ctypes.c_double] + [
-                       ctypes.c_void_p] * 7
+                       ctypes.c_void_p] * 8
+    library.cpf_sweep_new.restype = ctypes.c_void_p
+    library.cpf_sweep_new.argtypes = [ctypes.POINTER(_Estimator), ctypes.c_int64]
+    library.cpf_sweep_free.restype = None
+    library.cpf_sweep_free.argtypes = [ctypes.c_void_p]
     return library
 
 
@@ -252,6 +258,11 @@ class GaussianFirstRound:
         self.estimator = estimator
         self._struct: tuple | None = None
         self._layout: tuple | None = None
+        # the kernel's per-estimator sweep state (float64 weights, scratch), kept across calls
+        # while the estimator's tensors are the same objects at the same versions; one caller
+        # at a time (another thread meanwhile gets a state of its own per call)
+        self._sweep: tuple | None = None
+        self._sweep_lock = threading.Lock()
         self._built = native_library() is not None
         self._grid_fits = self._grid_qualifies()
         # DETERMINISTIC tries the centre cell first where the grid has one: an odd number of
@@ -378,6 +389,48 @@ class GaussianFirstRound:
                         bias_array)
         return struct
 
+    def _sweep_state(self) -> int | None:
+        """The cached sweep state for the current struct (``cpf_sweep_new``), rebuilt when a
+        tensor is replaced or updated in place (its version counter moves); ``None`` where
+        the kernel declines it (each call then sets up its own, and declines the same way).
+        The caller holds ``_sweep_lock``."""
+        keep = self._struct
+        try:  # the calibration bias (the last tensor) is read in place by every call
+            versions = tuple(t._version for t in keep[1][:-1])
+        except RuntimeError:  # an inference tensor has no version counter: no cache
+            return None
+        key = (keep[4], self.grid.points_per_axis, versions)
+        cached = self._sweep
+        if cached is not None and cached[0][0] is key[0] and cached[0][1:] == key[1:]:
+            return cached[1]
+        self._free_sweep()
+        handle = native_library().cpf_sweep_new(ctypes.byref(keep[4]), key[1])
+        self._sweep = (key, handle)
+        return handle
+
+    def _free_sweep(self) -> None:
+        cached, self._sweep = self._sweep, None
+        if cached is not None and cached[1]:
+            native_library().cpf_sweep_free(cached[1])
+
+    def __del__(self) -> None:
+        try:
+            self._free_sweep()
+        except Exception:  # noqa: BLE001 (interpreter shutdown: the library may be gone)
+            pass
+
+    @contextlib.contextmanager
+    def _sweep_for_call(self) -> Iterator[int | None]:
+        """The cached sweep state for one kernel call (``None``: the call sets up its own,
+        as while another thread holds the cache)."""
+        if not self._sweep_lock.acquire(blocking=False):
+            yield None
+            return
+        try:
+            yield self._sweep_state()
+        finally:
+            self._sweep_lock.release()
+
     def _prepared(self, observation: torch.Tensor) -> tuple | None:
         """``(struct, keep, observation, current)`` for a kernel call on ``observation``
         ``[R, obs]``: the estimator's struct, what its pointers point into (held during the
@@ -489,10 +542,11 @@ class GaussianFirstRound:
         grid, rows = self.grid, observation.shape[0]
         safe = torch.empty(rows, grid.num_candidates, dtype=torch.bool)
         d = torch.empty(rows, grid.num_candidates, dtype=torch.float32) if logit else None
-        status = native_library().cpf_grid_predicted_safe(
-            rows, grid.points_per_axis, ctypes.byref(struct), observation.data_ptr(),
-            _pointer(current), 0 if current is None else current.shape[-1], table.data_ptr(),
-            safe.data_ptr(), _pointer(d))
+        with self._sweep_for_call() as sweep:
+            status = native_library().cpf_grid_predicted_safe(
+                rows, grid.points_per_axis, ctypes.byref(struct), observation.data_ptr(),
+                _pointer(current), 0 if current is None else current.shape[-1],
+                table.data_ptr(), safe.data_ptr(), _pointer(d), sweep)
         del keep
         if status != 0:
             return None
@@ -558,13 +612,14 @@ class GaussianFirstRound:
         index = torch.empty(count, dtype=torch.int64)
         action = torch.empty(count, grid.action_dim, dtype=torch.float32)
         accept_rate, safe_mass, fraction = torch.empty(3, count, dtype=torch.float32)
-        status = native_library().cpf_grid_decide(
-            count, _pointer(rows), grid.points_per_axis, ctypes.byref(struct),
-            observation.data_ptr(), _pointer(current),
-            0 if current is None else current.shape[-1], table.data_ptr(),
-            _pointer(axis_log_mass), grid.offsets.data_ptr(), 0.5 * grid.step, _pointer(scale),
-            _pointer(uniforms), index.data_ptr(), action.data_ptr(),
-            accept_rate.data_ptr(), safe_mass.data_ptr(), fraction.data_ptr())
+        with self._sweep_for_call() as sweep:
+            status = native_library().cpf_grid_decide(
+                count, _pointer(rows), grid.points_per_axis, ctypes.byref(struct),
+                observation.data_ptr(), _pointer(current),
+                0 if current is None else current.shape[-1], table.data_ptr(),
+                _pointer(axis_log_mass), grid.offsets.data_ptr(), 0.5 * grid.step,
+                _pointer(scale), _pointer(uniforms), index.data_ptr(), action.data_ptr(),
+                accept_rate.data_ptr(), safe_mass.data_ptr(), fraction.data_ptr(), sweep)
         if status != 0:
             return None
         return index, action, accept_rate, safe_mass, fraction
@@ -597,16 +652,18 @@ class GaussianFirstRound:
         fraction, safe_mass, alpha = torch.empty(3, rows, dtype=torch.float32)
 
         def call(axis_log_mass: torch.Tensor | None) -> int:
-            return native_library().cpf_gaussian_first_round(
-                rows, grid.num_axes, grid.points_per_axis, k, ctypes.byref(struct),
-                observation.data_ptr(), _pointer(current),
-                0 if current is None else current.shape[-1], grid.offsets.data_ptr(),
-                0.5 * grid.step, loc.data_ptr(), scale.data_ptr(), _pointer(axis_log_mass),
-                table.data_ptr(), _pointer(uniforms), index.data_ptr(), action.data_ptr(),
-                fraction.data_ptr(), safe_mass.data_ptr(), alpha.data_ptr(),
-                evaluated.data_ptr(), candidates.data_ptr(), safe.data_ptr(), decided.data_ptr(),
-                accept_rate_samples, _pointer(uniform), _pointer(accept_rate),
-            )
+            with self._sweep_for_call() as sweep:
+                return native_library().cpf_gaussian_first_round(
+                    rows, grid.num_axes, grid.points_per_axis, k, ctypes.byref(struct),
+                    observation.data_ptr(), _pointer(current),
+                    0 if current is None else current.shape[-1], grid.offsets.data_ptr(),
+                    0.5 * grid.step, loc.data_ptr(), scale.data_ptr(),
+                    _pointer(axis_log_mass), table.data_ptr(), _pointer(uniforms),
+                    index.data_ptr(), action.data_ptr(), fraction.data_ptr(),
+                    safe_mass.data_ptr(), alpha.data_ptr(), evaluated.data_ptr(),
+                    candidates.data_ptr(), safe.data_ptr(), decided.data_ptr(),
+                    accept_rate_samples, _pointer(uniform), _pointer(accept_rate), sweep,
+                )
 
         # DETERMINISTIC compares masses with the full grid's, so beyond the centre cell it
         # reads the grid's own float64 log masses

@@ -283,6 +283,7 @@ static void enumerate_top(int64_t num_axes, int64_t points, int64_t k, const dou
 struct Sweep;
 static struct Sweep *root_box_new(const Estimator *e, int64_t points);
 static void root_box_free(struct Sweep *w);
+static int root_box_applies(const struct Sweep *w);
 static int root_box_of_row(struct Sweep *w, const float *sp32, const float *row_current,
                            const float *table);
 static int64_t root_box_evaluate(struct Sweep *w, const float *actions, int64_t count,
@@ -302,7 +303,7 @@ int cpf_gaussian_first_round(
     int64_t *out_index, float *out_action, float *out_fraction, float *out_safe_mass,
     float *out_alpha, int64_t *out_evaluated, int64_t *out_draws, unsigned char *out_safe,
     unsigned char *out_decided, int64_t num_uniform, const int64_t *uniform_index,
-    float *out_accept_rate) {
+    float *out_accept_rate, struct Sweep *cached) {
     const int64_t A = e->action_dim, width = max_width(e);
     const int64_t most = k > num_uniform ? k : num_uniform;
     float *work = (float *)malloc(sizeof(float) * (size_t)(2 * width * ((most + BLOCK - 1) / BLOCK * BLOCK)));
@@ -320,7 +321,9 @@ int cpf_gaussian_first_round(
     int64_t *order = (int64_t *)malloc(sizeof(int64_t) * (size_t)(num_axes * points));
     int64_t *rank = (int64_t *)malloc(sizeof(int64_t) * (size_t)num_axes);
     int status = 1, all_decided = 1;
-    struct Sweep *root = root_box_new(e, points);
+    /* the caller's cached sweep state (cpf_sweep_new), else this call's own */
+    struct Sweep *root = cached ? (root_box_applies(cached) ? cached : NULL)
+                                : root_box_new(e, points);
     if (!work || !uniform_actions || !uniform_safe || !uniform_logit || !scratch || !actions
         || !logit || !safe || !chosen || !cdf || !top || !top_index || !order || !rank)
         status = 2; /* out of memory: the eager path */
@@ -482,7 +485,7 @@ int cpf_gaussian_first_round(
     free(work); free(scratch); free(actions); free(logit); free(safe); free(chosen); free(cdf);
     free(top); free(top_index); free(order); free(rank);
     free(uniform_actions); free(uniform_safe); free(uniform_logit);
-    root_box_free(root);
+    if (!cached) root_box_free(root);
     return status == 1 && !all_decided ? 0 : status;
 }
 
@@ -1220,6 +1223,20 @@ static void root_box_free(Sweep *w) {
     if (w) { sweep_free(w); free(w); }
 }
 
+static int root_box_applies(const Sweep *w) { return w->e->num_layers == 2 && w->levels; }
+
+/* The sweep's per-estimator state (W2 and the heads in float64, W_a, scratch) for a caller to
+ * keep across calls while the estimator's tensors are unchanged; NULL where the sweep declines
+ * (non-finite weights, out of memory: each call then sets up and declines itself). */
+void *cpf_sweep_new(const Estimator *e, int64_t points) {
+    Sweep *w = (Sweep *)malloc(sizeof(Sweep));
+    if (!w) return NULL;
+    if (sweep_init(w, e, points) != 0) { sweep_free(w); free(w); return NULL; }
+    return w;
+}
+
+void cpf_sweep_free(void *w) { root_box_free((Sweep *)w); }
+
 /* The root box of one row (state part sp32 [h0], the grid's squashed points table [A, P],
  * each axis non-decreasing); 0 where its values stay within SWEEP_RANGE, else -1 (the row's
  * candidates then go through the trunk). */
@@ -1405,18 +1422,18 @@ static int64_t sweep_row(Sweep *w, const float *obs, const float *row_current,
 int cpf_grid_predicted_safe(int64_t rows, int64_t points, const Estimator *e,
                             const float *observation, const float *current, int64_t num_current,
                             const float *axis_actions, unsigned char *out_safe,
-                            float *out_logit) {
-    Sweep w;
-    int status = sweep_init(&w, e, points);
-    const int64_t n = w.lines * points;
+                            float *out_logit, Sweep *cached) {
+    Sweep own, *w = cached ? cached : &own; /* the caller's cached state, else this call's */
+    int status = cached ? 0 : sweep_init(&own, e, points);
+    const int64_t n = w->lines * points;
     for (int64_t r = 0; r < rows && status == 0; ++r) {
-        const int64_t found = sweep_row(&w, observation + r * e->obs_dim,
+        const int64_t found = sweep_row(w, observation + r * e->obs_dim,
                                         current ? current + r * num_current : NULL,
-                                        axis_actions + r * w.A * points, out_safe + r * n,
+                                        axis_actions + r * w->A * points, out_safe + r * n,
                                         out_logit ? out_logit + r * n : NULL);
         if (found < 0) status = found == -1 ? -1 : 2;
     }
-    sweep_free(&w);
+    if (!cached) sweep_free(&own);
     return status;
 }
 
@@ -1445,10 +1462,11 @@ int cpf_grid_decide(int64_t count, const int64_t *row_list, int64_t points, cons
                     const float *axis_actions, const double *axis_log_mass,
                     const double *offsets, double half_step, const float *scale,
                     const double *uniforms, int64_t *out_index, float *out_action,
-                    float *out_accept_rate, float *out_safe_mass, float *out_fraction) {
-    Sweep w;
-    int status = sweep_init(&w, e, points);
-    const int64_t A = w.A, P = points, n = w.lines * points;
+                    float *out_accept_rate, float *out_safe_mass, float *out_fraction,
+                    Sweep *cached) {
+    Sweep own, *w = cached ? cached : &own; /* the caller's cached state, else this call's */
+    int status = cached ? 0 : sweep_init(&own, e, points);
+    const int64_t A = w->A, P = points, n = w->lines * points;
     double *lm = (double *)malloc(sizeof(double) * (size_t)(n > 0 ? n : 1));
     unsigned char *row_safe = (unsigned char *)malloc((size_t)(n > 0 ? n : 1));
     double *own_mass = (double *)malloc(sizeof(double) * (size_t)(A * P > 0 ? A * P : 1));
@@ -1456,7 +1474,7 @@ int cpf_grid_decide(int64_t count, const int64_t *row_list, int64_t points, cons
     for (int64_t u = 0; u < count && status == 0; ++u) {
         const int64_t r = row_list ? row_list[u] : u;
         const float *table = axis_actions + r * A * P;
-        const int64_t found = sweep_row(&w, observation + r * e->obs_dim,
+        const int64_t found = sweep_row(w, observation + r * e->obs_dim,
                                         current ? current + r * num_current : NULL, table,
                                         row_safe, NULL);
         if (found < 0) { status = found == -1 ? -1 : 2; break; }
@@ -1548,6 +1566,6 @@ int cpf_grid_decide(int64_t count, const int64_t *row_list, int64_t points, cons
         }
     }
     free(lm); free(row_safe); free(own_mass);
-    sweep_free(&w);
+    if (!cached) sweep_free(&own);
     return status;
 }
