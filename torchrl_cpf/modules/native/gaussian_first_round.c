@@ -91,6 +91,25 @@ static void state_part_of(const Estimator *e, const float *restrict observation,
     }
 }
 
+/* state_part_of from W_s transposed ([obs][h0]): each unit's float32 sum over the inputs in
+ * the same order, vectorised across the units. Its last bits can differ from state_part_of's
+ * (which the compiler contracts into FMAs for some inputs only), as PyTorch's own differ
+ * between batch sizes: decisions within float32 rounding of the threshold may differ. */
+static void state_part_transposed(const Estimator *e, const float *restrict wst,
+                                  const float *restrict observation, float *restrict normalized,
+                                  float *restrict state_part) {
+    const int64_t O = e->obs_dim, H = e->widths[0];
+    for (int64_t i = 0; i < O; ++i)
+        normalized[i] = (observation[i] - e->obs_loc[i]) / e->obs_scale[i];
+    for (int64_t j = 0; j < H; ++j) state_part[j] = 0.0f;
+    for (int64_t i = 0; i < O; ++i) {
+        const float x = normalized[i];
+        const float *restrict row = wst + i * H;
+        for (int64_t j = 0; j < H; ++j) state_part[j] += row[j] * x;
+    }
+    for (int64_t j = 0; j < H; ++j) state_part[j] += e->b_first[j];
+}
+
 /* The trunk's Linear layers from layer `first` on feature-major activations ([width][m] in
  * *in, *out the other buffer; ReLU between them, none after the last). On return *in holds the
  * heads [heads][m] and *width their number. */
@@ -284,6 +303,7 @@ struct Sweep;
 static struct Sweep *root_box_new(const Estimator *e, int64_t points);
 static void root_box_free(struct Sweep *w);
 static int root_box_applies(const struct Sweep *w);
+static const float *sweep_wst(const struct Sweep *w);
 static int root_box_of_row(struct Sweep *w, const float *sp32, const float *row_current,
                            const float *table);
 static int64_t root_box_evaluate(struct Sweep *w, const float *actions, int64_t count,
@@ -419,7 +439,11 @@ int cpf_gaussian_first_round(
         unsigned char *row_safe = out_safe + r * k;
         out_decided[r] = 0;
         const float *row_current = current ? current + r * num_current : NULL;
-        state_part_of(e, obs, scratch, scratch + e->obs_dim);
+        if (cached || root) /* the sweep state's transposed W_s: vectorised */
+            state_part_transposed(e, sweep_wst(cached ? cached : root), obs, scratch,
+                                  scratch + e->obs_dim);
+        else
+            state_part_of(e, obs, scratch, scratch + e->obs_dim);
         const float *state_part = scratch + e->obs_dim;
         struct Sweep *row_root = root && root_box_of_row(root, state_part, row_current, table) == 0
                                      ? root : NULL;
@@ -550,6 +574,7 @@ typedef struct Sweep {
     int64_t box_depth;
     double *wa, *u; /* W_a in float64 [h0][A]; scratch of the boxes */
     double *spd; /* a row's state part in float64 [h0] (the first round's root box) */
+    float *wst; /* W_s transposed [obs][h0]: the state part vectorised over units */
     float *limit; /* its heads' thresholds [heads] */
 } Sweep;
 
@@ -562,7 +587,7 @@ static void sweep_free(Sweep *w) {
     free(w->base); free(w->gamma); free(w->s0); free(w->qy0); free(w->qx0);
     free(w->active0); free(w->act2); free(w->change2); free(w->bucket2); free(w->sorted2);
     free(w->ah); free(w->bh); free(w->at2); free(w->differs); free(w->first);
-    free(w->crosses); free(w->toggled); free(w->at1);
+    free(w->crosses); free(w->toggled); free(w->at1); free(w->wst);
     box_levels_free(w);
 }
 
@@ -621,6 +646,10 @@ static int sweep_init(Sweep *w, const Estimator *e, int64_t points) {
         return 2;
     for (int64_t i = 0; i < h0 * A; ++i)
         if (!isfinite(e->w_action[i])) return 2;
+    w->wst = (float *)malloc(sizeof(float) * (size_t)(e->obs_dim * h0));
+    if (!w->wst) return 2;
+    for (int64_t j = 0; j < h0; ++j)
+        for (int64_t i = 0; i < e->obs_dim; ++i) w->wst[i * h0 + j] = e->w_state[j * e->obs_dim + i];
     const float *w2 = e->weights[0];
     for (int64_t j = 0; j < h1; ++j)
         for (int64_t k = 0; k < h0; ++k) {
@@ -1049,13 +1078,22 @@ static int box_level(Sweep *w, int64_t level, const double *sp, const float *tab
         }
         largest = fabs(zc) + zr > largest ? fabs(zc) + zr : largest;
         if (zc - zr > 0.0) { /* active on the whole box: into L */
-            const double *col = w2t + k * h1;
+            const double *restrict col = w2t + k * h1;
             const double s = sp[k];
-            for (int64_t j = 0; j < h1; ++j) b->l0[j] += s * col[j];
-            for (int64_t d = 0; d < A; ++d) {
-                const double g = w->wa[k * A + d];
-                double *restrict lg = b->lg + d * h1;
-                for (int64_t j = 0; j < h1; ++j) lg[j] += g * col[j];
+            if (A == 2) { /* one pass over the column (the same sums as below) */
+                double *restrict l0 = b->l0, *restrict g0 = b->lg, *restrict g1 = b->lg + h1;
+                const double a0 = w->wa[k * 2], a1 = w->wa[k * 2 + 1];
+                for (int64_t j = 0; j < h1; ++j) {
+                    const double cj = col[j];
+                    l0[j] += s * cj; g0[j] += a0 * cj; g1[j] += a1 * cj;
+                }
+            } else {
+                for (int64_t j = 0; j < h1; ++j) b->l0[j] += s * col[j];
+                for (int64_t d = 0; d < A; ++d) {
+                    const double g = w->wa[k * A + d];
+                    double *restrict lg = b->lg + d * h1;
+                    for (int64_t j = 0; j < h1; ++j) lg[j] += g * col[j];
+                }
             }
         } else if (zc + zr > 0.0) {
             b->c1[b->n1] = k;
@@ -1225,6 +1263,8 @@ static void root_box_free(Sweep *w) {
 
 static int root_box_applies(const Sweep *w) { return w->e->num_layers == 2 && w->levels; }
 
+static const float *sweep_wst(const Sweep *w) { return w->wst; }
+
 /* The sweep's per-estimator state (W2 and the heads in float64, W_a, scratch) for a caller to
  * keep across calls while the estimator's tensors are unchanged; NULL where the sweep declines
  * (non-finite weights, out of memory: each call then sets up and declines itself). */
@@ -1296,7 +1336,7 @@ static int64_t sweep_row(Sweep *w, const float *obs, const float *row_current,
         if (!isfinite(obs[i])) return -1;
     for (int64_t i = 0; i < A * P; ++i) if (!isfinite(table[i])) return -2;
     for (int64_t i = 1; i < P; ++i) if (xs[i] < xs[i - 1]) return -2;
-    state_part_of(e, obs, w->scratch, w->scratch + e->obs_dim);
+    state_part_transposed(e, w->wst, obs, w->scratch, w->scratch + e->obs_dim);
     const float *sp = w->scratch + e->obs_dim;
     for (int64_t k = 0; k < h0; ++k) if (!isfinite(sp[k])) return -2;
     int sorted_axes = 1; /* the boxes read each axis's range from its end points */
