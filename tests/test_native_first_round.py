@@ -764,3 +764,33 @@ def test_concurrent_calls_share_no_scratch():
     for thread in threads:
         thread.join()
     assert not failures
+
+
+@needs_kernel
+@pytest.mark.parametrize("scale", [0.004, 0.3])
+def test_swept_statistics_with_far_tail_safe_sets(scale):
+    """The sweep's safe weights come per line and per point, or, where the safe set lies more
+    than 600 log units below a line's mode (tiny scales), per candidate: either way the
+    statistics are the full grid's and DETERMINISTIC picks its candidate."""
+    est, g = estimator(), grid()
+    td = states(30, seed=24, scale=(scale, scale * 0.7))
+    with torch.no_grad():
+        d = est.unsafe_logit_for_candidates(td["observation"], g.candidate_actions(td))
+    est.set_calibration_bias(margin_gap_bias(d, 0.5))
+    kernel = GaussianFirstRound(g, est)
+    lm = g.axis_log_mass_of_scale(td["scale"])
+    for mode in (RANDOM, DETERMINISTIC):
+        with set_exploration_type(mode):
+            full = CPFFilter(g, est, fast=False)(td.clone())
+        decided = kernel.grid_decide(td["observation"], td["loc"], lm, mode == RANDOM)
+        index, action, accept_rate, safe_mass, fraction = decided
+        assert torch.equal(index < 0, full["cpf", "infeasible"].squeeze(-1))
+        torch.testing.assert_close(accept_rate, full["cpf", "accept_rate"].squeeze(-1))
+        torch.testing.assert_close(safe_mass, full["cpf", "safe_mass"].squeeze(-1),
+                                   rtol=1e-5, atol=1e-30)
+        torch.testing.assert_close(fraction, full["cpf", "accepted_mass_fraction"].squeeze(-1),
+                                   rtol=1e-5, atol=1e-30)
+        if mode == DETERMINISTIC:
+            feasible = index >= 0
+            assert torch.equal(index[feasible],
+                               full["cpf", "candidate_index"].squeeze(-1)[feasible])

@@ -1510,7 +1510,15 @@ int cpf_grid_decide(int64_t count, const int64_t *row_list, int64_t points, cons
     double *lm = (double *)malloc(sizeof(double) * (size_t)(n > 0 ? n : 1));
     unsigned char *row_safe = (unsigned char *)malloc((size_t)(n > 0 ? n : 1));
     double *own_mass = (double *)malloc(sizeof(double) * (size_t)(A * P > 0 ? A * P : 1));
-    if (!lm || !row_safe || !own_mass) status = 2;
+    const int64_t num_lines = n / (P > 0 ? P : 1) + 1;
+    double *line_value = (double *)malloc(sizeof(double) * (size_t)num_lines);
+    double *line_parts = (double *)malloc(sizeof(double) * (size_t)num_lines);
+    double *line_weight = (double *)malloc(sizeof(double) * (size_t)num_lines);
+    double *line_scale = (double *)malloc(sizeof(double) * (size_t)num_lines);
+    double *point_weight = (double *)malloc(sizeof(double) * (size_t)(P > 0 ? P : 1));
+    if (!lm || !row_safe || !own_mass || !line_value || !line_parts || !line_weight
+        || !line_scale || !point_weight)
+        status = 2;
     for (int64_t u = 0; u < count && status == 0; ++u) {
         const int64_t r = row_list ? row_list[u] : u;
         const float *table = axis_actions + r * A * P;
@@ -1550,16 +1558,31 @@ int cpf_grid_decide(int64_t count, const int64_t *row_list, int64_t points, cons
         }
         for (int64_t i = 0; i < P; ++i)
             if ((A == 1 ? last[i] : top_part + last[i]) == top) { mode = mode_line * P + i; break; }
-        /* the safe candidates' log masses and the safe mode (DETERMINISTIC's choice) */
-        for (int64_t line = 0; line < n / P && found > 0; ++line) {
-            const double part = line_part(alm, line, A, P);
+        /* the safe mode (DETERMINISTIC's choice) line by line: a line's largest safe log mass
+         * is fl(part + its largest safe last[i]) (monotone), the first line of the largest
+         * wins, and in it the first safe index of that value: the lowest flat index of the
+         * largest safe log mass, as a pass over every candidate finds */
+        const int64_t lines = n / P;
+        int64_t best_line = -1;
+        for (int64_t line = 0; line < lines && found > 0; ++line) {
             const unsigned char *line_safe = row_safe + line * P;
-            for (int64_t i = 0; i < P; ++i) {
-                if (!line_safe[i]) continue;
-                const double v = A == 1 ? last[i] : part + last[i];
-                lm[line * P + i] = v;
-                if (v > top_safe) { top_safe = v; best = line * P + i; }
-            }
+            double safe_max = -INFINITY;
+            for (int64_t i = 0; i < P; ++i)
+                safe_max = line_safe[i] && last[i] > safe_max ? last[i] : safe_max;
+            line_value[line] = -INFINITY;
+            if (safe_max == -INFINITY) continue; /* no safe candidate of mass on this line */
+            const double part = line_part(alm, line, A, P);
+            line_parts[line] = part;
+            line_value[line] = A == 1 ? safe_max : part + safe_max;
+            if (line_value[line] > top_safe) { top_safe = line_value[line]; best_line = line; }
+        }
+        if (best_line >= 0) {
+            const unsigned char *line_safe = row_safe + best_line * P;
+            for (int64_t i = 0; i < P; ++i)
+                if (line_safe[i] && (A == 1 ? last[i] : line_parts[best_line] + last[i]) == top_safe) {
+                    best = best_line * P + i;
+                    break;
+                }
         }
         if (status != 0 || top == -INFINITY) { status = 2; break; } /* no mass: eager */
         /* the grid's log mass from its axes (a product), the safe weights over the safe set */
@@ -1570,26 +1593,68 @@ int cpf_grid_decide(int64_t count, const int64_t *row_list, int64_t points, cons
             for (int64_t i = 0; i < P; ++i) sum += exp(alm[d * P + i] - most);
             log_total += most + log(sum);
         }
-        if (best >= 0)
+        /* a safe candidate's weight exp(part + last[i] - M) (M: the largest safe log mass) is
+         * exp(part + max last - M) exp(last[i] - max last): one exp per line and per point
+         * instead of per candidate, equal to float64 rounding. Where a line's largest log
+         * mass is more than 600 above M (a factor beyond float64's range in the first term),
+         * each candidate's own exp instead. */
+        const int product = best >= 0 && top - top_safe <= 600.0;
+        if (product) {
+            for (int64_t i = 0; i < P; ++i) point_weight[i] = exp(last[i] - last_max);
+            for (int64_t line = 0; line < lines; ++line) {
+                line_weight[line] = 0.0;
+                if (line_value[line] == -INFINITY) continue;
+                const unsigned char *line_safe = row_safe + line * P;
+                double sum = 0.0;
+                for (int64_t i = 0; i < P; ++i) sum += line_safe[i] ? point_weight[i] : 0.0;
+                line_scale[line] = exp((A == 1 ? last_max : line_parts[line] + last_max) - top_safe);
+                line_weight[line] = line_scale[line] * sum;
+                safe_total += line_weight[line];
+            }
+        } else if (best >= 0) {
             for (int64_t c = 0; c < n; ++c)
                 if (row_safe[c]) { /* exp underflows to 0 below -745.2: skip it there */
-                    const double gap = lm[c] - top_safe;
+                    const double v = A == 1 ? last[c % P] : line_part(alm, c / P, A, P) + last[c % P];
+                    const double gap = v - top_safe;
                     lm[c] = gap > -746.0 ? exp(gap) : 0.0;
                     safe_total += lm[c];
                 }
+        }
         int64_t pick = best;
         if (best >= 0 && uniforms) {
+            /* the first safe index whose running weight exceeds u times the total */
             const double target = uniforms[u] * safe_total;
             double running = 0.0;
-            int64_t last = best;
+            int64_t last_weighted = best;
             pick = -1;
-            for (int64_t c = 0; c < n; ++c) {
-                if (!row_safe[c]) continue;
-                if (lm[c] > 0.0) last = c;
-                running += lm[c];
-                if (running > target) { pick = c; break; }
+            for (int64_t line = 0; line < lines && pick < 0; ++line) {
+                const unsigned char *line_safe = row_safe + line * P;
+                if (product) {
+                    if (!(line_weight[line] > 0.0)) continue;
+                    if (running + line_weight[line] <= target && line + 1 < lines) {
+                        running += line_weight[line];
+                        for (int64_t i = P - 1; i >= 0; --i)
+                            if (line_safe[i] && point_weight[i] > 0.0) { last_weighted = line * P + i; break; }
+                        continue;
+                    }
+                    for (int64_t i = 0; i < P; ++i) {
+                        if (!line_safe[i]) continue;
+                        const double weight = line_scale[line] * point_weight[i];
+                        if (weight > 0.0) last_weighted = line * P + i;
+                        running += weight;
+                        if (running > target) { pick = line * P + i; break; }
+                    }
+                } else {
+                    for (int64_t i = 0; i < P; ++i) {
+                        const int64_t c = line * P + i;
+                        if (!line_safe[i]) continue;
+                        if (lm[c] > 0.0) last_weighted = c;
+                        running += lm[c];
+                        if (running > target) { pick = c; break; }
+                    }
+                }
             }
-            if (pick < 0) pick = last; /* rounding: the last safe candidate of weight */
+            if (pick < 0) pick = last_weighted; /* rounding: the last safe candidate of weight */
         }
         const int64_t chosen = best >= 0 ? pick : mode;
         out_index[u] = best >= 0 ? pick : -1;
@@ -1605,7 +1670,8 @@ int cpf_grid_decide(int64_t count, const int64_t *row_list, int64_t points, cons
             out_fraction[u] = 0.0f;
         }
     }
-    free(lm); free(row_safe); free(own_mass);
+    free(lm); free(row_safe); free(own_mass); free(line_value); free(line_parts);
+    free(line_weight); free(line_scale); free(point_weight);
     if (!cached) sweep_free(&own);
     return status;
 }
