@@ -794,3 +794,54 @@ def test_swept_statistics_with_far_tail_safe_sets(scale):
             feasible = index >= 0
             assert torch.equal(index[feasible],
                                full["cpf", "candidate_index"].squeeze(-1)[feasible])
+
+
+def quiet_action_estimator() -> SafetyMarginEstimator:
+    """An estimator whose action weights are small, as a trained one's are beside its state
+    weights: few first-layer units cross the grid, so the first round evaluates its candidates
+    through the grid's root box (its reduced network) rather than the trunk."""
+    est = estimator()
+    with torch.no_grad():
+        est.module.first_layer.weights[1].mul_(0.05)
+    return est
+
+
+def crossing_units(est, td) -> torch.Tensor:  # noqa: ANN001
+    """Per state, the first-layer units whose pre-activation changes sign over the grid's
+    action box (tanh(loc +- 1) on each axis)."""
+    net = est.module
+    with torch.no_grad():
+        normalized = (td["observation"] - net.observation_loc) / net.observation_scale
+        sp = normalized @ net.first_layer.weights[0].T + net.first_layer.bias
+        lo, hi = torch.tanh(td["loc"] - 1.0), torch.tanh(td["loc"] + 1.0)
+        w = net.first_layer.weights[1]
+        centre = sp + ((lo + hi) / 2) @ w.T
+        radius = ((hi - lo) / 2) @ w.abs().T
+    return ((centre - radius < 0) & (centre + radius > 0)).sum(-1)
+
+
+@needs_kernel
+def test_the_root_boxs_first_round_decides_as_the_full_grid():
+    """With a trained-like estimator the first round's candidates go through the root box:
+    DETERMINISTIC picks the full grid's candidate and RANDOM's draws fit eq. (3)'s law."""
+    est, g = quiet_action_estimator(), grid()
+    td = states(40, seed=25)
+    assert int(crossing_units(est, td).max()) <= 3  # the reduced network is small
+    check = deterministic_as_full_grid(est, g, td)
+    with torch.no_grad():
+        d = est.unsafe_logit_for_candidates(td["observation"], g.candidate_actions(td))
+    for quantile in (0.1, 0.5, 0.9):
+        est.set_calibration_bias(margin_gap_bias(d, quantile))
+        check()
+    one = states(1, seed=26)
+    est.set_calibration_bias(bias_for_safe_mass(est, g, one, 0.8))
+    q, _ = full_grid_law(est, g, one)
+    filt = CPFFilter(g, est)
+    decided = count_native(filt)
+    torch.manual_seed(1)
+    with set_exploration_type(RANDOM):
+        picks = [int(filt(one.clone())["cpf", "candidate_index"]) for _ in range(2000)]
+    counts = np.bincount(picks, minlength=q.size)
+    assert counts[q == 0].sum() == 0
+    assert chi_square_pvalue(counts, q) > 1e-3
+    assert np.mean(decided) > 0.9  # the first round decided

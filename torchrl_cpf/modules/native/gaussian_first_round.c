@@ -309,9 +309,21 @@ static int root_box_of_row(struct Sweep *w, const float *sp32, const float *row_
 static int64_t root_box_evaluate(struct Sweep *w, const float *actions, int64_t count,
                                  unsigned char *safe);
 
-/* d + b <= 0 of count candidates: through the row's root box where it applies (root
- * non-NULL), else (or where its values leave SWEEP_RANGE) through the trunk (evaluate). */
-static int64_t row_evaluate(const Estimator *e, struct Sweep *root, const float *state_part,
+static int root_box_pays(const struct Sweep *w);
+
+/* A row's root box for the first round: set up at the row's first evaluation of at least
+ * BLOCK candidates (state 0: not yet; 1: in use; -1: the trunk instead, where its reduced
+ * network is not much cheaper than the trunk, e.g. an untrained estimator's, or its values
+ * leave SWEEP_RANGE). */
+typedef struct {
+    struct Sweep *sweep;
+    const float *table;
+    int state;
+} RowRoot;
+
+/* d + b <= 0 of count candidates: through the row's root box where it is in use, else
+ * through the trunk (evaluate). */
+static int64_t row_evaluate(const Estimator *e, RowRoot *root, const float *state_part,
                             const float *current, const float *actions, int64_t count,
                             float *logit, unsigned char *safe, float *work, int64_t width);
 
@@ -445,8 +457,7 @@ int cpf_gaussian_first_round(
         else
             state_part_of(e, obs, scratch, scratch + e->obs_dim);
         const float *state_part = scratch + e->obs_dim;
-        struct Sweep *row_root = root && root_box_of_row(root, state_part, row_current, table) == 0
-                                     ? root : NULL;
+        RowRoot row_root_state = {root, table, root ? 0 : -1}, *row_root = &row_root_state;
         if (num_uniform > 0) { /* the accept rate's uniform draws, for every row */
             for (int64_t c = 0; c < num_uniform; ++c) {
                 int64_t index[num_axes];
@@ -487,8 +498,8 @@ int cpf_gaussian_first_round(
             while (end < k) {
                 const int64_t start = end;
                 end = start + BLOCK < k ? start + BLOCK : k;
-                row_evaluate(e, row_root, state_part, row_current, actions + start * A, end - start,
-                         logit + start, safe + start, work, width);
+                row_evaluate(e, row_root, state_part, row_current, actions + start * A,
+                             end - start, logit + start, safe + start, work, width);
                 for (int64_t c = start; c < end; ++c) if (safe[c] && top[c] > best) best = top[c];
                 if (best > -INFINITY && best > top[end - 1]) break;
             }
@@ -1302,14 +1313,28 @@ static int64_t root_box_evaluate(Sweep *w, const float *actions, int64_t count,
     return w->out_of_range ? -1 : found;
 }
 
-static int64_t row_evaluate(const Estimator *e, struct Sweep *root, const float *state_part,
+static int64_t row_evaluate(const Estimator *e, RowRoot *root, const float *state_part,
                             const float *current, const float *actions, int64_t count,
                             float *logit, unsigned char *safe, float *work, int64_t width) {
-    if (root) {
-        const int64_t found = root_box_evaluate(root, actions, count, safe);
+    if (root->state == 0 && count >= BLOCK)
+        root->state = root_box_of_row(root->sweep, state_part, current, root->table) == 0
+                      && root_box_pays(root->sweep) ? 1 : -1;
+    if (root->state == 1) {
+        const int64_t found = root_box_evaluate(root->sweep, actions, count, safe);
         if (found >= 0) return found;
+        root->state = -1;
     }
     return evaluate(e, state_part, current, actions, count, logit, safe, work, width);
+}
+
+/* The root box's reduced network costs a candidate n1 A + n2 (A + n1) + heads (A + n1 + n2)
+ * scalar products; the trunk h0 h1 + h1 heads, vectorised (taken as 8 per product): the root
+ * box is used where it is the cheaper. */
+static int root_box_pays(const Sweep *w) {
+    const BoxLevel *b = w->levels;
+    const int64_t A = w->A, n1 = b->n1, n2 = b->n2;
+    const int64_t reduced = n1 * A + n2 * (A + n1) + w->heads * (A + n1 + n2);
+    return 8 * reduced < w->h0 * w->h1 + w->h1 * w->heads;
 }
 
 /* d + b <= 0 of every candidate of one state (flat index row-major, the last axis fastest)
