@@ -75,7 +75,6 @@ Examples:
 """
 from __future__ import annotations
 
-import contextlib
 import ctypes
 import hashlib
 import os
@@ -85,7 +84,6 @@ import subprocess
 import tempfile
 import threading
 import warnings
-from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -242,6 +240,32 @@ class FirstRound:
     infeasible: torch.Tensor | None = None  # bool [N], with ``swept``
 
 
+class _HeldSweep:
+    """``with``: the first round's cached sweep state (or ``None``) for one kernel call, its
+    lock held meanwhile (a plain class: a generator context costs microseconds per call)."""
+
+    __slots__ = ("owner", "held")
+
+    def __init__(self, owner: GaussianFirstRound) -> None:
+        self.owner = owner
+        self.held = False
+
+    def __enter__(self) -> int | None:
+        self.held = self.owner._sweep_lock.acquire(blocking=False)
+        if not self.held:
+            return None
+        try:
+            return self.owner._sweep_state()
+        except BaseException:
+            self.owner._sweep_lock.release()
+            self.held = False
+            raise
+
+    def __exit__(self, *exc: object) -> None:
+        if self.held:
+            self.owner._sweep_lock.release()
+
+
 class GaussianFirstRound:
     """The fast path's first round for a :class:`GaussianGridCandidates` grid and a
     :class:`SafetyMarginEstimator` with a ReLU trunk and ``output_mode="max"`` (module
@@ -396,7 +420,7 @@ class GaussianFirstRound:
         The caller holds ``_sweep_lock``."""
         keep = self._struct
         try:  # the calibration bias (the last tensor) is read in place by every call
-            versions = tuple(t._version for t in keep[1][:-1])
+            versions = [t._version for t in keep[1][:-1]]
         except RuntimeError:  # an inference tensor has no version counter: no cache
             return None
         key = (keep[4], self.grid.points_per_axis, versions)
@@ -419,17 +443,10 @@ class GaussianFirstRound:
         except Exception:  # noqa: BLE001 (interpreter shutdown: the library may be gone)
             pass
 
-    @contextlib.contextmanager
-    def _sweep_for_call(self) -> Iterator[int | None]:
-        """The cached sweep state for one kernel call (``None``: the call sets up its own,
-        as while another thread holds the cache)."""
-        if not self._sweep_lock.acquire(blocking=False):
-            yield None
-            return
-        try:
-            yield self._sweep_state()
-        finally:
-            self._sweep_lock.release()
+    def _sweep_for_call(self) -> _HeldSweep:
+        """The cached sweep state for one kernel call, as a context (``None``: the call sets
+        up its own, as while another thread holds the cache)."""
+        return _HeldSweep(self)
 
     def _prepared(self, observation: torch.Tensor) -> tuple | None:
         """``(struct, keep, observation, current)`` for a kernel call on ``observation``

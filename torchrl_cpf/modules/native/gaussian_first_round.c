@@ -1297,6 +1297,20 @@ static int root_box_of_row(Sweep *w, const float *sp32, const float *row_current
     for (int64_t d = 0; d < A; ++d)
         for (int64_t i = 1; i < P; ++i) if (table[d * P + i] < table[d * P + i - 1]) return -1;
     for (int64_t k = 0; k < w->h0; ++k) w->spd[k] = (double)sp32[k];
+    /* more than a fifth of the first layer crossing the grid (an untrained estimator's 36 of
+     * 128, against at most 18 of a trained PointGoal1 estimator's): its reduced network would
+     * not pay (root_box_pays), and this count costs O(h0 A) against the fold's O(h0 h1 A) */
+    int64_t crossing = 0;
+    for (int64_t k = 0; k < w->h0; ++k) {
+        double zc = w->spd[k], zr = 0.0;
+        for (int64_t d = 0; d < A; ++d) {
+            const double x0 = (double)table[d * P], x1 = (double)table[d * P + P - 1];
+            zc += w->wa[k * A + d] * 0.5 * (x0 + x1);
+            zr += fabs(w->wa[k * A + d]) * 0.5 * (x1 - x0);
+        }
+        crossing += zc - zr <= 0.0 && zc + zr > 0.0;
+    }
+    if (5 * crossing > w->h0) return -1;
     head_limits(w->e, row_current, w->heads, w->limit);
     int64_t lo[A], hi[A];
     for (int64_t d = 0; d < A; ++d) { lo[d] = 0; hi[d] = P; }
