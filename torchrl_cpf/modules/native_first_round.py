@@ -41,6 +41,29 @@ may go the other way. It declines (the eager path continues from the round) non-
 weights or biases, values beyond 1e30 (where PyTorch's float32 sums could overflow), and grids
 above ``SWEEP_MAX_CANDIDATES``.
 
+Boxes (two trunk layers, session 27). Over a box of the action space each first-layer unit is
+affine, so its range there is exact: the units active on the whole box fold into an affine
+part of the second layer, the inactive ones drop, and only the units that cross the box stay
+ReLUs; the second layer's units are then bounded the same way and the settled ones fold into
+each head. A box whose heads' bounds put every point beyond (or within) the threshold, by a
+guard of float32 rounding, is unsafe (or safe) without visiting a point; otherwise it is split
+in two along every axis longer than 16 points, and a leaf's points go through its reduced
+network. On the trained PointGoal1 estimator an infeasible state settles in about 3 boxes, a
+feasible one in about 34 with about 14% of its points evaluated (a scratch count over 400
+states that one filtered evaluation swept).
+The first round evaluates its candidates through the grid's own root box where that reduced
+network is the cheaper (a trained estimator's; not an untrained one's, where more than a fifth
+of the first layer crosses the grid). The decisions are as above: the same except within
+float32 rounding of a threshold. RANDOM's swept rows read the cells' log masses from the
+kernel (``log Phi`` in C) and weigh the safe set per line and per point (one ``exp`` each),
+equal to the grid's to float64 rounding; DETERMINISTIC reads the grid's own.
+
+The kernel's float64 copies of the weights and its scratch (``cpf_sweep_new``) are kept across
+calls while the estimator's tensors are the same objects at the same version counters (an
+in-place update such as ``load_state_dict`` or an optimiser step moves them; the calibration
+bias is read in place by every call); one thread at a time uses them, another sets up its own
+for the call.
+
 The library is compiled once per machine with the C compiler (``cc``, ``-O3
 -march=native``) into ``$TORCHRL_CPF_NATIVE_DIR`` (default ``~/.cache/torchrl_cpf``), in
 about a second; without a compiler, or with ``TORCHRL_CPF_NATIVE=0``, :func:`native_library`
