@@ -107,13 +107,15 @@ class _Retreat(nn.Module):
         self.register_buffer("drive", drive)  # [action_dim]
 
     def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        # this runs at every control step: few operators (each costs microseconds of dispatch)
         readings = observation.index_select(-1, self.indices)
-        closest = readings.argmax(-1)
-        seen = readings.amax(-1, keepdim=True) > 0
-        ahead = self.cos_bins[closest].unsqueeze(-1).to(observation.dtype)  # cos(theta - phi)
-        direction = torch.where(ahead > 0, -1.0, 1.0).to(observation.dtype)
-        action = direction * self.drive.to(observation.dtype)
-        return torch.where(seen, action, torch.zeros_like(action))
+        closest = readings.argmax(-1, keepdim=True)  # the first of equal maxima
+        reading = readings.gather(-1, closest)
+        ahead = self.cos_bins[closest]  # cos(theta - phi) of the closest bin, [..., 1]
+        drive = self.drive if self.drive.dtype == observation.dtype else self.drive.to(
+            observation.dtype)
+        action = torch.where(ahead > 0, -drive, drive)  # drive away from it
+        return torch.where(reading > 0, action, 0.0)  # nothing seen: stay
 
 
 class HazardRetreatAction(TensorDictModuleBase):
