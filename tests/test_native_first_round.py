@@ -705,11 +705,11 @@ def test_the_kernels_log_masses_draw_as_the_grids(scale):
 
 
 @needs_kernel
-def test_the_cached_sweep_state_follows_in_place_updates():
-    """The kernel keeps its float64 copy of the weights across calls; an in-place update (a
-    fine-tuning step, ``load_state_dict``) moves the tensors' version counters, so the next
-    call sees the new weights, and a NaN written in place makes it decline as a fresh
-    kernel does."""
+def test_the_kept_sweep_state_follows_every_in_place_write():
+    """The kernel keeps its float64 copy of the weights across calls and compares the weights
+    with it at every call: in-place writes of every kind (an optimiser step's, ``.data`` as
+    TorchRL's target updates make, a numpy view's) are seen, and a NaN written in place makes
+    it decline as a fresh kernel does (found by a review: a version counter missed ``.data``)."""
     est, g = estimator(), grid()
     td = states(6, seed=22)
     kernel = GaussianFirstRound(g, est)
@@ -720,21 +720,41 @@ def test_the_cached_sweep_state_follows_in_place_updates():
         est.set_calibration_bias(margin_gap_bias(d, 0.5))
         safe = kernel.grid_predicted_safe(td["observation"], td["loc"])
         assert torch.equal(safe, d + est.calibration_bias <= 0)
+        with set_exploration_type(DETERMINISTIC):  # the first round's root box and state part
+            a = CPFFilter(g, est)(td.clone())
+            b = CPFFilter(g, est, fast=False)(td.clone())
+        assert torch.equal(a["cpf", "candidate_index"], b["cpf", "candidate_index"])
 
     check()
-    first = kernel._sweep
     linears = [layer for layer in est.module.trunk if isinstance(layer, torch.nn.Linear)]
     with torch.no_grad():
         linears[0].weight.mul_(-0.5)
-        est.module.first_layer.weights[1].add_(0.3)
     check()
-    assert kernel._sweep is not first  # rebuilt
-    state = kernel._sweep
+    linears[0].weight.data.mul_(-1.5)  # no version counter moves
+    est.module.first_layer.weights[1].data.add_(0.3)
     check()
-    assert kernel._sweep is state  # kept while nothing changed (the bias is read in place)
-    with torch.no_grad():
-        linears[1].weight[0, 0] = float("nan")
+    est.module.first_layer.weights[0].detach().numpy()[:, :3] *= 2.0
+    linears[1].bias.data.sub_(0.05)
+    check()
+    linears[1].weight.data[0, 0] = float("nan")
     assert kernel.grid_predicted_safe(td["observation"], td["loc"]) is None
+
+
+@needs_kernel
+def test_a_nan_state_part_keeps_every_candidate_unsafe():
+    """A NaN in the state's weights makes PyTorch's margins NaN for every candidate (all
+    unsafe): the first round's root box must not drop the unit (found by a review)."""
+    est, g = quiet_action_estimator(), grid()
+    td = states(8, seed=27)
+    est.set_calibration_bias(-10.0)  # every finite candidate safe
+    with torch.no_grad():
+        est.module.first_layer.weights[0][3, 1] = float("nan")
+    for mode in (RANDOM, DETERMINISTIC):
+        with set_exploration_type(mode):
+            a = CPFFilter(g, est)(td.clone())
+            b = CPFFilter(g, est, fast=False)(td.clone())
+        assert bool(b["cpf", "infeasible"].all())
+        assert torch.equal(a["cpf", "infeasible"], b["cpf", "infeasible"])
 
 
 @needs_kernel
@@ -845,3 +865,30 @@ def test_the_root_boxs_first_round_decides_as_the_full_grid():
     assert counts[q == 0].sum() == 0
     assert chi_square_pvalue(counts, q) > 1e-3
     assert np.mean(decided) > 0.9  # the first round decided
+
+
+@needs_kernel
+def test_random_never_picks_a_candidate_of_zero_weight(monkeypatch):
+    """The sweep's RANDOM pick where ``u`` times the total lands within rounding of the total
+    (torch.rand's largest value) and the last lines' weights underflow: the fallback is the
+    last safe candidate of positive weight, never one of zero probability (found by a review:
+    it took a point's weight without its line's)."""
+    est = estimator()
+    est.set_calibration_bias(-1e6)  # every candidate predicted safe
+    g = grid()
+    points = g.points_per_axis
+    kernel = GaussianFirstRound(g, est)
+    rng = np.random.default_rng(0)
+    observation = torch.rand(1, OBS_DIM)
+    largest = torch.full((1,), 1.0 - 2.0 ** -53, dtype=torch.float64)
+    monkeypatch.setattr(torch, "rand", lambda *args, **kwargs: largest.clone())
+    for _ in range(300):
+        alm = np.full((1, 2, points), -np.inf)
+        alm[0, 0, 0], alm[0, 0, 1], alm[0, 0, 2] = 0.0, -rng.uniform(0.01, 3.0), -720.0
+        alm[0, 1, :] = -rng.uniform(0, 3.0, points)
+        alm[0, 1, 0], alm[0, 1, points - 1] = 0.0, -60.0  # line 2's last point: e^-780 = 0
+        decided = kernel.grid_decide(observation, torch.zeros(1, 2), torch.from_numpy(alm),
+                                     True)
+        index = int(decided[0][0])
+        log_mass = (alm[0, 0][:, None] + alm[0, 1][None, :]).reshape(-1)
+        assert np.exp(log_mass[index] - log_mass.max()) > 0.0

@@ -59,10 +59,11 @@ kernel (``log Phi`` in C) and weigh the safe set per line and per point (one ``e
 equal to the grid's to float64 rounding; DETERMINISTIC reads the grid's own.
 
 The kernel's float64 copies of the weights and its scratch (``cpf_sweep_new``) are kept across
-calls while the estimator's tensors are the same objects at the same version counters (an
-in-place update such as ``load_state_dict`` or an optimiser step moves them; the calibration
-bias is read in place by every call); one thread at a time uses them, another sets up its own
-for the call.
+calls: every call compares the estimator's weights and biases with the copy they were made
+from, bit for bit (a few microseconds), and sets them up again where any changed (an optimiser
+step, ``load_state_dict``, writes through ``.data`` or numpy as TorchRL's target updates make;
+the calibration bias is read in place by every call); one thread at a time uses them, another
+sets up its own for the call.
 
 The library is compiled once per machine with the C compiler (``cc``, ``-O3
 -march=native``) into ``$TORCHRL_CPF_NATIVE_DIR`` (default ``~/.cache/torchrl_cpf``), in
@@ -267,10 +268,11 @@ class _HeldSweep:
     """``with``: the first round's cached sweep state (or ``None``) for one kernel call, its
     lock held meanwhile (a plain class: a generator context costs microseconds per call)."""
 
-    __slots__ = ("owner", "held")
+    __slots__ = ("owner", "struct", "held")
 
-    def __init__(self, owner: GaussianFirstRound) -> None:
+    def __init__(self, owner: GaussianFirstRound, struct: _Estimator) -> None:
         self.owner = owner
+        self.struct = struct
         self.held = False
 
     def __enter__(self) -> int | None:
@@ -278,7 +280,7 @@ class _HeldSweep:
         if not self.held:
             return None
         try:
-            return self.owner._sweep_state()
+            return self.owner._sweep_state(self.struct)
         except BaseException:
             self.owner._sweep_lock.release()
             self.held = False
@@ -306,7 +308,7 @@ class GaussianFirstRound:
         self._struct: tuple | None = None
         self._layout: tuple | None = None
         # the kernel's per-estimator sweep state (float64 weights, scratch), kept across calls
-        # while the estimator's tensors are the same objects at the same versions; one caller
+        # for one struct (the kernel checks it against the weights at every call); one caller
         # at a time (another thread meanwhile gets a state of its own per call)
         self._sweep: tuple | None = None
         self._sweep_lock = threading.Lock()
@@ -436,29 +438,26 @@ class GaussianFirstRound:
                         bias_array)
         return struct
 
-    def _sweep_state(self) -> int | None:
-        """The cached sweep state for the current struct (``cpf_sweep_new``), rebuilt when a
-        tensor is replaced or updated in place (its version counter moves); ``None`` where
-        the kernel declines it (each call then sets up its own, and declines the same way).
-        The caller holds ``_sweep_lock``."""
-        keep = self._struct
-        try:  # the calibration bias (the last tensor) is read in place by every call
-            versions = [t._version for t in keep[1][:-1]]
-        except RuntimeError:  # an inference tensor has no version counter: no cache
-            return None
-        key = (keep[4], self.grid.points_per_axis, versions)
+    def _sweep_state(self, struct: _Estimator) -> int | None:
+        """The kept sweep state for ``struct`` (``cpf_sweep_new``; set up again for another
+        struct or grid size). The kernel compares it with the estimator's tensors at every
+        call, bit for bit, and sets it up again where any changed (in-place writes of every
+        kind: an optimiser step, ``load_state_dict``, ``.data`` or numpy writes as TorchRL's
+        target updates make). ``None`` where the kernel declines it (each call then sets up its
+        own, and declines the same way). The caller holds ``_sweep_lock``."""
+        points = self.grid.points_per_axis
         cached = self._sweep
-        if cached is not None and cached[0][0] is key[0] and cached[0][1:] == key[1:]:
-            return cached[1]
+        if cached is not None and cached[0] is struct and cached[1] == points:
+            return cached[2]
         self._free_sweep()
-        handle = native_library().cpf_sweep_new(ctypes.byref(keep[4]), key[1])
-        self._sweep = (key, handle)
+        handle = native_library().cpf_sweep_new(ctypes.byref(struct), points)
+        self._sweep = (struct, points, handle)
         return handle
 
     def _free_sweep(self) -> None:
         cached, self._sweep = self._sweep, None
-        if cached is not None and cached[1]:
-            native_library().cpf_sweep_free(cached[1])
+        if cached is not None and cached[2]:
+            native_library().cpf_sweep_free(cached[2])
 
     def __del__(self) -> None:
         try:
@@ -466,10 +465,10 @@ class GaussianFirstRound:
         except Exception:  # noqa: BLE001 (interpreter shutdown: the library may be gone)
             pass
 
-    def _sweep_for_call(self) -> _HeldSweep:
-        """The cached sweep state for one kernel call, as a context (``None``: the call sets
-        up its own, as while another thread holds the cache)."""
-        return _HeldSweep(self)
+    def _sweep_for_call(self, struct: _Estimator) -> _HeldSweep:
+        """The kept sweep state for one kernel call on ``struct``, as a context (``None``: the
+        call sets up its own, as while another thread holds the cache)."""
+        return _HeldSweep(self, struct)
 
     def _prepared(self, observation: torch.Tensor) -> tuple | None:
         """``(struct, keep, observation, current)`` for a kernel call on ``observation``
@@ -582,7 +581,7 @@ class GaussianFirstRound:
         grid, rows = self.grid, observation.shape[0]
         safe = torch.empty(rows, grid.num_candidates, dtype=torch.bool)
         d = torch.empty(rows, grid.num_candidates, dtype=torch.float32) if logit else None
-        with self._sweep_for_call() as sweep:
+        with self._sweep_for_call(struct) as sweep:
             status = native_library().cpf_grid_predicted_safe(
                 rows, grid.points_per_axis, ctypes.byref(struct), observation.data_ptr(),
                 _pointer(current), 0 if current is None else current.shape[-1],
@@ -652,7 +651,7 @@ class GaussianFirstRound:
         index = torch.empty(count, dtype=torch.int64)
         action = torch.empty(count, grid.action_dim, dtype=torch.float32)
         accept_rate, safe_mass, fraction = torch.empty(3, count, dtype=torch.float32)
-        with self._sweep_for_call() as sweep:
+        with self._sweep_for_call(struct) as sweep:
             status = native_library().cpf_grid_decide(
                 count, _pointer(rows), grid.points_per_axis, ctypes.byref(struct),
                 observation.data_ptr(), _pointer(current),
@@ -692,7 +691,7 @@ class GaussianFirstRound:
         fraction, safe_mass, alpha = torch.empty(3, rows, dtype=torch.float32)
 
         def call(axis_log_mass: torch.Tensor | None) -> int:
-            with self._sweep_for_call() as sweep:
+            with self._sweep_for_call(struct) as sweep:
                 return native_library().cpf_gaussian_first_round(
                     rows, grid.num_axes, grid.points_per_axis, k, ctypes.byref(struct),
                     observation.data_ptr(), _pointer(current),

@@ -248,7 +248,8 @@ static double log_ndtr(double x) {
 }
 
 /* log(Phi(upper) - Phi(lower)) of a cell, as the grid's log_normal_cell_mass computes it:
- * cells right of zero mirrored to the left, log Phi(hi) + log(-expm1(log Phi(lo) - log Phi(hi))). */
+ * cells right of zero mirrored to the left, then
+ * log Phi(hi) + log(-expm1(log Phi(lo) - log Phi(hi))). */
 static double log_cell_mass(double lower, double upper) {
     const int flip = lower > 0.0;
     const double lo = flip ? -upper : lower, hi = flip ? -lower : upper;
@@ -304,6 +305,7 @@ static struct Sweep *root_box_new(const Estimator *e, int64_t points);
 static void root_box_free(struct Sweep *w);
 static int root_box_applies(const struct Sweep *w);
 static const float *sweep_wst(const struct Sweep *w);
+static int sweep_refreshed(struct Sweep *w, const Estimator *e, int64_t points);
 static int root_box_of_row(struct Sweep *w, const float *sp32, const float *row_current,
                            const float *table);
 static int64_t root_box_evaluate(struct Sweep *w, const float *actions, int64_t count,
@@ -354,7 +356,8 @@ int cpf_gaussian_first_round(
     int64_t *rank = (int64_t *)malloc(sizeof(int64_t) * (size_t)num_axes);
     int status = 1, all_decided = 1;
     /* the caller's cached sweep state (cpf_sweep_new), else this call's own */
-    struct Sweep *root = cached ? (root_box_applies(cached) ? cached : NULL)
+    struct Sweep *valid = cached && sweep_refreshed(cached, e, points) ? cached : NULL;
+    struct Sweep *root = cached ? (valid && root_box_applies(valid) ? valid : NULL)
                                 : root_box_new(e, points);
     if (!work || !uniform_actions || !uniform_safe || !uniform_logit || !scratch || !actions
         || !logit || !safe || !chosen || !cdf || !top || !top_index || !order || !rank)
@@ -451,8 +454,8 @@ int cpf_gaussian_first_round(
         unsigned char *row_safe = out_safe + r * k;
         out_decided[r] = 0;
         const float *row_current = current ? current + r * num_current : NULL;
-        if (cached || root) /* the sweep state's transposed W_s: vectorised */
-            state_part_transposed(e, sweep_wst(cached ? cached : root), obs, scratch,
+        if (valid || root) /* the sweep state's transposed W_s: vectorised */
+            state_part_transposed(e, sweep_wst(valid ? valid : root), obs, scratch,
                                   scratch + e->obs_dim);
         else
             state_part_of(e, obs, scratch, scratch + e->obs_dim);
@@ -586,11 +589,15 @@ typedef struct Sweep {
     double *wa, *u; /* W_a in float64 [h0][A]; scratch of the boxes */
     double *spd; /* a row's state part in float64 [h0] (the first round's root box) */
     float *wst; /* W_s transposed [obs][h0]: the state part vectorised over units */
+    float *snapshot; /* every weight and bias as copied (NULL until set up): a kept state is
+                      * rebuilt when the estimator's tensors no longer match it */
+    int64_t snapshot_size;
     float *limit; /* its heads' thresholds [heads] */
 } Sweep;
 
 static int box_levels_init(Sweep *w);
 static void box_levels_free(Sweep *w);
+static int sweep_snapshot(Sweep *w);
 
 static void sweep_free(Sweep *w) {
     free(w->w2t); free(w->w3); free(w->alpha); free(w->beta); free(w->pv); free(w->qv);
@@ -598,7 +605,7 @@ static void sweep_free(Sweep *w) {
     free(w->base); free(w->gamma); free(w->s0); free(w->qy0); free(w->qx0);
     free(w->active0); free(w->act2); free(w->change2); free(w->bucket2); free(w->sorted2);
     free(w->ah); free(w->bh); free(w->at2); free(w->differs); free(w->first);
-    free(w->crosses); free(w->toggled); free(w->at1); free(w->wst);
+    free(w->crosses); free(w->toggled); free(w->at1); free(w->wst); free(w->snapshot);
     box_levels_free(w);
 }
 
@@ -660,7 +667,8 @@ static int sweep_init(Sweep *w, const Estimator *e, int64_t points) {
     w->wst = (float *)malloc(sizeof(float) * (size_t)(e->obs_dim * h0));
     if (!w->wst) return 2;
     for (int64_t j = 0; j < h0; ++j)
-        for (int64_t i = 0; i < e->obs_dim; ++i) w->wst[i * h0 + j] = e->w_state[j * e->obs_dim + i];
+        for (int64_t i = 0; i < e->obs_dim; ++i)
+            w->wst[i * h0 + j] = e->w_state[j * e->obs_dim + i];
     const float *w2 = e->weights[0];
     for (int64_t j = 0; j < h1; ++j)
         for (int64_t k = 0; k < h0; ++k) {
@@ -679,7 +687,59 @@ static int sweep_init(Sweep *w, const Estimator *e, int64_t points) {
         for (int64_t i = 0; i < rows_l; ++i)
             if (!isfinite(e->biases[l][i])) return 2;
     }
-    return w->direct ? box_levels_init(w) : 0;
+    const int status = w->direct ? box_levels_init(w) : 0;
+    return status == 0 ? sweep_snapshot(w) : status;
+}
+
+/* The tensors a kept state was set up from, in a fixed order: (pointer, count) pairs. */
+static int64_t sweep_tensors(const Sweep *w, const float **data, int64_t *count) {
+    const Estimator *e = w->e;
+    int64_t n = 0;
+    data[n] = e->w_state; count[n++] = e->widths[0] * e->obs_dim;
+    data[n] = e->w_action; count[n++] = e->widths[0] * e->action_dim;
+    data[n] = e->b_first; count[n++] = e->widths[0];
+    for (int64_t l = 0; l < e->num_layers; ++l) {
+        data[n] = e->weights[l]; count[n++] = e->widths[l + 1] * e->widths[l];
+        data[n] = e->biases[l]; count[n++] = e->widths[l + 1];
+    }
+    return n;
+}
+
+/* A copy of every weight and bias (0; 2 out of memory). */
+static int sweep_snapshot(Sweep *w) {
+    const float *data[3 + 2 * w->e->num_layers];
+    int64_t count[3 + 2 * w->e->num_layers], total = 0;
+    const int64_t n = sweep_tensors(w, data, count);
+    for (int64_t i = 0; i < n; ++i) total += count[i];
+    w->snapshot = (float *)malloc(sizeof(float) * (size_t)(total > 0 ? total : 1));
+    if (!w->snapshot) return 2;
+    float *at = w->snapshot;
+    for (int64_t i = 0; i < n; ++i) {
+        memcpy(at, data[i], sizeof(float) * (size_t)count[i]);
+        at += count[i];
+    }
+    w->snapshot_size = total;
+    return 0;
+}
+
+/* A kept state (cpf_sweep_new) for this call: as it is where every weight and bias still
+ * equals its copy (bit for bit: in-place writes of any kind, through .data or numpy too, are
+ * seen), else set up again. Returns 0, or sweep_init's status where that declines. */
+static int sweep_refresh(Sweep *w, const Estimator *e, int64_t points) {
+    if (w->snapshot && w->e == e && w->P == points) {
+        const float *data[3 + 2 * e->num_layers];
+        int64_t count[3 + 2 * e->num_layers];
+        const int64_t n = sweep_tensors(w, data, count);
+        const float *at = w->snapshot;
+        int same = 1;
+        for (int64_t i = 0; i < n && same; ++i) {
+            same = memcmp(at, data[i], sizeof(float) * (size_t)count[i]) == 0;
+            at += count[i];
+        }
+        if (same) return 0;
+    }
+    sweep_free(w);
+    return sweep_init(w, e, points);
 }
 
 /* Where the sweep's float64 values leave the range in which PyTorch's float32 network computes
@@ -861,7 +921,8 @@ typedef struct BoxLevel {
     int64_t *c2, n2;   /* the second-layer units that may switch on it */
     double *z2max;     /* their largest value, by position in c2 */
     int64_t *on2, non2; /* the second-layer units active on the whole box */
-    double *f0, *fg, *v; /* per head: affine part [heads], [heads][A]; relu(z_k) coefficients [heads][h0] */
+    double *f0, *fg, *v; /* per head: affine part [heads], [heads][A]; the coefficients of
+                          * relu(z_k) [heads][h0] */
 } BoxLevel;
 
 static int box_levels_init(Sweep *w) {
@@ -942,29 +1003,36 @@ static void box_points(Sweep *w, const BoxLevel *b, const double *sp, const floa
         for (int64_t p = 0; p < n1; ++p) {
             const int64_t k = b->c1[p];
             double z = sp[k];
-            for (int64_t d = 0; d + 1 < A; ++d) z += w->wa[k * A + d] * (double)table[d * P + index[d]];
+            for (int64_t d = 0; d + 1 < A; ++d)
+                z += w->wa[k * A + d] * (double)table[d * P + index[d]];
             base1[p] = z;
         }
         for (int64_t q = 0; q < n2; ++q) {
             const int64_t j = b->c2[q];
             double z = b->l0[j];
-            for (int64_t d = 0; d + 1 < A; ++d) z += b->lg[d * h1 + j] * (double)table[d * P + index[d]];
+            for (int64_t d = 0; d + 1 < A; ++d)
+                z += b->lg[d * h1 + j] * (double)table[d * P + index[d]];
             base2[q] = z;
         }
         for (int64_t h = 0; h < heads; ++h) {
             double z = b->f0[h];
-            for (int64_t d = 0; d + 1 < A; ++d) z += b->fg[h * A + d] * (double)table[d * P + index[d]];
+            for (int64_t d = 0; d + 1 < A; ++d)
+                z += b->fg[h * A + d] * (double)table[d * P + index[d]];
             basef[h] = z;
         }
         int64_t flat = 0;
         for (int64_t d = 0; d + 1 < A; ++d) flat = flat * P + index[d];
         for (int64_t i0 = lo[A - 1]; i0 < hi[A - 1]; i0 += L) {
             const int64_t m = hi[A - 1] - i0 < L ? hi[A - 1] - i0 : L;
-            for (int64_t i = 0; i < L; ++i) x[i] = (double)table[(A - 1) * P + i0 + (i < m ? i : m - 1)];
+            for (int64_t i = 0; i < L; ++i)
+                x[i] = (double)table[(A - 1) * P + i0 + (i < m ? i : m - 1)];
             for (int64_t p = 0; p < n1; ++p) {
                 const double g = w->wa[b->c1[p] * A + A - 1], z0 = base1[p];
                 double *up = u + p * L;
-                for (int64_t i = 0; i < L; ++i) { const double z = z0 + g * x[i]; up[i] = z > 0.0 ? z : 0.0; }
+                for (int64_t i = 0; i < L; ++i) {
+                    const double z = z0 + g * x[i];
+                    up[i] = z > 0.0 ? z : 0.0;
+                }
             }
             for (int64_t q = 0; q < n2; ++q) {
                 const int64_t j = b->c2[q];
@@ -1191,7 +1259,8 @@ static int box_level(Sweep *w, int64_t level, const double *sp, const float *tab
         const double lim = (double)limit[h];
         if (lim == INFINITY) continue; /* this head never rejects */
         if (lim == -INFINITY) { unsafe = 1; continue; }
-        const double guard = 1e-9 * (size + up - down + fr) + 4.0 * 1.1920929e-7 * fabs(lim) + 1e-30;
+        const double guard =
+            1e-9 * (size + up - down + fr) + 4.0 * 1.1920929e-7 * fabs(lim) + 1e-30;
         if (fmin > lim + guard) unsafe = 1;
         if (!(fmax <= lim - guard)) all_safe = 0;
     }
@@ -1276,6 +1345,10 @@ static int root_box_applies(const Sweep *w) { return w->e->num_layers == 2 && w-
 
 static const float *sweep_wst(const Sweep *w) { return w->wst; }
 
+static int sweep_refreshed(Sweep *w, const Estimator *e, int64_t points) {
+    return sweep_refresh(w, e, points) == 0;
+}
+
 /* The sweep's per-estimator state (W2 and the heads in float64, W_a, scratch) for a caller to
  * keep across calls while the estimator's tensors are unchanged; NULL where the sweep declines
  * (non-finite weights, out of memory: each call then sets up and declines itself). */
@@ -1296,7 +1369,10 @@ static int root_box_of_row(Sweep *w, const float *sp32, const float *row_current
     const int64_t A = w->A, P = w->P;
     for (int64_t d = 0; d < A; ++d)
         for (int64_t i = 1; i < P; ++i) if (table[d * P + i] < table[d * P + i - 1]) return -1;
-    for (int64_t k = 0; k < w->h0; ++k) w->spd[k] = (double)sp32[k];
+    for (int64_t k = 0; k < w->h0; ++k) { /* a NaN unit: the trunk spreads it (PyTorch's) */
+        if (!isfinite(sp32[k])) return -1;
+        w->spd[k] = (double)sp32[k];
+    }
     /* more than a fifth of the first layer crossing the grid (an untrained estimator's 36 of
      * 128, against at most 18 of a trained PointGoal1 estimator's): its reduced network would
      * not pay (root_box_pays), and this count costs O(h0 A) against the fold's O(h0 h1 A) */
@@ -1503,7 +1579,7 @@ int cpf_grid_predicted_safe(int64_t rows, int64_t points, const Estimator *e,
                             const float *axis_actions, unsigned char *out_safe,
                             float *out_logit, Sweep *cached) {
     Sweep own, *w = cached ? cached : &own; /* the caller's cached state, else this call's */
-    int status = cached ? 0 : sweep_init(&own, e, points);
+    int status = cached ? sweep_refresh(cached, e, points) : sweep_init(&own, e, points);
     const int64_t n = w->lines * points;
     for (int64_t r = 0; r < rows && status == 0; ++r) {
         const int64_t found = sweep_row(w, observation + r * e->obs_dim,
@@ -1522,7 +1598,8 @@ static double line_part(const double *alm, int64_t line, int64_t A, int64_t P) {
     int64_t index[A > 1 ? A - 1 : 1];
     axis_indices(line, A - 1, P, index);
     double part = 0.0;
-    for (int64_t d = 0; d + 1 < A; ++d) part = d == 0 ? alm[index[0]] : part + alm[d * P + index[d]];
+    for (int64_t d = 0; d + 1 < A; ++d)
+        part = d == 0 ? alm[index[0]] : part + alm[d * P + index[d]];
     return part;
 }
 
@@ -1544,7 +1621,7 @@ int cpf_grid_decide(int64_t count, const int64_t *row_list, int64_t points, cons
                     float *out_accept_rate, float *out_safe_mass, float *out_fraction,
                     Sweep *cached) {
     Sweep own, *w = cached ? cached : &own; /* the caller's cached state, else this call's */
-    int status = cached ? 0 : sweep_init(&own, e, points);
+    int status = cached ? sweep_refresh(cached, e, points) : sweep_init(&own, e, points);
     const int64_t A = w->A, P = points, n = w->lines * points;
     double *lm = (double *)malloc(sizeof(double) * (size_t)(n > 0 ? n : 1));
     unsigned char *row_safe = (unsigned char *)malloc((size_t)(n > 0 ? n : 1));
@@ -1618,7 +1695,8 @@ int cpf_grid_decide(int64_t count, const int64_t *row_list, int64_t points, cons
         if (best_line >= 0) {
             const unsigned char *line_safe = row_safe + best_line * P;
             for (int64_t i = 0; i < P; ++i)
-                if (line_safe[i] && (A == 1 ? last[i] : line_parts[best_line] + last[i]) == top_safe) {
+                if (line_safe[i]
+                    && (A == 1 ? last[i] : line_parts[best_line] + last[i]) == top_safe) {
                     best = best_line * P + i;
                     break;
                 }
@@ -1646,14 +1724,16 @@ int cpf_grid_decide(int64_t count, const int64_t *row_list, int64_t points, cons
                 const unsigned char *line_safe = row_safe + line * P;
                 double sum = 0.0;
                 for (int64_t i = 0; i < P; ++i) sum += line_safe[i] ? point_weight[i] : 0.0;
-                line_scale[line] = exp((A == 1 ? last_max : line_parts[line] + last_max) - top_safe);
+                const double line_top = A == 1 ? last_max : line_parts[line] + last_max;
+                line_scale[line] = exp(line_top - top_safe);
                 line_weight[line] = line_scale[line] * sum;
                 safe_total += line_weight[line];
             }
         } else if (best >= 0) {
             for (int64_t c = 0; c < n; ++c)
                 if (row_safe[c]) { /* exp underflows to 0 below -745.2: skip it there */
-                    const double v = A == 1 ? last[c % P] : line_part(alm, c / P, A, P) + last[c % P];
+                    const double v =
+                        A == 1 ? last[c % P] : line_part(alm, c / P, A, P) + last[c % P];
                     const double gap = v - top_safe;
                     lm[c] = gap > -746.0 ? exp(gap) : 0.0;
                     safe_total += lm[c];
@@ -1673,7 +1753,10 @@ int cpf_grid_decide(int64_t count, const int64_t *row_list, int64_t points, cons
                     if (running + line_weight[line] <= target && line + 1 < lines) {
                         running += line_weight[line];
                         for (int64_t i = P - 1; i >= 0; --i)
-                            if (line_safe[i] && point_weight[i] > 0.0) { last_weighted = line * P + i; break; }
+                            if (line_safe[i] && line_scale[line] * point_weight[i] > 0.0) {
+                                last_weighted = line * P + i;
+                                break;
+                            }
                         continue;
                     }
                     for (int64_t i = 0; i < P; ++i) {
