@@ -60,7 +60,7 @@ equal to the grid's to float64 rounding; DETERMINISTIC reads the grid's own.
 
 The kernel's float64 copies of the weights and its scratch (``cpf_sweep_new``) are kept across
 calls: every call compares the estimator's weights and biases with the copy they were made
-from, bit for bit (a few microseconds), and sets them up again where any changed (an optimiser
+from, bit for bit, and sets them up again where any changed (an optimiser
 step, ``load_state_dict``, writes through ``.data`` or numpy as TorchRL's target updates make;
 the calibration bias is read in place by every call); one thread at a time uses them, another
 sets up its own for the call.
