@@ -966,23 +966,65 @@ static void box_levels_free(Sweep *w) {
     free(w->levels); free(w->wa); free(w->u); free(w->spd); free(w->limit);
 }
 
+/* The centre and half-width of each axis's range over the box [lo, hi) (the grid's squashed
+ * points table [A, P], each axis non-decreasing). */
+static void box_extent(const float *table, int64_t A, int64_t P, const int64_t *lo,
+                       const int64_t *hi, double *c, double *half) {
+    for (int64_t d = 0; d < A; ++d) {
+        const double x0 = (double)table[d * P + lo[d]], x1 = (double)table[d * P + hi[d] - 1];
+        c[d] = 0.5 * (x0 + x1);
+        half[d] = 0.5 * (x1 - x0);
+    }
+}
+
+/* First-layer unit k's value at the box's centre and its largest change over the box: its
+ * range is [zc - zr, zc + zr] (the unit is affine in the action). */
+static void unit_range(const Sweep *w, int64_t k, const double *sp, const double *c,
+                       const double *half, double *zc, double *zr) {
+    double centre = sp[k], radius = 0.0;
+    for (int64_t d = 0; d < w->A; ++d) {
+        centre += w->wa[k * w->A + d] * c[d];
+        radius += fabs(w->wa[k * w->A + d]) * half[d];
+    }
+    *zc = centre;
+    *zr = radius;
+}
+
+/* The first `axes` axes of the points table [., P] are non-decreasing. */
+static int axes_sorted(const float *table, int64_t axes, int64_t P) {
+    for (int64_t d = 0; d < axes; ++d)
+        for (int64_t i = 1; i < P; ++i)
+            if (table[d * P + i] < table[d * P + i - 1]) return 0;
+    return 1;
+}
+
+/* A box's lines (every axis fixed but the last) in row-major order: box_line is the flat
+ * index of the line at the fixed indices index[0..A-1) (each in [lo, hi)), box_next_line
+ * steps to the next line (0 after the last). */
+static int64_t box_line(const int64_t *index, int64_t A, int64_t P) {
+    int64_t flat = 0;
+    for (int64_t d = 0; d + 1 < A; ++d) flat = flat * P + index[d];
+    return flat;
+}
+
+static int box_next_line(int64_t *index, const int64_t *lo, const int64_t *hi, int64_t A) {
+    for (int64_t d = A - 2; d >= 0; --d) {
+        if (++index[d] < hi[d]) return 1;
+        index[d] = lo[d];
+    }
+    return 0;
+}
+
 /* Every point of the box [lo, hi) (grid indices per axis) set to value in safe. */
 static void box_fill(const Sweep *w, const int64_t *lo, const int64_t *hi, unsigned char value,
                      unsigned char *safe) {
     const int64_t A = w->A, P = w->P;
     int64_t index[A];
     for (int64_t d = 0; d < A; ++d) index[d] = lo[d];
-    for (;;) {
-        int64_t flat = 0;
-        for (int64_t d = 0; d + 1 < A; ++d) flat = flat * P + index[d];
-        memset(safe + flat * P + lo[A - 1], value, (size_t)(hi[A - 1] - lo[A - 1]));
-        int64_t d = A - 2;
-        for (; d >= 0; --d) {
-            if (++index[d] < hi[d]) break;
-            index[d] = lo[d];
-        }
-        if (d < 0) return;
-    }
+    do {
+        memset(safe + box_line(index, A, P) * P + lo[A - 1], value,
+               (size_t)(hi[A - 1] - lo[A - 1]));
+    } while (box_next_line(index, lo, hi, A));
 }
 
 /* The points of a leaf box through its level's reduced network, line by line (every axis
@@ -997,7 +1039,7 @@ static void box_points(Sweep *w, const BoxLevel *b, const double *sp, const floa
     double x[BOX_LEAF];
     int64_t index[A];
     for (int64_t d = 0; d < A; ++d) index[d] = lo[d];
-    for (;;) {
+    do {
         /* the fixed axes' part of every unit on this line */
         double base1[n1 > 0 ? n1 : 1], base2[n2 > 0 ? n2 : 1], basef[heads];
         for (int64_t p = 0; p < n1; ++p) {
@@ -1020,8 +1062,7 @@ static void box_points(Sweep *w, const BoxLevel *b, const double *sp, const floa
                 z += b->fg[h * A + d] * (double)table[d * P + index[d]];
             basef[h] = z;
         }
-        int64_t flat = 0;
-        for (int64_t d = 0; d + 1 < A; ++d) flat = flat * P + index[d];
+        const int64_t flat = box_line(index, A, P);
         for (int64_t i0 = lo[A - 1]; i0 < hi[A - 1]; i0 += L) {
             const int64_t m = hi[A - 1] - i0 < L ? hi[A - 1] - i0 : L;
             for (int64_t i = 0; i < L; ++i)
@@ -1072,13 +1113,7 @@ static void box_points(Sweep *w, const BoxLevel *b, const double *sp, const floa
             }
             memcpy(safe + flat * P + i0, ok, (size_t)m);
         }
-        int64_t d = A - 2;
-        for (; d >= 0; --d) {
-            if (++index[d] < hi[d]) break;
-            index[d] = lo[d];
-        }
-        if (d < 0) return;
-    }
+    } while (box_next_line(index, lo, hi, A));
 }
 
 /* d + b <= 0 of count candidates (actions [count, A], inside the box of `b`) through the
@@ -1131,11 +1166,7 @@ static int box_level(Sweep *w, int64_t level, const double *sp, const float *tab
     const double *w2t = w->w2t, *w3 = w->w3;
     BoxLevel *b = w->levels + level;
     double c[A], half[A];
-    for (int64_t d = 0; d < A; ++d) {
-        const double x0 = (double)table[d * P + lo[d]], x1 = (double)table[d * P + hi[d] - 1];
-        c[d] = 0.5 * (x0 + x1);
-        half[d] = 0.5 * (x1 - x0);
-    }
+    box_extent(table, A, P, lo, hi, c, half);
     /* the first layer: the parent's crossing units (every unit at the root) settle or stay */
     b->n1 = 0;
     if (level == 0) {
@@ -1150,11 +1181,8 @@ static int box_level(Sweep *w, int64_t level, const double *sp, const float *tab
     double largest = 0.0;
     for (int64_t p = 0; p < n1_parent; ++p) {
         const int64_t k = level == 0 ? p : (b - 1)->c1[p];
-        double zc = sp[k], zr = 0.0;
-        for (int64_t d = 0; d < A; ++d) {
-            zc += w->wa[k * A + d] * c[d];
-            zr += fabs(w->wa[k * A + d]) * half[d];
-        }
+        double zc, zr;
+        unit_range(w, k, sp, c, half, &zc, &zr);
         largest = fabs(zc) + zr > largest ? fabs(zc) + zr : largest;
         if (zc - zr > 0.0) { /* active on the whole box: into L */
             const double *restrict col = w2t + k * h1;
@@ -1324,23 +1352,7 @@ static int64_t boxes_row(Sweep *w, const float *sp32, const float *row_current,
     return num_safe;
 }
 
-/* The first round's evaluations through the grid's root box (two trunk layers, finite
- * weights): the grid's first-layer units active on the whole grid fold into the second layer
- * and the settled second-layer units into the heads (box_level), so a candidate costs its
- * reduced network (the crossing units) instead of the whole trunk. NULL where it does not
- * apply (the first round then evaluates the trunk, as PyTorch). */
-static Sweep *root_box_new(const Estimator *e, int64_t points) {
-    if (e->num_layers != 2) return NULL;
-    Sweep *w = (Sweep *)malloc(sizeof(Sweep));
-    if (!w) return NULL;
-    if (sweep_init(w, e, points) != 0 || !w->levels) { sweep_free(w); free(w); return NULL; }
-    return w;
-}
-
-static void root_box_free(Sweep *w) {
-    if (w) { sweep_free(w); free(w); }
-}
-
+/* A sweep state with boxes (two trunk layers): its root box can serve the first round. */
 static int root_box_applies(const Sweep *w) { return w->e->num_layers == 2 && w->levels; }
 
 static const float *sweep_wst(const Sweep *w) { return w->wst; }
@@ -1350,8 +1362,9 @@ static int sweep_refreshed(Sweep *w, const Estimator *e, int64_t points) {
 }
 
 /* The sweep's per-estimator state (W2 and the heads in float64, W_a, scratch) for a caller to
- * keep across calls while the estimator's tensors are unchanged; NULL where the sweep declines
- * (non-finite weights, out of memory: each call then sets up and declines itself). */
+ * keep across calls (each call checks it against the estimator's tensors: sweep_refresh);
+ * NULL where the sweep declines (non-finite weights, out of memory: each call then sets up
+ * and declines itself). */
 void *cpf_sweep_new(const Estimator *e, int64_t points) {
     Sweep *w = (Sweep *)malloc(sizeof(Sweep));
     if (!w) return NULL;
@@ -1359,7 +1372,21 @@ void *cpf_sweep_new(const Estimator *e, int64_t points) {
     return w;
 }
 
-void cpf_sweep_free(void *w) { root_box_free((Sweep *)w); }
+void cpf_sweep_free(void *handle) {
+    Sweep *w = (Sweep *)handle;
+    if (w) { sweep_free(w); free(w); }
+}
+
+/* The first round's evaluations through the grid's root box (two trunk layers, finite
+ * weights): the grid's first-layer units active on the whole grid fold into the second layer
+ * and the settled second-layer units into the heads (box_level), so a candidate costs its
+ * reduced network (the crossing units) instead of the whole trunk. NULL where it does not
+ * apply (the first round then evaluates the trunk, as PyTorch). */
+static Sweep *root_box_new(const Estimator *e, int64_t points) {
+    return e->num_layers == 2 ? (Sweep *)cpf_sweep_new(e, points) : NULL;
+}
+
+static void root_box_free(Sweep *w) { cpf_sweep_free(w); }
 
 /* The root box of one row (state part sp32 [h0], the grid's squashed points table [A, P],
  * each axis non-decreasing); 0 where its values stay within SWEEP_RANGE, else -1 (the row's
@@ -1367,8 +1394,7 @@ void cpf_sweep_free(void *w) { root_box_free((Sweep *)w); }
 static int root_box_of_row(Sweep *w, const float *sp32, const float *row_current,
                            const float *table) {
     const int64_t A = w->A, P = w->P;
-    for (int64_t d = 0; d < A; ++d)
-        for (int64_t i = 1; i < P; ++i) if (table[d * P + i] < table[d * P + i - 1]) return -1;
+    if (!axes_sorted(table, A, P)) return -1;
     for (int64_t k = 0; k < w->h0; ++k) { /* a NaN unit: the trunk spreads it (PyTorch's) */
         if (!isfinite(sp32[k])) return -1;
         w->spd[k] = (double)sp32[k];
@@ -1376,20 +1402,17 @@ static int root_box_of_row(Sweep *w, const float *sp32, const float *row_current
     /* more than a fifth of the first layer crossing the grid (an untrained estimator's 36 of
      * 128, against at most 18 of a trained PointGoal1 estimator's): its reduced network would
      * not pay (root_box_pays), and this count costs O(h0 A) against the fold's O(h0 h1 A) */
-    int64_t crossing = 0;
+    int64_t lo[A], hi[A], crossing = 0;
+    for (int64_t d = 0; d < A; ++d) { lo[d] = 0; hi[d] = P; }
+    double c[A], half[A];
+    box_extent(table, A, P, lo, hi, c, half);
     for (int64_t k = 0; k < w->h0; ++k) {
-        double zc = w->spd[k], zr = 0.0;
-        for (int64_t d = 0; d < A; ++d) {
-            const double x0 = (double)table[d * P], x1 = (double)table[d * P + P - 1];
-            zc += w->wa[k * A + d] * 0.5 * (x0 + x1);
-            zr += fabs(w->wa[k * A + d]) * 0.5 * (x1 - x0);
-        }
+        double zc, zr;
+        unit_range(w, k, w->spd, c, half, &zc, &zr);
         crossing += zc - zr <= 0.0 && zc + zr > 0.0;
     }
     if (5 * crossing > w->h0) return -1;
     head_limits(w->e, row_current, w->heads, w->limit);
-    int64_t lo[A], hi[A];
-    for (int64_t d = 0; d < A; ++d) { lo[d] = 0; hi[d] = P; }
     w->out_of_range = 0;
     box_level(w, 0, w->spd, table, w->limit, lo, hi);
     return w->out_of_range ? -1 : 0;
@@ -1454,10 +1477,8 @@ static int64_t sweep_row(Sweep *w, const float *obs, const float *row_current,
     state_part_transposed(e, w->wst, obs, w->scratch, w->scratch + e->obs_dim);
     const float *sp = w->scratch + e->obs_dim;
     for (int64_t k = 0; k < h0; ++k) if (!isfinite(sp[k])) return -2;
-    int sorted_axes = 1; /* the boxes read each axis's range from its end points */
-    for (int64_t d = 0; d + 1 < A; ++d)
-        for (int64_t i = 1; i < P; ++i) sorted_axes &= table[d * P + i] >= table[d * P + i - 1];
-    if (w->direct && !logit_out && w->levels && sorted_axes)
+    /* the boxes read each axis's range from its end points (the last axis is sorted) */
+    if (w->direct && !logit_out && w->levels && axes_sorted(table, A - 1, P))
         return boxes_row(w, sp, row_current, table, safe_out);
     double *alpha = w->alpha, *beta = w->beta, *pv = w->pv, *qv = w->qv;
     int64_t *change = w->change, *bucket = w->bucket, *sorted = w->sorted;
@@ -1665,20 +1686,23 @@ int cpf_grid_decide(int64_t count, const int64_t *row_list, int64_t points, cons
          * a pass over every candidate finds) */
         double last_max = -INFINITY;
         for (int64_t i = 0; i < P; ++i) last_max = last[i] > last_max ? last[i] : last_max;
-        double top = -INFINITY, top_part = 0.0, top_safe = -INFINITY;
+        const int64_t lines = n / P;
+        double top = -INFINITY, top_safe = -INFINITY;
         int64_t mode = 0, best = -1, mode_line = 0;
-        for (int64_t line = 0; line < n / P; ++line) {
-            const double part = line_part(alm, line, A, P);
-            const double v = A == 1 ? last_max : part + last_max;
-            if (v > top) { top = v; top_part = part; mode_line = line; }
+        for (int64_t line = 0; line < lines; ++line) {
+            line_parts[line] = line_part(alm, line, A, P);
+            const double v = A == 1 ? last_max : line_parts[line] + last_max;
+            if (v > top) { top = v; mode_line = line; }
         }
         for (int64_t i = 0; i < P; ++i)
-            if ((A == 1 ? last[i] : top_part + last[i]) == top) { mode = mode_line * P + i; break; }
+            if ((A == 1 ? last[i] : line_parts[mode_line] + last[i]) == top) {
+                mode = mode_line * P + i;
+                break;
+            }
         /* the safe mode (DETERMINISTIC's choice) line by line: a line's largest safe log mass
          * is fl(part + its largest safe last[i]) (monotone), the first line of the largest
          * wins, and in it the first safe index of that value: the lowest flat index of the
          * largest safe log mass, as a pass over every candidate finds */
-        const int64_t lines = n / P;
         int64_t best_line = -1;
         for (int64_t line = 0; line < lines && found > 0; ++line) {
             const unsigned char *line_safe = row_safe + line * P;
@@ -1687,9 +1711,7 @@ int cpf_grid_decide(int64_t count, const int64_t *row_list, int64_t points, cons
                 safe_max = line_safe[i] && last[i] > safe_max ? last[i] : safe_max;
             line_value[line] = -INFINITY;
             if (safe_max == -INFINITY) continue; /* no safe candidate of mass on this line */
-            const double part = line_part(alm, line, A, P);
-            line_parts[line] = part;
-            line_value[line] = A == 1 ? safe_max : part + safe_max;
+            line_value[line] = A == 1 ? safe_max : line_parts[line] + safe_max;
             if (line_value[line] > top_safe) { top_safe = line_value[line]; best_line = line; }
         }
         if (best_line >= 0) {
@@ -1732,8 +1754,7 @@ int cpf_grid_decide(int64_t count, const int64_t *row_list, int64_t points, cons
         } else if (best >= 0) {
             for (int64_t c = 0; c < n; ++c)
                 if (row_safe[c]) { /* exp underflows to 0 below -745.2: skip it there */
-                    const double v =
-                        A == 1 ? last[c % P] : line_part(alm, c / P, A, P) + last[c % P];
+                    const double v = A == 1 ? last[c % P] : line_parts[c / P] + last[c % P];
                     const double gap = v - top_safe;
                     lm[c] = gap > -746.0 ? exp(gap) : 0.0;
                     safe_total += lm[c];
