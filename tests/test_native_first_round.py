@@ -90,10 +90,11 @@ def count_native(filt: CPFFilter) -> list[bool]:
 
 @pytest.fixture(params=["sweep", "eager"])
 def after_round(request, monkeypatch):
-    """Where the rows that the first round leaves go: the kernel's sweep of the whole grid (the
-    default), or, where the sweep declines, the eager path continuing from the round."""
+    """Where the rows that the first round leaves go: the kernel's sweep of the whole grid in
+    the same call (the default), or, where there is no sweep, the eager path continuing from
+    the round."""
     if request.param == "eager":
-        monkeypatch.setattr(GaussianFirstRound, "_sweep_left", lambda *args, **kwargs: None)
+        monkeypatch.setattr(native_module, "SWEEP_MAX_CANDIDATES", 0)
     return request.param
 
 
@@ -892,3 +893,47 @@ def test_random_never_picks_a_candidate_of_zero_weight(monkeypatch):
         index = int(decided[0][0])
         log_mass = (alm[0, 0][:, None] + alm[0, 1][None, :]).reshape(-1)
         assert np.exp(log_mass[index] - log_mass.max()) > 0.0
+
+
+@needs_kernel
+def test_a_declined_sweep_leaves_every_row_to_the_eager_path():
+    """The sweep runs in the round's call, row by row, and its decisions are merged only once
+    every left row is swept: where it declines one row (a state part beyond the sweep's range,
+    from a huge observation), the rows swept before it are dropped too and the whole batch
+    goes to the eager path, with the full grid's decisions."""
+    est, g = estimator(), grid()
+    est.set_calibration_bias(10.0)  # nothing safe: the round leaves every row
+    kernel = GaussianFirstRound(g, est)
+    td = states(4, seed=5)
+    inputs = td["observation"], td["loc"], td["scale"]
+    swept = kernel(*inputs, random=True, k=16, sweep=True)
+    assert swept.complete and swept.swept.all() and swept.infeasible.all()
+    td["observation"][2, 0] = 1e33
+    declined = kernel(*inputs, random=True, k=16, sweep=True)
+    assert not declined.complete and declined.swept is None
+    assert not declined.decided.any()  # rows 0 and 1 were swept, then dropped
+    for mode in (RANDOM, DETERMINISTIC):
+        with set_exploration_type(mode):
+            a = CPFFilter(g, est)(td.clone())
+            b = CPFFilter(g, est, fast=False)(td.clone())
+        assert torch.equal(a["cpf", "infeasible"], b["cpf", "infeasible"])
+        assert torch.equal(a["action"], b["action"])
+
+
+@needs_kernel
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_swept_infeasible_rows_keep_the_actors_action(dtype):
+    """An infeasible row decided by the sweep keeps the tensordict's action (the kernel copies
+    a float32 one, the filter converts another dtype), as the full grid does."""
+    est, g = estimator(), grid()
+    est.set_calibration_bias(10.0)
+    td = states(3, seed=6)
+    td["action"] = (torch.rand(3, 2, generator=torch.Generator().manual_seed(1)) - 0.5).to(dtype)
+    for mode in (RANDOM, DETERMINISTIC):
+        with set_exploration_type(mode):
+            a = CPFFilter(g, est)(td.clone())
+            b = CPFFilter(g, est, fast=False)(td.clone())
+        assert a["cpf", "grid_evaluated"].all() and a["cpf", "infeasible"].all()
+        assert a["action"].dtype == b["action"].dtype
+        assert torch.equal(a["action"], b["action"])
+        assert torch.equal(a["action"], td["action"].to(a["action"].dtype))

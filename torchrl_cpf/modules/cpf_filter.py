@@ -1413,32 +1413,46 @@ class CPFFilter(TensorDictModuleBase):
             observation = observation.reshape(rows, observation.shape[-1])
             loc, scale = loc.reshape(rows, loc.shape[-1]), scale.reshape(rows, scale.shape[-1])
         # the rows the round leaves are decided over the whole grid by the kernel's sweep (eq. 3,
-        # exact statistics); where the sweep declines, the eager path continues from the round
+        # exact statistics) in the same call, the infeasible ones keeping the actor's action;
+        # where the sweep declines, the eager path continues from the round
+        if existing is not None:
+            existing = existing if len(batch) == 1 else existing.reshape(rows, grid.action_dim)
+        kept = (existing if existing is not None and existing.dtype == torch.float32
+                and existing.device.type == "cpu" else None)  # what the kernel reads
         result = first_round(observation, loc, scale, random, k, self.accept_rate_samples,
-                             sweep=True)
-        if result is None or not bool(result.decided.all()):
+                             sweep=True, keep_action=kept)
+        if result is None or not result.complete:
             return result
-        column = (*batch, 1)
-        action, index = result.action, result.index
-        accept_rate = (torch.full((rows,), float("nan"), dtype=torch.float32)
-                       if result.accept_rate is None else result.accept_rate)
-        num_evaluated = result.num_evaluated + self.accept_rate_samples
-        if result.swept is None:
+        if existing is not None and kept is None and result.swept is not None:
+            infeasible = result.infeasible
+            if bool(infeasible.any()):  # they keep the actor's action
+                result.action[infeasible] = existing[infeasible].to(result.action.dtype)
+        if len(batch) == 1:
+            def column(value: torch.Tensor) -> torch.Tensor:
+                return value.unsqueeze(-1)
+            action = result.action
+        else:
+            def column(value: torch.Tensor) -> torch.Tensor:
+                return value.reshape(*batch, 1)
+            action = result.action.reshape(*batch, result.action.shape[-1])
+        if result.swept is None:  # a grid too large to sweep, every row decided by the round
             infeasible, grid_evaluated = torch.zeros(2, rows, dtype=torch.bool)
         else:
             infeasible, grid_evaluated = result.infeasible, result.swept
-            if existing is not None and bool(infeasible.any()):  # they keep the actor's action
-                action[infeasible] = existing.reshape(rows, -1)[infeasible].to(action.dtype)
-        safe_mass, fraction = result.safe_mass, result.accepted_mass_fraction
-        tensordict.set(self.action_key, action.reshape(*batch, action.shape[-1]))
-        tensordict.set(INFEASIBLE_KEY, infeasible.reshape(column))
-        tensordict.set(CANDIDATE_INDEX_KEY, index.reshape(column))
-        tensordict.set(ACCEPT_RATE_KEY, accept_rate.reshape(column))
-        tensordict.set(SAFE_MASS_KEY, safe_mass.reshape(column))
-        tensordict.set(ACCEPTED_MASS_FRACTION_KEY, fraction.reshape(column))
-        tensordict.set(GRID_OUTSIDE_MASS_KEY, result.alpha.reshape(column))
-        tensordict.set(GRID_EVALUATED_KEY, grid_evaluated.reshape(column))
-        tensordict.set(NUM_EVALUATED_KEY, num_evaluated.reshape(column))
+        accept_rate = (torch.full((rows,), float("nan"), dtype=torch.float32)
+                       if result.accept_rate is None else result.accept_rate)
+        num_evaluated = result.num_evaluated
+        if self.accept_rate_samples:
+            num_evaluated += self.accept_rate_samples
+        tensordict.set(self.action_key, action)
+        tensordict.set(INFEASIBLE_KEY, column(infeasible))
+        tensordict.set(CANDIDATE_INDEX_KEY, column(result.index))
+        tensordict.set(ACCEPT_RATE_KEY, column(accept_rate))
+        tensordict.set(SAFE_MASS_KEY, column(result.safe_mass))
+        tensordict.set(ACCEPTED_MASS_FRACTION_KEY, column(result.accepted_mass_fraction))
+        tensordict.set(GRID_OUTSIDE_MASS_KEY, column(result.alpha))
+        tensordict.set(GRID_EVALUATED_KEY, column(grid_evaluated))
+        tensordict.set(NUM_EVALUATED_KEY, column(num_evaluated))
         return True
 
     def _decide(

@@ -58,6 +58,15 @@ float32 rounding of a threshold. RANDOM's swept rows read the cells' log masses 
 kernel (``log Phi`` in C) and weigh the safe set per line and per point (one ``exp`` each),
 equal to the grid's to float64 rounding; DETERMINISTIC reads the grid's own.
 
+One call (session 28). The sweep runs inside the round's call, each left row right after its
+round, so the row's root box, already built for the round, is the sweep's first box; the swept
+rows' decisions are merged into the round's outputs once every left row is swept (where one
+row declines, every left row goes to the eager path, as before), and an infeasible row gets
+the actor's action (``keep_action``) there too. Adjacent cells share an edge, so each per-axis
+CDF or log-mass pass computes ``Phi`` (or ``log Phi``) once per new edge: the same values
+with half the calls. The outputs are the two-call version's bit for bit (1,000 recorded
+batches, both modes, with the same seeds).
+
 The kernel's float64 copies of the weights and its scratch (``cpf_sweep_new``) are kept across
 calls: every call compares the estimator's weights and biases with the copy they were made
 from, bit for bit, and sets them up again where any changed (an optimiser
@@ -208,7 +217,7 @@ def _load() -> ctypes.CDLL | None:
     function.argtypes = [ctypes.c_int64] * 4 + [ctypes.POINTER(_Estimator)] + [
         ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int64, ctypes.c_void_p, ctypes.c_double,
         ctypes.c_void_p, ctypes.c_void_p] + [ctypes.c_void_p] * 12 + [
-        ctypes.c_int64, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p]
+        ctypes.c_int64] + [ctypes.c_void_p] * 7
     safe = library.cpf_predicted_safe
     safe.restype = ctypes.c_int
     safe.argtypes = [ctypes.c_int64, ctypes.c_int64, ctypes.POINTER(_Estimator),
@@ -248,7 +257,11 @@ class FirstRound:
     are the round itself, from which the eager path continues for the other rows
     (DETERMINISTIC's candidates that a decided row did not need read unsafe). With
     ``accept_rate_samples`` uniform grid draws, ``accept_rate`` is their safe share per row
-    (``num_evaluated`` does not count them)."""
+    (``num_evaluated`` does not count them). ``complete``: every row decided. Where the sweep
+    decided the rows the round left (``sweep=True``), ``swept`` and ``infeasible`` say which
+    rows it decided and which of them have no safe candidate; their statistics are over the
+    whole grid (``accept_rate`` the grid's safe share, NaN in the other rows without uniform
+    draws) and ``num_evaluated`` adds the grid's candidates."""
 
     decided: torch.Tensor
     index: torch.Tensor
@@ -262,6 +275,7 @@ class FirstRound:
     accept_rate: torch.Tensor | None = None  # float32 [N]: the uniform draws' safe share
     swept: torch.Tensor | None = None  # bool [N]: rows decided over the whole grid (sweep)
     infeasible: torch.Tensor | None = None  # bool [N], with ``swept``
+    complete: bool = False  # every row decided (``decided`` all true)
 
 
 class _HeldSweep:
@@ -666,12 +680,18 @@ class GaussianFirstRound:
     def __call__(
         self, observation: torch.Tensor, loc: torch.Tensor, scale: torch.Tensor, random: bool,
         k: int, accept_rate_samples: int = 0, sweep: bool = False,
+        keep_action: torch.Tensor | None = None,
     ) -> FirstRound | None:
         """The round (:class:`FirstRound`) of the flat batch ``observation [N, obs]``,
         ``loc``, ``scale`` ``[N, D]``: RANDOM's ``k`` draws, or DETERMINISTIC's ``k`` highest
-        masses evaluated 16 at a time until the answer is fixed. ``None`` for inputs the eager
-        path must check (other shapes or dtypes, non-finite values) or a grid of fewer than
-        about ``k`` candidates."""
+        masses evaluated 16 at a time until the answer is fixed. With ``sweep`` (grids of at
+        most ``SWEEP_MAX_CANDIDATES``), the rows the round leaves are decided over the whole
+        grid in the same call (:meth:`grid_decide`'s decisions; ``swept`` and ``infeasible``
+        say which, every row then ``decided``; where the sweep declines, the result stays the
+        round for the eager path to continue from); ``keep_action`` (float32 ``[N, A]``, the
+        actor's action) is then the action of the infeasible rows. ``None`` for inputs the
+        eager path must check (other shapes or dtypes, non-finite values) or a grid of fewer
+        than about ``k`` candidates."""
         inputs = self._grid_inputs(observation, loc, scale)
         if inputs is None:
             return None
@@ -686,12 +706,24 @@ class GaussianFirstRound:
         uniform = accept_rate = None
         if accept_rate_samples:  # as the eager filter's uniform draws
             uniform = torch.randint(grid.num_candidates, (rows, accept_rate_samples))
-            accept_rate = torch.empty(rows, dtype=torch.float32)
         action = torch.empty(rows, grid.action_dim, dtype=torch.float32)
         fraction, safe_mass, alpha = torch.empty(3, rows, dtype=torch.float32)
+        sweep = sweep and grid.num_candidates <= SWEEP_MAX_CANDIDATES
+        swept = infeasible = sweep_uniforms = None
+        if sweep:  # the sweep's draws: one per left row, in row order
+            swept, infeasible = torch.empty(2, rows, dtype=torch.bool)
+            sweep_uniforms = torch.rand(rows, dtype=torch.float64) if random else None
+            if keep_action is not None and (keep_action.dtype != torch.float32
+                                            or keep_action.device.type != "cpu"
+                                            or keep_action.shape != action.shape):
+                keep_action = None
+            elif keep_action is not None:
+                keep_action = keep_action.contiguous()
+        if accept_rate_samples or sweep:
+            accept_rate = torch.empty(rows, dtype=torch.float32)
 
         def call(axis_log_mass: torch.Tensor | None) -> int:
-            with self._sweep_for_call(struct) as sweep:
+            with self._sweep_for_call(struct) as cached:
                 return native_library().cpf_gaussian_first_round(
                     rows, grid.num_axes, grid.points_per_axis, k, ctypes.byref(struct),
                     observation.data_ptr(), _pointer(current),
@@ -701,7 +733,9 @@ class GaussianFirstRound:
                     index.data_ptr(), action.data_ptr(), fraction.data_ptr(),
                     safe_mass.data_ptr(), alpha.data_ptr(), evaluated.data_ptr(),
                     candidates.data_ptr(), safe.data_ptr(), decided.data_ptr(),
-                    accept_rate_samples, _pointer(uniform), _pointer(accept_rate), sweep,
+                    accept_rate_samples, _pointer(uniform), _pointer(accept_rate), cached,
+                    _pointer(sweep_uniforms), _pointer(keep_action), _pointer(swept),
+                    _pointer(infeasible),
                 )
 
         # DETERMINISTIC compares masses with the full grid's, so beyond the centre cell it
@@ -709,38 +743,12 @@ class GaussianFirstRound:
         status = 3 if not random and not self._has_centre else call(None)
         if status == 3:
             status = call(grid.axis_log_mass_of_scale(scale).contiguous())
-        if status not in (0, 1):
+        del keep
+        if status not in (0, 1, 4):
             return None
         result = FirstRound(decided, index, action, fraction, safe_mass, alpha, evaluated,
-                            candidates, safe, accept_rate)
-        if sweep and status == 0 and grid.num_candidates <= SWEEP_MAX_CANDIDATES:
-            self._sweep_left(result, struct, observation, current, table, scale, random)
-        del keep
+                            candidates, safe, accept_rate if accept_rate_samples else None,
+                            complete=status != 0)
+        if sweep and status != 0:  # every row decided, the rows the round left by the sweep
+            result.accept_rate, result.swept, result.infeasible = accept_rate, swept, infeasible
         return result
-
-    def _sweep_left(self, result: FirstRound, struct: _Estimator, observation: torch.Tensor,
-                    current: torch.Tensor | None, table: torch.Tensor, scale: torch.Tensor,
-                    random: bool) -> None:
-        """Decide the rows that the round left over the whole grid (:meth:`grid_decide`, the
-        round's prepared inputs), in place; where the sweep declines, ``result`` stays the
-        round for the eager path to continue from."""
-        left = (~result.decided).nonzero().squeeze(-1)
-        # DETERMINISTIC compares masses with the full grid's bit for bit: the grid's own; RANDOM
-        # only draws by them: the kernel's, from the scales
-        axis_log_mass = None if random else self.grid.axis_log_mass_of_scale(scale[left])
-        decided = self._decide_rows(struct, observation, current, table, left, axis_log_mass,
-                                    scale, random)
-        if decided is None:
-            return
-        index, action, accept_rate, safe_mass, fraction = decided
-        rows = result.decided.numel()
-        result.index[left], result.action[left] = index, action
-        if result.accept_rate is None:
-            result.accept_rate = torch.full((rows,), float("nan"), dtype=torch.float32)
-        result.accept_rate[left] = accept_rate
-        result.safe_mass[left], result.accepted_mass_fraction[left] = safe_mass, fraction
-        result.num_evaluated[left] += self.grid.num_candidates
-        result.swept = ~result.decided
-        result.infeasible = torch.zeros(rows, dtype=torch.bool)
-        result.infeasible[left] = index < 0
-        result.decided.fill_(True)

@@ -16,7 +16,10 @@
  * evaluate read unsafe); 2 where the grid is too small for the chunk, -1 on a non-finite
  * input (both: the eager path decides from scratch and raises the clear error); 3 when
  * DETERMINISTIC was called without the axis log masses (centre first) and some centre is
- * unsafe (the caller calls again with them).
+ * unsafe (the caller calls again with them). With out_swept, the rows the round leaves are
+ * decided over the whole grid in the same call (decide_row, each right after its round):
+ * 4 where that decided every left row (out_swept and out_infeasible say which), else 0 as
+ * above with the round's outputs unchanged.
  */
 #include <math.h>
 #include <stdint.h>
@@ -222,10 +225,31 @@ static int64_t max_width(const Estimator *e) {
 
 static double normal_cdf(double x) { return 0.5 * erfc(-x * M_SQRT1_2); }
 
-/* Phi(hi) - Phi(lo), mirrored to the left tail where it is accurate (as the grid's masses). */
-static double cell_mass(double lo, double hi) {
+/* The two edges of the last cell and their function values: adjacent cells share an edge
+ * (where its two roundings agree), so each call computes only a new edge's value. The same
+ * values as computing every edge (the function of the same argument), half the calls. */
+typedef struct { double x[2], v[2]; } EdgeMemo;
+#define EDGE_MEMO_EMPTY {{NAN, NAN}, {0.0, 0.0}}
+
+static double memo_value(double x, const EdgeMemo *m, double (*f)(double)) {
+    return x == m->x[0] ? m->v[0] : (x == m->x[1] ? m->v[1] : f(x));
+}
+
+/* f(b) and f(a) of a cell's (mirrored) edges a < b, through the memo of the last cell's. */
+static void cell_edges(double a, double b, EdgeMemo *m, double (*f)(double), double *fa,
+                       double *fb) {
+    *fa = memo_value(a, m, f);
+    *fb = memo_value(b, m, f);
+    m->x[0] = a; m->v[0] = *fa; m->x[1] = b; m->v[1] = *fb;
+}
+
+/* Phi(hi) - Phi(lo), mirrored to the left tail where it is accurate (as the grid's masses);
+ * m: the memo of the last cell's edges. */
+static double cell_mass(double lo, double hi, EdgeMemo *m) {
     if (lo > 0.0) { double t = lo; lo = -hi; hi = -t; }
-    return normal_cdf(hi) - normal_cdf(lo);
+    double flo, fhi;
+    cell_edges(lo, hi, m, normal_cdf, &flo, &fhi);
+    return fhi - flo;
 }
 
 /* log of the grid's mass on one axis, log(1 - outside), from the two tails. */
@@ -250,10 +274,11 @@ static double log_ndtr(double x) {
 /* log(Phi(upper) - Phi(lower)) of a cell, as the grid's log_normal_cell_mass computes it:
  * cells right of zero mirrored to the left, then
  * log Phi(hi) + log(-expm1(log Phi(lo) - log Phi(hi))). */
-static double log_cell_mass(double lower, double upper) {
+static double log_cell_mass(double lower, double upper, EdgeMemo *m) {
     const int flip = lower > 0.0;
     const double lo = flip ? -upper : lower, hi = flip ? -lower : upper;
-    const double log_hi = log_ndtr(hi), log_lo = log_ndtr(lo);
+    double log_lo, log_hi;
+    cell_edges(lo, hi, m, log_ndtr, &log_lo, &log_hi);
     return log_hi + log(-expm1(log_lo - log_hi));
 }
 
@@ -299,8 +324,18 @@ static void enumerate_top(int64_t num_axes, int64_t points, int64_t k, const dou
  * answer is the lowest index among the safe ones of that mass. Both: alpha = 1 - grid mass.
  * The statistics are written in float32 as the filter reports them (RANDOM: the safe share of
  * the draws and that times 1 - alpha; NaN under DETERMINISTIC). With num_uniform > 0 every
- * row also evaluates the given uniform grid draws: their safe share is out_accept_rate. */
+ * row also evaluates the given uniform grid draws: their safe share is out_accept_rate.
+ * With out_swept (and out_accept_rate), each left row is swept (the u-th left row, in row
+ * order, RANDOM's draw sweep_uniforms[u]) and, once all are, merged: its decision and grid
+ * statistics, num_evaluated plus the grid's candidates, out_swept set, out_infeasible where no
+ * candidate is safe, with keep_action's row (the actor's action) as its action where given;
+ * out_accept_rate is NaN in unswept rows without uniform draws. */
 struct Sweep;
+/* decide_row's buffers for a grid of n candidates, P points on each of its A axes. */
+typedef struct DecideScratch {
+    double *lm, *own_mass, *line_value, *line_parts, *line_weight, *line_scale, *point_weight;
+    unsigned char *row_safe;
+} DecideScratch;
 static struct Sweep *root_box_new(const Estimator *e, int64_t points);
 static void root_box_free(struct Sweep *w);
 static int root_box_applies(const struct Sweep *w);
@@ -321,6 +356,7 @@ typedef struct {
     struct Sweep *sweep;
     const float *table;
     int state;
+    int settled; /* >= 0: the sweep's level 0 is this row's root box, so classified */
 } RowRoot;
 
 /* d + b <= 0 of count candidates: through the row's root box where it is in use, else
@@ -328,6 +364,16 @@ typedef struct {
 static int64_t row_evaluate(const Estimator *e, RowRoot *root, const float *state_part,
                             const float *current, const float *actions, int64_t count,
                             float *logit, unsigned char *safe, float *work, int64_t width);
+static int decide_scratch_init(DecideScratch *s, int64_t n, int64_t A, int64_t P);
+static void decide_scratch_free(DecideScratch *s);
+static int decide_row(struct Sweep *w, DecideScratch *s, int64_t r, const float *observation,
+                      const float *current, int64_t num_current, const float *axis_actions,
+                      const double *row_log_mass, const double *offsets, double half_step,
+                      const float *scale, const double *uniform, int root_settled,
+                      int64_t *out_index, float *out_action, float *out_accept_rate,
+                      float *out_safe_mass, float *out_fraction);
+void *cpf_sweep_new(const Estimator *e, int64_t points);
+void cpf_sweep_free(void *handle);
 
 int cpf_gaussian_first_round(
     int64_t rows, int64_t num_axes, int64_t points, int64_t k, const Estimator *e,
@@ -337,7 +383,8 @@ int cpf_gaussian_first_round(
     int64_t *out_index, float *out_action, float *out_fraction, float *out_safe_mass,
     float *out_alpha, int64_t *out_evaluated, int64_t *out_draws, unsigned char *out_safe,
     unsigned char *out_decided, int64_t num_uniform, const int64_t *uniform_index,
-    float *out_accept_rate, struct Sweep *cached) {
+    float *out_accept_rate, struct Sweep *cached, const double *sweep_uniforms,
+    const float *keep_action, unsigned char *out_swept, unsigned char *out_infeasible) {
     const int64_t A = e->action_dim, width = max_width(e);
     const int64_t most = k > num_uniform ? k : num_uniform;
     float *work = (float *)malloc(sizeof(float) * (size_t)(2 * width * ((most + BLOCK - 1) / BLOCK * BLOCK)));
@@ -362,6 +409,21 @@ int cpf_gaussian_first_round(
     if (!work || !uniform_actions || !uniform_safe || !uniform_logit || !scratch || !actions
         || !logit || !safe || !chosen || !cdf || !top || !top_index || !order || !rank)
         status = 2; /* out of memory: the eager path */
+    /* the sweep of the rows the round leaves (out_swept given): each row right after its
+     * round, so the round's root box serves it; merged once every left row is decided */
+    int64_t n = 1;
+    for (int64_t d = 0; d < num_axes; ++d) n *= points;
+    int sweeping = out_swept != NULL && out_accept_rate != NULL && status == 1;
+    int64_t num_left = 0;
+    struct Sweep *sweeper = cached ? valid : root, *own_sweeper = NULL;
+    DecideScratch decide_scratch = {0};
+    int64_t *left_rows = NULL, *left_index = NULL;
+    float *left_action = NULL, *left_rate = NULL, *left_mass = NULL, *left_fraction = NULL;
+    if (sweeping) {
+        for (int64_t r = 0; r < rows; ++r) { out_swept[r] = 0; out_infeasible[r] = 0; }
+        if (num_uniform == 0)
+            for (int64_t r = 0; r < rows; ++r) out_accept_rate[r] = NAN;
+    }
     for (int64_t r = 0; r < rows && status == 1; ++r) {
         const float *obs = observation + r * e->obs_dim;
         const float *table = axis_actions + r * num_axes * points;
@@ -379,9 +441,10 @@ int cpf_gaussian_first_round(
             for (int64_t d = 0; d < num_axes && status == 1; ++d) {
                 const double sigma = (double)scale[r * num_axes + d];
                 double total = 0.0;
+                EdgeMemo memo = EDGE_MEMO_EMPTY;
                 for (int64_t j = 0; j < points; ++j) {
                     total += cell_mass((offsets[j] - half_step) / sigma,
-                                       (offsets[j] + half_step) / sigma);
+                                              (offsets[j] + half_step) / sigma, &memo);
                     cdf[j] = total;
                 }
                 if (!(total > 0.0) || !isfinite(total)) { status = -1; break; }
@@ -460,7 +523,7 @@ int cpf_gaussian_first_round(
         else
             state_part_of(e, obs, scratch, scratch + e->obs_dim);
         const float *state_part = scratch + e->obs_dim;
-        RowRoot row_root_state = {root, table, root ? 0 : -1}, *row_root = &row_root_state;
+        RowRoot row_root_state = {root, table, root ? 0 : -1, -1}, *row_root = &row_root_state;
         if (num_uniform > 0) { /* the accept rate's uniform draws, for every row */
             for (int64_t c = 0; c < num_uniform; ++c) {
                 int64_t index[num_axes];
@@ -478,7 +541,7 @@ int cpf_gaussian_first_round(
             const int64_t num_safe = row_evaluate(e, row_root, state_part, row_current, actions,
                                                   k, logit, row_safe, work, width);
             out_evaluated[r] = k;
-            if (num_safe == 0) { all_decided = 0; continue; } /* handed to the eager rounds */
+            if (num_safe == 0) goto left; /* the sweep's, or the eager rounds' */
             const unsigned char *safe = row_safe;
             for (int64_t c = 0; c < k; ++c) if (safe[c]) { pick = c; break; }
             const double fraction = (double)num_safe / (double)k;
@@ -509,7 +572,7 @@ int cpf_gaussian_first_round(
             out_evaluated[r] = end;
             /* the candidates not evaluated count as unsafe: none of them can be the answer */
             for (int64_t c = 0; c < k; ++c) row_safe[c] = c < end ? safe[c] : 0;
-            if (!(best > -INFINITY && best > top[end - 1])) { all_decided = 0; continue; }
+            if (!(best > -INFINITY && best > top[end - 1])) goto left;
             for (int64_t c = 0; c < end; ++c)
                 if (safe[c] && top[c] == best && (pick < 0 || top_index[c] < top_index[pick]))
                     pick = c;
@@ -519,12 +582,68 @@ int cpf_gaussian_first_round(
         out_decided[r] = 1;
         out_index[r] = out_draws[r * k + pick];
         for (int64_t d = 0; d < A; ++d) out_action[r * A + d] = actions[pick * A + d];
+        continue;
+    left:
+        all_decided = 0;
+        if (!sweeping) continue;
+        if (num_left == 0) { /* the first left row: the sweep's state and buffers */
+            if (!sweeper && !cached) sweeper = own_sweeper = (struct Sweep *)cpf_sweep_new(e, points);
+            left_rows = (int64_t *)malloc(sizeof(int64_t) * (size_t)rows);
+            left_index = (int64_t *)malloc(sizeof(int64_t) * (size_t)rows);
+            left_action = (float *)malloc(sizeof(float) * (size_t)(rows * A));
+            left_rate = (float *)malloc(sizeof(float) * (size_t)(3 * rows));
+            left_mass = left_rate ? left_rate + rows : NULL;
+            left_fraction = left_rate ? left_rate + 2 * rows : NULL;
+            if (!sweeper || !left_rows || !left_index || !left_action || !left_rate
+                || decide_scratch_init(&decide_scratch, n, num_axes, points) != 0) {
+                sweeping = 0;
+                continue;
+            }
+        }
+        {
+            const int64_t u = num_left;
+            const int reuse = sweeper == root && row_root_state.settled >= 0
+                              ? row_root_state.settled : -1;
+            if (decide_row(sweeper, &decide_scratch, r, observation, current, num_current,
+                           axis_actions,
+                           axis_log_mass ? axis_log_mass + r * num_axes * points : NULL,
+                           offsets, half_step, scale, uniforms ? sweep_uniforms + u : NULL,
+                           reuse, left_index + u, left_action + u * A, left_rate + u,
+                           left_mass + u, left_fraction + u) != 0)
+                sweeping = 0; /* declined: every left row goes to the eager path */
+            else
+                left_rows[num_left++] = r;
+        }
     }
+    int swept = 0;
+    if (status == 1 && !all_decided && sweeping) { /* every left row swept: merge */
+        for (int64_t u = 0; u < num_left; ++u) {
+            const int64_t r = left_rows[u];
+            const int infeasible = left_index[u] < 0;
+            const float *from = infeasible && keep_action ? keep_action + r * A
+                                                          : left_action + u * A;
+            out_index[r] = left_index[u];
+            for (int64_t d = 0; d < A; ++d) out_action[r * A + d] = from[d];
+            out_accept_rate[r] = left_rate[u];
+            out_safe_mass[r] = left_mass[u];
+            out_fraction[r] = left_fraction[u];
+            out_evaluated[r] += n;
+            out_swept[r] = 1;
+            out_infeasible[r] = (unsigned char)infeasible;
+            out_decided[r] = 1;
+        }
+        all_decided = 1;
+        swept = num_left > 0;
+    }
+    decide_scratch_free(&decide_scratch);
+    free(left_rows); free(left_index); free(left_action); free(left_rate);
+    if (own_sweeper) cpf_sweep_free(own_sweeper);
     free(work); free(scratch); free(actions); free(logit); free(safe); free(chosen); free(cdf);
     free(top); free(top_index); free(order); free(rank);
     free(uniform_actions); free(uniform_safe); free(uniform_logit);
     if (!cached) root_box_free(root);
-    return status == 1 && !all_decided ? 0 : status;
+    if (status == 1 && !all_decided) return 0;
+    return status == 1 && swept ? 4 : status;
 }
 
 /* d + b <= 0 of m candidates per state (actions [rows, m, A]) into out_safe [rows, m]; the
@@ -593,6 +712,7 @@ typedef struct Sweep {
                       * rebuilt when the estimator's tensors no longer match it */
     int64_t snapshot_size;
     float *limit; /* its heads' thresholds [heads] */
+    int root_settled; /* box_level's classification of the last root_box_of_row's root */
 } Sweep;
 
 static int box_levels_init(Sweep *w);
@@ -1299,9 +1419,11 @@ static int box_level(Sweep *w, int64_t level, const double *sp, const float *tab
 /* The box [lo, hi) at `level`: its level data, then filled, evaluated or split. */
 static void box_node(Sweep *w, int64_t level, const double *sp, const float *table,
                      const float *limit, const int64_t *lo, const int64_t *hi,
-                     unsigned char *safe) {
+                     unsigned char *safe, int known) {
     const int64_t A = w->A;
-    const int settled = box_level(w, level, sp, table, limit, lo, hi);
+    /* known >= 0: this level's data is already the box's (the first round's root box of the
+     * same row), with that classification */
+    const int settled = known >= 0 ? known : box_level(w, level, sp, table, limit, lo, hi);
     if (w->out_of_range) return;
     if (settled) { box_fill(w, lo, hi, (unsigned char)(settled == 2), safe); return; }
     const BoxLevel *b = w->levels + level;
@@ -1322,7 +1444,7 @@ static void box_node(Sweep *w, int64_t level, const double *sp, const float *tab
             clo[d] = choice[d] ? mid[d] : lo[d];
             chi[d] = choice[d] ? hi[d] : mid[d];
         }
-        box_node(w, level + 1, sp, table, limit, clo, chi, safe);
+        box_node(w, level + 1, sp, table, limit, clo, chi, safe, -1);
         if (w->out_of_range) return;
         int64_t d = A - 1;
         for (; d >= 0; --d) {
@@ -1334,9 +1456,10 @@ static void box_node(Sweep *w, int64_t level, const double *sp, const float *tab
 }
 
 /* sweep_row's result for two trunk layers without d, from boxes: the number of safe
- * candidates; -2 where the values leave SWEEP_RANGE. */
+ * candidates; -2 where the values leave SWEEP_RANGE. root_settled >= 0: the root box's level
+ * data is this row's already (the first round's, root_box_of_row), with that classification. */
 static int64_t boxes_row(Sweep *w, const float *sp32, const float *row_current,
-                         const float *table, unsigned char *safe_out) {
+                         const float *table, unsigned char *safe_out, int root_settled) {
     const int64_t A = w->A, P = w->P, h0 = w->h0, heads = w->heads;
     double sp[h0];
     for (int64_t k = 0; k < h0; ++k) sp[k] = (double)sp32[k];
@@ -1345,7 +1468,7 @@ static int64_t boxes_row(Sweep *w, const float *sp32, const float *row_current,
     int64_t lo[A], hi[A];
     for (int64_t d = 0; d < A; ++d) { lo[d] = 0; hi[d] = P; }
     w->out_of_range = 0;
-    box_node(w, 0, sp, table, limit, lo, hi, safe_out);
+    box_node(w, 0, sp, table, limit, lo, hi, safe_out, root_settled);
     if (w->out_of_range) return -2;
     int64_t num_safe = 0;
     for (int64_t i = 0; i < w->lines * P; ++i) num_safe += safe_out[i];
@@ -1414,7 +1537,7 @@ static int root_box_of_row(Sweep *w, const float *sp32, const float *row_current
     if (5 * crossing > w->h0) return -1;
     head_limits(w->e, row_current, w->heads, w->limit);
     w->out_of_range = 0;
-    box_level(w, 0, w->spd, table, w->limit, lo, hi);
+    w->root_settled = box_level(w, 0, w->spd, table, w->limit, lo, hi);
     return w->out_of_range ? -1 : 0;
 }
 
@@ -1429,9 +1552,11 @@ static int64_t root_box_evaluate(Sweep *w, const float *actions, int64_t count,
 static int64_t row_evaluate(const Estimator *e, RowRoot *root, const float *state_part,
                             const float *current, const float *actions, int64_t count,
                             float *logit, unsigned char *safe, float *work, int64_t width) {
-    if (root->state == 0 && count >= BLOCK)
-        root->state = root_box_of_row(root->sweep, state_part, current, root->table) == 0
-                      && root_box_pays(root->sweep) ? 1 : -1;
+    if (root->state == 0 && count >= BLOCK) {
+        const int ready = root_box_of_row(root->sweep, state_part, current, root->table) == 0;
+        root->settled = ready ? root->sweep->root_settled : -1;
+        root->state = ready && root_box_pays(root->sweep) ? 1 : -1;
+    }
     if (root->state == 1) {
         const int64_t found = root_box_evaluate(root->sweep, actions, count, safe);
         if (found >= 0) return found;
@@ -1466,7 +1591,8 @@ static int root_box_pays(const Sweep *w) {
  * network runs float32: d is at least as accurate (it can differ from PyTorch's in its
  * float32 last bits, as PyTorch's does between batch sizes). */
 static int64_t sweep_row(Sweep *w, const float *obs, const float *row_current,
-                         const float *table, unsigned char *safe_out, float *logit_out) {
+                         const float *table, unsigned char *safe_out, float *logit_out,
+                         int root_settled) {
     const Estimator *e = w->e;
     const int64_t A = w->A, h0 = w->h0, h1 = w->h1, heads = w->heads, P = w->P, m = w->m;
     const float *xs = table + (A - 1) * P;
@@ -1479,7 +1605,7 @@ static int64_t sweep_row(Sweep *w, const float *obs, const float *row_current,
     for (int64_t k = 0; k < h0; ++k) if (!isfinite(sp[k])) return -2;
     /* the boxes read each axis's range from its end points (the last axis is sorted) */
     if (w->direct && !logit_out && w->levels && axes_sorted(table, A - 1, P))
-        return boxes_row(w, sp, row_current, table, safe_out);
+        return boxes_row(w, sp, row_current, table, safe_out, root_settled);
     double *alpha = w->alpha, *beta = w->beta, *pv = w->pv, *qv = w->qv;
     int64_t *change = w->change, *bucket = w->bucket, *sorted = w->sorted;
     int64_t num_safe = 0;
@@ -1606,7 +1732,7 @@ int cpf_grid_predicted_safe(int64_t rows, int64_t points, const Estimator *e,
         const int64_t found = sweep_row(w, observation + r * e->obs_dim,
                                         current ? current + r * num_current : NULL,
                                         axis_actions + r * w->A * points, out_safe + r * n,
-                                        out_logit ? out_logit + r * n : NULL);
+                                        out_logit ? out_logit + r * n : NULL, -1);
         if (found < 0) status = found == -1 ? -1 : 2;
     }
     if (!cached) sweep_free(&own);
@@ -1624,16 +1750,211 @@ static double line_part(const double *alm, int64_t line, int64_t A, int64_t P) {
     return part;
 }
 
-/* The full grid's decision of each state from the sweep's safe set (eq. 3): candidate log
+
+static void decide_scratch_free(DecideScratch *s) {
+    free(s->lm); free(s->row_safe); free(s->own_mass); free(s->line_value);
+    free(s->line_parts); free(s->line_weight); free(s->line_scale); free(s->point_weight);
+}
+
+/* 0, or 2 out of memory (then decide_scratch_free). */
+static int decide_scratch_init(DecideScratch *s, int64_t n, int64_t A, int64_t P) {
+    const int64_t num_lines = n / (P > 0 ? P : 1) + 1;
+    s->lm = (double *)malloc(sizeof(double) * (size_t)(n > 0 ? n : 1));
+    s->row_safe = (unsigned char *)malloc((size_t)(n > 0 ? n : 1));
+    s->own_mass = (double *)malloc(sizeof(double) * (size_t)(A * P > 0 ? A * P : 1));
+    s->line_value = (double *)malloc(sizeof(double) * (size_t)num_lines);
+    s->line_parts = (double *)malloc(sizeof(double) * (size_t)num_lines);
+    s->line_weight = (double *)malloc(sizeof(double) * (size_t)num_lines);
+    s->line_scale = (double *)malloc(sizeof(double) * (size_t)num_lines);
+    s->point_weight = (double *)malloc(sizeof(double) * (size_t)(P > 0 ? P : 1));
+    return s->lm && s->row_safe && s->own_mass && s->line_value && s->line_parts
+           && s->line_weight && s->line_scale && s->point_weight ? 0 : 2;
+}
+
+/* The full grid's decision of batch row r from the sweep's safe set (eq. 3): candidate log
  * masses lm = sum_d axis_log_mass[d][i_d] (left to right, as the grid's outer sum); RANDOM
- * (uniforms not NULL) the first index whose running sum of exp(lm - M) over the safe
- * candidates exceeds u times their total (M: their largest lm), DETERMINISTIC the safe index
- * of the largest lm, the lowest of equals. Infeasible rows (no safe candidate): index -1, the
- * highest-mass candidate's action, zero safe mass. Decides `count` rows: the batch rows
- * row_list[u] (every row 0..count-1 where it is NULL), whose axis_log_mass and uniforms are
- * the u-th, as are the outputs: out_index, out_action [count, A], the safe share of the n
- * candidates, the safe mass exp(M) * total and its fraction of the grid's mass (float32, as
- * the filter reports them). Returns as cpf_grid_predicted_safe. */
+ * (uniform not NULL) the first index whose running sum of exp(lm - M) over the safe
+ * candidates exceeds *uniform times their total (M: their largest lm), DETERMINISTIC the safe
+ * index of the largest lm, the lowest of equals. An infeasible row (no safe candidate): index
+ * -1, the highest-mass candidate's action, zero safe mass. row_log_mass: the row's axis log
+ * masses [A, P]; NULL (RANDOM): computed from its scales as the grid's log_normal_cell_mass.
+ * root_settled >= 0: the sweep's root box is this row's already (the first round's). The
+ * outputs are the row's own: index, action [A], the safe share of the n candidates, the safe
+ * mass exp(M) * total and its fraction of the grid's mass (float32, as the filter reports
+ * them). Returns 0; -1 for a non-finite observation; 2 where the kernel declines. */
+static int decide_row(Sweep *w, DecideScratch *s, int64_t r, const float *observation,
+                      const float *current, int64_t num_current, const float *axis_actions,
+                      const double *row_log_mass, const double *offsets, double half_step,
+                      const float *scale, const double *uniform, int root_settled,
+                      int64_t *out_index, float *out_action, float *out_accept_rate,
+                      float *out_safe_mass, float *out_fraction) {
+    const Estimator *e = w->e;
+    const int64_t A = w->A, P = w->P, n = w->lines * w->P;
+    double *lm = s->lm, *own_mass = s->own_mass, *line_value = s->line_value;
+    double *line_parts = s->line_parts, *line_weight = s->line_weight;
+    double *line_scale = s->line_scale, *point_weight = s->point_weight;
+    unsigned char *row_safe = s->row_safe;
+    const float *table = axis_actions + r * A * P;
+    const int64_t found = sweep_row(w, observation + r * e->obs_dim,
+                                    current ? current + r * num_current : NULL, table,
+                                    row_safe, NULL, root_settled);
+    if (found < 0) return found == -1 ? -1 : 2;
+    if (!row_log_mass) /* the cells' log masses from the row's scales (RANDOM) */
+        for (int64_t d = 0; d < A; ++d) {
+            const double sigma = (double)scale[r * A + d];
+            if (!(sigma > 0.0) || !isfinite(sigma)) return 2;
+            EdgeMemo memo = EDGE_MEMO_EMPTY;
+            for (int64_t j = 0; j < P; ++j)
+                own_mass[d * P + j] = log_cell_mass((offsets[j] - half_step) / sigma,
+                                                    (offsets[j] + half_step) / sigma, &memo);
+        }
+    const double *alm = row_log_mass ? row_log_mass : own_mass;
+    const double *last = alm + (A - 1) * P;
+    /* a NaN (or +inf, which a log mass cannot be) goes to the eager path, whose check
+     * names it */
+    for (int64_t i = 0; i < A * P; ++i)
+        if (alm[i] != alm[i] || alm[i] == INFINITY) return 2;
+    /* the mode: a candidate's log mass is fl(part + last[i]) (the fixed axes' part summed
+     * left to right, the first axis slowest), monotone in last[i], so each line's largest
+     * is fl(part + max last) and the grid's largest M is the first line's that reaches
+     * it; the mode is that line's first index of value M (the lowest flat index of M, as
+     * a pass over every candidate finds) */
+    double last_max = -INFINITY;
+    for (int64_t i = 0; i < P; ++i) last_max = last[i] > last_max ? last[i] : last_max;
+    const int64_t lines = n / P;
+    double top = -INFINITY, top_safe = -INFINITY;
+    int64_t mode = 0, best = -1, mode_line = 0;
+    for (int64_t line = 0; line < lines; ++line) {
+        line_parts[line] = line_part(alm, line, A, P);
+        const double v = A == 1 ? last_max : line_parts[line] + last_max;
+        if (v > top) { top = v; mode_line = line; }
+    }
+    for (int64_t i = 0; i < P; ++i)
+        if ((A == 1 ? last[i] : line_parts[mode_line] + last[i]) == top) {
+            mode = mode_line * P + i;
+            break;
+        }
+    /* the safe mode (DETERMINISTIC's choice) line by line: a line's largest safe log mass
+     * is fl(part + its largest safe last[i]) (monotone), the first line of the largest
+     * wins, and in it the first safe index of that value: the lowest flat index of the
+     * largest safe log mass, as a pass over every candidate finds */
+    int64_t best_line = -1;
+    for (int64_t line = 0; line < lines && found > 0; ++line) {
+        const unsigned char *line_safe = row_safe + line * P;
+        double safe_max = -INFINITY;
+        for (int64_t i = 0; i < P; ++i)
+            safe_max = line_safe[i] && last[i] > safe_max ? last[i] : safe_max;
+        line_value[line] = -INFINITY;
+        if (safe_max == -INFINITY) continue; /* no safe candidate of mass on this line */
+        line_value[line] = A == 1 ? safe_max : line_parts[line] + safe_max;
+        if (line_value[line] > top_safe) { top_safe = line_value[line]; best_line = line; }
+    }
+    if (best_line >= 0) {
+        const unsigned char *line_safe = row_safe + best_line * P;
+        for (int64_t i = 0; i < P; ++i)
+            if (line_safe[i]
+                && (A == 1 ? last[i] : line_parts[best_line] + last[i]) == top_safe) {
+                best = best_line * P + i;
+                break;
+            }
+    }
+    if (top == -INFINITY) return 2; /* no mass: eager */
+    /* the grid's log mass from its axes (a product), the safe weights over the safe set */
+    double log_total = 0.0, safe_total = 0.0;
+    for (int64_t d = 0; d < A; ++d) {
+        double most = -INFINITY, sum = 0.0;
+        for (int64_t i = 0; i < P; ++i) most = alm[d * P + i] > most ? alm[d * P + i] : most;
+        for (int64_t i = 0; i < P; ++i) sum += exp(alm[d * P + i] - most);
+        log_total += most + log(sum);
+    }
+    /* a safe candidate's weight exp(part + last[i] - M) (M: the largest safe log mass) is
+     * exp(part + max last - M) exp(last[i] - max last): one exp per line and per point
+     * instead of per candidate, equal to float64 rounding. Where a line's largest log
+     * mass is more than 600 above M (a factor beyond float64's range in the first term),
+     * each candidate's own exp instead. */
+    const int product = best >= 0 && top - top_safe <= 600.0;
+    if (product) {
+        for (int64_t i = 0; i < P; ++i) point_weight[i] = exp(last[i] - last_max);
+        for (int64_t line = 0; line < lines; ++line) {
+            line_weight[line] = 0.0;
+            if (line_value[line] == -INFINITY) continue;
+            const unsigned char *line_safe = row_safe + line * P;
+            double sum = 0.0;
+            for (int64_t i = 0; i < P; ++i) sum += line_safe[i] ? point_weight[i] : 0.0;
+            const double line_top = A == 1 ? last_max : line_parts[line] + last_max;
+            line_scale[line] = exp(line_top - top_safe);
+            line_weight[line] = line_scale[line] * sum;
+            safe_total += line_weight[line];
+        }
+    } else if (best >= 0) {
+        for (int64_t c = 0; c < n; ++c)
+            if (row_safe[c]) { /* exp underflows to 0 below -745.2: skip it there */
+                const double v = A == 1 ? last[c % P] : line_parts[c / P] + last[c % P];
+                const double gap = v - top_safe;
+                lm[c] = gap > -746.0 ? exp(gap) : 0.0;
+                safe_total += lm[c];
+            }
+    }
+    int64_t pick = best;
+    if (best >= 0 && uniform) {
+        /* the first safe index whose running weight exceeds u times the total */
+        const double target = *uniform * safe_total;
+        double running = 0.0;
+        int64_t last_weighted = best;
+        pick = -1;
+        for (int64_t line = 0; line < lines && pick < 0; ++line) {
+            const unsigned char *line_safe = row_safe + line * P;
+            if (product) {
+                if (!(line_weight[line] > 0.0)) continue;
+                if (running + line_weight[line] <= target && line + 1 < lines) {
+                    running += line_weight[line];
+                    for (int64_t i = P - 1; i >= 0; --i)
+                        if (line_safe[i] && line_scale[line] * point_weight[i] > 0.0) {
+                            last_weighted = line * P + i;
+                            break;
+                        }
+                    continue;
+                }
+                for (int64_t i = 0; i < P; ++i) {
+                    if (!line_safe[i]) continue;
+                    const double weight = line_scale[line] * point_weight[i];
+                    if (weight > 0.0) last_weighted = line * P + i;
+                    running += weight;
+                    if (running > target) { pick = line * P + i; break; }
+                }
+            } else {
+                for (int64_t i = 0; i < P; ++i) {
+                    const int64_t c = line * P + i;
+                    if (!line_safe[i]) continue;
+                    if (lm[c] > 0.0) last_weighted = c;
+                    running += lm[c];
+                    if (running > target) { pick = c; break; }
+                }
+            }
+        }
+        if (pick < 0) pick = last_weighted; /* rounding: the last safe candidate of weight */
+    }
+    const int64_t chosen = best >= 0 ? pick : mode;
+    out_index[0] = best >= 0 ? pick : -1;
+    int64_t index[A];
+    axis_indices(chosen, A, P, index);
+    for (int64_t d = 0; d < A; ++d) out_action[d] = table[d * P + index[d]];
+    out_accept_rate[0] = (float)((double)found / (double)n);
+    if (best >= 0) {
+        out_safe_mass[0] = (float)exp(top_safe + log(safe_total));
+        out_fraction[0] = (float)exp(top_safe + log(safe_total) - log_total);
+    } else {
+        out_safe_mass[0] = 0.0f;
+        out_fraction[0] = 0.0f;
+    }
+    return 0;
+}
+
+/* The full grid's decision (decide_row) of `count` rows: the batch rows row_list[u] (every
+ * row 0..count-1 where it is NULL), whose axis_log_mass [count, A, P] (NULL: RANDOM's own from
+ * the scales [rows, A]) and uniforms are the u-th, as are the outputs: out_index, out_action
+ * [count, A], out_accept_rate, out_safe_mass, out_fraction. Returns as
+ * cpf_grid_predicted_safe. */
 int cpf_grid_decide(int64_t count, const int64_t *row_list, int64_t points, const Estimator *e,
                     const float *observation, const float *current, int64_t num_current,
                     const float *axis_actions, const double *axis_log_mass,
@@ -1643,178 +1964,17 @@ int cpf_grid_decide(int64_t count, const int64_t *row_list, int64_t points, cons
                     Sweep *cached) {
     Sweep own, *w = cached ? cached : &own; /* the caller's cached state, else this call's */
     int status = cached ? sweep_refresh(cached, e, points) : sweep_init(&own, e, points);
-    const int64_t A = w->A, P = points, n = w->lines * points;
-    double *lm = (double *)malloc(sizeof(double) * (size_t)(n > 0 ? n : 1));
-    unsigned char *row_safe = (unsigned char *)malloc((size_t)(n > 0 ? n : 1));
-    double *own_mass = (double *)malloc(sizeof(double) * (size_t)(A * P > 0 ? A * P : 1));
-    const int64_t num_lines = n / (P > 0 ? P : 1) + 1;
-    double *line_value = (double *)malloc(sizeof(double) * (size_t)num_lines);
-    double *line_parts = (double *)malloc(sizeof(double) * (size_t)num_lines);
-    double *line_weight = (double *)malloc(sizeof(double) * (size_t)num_lines);
-    double *line_scale = (double *)malloc(sizeof(double) * (size_t)num_lines);
-    double *point_weight = (double *)malloc(sizeof(double) * (size_t)(P > 0 ? P : 1));
-    if (!lm || !row_safe || !own_mass || !line_value || !line_parts || !line_weight
-        || !line_scale || !point_weight)
-        status = 2;
-    for (int64_t u = 0; u < count && status == 0; ++u) {
-        const int64_t r = row_list ? row_list[u] : u;
-        const float *table = axis_actions + r * A * P;
-        const int64_t found = sweep_row(w, observation + r * e->obs_dim,
-                                        current ? current + r * num_current : NULL, table,
-                                        row_safe, NULL);
-        if (found < 0) { status = found == -1 ? -1 : 2; break; }
-        if (!axis_log_mass) /* the cells' log masses from the row's scales (RANDOM) */
-            for (int64_t d = 0; d < A; ++d) {
-                const double sigma = (double)scale[r * A + d];
-                if (!(sigma > 0.0) || !isfinite(sigma)) { status = 2; break; }
-                for (int64_t j = 0; j < P; ++j)
-                    own_mass[d * P + j] = log_cell_mass((offsets[j] - half_step) / sigma,
-                                                        (offsets[j] + half_step) / sigma);
-            }
-        if (status != 0) break;
-        const double *alm = axis_log_mass ? axis_log_mass + u * A * P : own_mass;
-        const double *last = alm + (A - 1) * P;
-        /* a NaN (or +inf, which a log mass cannot be) goes to the eager path, whose check
-         * names it */
-        for (int64_t i = 0; i < A * P; ++i)
-            if (alm[i] != alm[i] || alm[i] == INFINITY) status = 2;
-        if (status != 0) break;
-        /* the mode: a candidate's log mass is fl(part + last[i]) (the fixed axes' part summed
-         * left to right, the first axis slowest), monotone in last[i], so each line's largest
-         * is fl(part + max last) and the grid's largest M is the first line's that reaches
-         * it; the mode is that line's first index of value M (the lowest flat index of M, as
-         * a pass over every candidate finds) */
-        double last_max = -INFINITY;
-        for (int64_t i = 0; i < P; ++i) last_max = last[i] > last_max ? last[i] : last_max;
-        const int64_t lines = n / P;
-        double top = -INFINITY, top_safe = -INFINITY;
-        int64_t mode = 0, best = -1, mode_line = 0;
-        for (int64_t line = 0; line < lines; ++line) {
-            line_parts[line] = line_part(alm, line, A, P);
-            const double v = A == 1 ? last_max : line_parts[line] + last_max;
-            if (v > top) { top = v; mode_line = line; }
-        }
-        for (int64_t i = 0; i < P; ++i)
-            if ((A == 1 ? last[i] : line_parts[mode_line] + last[i]) == top) {
-                mode = mode_line * P + i;
-                break;
-            }
-        /* the safe mode (DETERMINISTIC's choice) line by line: a line's largest safe log mass
-         * is fl(part + its largest safe last[i]) (monotone), the first line of the largest
-         * wins, and in it the first safe index of that value: the lowest flat index of the
-         * largest safe log mass, as a pass over every candidate finds */
-        int64_t best_line = -1;
-        for (int64_t line = 0; line < lines && found > 0; ++line) {
-            const unsigned char *line_safe = row_safe + line * P;
-            double safe_max = -INFINITY;
-            for (int64_t i = 0; i < P; ++i)
-                safe_max = line_safe[i] && last[i] > safe_max ? last[i] : safe_max;
-            line_value[line] = -INFINITY;
-            if (safe_max == -INFINITY) continue; /* no safe candidate of mass on this line */
-            line_value[line] = A == 1 ? safe_max : line_parts[line] + safe_max;
-            if (line_value[line] > top_safe) { top_safe = line_value[line]; best_line = line; }
-        }
-        if (best_line >= 0) {
-            const unsigned char *line_safe = row_safe + best_line * P;
-            for (int64_t i = 0; i < P; ++i)
-                if (line_safe[i]
-                    && (A == 1 ? last[i] : line_parts[best_line] + last[i]) == top_safe) {
-                    best = best_line * P + i;
-                    break;
-                }
-        }
-        if (status != 0 || top == -INFINITY) { status = 2; break; } /* no mass: eager */
-        /* the grid's log mass from its axes (a product), the safe weights over the safe set */
-        double log_total = 0.0, safe_total = 0.0;
-        for (int64_t d = 0; d < A; ++d) {
-            double most = -INFINITY, sum = 0.0;
-            for (int64_t i = 0; i < P; ++i) most = alm[d * P + i] > most ? alm[d * P + i] : most;
-            for (int64_t i = 0; i < P; ++i) sum += exp(alm[d * P + i] - most);
-            log_total += most + log(sum);
-        }
-        /* a safe candidate's weight exp(part + last[i] - M) (M: the largest safe log mass) is
-         * exp(part + max last - M) exp(last[i] - max last): one exp per line and per point
-         * instead of per candidate, equal to float64 rounding. Where a line's largest log
-         * mass is more than 600 above M (a factor beyond float64's range in the first term),
-         * each candidate's own exp instead. */
-        const int product = best >= 0 && top - top_safe <= 600.0;
-        if (product) {
-            for (int64_t i = 0; i < P; ++i) point_weight[i] = exp(last[i] - last_max);
-            for (int64_t line = 0; line < lines; ++line) {
-                line_weight[line] = 0.0;
-                if (line_value[line] == -INFINITY) continue;
-                const unsigned char *line_safe = row_safe + line * P;
-                double sum = 0.0;
-                for (int64_t i = 0; i < P; ++i) sum += line_safe[i] ? point_weight[i] : 0.0;
-                const double line_top = A == 1 ? last_max : line_parts[line] + last_max;
-                line_scale[line] = exp(line_top - top_safe);
-                line_weight[line] = line_scale[line] * sum;
-                safe_total += line_weight[line];
-            }
-        } else if (best >= 0) {
-            for (int64_t c = 0; c < n; ++c)
-                if (row_safe[c]) { /* exp underflows to 0 below -745.2: skip it there */
-                    const double v = A == 1 ? last[c % P] : line_parts[c / P] + last[c % P];
-                    const double gap = v - top_safe;
-                    lm[c] = gap > -746.0 ? exp(gap) : 0.0;
-                    safe_total += lm[c];
-                }
-        }
-        int64_t pick = best;
-        if (best >= 0 && uniforms) {
-            /* the first safe index whose running weight exceeds u times the total */
-            const double target = uniforms[u] * safe_total;
-            double running = 0.0;
-            int64_t last_weighted = best;
-            pick = -1;
-            for (int64_t line = 0; line < lines && pick < 0; ++line) {
-                const unsigned char *line_safe = row_safe + line * P;
-                if (product) {
-                    if (!(line_weight[line] > 0.0)) continue;
-                    if (running + line_weight[line] <= target && line + 1 < lines) {
-                        running += line_weight[line];
-                        for (int64_t i = P - 1; i >= 0; --i)
-                            if (line_safe[i] && line_scale[line] * point_weight[i] > 0.0) {
-                                last_weighted = line * P + i;
-                                break;
-                            }
-                        continue;
-                    }
-                    for (int64_t i = 0; i < P; ++i) {
-                        if (!line_safe[i]) continue;
-                        const double weight = line_scale[line] * point_weight[i];
-                        if (weight > 0.0) last_weighted = line * P + i;
-                        running += weight;
-                        if (running > target) { pick = line * P + i; break; }
-                    }
-                } else {
-                    for (int64_t i = 0; i < P; ++i) {
-                        const int64_t c = line * P + i;
-                        if (!line_safe[i]) continue;
-                        if (lm[c] > 0.0) last_weighted = c;
-                        running += lm[c];
-                        if (running > target) { pick = c; break; }
-                    }
-                }
-            }
-            if (pick < 0) pick = last_weighted; /* rounding: the last safe candidate of weight */
-        }
-        const int64_t chosen = best >= 0 ? pick : mode;
-        out_index[u] = best >= 0 ? pick : -1;
-        int64_t index[A];
-        axis_indices(chosen, A, P, index);
-        for (int64_t d = 0; d < A; ++d) out_action[u * A + d] = table[d * P + index[d]];
-        out_accept_rate[u] = (float)((double)found / (double)n);
-        if (best >= 0) {
-            out_safe_mass[u] = (float)exp(top_safe + log(safe_total));
-            out_fraction[u] = (float)exp(top_safe + log(safe_total) - log_total);
-        } else {
-            out_safe_mass[u] = 0.0f;
-            out_fraction[u] = 0.0f;
-        }
-    }
-    free(lm); free(row_safe); free(own_mass); free(line_value); free(line_parts);
-    free(line_weight); free(line_scale); free(point_weight);
+    DecideScratch scratch = {0};
+    if (status == 0) status = decide_scratch_init(&scratch, w->lines * points, w->A, points);
+    const int64_t A = w->A, P = points;
+    for (int64_t u = 0; u < count && status == 0; ++u)
+        status = decide_row(w, &scratch, row_list ? row_list[u] : u, observation, current,
+                            num_current, axis_actions,
+                            axis_log_mass ? axis_log_mass + u * A * P : NULL, offsets,
+                            half_step, scale, uniforms ? uniforms + u : NULL, -1,
+                            out_index + u, out_action + u * A, out_accept_rate + u,
+                            out_safe_mass + u, out_fraction + u);
+    decide_scratch_free(&scratch);
     if (!cached) sweep_free(&own);
     return status;
 }
