@@ -359,3 +359,39 @@ def test_with_cpf_filter_and_default_action_transform(bias, accept, infeasible):
     assert env.transform.default_action_count == round(12 * infeasible)
     s = res.summary(delta=0.5, horizon=6)
     assert s["accepted_fraction"] == accept and s["default_action_fraction"] == infeasible
+
+
+@pytest.mark.parametrize("where", ["next", "root"])
+def test_the_one_update_path_adds_as_the_per_quantity_path(where):
+    """A filtered rollout's five diagnostics (one column each) go into the accumulator in one
+    update: the same sums, counts and ``seen`` flags as adding each quantity on its own,
+    NaN accept rates (no uniform draws) and infinite ones included."""
+    from torchrl_cpf.evaluation.evaluate_policy import (
+        _Accumulator,
+        _add_diagnostics,
+        _add_filter_columns,
+    )
+
+    generator = torch.Generator().manual_seed(0)
+    one, other = _Accumulator(6, 5), _Accumulator(6, 5)
+    for step in range(20):
+        accept = torch.rand(6, 1, generator=generator)
+        accept[torch.rand(6, 1, generator=generator) < 0.3] = math.nan
+        accept[step % 6] = math.inf if step == 7 else accept[step % 6]
+        used = torch.rand(3, 2, 1, generator=generator) < 0.5  # any shape of 6 rows
+        td = TensorDict({
+            "cpf": {"accept_rate": accept,
+                    "accepted_mass_fraction": torch.rand(6, 1, generator=generator),
+                    "infeasible": torch.rand(6, 1, generator=generator) < 0.2},
+        }, [6])
+        if where == "next":
+            td["next", "cpf", "default_action_used"] = used.reshape(6, 1)
+        else:
+            td["cpf", "default_action_used"] = used.reshape(6, 1)
+        cost = (torch.rand(6, generator=generator) < 0.5).double()
+        assert _add_filter_columns(one, td, 6, cost)
+        _add_diagnostics(other, td, 6, cost)
+    assert torch.equal(one.sum, other.sum) and torch.equal(one.count, other.count)
+    assert one.seen == other.seen == [True] * 5
+    partial = TensorDict({"cpf": {"accept_rate": torch.rand(6, 1)}}, [6])
+    assert not _add_filter_columns(one, partial, 6, cost)  # the per-quantity path's

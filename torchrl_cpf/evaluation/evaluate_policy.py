@@ -287,7 +287,14 @@ class _Accumulator:
                 continue
             self.seen[k] = True
             columns.append(value if value.shape[-1] == 1 else value.mean(-1, keepdim=True))
-        stacked = torch.cat(columns, -1)
+        self._accumulate(torch.cat(columns, -1))
+
+    def add_stacked(self, stacked: torch.Tensor) -> None:
+        """Every quantity at once: ``stacked`` ``[B, K]`` float64, one column each."""
+        self.seen = [True] * len(self.seen)
+        self._accumulate(stacked)
+
+    def _accumulate(self, stacked: torch.Tensor) -> None:
         self.sum += stacked.nan_to_num(nan=0.0, posinf=0.0, neginf=0.0)
         self.count += stacked.isfinite()
 
@@ -407,6 +414,50 @@ def evaluate_policy(
     )
 
 
+def _add_diagnostics(diagnostics: _Accumulator, td: TensorDictBase, batch: int,
+                     step_cost: torch.Tensor) -> None:
+    """One step's filter diagnostics into ``diagnostics``, each where the rollout has it: the
+    accept rate, the accepted mass fraction, the infeasible flag and its cost, and whether the
+    default action was used."""
+    values: list[torch.Tensor | None] = [None] * 5
+    for k, key in enumerate((ACCEPT_RATE_KEY, ACCEPTED_MASS_FRACTION_KEY)):
+        value = td.get(key, None)
+        if value is not None:
+            values[k] = _flat(value, batch)
+    flagged = td.get(INFEASIBLE_KEY, None)
+    if flagged is not None:
+        flagged = _flat(flagged, batch)
+        values[2] = flagged
+        values[3] = flagged.mean(-1, keepdim=True) * step_cost.unsqueeze(-1)
+    used = td.get(("next", *DEFAULT_ACTION_USED_KEY), None)
+    if used is None:
+        used = td.get(DEFAULT_ACTION_USED_KEY, None)
+    if used is not None:
+        values[4] = _flat(used, batch)
+    diagnostics.add(values)
+
+
+def _add_filter_columns(diagnostics: _Accumulator, td: TensorDictBase, batch: int,
+                        step_cost: torch.Tensor) -> bool:
+    """:func:`_add_diagnostics` in one update where the rollout has all five as one column per
+    row (a filtered policy's usual outputs): ``True``, else ``False`` (nothing added)."""
+    accept = td.get(ACCEPT_RATE_KEY, None)
+    fraction = td.get(ACCEPTED_MASS_FRACTION_KEY, None)
+    flagged = td.get(INFEASIBLE_KEY, None)
+    used = td.get(("next", *DEFAULT_ACTION_USED_KEY), None)
+    if used is None:
+        used = td.get(DEFAULT_ACTION_USED_KEY, None)
+    parts = (accept, fraction, flagged, used)
+    if any(part is None or part.numel() != batch or part.device.type != "cpu"
+           for part in parts):
+        return False
+    # the flags as 0/1 beside the statistics: one conversion to float64 (cat promotes)
+    stacked = torch.cat([part.reshape(batch, 1) for part in parts], -1).to(torch.float64)
+    infeasible_cost = stacked[:, 2:3] * step_cost.unsqueeze(-1)
+    diagnostics.add_stacked(torch.cat((stacked[:, :3], infeasible_cost, stacked[:, 3:]), -1))
+    return True
+
+
 def _run(
     env: EnvBase,
     policy: Callable[[TensorDictBase], TensorDictBase],
@@ -451,22 +502,8 @@ def _run(
             cost_sum += step_cost
             done = _flat(required(td, done_key), batch).any(-1)
             steps += 1
-            values: list[torch.Tensor | None] = [None] * 5
-            for k, key in enumerate((ACCEPT_RATE_KEY, ACCEPTED_MASS_FRACTION_KEY)):
-                value = td.get(key, None)
-                if value is not None:
-                    values[k] = _flat(value, batch)
-            flagged = td.get(INFEASIBLE_KEY, None)
-            if flagged is not None:
-                flagged = _flat(flagged, batch)
-                values[2] = flagged
-                values[3] = flagged.mean(-1, keepdim=True) * step_cost.unsqueeze(-1)
-            used = td.get(("next", *DEFAULT_ACTION_USED_KEY), None)
-            if used is None:
-                used = td.get(DEFAULT_ACTION_USED_KEY, None)
-            if used is not None:
-                values[4] = _flat(used, batch)
-            diagnostics.add(values)
+            if not _add_filter_columns(diagnostics, td, batch, step_cost):
+                _add_diagnostics(diagnostics, td, batch, step_cost)
 
             cut = ~done & (steps >= max_steps)
             ended = done | cut
