@@ -1237,40 +1237,78 @@ static void box_points(Sweep *w, const BoxLevel *b, const double *sp, const floa
 }
 
 /* d + b <= 0 of count candidates (actions [count, A], inside the box of `b`) through the
- * level's reduced network, as box_points decides a point. Returns the number safe. */
+ * level's reduced network, as box_points decides a point, BOX_LEAF candidates at a time,
+ * feature-major (vectorised over the candidates; each candidate's sums in the order of a
+ * candidate-by-candidate pass). Returns the number safe. */
 static int64_t box_evaluate(Sweep *w, const BoxLevel *b, const double *sp, const float *limit,
                             const float *actions, int64_t count, unsigned char *safe) {
-    const int64_t A = w->A, h0 = w->h0, h1 = w->h1, heads = w->heads;
+    const int64_t A = w->A, h0 = w->h0, h1 = w->h1, heads = w->heads, L = BOX_LEAF;
+    const int64_t n1 = b->n1, n2 = b->n2;
     const double *w2t = w->w2t, *w3 = w->w3;
-    double *u = w->u, *r = w->u + h0;
+    double *u = w->u + 2 * h1, *r = u + h0 * L, *f = r + h1 * L;
+    double ad[A][BOX_LEAF];
     int64_t num_safe = 0;
-    for (int64_t c = 0; c < count; ++c) {
-        const float *a = actions + c * A;
-        for (int64_t p = 0; p < b->n1; ++p) {
+    for (int64_t c0 = 0; c0 < count; c0 += L) {
+        const int64_t m = count - c0 < L ? count - c0 : L;
+        for (int64_t d = 0; d < A; ++d) /* the padding repeats the last candidate */
+            for (int64_t i = 0; i < L; ++i)
+                ad[d][i] = (double)actions[(c0 + (i < m ? i : m - 1)) * A + d];
+        for (int64_t p = 0; p < n1; ++p) {
             const int64_t k = b->c1[p];
-            double z = sp[k];
-            for (int64_t d = 0; d < A; ++d) z += w->wa[k * A + d] * (double)a[d];
-            u[p] = z > 0.0 ? z : 0.0;
+            double *restrict up = u + p * L;
+            for (int64_t i = 0; i < L; ++i) up[i] = sp[k];
+            for (int64_t d = 0; d < A; ++d) {
+                const double g = w->wa[k * A + d];
+                for (int64_t i = 0; i < L; ++i) up[i] += g * ad[d][i];
+            }
+            for (int64_t i = 0; i < L; ++i) up[i] = up[i] > 0.0 ? up[i] : 0.0;
         }
-        for (int64_t q = 0; q < b->n2; ++q) {
+        for (int64_t q = 0; q < n2; ++q) {
             const int64_t j = b->c2[q];
-            double z = b->l0[j];
-            for (int64_t d = 0; d < A; ++d) z += b->lg[d * h1 + j] * (double)a[d];
-            for (int64_t p = 0; p < b->n1; ++p) z += w2t[b->c1[p] * h1 + j] * u[p];
-            w->out_of_range |= !(fabs(z) <= SWEEP_RANGE);
-            r[q] = z > 0.0 ? z : 0.0;
+            double *restrict rq = r + q * L;
+            for (int64_t i = 0; i < L; ++i) rq[i] = b->l0[j];
+            for (int64_t d = 0; d < A; ++d) {
+                const double g = b->lg[d * h1 + j];
+                for (int64_t i = 0; i < L; ++i) rq[i] += g * ad[d][i];
+            }
+            for (int64_t p = 0; p < n1; ++p) {
+                const double wjk = w2t[b->c1[p] * h1 + j];
+                const double *restrict up = u + p * L;
+                for (int64_t i = 0; i < L; ++i) rq[i] += wjk * up[i];
+            }
+            for (int64_t i = 0; i < L; ++i) {
+                w->out_of_range |= !(fabs(rq[i]) <= SWEEP_RANGE);
+                rq[i] = rq[i] > 0.0 ? rq[i] : 0.0;
+            }
         }
-        unsigned char ok = 1;
+        unsigned char ok[BOX_LEAF];
+        for (int64_t i = 0; i < L; ++i) ok[i] = 1;
         for (int64_t h = 0; h < heads; ++h) {
-            double f = b->f0[h];
-            for (int64_t d = 0; d < A; ++d) f += b->fg[h * A + d] * (double)a[d];
-            for (int64_t p = 0; p < b->n1; ++p) f += b->v[h * h0 + p] * u[p];
-            for (int64_t q = 0; q < b->n2; ++q) f += w3[h * h1 + b->c2[q]] * r[q];
-            w->out_of_range |= !(fabs(f) <= SWEEP_RANGE);
-            ok &= (unsigned char)((float)f <= limit[h]);
+            for (int64_t i = 0; i < L; ++i) f[i] = b->f0[h];
+            for (int64_t d = 0; d < A; ++d) {
+                const double g = b->fg[h * A + d];
+                for (int64_t i = 0; i < L; ++i) f[i] += g * ad[d][i];
+            }
+            for (int64_t p = 0; p < n1; ++p) {
+                const double v = b->v[h * h0 + p];
+                const double *restrict up = u + p * L;
+                for (int64_t i = 0; i < L; ++i) f[i] += v * up[i];
+            }
+            for (int64_t q = 0; q < n2; ++q) {
+                const double v = w3[h * h1 + b->c2[q]];
+                const double *restrict rq = r + q * L;
+                for (int64_t i = 0; i < L; ++i) f[i] += v * rq[i];
+            }
+            const float bound = limit[h];
+            for (int64_t i = 0; i < L; ++i) {
+                w->out_of_range |= !(fabs(f[i]) <= SWEEP_RANGE);
+                ok[i] &= (unsigned char)((float)f[i] <= bound);
+            }
         }
-        safe[c] = ok;
-        num_safe += ok;
+        for (int64_t i = 0; i < m; ++i) {
+            safe[c0 + i] = ok[i];
+            num_safe += ok[i];
+        }
     }
     return num_safe;
 }
