@@ -707,6 +707,7 @@ typedef struct Sweep {
     int64_t box_depth;
     double *wa, *u; /* W_a in float64 [h0][A]; scratch of the boxes */
     double *spd; /* a row's state part in float64 [h0] (the first round's root box) */
+    int64_t *active_units; /* box_level's units active on a box [h0] */
     float *wst; /* W_s transposed [obs][h0]: the state part vectorised over units */
     float *snapshot; /* every weight and bias as copied (NULL until set up): a kept state is
                       * rebuilt when the estimator's tensors no longer match it */
@@ -1055,7 +1056,8 @@ static int box_levels_init(Sweep *w) {
     w->u = (double *)malloc(sizeof(double) * (size_t)(2 * h1 + (h0 + h1 + 1) * BOX_LEAF));
     w->spd = (double *)malloc(sizeof(double) * (size_t)h0);
     w->limit = (float *)malloc(sizeof(float) * (size_t)heads);
-    if (!w->levels || !w->wa || !w->u || !w->spd || !w->limit) return 2;
+    w->active_units = (int64_t *)malloc(sizeof(int64_t) * (size_t)h0);
+    if (!w->levels || !w->wa || !w->u || !w->spd || !w->limit || !w->active_units) return 2;
     for (int64_t k = 0; k < h0 * A; ++k) w->wa[k] = (double)w->e->w_action[k];
     for (int64_t l = 0; l < depth; ++l) {
         BoxLevel *b = w->levels + l;
@@ -1084,6 +1086,7 @@ static void box_levels_free(Sweep *w) {
             free(b->on2); free(b->f0); free(b->fg); free(b->v);
         }
     free(w->levels); free(w->wa); free(w->u); free(w->spd); free(w->limit);
+    free(w->active_units);
 }
 
 /* The centre and half-width of each axis's range over the box [lo, hi) (the grid's squashed
@@ -1313,6 +1316,53 @@ static int64_t box_evaluate(Sweep *w, const BoxLevel *b, const double *sp, const
     return num_safe;
 }
 
+typedef double Lanes __attribute__((vector_size(64))); /* 8 doubles: one AVX-512 register */
+#define FOLD_LANES 8
+#define FOLD_VECTORS 4 /* FOLD_VECTORS * FOLD_LANES outputs per block, in registers */
+
+/* Two axes: L += each active unit's column times sp_k (l0) and times W_a's row k (lg), unit
+ * by unit in `active`'s order (each output's sum in that order, as a column-by-column pass),
+ * FOLD_VECTORS * FOLD_LANES outputs at a time with the block's sums held in registers. */
+static void fold_two_axes(const Sweep *w, BoxLevel *b, const double *sp,
+                          const int64_t *active, int64_t count) {
+    const int64_t h1 = w->h1, block = FOLD_VECTORS * FOLD_LANES;
+    const double *w2t = w->w2t, *wa = w->wa;
+    double *l0 = b->l0, *g0 = b->lg, *g1 = b->lg + h1;
+    int64_t j0 = 0;
+    for (; j0 + block <= h1; j0 += block) {
+        Lanes l[FOLD_VECTORS], x0[FOLD_VECTORS], x1[FOLD_VECTORS];
+        for (int v = 0; v < FOLD_VECTORS; ++v) {
+            memcpy(&l[v], l0 + j0 + v * FOLD_LANES, sizeof(Lanes));
+            memcpy(&x0[v], g0 + j0 + v * FOLD_LANES, sizeof(Lanes));
+            memcpy(&x1[v], g1 + j0 + v * FOLD_LANES, sizeof(Lanes));
+        }
+        for (int64_t t = 0; t < count; ++t) {
+            const int64_t k = active[t];
+            const double *col = w2t + k * h1 + j0;
+            const double s = sp[k], a0 = wa[k * 2], a1 = wa[k * 2 + 1];
+            for (int v = 0; v < FOLD_VECTORS; ++v) {
+                Lanes cj;
+                memcpy(&cj, col + v * FOLD_LANES, sizeof(Lanes));
+                l[v] += s * cj; x0[v] += a0 * cj; x1[v] += a1 * cj;
+            }
+        }
+        for (int v = 0; v < FOLD_VECTORS; ++v) {
+            memcpy(l0 + j0 + v * FOLD_LANES, &l[v], sizeof(Lanes));
+            memcpy(g0 + j0 + v * FOLD_LANES, &x0[v], sizeof(Lanes));
+            memcpy(g1 + j0 + v * FOLD_LANES, &x1[v], sizeof(Lanes));
+        }
+    }
+    for (int64_t t = 0; t < count && j0 < h1; ++t) { /* the rest, column by column */
+        const int64_t k = active[t];
+        const double *col = w2t + k * h1;
+        const double s = sp[k], a0 = wa[k * 2], a1 = wa[k * 2 + 1];
+        for (int64_t j = j0; j < h1; ++j) {
+            const double cj = col[j];
+            l0[j] += s * cj; g0[j] += a0 * cj; g1[j] += a1 * cj;
+        }
+    }
+}
+
 /* The box [lo, hi)'s level data (its parent's settled units at level - 1; level 0: the
  * grid): the units classified and the heads bounded. Returns 1 where every point is unsafe,
  * 2 where every point is safe, 0 otherwise; out_of_range set at level 0 where a bound leaves
@@ -1337,22 +1387,18 @@ static int box_level(Sweep *w, int64_t level, const double *sp, const float *tab
     }
     const int64_t n1_parent = level == 0 ? h0 : (b - 1)->n1;
     double largest = 0.0;
+    int64_t *active = w->active_units, num_active = 0;
     for (int64_t p = 0; p < n1_parent; ++p) {
         const int64_t k = level == 0 ? p : (b - 1)->c1[p];
         double zc, zr;
         unit_range(w, k, sp, c, half, &zc, &zr);
         largest = fabs(zc) + zr > largest ? fabs(zc) + zr : largest;
-        if (zc - zr > 0.0) { /* active on the whole box: into L */
+        if (zc - zr > 0.0 && A == 2) {
+            active[num_active++] = k; /* folded below, in this order */
+        } else if (zc - zr > 0.0) { /* active on the whole box: into L */
             const double *restrict col = w2t + k * h1;
             const double s = sp[k];
-            if (A == 2) { /* one pass over the column (the same sums as below) */
-                double *restrict l0 = b->l0, *restrict g0 = b->lg, *restrict g1 = b->lg + h1;
-                const double a0 = w->wa[k * 2], a1 = w->wa[k * 2 + 1];
-                for (int64_t j = 0; j < h1; ++j) {
-                    const double cj = col[j];
-                    l0[j] += s * cj; g0[j] += a0 * cj; g1[j] += a1 * cj;
-                }
-            } else {
+            {
                 for (int64_t j = 0; j < h1; ++j) b->l0[j] += s * col[j];
                 for (int64_t d = 0; d < A; ++d) {
                     const double g = w->wa[k * A + d];
@@ -1365,6 +1411,7 @@ static int box_level(Sweep *w, int64_t level, const double *sp, const float *tab
             b->zmax1[b->n1++] = zc + zr;
         }
     }
+    if (A == 2) fold_two_axes(w, b, sp, active, num_active);
     /* the second layer: the parent's undecided units (every unit at the root) */
     b->n2 = 0;
     b->non2 = 0;
