@@ -41,6 +41,31 @@ def test_closest_reading_over_several_lidars_and_nothing_seen():
     assert actions.tolist() == [[1.0, 1.0], [-1.0, -1.0], [0.0, 0.0]]
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_ties_and_nan_readings_against_a_row_by_row_rule(dtype):
+    """Equal closest readings take the first bin; a NaN reading is the closest (as argmax) and
+    gives no retreat (NaN > 0 is false); no reading: stay. Checked against the rule applied
+    bin by bin in Python, on readings rounded to quarters (many ties)."""
+    bins, drive = 8, torch.tensor([1.0, -0.5])
+    module = HazardRetreatAction([slice(1, 1 + bins)], drive, 0.3)
+    generator = torch.Generator().manual_seed(4)
+    obs = (torch.rand(400, 1 + bins, generator=generator) * 4).round() / 4
+    obs[torch.rand(obs.shape, generator=generator) < 0.3] = 0.0
+    obs[::37, 3] = math.nan
+    obs = obs.to(dtype)
+    actions = retreat_of(obs, module)
+    assert actions.dtype == dtype
+    for row, observation in enumerate(obs.tolist()):
+        readings = observation[1:]
+        nan = [b for b, r in enumerate(readings) if math.isnan(r)]
+        closest = nan[0] if nan else max(range(bins), key=lambda b: (readings[b], -b))
+        reading = readings[closest]
+        ahead = math.cos((closest + 0.5) * 2 * math.pi / bins - 0.3) > 0
+        expected = ([0.0, 0.0] if not reading > 0
+                    else (-drive if ahead else drive).tolist())
+        assert actions[row].tolist() == expected, row
+
+
 @pytest.mark.parametrize("task", ["PointGoal1", "CarGoal1"])
 def test_retreat_moves_away_from_the_closest_hazard_on_the_real_env(task):
     """Drive with the retreat action for 30 steps: the distance to the hazard that was closest at

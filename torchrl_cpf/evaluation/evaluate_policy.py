@@ -87,6 +87,8 @@ from torchrl_cpf.modules.cpf_filter import (
     INFEASIBLE_KEY,
 )
 
+FILTER_OUTPUTS = "cpf"  # the sub-tensordict of the filter's (and its fallbacks') outputs
+
 __all__ = ["EpisodeResults", "evaluate_policy"]
 
 
@@ -478,8 +480,11 @@ def _run(
     # per step: accept rate, accepted mass fraction, infeasible flag, its cost, default used
     diagnostics = _Accumulator(batch, 5)
     records: list[dict[str, Any]] = []
+    # the filter's per-step outputs ("cpf", ...) are computed again at every step: like the
+    # action, they are not carried to the next step's root (copying them cost ~40 us a step)
     mdp_keys = dict(
-        reward_keys=env.reward_keys, done_keys=env.done_keys, action_keys=env.action_keys
+        reward_keys=env.reward_keys, done_keys=env.done_keys,
+        action_keys=[*env.action_keys, FILTER_OUTPUTS],
     )
     done_key = "done"
 

@@ -105,17 +105,18 @@ class _Retreat(nn.Module):
         self.register_buffer("indices", indices)  # [n_components * n_bins]
         self.register_buffer("cos_bins", cos_bins)  # [n_components * n_bins]
         self.register_buffer("drive", drive)  # [action_dim]
+        # each bin's retreat: away from it (-drive where it lies ahead), [n_bins, action_dim]
+        self.register_buffer("retreats", torch.where(cos_bins.unsqueeze(-1) > 0, -drive, drive),
+                             persistent=False)
 
     def forward(self, observation: torch.Tensor) -> torch.Tensor:
         # this runs at every control step: few operators (each costs microseconds of dispatch)
         readings = observation.index_select(-1, self.indices)
-        closest = readings.argmax(-1, keepdim=True)  # the first of equal maxima
-        reading = readings.gather(-1, closest)
-        ahead = self.cos_bins[closest]  # cos(theta - phi) of the closest bin, [..., 1]
-        drive = self.drive if self.drive.dtype == observation.dtype else self.drive.to(
-            observation.dtype)
-        action = torch.where(ahead > 0, -drive, drive)  # drive away from it
-        return torch.where(reading > 0, action, 0.0)  # nothing seen: stay
+        reading, closest = readings.max(-1)  # the first of equal maxima (NaN: itself)
+        retreats = self.retreats if self.retreats.dtype == observation.dtype else (
+            self.retreats.to(observation.dtype))
+        action = retreats[closest]  # [..., action_dim]
+        return torch.where(reading.unsqueeze(-1) > 0, action, 0.0)  # nothing seen: stay
 
 
 class HazardRetreatAction(TensorDictModuleBase):
