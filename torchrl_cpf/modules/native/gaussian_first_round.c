@@ -370,8 +370,8 @@ static int decide_row(struct Sweep *w, DecideScratch *s, int64_t r, const float 
                       const float *current, int64_t num_current, const float *axis_actions,
                       const double *row_log_mass, const double *offsets, double half_step,
                       const float *scale, const double *uniform, int root_settled,
-                      int64_t *out_index, float *out_action, float *out_accept_rate,
-                      float *out_safe_mass, float *out_fraction);
+                      int need_mode, int64_t *out_index, float *out_action,
+                      float *out_accept_rate, float *out_safe_mass, float *out_fraction);
 void *cpf_sweep_new(const Estimator *e, int64_t points);
 void cpf_sweep_free(void *handle);
 
@@ -608,7 +608,8 @@ int cpf_gaussian_first_round(
                            axis_actions,
                            axis_log_mass ? axis_log_mass + r * num_axes * points : NULL,
                            offsets, half_step, scale, uniforms ? sweep_uniforms + u : NULL,
-                           reuse, left_index + u, left_action + u * A, left_rate + u,
+                           reuse, keep_action == NULL, left_index + u, left_action + u * A,
+                           left_rate + u,
                            left_mass + u, left_fraction + u) != 0)
                 sweeping = 0; /* declined: every left row goes to the eager path */
             else
@@ -1863,16 +1864,17 @@ static int decide_scratch_init(DecideScratch *s, int64_t n, int64_t A, int64_t P
  * index of the largest lm, the lowest of equals. An infeasible row (no safe candidate): index
  * -1, the highest-mass candidate's action, zero safe mass. row_log_mass: the row's axis log
  * masses [A, P]; NULL (RANDOM): computed from its scales as the grid's log_normal_cell_mass.
- * root_settled >= 0: the sweep's root box is this row's already (the first round's). The
- * outputs are the row's own: index, action [A], the safe share of the n candidates, the safe
+ * root_settled >= 0: the sweep's root box is this row's already (the first round's). Without
+ * need_mode an infeasible row's action is left unwritten (its caller's: the actor's), and so
+ * no mass is computed for it. The outputs are the row's own: index, action [A], the safe share of the n candidates, the safe
  * mass exp(M) * total and its fraction of the grid's mass (float32, as the filter reports
  * them). Returns 0; -1 for a non-finite observation; 2 where the kernel declines. */
 static int decide_row(Sweep *w, DecideScratch *s, int64_t r, const float *observation,
                       const float *current, int64_t num_current, const float *axis_actions,
                       const double *row_log_mass, const double *offsets, double half_step,
                       const float *scale, const double *uniform, int root_settled,
-                      int64_t *out_index, float *out_action, float *out_accept_rate,
-                      float *out_safe_mass, float *out_fraction) {
+                      int need_mode, int64_t *out_index, float *out_action,
+                      float *out_accept_rate, float *out_safe_mass, float *out_fraction) {
     const Estimator *e = w->e;
     const int64_t A = w->A, P = w->P, n = w->lines * w->P;
     double *lm = s->lm, *own_mass = s->own_mass, *line_value = s->line_value;
@@ -1884,6 +1886,13 @@ static int decide_row(Sweep *w, DecideScratch *s, int64_t r, const float *observ
                                     current ? current + r * num_current : NULL, table,
                                     row_safe, NULL, root_settled);
     if (found < 0) return found == -1 ? -1 : 2;
+    if (found == 0 && !need_mode) { /* infeasible, its action the caller's: no mass needed */
+        out_index[0] = -1;
+        out_accept_rate[0] = 0.0f;
+        out_safe_mass[0] = 0.0f;
+        out_fraction[0] = 0.0f;
+        return 0;
+    }
     if (!row_log_mass) /* the cells' log masses from the row's scales (RANDOM) */
         for (int64_t d = 0; d < A; ++d) {
             const double sigma = (double)scale[r * A + d];
@@ -2056,7 +2065,7 @@ int cpf_grid_decide(int64_t count, const int64_t *row_list, int64_t points, cons
         status = decide_row(w, &scratch, row_list ? row_list[u] : u, observation, current,
                             num_current, axis_actions,
                             axis_log_mass ? axis_log_mass + u * A * P : NULL, offsets,
-                            half_step, scale, uniforms ? uniforms + u : NULL, -1,
+                            half_step, scale, uniforms ? uniforms + u : NULL, -1, 1,
                             out_index + u, out_action + u * A, out_accept_rate + u,
                             out_safe_mass + u, out_fraction + u);
     decide_scratch_free(&scratch);
