@@ -170,7 +170,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torchrl.envs.utils import ExplorationType, exploration_type
@@ -187,6 +187,21 @@ GRID_OUTSIDE_MASS_KEY = ("cpf", "grid_outside_mass")
 GRID_EVALUATED_KEY = ("cpf", "grid_evaluated")
 NUM_EVALUATED_KEY = ("cpf", "num_evaluated")
 LEAST_UNSAFE_ACTION_KEY = ("cpf", "least_unsafe_action")
+OUTPUTS = "cpf"  # the sub-tensordict holding every key above
+
+
+def _write_outputs(tensordict: TensorDictBase, action_key: NestedKey, action: torch.Tensor,
+                   outputs: dict[NestedKey, torch.Tensor]) -> None:
+    """Write the action and the ``("cpf", name)`` outputs: one sub-tensordict where
+    ``tensordict`` has no ``"cpf"`` entry yet (a fresh step: fewer checks than one write per
+    key), else key by key."""
+    tensordict.set(action_key, action)
+    if tensordict.get(OUTPUTS, None) is None:
+        tensordict.set(OUTPUTS, TensorDict({key[1]: value for key, value in outputs.items()},
+                                           tensordict.batch_size, device=tensordict.device))
+    else:
+        for key, value in outputs.items():
+            tensordict.set(key, value)
 # A bound must exceed -b by this much to prove a row infeasible. The bounds already hold the
 # float32 estimator's rounding (interval_bounds), and a float64 sum that rounds above 0 is above 0,
 # so no slack is needed (as interval_safe_mask's default tolerance).
@@ -1340,20 +1355,20 @@ class CPFFilter(TensorDictModuleBase):
             value = value.clone() if dtype in (None, value.dtype) else value.to(dtype)
             return value.reshape(*batch, *value.shape[1:])
 
-        tensordict.set(self.action_key, shaped(action))
-        tensordict.set(INFEASIBLE_KEY, shaped(out.infeasible.unsqueeze(-1)))
-        tensordict.set(CANDIDATE_INDEX_KEY, shaped(out.index.unsqueeze(-1)))
-        tensordict.set(ACCEPT_RATE_KEY, shaped(out.accept_rate.unsqueeze(-1), torch.float32))
-        tensordict.set(SAFE_MASS_KEY, shaped(out.safe_mass.unsqueeze(-1), torch.float32))
-        tensordict.set(
-            ACCEPTED_MASS_FRACTION_KEY,
-            shaped(out.accepted_mass_fraction.unsqueeze(-1), torch.float32),
-        )
-        tensordict.set(GRID_OUTSIDE_MASS_KEY, shaped(alpha, torch.float32))
-        tensordict.set(GRID_EVALUATED_KEY, shaped(out.grid_evaluated.unsqueeze(-1)))
-        tensordict.set(NUM_EVALUATED_KEY, shaped(out.num_evaluated.unsqueeze(-1)))
+        outputs = {
+            INFEASIBLE_KEY: shaped(out.infeasible.unsqueeze(-1)),
+            CANDIDATE_INDEX_KEY: shaped(out.index.unsqueeze(-1)),
+            ACCEPT_RATE_KEY: shaped(out.accept_rate.unsqueeze(-1), torch.float32),
+            SAFE_MASS_KEY: shaped(out.safe_mass.unsqueeze(-1), torch.float32),
+            ACCEPTED_MASS_FRACTION_KEY: shaped(out.accepted_mass_fraction.unsqueeze(-1),
+                                               torch.float32),
+            GRID_OUTSIDE_MASS_KEY: shaped(alpha, torch.float32),
+            GRID_EVALUATED_KEY: shaped(out.grid_evaluated.unsqueeze(-1)),
+            NUM_EVALUATED_KEY: shaped(out.num_evaluated.unsqueeze(-1)),
+        }
         if out.least_unsafe_action is not None:
-            tensordict.set(LEAST_UNSAFE_ACTION_KEY, shaped(out.least_unsafe_action))
+            outputs[LEAST_UNSAFE_ACTION_KEY] = shaped(out.least_unsafe_action)
+        _write_outputs(tensordict, self.action_key, shaped(action), outputs)
         return tensordict
 
     def _native_kernel(self) -> Any:
@@ -1444,15 +1459,16 @@ class CPFFilter(TensorDictModuleBase):
         num_evaluated = result.num_evaluated
         if self.accept_rate_samples:
             num_evaluated += self.accept_rate_samples
-        tensordict.set(self.action_key, action)
-        tensordict.set(INFEASIBLE_KEY, column(infeasible))
-        tensordict.set(CANDIDATE_INDEX_KEY, column(result.index))
-        tensordict.set(ACCEPT_RATE_KEY, column(accept_rate))
-        tensordict.set(SAFE_MASS_KEY, column(result.safe_mass))
-        tensordict.set(ACCEPTED_MASS_FRACTION_KEY, column(result.accepted_mass_fraction))
-        tensordict.set(GRID_OUTSIDE_MASS_KEY, column(result.alpha))
-        tensordict.set(GRID_EVALUATED_KEY, column(grid_evaluated))
-        tensordict.set(NUM_EVALUATED_KEY, column(num_evaluated))
+        _write_outputs(tensordict, self.action_key, action, {
+            INFEASIBLE_KEY: column(infeasible),
+            CANDIDATE_INDEX_KEY: column(result.index),
+            ACCEPT_RATE_KEY: column(accept_rate),
+            SAFE_MASS_KEY: column(result.safe_mass),
+            ACCEPTED_MASS_FRACTION_KEY: column(result.accepted_mass_fraction),
+            GRID_OUTSIDE_MASS_KEY: column(result.alpha),
+            GRID_EVALUATED_KEY: column(grid_evaluated),
+            NUM_EVALUATED_KEY: column(num_evaluated),
+        })
         return True
 
     def _decide(
