@@ -240,6 +240,19 @@ def _load() -> ctypes.CDLL | None:
     return library
 
 
+_ESTIMATOR_CLASS: type | None = None
+
+
+def _estimator_class() -> type:
+    """``SafetyMarginEstimator``, imported at first use (it imports this module's users)."""
+    global _ESTIMATOR_CLASS
+    if _ESTIMATOR_CLASS is None:
+        from torchrl_cpf.modules.safety_margin_estimator import SafetyMarginEstimator
+
+        _ESTIMATOR_CLASS = SafetyMarginEstimator
+    return _ESTIMATOR_CLASS
+
+
 def _pointer(tensor: torch.Tensor | None) -> int | None:
     return None if tensor is None else tensor.data_ptr()
 
@@ -364,18 +377,19 @@ class GaussianFirstRound:
 
     def _estimator_layout(self) -> tuple:
         """What the kernel's view of the estimator depends on besides the tensors' values:
-        its settings and the identity of its modules (a layer replaced, or the activation)."""
-        from torchrl_cpf.modules.safety_margin_estimator import SafetyMarginEstimator
-
+        its settings and the identity of its modules (a layer replaced, or the activation).
+        (Read through the modules' ``_modules``: ``nn.Module`` attribute lookups cost about
+        a microsecond each, and this runs at every call.)"""
         est = self.estimator
-        if type(est) is not SafetyMarginEstimator:
+        if type(est) is not _estimator_class():
             return (type(est),)
-        net = est.module
+        net = est._modules["module"]
+        first = net._modules["first_layer"]
         # the objects themselves, not their ids: held here, no replaced module can reuse an
         # id, and the first layer's weight list is checked too (found by a review)
         return (type(est), est.output_mode, est.residual, est._change_is_bounded,
-                est._max_change_value, net, type(net), net.first_layer,
-                net.first_layer.weights, tuple(net.trunk))
+                est._max_change_value, net, type(net), first, first._modules["weights"],
+                tuple(net._modules["trunk"]._modules.values()))
 
     def _grid_qualifies(self) -> bool:
         from torchrl_cpf.modules.gaussian_grid_candidates import GaussianGridCandidates
