@@ -194,14 +194,18 @@ def _write_outputs(tensordict: TensorDictBase, action_key: NestedKey, action: to
                    outputs: dict[NestedKey, torch.Tensor]) -> None:
     """Write the action and the ``("cpf", name)`` outputs: one sub-tensordict where
     ``tensordict`` has no ``"cpf"`` entry yet (a fresh step: fewer checks than one write per
-    key), else key by key."""
+    key), else key by key into the one it has."""
     tensordict.set(action_key, action)
-    if tensordict.get(OUTPUTS, None) is None:
+    existing = tensordict.get(OUTPUTS, None)
+    if existing is None:
         tensordict.set(OUTPUTS, TensorDict({key[1]: value for key, value in outputs.items()},
                                            tensordict.batch_size, device=tensordict.device))
+    elif isinstance(existing, TensorDictBase):  # into the sub-tensordict: one lookup each
+        for key, value in outputs.items():
+            existing.set(key[1], value)
     else:
         for key, value in outputs.items():
-            tensordict.set(key, value)
+            tensordict.set(key, value)  # the clear error of a non-tensordict entry
 # A bound must exceed -b by this much to prove a row infeasible. The bounds already hold the
 # float32 estimator's rounding (interval_bounds), and a float64 sum that rounds above 0 is above 0,
 # so no slack is needed (as interval_safe_mask's default tolerance).
