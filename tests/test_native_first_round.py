@@ -761,29 +761,35 @@ def test_a_nan_state_part_keeps_every_candidate_unsafe():
 @needs_kernel
 def test_concurrent_calls_share_no_scratch():
     """One thread at a time uses the cached state; the others set up their own for the call
-    (the kernel runs without the GIL), so concurrent calls give the same safe sets."""
+    (the kernel runs without the GIL), so concurrent calls give the same safe sets. Each round
+    starts four threads at once on a fresh kernel, so they race through its first call (where
+    the cache is built and reset): a struct now holds the arrays it points into (a reset cache
+    freed them under a running call, and the kernel then declined or read freed memory)."""
     import threading
 
     est, g = estimator(), grid()
     td = states(8, seed=23)
-    kernel = GaussianFirstRound(g, est)
     with torch.no_grad():
         d = est.unsafe_logit_for_candidates(td["observation"], g.candidate_actions(td))
     est.set_calibration_bias(margin_gap_bias(d, 0.5))
     expected = d + est.calibration_bias <= 0
     failures = []
+    for _ in range(40):
+        kernel = GaussianFirstRound(g, est)
+        start = threading.Barrier(4)
 
-    def work() -> None:
-        for _ in range(30):
-            safe = kernel.grid_predicted_safe(td["observation"], td["loc"])
-            if safe is None or not torch.equal(safe, expected):
-                failures.append(safe)
+        def work() -> None:
+            start.wait()
+            for _ in range(10):
+                safe = kernel.grid_predicted_safe(td["observation"], td["loc"])
+                if safe is None or not torch.equal(safe, expected):
+                    failures.append(safe)
 
-    threads = [threading.Thread(target=work) for _ in range(4)]
-    for thread in threads:
-        thread.start()
-    for thread in threads:
-        thread.join()
+        threads = [threading.Thread(target=work) for _ in range(4)]
+        for thread in threads:
+            thread.start()
+        for thread in threads:
+            thread.join()
     assert not failures
 
 

@@ -1450,6 +1450,10 @@ class CPFFilter(TensorDictModuleBase):
             def column(value: torch.Tensor) -> torch.Tensor:
                 return value.unsqueeze(-1)
             action = result.action
+        elif not batch:  # one state: the [1] statistics are its [1] columns already
+            def column(value: torch.Tensor) -> torch.Tensor:
+                return value
+            action = result.action.reshape(result.action.shape[-1])
         else:
             def column(value: torch.Tensor) -> torch.Tensor:
                 return value.reshape(*batch, 1)

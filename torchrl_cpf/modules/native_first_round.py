@@ -461,9 +461,12 @@ class GaussianFirstRound:
             ctypes.cast(weight_array, ctypes.c_void_p), ctypes.cast(bias_array, ctypes.c_void_p),
             float(change), bias.data_ptr(),
         )
-        # the tensors and arrays the pointers point into live as long as the struct
-        self._struct = (slots, tensors, pointers, change, struct, widths, weight_array,
-                        bias_array)
+        # the tensors and arrays the pointers point into live as long as the struct: it holds
+        # them itself, so a call or a kept sweep state that holds the struct keeps them valid
+        # while another thread replaces the cache (found by a flaky concurrency test: a reset
+        # cache freed the widths and layer arrays under a running call)
+        struct._owns = (tensors, widths, weight_array, bias_array)
+        self._struct = (slots, tensors, pointers, change, struct)
         return struct
 
     def _sweep_state(self, struct: _Estimator) -> int | None:
@@ -509,7 +512,7 @@ class GaussianFirstRound:
         observation = observation.contiguous()
         current = (self.estimator._current_margins(observation).contiguous()
                    if self.estimator.residual else None)
-        return struct, self._struct, observation, current
+        return struct, struct._owns, observation, current
 
     def _grid_inputs(self, observation: torch.Tensor, loc: torch.Tensor,
                      scale: torch.Tensor | None = None) -> tuple | None:
@@ -713,7 +716,7 @@ class GaussianFirstRound:
         grid, rows = self.grid, observation.shape[0]
         loc, scale = loc.contiguous(), scale.contiguous()
         uniforms = torch.rand(rows, grid.num_axes, k, dtype=torch.float64) if random else None
-        index, evaluated = torch.full((2, rows), -1, dtype=torch.int64)
+        index, evaluated = torch.empty(2, rows, dtype=torch.int64)  # the kernel sets both
         candidates = torch.empty(rows, k, dtype=torch.int64)
         safe = torch.empty(rows, k, dtype=torch.bool)
         decided = torch.empty(rows, dtype=torch.bool)

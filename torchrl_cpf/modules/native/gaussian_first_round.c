@@ -419,6 +419,7 @@ int cpf_gaussian_first_round(
     DecideScratch decide_scratch = {0};
     int64_t *left_rows = NULL, *left_index = NULL;
     float *left_action = NULL, *left_rate = NULL, *left_mass = NULL, *left_fraction = NULL;
+    for (int64_t r = 0; r < rows; ++r) out_index[r] = -1; /* where no row's round decides */
     if (sweeping) {
         for (int64_t r = 0; r < rows; ++r) { out_swept[r] = 0; out_infeasible[r] = 0; }
         if (num_uniform == 0)
