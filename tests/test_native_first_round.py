@@ -943,3 +943,36 @@ def test_swept_infeasible_rows_keep_the_actors_action(dtype):
         assert a["action"].dtype == b["action"].dtype
         assert torch.equal(a["action"], b["action"])
         assert torch.equal(a["action"], td["action"].to(a["action"].dtype))
+
+
+@needs_kernel
+@pytest.mark.parametrize("heads, sizes", [("max", [3]), ("max", [2, 1]), ("bins", [3]),
+                                          ("bins_and_max", [1, 2])])
+def test_the_kernels_current_margins_decide_as_pytorchs(heads, sizes):
+    """The first round computes a residual estimator's current margins itself (each head the
+    largest ``o_i - m_i`` over its components; ``bins``: one head per component): the native
+    filter decides as the full grid, whose margins come from PyTorch, with the current
+    margins deciding most of each candidate's ``d`` (a bounded change of 0.3)."""
+    est = estimator(heads=heads, component_sizes=sizes)
+    g = grid()
+    td = states(24, seed=29)
+    generator = torch.Generator().manual_seed(2)
+    td["observation"][:, 2:5] = 0.2 + 0.6 * torch.rand(24, 3, generator=generator)
+    kernel = GaussianFirstRound(g, est)
+    index, threshold, segments = kernel._current_layout()
+    assert index is est.safety_indices and threshold is est.margin_thresholds
+    components = [[sum(sizes[:j]), size] for j, size in enumerate(sizes)]
+    bins = [[i, 1] for i in range(3)]
+    expected = {"max": components, "bins": bins, "bins_and_max": bins + components}[heads]
+    assert segments.tolist() == expected  # (start, size) over the components, per head
+    with torch.no_grad():
+        d = est.unsafe_logit_for_candidates(td["observation"], g.candidate_actions(td))
+    for quantile in (0.2, 0.6):
+        est.set_calibration_bias(margin_gap_bias(d, quantile))
+        for mode in (RANDOM, DETERMINISTIC):
+            with set_exploration_type(mode):
+                a = CPFFilter(g, est)(td.clone())
+                b = CPFFilter(g, est, fast=False)(td.clone())
+            assert torch.equal(a["cpf", "infeasible"], b["cpf", "infeasible"]), (mode, quantile)
+            if mode == DETERMINISTIC:
+                assert torch.equal(a["cpf", "candidate_index"], b["cpf", "candidate_index"])

@@ -217,7 +217,7 @@ def _load() -> ctypes.CDLL | None:
     function.argtypes = [ctypes.c_int64] * 4 + [ctypes.POINTER(_Estimator)] + [
         ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int64, ctypes.c_void_p, ctypes.c_double,
         ctypes.c_void_p, ctypes.c_void_p] + [ctypes.c_void_p] * 12 + [
-        ctypes.c_int64] + [ctypes.c_void_p] * 7
+        ctypes.c_int64] + [ctypes.c_void_p] * 10 + [ctypes.c_int64]
     safe = library.cpf_predicted_safe
     safe.restype = ctypes.c_int
     safe.argtypes = [ctypes.c_int64, ctypes.c_int64, ctypes.POINTER(_Estimator),
@@ -334,6 +334,7 @@ class GaussianFirstRound:
         self.estimator = estimator
         self._struct: tuple | None = None
         self._layout: tuple | None = None
+        self._current: tuple | None = None  # _current_layout's
         # the kernel's per-estimator sweep state (float64 weights, scratch), kept across calls
         # for one struct (the kernel checks it against the weights at every call); one caller
         # at a time (another thread meanwhile gets a state of its own per call)
@@ -501,7 +502,8 @@ class GaussianFirstRound:
         call sets up its own, as while another thread holds the cache)."""
         return _HeldSweep(self, struct)
 
-    def _prepared(self, observation: torch.Tensor) -> tuple | None:
+    def _prepared(self, observation: torch.Tensor, kernel_current: bool = False
+                  ) -> tuple | None:
         """``(struct, keep, observation, current)`` for a kernel call on ``observation``
         ``[R, obs]``: the estimator's struct, what its pointers point into (held during the
         call), the contiguous observation and its current margins (``None`` without the
@@ -510,12 +512,44 @@ class GaussianFirstRound:
         if struct is None:
             return None
         observation = observation.contiguous()
-        current = (self.estimator._current_margins(observation).contiguous()
-                   if self.estimator.residual else None)
+        current = None
+        if self.estimator.residual and not (kernel_current and self._current_layout()):
+            current = self.estimator._current_margins(observation).contiguous()
         return struct, struct._owns, observation, current
 
+    def _current_layout(self) -> tuple | None:
+        """``(index, threshold, segments)`` from which the first round computes a residual
+        estimator's current margins itself (``_current_margins``: each head the largest
+        ``o_i - m_i`` over its components, ``bins`` one head per component), read in place;
+        ``None`` where the buffers are not contiguous CPU tensors of the kernel's dtypes (the
+        margins then come from PyTorch)."""
+        est = self.estimator
+        index, threshold = est.safety_indices, est.margin_thresholds
+        key = (index.data_ptr(), threshold.data_ptr(), est.heads, tuple(est.component_sizes))
+        cached = self._current
+        if (cached is not None and cached[0] is index and cached[1] is threshold
+                and cached[2] == key):
+            return cached[3]
+        layout = None
+        if (index.dtype == torch.int64 and threshold.dtype == torch.float32
+                and index.device.type == "cpu" and threshold.device.type == "cpu"
+                and index.is_contiguous() and threshold.is_contiguous()
+                and index.ndim == 1 and threshold.shape == index.shape):
+            segments, start = [], 0
+            for size in est.component_sizes:
+                segments.append((start, size))
+                start += size
+            bins = [(i, 1) for i in range(index.numel())]
+            segments = {"max": segments, "bins": bins, "bins_and_max": bins + segments}.get(
+                est.heads)
+            if segments is not None:
+                layout = (index, threshold, torch.tensor(segments, dtype=torch.int64))
+        self._current = (index, threshold, key, layout)
+        return layout
+
     def _grid_inputs(self, observation: torch.Tensor, loc: torch.Tensor,
-                     scale: torch.Tensor | None = None) -> tuple | None:
+                     scale: torch.Tensor | None = None, kernel_current: bool = False
+                     ) -> tuple | None:
         """``(struct, keep, observation, current, table)`` for a call on the grid at
         ``observation [R, obs]`` with pre-squash means ``loc`` (and ``scale``) ``[R, D]``:
         :meth:`_prepared`'s parts and the squashed points of each axis ``[R, D, P]``. ``None``
@@ -532,7 +566,7 @@ class GaussianFirstRound:
             if (tensor.shape != shape or tensor.dtype != torch.float32
                     or tensor.device.type != "cpu"):
                 return None
-        prepared = self._prepared(observation)
+        prepared = self._prepared(observation, kernel_current)
         if prepared is None:
             return None
         table = self.grid.squashed(self.grid.axis_points_of_loc(loc.contiguous())).contiguous()
@@ -709,10 +743,13 @@ class GaussianFirstRound:
         actor's action) is then the action of the infeasible rows. ``None`` for inputs the
         eager path must check (other shapes or dtypes, non-finite values) or a grid of fewer
         than about ``k`` candidates."""
-        inputs = self._grid_inputs(observation, loc, scale)
+        inputs = self._grid_inputs(observation, loc, scale, kernel_current=True)
         if inputs is None:
             return None
         struct, keep, observation, current, table = inputs
+        # a residual estimator's current margins from the kernel, where it reads them
+        segments = (self._current_layout() if current is None and self.estimator.residual
+                    else None)
         grid, rows = self.grid, observation.shape[0]
         loc, scale = loc.contiguous(), scale.contiguous()
         uniforms = torch.rand(rows, grid.num_axes, k, dtype=torch.float64) if random else None
@@ -739,6 +776,10 @@ class GaussianFirstRound:
         if accept_rate_samples or sweep:
             accept_rate = torch.empty(rows, dtype=torch.float32)
 
+        current_args = ((None, None, None, 0) if segments is None else (
+            segments[0].data_ptr(), segments[1].data_ptr(), segments[2].data_ptr(),
+            segments[2].shape[0]))
+
         def call(axis_log_mass: torch.Tensor | None) -> int:
             with self._sweep_for_call(struct) as cached:
                 return native_library().cpf_gaussian_first_round(
@@ -752,7 +793,7 @@ class GaussianFirstRound:
                     candidates.data_ptr(), safe.data_ptr(), decided.data_ptr(),
                     accept_rate_samples, _pointer(uniform), _pointer(accept_rate), cached,
                     _pointer(sweep_uniforms), _pointer(keep_action), _pointer(swept),
-                    _pointer(infeasible),
+                    _pointer(infeasible), *current_args,
                 )
 
         # DETERMINISTIC compares masses with the full grid's, so beyond the centre cell it

@@ -332,6 +332,26 @@ static void enumerate_top(int64_t num_axes, int64_t points, int64_t k, const dou
  * out_accept_rate is NaN in unswept rows without uniform draws. */
 struct Sweep;
 /* decide_row's buffers for a grid of n candidates, P points on each of its A axes. */
+/* Each row's current margins [rows, num_segments]: segment h (start, size) over the safety
+ * components is max_i (observation[index[i]] - threshold[i]) over its entries, a NaN spreading
+ * (as the estimator's float32 index_select, subtraction and amax: the same values). */
+static void current_margins(int64_t rows, int64_t obs_dim, const float *observation,
+                            const int64_t *index, const float *threshold,
+                            const int64_t *segments, int64_t num_segments, float *out) {
+    for (int64_t r = 0; r < rows; ++r) {
+        const float *obs = observation + r * obs_dim;
+        for (int64_t h = 0; h < num_segments; ++h) {
+            const int64_t start = segments[2 * h], size = segments[2 * h + 1];
+            float m = obs[index[start]] - threshold[start];
+            for (int64_t i = start + 1; i < start + size; ++i) {
+                const float v = obs[index[i]] - threshold[i];
+                if (v > m || v != v) m = m != m ? m : v;
+            }
+            out[r * num_segments + h] = m;
+        }
+    }
+}
+
 typedef struct DecideScratch {
     double *lm, *own_mass, *line_value, *line_parts, *line_weight, *line_scale, *point_weight;
     unsigned char *row_safe;
@@ -384,8 +404,20 @@ int cpf_gaussian_first_round(
     float *out_alpha, int64_t *out_evaluated, int64_t *out_draws, unsigned char *out_safe,
     unsigned char *out_decided, int64_t num_uniform, const int64_t *uniform_index,
     float *out_accept_rate, struct Sweep *cached, const double *sweep_uniforms,
-    const float *keep_action, unsigned char *out_swept, unsigned char *out_infeasible) {
+    const float *keep_action, unsigned char *out_swept, unsigned char *out_infeasible,
+    const int64_t *current_index, const float *current_threshold,
+    const int64_t *current_segments, int64_t num_segments) {
     const int64_t A = e->action_dim, width = max_width(e);
+    /* the heads' current margins from the observation where the caller did not pass them */
+    float *own_current = NULL;
+    if (!current && num_segments > 0) {
+        own_current = (float *)malloc(sizeof(float) * (size_t)(rows * num_segments));
+        if (!own_current) return 2;
+        current_margins(rows, e->obs_dim, observation, current_index, current_threshold,
+                        current_segments, num_segments, own_current);
+        current = own_current;
+        num_current = num_segments;
+    }
     const int64_t most = k > num_uniform ? k : num_uniform;
     float *work = (float *)malloc(sizeof(float) * (size_t)(2 * width * ((most + BLOCK - 1) / BLOCK * BLOCK)));
     float *uniform_actions = (float *)malloc(sizeof(float) * (size_t)(num_uniform * A + 1));
@@ -642,7 +674,7 @@ int cpf_gaussian_first_round(
     if (own_sweeper) cpf_sweep_free(own_sweeper);
     free(work); free(scratch); free(actions); free(logit); free(safe); free(chosen); free(cdf);
     free(top); free(top_index); free(order); free(rank);
-    free(uniform_actions); free(uniform_safe); free(uniform_logit);
+    free(uniform_actions); free(uniform_safe); free(uniform_logit); free(own_current);
     if (!cached) root_box_free(root);
     if (status == 1 && !all_decided) return 0;
     return status == 1 && swept ? 4 : status;
