@@ -118,3 +118,16 @@ def test_task_defaults_drive_geometry():
 def test_constructor_errors(args, match):
     with pytest.raises(ValueError, match=match):
         HazardRetreatAction(*args)
+
+
+def test_a_loaded_state_dict_sets_the_retreat_table_again():
+    """The per-bin retreats are tabulated from the buffers: loading another module's state
+    (here another drive action, inside a parent module) retreats as that module does (found
+    by the session-28 review: the table kept the constructor's drive)."""
+    a = HazardRetreatAction([slice(0, 4)], [1.0, 0.0], 0.0)
+    b = HazardRetreatAction([slice(0, 4)], [0.5, 0.5], 0.0)
+    parent_a, parent_b = torch.nn.ModuleList([a]), torch.nn.ModuleList([b])
+    parent_a.load_state_dict(parent_b.state_dict())
+    obs = torch.tensor([[0.9, 0.0, 0.0, 0.0], [0.0, 0.0, 0.7, 0.0]])
+    assert torch.equal(retreat_of(obs, a), retreat_of(obs, b))
+    assert retreat_of(obs, a).tolist() == [[-0.5, -0.5], [0.5, 0.5]]

@@ -976,3 +976,34 @@ def test_the_kernels_current_margins_decide_as_pytorchs(heads, sizes):
             assert torch.equal(a["cpf", "infeasible"], b["cpf", "infeasible"]), (mode, quantile)
             if mode == DETERMINISTIC:
                 assert torch.equal(a["cpf", "candidate_index"], b["cpf", "candidate_index"])
+
+
+@needs_kernel
+def test_the_sweeps_uniforms_go_to_the_left_rows_in_order():
+    """RANDOM's sweep reads one uniform per left row: the u-th left row (in row order) the
+    u-th of ``torch.rand(rows)``, drawn after the round's. With the same seed, each left row's
+    pick is what deciding the left rows alone (``_decide_rows``, which draws ``torch.rand`` of
+    their count, the same first values) gives; reading them by batch row instead does not
+    (found by the session-28 review: that mutant passed every other test)."""
+    est, g = estimator(), grid()
+    td = states(1, seed=31).expand(40).clone()  # one state: each row's round may miss
+    with torch.no_grad():
+        d = est.unsafe_logit_for_candidates(td["observation"][:1], g.candidate_actions(td[:1]))
+    est.set_calibration_bias(margin_gap_bias(d, 0.2))  # a small safe set
+    kernel = GaussianFirstRound(g, est)
+    inputs = td["observation"], td["loc"], td["scale"]
+    torch.manual_seed(5)
+    round_only = kernel(*inputs, random=True, k=16)
+    left = (~round_only.decided).nonzero().squeeze(-1)
+    assert 5 <= left.numel() <= 35  # some rows left, and not the batch's first ones only
+    assert not torch.equal(left, torch.arange(left.numel()))
+    torch.manual_seed(5)
+    swept = kernel(*inputs, random=True, k=16, sweep=True)
+    assert swept.complete and torch.equal(swept.swept.nonzero().squeeze(-1), left)
+    struct, keep, observation, current, table = kernel._grid_inputs(*inputs)
+    torch.manual_seed(5)
+    torch.rand(40, 2, 16, dtype=torch.float64)  # the round's draws
+    reference = kernel._decide_rows(struct, observation, current, table, left, None,
+                                    td["scale"].contiguous(), True)
+    assert torch.equal(swept.index[left], reference[0])
+    assert not torch.equal(swept.index[left], swept.index[left].roll(1))  # picks that differ

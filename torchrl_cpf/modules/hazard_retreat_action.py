@@ -105,9 +105,17 @@ class _Retreat(nn.Module):
         self.register_buffer("indices", indices)  # [n_components * n_bins]
         self.register_buffer("cos_bins", cos_bins)  # [n_components * n_bins]
         self.register_buffer("drive", drive)  # [action_dim]
-        # each bin's retreat: away from it (-drive where it lies ahead), [n_bins, action_dim]
-        self.register_buffer("retreats", torch.where(cos_bins.unsqueeze(-1) > 0, -drive, drive),
-                             persistent=False)
+        # each bin's retreat: away from it (-drive where it lies ahead),
+        # [n_components * n_bins, action_dim]; set again whenever a state dict is loaded
+        self.register_buffer("retreats", self._retreats(), persistent=False)
+        self.register_load_state_dict_post_hook(_Retreat._refresh)
+
+    def _retreats(self) -> torch.Tensor:
+        return torch.where(self.cos_bins.unsqueeze(-1) > 0, -self.drive, self.drive)
+
+    @staticmethod
+    def _refresh(module: _Retreat, incompatible_keys: object) -> None:
+        module.retreats = module._retreats()
 
     def forward(self, observation: torch.Tensor) -> torch.Tensor:
         # this runs at every control step: few operators (each costs microseconds of dispatch)
@@ -132,6 +140,9 @@ class HazardRetreatAction(TensorDictModuleBase):
     Keyword Args:
         observation_key: read (default ``"observation"``).
         out_key: written (default ``("cpf", "fallback_action")``).
+
+    Each bin's retreat is tabulated from the ``drive`` and ``cos_bins`` buffers at construction
+    and again after ``load_state_dict`` (the buffers are constants otherwise).
     """
 
     def __init__(
