@@ -1007,3 +1007,66 @@ def test_the_sweeps_uniforms_go_to_the_left_rows_in_order():
                                     td["scale"].contiguous(), True)
     assert torch.equal(swept.index[left], reference[0])
     assert not torch.equal(swept.index[left], swept.index[left].roll(1))  # picks that differ
+
+
+def _changed_after_construction(change: str) -> tuple:  # noqa: ANN001
+    """An estimator changed after construction as the session-28 review did, a batch, and its
+    grid: the kernel must decide as the full grid or decline to the eager path."""
+    est, g = estimator(), grid()
+    if change == "shorter":
+        est.safety_indices = torch.tensor([2, 3])
+        est.margin_thresholds = torch.full((2,), 0.5)
+    elif change == "longer":
+        est.safety_indices = torch.tensor([2, 3, 4, 5])
+        est.margin_thresholds = torch.full((4,), 0.5)
+    elif change == "strided":
+        base = torch.tensor([0.5, 9.0, 0.4, 9.0, 0.6, 9.0])
+        est.margin_thresholds.data = base[:3]
+    elif change == "sizes":
+        est.component_sizes = [1, 2]  # two heads' margins for a one-head network
+    return est, g, states(40, seed=33)
+
+
+@needs_kernel
+@pytest.mark.parametrize("change", ["shorter", "longer", "strided", "sizes"])
+def test_estimators_changed_after_construction_decide_as_the_full_grid(change):
+    """Safety components reassigned to another length, thresholds replaced by a view of
+    another stride after a first call, or the heads' layout changed to more margins than the
+    network has heads: the kernel's current margins follow (or it declines) and the native
+    filter decides as the full grid (found by the session-28 review: the kernel read past the
+    components, kept a stale layout, or compared one head with two margins)."""
+    est, g, td = _changed_after_construction(change)
+    with torch.no_grad():
+        d = est.unsafe_logit_for_candidates(td["observation"], g.candidate_actions(td))
+    est.set_calibration_bias(margin_gap_bias(d, 0.4))
+    native = CPFFilter(g, est)
+    if change == "strided":
+        with set_exploration_type(DETERMINISTIC):
+            native(td.clone())  # the layout cached for the constructor's thresholds
+        base = torch.tensor([0.45, 9.0, 0.55, 9.0, 0.35, 9.0])
+        est.margin_thresholds.data = base[::2]  # the same pointer, another stride
+        with torch.no_grad():
+            d = est.unsafe_logit_for_candidates(td["observation"], g.candidate_actions(td))
+        est.set_calibration_bias(margin_gap_bias(d, 0.4))
+    for mode in (RANDOM, DETERMINISTIC):
+        with set_exploration_type(mode):
+            a = native(td.clone())
+            b = CPFFilter(g, est, fast=False)(td.clone())
+        assert torch.equal(a["cpf", "infeasible"], b["cpf", "infeasible"]), mode
+        if mode == DETERMINISTIC:
+            assert torch.equal(a["cpf", "candidate_index"], b["cpf", "candidate_index"])
+
+
+@needs_kernel
+def test_an_out_of_range_safety_index_raises_as_the_eager_path():
+    """A safety index moved outside the observation in place: the kernel declines (it checks
+    the indices at every call) and the filter raises PyTorch's index error, as the full grid
+    does (found by the session-28 review: the kernel read outside the observation)."""
+    est, g = estimator(), grid()
+    td = states(4, seed=34)
+    CPFFilter(g, est)(td.clone())
+    with torch.no_grad():
+        est.safety_indices[0] = OBS_DIM
+    for filt in (CPFFilter(g, est), CPFFilter(g, est, fast=False)):
+        with pytest.raises((IndexError, RuntimeError)):
+            filt(td.clone())

@@ -525,7 +525,12 @@ class GaussianFirstRound:
         margins then come from PyTorch)."""
         est = self.estimator
         index, threshold = est.safety_indices, est.margin_thresholds
-        key = (index.data_ptr(), threshold.data_ptr(), est.heads, tuple(est.component_sizes))
+        # what the layout depends on besides the values (read in place, the indices' range
+        # checked by the kernel at every call): found by the session-28 review, the pointer
+        # alone missed a `.data` view of another shape or stride, a resize or a dtype view
+        key = (index.data_ptr(), threshold.data_ptr(), index.dtype, threshold.dtype,
+               tuple(index.shape), tuple(threshold.shape), index.stride(), threshold.stride(),
+               est.heads, tuple(est.component_sizes))
         cached = self._current
         if (cached is not None and cached[0] is index and cached[1] is threshold
                 and cached[2] == key):
@@ -535,14 +540,19 @@ class GaussianFirstRound:
                 and index.device.type == "cpu" and threshold.device.type == "cpu"
                 and index.is_contiguous() and threshold.is_contiguous()
                 and index.ndim == 1 and threshold.shape == index.shape):
+            sizes = list(est.component_sizes)
             segments, start = [], 0
-            for size in est.component_sizes:
+            for size in sizes:
                 segments.append((start, size))
                 start += size
+            if est.heads == "max" and len(sizes) == 1:  # as PyTorch: every component
+                segments = [(0, index.numel())]
             bins = [(i, 1) for i in range(index.numel())]
             segments = {"max": segments, "bins": bins, "bins_and_max": bins + segments}.get(
                 est.heads)
-            if segments is not None:
+            fits = (sum(sizes) == index.numel() and all(
+                isinstance(size, int) and size > 0 for size in sizes))
+            if segments is not None and fits:  # else PyTorch (which names a mismatch)
                 layout = (index, threshold, torch.tensor(segments, dtype=torch.int64))
         self._current = (index, threshold, key, layout)
         return layout

@@ -332,12 +332,21 @@ static void enumerate_top(int64_t num_axes, int64_t points, int64_t k, const dou
  * out_accept_rate is NaN in unswept rows without uniform draws. */
 struct Sweep;
 /* decide_row's buffers for a grid of n candidates, P points on each of its A axes. */
+/* The current margins' columns match the network's heads (0), else the kernel declines (2):
+ * an estimator whose heads setting changed after construction (the eager path names it). */
+static int current_fits(const Estimator *e, const float *current, int64_t num_current) {
+    return current && num_current != e->widths[e->num_layers] ? 2 : 0;
+}
+
 /* Each row's current margins [rows, num_segments]: segment h (start, size) over the safety
  * components is max_i (observation[index[i]] - threshold[i]) over its entries, a NaN spreading
  * (as the estimator's float32 index_select, subtraction and amax: the same values). */
-static void current_margins(int64_t rows, int64_t obs_dim, const float *observation,
-                            const int64_t *index, const float *threshold,
-                            const int64_t *segments, int64_t num_segments, float *out) {
+static int current_margins(int64_t rows, int64_t obs_dim, const float *observation,
+                           const int64_t *index, const float *threshold,
+                           const int64_t *segments, int64_t num_segments, float *out) {
+    for (int64_t h = 0; h < num_segments; ++h) /* the caller checked the segments' bounds */
+        for (int64_t i = segments[2 * h]; i < segments[2 * h] + segments[2 * h + 1]; ++i)
+            if (index[i] < 0 || index[i] >= obs_dim) return 2; /* PyTorch's index error */
     for (int64_t r = 0; r < rows; ++r) {
         const float *obs = observation + r * obs_dim;
         for (int64_t h = 0; h < num_segments; ++h) {
@@ -350,6 +359,7 @@ static void current_margins(int64_t rows, int64_t obs_dim, const float *observat
             out[r * num_segments + h] = m;
         }
     }
+    return 0;
 }
 
 typedef struct DecideScratch {
@@ -413,11 +423,15 @@ int cpf_gaussian_first_round(
     if (!current && num_segments > 0) {
         own_current = (float *)malloc(sizeof(float) * (size_t)(rows * num_segments));
         if (!own_current) return 2;
-        current_margins(rows, e->obs_dim, observation, current_index, current_threshold,
-                        current_segments, num_segments, own_current);
+        if (current_margins(rows, e->obs_dim, observation, current_index, current_threshold,
+                            current_segments, num_segments, own_current) != 0) {
+            free(own_current);
+            return 2;
+        }
         current = own_current;
         num_current = num_segments;
     }
+    if (current_fits(e, current, num_current) != 0) { free(own_current); return 2; }
     const int64_t most = k > num_uniform ? k : num_uniform;
     float *work = (float *)malloc(sizeof(float) * (size_t)(2 * width * ((most + BLOCK - 1) / BLOCK * BLOCK)));
     float *uniform_actions = (float *)malloc(sizeof(float) * (size_t)(num_uniform * A + 1));
@@ -686,6 +700,7 @@ int cpf_gaussian_first_round(
 int cpf_predicted_safe(int64_t rows, int64_t m, const Estimator *e, const float *observation,
                        const float *current, int64_t num_current, const float *actions,
                        unsigned char *out_safe) {
+    if (current_fits(e, current, num_current) != 0) return 2;
     const int64_t A = e->action_dim, width = max_width(e), pass = BLOCK * 16;
     float *work = (float *)malloc(sizeof(float) * (size_t)(2 * width * pass));
     float *scratch = (float *)malloc(sizeof(float) * (size_t)(e->obs_dim + e->widths[0]));
@@ -1844,6 +1859,7 @@ int cpf_grid_predicted_safe(int64_t rows, int64_t points, const Estimator *e,
                             const float *observation, const float *current, int64_t num_current,
                             const float *axis_actions, unsigned char *out_safe,
                             float *out_logit, Sweep *cached) {
+    if (current_fits(e, current, num_current) != 0) return 2;
     Sweep own, *w = cached ? cached : &own; /* the caller's cached state, else this call's */
     int status = cached ? sweep_refresh(cached, e, points) : sweep_init(&own, e, points);
     const int64_t n = w->lines * points;
@@ -2089,6 +2105,7 @@ int cpf_grid_decide(int64_t count, const int64_t *row_list, int64_t points, cons
                     const double *uniforms, int64_t *out_index, float *out_action,
                     float *out_accept_rate, float *out_safe_mass, float *out_fraction,
                     Sweep *cached) {
+    if (current_fits(e, current, num_current) != 0) return 2;
     Sweep own, *w = cached ? cached : &own; /* the caller's cached state, else this call's */
     int status = cached ? sweep_refresh(cached, e, points) : sweep_init(&own, e, points);
     DecideScratch scratch = {0};
