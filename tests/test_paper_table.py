@@ -652,6 +652,7 @@ def test_paper_table_cdt_and_caps_rows_on_a_tiny_pipeline(tmp_path, monkeypatch)
         "tasks=[PointGoal2]", "seeds=[0]", "deltas=[0.04,0.08]", "methods=[CDT,CAPS]",
         f"table.csv={tmp_path / 't.csv'}", f"table.markdown={tmp_path / 't.md'}",
         f"table.skipped={tmp_path / 's.json'}",
+        f"table.paper_comparison={tmp_path / 'vs_paper.md'}",  # not the repository's file
         "+base_overrides.cdt.budgets.demo={steps: 2, eval_every: 2, batch_size: 4}",
         "+base_overrides.cdt.embedding_dim=16", "+base_overrides.cdt.num_layers=1",
         "+base_overrides.cdt.num_heads=1", "+base_overrides.cdt.context_length=4",
