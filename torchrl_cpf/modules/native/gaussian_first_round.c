@@ -1199,6 +1199,46 @@ static void box_fill(const Sweep *w, const int64_t *lo, const int64_t *hi, unsig
     } while (box_next_line(index, lo, hi, A));
 }
 
+/* The reduced network's tail on BOX_LEAF lanes (feature-major, box_points' and
+ * box_evaluate's): second-layer unit j of the box's crossing set, its lanes rq already holding
+ * its affine part, plus the crossing first-layer units' relu values u [n1][BOX_LEAF], then
+ * checked against SWEEP_RANGE and put through its ReLU. */
+static void lanes_second_unit(Sweep *w, const BoxLevel *b, int64_t j, const double *u,
+                              double *restrict rq) {
+    const int64_t h1 = w->h1, L = BOX_LEAF;
+    for (int64_t p = 0; p < b->n1; ++p) {
+        const double wjk = w->w2t[b->c1[p] * h1 + j];
+        const double *restrict up = u + p * L;
+        for (int64_t i = 0; i < L; ++i) rq[i] += wjk * up[i];
+    }
+    for (int64_t i = 0; i < L; ++i) {
+        w->out_of_range |= !(fabs(rq[i]) <= SWEEP_RANGE);
+        rq[i] = rq[i] > 0.0 ? rq[i] : 0.0;
+    }
+}
+
+/* Head h on BOX_LEAF lanes, f already holding its affine part: plus its coefficients on the
+ * crossing units u and the switching second-layer units r [n2][BOX_LEAF], checked against
+ * SWEEP_RANGE, and each lane's ok cleared where f exceeds the head's float32 bound. */
+static void lanes_head(Sweep *w, const BoxLevel *b, int64_t h, const double *u,
+                       const double *r, double *restrict f, float bound, unsigned char *ok) {
+    const int64_t h0 = w->h0, h1 = w->h1, L = BOX_LEAF;
+    for (int64_t p = 0; p < b->n1; ++p) {
+        const double v = b->v[h * h0 + p];
+        const double *restrict up = u + p * L;
+        for (int64_t i = 0; i < L; ++i) f[i] += v * up[i];
+    }
+    for (int64_t q = 0; q < b->n2; ++q) {
+        const double v = w->w3[h * h1 + b->c2[q]];
+        const double *restrict rq = r + q * L;
+        for (int64_t i = 0; i < L; ++i) f[i] += v * rq[i];
+    }
+    for (int64_t i = 0; i < L; ++i) {
+        w->out_of_range |= !(fabs(f[i]) <= SWEEP_RANGE);
+        ok[i] &= (unsigned char)((float)f[i] <= bound);
+    }
+}
+
 /* The points of a leaf box through its level's reduced network, line by line (every axis
  * fixed but the last), BOX_LEAF points of the line at a time, feature-major (vectorised). */
 static void box_points(Sweep *w, const BoxLevel *b, const double *sp, const float *table,
@@ -1206,7 +1246,6 @@ static void box_points(Sweep *w, const BoxLevel *b, const double *sp, const floa
                        unsigned char *safe) {
     const int64_t A = w->A, P = w->P, h0 = w->h0, heads = w->heads, h1 = w->h1;
     const int64_t n1 = b->n1, n2 = b->n2, L = BOX_LEAF;
-    const double *w2t = w->w2t, *w3 = w->w3;
     double *u = w->u + 2 * h1, *r = u + h0 * L, *f = r + h1 * L;
     double x[BOX_LEAF];
     int64_t index[A];
@@ -1252,36 +1291,14 @@ static void box_points(Sweep *w, const BoxLevel *b, const double *sp, const floa
                 const double g = b->lg[(A - 1) * h1 + j], z0 = base2[q];
                 double *rq = r + q * L;
                 for (int64_t i = 0; i < L; ++i) rq[i] = z0 + g * x[i];
-                for (int64_t p = 0; p < n1; ++p) {
-                    const double wjk = w2t[b->c1[p] * h1 + j];
-                    const double *up = u + p * L;
-                    for (int64_t i = 0; i < L; ++i) rq[i] += wjk * up[i];
-                }
-                for (int64_t i = 0; i < L; ++i) {
-                    w->out_of_range |= !(fabs(rq[i]) <= SWEEP_RANGE);
-                    rq[i] = rq[i] > 0.0 ? rq[i] : 0.0;
-                }
+                lanes_second_unit(w, b, j, u, rq);
             }
             unsigned char ok[BOX_LEAF];
             for (int64_t i = 0; i < L; ++i) ok[i] = 1;
             for (int64_t h = 0; h < heads; ++h) {
                 const double g = b->fg[h * A + A - 1], z0 = basef[h];
                 for (int64_t i = 0; i < L; ++i) f[i] = z0 + g * x[i];
-                for (int64_t p = 0; p < n1; ++p) {
-                    const double v = b->v[h * h0 + p];
-                    const double *up = u + p * L;
-                    for (int64_t i = 0; i < L; ++i) f[i] += v * up[i];
-                }
-                for (int64_t q = 0; q < n2; ++q) {
-                    const double v = w3[h * h1 + b->c2[q]];
-                    const double *rq = r + q * L;
-                    for (int64_t i = 0; i < L; ++i) f[i] += v * rq[i];
-                }
-                const float bound = limit[h];
-                for (int64_t i = 0; i < L; ++i) {
-                    w->out_of_range |= !(fabs(f[i]) <= SWEEP_RANGE);
-                    ok[i] &= (unsigned char)((float)f[i] <= bound);
-                }
+                lanes_head(w, b, h, u, r, f, limit[h], ok);
             }
             memcpy(safe + flat * P + i0, ok, (size_t)m);
         }
@@ -1296,7 +1313,6 @@ static int64_t box_evaluate(Sweep *w, const BoxLevel *b, const double *sp, const
                             const float *actions, int64_t count, unsigned char *safe) {
     const int64_t A = w->A, h0 = w->h0, h1 = w->h1, heads = w->heads, L = BOX_LEAF;
     const int64_t n1 = b->n1, n2 = b->n2;
-    const double *w2t = w->w2t, *w3 = w->w3;
     double *u = w->u + 2 * h1, *r = u + h0 * L, *f = r + h1 * L;
     double ad[A][BOX_LEAF];
     int64_t num_safe = 0;
@@ -1323,15 +1339,7 @@ static int64_t box_evaluate(Sweep *w, const BoxLevel *b, const double *sp, const
                 const double g = b->lg[d * h1 + j];
                 for (int64_t i = 0; i < L; ++i) rq[i] += g * ad[d][i];
             }
-            for (int64_t p = 0; p < n1; ++p) {
-                const double wjk = w2t[b->c1[p] * h1 + j];
-                const double *restrict up = u + p * L;
-                for (int64_t i = 0; i < L; ++i) rq[i] += wjk * up[i];
-            }
-            for (int64_t i = 0; i < L; ++i) {
-                w->out_of_range |= !(fabs(rq[i]) <= SWEEP_RANGE);
-                rq[i] = rq[i] > 0.0 ? rq[i] : 0.0;
-            }
+            lanes_second_unit(w, b, j, u, rq);
         }
         unsigned char ok[BOX_LEAF];
         for (int64_t i = 0; i < L; ++i) ok[i] = 1;
@@ -1341,21 +1349,7 @@ static int64_t box_evaluate(Sweep *w, const BoxLevel *b, const double *sp, const
                 const double g = b->fg[h * A + d];
                 for (int64_t i = 0; i < L; ++i) f[i] += g * ad[d][i];
             }
-            for (int64_t p = 0; p < n1; ++p) {
-                const double v = b->v[h * h0 + p];
-                const double *restrict up = u + p * L;
-                for (int64_t i = 0; i < L; ++i) f[i] += v * up[i];
-            }
-            for (int64_t q = 0; q < n2; ++q) {
-                const double v = w3[h * h1 + b->c2[q]];
-                const double *restrict rq = r + q * L;
-                for (int64_t i = 0; i < L; ++i) f[i] += v * rq[i];
-            }
-            const float bound = limit[h];
-            for (int64_t i = 0; i < L; ++i) {
-                w->out_of_range |= !(fabs(f[i]) <= SWEEP_RANGE);
-                ok[i] &= (unsigned char)((float)f[i] <= bound);
-            }
+            lanes_head(w, b, h, u, r, f, limit[h], ok);
         }
         for (int64_t i = 0; i < m; ++i) {
             safe[c0 + i] = ok[i];
