@@ -112,6 +112,19 @@ def deterministic_as_full_grid(est, g, td):  # noqa: ANN001, ANN201
     return check
 
 
+def assert_decides_as_full_grid(est, g, td, native=None, label=None) -> None:  # noqa: ANN001
+    """In both modes the native filter (``native``, else a new one) flags the full grid's
+    infeasible rows, and under DETERMINISTIC picks its candidates."""
+    native = CPFFilter(g, est) if native is None else native
+    for mode in (RANDOM, DETERMINISTIC):
+        with set_exploration_type(mode):
+            a = native(td.clone())
+            b = CPFFilter(g, est, fast=False)(td.clone())
+        assert torch.equal(a["cpf", "infeasible"], b["cpf", "infeasible"]), (mode, label)
+        if mode == DETERMINISTIC:
+            assert torch.equal(a["cpf", "candidate_index"], b["cpf", "candidate_index"])
+
+
 def chi_square_pvalue(counts: np.ndarray, probs: np.ndarray) -> float:
     expected = probs * counts.sum()
     keep = expected >= 5
@@ -630,13 +643,7 @@ def test_the_sweep_declines_non_finite_weights(where, value):
         parameter.view(-1)[0] = value
     lm = g.axis_log_mass_of_scale(td["scale"])
     assert GaussianFirstRound(g, est).grid_decide(td["observation"], td["loc"], lm, True) is None
-    for mode in (RANDOM, DETERMINISTIC):
-        with set_exploration_type(mode):
-            a = CPFFilter(g, est)(td.clone())
-            b = CPFFilter(g, est, fast=False)(td.clone())
-        assert torch.equal(a["cpf", "infeasible"], b["cpf", "infeasible"]), mode
-        if mode == DETERMINISTIC:
-            assert torch.equal(a["cpf", "candidate_index"], b["cpf", "candidate_index"])
+    assert_decides_as_full_grid(est, g, td)
 
 
 @needs_kernel
@@ -969,13 +976,7 @@ def test_the_kernels_current_margins_decide_as_pytorchs(heads, sizes):
         d = est.unsafe_logit_for_candidates(td["observation"], g.candidate_actions(td))
     for quantile in (0.2, 0.6):
         est.set_calibration_bias(margin_gap_bias(d, quantile))
-        for mode in (RANDOM, DETERMINISTIC):
-            with set_exploration_type(mode):
-                a = CPFFilter(g, est)(td.clone())
-                b = CPFFilter(g, est, fast=False)(td.clone())
-            assert torch.equal(a["cpf", "infeasible"], b["cpf", "infeasible"]), (mode, quantile)
-            if mode == DETERMINISTIC:
-                assert torch.equal(a["cpf", "candidate_index"], b["cpf", "candidate_index"])
+        assert_decides_as_full_grid(est, g, td, label=quantile)
 
 
 @needs_kernel
@@ -1048,13 +1049,7 @@ def test_estimators_changed_after_construction_decide_as_the_full_grid(change):
         with torch.no_grad():
             d = est.unsafe_logit_for_candidates(td["observation"], g.candidate_actions(td))
         est.set_calibration_bias(margin_gap_bias(d, 0.4))
-    for mode in (RANDOM, DETERMINISTIC):
-        with set_exploration_type(mode):
-            a = native(td.clone())
-            b = CPFFilter(g, est, fast=False)(td.clone())
-        assert torch.equal(a["cpf", "infeasible"], b["cpf", "infeasible"]), mode
-        if mode == DETERMINISTIC:
-            assert torch.equal(a["cpf", "candidate_index"], b["cpf", "candidate_index"])
+    assert_decides_as_full_grid(est, g, td, native)
 
 
 @needs_kernel
