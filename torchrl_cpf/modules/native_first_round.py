@@ -63,9 +63,11 @@ round, so the row's root box, already built for the round, is the sweep's first 
 rows' decisions are merged into the round's outputs once every left row is swept (where one
 row declines, every left row goes to the eager path, as before), and an infeasible row gets
 the actor's action (``keep_action``) there too. Adjacent cells share an edge, so each per-axis
-CDF or log-mass pass computes ``Phi`` (or ``log Phi``) once per new edge: the same values
-with half the calls. The outputs are the two-call version's bit for bit (1,000 recorded
-batches, both modes, with the same seeds).
+CDF or log-mass pass computes ``Phi`` (or ``log Phi``) once per new edge where its two
+roundings agree: the same values, about 125 calls per axis of the paper's grid instead of 202.
+A residual estimator's current margins are computed by the round from the observation
+(:meth:`GaussianFirstRound._current_layout`). The outputs are the two-call version's bit for
+bit (1,000 recorded batches, both modes, with the same seeds).
 
 The kernel's float64 copies of the weights and its scratch (``cpf_sweep_new``) are kept across
 calls: every call compares the estimator's weights and biases with the copy they were made
@@ -507,13 +509,15 @@ class GaussianFirstRound:
         """``(struct, keep, observation, current)`` for a kernel call on ``observation``
         ``[R, obs]``: the estimator's struct, what its pointers point into (held during the
         call), the contiguous observation and its current margins (``None`` without the
-        residual); ``None`` where a tensor is not a contiguous float32 CPU tensor."""
+        residual, or with ``kernel_current``: the caller has the kernel compute them from
+        :meth:`_current_layout`); ``None`` where a tensor is not a contiguous float32 CPU
+        tensor."""
         struct = self._estimator_struct()
         if struct is None:
             return None
         observation = observation.contiguous()
         current = None
-        if self.estimator.residual and not (kernel_current and self._current_layout()):
+        if self.estimator.residual and not kernel_current:
             current = self.estimator._current_margins(observation).contiguous()
         return struct, struct._owns, observation, current
 
@@ -753,13 +757,12 @@ class GaussianFirstRound:
         actor's action) is then the action of the infeasible rows. ``None`` for inputs the
         eager path must check (other shapes or dtypes, non-finite values) or a grid of fewer
         than about ``k`` candidates."""
-        inputs = self._grid_inputs(observation, loc, scale, kernel_current=True)
+        # a residual estimator's current margins from the kernel, where it reads them
+        segments = self._current_layout() if self.estimator.residual else None
+        inputs = self._grid_inputs(observation, loc, scale, kernel_current=segments is not None)
         if inputs is None:
             return None
         struct, keep, observation, current, table = inputs
-        # a residual estimator's current margins from the kernel, where it reads them
-        segments = (self._current_layout() if current is None and self.estimator.residual
-                    else None)
         grid, rows = self.grid, observation.shape[0]
         loc, scale = loc.contiguous(), scale.contiguous()
         uniforms = torch.rand(rows, grid.num_axes, k, dtype=torch.float64) if random else None
