@@ -416,6 +416,12 @@ def evaluate_policy(
     )
 
 
+def _default_action_used(td: TensorDictBase) -> torch.Tensor | None:
+    """The step's default-action flag: the transform's ``("next", ...)`` entry, else a root one."""
+    used = td.get(("next", *DEFAULT_ACTION_USED_KEY), None)
+    return td.get(DEFAULT_ACTION_USED_KEY, None) if used is None else used
+
+
 def _add_diagnostics(diagnostics: _Accumulator, td: TensorDictBase, batch: int,
                      step_cost: torch.Tensor) -> None:
     """One step's filter diagnostics into ``diagnostics``, each where the rollout has it: the
@@ -431,9 +437,7 @@ def _add_diagnostics(diagnostics: _Accumulator, td: TensorDictBase, batch: int,
         flagged = _flat(flagged, batch)
         values[2] = flagged
         values[3] = flagged.mean(-1, keepdim=True) * step_cost.unsqueeze(-1)
-    used = td.get(("next", *DEFAULT_ACTION_USED_KEY), None)
-    if used is None:
-        used = td.get(DEFAULT_ACTION_USED_KEY, None)
+    used = _default_action_used(td)
     if used is not None:
         values[4] = _flat(used, batch)
     diagnostics.add(values)
@@ -446,10 +450,7 @@ def _add_filter_columns(diagnostics: _Accumulator, td: TensorDictBase, batch: in
     accept = td.get(ACCEPT_RATE_KEY, None)
     fraction = td.get(ACCEPTED_MASS_FRACTION_KEY, None)
     flagged = td.get(INFEASIBLE_KEY, None)
-    used = td.get(("next", *DEFAULT_ACTION_USED_KEY), None)
-    if used is None:
-        used = td.get(DEFAULT_ACTION_USED_KEY, None)
-    parts = (accept, fraction, flagged, used)
+    parts = (accept, fraction, flagged, _default_action_used(td))
     if any(part is None or part.numel() != batch or part.device.type != "cpu"
            for part in parts):
         return False
