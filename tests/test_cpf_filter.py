@@ -965,11 +965,118 @@ def test_latent_grid_precheck_proves_infeasible_states_from_decoder_bounds(mode)
                 one.clone())
         for out in (full, fast, wide):
             assert out["cpf", "infeasible"].all() and (out["cpf", "candidate_index"] == -1).all()
-        # the rounds (16 + 256 draws; the draws are spread over the latent grid) or the first
-        # chunk (64 candidates), then the 2^4 boxes' bounds
-        first = 16 + 256 if mode == RANDOM else 64
-        assert int(fast["cpf", "num_evaluated"]) == first + 16
+        # the first round (16 draws: the proof comes before the 256 later draws) or the first
+        # chunk (64 candidates), then the whole latent box's bound and, where it does not
+        # prove the state, the 2^4 sub-boxes' bounds
+        first = 16 if mode == RANDOM else 64
+        assert int(fast["cpf", "num_evaluated"]) in (first + 1, first + 1 + 16)
         assert int(wide["cpf", "num_evaluated"]) >= n
+
+
+def small_bcq_problem():
+    """Small real BCQ networks and estimator (seed 0), a 625-candidate latent grid, a state
+    where some of the 16 latent sub-boxes' bounds rule their candidates out, and its
+    candidates' ``d``."""
+    from torchrl_cpf.modules.bcq_actor import BCQActor
+    from torchrl_cpf.modules.bcq_perturbation import BCQPerturbation
+    from torchrl_cpf.modules.conditional_vae import ConditionalVAE
+
+    torch.manual_seed(0)
+    actor = BCQActor(ConditionalVAE(6, 2, hidden_size=32), BCQPerturbation(6, 2, hidden_sizes=[32]),
+                     num_samples=1)
+    torch.manual_seed(0)
+    est = SafetyMarginEstimator(6, 2, [3, 4, 5], margins=0.5, hidden_sizes=[32, 32],
+                                residual=True)
+    est.fit_input_normalization(torch.randn(100, 6) * 2 + 1)
+    observation = torch.randn(6, 6)[2:3]
+    grid = LatentGridCandidates(actor, points_per_axis=5)
+    td = TensorDict({"observation": observation}, [1])
+    with torch.no_grad():
+        d = est.unsafe_logit_for_candidates(observation, grid.candidate_actions(td))[0]
+    return grid, est, td, d
+
+
+class NoMembership(LatentGridCandidates):
+    """The latent grid without box membership: the search cannot skip the unsafe boxes."""
+
+    def box_membership(self, splits, dtype, device):  # noqa: ANN001, ANN201
+        return None
+
+
+def unsafe_box_candidates(grid, est, td):
+    """Bool [n]: the candidates of the sub-boxes whose lower bound of d clears -b."""
+    low, high = grid.grid_action_boxes(td, 2)
+    bound = est.unsafe_logit_bounds(td["observation"], low, high)[0][0]  # [16]
+    unsafe = bound + est.calibration_bias.double() > 0
+    member = grid.box_membership(2, torch.float32, torch.device("cpu"))
+    return (unsafe.unsqueeze(-1) & member).any(0), unsafe
+
+
+@pytest.mark.parametrize("mode", [RANDOM, DETERMINISTIC])
+def test_latent_grid_search_skips_the_candidates_of_sub_boxes_proven_unsafe(mode):
+    """An infeasible BCQ state (by 1e-4) that the boxes cannot prove but where 9 of the 16
+    sub-boxes are proven unsafe: the search decodes only the other boxes' candidates, and
+    flags the state as the full grid does."""
+    grid, est, td, d = small_bcq_problem()
+    est.set_calibration_bias(float(-d.min()) + 1e-4)
+    ruled_out, unsafe = unsafe_box_candidates(grid, est, td)
+    assert 0 < int(unsafe.sum()) < 16 and ruled_out.any() and not ruled_out.all()
+    assert (d[ruled_out] + est.calibration_bias > 0).all()  # the bounds are sound here
+    no_skip = NoMembership(grid_actor(grid), points_per_axis=5)
+    with set_exploration_type(mode):
+        full = CPFFilter(grid, est, fast=False, interval_pruning=False)(td.clone())
+        torch.manual_seed(1)
+        fast = CPFFilter(grid, est)(td.clone())
+        torch.manual_seed(1)
+        plain = CPFFilter(no_skip, est)(td.clone())
+    for out in (full, fast, plain):
+        assert out["cpf", "infeasible"].all() and (out["cpf", "candidate_index"] == -1).all()
+    skipped, searched = int(fast["cpf", "num_evaluated"]), int(plain["cpf", "num_evaluated"])
+    # the ruled-out candidates that the draws (RANDOM: 16 + 256) or the first chunk
+    # (DETERMINISTIC: 64) did not already test are never evaluated
+    earlier = 16 + 256 if mode == RANDOM else 64
+    assert searched - skipped >= int(ruled_out.sum()) - earlier > 0
+
+
+def grid_actor(grid):
+    """The BCQ actor a latent grid was built on (its VAE and perturbation)."""
+    class Actor(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.vae, self.perturbation = grid.vae, grid.perturbation
+    return Actor()
+
+
+def test_latent_grid_law_with_sub_boxes_proven_unsafe_and_the_proof_before_the_later_rounds():
+    """A feasible BCQ state with 7 safe candidates (4.2% of the mass) and 2 of 16 sub-boxes
+    proven unsafe: half the rows reject their 16 first draws and try the proof (which fails)
+    before the 16 later draws, a quarter reject those too and search without the unsafe
+    boxes' candidates; the filter still samples eq. (3)'s law (chi-square against the full
+    grid's renormalised masses) and DETERMINISTIC picks the full grid's candidate."""
+    grid, est, td, d = small_bcq_problem()
+    mass = grid.candidate_log_mass(td, grid.checked_axis_log_mass(td))[0].exp()
+    est.set_calibration_bias(float(-d.sort().values[6]))
+    safe = (d + est.calibration_bias) <= 0
+    ruled_out, unsafe = unsafe_box_candidates(grid, est, td)
+    assert int(safe.sum()) == 7 and 0.03 < float(mass[safe].sum()) < 0.06
+    assert 0 < int(unsafe.sum()) < 16 and ruled_out.any() and not (safe & ruled_out).any()
+    many = td.expand(6_000).clone()
+    filt = CPFFilter(grid, est, draws_per_round=(16, 16))
+    torch.manual_seed(3)
+    with set_exploration_type(RANDOM):
+        out = filt(many)
+    chosen = out["cpf", "candidate_index"].reshape(-1)
+    assert not out["cpf", "infeasible"].any() and safe[chosen].all()
+    evaluated = out["cpf", "num_evaluated"].reshape(-1)
+    proof_then_round = 16 + 1 + 16 + 16  # the first round, both box levels, the second round
+    assert set(evaluated[evaluated <= proof_then_round].tolist()) == {16, proof_then_round}
+    assert (evaluated > proof_then_round).sum() > 1_000  # the rows that searched
+    counts = np.bincount(chosen.numpy(), minlength=grid.num_candidates)
+    assert chi_square_pvalue(counts[safe.numpy()], mass[safe].double().numpy()) > 1e-3
+    with set_exploration_type(DETERMINISTIC):
+        fast = CPFFilter(grid, est)(td.clone())
+        full = CPFFilter(grid, est, fast=False, interval_pruning=False)(td.clone())
+    assert torch.equal(fast["cpf", "candidate_index"], full["cpf", "candidate_index"])
 
 
 # ---------------------------------------------------------------------- bad input

@@ -248,8 +248,11 @@ def test_latent_grid_precheck_keeps_its_boxes_where_blocks_would_be_too_many():
         full = CPFFilter(grid, est, fast=False, interval_pruning=False)(td.clone())
     assert torch.equal(out["cpf", "infeasible"], full["cpf", "infeasible"])
     boxes = grid.grid_action_boxes(td, 2)[0].shape[-2]
-    # the two highest-mass chunks (64, then the 320 highest), then the precheck's boxes
-    proved = out["cpf", "num_evaluated"].squeeze(-1) == 64 + 320 + boxes
+    assert boxes == 16
+    # the two highest-mass chunks (64, then the 320 highest), then the precheck's boxes: the
+    # whole latent box, then its 16 sub-boxes for the rows that one leaves
+    evaluated = out["cpf", "num_evaluated"].squeeze(-1)
+    proved = (evaluated == 64 + 320 + 1) | (evaluated == 64 + 320 + 1 + boxes)
     assert proved.any()
 
 

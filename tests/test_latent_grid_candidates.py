@@ -224,6 +224,47 @@ def test_grid_action_boxes_hold_every_candidate(splits):
     assert inside[:, torch.arange(grid.num_candidates), flat_cell].all()
 
 
+@pytest.mark.parametrize("splits", [1, 2, 3])
+def test_box_membership_is_the_closed_sub_boxes_and_their_bounds_hold_their_candidates(splits):
+    grid = LatentGridCandidates(trained_like_bcq(1), points_per_axis=5, box_splits=splits)
+    td = TensorDict({"observation": torch.randn(4, 6)}, [4])
+    member = grid.box_membership(splits, torch.float32, torch.device("cpu"))
+    assert member.shape == (splits ** 4, grid.num_candidates)
+    # independent: box (c_1..c_4) holds z iff edges[c_a] <= z_a <= edges[c_a + 1] on every axis
+    points = grid.candidate_points(td)[0].double()  # [n, 4], the float32 points
+    edges = [-0.5 + j / splits for j in range(splits + 1)]
+    for box, cell in enumerate(itertools.product(range(splits), repeat=4)):
+        expected = torch.ones(grid.num_candidates, dtype=torch.bool)
+        for axis, c in enumerate(cell):
+            lo = edges[c] - (1e-6 if c == 0 else 0.0)
+            hi = edges[c + 1] + (1e-6 if c == splits - 1 else 0.0)
+            expected &= (points[:, axis] >= lo) & (points[:, axis] <= hi)
+        assert torch.equal(member[box], expected)
+    assert member.any(0).all()  # every candidate lies in some box
+    if splits == 2:  # the centre point lies on the inner edge of every axis: in all 16 boxes
+        centre = int((points.abs().sum(-1) == 0).nonzero())
+        assert int(member[:, centre].sum()) == 16
+    # brute force: each box's action bounds hold the decoded actions of the candidates it holds
+    low, high = grid.grid_action_boxes(td, 2, splits)  # [4, m, 2]
+    actions = grid.candidate_actions(td).double()  # [4, n, 2]
+    inside = ((actions.unsqueeze(1) >= low.unsqueeze(2))
+              & (actions.unsqueeze(1) <= high.unsqueeze(2))).all(-1)  # [4, m, n]
+    assert inside[:, member].all()
+
+
+def test_precheck_box_levels_go_from_the_whole_latent_box_to_the_sub_boxes():
+    actor = trained_like_bcq(2)
+    assert LatentGridCandidates(actor, points_per_axis=3).precheck_box_levels() == (1, 2)
+    assert LatentGridCandidates(actor, points_per_axis=3, box_splits=3).precheck_box_levels() == (1, 3)
+    assert LatentGridCandidates(actor, points_per_axis=3, box_splits=1).precheck_box_levels() == (1,)
+    assert LatentGridCandidates(actor, points_per_axis=3, box_splits=0).precheck_box_levels() == (0,)
+    # the stand-ins give no decoder bounds: the perturbation's action range, nothing to split
+    stand_in = LatentGridCandidates(StandInBCQActor(), points_per_axis=3)
+    assert stand_in.precheck_box_levels() == (2,)
+    assert stand_in.box_membership(2, torch.float32, torch.device("cpu")) is None
+    assert LatentGridCandidates.precheck_before_rounds
+
+
 def test_grid_action_boxes_fall_back_to_the_action_range():
     actor = trained_like_bcq(2)
     td = TensorDict({"observation": torch.randn(3, 6)}, [3])

@@ -117,13 +117,18 @@ boxes whose union holds every candidate's action (on grids that bound index bloc
 the ``2^(D * precheck_depth)`` blocks of the grid, 16 for BEAR's 2-d grid by default, at most
 ``MAX_PRECHECK_BLOCKS``; otherwise
 :meth:`~torchrl_cpf.modules.product_candidate_grid.ProductCandidateGrid.grid_action_boxes`, for BCQ
-the decoder's and perturbation's bounds over 16 sub-boxes of the latent box), in one bound call. A
+the decoder's and perturbation's bounds over the whole latent box, then over its 16 sub-boxes
+for the rows that one leaves: ``precheck_box_levels``), in one bound call per level. A
 row whose bound exceeds ``-b`` on every box has no predicted-safe candidate, so it is infeasible
 exactly as the full grid would find, at the cost of the bounds instead of the remaining rounds
 and the full grid (``infeasibility_precheck``). For the other rows these are the blocks, and the
 bounds, of one level of the full grid's branch and bound, which therefore starts from them (the
-same mask), and DETERMINISTIC's search leaves out the blocks proven unsafe. Rows decided before
-it never pay for it.
+same mask), and the searches (DETERMINISTIC's, and RANDOM's in mass order) leave out the blocks
+proven unsafe; on BCQ's grid they leave out the candidates of the sub-boxes proven unsafe
+(``box_membership``). Rows decided before it never pay for it. On grids whose candidates cost
+far more than the proof (``precheck_before_rounds``: BCQ's, each decoded) RANDOM tries it right
+after the first round, before the later rounds' draws: every row it proves is infeasible
+whatever the draws, and the others go on as before, so the law is unchanged.
 The statistics are exact where ``grid_evaluated`` is set. Elsewhere (fast path) ``accept_rate`` is
 NaN (it cannot be estimated from mass-weighted draws without huge variance) unless
 ``accept_rate_samples = k > 0``: then it is the safe fraction of ``k`` candidates drawn uniformly
@@ -249,6 +254,10 @@ class _Decisions:
     # (rows [M], unsafe [M, K]): the rows the block precheck kept and which of the grid's K
     # precheck blocks its bounds proved unsafe (the same facts as bounded_blocks, per row)
     precheck_block_unsafe: tuple[torch.Tensor, torch.Tensor] | None = None
+    # (rows [M], unsafe [M, m], member [m, n]): the rows the box precheck kept, which of their
+    # finest level's m boxes it proved unsafe, and which candidates each box holds (grids with
+    # ``box_membership``, e.g. BCQ's latent sub-boxes), for the search to skip
+    precheck_box_unsafe: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
 
     def mark_infeasible(self, rows: torch.Tensor, accept_rate_known: bool = True) -> None:
         """``rows`` (indices or a mask) have no predicted-safe candidate of positive mass: their
@@ -350,7 +359,7 @@ class CPFFilter(TensorDictModuleBase):
             action boxes that hold every candidate (the
             ``2^(D * precheck_depth)`` index blocks of a grid with ``supports_action_bounds``,
             e.g. BEAR's, where they are at most ``MAX_PRECHECK_BLOCKS``; else
-            ``grid_action_boxes``: 16 latent sub-boxes' for BCQ; default
+            ``grid_action_boxes``: the latent box, then its 16 sub-boxes for BCQ; default
             ``True``; used where the estimator ``supports_interval_bounds``; not with
             ``least_unsafe_fallback``, which needs the whole grid's logits).
         precheck_depth: halvings of every grid axis for the precheck's blocks (default 2: 16
@@ -720,16 +729,40 @@ class CPFFilter(TensorDictModuleBase):
                                   lower.reshape(-1)[kept], upper.reshape(-1)[kept])
             out.precheck_block_unsafe = (rows[~proven], unsafe[~proven])
         else:
-            boxes = grid.grid_action_boxes(sub, out.action.shape[-1])
-            if boxes is None:
-                return proven
-            low, high = boxes  # [r, m, A]: every candidate's action lies in one of the m boxes
-            bound = self._bounds(observation, low, high)[0]
-            proven = (bound + bias.to(bound.dtype) > _BOUND_TOLERANCE).all(-1)
-            out.num_evaluated[rows] += low.shape[-2]
+            self._prove_by_boxes(sub, observation, rows, bias, proven, out)
         if bool(proven.any()):
             out.mark_infeasible(rows[proven])
         return proven
+
+    def _prove_by_boxes(self, sub: TensorDictBase, observation: torch.Tensor, rows: torch.Tensor,
+                        bias: torch.Tensor, proven: torch.Tensor, out: _Decisions) -> None:
+        """The box precheck of ``rows`` (``sub``, ``observation`` theirs): at each of the grid's
+        ``precheck_box_levels``, coarse to fine, bound ``d`` over boxes whose union holds every
+        candidate's action, for the rows the levels before left; sets ``proven`` where every
+        box of a level clears ``-b``. The last level's unsafe boxes of the rows left go to
+        ``out.precheck_box_unsafe`` where the grid tells which candidates each box holds."""
+        grid = self.candidates
+        left = torch.arange(rows.numel(), device=rows.device)  # positions in rows
+        unsafe = level = None
+        for level in grid.precheck_box_levels():
+            part = sub if left.numel() == rows.numel() else _take(sub, left)
+            boxes = grid.grid_action_boxes(part, out.action.shape[-1], level)
+            if boxes is None:
+                return
+            low, high = boxes  # [r, m, A]: every candidate's action lies in one of the m boxes
+            bound = self._bounds(_take(observation, left), low, high)[0]
+            unsafe = bound + bias.to(bound.dtype) > _BOUND_TOLERANCE
+            out.num_evaluated[rows[left]] += low.shape[-2]
+            now = unsafe.all(-1)
+            proven[left[now]] = True
+            left, unsafe = left[~now], unsafe[~now]
+            if left.numel() == 0:
+                return
+        if self._interval_pruning_applies():  # its branch and bound decides the rows left
+            return
+        member = grid.box_membership(level, observation.dtype, observation.device)
+        if member is not None and member.shape == (unsafe.shape[-1], grid.num_candidates):
+            out.precheck_box_unsafe = (rows[left], unsafe, member)
 
     def _block_precheck_applies(self) -> bool:
         """The precheck bounds index blocks: the grid bounds blocks and has at most
@@ -863,6 +896,7 @@ class CPFFilter(TensorDictModuleBase):
         remaining = torch.arange(num_rows, device=device)
         parked = remaining[:0]  # rows sent to the fallback before the last round
         safe_draws = total_draws = decided = None
+        proved_early = False  # the infeasibility proof ran after the first round
         draws: list[tuple[torch.Tensor, torch.Tensor]] = []
         for round_index, k in enumerate(self.draws_per_round):
             if remaining.numel() == 0:
@@ -922,6 +956,12 @@ class CPFFilter(TensorDictModuleBase):
             if round_index == 0 and remaining.numel() and len(self.draws_per_round) > 1:
                 concentrated = self._few_distinct(index[remaining])  # round 0 is whole
                 parked, remaining = remaining[concentrated], remaining[~concentrated]
+                if self.candidates.precheck_before_rounds:  # the proof before the later rounds
+                    proved_early = True
+                    left = torch.cat([parked, remaining]).sort().values
+                    proven = torch.zeros(num_rows, dtype=torch.bool, device=device)
+                    proven[left[self._prove_infeasible(flat, left, out)]] = True
+                    parked, remaining = parked[~proven[parked]], remaining[~proven[remaining]]
         if safe_draws is None:  # no rounds (draws_per_round=()) or no rows
             return remaining, draws
         fraction = safe_draws / total_draws.clamp_min(1.0)
@@ -930,6 +970,8 @@ class CPFFilter(TensorDictModuleBase):
         out.safe_mass[decided] = (fraction * inside)[decided]
         if parked.numel():
             remaining = torch.cat([parked, remaining]).sort().values
+        if proved_early:
+            return remaining, draws
         # prove the rows that every round rejected infeasible, if possible (one bound call)
         return remaining[~self._prove_infeasible(flat, remaining, out)], draws
 
@@ -1293,12 +1335,19 @@ class CPFFilter(TensorDictModuleBase):
     def _proven_unsafe_candidates(
         self, part: torch.Tensor, out: _Decisions, num_rows: int
     ) -> torch.Tensor | None:
-        """Bool ``[len(part), n]``: the candidates of the precheck's blocks whose lower bound
-        proves them predicted unsafe, for the flat rows ``part`` (one gather through the table
-        of which block holds each candidate); ``None`` where the block precheck did not bound
-        every row of ``part``."""
+        """Bool ``[len(part), n]``: the candidates of the precheck's blocks (or boxes) whose
+        lower bound proves them predicted unsafe, for the flat rows ``part`` (one gather
+        through the table of which block holds each candidate; for boxes, any unsafe box that
+        holds it); ``None`` where the precheck did not bound every row of ``part``."""
         if out.precheck_block_unsafe is None:
-            return None
+            if out.precheck_box_unsafe is None:
+                return None
+            kept_rows, box_unsafe, member = out.precheck_box_unsafe
+            at = self._positions_in(kept_rows, num_rows)[part]
+            if bool((at < 0).any()):
+                return None  # a row the precheck did not bound
+            # a candidate is ruled out by any unsafe box that holds it
+            return (box_unsafe[at].unsqueeze(-1) & member).any(-2)
         kept_rows, block_unsafe = out.precheck_block_unsafe
         at = self._positions_in(kept_rows, num_rows)[part]
         if bool((at < 0).any()):

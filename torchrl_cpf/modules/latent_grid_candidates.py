@@ -72,6 +72,10 @@ from torchrl_cpf.utils.argument_checks import check_optional_positive_int, check
 class LatentGridCandidates(ProductCandidateGrid):
     """Grid over a BCQ actor's clipped latent box (see the module docstring).
 
+    Its candidates cost a decoder and a perturbation pass each, far more than a bound over
+    the whole latent box, so the filter tries its infeasibility proof right after the first
+    round of draws (:attr:`precheck_before_rounds`).
+
     Args:
         actor: the BCQ actor; must expose ``vae`` (with ``decode(observation, z)``,
             ``latent_dim: int`` and ``latent_clip: float``) and ``perturbation``
@@ -92,6 +96,8 @@ class LatentGridCandidates(ProductCandidateGrid):
             ``L = 4``); 0 gives the perturbation's action range ``[-max_action, max_action]``
             only (see :meth:`grid_action_boxes`).
     """
+
+    precheck_before_rounds = True
 
     def __init__(
         self,
@@ -277,32 +283,24 @@ class LatentGridCandidates(ProductCandidateGrid):
         )
 
     def grid_action_boxes(
-        self, tensordict: TensorDictBase, action_dim: int
+        self, tensordict: TensorDictBase, action_dim: int, splits: int | None = None
     ) -> tuple[torch.Tensor, torch.Tensor] | None:
-        """Action boxes ``[K, box_splits ** L, A]`` that hold every candidate: every latent grid
-        point lies in ``[-c, c]^L``, so in one of its ``box_splits ** L`` equal closed sub-boxes,
-        and its action in that sub-box's bounds through the decoder (linear relaxation,
+        """Action boxes ``[K, splits ** L, A]`` that hold every candidate (``splits``: default
+        ``box_splits``): every latent grid point lies in ``[-c, c]^L``, so in one of its
+        ``splits ** L`` equal closed sub-boxes (:meth:`box_membership`), and its action in that
+        sub-box's bounds through the decoder (linear relaxation,
         :meth:`ConditionalVAE.decode_bounds`) and the perturbation (``a`` moves by at most
         ``phi * max_action``, then the clamp). Both include the float32 networks' rounding, so
         the boxes hold the candidates the filter evaluates. On the trained PointGoal1 BCQ these
         boxes prove 91 of 100 infeasible states of its filtered rollouts infeasible, against 11
         for ``[-1, 1]^2``, at ~12 ms per state instead of a ~70 ms decode of the whole grid
-        (``docs/decisions.md``). Falls back to :meth:`grid_action_box` with ``box_splits = 0``
+        (``docs/decisions.md``). Falls back to :meth:`grid_action_box` with ``splits = 0``
         or networks without bounds."""
-        if self.box_splits == 0 or not self._decoder_bounds_apply():
+        splits = self.box_splits if splits is None else splits
+        if splits == 0 or not self._decoder_bounds_apply():
             return super().grid_action_boxes(tensordict, action_dim)
         observation = tensordict.get(self.observation_key)
-        f64 = torch.float64
-        edges = torch.linspace(-self.latent_clip, self.latent_clip, self.box_splits + 1,
-                               dtype=f64, device=observation.device)
-        # the ends must hold the latents the decoder sees, rounded to the observation's dtype
-        # (float32(c) can exceed c by an ulp); the inner edges only split the box
-        points = self.axis_points(tensordict).to(f64)
-        edges[0] = torch.minimum(edges[0], points.min())
-        edges[-1] = torch.maximum(edges[-1], points.max())
-        cells = torch.cartesian_prod(*[torch.arange(self.box_splits, device=observation.device)]
-                                     * self.latent_dim).reshape(-1, self.latent_dim)
-        z_low, z_high = edges[cells], edges[cells + 1]  # [m, L]
+        z_low, z_high = self._latent_sub_boxes(splits, observation.dtype, observation.device)
         lows, highs = [], []
         for start in range(0, observation.shape[0], 64):  # bounds memory: [2, r, m, L+1, width]
             obs = observation[start : start + 64].unsqueeze(-2)
@@ -312,6 +310,54 @@ class LatentGridCandidates(ProductCandidateGrid):
             lows.append(low)
             highs.append(high)
         return torch.cat(lows), torch.cat(highs)
+
+    def precheck_box_levels(self) -> tuple[int | None, ...]:
+        """The ``splits`` of :meth:`grid_action_boxes` the filter's infeasibility proof tries,
+        coarse to fine: the whole latent box first (one bound; on the trained PointGoal1 BCQ it
+        proves most infeasible states at a third of the 16 sub-boxes' cost), then the
+        ``box_splits ** L`` sub-boxes for the states it leaves (``docs/decisions.md``)."""
+        if self.box_splits > 1 and self._decoder_bounds_apply():
+            return (1, self.box_splits)
+        return (self.box_splits,)
+
+    def box_membership(self, splits: int | None, dtype: torch.dtype,
+                       device: torch.device) -> torch.Tensor | None:
+        """Bool ``[splits ** L, n]``: which candidates' latent points (in ``dtype``, as the
+        decoder sees them) lie in each closed sub-box of :meth:`grid_action_boxes`, so that a
+        box proven unsafe rules out its candidates without decoding them (points on an inner
+        edge lie in both boxes); ``None`` where the boxes are not latent sub-boxes."""
+        splits = self.box_splits if splits is None else splits
+        if splits == 0 or not self._decoder_bounds_apply():
+            return None
+        key = (splits, dtype, str(device))
+        cached = getattr(self, "_membership_cache", None)
+        if cached is None or cached[0] != key:
+            z_low, z_high = self._latent_sub_boxes(splits, dtype, device)  # [m, L]
+            points = self.latent_points.to(device=device, dtype=dtype).to(torch.float64)  # [P]
+            inside = ((points >= z_low.unsqueeze(-1)) & (points <= z_high.unsqueeze(-1)))  # [m, L, P]
+            axis_index = self.flat_to_axis_index(
+                torch.arange(self.num_candidates, device=device))  # [n, L]
+            axes = torch.arange(self.num_axes, device=device)
+            member = inside[:, axes, axis_index].all(-1)  # [m, n]
+            cached = (key, member)
+            self._membership_cache = cached
+        return cached[1]
+
+    def _latent_sub_boxes(self, splits: int, dtype: torch.dtype,
+                          device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+        """Float64 corners ``(z_low, z_high)`` ``[splits ** L, L]`` of the equal sub-boxes of
+        the latent box, in ``cartesian_prod`` order; the outer ends widened to hold the points
+        rounded to ``dtype`` (float32(c) can exceed c by an ulp); the inner edges only split
+        the box."""
+        f64 = torch.float64
+        edges = torch.linspace(-self.latent_clip, self.latent_clip, splits + 1, dtype=f64,
+                               device=device)
+        points = self.latent_points.to(device=device, dtype=dtype).to(f64)
+        edges[0] = torch.minimum(edges[0], points.min())
+        edges[-1] = torch.maximum(edges[-1], points.max())
+        cells = torch.cartesian_prod(*[torch.arange(splits, device=device)]
+                                     * self.latent_dim).reshape(-1, self.latent_dim)
+        return edges[cells], edges[cells + 1]
 
     def extra_repr(self) -> str:
         return (

@@ -77,6 +77,10 @@ class ProductCandidateGrid(TensorDictModuleBase, abc.ABC):
     num_axes: int
     points_per_axis: int
     action_dim: int
+    #: whether the filter's RANDOM fast path tries its infeasibility proof right after the first
+    #: round of draws instead of after every round: worth it where a candidate costs far more
+    #: than the proof (BCQ's decoded latent grid), not where it costs one estimator row (BEAR)
+    precheck_before_rounds: bool = False
 
     @property
     def num_candidates(self) -> int:
@@ -142,14 +146,27 @@ class ProductCandidateGrid(TensorDictModuleBase, abc.ABC):
         return self.block_action_bounds(tensordict, lo, torch.full_like(lo, self.points_per_axis))
 
     def grid_action_boxes(
-        self, tensordict: TensorDictBase, action_dim: int
+        self, tensordict: TensorDictBase, action_dim: int, splits: int | None = None
     ) -> tuple[torch.Tensor, torch.Tensor] | None:
         """Float64 boxes ``[K, m, action_dim]`` whose union holds every candidate's action at
         the states of ``tensordict`` (batch ``[K]``), or ``None``; the filter proves a state
-        infeasible when ``d`` is bounded above ``-b`` on every box. Default: the single box of
-        :meth:`grid_action_box`."""
+        infeasible when ``d`` is bounded above ``-b`` on every box. ``splits``: one of
+        :meth:`precheck_box_levels`. Default: the single box of :meth:`grid_action_box`."""
         box = self.grid_action_box(tensordict, action_dim)
         return None if box is None else (box[0].unsqueeze(-2), box[1].unsqueeze(-2))
+
+    def precheck_box_levels(self) -> tuple[int | None, ...]:
+        """The ``splits`` arguments of :meth:`grid_action_boxes` that the infeasibility proof
+        tries in turn, coarse to fine, each on the states the one before left (default: one
+        level)."""
+        return (None,)
+
+    def box_membership(self, splits: int | None, dtype: torch.dtype,
+                       device: torch.device) -> torch.Tensor | None:
+        """Bool ``[m, n]``: the candidates whose action lies in each box of
+        :meth:`grid_action_boxes` at ``splits``, or ``None`` (default) where the grid cannot
+        tell; a box proven unsafe then rules out its candidates."""
+        return None
 
     # ------------------------------------------------------------------ derived quantities
     def _batch_shape(self, tensordict: TensorDictBase) -> torch.Size:
