@@ -973,9 +973,9 @@ def test_latent_grid_precheck_proves_infeasible_states_from_decoder_bounds(mode)
         assert int(wide["cpf", "num_evaluated"]) >= n
 
 
-def small_bcq_problem():
+def small_bcq_problem(row: int = 2):
     """Small real BCQ networks and estimator (seed 0), a 625-candidate latent grid, a state
-    where some of the 16 latent sub-boxes' bounds rule their candidates out, and its
+    (``row`` 2: some of the 16 latent sub-boxes' bounds rule their candidates out) and its
     candidates' ``d``."""
     from torchrl_cpf.modules.bcq_actor import BCQActor
     from torchrl_cpf.modules.bcq_perturbation import BCQPerturbation
@@ -988,7 +988,7 @@ def small_bcq_problem():
     est = SafetyMarginEstimator(6, 2, [3, 4, 5], margins=0.5, hidden_sizes=[32, 32],
                                 residual=True)
     est.fit_input_normalization(torch.randn(100, 6) * 2 + 1)
-    observation = torch.randn(6, 6)[2:3]
+    observation = torch.randn(6, 6)[row : row + 1]
     grid = LatentGridCandidates(actor, points_per_axis=5)
     td = TensorDict({"observation": observation}, [1])
     with torch.no_grad():
@@ -1077,6 +1077,34 @@ def test_latent_grid_law_with_sub_boxes_proven_unsafe_and_the_proof_before_the_l
         fast = CPFFilter(grid, est)(td.clone())
         full = CPFFilter(grid, est, fast=False, interval_pruning=False)(td.clone())
     assert torch.equal(fast["cpf", "candidate_index"], full["cpf", "candidate_index"])
+
+
+@pytest.mark.parametrize("mode", [RANDOM, DETERMINISTIC])
+def test_latent_grid_proof_starts_from_the_whole_box_while_it_proves(mode):
+    """The whole latent box's bound is tried first (RANDOM: right after the first round) while
+    it proves states; on a state only the 16 sub-boxes prove, it is dropped after its first
+    failure, tried again every 16th proof, and the filter goes on as without it (RANDOM: the
+    256 later draws, then the sub-boxes). The flags are the full grid's throughout."""
+    grid, est, td, d = small_bcq_problem(row=0)
+    first = 16 if mode == RANDOM else 64
+    for margin, expected in ((0.05, [first + 1] * 5), (0.02, None)):
+        est.set_calibration_bias(float(-d.min()) + margin)
+        for s in (1, 2):  # the whole box proves the state at 0.05, only the sub-boxes at 0.02
+            low, high = grid.grid_action_boxes(td, 2, s)
+            proves = bool((est.unsafe_logit_bounds(td["observation"], low, high)[0]
+                           + est.calibration_bias.double() > 0).all())
+            assert proves == (s == 2 or margin == 0.05)
+        if expected is None:
+            later = first + 256 + 16 if mode == RANDOM else first + 16
+            expected = [first + 1 + 16] + [later] * 15 + [first + 1 + 16]
+        filt = CPFFilter(grid, est, concentrated_draws=0.0)
+        torch.manual_seed(0)
+        with set_exploration_type(mode):
+            full = CPFFilter(grid, est, fast=False, interval_pruning=False)(td.clone())
+            outs = [filt(td.clone()) for _ in range(len(expected))]
+        assert full["cpf", "infeasible"].all()
+        assert all(bool(out["cpf", "infeasible"].all()) for out in outs)
+        assert [int(out["cpf", "num_evaluated"]) for out in outs] == expected
 
 
 # ---------------------------------------------------------------------- bad input

@@ -227,6 +227,15 @@ _LOG_NEGLIGIBLE_REST = -50.0
 #: The most index blocks the precheck bounds per state (16 for a 2-d grid at depth 2; a 4-d
 #: latent grid would need 256 there and keeps its ``grid_action_boxes`` instead).
 MAX_PRECHECK_BLOCKS = 64
+# The box precheck's coarsest level (BCQ: the whole latent box) is tried first while it proves
+# at least this share of the rows it is tried on (a decayed count, ``_COARSE_MEMORY`` per try),
+# and once every ``_COARSE_RETRY`` proof calls otherwise. One coarse bound costs about a third
+# of what a proven row saves (the later rounds' draws and the sub-boxes: 3-4 against ~3 + ~6 ms
+# on the trained PointGoal1 BCQ); where the bounds are too loose to prove anything (untrained
+# networks, states infeasible by a hair) it would only add its cost.
+_COARSE_PAYS = 1.0 / 3.0
+_COARSE_MEMORY = 0.9
+_COARSE_RETRY = 16
 #: With more than one torch thread, the native kernel (one thread) evaluates at most this many
 #: (state, candidate) pairs per call; larger calls take torch's threaded matrix products.
 _NATIVE_PAIRS_WITH_THREADS = 4096
@@ -526,6 +535,10 @@ class CPFFilter(TensorDictModuleBase):
             getattr(estimator, "unchecked_unsafe_logit_bounds", None)
         ) and callable(getattr(estimator, "bound_parameters", None))
         self._compiled_bounds = None
+        # rows the box precheck's coarsest level was tried on and proved (decayed), and the
+        # proof calls since it was last tried: see _coarse_level_pays
+        self._coarse_tried = self._coarse_proven = 0.0
+        self._coarse_skipped = 0
         # (observation, _PreparedStates | None) during a decision: see _logit_calls
         self._prepared_states: tuple[torch.Tensor, _PreparedStates | None] | None = None
         self.fast = bool(fast)
@@ -699,12 +712,13 @@ class CPFFilter(TensorDictModuleBase):
         )
 
     def _prove_infeasible(
-        self, flat: TensorDictBase, rows: torch.Tensor, out: _Decisions
+        self, flat: TensorDictBase, rows: torch.Tensor, out: _Decisions, coarse: bool = True
     ) -> torch.Tensor:
         """Bool mask over ``rows``: the rows whose whole grid is provably predicted unsafe (one
         bound call over boxes that hold every candidate), marked infeasible in ``out``; all
         False where the check does not apply. On grids with block bounds every block of the
-        other rows is kept, with its bounds, in ``out.bounded_blocks``."""
+        other rows is kept, with its bounds, in ``out.bounded_blocks``. ``coarse``: the box
+        precheck starts from the grid's coarsest level (see :meth:`_coarse_level_pays`)."""
         proven = torch.zeros(rows.numel(), dtype=torch.bool, device=rows.device)
         if not (rows.numel() and self._precheck_applies()):
             return proven
@@ -729,22 +743,27 @@ class CPFFilter(TensorDictModuleBase):
                                   lower.reshape(-1)[kept], upper.reshape(-1)[kept])
             out.precheck_block_unsafe = (rows[~proven], unsafe[~proven])
         else:
-            self._prove_by_boxes(sub, observation, rows, bias, proven, out)
+            self._prove_by_boxes(sub, observation, rows, bias, proven, out, coarse)
         if bool(proven.any()):
             out.mark_infeasible(rows[proven])
         return proven
 
     def _prove_by_boxes(self, sub: TensorDictBase, observation: torch.Tensor, rows: torch.Tensor,
-                        bias: torch.Tensor, proven: torch.Tensor, out: _Decisions) -> None:
+                        bias: torch.Tensor, proven: torch.Tensor, out: _Decisions,
+                        coarse: bool = True) -> None:
         """The box precheck of ``rows`` (``sub``, ``observation`` theirs): at each of the grid's
-        ``precheck_box_levels``, coarse to fine, bound ``d`` over boxes whose union holds every
-        candidate's action, for the rows the levels before left; sets ``proven`` where every
-        box of a level clears ``-b``. The last level's unsafe boxes of the rows left go to
-        ``out.precheck_box_unsafe`` where the grid tells which candidates each box holds."""
+        ``precheck_box_levels`` (without the coarsest unless ``coarse``), coarse to fine, bound
+        ``d`` over boxes whose union holds every candidate's action, for the rows the levels
+        before left; sets ``proven`` where every box of a level clears ``-b``. The last level's
+        unsafe boxes of the rows left go to ``out.precheck_box_unsafe`` where the grid tells
+        which candidates each box holds."""
         grid = self.candidates
         left = torch.arange(rows.numel(), device=rows.device)  # positions in rows
         unsafe = level = None
-        for level in grid.precheck_box_levels():
+        levels = grid.precheck_box_levels()
+        if len(levels) > 1 and not coarse:
+            levels = levels[1:]
+        for depth, level in enumerate(levels):
             part = sub if left.numel() == rows.numel() else _take(sub, left)
             boxes = grid.grid_action_boxes(part, out.action.shape[-1], level)
             if boxes is None:
@@ -755,6 +774,9 @@ class CPFFilter(TensorDictModuleBase):
             out.num_evaluated[rows[left]] += low.shape[-2]
             now = unsafe.all(-1)
             proven[left[now]] = True
+            if depth == 0 and len(levels) > 1 and coarse:  # how often the coarsest level proves
+                self._coarse_tried = _COARSE_MEMORY * self._coarse_tried + left.numel()
+                self._coarse_proven = _COARSE_MEMORY * self._coarse_proven + int(now.sum())
             left, unsafe = left[~now], unsafe[~now]
             if left.numel() == 0:
                 return
@@ -763,6 +785,27 @@ class CPFFilter(TensorDictModuleBase):
         member = grid.box_membership(level, observation.dtype, observation.device)
         if member is not None and member.shape == (unsafe.shape[-1], grid.num_candidates):
             out.precheck_box_unsafe = (rows[left], unsafe, member)
+
+    def _starts_coarse(self, num_rows: int) -> bool:
+        """:meth:`_coarse_level_pays` where a precheck of ``num_rows`` rows will run, else
+        ``True`` (nothing to decide, nothing counted)."""
+        if num_rows == 0 or not self._precheck_applies():
+            return True
+        return self._coarse_level_pays()
+
+    def _coarse_level_pays(self) -> bool:
+        """Whether this decision's box precheck starts from the grid's coarsest level (and, on
+        grids with ``precheck_before_rounds``, runs before the later rounds): while that level
+        proves at least ``_COARSE_PAYS`` of the rows it is tried on (decayed counts), and on
+        every ``_COARSE_RETRY``-th call otherwise, so that the counts follow the states. Either
+        way the decisions are the same (only which bounds are computed, and when, changes)."""
+        if self._coarse_tried == 0.0 or self._coarse_proven >= _COARSE_PAYS * self._coarse_tried:
+            return True
+        self._coarse_skipped += 1
+        if self._coarse_skipped < _COARSE_RETRY:
+            return False
+        self._coarse_skipped = 0
+        return True
 
     def _block_precheck_applies(self) -> bool:
         """The precheck bounds index blocks: the grid bounds blocks and has at most
@@ -897,6 +940,7 @@ class CPFFilter(TensorDictModuleBase):
         parked = remaining[:0]  # rows sent to the fallback before the last round
         safe_draws = total_draws = decided = None
         proved_early = False  # the infeasibility proof ran after the first round
+        coarse = None  # asked once, where a proof runs: see _coarse_level_pays
         draws: list[tuple[torch.Tensor, torch.Tensor]] = []
         for round_index, k in enumerate(self.draws_per_round):
             if remaining.numel() == 0:
@@ -956,7 +1000,9 @@ class CPFFilter(TensorDictModuleBase):
             if round_index == 0 and remaining.numel() and len(self.draws_per_round) > 1:
                 concentrated = self._few_distinct(index[remaining])  # round 0 is whole
                 parked, remaining = remaining[concentrated], remaining[~concentrated]
-                if self.candidates.precheck_before_rounds:  # the proof before the later rounds
+                if self.candidates.precheck_before_rounds:
+                    coarse = self._starts_coarse(remaining.numel() + parked.numel())
+                if self.candidates.precheck_before_rounds and coarse:  # before the later rounds
                     proved_early = True
                     left = torch.cat([parked, remaining]).sort().values
                     proven = torch.zeros(num_rows, dtype=torch.bool, device=device)
@@ -973,7 +1019,9 @@ class CPFFilter(TensorDictModuleBase):
         if proved_early:
             return remaining, draws
         # prove the rows that every round rejected infeasible, if possible (one bound call)
-        return remaining[~self._prove_infeasible(flat, remaining, out)], draws
+        if coarse is None:
+            coarse = self._starts_coarse(remaining.numel())
+        return remaining[~self._prove_infeasible(flat, remaining, out, coarse)], draws
 
     def _few_distinct(self, index: torch.Tensor) -> torch.Tensor:
         """Bool ``[r]``: the rows of draws ``index [r, k]`` that hit at most
@@ -1067,7 +1115,8 @@ class CPFFilter(TensorDictModuleBase):
             self._store_top(out, rows[remaining], done, chosen, position, actions)
             tested_index, tested_safe = top_index[~done], safe[~done]
             remaining = remaining[~done]
-        kept = ~self._prove_infeasible(flat, rows[remaining], out)
+        kept = ~self._prove_infeasible(flat, rows[remaining], out,
+                                       self._starts_coarse(remaining.numel()))
         remaining, tested_index, tested_safe = remaining[kept], tested_index[kept], tested_safe[kept]
         if remaining.numel() == 0:
             return
