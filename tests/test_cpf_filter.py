@@ -1082,8 +1082,8 @@ def test_latent_grid_law_with_sub_boxes_proven_unsafe_and_the_proof_before_the_l
 @pytest.mark.parametrize("mode", [RANDOM, DETERMINISTIC])
 def test_latent_grid_proof_starts_from_the_whole_box_while_it_proves(mode):
     """The whole latent box's bound is tried first (RANDOM: right after the first round) while
-    it proves states; on a state only the 16 sub-boxes prove, it is dropped after its first
-    failure, tried again every 16th proof, and the filter goes on as without it (RANDOM: the
+    it proves states; on a state only the 16 sub-boxes prove, it is dropped once its counts
+    reach 4 rows (5 failures), tried again every 16th proof, and the filter goes on as without it (RANDOM: the
     256 later draws, then the sub-boxes). The flags are the full grid's throughout."""
     grid, est, td, d = small_bcq_problem(row=0)
     first = 16 if mode == RANDOM else 64
@@ -1096,7 +1096,8 @@ def test_latent_grid_proof_starts_from_the_whole_box_while_it_proves(mode):
             assert proves == (s == 2 or margin == 0.05)
         if expected is None:
             later = first + 256 + 16 if mode == RANDOM else first + 16
-            expected = [first + 1 + 16] + [later] * 15 + [first + 1 + 16]
+            # judged from 4 rows on (decayed by 0.9 per try: the 5th try reaches 4.1)
+            expected = [first + 1 + 16] * 5 + [later] * 15 + [first + 1 + 16]
         filt = CPFFilter(grid, est, concentrated_draws=0.0)
         torch.manual_seed(0)
         with set_exploration_type(mode):

@@ -236,6 +236,7 @@ MAX_PRECHECK_BLOCKS = 64
 _COARSE_PAYS = 1.0 / 3.0
 _COARSE_MEMORY = 0.9
 _COARSE_RETRY = 16
+_COARSE_MIN_ROWS = 4.0  # the counts judge only from this many rows (decayed) on
 #: With more than one torch thread, the native kernel (one thread) evaluates at most this many
 #: (state, candidate) pairs per call; larger calls take torch's threaded matrix products.
 _NATIVE_PAIRS_WITH_THREADS = 4096
@@ -796,10 +797,12 @@ class CPFFilter(TensorDictModuleBase):
     def _coarse_level_pays(self) -> bool:
         """Whether this decision's box precheck starts from the grid's coarsest level (and, on
         grids with ``precheck_before_rounds``, runs before the later rounds): while that level
-        proves at least ``_COARSE_PAYS`` of the rows it is tried on (decayed counts), and on
-        every ``_COARSE_RETRY``-th call otherwise, so that the counts follow the states. Either
+        proves at least ``_COARSE_PAYS`` of the rows it is tried on (decayed counts, judged
+        from ``_COARSE_MIN_ROWS`` rows on), and on every ``_COARSE_RETRY``-th call otherwise,
+        so that the counts follow the states. Either
         way the decisions are the same (only which bounds are computed, and when, changes)."""
-        if self._coarse_tried == 0.0 or self._coarse_proven >= _COARSE_PAYS * self._coarse_tried:
+        tried = self._coarse_tried
+        if tried < _COARSE_MIN_ROWS or self._coarse_proven >= _COARSE_PAYS * tried:
             return True
         self._coarse_skipped += 1
         if self._coarse_skipped < _COARSE_RETRY:
