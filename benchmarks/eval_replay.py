@@ -21,6 +21,14 @@ All three draw from the same law, so their infeasible rows must agree (checked; 
 kernel's float32 sums may decide a candidate with ``d + b`` within rounding of 0 the other
 way).
 
+With ``base=bcq`` (or ``bcql``) the trained BCQ's latent grid is replayed instead, in two
+configurations of the default filter: ``native`` (the linear-relaxation bounds of its
+infeasibility proofs in the native kernel, ``native/linear_relaxation_bounds.c``) and
+``pytorch_bounds`` (the same bounds by PyTorch's operations, as before session 30). Their
+infeasible rows must agree, and so must every DETERMINISTIC decision (``--deterministic``
+replays that mode too); with the same proofs the RANDOM draws, and so its decisions, agree
+as well.
+
     python benchmarks/eval_replay.py [--episodes 10] [--every 2] [--reps 2] [--threads 1]
 
 Prints one JSON object ending with a ``"summary"`` entry: ``native_ms_per_batch``,
@@ -49,6 +57,7 @@ from torchrl_cpf.modules.gaussian_grid_candidates import GaussianGridCandidates 
 
 RECIPES = Path(__file__).resolve().parent.parent / "recipes"
 FALLBACKS = ("native", "search", "full_grid")
+BCQ_CONFIGS = ("native", "pytorch_bounds")
 
 
 def _record(cfg, base_loss, estimator, episodes: int) -> list[TensorDict]:
@@ -61,7 +70,7 @@ def _record(cfg, base_loss, estimator, episodes: int) -> list[TensorDict]:
 
     def record(td, ended) -> None:  # noqa: ANN001
         flat = td.reshape(-1)
-        batches.append(flat.select("observation", "loc", "scale", "action").clone())
+        batches.append(flat.select("observation", "loc", "scale", "action", strict=False).clone())
 
     env = recipe_utils.make_filtered_env(cfg, episodes=episodes)
     policy = recipe_utils.make_filtered_policy(cfg, base_loss, estimator)
@@ -80,6 +89,8 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     parser.add_argument("--pipeline", nargs="*", default=["task=PointGoal1", "base=bear",
                                                           "profile=cpu"])
+    parser.add_argument("--deterministic", action="store_true",
+                        help="BCQ: also replay DETERMINISTIC and compare every decision")
     args = parser.parse_args()
     if args.episodes < 1 or args.every < 1 or args.reps < 1:
         parser.error("--episodes, --every and --reps must be >= 1")
@@ -92,8 +103,9 @@ def main() -> None:
 
     with initialize_config_dir(str(RECIPES / "config"), version_base="1.3"):
         cfg = compose("pipeline", overrides=args.pipeline + [f"delta={args.delta}"])
-    if cfg.base.name not in ("bear", "bearl"):
-        parser.error("the replay builds BEAR's Gaussian grid: use base=bear or base=bearl")
+    if cfg.base.name not in ("bear", "bearl", "bcq", "bcql"):
+        parser.error("the replay builds BEAR's Gaussian grid or BCQ's latent grid: use "
+                     "base=bear, bearl, bcq or bcql")
     try:
         base_loss, _ = recipe_utils.load_base(cfg)
         estimator, _ = recipe_utils.load_estimator(cfg)
@@ -106,6 +118,9 @@ def main() -> None:
     batches = _record(cfg, base_loss, estimator, args.episodes)[:: args.every]
     record_s = time.perf_counter() - start
     torch.set_num_threads(args.threads)  # the env's close may reset it
+    if cfg.base.name in ("bcq", "bcql"):
+        _replay_bcq(args, cfg, base_loss, estimator, batches, record_s)
+        return
 
     grid = GaussianGridCandidates(recipe_utils.task_defaults(cfg.task).action_dim,
                                   half_width=cfg.filter.gaussian_half_width,
@@ -146,6 +161,66 @@ def main() -> None:
         "batches": len(batches),
         "states_per_batch": batches[0].numel() if batches else 0,
         "infeasible_fraction": float(infeasible["search"].double().mean()),
+        "record_s": record_s,
+        "wall_s": times,
+        "overrides": args.pipeline,
+        "delta": args.delta,
+        "summary": summary,
+    }, indent=1))
+
+
+def _replay_bcq(args, cfg, base_loss, estimator, batches, record_s) -> None:  # noqa: ANN001
+    """BCQ's latent grid: the proofs' bounds in the native kernel against PyTorch's."""
+    from torchrl_cpf.modules import linear_relaxation_bounds
+    from torchrl_cpf.modules.latent_grid_candidates import LatentGridCandidates
+
+    native_bounds = linear_relaxation_bounds._native_split_mlp_bounds
+    modes = [("random", ExplorationType.RANDOM)]
+    if args.deterministic:
+        modes.append(("deterministic", ExplorationType.DETERMINISTIC))
+    times = {f"{mode}_{name}": [] for mode, _ in modes for name in BCQ_CONFIGS}
+    evaluated, infeasible, actions = {}, {}, {}
+    try:
+        for rep in range(args.reps):
+            for mode, exploration in modes:
+                for name in BCQ_CONFIGS:
+                    linear_relaxation_bounds._native_split_mlp_bounds = (
+                        native_bounds if name == "native" else (lambda *a: None))
+                    grid = LatentGridCandidates(base_loss.actor,
+                                                points_per_axis=cfg.filter.latent_points_per_axis)
+                    filt = CPFFilter(grid, estimator,
+                                     accept_rate_samples=cfg.filter.accept_rate_samples)
+                    torch.manual_seed(rep)
+                    total, flags, chosen = 0, [], []
+                    with set_exploration_type(exploration), torch.no_grad():
+                        begin = time.perf_counter()
+                        for batch in batches:
+                            out = filt(batch.clone())
+                            total += int(out["cpf", "num_evaluated"].sum())
+                            flags.append(out["cpf", "infeasible"])
+                            chosen.append(out["action"])
+                        times[f"{mode}_{name}"].append(time.perf_counter() - begin)
+                    key = f"{mode}_{name}"
+                    evaluated[key] = total / sum(b.numel() for b in batches)
+                    infeasible[key], actions[key] = torch.cat(flags), torch.cat(chosen)
+    finally:
+        linear_relaxation_bounds._native_split_mlp_bounds = native_bounds
+    per_batch = {key: 1e3 * min(value) / len(batches) for key, value in times.items()}
+    summary = {}
+    for mode, _ in modes:
+        a, b = f"{mode}_native", f"{mode}_pytorch_bounds"
+        summary[f"{mode}_native_ms_per_batch"] = per_batch[a]
+        summary[f"{mode}_pytorch_bounds_ms_per_batch"] = per_batch[b]
+        summary[f"{mode}_bounds_speedup"] = per_batch[b] / per_batch[a]
+        summary[f"{mode}_evaluated_per_state"] = evaluated[a]
+        summary[f"{mode}_same_infeasible_rows"] = bool(torch.equal(infeasible[a], infeasible[b]))
+        # the same proofs consume the same random numbers: RANDOM's draws agree too
+        summary[f"{mode}_same_decisions"] = bool(torch.equal(actions[a], actions[b]))
+    print(json.dumps({
+        "machine": machine_info(),
+        "batches": len(batches),
+        "states_per_batch": batches[0].numel() if batches else 0,
+        "infeasible_fraction": float(infeasible["random_native"].double().mean()),
         "record_s": record_s,
         "wall_s": times,
         "overrides": args.pipeline,

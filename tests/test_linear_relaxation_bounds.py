@@ -4,6 +4,7 @@ import pytest
 import torch
 from torch import nn
 
+from torchrl_cpf.modules import linear_relaxation_bounds
 from torchrl_cpf.modules.interval_safe_set import interval_safe_mask
 from torchrl_cpf.modules.linear_relaxation_bounds import split_mlp_bounds, supports_linear_relaxation
 from torchrl_cpf.modules.safety_margin_estimator import SafetyMarginEstimator
@@ -41,7 +42,11 @@ def sampled_d(est, obs, low, high, per_box=400):
     [{}, {"residual": True, "max_change": 0.2, "heads": "max"}, {"hidden_sizes": [16, 16, 16]},
      {"output_mode": "logsumexp", "temperature": 0.1}, {"hidden_sizes": [64]}],
 )
-def test_bounds_hold_every_float32_output_in_the_box(method, kwargs):
+@pytest.mark.parametrize("path", ["native", "pytorch"])
+def test_bounds_hold_every_float32_output_in_the_box(method, kwargs, path, monkeypatch):
+    if path == "pytorch":  # the native kernel declines: PyTorch's operations bound
+        monkeypatch.setattr(linear_relaxation_bounds, "_native_split_mlp_bounds",
+                            lambda *args: None)
     for seed in range(3):
         est = estimator(seed, method, **kwargs)
         obs = torch.randn(4, 6) * 3
@@ -249,3 +254,92 @@ def test_widen_makes_a_nan_or_infinite_error_the_whole_line():
                                            dtype=torch.float64))
     assert torch.equal(upper, torch.tensor([1.5, float("inf"), float("inf"), float("inf")],
                                            dtype=torch.float64))
+
+
+def random_split_mlp(generator: torch.Generator, d0: int, action_dim: int, widths: list[int],
+                     out: int, biases: bool = True):
+    """A SplitInputLinear and a ReLU trunk with random weights (some layers without bias)."""
+    torch.manual_seed(int(torch.randint(0, 2**31 - 1, (), generator=generator)))
+    first = SplitInputLinear((d0, action_dim), widths[0])
+    layers: list[nn.Module] = []
+    for i, (a, b) in enumerate(zip(widths, widths[1:] + [out])):
+        layers += [nn.ReLU(), nn.Linear(a, b, bias=biases or i % 2 == 0)]
+    return first, nn.Sequential(*layers)
+
+
+def test_native_bounds_equal_pytorch_bounds_to_float64_rounding():
+    """The native kernel computes split_mlp_bounds' own operations (in another summation
+    order): the same bounds to float64 rounding, on random networks and boxes, with and without
+    rounding and a fixed radius, layers without bias, NaN and infinite box ends."""
+    from torchrl_cpf.modules.native_first_round import native_library
+
+    if native_library() is None:
+        pytest.skip("no C compiler: the native kernel is not built")
+    g = torch.Generator().manual_seed(0)
+    worst = 0.0
+    for trial in range(24):
+        d0, a = (int(torch.randint(1, 70, (), generator=g)), int(torch.randint(1, 6, (),
+                                                                                 generator=g)))
+        widths = [int(torch.randint(1, 45, (), generator=g))
+                  for _ in range(int(torch.randint(1, 4, (), generator=g)))]
+        first, trunk = random_split_mlp(g, d0, a, widths, int(torch.randint(1, 5, (), generator=g)),
+                                        biases=trial % 3 != 0)
+        rows, boxes = int(torch.randint(1, 5, (), generator=g)), int(torch.randint(1, 14, (),
+                                                                                 generator=g))
+        fixed = torch.randn(rows, 1, d0, generator=g, dtype=torch.float64)
+        low = torch.randn(rows, boxes, a, generator=g)
+        high = low + torch.rand(rows, boxes, a, generator=g) * 3 * float(trial % 4 != 0)
+        if trial == 5:
+            low[0, 0, 0], high[-1, -1, -1] = float("nan"), float("inf")
+        for rounding in (True, False):
+            for radius in (None, torch.rand(rows, 1, d0, generator=g, dtype=torch.float64) * 1e-6):
+                eager = split_mlp_bounds(first, trunk, fixed, low, high, rounding=rounding,
+                                         fixed_radius=radius, native=False)
+                native = split_mlp_bounds(first, trunk, fixed, low, high, rounding=rounding,
+                                          fixed_radius=radius, native=True)
+                for x, y in zip(eager, native):
+                    assert x.shape == y.shape and x.dtype == y.dtype == torch.float64
+                    assert torch.equal(x.isnan(), y.isnan())
+                    assert torch.equal(x.isinf() & (x > 0), y.isinf() & (y > 0))
+                    finite = x.isfinite()
+                    gap = (x[finite] - y[finite]).abs() / x[finite].abs().clamp_min(1.0)
+                    worst = max(worst, float(gap.max()) if gap.numel() else 0.0)
+    assert worst < 1e-12
+
+
+def test_native_bounds_hold_every_float32_output_in_the_box():
+    """The native bounds hold what the float32 network computes (sampled points, corners)."""
+    g = torch.Generator().manual_seed(1)
+    first, trunk = random_split_mlp(g, 7, 3, [40, 24], 2)
+    fixed = torch.randn(3, 1, 7, generator=g)
+    low = torch.rand(3, 6, 3, generator=g) * 2 - 1
+    high = low + torch.rand(3, 6, 3, generator=g) * torch.tensor([0.5, 0.05, 0.005]).repeat(2
+                                                                                  ).reshape(1, 6, 1)
+    lower, upper = split_mlp_bounds(first, trunk, fixed.double(), low, high, native=None)
+    u = torch.rand(3, 6, 300, 3, generator=g)
+    u[:, :, :8] = torch.cartesian_prod(*[torch.tensor([0.0, 1.0])] * 3)
+    x = low.unsqueeze(2) + u * (high - low).unsqueeze(2)  # [3, 6, 300, 3]
+    with torch.no_grad():
+        y = trunk(first(fixed.unsqueeze(1), x)).double()  # [3, 6, 300, 2]
+    assert (y >= lower.unsqueeze(2)).all() and (y <= upper.unsqueeze(2)).all()
+
+
+def test_native_bounds_decline_what_they_do_not_cover():
+    """native=True where the kernel does not apply (float64 networks, unbroadcast shapes) is
+    a clear error; native=None computes those with PyTorch."""
+    from torchrl_cpf.modules.native_first_round import native_library
+
+    if native_library() is None:
+        pytest.skip("no C compiler: the native kernel is not built")
+    g = torch.Generator().manual_seed(2)
+    first, trunk = random_split_mlp(g, 4, 2, [8], 1)
+    fixed, low = torch.randn(2, 1, 4, dtype=torch.float64), torch.zeros(2, 3, 2)
+    high = low + 0.1
+    with pytest.raises(RuntimeError, match="native kernel does not apply"):
+        split_mlp_bounds(first, trunk, fixed.expand(2, 3, 4), low, high, native=True)
+    first64, trunk64 = first.double(), trunk.double()
+    with pytest.raises(RuntimeError, match="native kernel does not apply"):
+        split_mlp_bounds(first64, trunk64, fixed, low, high, native=True)
+    eager = split_mlp_bounds(first64, trunk64, fixed, low, high, native=False)
+    auto = split_mlp_bounds(first64, trunk64, fixed, low, high)
+    assert all(torch.equal(a, b) for a, b in zip(eager, auto))

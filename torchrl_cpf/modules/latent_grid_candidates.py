@@ -348,7 +348,15 @@ class LatentGridCandidates(ProductCandidateGrid):
         """Float64 corners ``(z_low, z_high)`` ``[splits ** L, L]`` of the equal sub-boxes of
         the latent box, in ``cartesian_prod`` order; the outer ends widened to hold the points
         rounded to ``dtype`` (float32(c) can exceed c by an ulp); the inner edges only split
-        the box."""
+        the box. Cached per ``(splits, dtype, device)`` (the latent box does not change)."""
+        key = (splits, dtype, str(device))
+        cache = self.__dict__.setdefault("_sub_box_cache", {})
+        if key not in cache:
+            cache[key] = self._make_latent_sub_boxes(splits, dtype, device)
+        return cache[key]
+
+    def _make_latent_sub_boxes(self, splits: int, dtype: torch.dtype,
+                               device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
         f64 = torch.float64
         edges = torch.linspace(-self.latent_clip, self.latent_clip, splits + 1, dtype=f64,
                                device=device)

@@ -55,6 +55,7 @@ Examples:
 """
 from __future__ import annotations
 
+import ctypes
 import weakref
 
 import torch
@@ -143,6 +144,90 @@ def _float64_parameters(layer: nn.Module) -> dict[str, torch.Tensor]:
     return values
 
 
+# The native kernel's transposed copies ([in, out], contiguous) of a layer's float64
+# parameters, with the parameter dict they were made from (made again for another dict).
+_NATIVE_WEIGHTS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _transposed(layer: nn.Module, values: dict) -> dict[str, torch.Tensor | None]:
+    entry = _NATIVE_WEIGHTS.get(layer)
+    if entry is not None and entry[0] is values:
+        return entry[1]
+    if "w" in values:
+        bias = values["bias"]
+        t = {"wt": values["w"].t().contiguous(), "abs_wt": values["abs"].t().contiguous(),
+             "bias": None if bias is None else bias.contiguous(),
+             "abs_bias": None if bias is None else values["abs_bias"].contiguous()}
+    else:
+        w0, w1, bias = values["w0"], values["w1"], values["bias"]
+        t = {"w0t": w0.t().contiguous(), "abs_w0t": w0.abs().t().contiguous(),
+             "w1t": w1.t().contiguous(), "abs_w1t": w1.abs().t().contiguous(),
+             "b0": bias.contiguous(), "abs_b0": bias.abs().contiguous()}
+    _NATIVE_WEIGHTS[layer] = (values, t)
+    return t
+
+
+def _native_split_mlp_bounds(
+    first_layer: nn.Module, trunk: nn.Sequential, fixed: torch.Tensor, lower: torch.Tensor,
+    upper: torch.Tensor, fixed_radius: torch.Tensor | None, rounding: bool,
+    parameters: list[dict], u: float,
+) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """:func:`split_mlp_bounds` by the native kernel (``native/linear_relaxation_bounds.c``),
+    or ``None`` where it does not apply: no kernel, tensors off the CPU, other shapes than
+    ``fixed [R, 1, d_0]`` with boxes ``[R, m, A]``, networks not in float32, or under
+    ``torch.compile``."""
+    from torchrl_cpf.modules.native_first_round import native_library
+
+    if torch.compiler.is_compiling():
+        return None
+    library = native_library()
+    if library is None:
+        return None
+    R, m, A = lower.shape if lower.ndim == 3 else (0, 0, 0)
+    if (R == 0 or m == 0 or upper.shape != lower.shape or fixed.ndim != 3
+            or fixed.shape[:2] != (R, 1) or lower.device.type != "cpu"
+            or fixed.device.type != "cpu"):
+        return None
+    if fixed_radius is not None and fixed_radius.shape != fixed.shape:
+        return None
+    linears = [layer for layer in trunk if isinstance(layer, nn.Linear)]
+    if any(w.dtype != torch.float32 for w in first_layer.weights) or any(
+            layer.weight.dtype != torch.float32 for layer in linears):
+        return None
+    if len(parameters) != len(linears) + 1:
+        return None
+    first = _transposed(first_layer, parameters[0])
+    layers = [_transposed(layer, p) for layer, p in zip(linears, parameters[1:])]
+    d0 = fixed.shape[-1]
+    n0 = first["b0"].shape[0]
+    if first["w0t"].shape != (d0, n0) or first["w1t"].shape != (A, n0):
+        return None
+    ops = [0 if isinstance(layer, nn.ReLU) else layer.out_features for layer in trunk]
+    n_out = next((w for w in reversed(ops) if w), n0)
+    fixed64 = fixed.to(F64).contiguous()
+    radius64 = None if fixed_radius is None else fixed_radius.to(F64).contiguous()
+    lower64, upper64 = lower.to(F64).contiguous(), upper.to(F64).contiguous()
+    low = torch.empty(R, m, n_out, dtype=F64)
+    high = torch.empty_like(low)
+    pointers = ctypes.c_void_p * max(len(layers), 1)
+
+    def column(key: str) -> ctypes.Array:
+        return pointers(*[None if t[key] is None else t[key].data_ptr() for t in layers])
+
+    info = torch.finfo(torch.float32)
+    status = library.cpf_split_mlp_bounds(
+        R, m, d0, A, fixed64.data_ptr(), None if radius64 is None else radius64.data_ptr(),
+        lower64.data_ptr(), upper64.data_ptr(), n0, first["w0t"].data_ptr(),
+        first["abs_w0t"].data_ptr(), first["w1t"].data_ptr(), first["abs_w1t"].data_ptr(),
+        first["b0"].data_ptr(), first["abs_b0"].data_ptr(), len(ops),
+        (ctypes.c_int64 * len(ops))(*ops), column("wt"), column("abs_wt"), column("bias"),
+        column("abs_bias"), int(rounding), u, info.smallest_normal * info.eps, info.max,
+        low.data_ptr(), high.data_ptr())
+    if status != 0:
+        raise MemoryError("the native linear-relaxation bounds could not allocate their buffers")
+    return low, high
+
+
 def _concretise(forms: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Extremes over ``t in [-1, 1]^A`` of affine forms ``[..., A + 1, n]`` (last row: the
     constant): ``(min, max)`` ``[..., n]``."""
@@ -162,6 +247,7 @@ def split_mlp_bounds(
     rounding: bool = True,
     parameters: list[dict] | None = None,
     u: float | None = None,
+    native: bool | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Bounds ``[R, m, out]`` of ``trunk(first_layer(fixed, x))`` for every ``x`` in each box.
 
@@ -180,6 +266,11 @@ def split_mlp_bounds(
         u: the float32 products' unit roundoff (default ``unit_roundoff(dtype, matmul=True)``
             under the current matmul precision). With both given the function makes no host
             synchronisation and reads no global state, so ``torch.compile`` captures it whole.
+        native: compute the bounds in the native kernel (``native/linear_relaxation_bounds.c``:
+            the same operations in one call, float64 sums in another order) where it applies
+            (``None``, default: float32 networks on the CPU, ``fixed [R, 1, d_0]``, boxes
+            ``[R, m, A]``, a native kernel built, not under ``torch.compile``); ``False``:
+            PyTorch's operations; ``True``: the kernel or an error.
 
     Returns:
         ``(low, high)`` in float64: with ``rounding``, they hold the network's output in its
@@ -194,6 +285,14 @@ def split_mlp_bounds(
         u = unit_roundoff(first_layer.weights[1].dtype, matmul=True)
     if parameters is None:
         parameters = float64_parameters(first_layer, trunk)
+    if native is not False:
+        bounds = _native_split_mlp_bounds(first_layer, trunk, fixed, lower, upper, fixed_radius,
+                                          rounding, parameters, u)
+        if bounds is not None:
+            return bounds
+        if native:
+            raise RuntimeError("split_mlp_bounds(native=True): the native kernel does not "
+                               "apply here (see _native_split_mlp_bounds)")
     p, layer_parameters = parameters[0], iter(parameters[1:])
     lower, upper = lower.to(F64), upper.to(F64)
     mid, rad = (lower + upper) / 2, (upper - lower) / 2  # [R, m, A]

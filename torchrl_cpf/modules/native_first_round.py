@@ -76,8 +76,9 @@ step, ``load_state_dict``, writes through ``.data`` or numpy as TorchRL's target
 the calibration bias is read in place by every call); one thread at a time uses them, another
 sets up its own for the call.
 
-The library is compiled once per machine with the C compiler (``cc``, ``-O3
--march=native``) into ``$TORCHRL_CPF_NATIVE_DIR`` (default ``~/.cache/torchrl_cpf``), in
+The library (this source and ``native/linear_relaxation_bounds.c``, the native
+:func:`~torchrl_cpf.modules.linear_relaxation_bounds.split_mlp_bounds`) is compiled once per
+machine with the C compiler (``cc``, ``-O3 -march=native``) into ``$TORCHRL_CPF_NATIVE_DIR`` (default ``~/.cache/torchrl_cpf``), in
 about a second; without a compiler, or with ``TORCHRL_CPF_NATIVE=0``, :func:`native_library`
 returns ``None`` and the filter stays on its eager path (the same decisions).
 
@@ -127,7 +128,10 @@ from torch import nn
 
 __all__ = ["FirstRound", "GaussianFirstRound", "SWEEP_MAX_CANDIDATES", "native_library"]
 
-_SOURCE = Path(__file__).with_name("native") / "gaussian_first_round.c"
+# one library from every source: the first round and sweep, and the linear-relaxation bounds
+# (native/linear_relaxation_bounds.c, bound in linear_relaxation_bounds.py)
+_SOURCES = (Path(__file__).with_name("native") / "gaussian_first_round.c",
+            Path(__file__).with_name("native") / "linear_relaxation_bounds.c")
 _FLAGS = ["-O3", "-march=native", "-fPIC", "-shared"]
 _CPU_FIELDS = ("flags", "Features", "model name", "vendor_id", "CPU part", "CPU implementer")
 _LIBRARY: ctypes.CDLL | None | bool = False  # False: not tried yet
@@ -168,14 +172,15 @@ def _machine_key(compiler: str) -> str:
     version = subprocess.run([compiler, "--version"], check=True, capture_output=True,
                              text=True).stdout
     text = "\n".join([compiler, version, " ".join(_FLAGS), *cpu])
-    return hashlib.sha256(_SOURCE.read_bytes() + text.encode()).hexdigest()[:16]
+    sources = b"".join(source.read_bytes() for source in _SOURCES)
+    return hashlib.sha256(sources + text.encode()).hexdigest()[:16]
 
 
 def _build(compiler: str, target: Path) -> None:
     target.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=target.parent) as scratch:
         built = Path(scratch) / target.name
-        subprocess.run([compiler, *_FLAGS, str(_SOURCE), "-o", str(built), "-lm"],
+        subprocess.run([compiler, *_FLAGS, *map(str, _SOURCES), "-o", str(built), "-lm"],
                        check=True, capture_output=True, text=True)
         os.replace(built, target)  # atomic: concurrent builders leave one complete library
 
@@ -239,6 +244,12 @@ def _load() -> ctypes.CDLL | None:
     library.cpf_sweep_new.argtypes = [ctypes.POINTER(_Estimator), ctypes.c_int64]
     library.cpf_sweep_free.restype = None
     library.cpf_sweep_free.argtypes = [ctypes.c_void_p]
+    bounds = library.cpf_split_mlp_bounds
+    bounds.restype = ctypes.c_int
+    bounds.argtypes = [ctypes.c_int64] * 4 + [ctypes.c_void_p] * 4 + [ctypes.c_int64] + [
+        ctypes.c_void_p] * 6 + [ctypes.c_int64] + [ctypes.c_void_p] * 5 + [
+        ctypes.c_int, ctypes.c_double, ctypes.c_double, ctypes.c_double, ctypes.c_void_p,
+        ctypes.c_void_p]
     return library
 
 

@@ -1,0 +1,317 @@
+/* Linear-relaxation bounds of a ReLU MLP over boxes of its second input, in float64: the
+ * arithmetic of torchrl_cpf.modules.linear_relaxation_bounds.split_mlp_bounds in one call.
+ *
+ * The network is first(fixed, x) = W0 fixed + W1 x + b0 followed by a trunk of ReLU and linear
+ * layers. Every neuron carries a lower and an upper affine form in the box coordinates
+ * t in [-1, 1]^A (x = mid + rad * t), A coefficient rows then the constant row; a linear layer
+ * maps the pair by W (C) and |W| (R), a ReLU by the chord and the lambda relaxation, and each
+ * layer's range is the tighter of the forms' extremes and interval propagation. With rounding,
+ * the bound on |float32 output - exact output| is carried as in the Python function (Higham's
+ * gamma_{k+1} (|W| |x| + |b|) per layer, plus the inputs' error through |W|). The Python
+ * module's docstring has the derivation; this file keeps its operations and their NaN
+ * behaviour (torch.minimum / maximum propagate NaN; a NaN error widens to the whole line), in
+ * another summation order, which its float64 rounding argument covers.
+ *
+ * Matrices come transposed ([in, out], row-major), so a product is a sum of rows of W^T scaled
+ * by the inputs (rows_times). */
+#include <math.h>
+#include <stdint.h>
+#include <stdlib.h>
+#include <string.h>
+
+typedef double Lanes4 __attribute__((vector_size(32))); /* 4 doubles: one AVX2 register */
+
+static inline Lanes4 load4(const double *p) {
+    Lanes4 v;
+    memcpy(&v, p, sizeof v);
+    return v;
+}
+static inline void store4(double *p, Lanes4 v) { memcpy(p, &v, sizeof v); }
+static inline Lanes4 splat4(double x) { return (Lanes4){x, x, x, x}; }
+
+/* out[i, :] = X[i, :] @ WT (+ bias) for the rows i of one panel (at most PANEL_ROWS, so that
+ * they stay in the cache): 8 output columns by 6 rows per block (12 accumulators), the
+ * columns' slice of WT reused from the cache by every block of rows. */
+static void panel_times(const double *restrict X, int64_t rows, int64_t n_in,
+                        const double *restrict WT, int64_t n_out, const double *restrict bias,
+                        double *restrict out) {
+    int64_t o = 0;
+    for (; o + 8 <= n_out; o += 8) {
+        const Lanes4 b0 = bias ? load4(bias + o) : splat4(0.0);
+        const Lanes4 b1 = bias ? load4(bias + o + 4) : splat4(0.0);
+        int64_t i = 0;
+        for (; i + 6 <= rows; i += 6) {
+            Lanes4 a[6][2];
+            for (int r = 0; r < 6; r++) {
+                a[r][0] = b0;
+                a[r][1] = b1;
+            }
+            const double *x = X + i * n_in, *wp = WT + o;
+            for (int64_t k = 0; k < n_in; k++, wp += n_out) {
+                const Lanes4 w0 = load4(wp), w1 = load4(wp + 4);
+                for (int r = 0; r < 6; r++) {
+                    const Lanes4 s = splat4(x[r * n_in + k]);
+                    a[r][0] += s * w0;
+                    a[r][1] += s * w1;
+                }
+            }
+            for (int r = 0; r < 6; r++) {
+                store4(out + (i + r) * n_out + o, a[r][0]);
+                store4(out + (i + r) * n_out + o + 4, a[r][1]);
+            }
+        }
+        for (; i < rows; i++) {
+            Lanes4 a0 = b0, a1 = b1;
+            const double *x = X + i * n_in, *wp = WT + o;
+            for (int64_t k = 0; k < n_in; k++, wp += n_out) {
+                const Lanes4 s = splat4(x[k]);
+                a0 += s * load4(wp);
+                a1 += s * load4(wp + 4);
+            }
+            store4(out + i * n_out + o, a0);
+            store4(out + i * n_out + o + 4, a1);
+        }
+    }
+    for (; o < n_out; o++)
+        for (int64_t i = 0; i < rows; i++) {
+            double a = bias ? bias[o] : 0.0;
+            const double *x = X + i * n_in;
+            for (int64_t k = 0; k < n_in; k++) a += x[k] * WT[k * n_out + o];
+            out[i * n_out + o] = a;
+        }
+}
+
+#define PANEL_ROWS 48
+
+/* out[i, :] = X[i, :] @ WT (+ bias), rows i < rows; X [rows, n_in], WT [n_in, n_out]. */
+static void rows_times(const double *restrict X, int64_t rows, int64_t n_in,
+                       const double *restrict WT, int64_t n_out, const double *restrict bias,
+                       double *restrict out) {
+    for (int64_t p = 0; p < rows; p += PANEL_ROWS)
+        panel_times(X + p * n_in, rows - p < PANEL_ROWS ? rows - p : PANEL_ROWS, n_in, WT,
+                    n_out, bias, out + p * n_out);
+}
+
+/* torch.minimum / torch.maximum: NaN if either is NaN. */
+static inline double nan_min(double a, double b) {
+    return (isnan(a) || isnan(b)) ? NAN : (a < b ? a : b);
+}
+static inline double nan_max(double a, double b) {
+    return (isnan(a) || isnan(b)) ? NAN : (a > b ? a : b);
+}
+/* clamp_min(x, 0): NaN stays NaN. */
+static inline double clamp0(double x) { return x < 0.0 ? 0.0 : x; }
+
+static inline double gamma_of(int64_t n, double u) {
+    double nu = (double)n * u;
+    return nu < 1.0 ? nu / (1.0 - nu) : INFINITY;
+}
+
+/* interval_bounds.rounding_error for a float32 sum of `terms` products of absolute sum `size`. */
+static inline double rounding_error(double size, double g, int64_t terms, double tiny_eps,
+                                    double dtype_max) {
+    double error = g * size + (double)terms * tiny_eps;
+    return size * (1.0 + g) >= dtype_max ? INFINITY : error;
+}
+
+/* Bounds [R, m, n_out] of trunk(first(fixed, x)) over each box [lower, upper] (as
+ * split_mlp_bounds). fixed [R, d0]; fixed_radius [R, d0] or NULL; lower, upper [R, m, A];
+ * w0t, abs_w0t [d0, n0]; w1t, abs_w1t [A, n0]; b0, abs_b0 [n0]. The trunk: num_ops entries,
+ * ops[i] = 0 for a ReLU, else the output width of a linear layer whose transposed weights,
+ * their absolute values, bias and absolute bias (NULL for none) are the next entries of wt, abs_wt,
+ * bias, abs_bias. rounding: carry the float32 network's rounding (u: its products' unit
+ * roundoff; tiny_eps = smallest normal * eps and dtype_max of its dtype). Returns 0, or -1 when
+ * out of memory. */
+int cpf_split_mlp_bounds(int64_t R, int64_t m, int64_t d0, int64_t A, const double *fixed,
+                         const double *fixed_radius, const double *lower, const double *upper,
+                         int64_t n0, const double *w0t, const double *abs_w0t, const double *w1t,
+                         const double *abs_w1t, const double *b0, const double *abs_b0,
+                         int64_t num_ops, const int64_t *ops, const double *const *wt,
+                         const double *const *abs_wt, const double *const *bias,
+                         const double *const *abs_bias, int rounding, double u,
+                         double tiny_eps, double dtype_max, double *low_out, double *high_out) {
+    const int64_t boxes = R * m, P = A + 1;
+    int64_t width = n0;
+    for (int64_t i = 0; i < num_ops; i++)
+        if (ops[i] > width) width = ops[i];
+    const int carry = rounding || fixed_radius != NULL;
+    /* forms [boxes][P][width] (lower, upper), low / high / error [boxes][width], the products'
+     * inputs and outputs ([boxes][P + 1] rows through W, [boxes][P + 3] through |W|), the
+     * first layer's per-row parts */
+    size_t n_forms = (size_t)boxes * P * width, n_vec = (size_t)boxes * width;
+    size_t n_rows = (size_t)boxes * (2 * P + 4) * width;
+    double *buf = malloc(sizeof(double) *
+                         (2 * n_forms + 3 * n_vec + 2 * n_rows + 3 * (size_t)n0 + 2 * (size_t)d0));
+    if (!buf) return -1;
+    double *fl = buf, *fu = fl + n_forms, *low = fu + n_forms, *high = low + n_vec;
+    double *err = high + n_vec, *xin = err + n_vec, *xout = xin + n_rows;
+    double *state = xout + n_rows, *fixed_err = state + n0, *fixed_size = fixed_err + n0;
+    double *fmag = fixed_size + n0, *frad = fmag + d0;
+
+    /* the first layer: exact affine forms, and its error (split_linear_error) */
+    const double g_first = gamma_of(d0 + A + 2, u);
+    for (int64_t r = 0; r < R; r++) {
+        const double *s = fixed + r * d0;
+        rows_times(s, 1, d0, w0t, n0, b0, state);
+        if (carry) {
+            for (int64_t j = 0; j < n0; j++) fixed_err[j] = 0.0;
+            for (int64_t k = 0; k < d0; k++) fmag[k] = fabs(s[k]);
+            if (fixed_radius) {
+                for (int64_t k = 0; k < d0; k++) frad[k] = fixed_radius[r * d0 + k];
+                rows_times(frad, 1, d0, abs_w0t, n0, NULL, fixed_err);
+                for (int64_t k = 0; k < d0; k++) fmag[k] += frad[k];
+            }
+            rows_times(fmag, 1, d0, abs_w0t, n0, abs_b0, fixed_size);
+        }
+        for (int64_t j = 0; j < m; j++) {
+            const int64_t bx = r * m + j;
+            const double *lo = lower + bx * A, *hi = upper + bx * A;
+            double *fL = fl + bx * P * width, *fU = fu + bx * P * width;
+            double *cst = fL + A * width;
+            for (int64_t n = 0; n < n0; n++) cst[n] = state[n];
+            for (int64_t k = 0; k < A; k++) {
+                const double mid = (lo[k] + hi[k]) / 2, rad = (hi[k] - lo[k]) / 2;
+                const double *wk = w1t + k * n0;
+                double *row = fL + k * width;
+                for (int64_t n = 0; n < n0; n++) {
+                    row[n] = rad * wk[n];
+                    cst[n] += mid * wk[n];
+                }
+            }
+            memcpy(fU, fL, sizeof(double) * P * width);
+            double *lw = low + bx * width, *hg = high + bx * width, *e = err + bx * width;
+            for (int64_t n = 0; n < n0; n++) {
+                double spread = 0.0;
+                for (int64_t k = 0; k < A; k++) spread += fabs(fL[k * width + n]);
+                lw[n] = cst[n] - spread;
+                hg[n] = cst[n] + spread;
+            }
+            if (carry) {
+                for (int64_t n = 0; n < n0; n++) e[n] = fixed_radius ? fixed_err[n] : 0.0;
+                if (rounding) {
+                    for (int64_t n = 0; n < n0; n++) {
+                        double size = fixed_size[n];
+                        for (int64_t k = 0; k < A; k++)
+                            size += nan_max(fabs(lo[k]), fabs(hi[k])) * abs_w1t[k * n0 + n];
+                        e[n] += rounding_error(size, g_first, d0 + A + 2, tiny_eps, dtype_max);
+                    }
+                }
+            }
+        }
+    }
+
+    int64_t n_in = n0, layer = 0;
+    int nonnegative = 0;
+    for (int64_t op = 0; op < num_ops; op++) {
+        if (ops[op] == 0) { /* ReLU */
+            for (int64_t bx = 0; bx < boxes; bx++) {
+                double *lw = low + bx * width, *hg = high + bx * width, *e = err + bx * width;
+                double *fL = fl + bx * P * width, *fU = fu + bx * P * width;
+                for (int64_t n = 0; n < n_in; n++) {
+                    const double l = lw[n], h = hg[n];
+                    const int on = l >= 0, off = h <= 0, unstable = !(on || off);
+                    const double chord = unstable ? h / (h - l < 1e-300 ? 1e-300 : h - l)
+                                                  : (double)on;
+                    const double lam = unstable ? (double)(h >= -l) : (double)on;
+                    for (int64_t k = 0; k < P; k++) {
+                        fL[k * width + n] *= lam;
+                        fU[k * width + n] *= chord;
+                    }
+                    fU[A * width + n] -= unstable ? chord * l : 0.0;
+                    if (carry) e[n] = nan_min(e[n], clamp0(h + e[n]));
+                    lw[n] = clamp0(l);
+                    hg[n] = clamp0(h);
+                }
+            }
+            nonnegative = 1;
+            continue;
+        }
+        const int64_t n_out = ops[op];
+        const double *W = wt[layer], *Wa = abs_wt[layer], *b = bias[layer], *ba = abs_bias[layer];
+        layer++;
+        /* rows through W: P centre forms, then the box centre; through |W|: P radius forms,
+         * the box radius, then (carried) the error and the values' magnitude */
+        const int64_t through_w = P + 1, through_abs = P + 1 + (carry ? 1 : 0) +
+                                                      (carry && rounding ? 1 : 0);
+        double *xa = xin, *xb = xin + boxes * through_w * n_in;
+        for (int64_t bx = 0; bx < boxes; bx++) {
+            const double *fL = fl + bx * P * width, *fU = fu + bx * P * width;
+            const double *lw = low + bx * width, *hg = high + bx * width, *e = err + bx * width;
+            double *ra = xa + bx * through_w * n_in, *rb = xb + bx * through_abs * n_in;
+            for (int64_t k = 0; k < P; k++)
+                for (int64_t n = 0; n < n_in; n++) {
+                    ra[k * n_in + n] = (fL[k * width + n] + fU[k * width + n]) * 0.5;
+                    rb[k * n_in + n] = (fU[k * width + n] - fL[k * width + n]) * 0.5;
+                }
+            for (int64_t n = 0; n < n_in; n++) {
+                ra[P * n_in + n] = (lw[n] + hg[n]) / 2;
+                rb[P * n_in + n] = (hg[n] - lw[n]) / 2;
+            }
+            if (carry) {
+                for (int64_t n = 0; n < n_in; n++) rb[(P + 1) * n_in + n] = e[n];
+                if (rounding)
+                    for (int64_t n = 0; n < n_in; n++)
+                        rb[(P + 2) * n_in + n] =
+                            nonnegative ? hg[n] + e[n]
+                                        : nan_max(fabs(lw[n] - e[n]), fabs(hg[n] + e[n]));
+            }
+        }
+        double *ya = xout, *yb = xout + boxes * through_w * n_out;
+        rows_times(xa, boxes * through_w, n_in, W, n_out, NULL, ya);
+        rows_times(xb, boxes * through_abs, n_in, Wa, n_out, NULL, yb);
+        const double g = gamma_of(n_in + 1, u);
+        for (int64_t bx = 0; bx < boxes; bx++) {
+            double *fL = fl + bx * P * width, *fU = fu + bx * P * width;
+            double *lw = low + bx * width, *hg = high + bx * width, *e = err + bx * width;
+            const double *ca = ya + bx * through_w * n_out, *cb = yb + bx * through_abs * n_out;
+            for (int64_t k = 0; k < P; k++)
+                for (int64_t n = 0; n < n_out; n++) {
+                    const double c = ca[k * n_out + n], rr = cb[k * n_out + n];
+                    fL[k * width + n] = c - rr;
+                    fU[k * width + n] = c + rr;
+                }
+            if (b)
+                for (int64_t n = 0; n < n_out; n++) {
+                    fL[A * width + n] += b[n];
+                    fU[A * width + n] += b[n];
+                }
+            for (int64_t n = 0; n < n_out; n++) {
+                double spread_l = 0.0, spread_u = 0.0;
+                for (int64_t k = 0; k < A; k++) {
+                    spread_l += fabs(fL[k * width + n]);
+                    spread_u += fabs(fU[k * width + n]);
+                }
+                const double form_low = fL[A * width + n] - spread_l;
+                const double form_high = fU[A * width + n] + spread_u;
+                const double centre = ca[P * n_out + n] + (b ? b[n] : 0.0);
+                const double radius = cb[P * n_out + n];
+                if (carry) {
+                    double carried = cb[(P + 1) * n_out + n];
+                    if (rounding) {
+                        const double size = cb[(P + 2) * n_out + n] + (ba ? ba[n] : 0.0);
+                        carried += rounding_error(size, g, n_in + 1, tiny_eps, dtype_max);
+                    }
+                    e[n] = carried;
+                }
+                lw[n] = nan_max(form_low, centre - radius);
+                hg[n] = nan_min(form_high, centre + radius);
+            }
+        }
+        n_in = n_out;
+        nonnegative = 0;
+    }
+    for (int64_t bx = 0; bx < boxes; bx++)
+        for (int64_t n = 0; n < n_in; n++) {
+            double l = low[bx * width + n], h = high[bx * width + n];
+            if (carry) { /* widen: a NaN or infinite error gives the whole line */
+                double e = err[bx * width + n];
+                if (isnan(e) || isinf(e)) e = INFINITY;
+                l -= e;
+                h += e;
+            }
+            low_out[bx * n_in + n] = l;
+            high_out[bx * n_in + n] = h;
+        }
+    free(buf);
+    return 0;
+}
