@@ -22,8 +22,9 @@ kernel's float32 sums may decide a candidate with ``d + b`` within rounding of 0
 way).
 
 With ``base=bcq`` (or ``bcql``) the trained BCQ's latent grid is replayed instead, in two
-configurations of the default filter: ``native`` (the linear-relaxation bounds of its
-infeasibility proofs in the native kernel, ``native/linear_relaxation_bounds.c``) and
+configurations of the default filter: ``native`` (the bounds of its infeasibility proofs,
+linear relaxation through the decoder and the estimator and intervals through the
+perturbation, in the native kernel, ``native/linear_relaxation_bounds.c``) and
 ``pytorch_bounds`` (the same bounds by PyTorch's operations, as before session 30). Their
 infeasible rows must agree, and so must every DETERMINISTIC decision (``--deterministic``
 replays that mode too); with the same proofs the RANDOM draws, and so its decisions, agree
@@ -174,7 +175,8 @@ def _replay_bcq(args, cfg, base_loss, estimator, batches, record_s) -> None:  # 
     from torchrl_cpf.modules import linear_relaxation_bounds
     from torchrl_cpf.modules.latent_grid_candidates import LatentGridCandidates
 
-    native_bounds = linear_relaxation_bounds._native_split_mlp_bounds
+    native_bounds = (linear_relaxation_bounds._native_split_mlp_bounds,
+                     linear_relaxation_bounds.native_interval_mlp_bounds)
     modes = [("random", ExplorationType.RANDOM)]
     if args.deterministic:
         modes.append(("deterministic", ExplorationType.DETERMINISTIC))
@@ -184,8 +186,10 @@ def _replay_bcq(args, cfg, base_loss, estimator, batches, record_s) -> None:  # 
         for rep in range(args.reps):
             for mode, exploration in modes:
                 for name in BCQ_CONFIGS:
-                    linear_relaxation_bounds._native_split_mlp_bounds = (
-                        native_bounds if name == "native" else (lambda *a: None))
+                    (linear_relaxation_bounds._native_split_mlp_bounds,
+                     linear_relaxation_bounds.native_interval_mlp_bounds) = (
+                        native_bounds if name == "native" else
+                        (lambda *a, **k: None, lambda *a, **k: None))
                     grid = LatentGridCandidates(base_loss.actor,
                                                 points_per_axis=cfg.filter.latent_points_per_axis)
                     filt = CPFFilter(grid, estimator,
@@ -204,7 +208,8 @@ def _replay_bcq(args, cfg, base_loss, estimator, batches, record_s) -> None:  # 
                     evaluated[key] = total / sum(b.numel() for b in batches)
                     infeasible[key], actions[key] = torch.cat(flags), torch.cat(chosen)
     finally:
-        linear_relaxation_bounds._native_split_mlp_bounds = native_bounds
+        (linear_relaxation_bounds._native_split_mlp_bounds,
+         linear_relaxation_bounds.native_interval_mlp_bounds) = native_bounds
     per_batch = {key: 1e3 * min(value) / len(batches) for key, value in times.items()}
     summary = {}
     for mode, _ in modes:

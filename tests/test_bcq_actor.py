@@ -129,3 +129,37 @@ def test_widths_and_construction_errors():
         BCQActor(vae, BCQPerturbation(OBS + 1, ACT, (8,)), num_samples=1)
     with pytest.raises(TypeError, match="ConditionalVAE"):
         BCQActor(pert, pert)
+
+
+@pytest.mark.parametrize("activation", ["tanh", "relu"])
+def test_perturbation_bounds_native_equal_pytorch_and_hold_every_action(activation):
+    """The perturbation's interval bounds from the native kernel equal PyTorch's operations
+    to float64 rounding (NaN and infinite box ends included), and both hold the float32
+    perturbed actions at sampled points and corners of each box."""
+    from torchrl_cpf.modules.native_first_round import native_library
+
+    torch.manual_seed(3)
+    xi = BCQPerturbation(5, 2, hidden_sizes=[24, 16], activation=activation, phi=0.3)
+    obs = torch.randn(3, 1, 5) * 2
+    low = torch.rand(3, 4, 2) * 1.6 - 0.8
+    high = low + torch.rand(3, 4, 2) * torch.tensor([0.6, 0.06, 0.006, 0.0]).reshape(1, 4, 1)
+    eager = xi.bounds(obs, low, high, native=False)
+    native = xi.bounds(obs, low, high)
+    if native_library() is not None:
+        for a, b in zip(eager, native):
+            assert torch.allclose(a, b, rtol=1e-12, atol=1e-15)
+        odd_low, odd_high = low.clone(), high.clone()
+        odd_low[0, 0, 0], odd_high[1, 1, 1] = float("nan"), float("inf")
+        for a, b in zip(xi.bounds(obs, odd_low, odd_high, native=False),
+                        xi.bounds(obs, odd_low, odd_high)):
+            assert torch.equal(a.isnan(), b.isnan())
+            finite = a.isfinite()
+            assert torch.equal(finite, b.isfinite())
+            assert torch.allclose(a[finite], b[finite], rtol=1e-12, atol=1e-15)
+    u = torch.rand(3, 4, 200, 2)
+    u[:, :, :4] = torch.tensor([[0.0, 0.0], [0.0, 1.0], [1.0, 0.0], [1.0, 1.0]])
+    points = low.unsqueeze(2) + u * (high - low).unsqueeze(2)  # [3, 4, 200, 2]
+    with torch.no_grad():
+        actions = xi(obs.unsqueeze(1), points).double()
+    for lower, upper in (eager, native):
+        assert (actions >= lower.unsqueeze(2)).all() and (actions <= upper.unsqueeze(2)).all()

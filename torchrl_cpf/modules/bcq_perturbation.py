@@ -86,11 +86,15 @@ class BCQPerturbation(nn.Module):
 
     @torch.no_grad()
     def bounds(
-        self, observation: Tensor, action_low: Tensor, action_high: Tensor
+        self, observation: Tensor, action_low: Tensor, action_high: Tensor,
+        native: bool | None = None,
     ) -> tuple[Tensor, Tensor]:
         """Float64 interval bounds of the perturbed action over the box
         ``[action_low, action_high]``: ``a + phi * max_action * tanh(f)`` is bounded by adding
-        the box's ends and the bounds of ``tanh(f)``, then clamping (both monotone).
+        the box's ends and the bounds of ``tanh(f)``, then clamping (both monotone). The
+        bounds of ``tanh(f)`` come from the native kernel where it applies (``native=None``;
+        :func:`~torchrl_cpf.modules.linear_relaxation_bounds.native_interval_mlp_bounds`, the
+        same operations in one call), from PyTorch's operations with ``native=False``.
 
         Examples:
             >>> xi = BCQPerturbation(3, 2, hidden_sizes=[16])
@@ -108,13 +112,25 @@ class BCQPerturbation(nn.Module):
         dtype = self.output_layer.weight.dtype
         act_dtype = None if self.activation == "relu" else dtype
         act = torch.relu if self.activation == "relu" else torch.tanh
-        low, high = split_linear_bounds(self.input_layer, observation, action_low, action_high)
-        low, high = monotone_bounds(act, low, high, act_dtype)
-        for layer in self.hidden_layers:
-            low, high = linear_bounds(low, high, layer.weight, layer.bias)
+        bounds = None
+        if native is not False and self.activation in ("relu", "tanh"):
+            from torchrl_cpf.modules.linear_relaxation_bounds import native_interval_mlp_bounds
+
+            bounds = native_interval_mlp_bounds(
+                self.input_layer, [*self.hidden_layers, self.output_layer], observation,
+                action_low, action_high, relu_hidden=self.activation == "relu")
+        if bounds is not None:
+            low, high = bounds
+        else:
+            low, high = split_linear_bounds(self.input_layer, observation, action_low,
+                                            action_high)
             low, high = monotone_bounds(act, low, high, act_dtype)
-        low, high = linear_bounds(low, high, self.output_layer.weight, self.output_layer.bias)
-        low, high = monotone_bounds(torch.tanh, low, high, dtype)
+            for layer in self.hidden_layers:
+                low, high = linear_bounds(low, high, layer.weight, layer.bias)
+                low, high = monotone_bounds(act, low, high, act_dtype)
+            low, high = linear_bounds(low, high, self.output_layer.weight,
+                                      self.output_layer.bias)
+            low, high = monotone_bounds(torch.tanh, low, high, dtype)
         scale = self.phi * self.max_action
         lower = action_low.to(low.dtype) + scale * low
         upper = action_high.to(high.dtype) + scale * high

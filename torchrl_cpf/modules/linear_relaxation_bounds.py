@@ -62,12 +62,16 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from torchrl_cpf.modules.interval_bounds import (gamma, magnitude, rounding_error, split_linear_error,
-                                                 unit_roundoff, widen)
+from torchrl_cpf.modules.interval_bounds import (ELEMENTWISE_ULPS, gamma, magnitude, rounding_error,
+                                                 split_linear_error, unit_roundoff, widen)
 
-__all__ = ["float64_parameters", "split_mlp_bounds", "supports_linear_relaxation"]
+__all__ = ["float64_parameters", "native_interval_mlp_bounds", "split_mlp_bounds",
+           "supports_linear_relaxation"]
 
 F64 = torch.float64
+_F32 = torch.finfo(torch.float32)
+_F32_U, _F32_TINY, _F32_MAX = unit_roundoff(torch.float32), _F32.tiny, _F32.max
+_F32_TINY_EPS = _F32.smallest_normal * _F32.eps
 
 
 def supports_linear_relaxation(first_layer: nn.Module, trunk: nn.Sequential) -> bool:
@@ -167,6 +171,32 @@ def _transposed(layer: nn.Module, values: dict) -> dict[str, torch.Tensor | None
     return t
 
 
+# A network's prepared kernel arguments (weight pointers, widths), per first layer, with the
+# parameter dicts and layer structure they were made from.
+_NATIVE_PLANS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _native_plan(first_layer: nn.Module, linears: list[nn.Linear], parameters: list[dict],
+                 ops: tuple[int, ...]) -> tuple:
+    """``(n0, A, d0, first-layer pointers, ops array, column arrays, tensors kept alive)`` for
+    the kernel, cached while the parameter dicts are the same objects."""
+    entry = _NATIVE_PLANS.get(first_layer)
+    if (entry is not None and entry[1] == ops and len(entry[0]) == len(parameters)
+            and all(a is b for a, b in zip(entry[0], parameters))):
+        return entry[2]
+    first = _transposed(first_layer, parameters[0])
+    layers = [_transposed(layer, p) for layer, p in zip(linears, parameters[1:])]
+    pointers = ctypes.c_void_p * max(len(layers), 1)
+    columns = tuple(pointers(*[None if t[key] is None else t[key].data_ptr() for t in layers])
+                    for key in ("wt", "abs_wt", "bias", "abs_bias"))
+    first_pointers = tuple(first[key].data_ptr() for key in
+                           ("w0t", "abs_w0t", "w1t", "abs_w1t", "b0", "abs_b0"))
+    plan = (first["b0"].shape[0], first["w1t"].shape[0], first["w0t"].shape[0], first_pointers,
+            (ctypes.c_int64 * len(ops))(*ops), columns, (first, layers))
+    _NATIVE_PLANS[first_layer] = (tuple(parameters), ops, plan)
+    return plan
+
+
 def _native_split_mlp_bounds(
     first_layer: nn.Module, trunk: nn.Sequential, fixed: torch.Tensor, lower: torch.Tensor,
     upper: torch.Tensor, fixed_radius: torch.Tensor | None, rounding: bool,
@@ -196,33 +226,22 @@ def _native_split_mlp_bounds(
         return None
     if len(parameters) != len(linears) + 1:
         return None
-    first = _transposed(first_layer, parameters[0])
-    layers = [_transposed(layer, p) for layer, p in zip(linears, parameters[1:])]
+    ops = tuple(0 if isinstance(layer, nn.ReLU) else layer.out_features for layer in trunk)
+    n0, width_a, width_0, first, ops_array, columns, _ = _native_plan(first_layer, linears,
+                                                                      parameters, ops)
     d0 = fixed.shape[-1]
-    n0 = first["b0"].shape[0]
-    if first["w0t"].shape != (d0, n0) or first["w1t"].shape != (A, n0):
+    if width_0 != d0 or width_a != A:
         return None
-    ops = [0 if isinstance(layer, nn.ReLU) else layer.out_features for layer in trunk]
     n_out = next((w for w in reversed(ops) if w), n0)
     fixed64 = fixed.to(F64).contiguous()
     radius64 = None if fixed_radius is None else fixed_radius.to(F64).contiguous()
     lower64, upper64 = lower.to(F64).contiguous(), upper.to(F64).contiguous()
     low = torch.empty(R, m, n_out, dtype=F64)
     high = torch.empty_like(low)
-    pointers = ctypes.c_void_p * max(len(layers), 1)
-
-    def column(key: str) -> ctypes.Array:
-        return pointers(*[None if t[key] is None else t[key].data_ptr() for t in layers])
-
-    info = torch.finfo(torch.float32)
     status = library.cpf_split_mlp_bounds(
         R, m, d0, A, fixed64.data_ptr(), None if radius64 is None else radius64.data_ptr(),
-        lower64.data_ptr(), upper64.data_ptr(), n0, first["w0t"].data_ptr(),
-        first["abs_w0t"].data_ptr(), first["w1t"].data_ptr(), first["abs_w1t"].data_ptr(),
-        first["b0"].data_ptr(), first["abs_b0"].data_ptr(), len(ops),
-        (ctypes.c_int64 * len(ops))(*ops), column("wt"), column("abs_wt"), column("bias"),
-        column("abs_bias"), int(rounding), u, info.smallest_normal * info.eps, info.max,
-        low.data_ptr(), high.data_ptr())
+        lower64.data_ptr(), upper64.data_ptr(), n0, *first, len(ops), ops_array, *columns,
+        int(rounding), u, _F32_TINY_EPS, _F32_MAX, low.data_ptr(), high.data_ptr())
     if status != 0:
         raise MemoryError("the native linear-relaxation bounds could not allocate their buffers")
     return low, high
@@ -354,3 +373,72 @@ def split_mlp_bounds(
     if error is None:
         return low, high
     return widen(low, high, error)
+
+
+def native_interval_mlp_bounds(
+    first_layer: nn.Module, layers: list[nn.Linear], fixed: torch.Tensor, lower: torch.Tensor,
+    upper: torch.Tensor, *, relu_hidden: bool = False,
+) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """Interval bounds, float32 rounding included, of ``tanh(L_k(act(... act(first(fixed,
+    x)))))`` over each box ``[lower, upper]`` (``act``: tanh, or ReLU with ``relu_hidden``)
+    in the native kernel: the operations of
+    :func:`~torchrl_cpf.modules.interval_bounds.split_linear_bounds`,
+    :func:`~torchrl_cpf.modules.interval_bounds.linear_bounds` and
+    :func:`~torchrl_cpf.modules.interval_bounds.monotone_bounds` (ulps of float32 per tanh)
+    in one call (``BCQPerturbation.bounds``). ``None`` where the kernel does not apply (as
+    :func:`split_mlp_bounds`' native path: float32 layers on the CPU, ``fixed [R, 1, d_0]``,
+    boxes ``[R, m, A]``).
+
+    Examples:
+        >>> from torchrl_cpf.modules.split_input_linear import SplitInputLinear
+        >>> from torchrl_cpf.modules.interval_bounds import (linear_bounds, monotone_bounds,
+        ...                                                  split_linear_bounds)
+        >>> _ = torch.manual_seed(0)
+        >>> first, out = SplitInputLinear((3, 2), 8), nn.Linear(8, 2)
+        >>> s, lo = torch.randn(1, 1, 3).double(), torch.zeros(1, 4, 2)
+        >>> bounds = native_interval_mlp_bounds(first, [out], s, lo, lo + 0.1)
+        >>> low, high = monotone_bounds(torch.tanh, *split_linear_bounds(first, s, lo, lo + 0.1),
+        ...                             torch.float32)
+        >>> low, high = monotone_bounds(torch.tanh, *linear_bounds(low, high, out.weight,
+        ...                             out.bias), torch.float32)
+        >>> bounds is None or all(torch.allclose(a, b, rtol=1e-12, atol=1e-15)
+        ...                       for a, b in zip(bounds, (low, high)))
+        True
+    """
+    from torchrl_cpf.modules.native_first_round import native_library
+
+    if torch.compiler.is_compiling():
+        return None
+    library = native_library()
+    if library is None or not layers:
+        return None
+    R, m, A = lower.shape if lower.ndim == 3 else (0, 0, 0)
+    if (R == 0 or m == 0 or upper.shape != lower.shape or fixed.ndim != 3
+            or fixed.shape[:2] != (R, 1) or lower.device.type != "cpu"
+            or fixed.device.type != "cpu"):
+        return None
+    weights = getattr(first_layer, "weights", None)
+    if (weights is None or len(weights) != 2 or getattr(first_layer, "bias", None) is None
+            or getattr(first_layer, "matmul_dtype", None) is not None
+            or any(w.dtype != torch.float32 for w in weights)
+            or any(layer.weight.dtype != torch.float32 for layer in layers)):
+        return None
+    parameters = [_float64_parameters(first_layer)] + [_float64_parameters(layer)
+                                                       for layer in layers]
+    widths = tuple(layer.out_features for layer in layers)
+    n0, width_a, d0, first, widths_array, columns, _ = _native_plan(first_layer, list(layers),
+                                                                    parameters, widths)
+    if d0 != fixed.shape[-1] or width_a != A:
+        return None
+    fixed64 = fixed.to(F64).contiguous()
+    lower64, upper64 = lower.to(F64).contiguous(), upper.to(F64).contiguous()
+    low = torch.empty(R, m, widths[-1], dtype=F64)
+    high = torch.empty_like(low)
+    status = library.cpf_interval_mlp_bounds(
+        R, m, d0, A, fixed64.data_ptr(), lower64.data_ptr(), upper64.data_ptr(), n0, *first,
+        len(layers), widths_array, *columns, int(relu_hidden),
+        unit_roundoff(torch.float32, matmul=True), _F32_U, ELEMENTWISE_ULPS, _F32_TINY,
+        _F32_TINY_EPS, _F32_MAX, low.data_ptr(), high.data_ptr())
+    if status != 0:
+        raise MemoryError("the native interval bounds could not allocate their buffers")
+    return low, high

@@ -315,3 +315,117 @@ int cpf_split_mlp_bounds(int64_t R, int64_t m, int64_t d0, int64_t A, const doub
     free(buf);
     return 0;
 }
+
+/* Interval bounds [R, m, n_out] of an MLP whose hidden activations are tanh (or ReLU) and
+ * whose output goes through tanh, over boxes of its second input, float32 rounding included:
+ * the operations of interval_bounds.split_linear_bounds, linear_bounds and monotone_bounds
+ * (BCQPerturbation.bounds before its final scale and clamp). fixed [R, d0]; lower, upper
+ * [R, m, A]; the first layer as in cpf_split_mlp_bounds; then num_layers linear layers of
+ * output widths widths[i] (transposed weights, absolute values, bias, absolute bias or NULL),
+ * each followed by tanh (the last always; the others ReLU when relu_hidden). u_matmul: the
+ * products' unit roundoff; u_elem: the dtype's (elementwise functions, ulps of them each);
+ * tiny: its smallest normal; tiny_eps = tiny * eps; dtype_max: its largest finite value.
+ * Returns 0, or -1 when out of memory. */
+int cpf_interval_mlp_bounds(int64_t R, int64_t m, int64_t d0, int64_t A, const double *fixed,
+                            const double *lower, const double *upper, int64_t n0,
+                            const double *w0t, const double *abs_w0t, const double *w1t,
+                            const double *abs_w1t, const double *b0, const double *abs_b0,
+                            int64_t num_layers, const int64_t *widths, const double *const *wt,
+                            const double *const *abs_wt, const double *const *bias,
+                            const double *const *abs_bias, int relu_hidden, double u_matmul,
+                            double u_elem, int64_t ulps, double tiny, double tiny_eps,
+                            double dtype_max, double *low_out, double *high_out) {
+    const int64_t boxes = R * m;
+    int64_t width = n0 > A ? n0 : A;
+    for (int64_t i = 0; i < num_layers; i++)
+        if (widths[i] > width) width = widths[i];
+    /* per box: low, high; the products' inputs (centre | radius, magnitude) and outputs */
+    size_t n_vec = (size_t)boxes * width;
+    double *buf = malloc(sizeof(double) * (2 * n_vec + 6 * n_vec + 3 * (size_t)n0 + (size_t)d0));
+    if (!buf) return -1;
+    double *low = buf, *high = low + n_vec, *xw = high + n_vec, *xa = xw + n_vec;
+    double *yw = xa + 2 * n_vec, *ya = yw + n_vec, *state = ya + 2 * n_vec;
+    double *fixed_size = state + n0;
+    const double g_first = gamma_of(d0 + A + 2, u_matmul);
+    const double elem = 2.0 * (double)ulps * u_elem, elem_tiny = (double)ulps * tiny;
+    /* first layer: exact interval of W1 x plus the state's part, widened by its rounding */
+    for (int64_t r = 0; r < R; r++) {
+        const double *s = fixed + r * d0;
+        double *mag = fixed_size + n0; /* d0 doubles of scratch */
+        rows_times(s, 1, d0, w0t, n0, b0, state);
+        for (int64_t k = 0; k < d0; k++) mag[k] = fabs(s[k]);
+        rows_times(mag, 1, d0, abs_w0t, n0, abs_b0, fixed_size);
+        for (int64_t j = 0; j < m; j++) {
+            const int64_t bx = r * m + j;
+            const double *lo = lower + bx * A, *hi = upper + bx * A;
+            double *lw = low + bx * width, *hg = high + bx * width;
+            for (int64_t n = 0; n < n0; n++) {
+                double c = 0.0, rad = 0.0, size = fixed_size[n];
+                for (int64_t k = 0; k < A; k++) {
+                    const double w = w1t[k * n0 + n], wa = abs_w1t[k * n0 + n];
+                    c += (lo[k] + hi[k]) / 2 * w;
+                    rad += (hi[k] - lo[k]) / 2 * wa;
+                    size += nan_max(fabs(lo[k]), fabs(hi[k])) * wa;
+                }
+                double e = rounding_error(size, g_first, d0 + A + 2, tiny_eps, dtype_max);
+                if (isnan(e) || isinf(e)) e = INFINITY;
+                lw[n] = (c - rad) + state[n] - e;
+                hg[n] = (c + rad) + state[n] + e;
+            }
+        }
+    }
+    int64_t n_in = n0;
+    for (int64_t layer = -1; layer < num_layers; layer++) {
+        if (layer >= 0) { /* linear layer: centre and radius, widened by its rounding */
+            const int64_t n_out = widths[layer];
+            for (int64_t bx = 0; bx < boxes; bx++) {
+                const double *lw = low + bx * width, *hg = high + bx * width;
+                double *cw = xw + bx * n_in, *ca = xa + 2 * bx * n_in;
+                for (int64_t n = 0; n < n_in; n++) {
+                    cw[n] = (lw[n] + hg[n]) / 2;
+                    ca[n] = (hg[n] - lw[n]) / 2;
+                    ca[n_in + n] = nan_max(fabs(lw[n]), fabs(hg[n]));
+                }
+            }
+            rows_times(xw, boxes, n_in, wt[layer], n_out, bias[layer], yw);
+            rows_times(xa, 2 * boxes, n_in, abs_wt[layer], n_out, NULL, ya);
+            const double g = gamma_of(n_in + 1, u_matmul);
+            const double *ba = abs_bias[layer];
+            for (int64_t bx = 0; bx < boxes; bx++) {
+                double *lw = low + bx * width, *hg = high + bx * width;
+                const double *c = yw + bx * n_out, *rr = ya + 2 * bx * n_out;
+                for (int64_t n = 0; n < n_out; n++) {
+                    const double size = rr[n_out + n] + (ba ? ba[n] : 0.0);
+                    double e = rounding_error(size, g, n_in + 1, tiny_eps, dtype_max);
+                    if (isnan(e) || isinf(e)) e = INFINITY;
+                    lw[n] = (c[n] - rr[n]) - e;
+                    hg[n] = (c[n] + rr[n]) + e;
+                }
+            }
+            n_in = n_out;
+        }
+        const int last = layer == num_layers - 1;
+        for (int64_t bx = 0; bx < boxes; bx++) {
+            double *lw = low + bx * width, *hg = high + bx * width;
+            for (int64_t n = 0; n < n_in; n++) {
+                if (relu_hidden && !last) { /* exact */
+                    lw[n] = clamp0(lw[n]);
+                    hg[n] = clamp0(hg[n]);
+                    continue;
+                }
+                const double l = tanh(lw[n]), h = tanh(hg[n]);
+                double e = elem * nan_max(fabs(l), fabs(h)) + elem_tiny;
+                if (isnan(e) || isinf(e)) e = INFINITY;
+                lw[n] = l - e;
+                hg[n] = h + e;
+            }
+        }
+    }
+    for (int64_t bx = 0; bx < boxes; bx++)
+        for (int64_t n = 0; n < n_in; n++) {
+            low_out[bx * n_in + n] = low[bx * width + n];
+            high_out[bx * n_in + n] = high[bx * width + n];
+        }
+    free(buf);
+    return 0;
+}
