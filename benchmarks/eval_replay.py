@@ -157,11 +157,15 @@ def main() -> None:
         "full_grid_evaluated_per_state": evaluated["full_grid"],
         "same_infeasible_rows": same,
     }
+    _print_result(args, batches, infeasible["search"], record_s, times, summary)
+
+
+def _print_result(args, batches, infeasible, record_s, times, summary) -> None:  # noqa: ANN001
     print(json.dumps({
         "machine": machine_info(),
         "batches": len(batches),
         "states_per_batch": batches[0].numel() if batches else 0,
-        "infeasible_fraction": float(infeasible["search"].double().mean()),
+        "infeasible_fraction": float(infeasible.double().mean()),
         "record_s": record_s,
         "wall_s": times,
         "overrides": args.pipeline,
@@ -221,17 +225,7 @@ def _replay_bcq(args, cfg, base_loss, estimator, batches, record_s) -> None:  # 
         summary[f"{mode}_same_infeasible_rows"] = bool(torch.equal(infeasible[a], infeasible[b]))
         # the same proofs consume the same random numbers: RANDOM's draws agree too
         summary[f"{mode}_same_decisions"] = bool(torch.equal(actions[a], actions[b]))
-    print(json.dumps({
-        "machine": machine_info(),
-        "batches": len(batches),
-        "states_per_batch": batches[0].numel() if batches else 0,
-        "infeasible_fraction": float(infeasible["random_native"].double().mean()),
-        "record_s": record_s,
-        "wall_s": times,
-        "overrides": args.pipeline,
-        "delta": args.delta,
-        "summary": summary,
-    }, indent=1))
+    _print_result(args, batches, infeasible["random_native"], record_s, times, summary)
 
 
 if __name__ == "__main__":

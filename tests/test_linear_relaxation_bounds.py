@@ -343,3 +343,30 @@ def test_native_bounds_decline_what_they_do_not_cover():
     eager = split_mlp_bounds(first64, trunk64, fixed, low, high, native=False)
     auto = split_mlp_bounds(first64, trunk64, fixed, low, high)
     assert all(torch.equal(a, b) for a, b in zip(eager, auto))
+
+
+def test_native_bounds_skip_only_exact_zeros():
+    """The kernel leaves out the inputs that are zero in a block of rows (ReLUs off on the
+    whole box) only where every weight is finite: with most units off, and with an infinite
+    weight (0 * inf is NaN), the bounds equal PyTorch's."""
+    from torchrl_cpf.modules.native_first_round import native_library
+
+    if native_library() is None:
+        pytest.skip("no C compiler: the native kernel is not built")
+    g = torch.Generator().manual_seed(4)
+    first, trunk = random_split_mlp(g, 6, 3, [64, 48], 2)
+    with torch.no_grad():
+        first.bias.sub_(torch.rand(64, generator=g) * 3)  # most first-layer units off
+    fixed = torch.randn(4, 1, 6, generator=g, dtype=torch.float64)
+    low = torch.rand(4, 9, 3, generator=g) - 0.5
+    high = low + 0.2
+    for infinite in (False, True):
+        if infinite:
+            with torch.no_grad():
+                trunk[1].weight[5, 7] = float("inf")
+        eager = split_mlp_bounds(first, trunk, fixed, low, high, native=False)
+        native = split_mlp_bounds(first, trunk, fixed, low, high, native=True)
+        for x, y in zip(eager, native):
+            assert torch.equal(x.isnan(), y.isnan()) and torch.equal(x.isinf(), y.isinf())
+            finite = x.isfinite()
+            assert torch.allclose(x[finite], y[finite], rtol=1e-12, atol=1e-15)

@@ -178,8 +178,9 @@ _NATIVE_PLANS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 def _native_plan(first_layer: nn.Module, linears: list[nn.Linear], parameters: list[dict],
                  ops: tuple[int, ...]) -> tuple:
-    """``(n0, A, d0, first-layer pointers, ops array, column arrays, tensors kept alive)`` for
-    the kernel, cached while the parameter dicts are the same objects."""
+    """``(n0, A, d0, first-layer pointers, ops array, column arrays, finite, tensors kept
+    alive)`` for the kernel (``finite``: every weight is finite, so its products may skip zero
+    inputs), cached while the parameter dicts are the same objects."""
     entry = _NATIVE_PLANS.get(first_layer)
     if (entry is not None and entry[1] == ops and len(entry[0]) == len(parameters)
             and all(a is b for a, b in zip(entry[0], parameters))):
@@ -191,10 +192,28 @@ def _native_plan(first_layer: nn.Module, linears: list[nn.Linear], parameters: l
                     for key in ("wt", "abs_wt", "bias", "abs_bias"))
     first_pointers = tuple(first[key].data_ptr() for key in
                            ("w0t", "abs_w0t", "w1t", "abs_w1t", "b0", "abs_b0"))
+    finite = all(bool(torch.isfinite(t).all()) for t in
+                 [first["w0t"], first["w1t"]] + [t["wt"] for t in layers])
     plan = (first["b0"].shape[0], first["w1t"].shape[0], first["w0t"].shape[0], first_pointers,
-            (ctypes.c_int64 * len(ops))(*ops), columns, (first, layers))
+            (ctypes.c_int64 * len(ops))(*ops), columns, int(finite), (first, layers))
     _NATIVE_PLANS[first_layer] = (tuple(parameters), ops, plan)
     return plan
+
+
+def _native_box_inputs(fixed: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor
+                       ) -> tuple[ctypes.CDLL | None, tuple[int, int, int]]:
+    """The native library and the boxes' ``(R, m, A)`` where the kernels take these inputs
+    (``fixed [R, 1, d_0]``, boxes ``[R, m, A]``, on the CPU, not under ``torch.compile``),
+    else ``(None, ...)``."""
+    from torchrl_cpf.modules.native_first_round import native_library
+
+    shape = tuple(lower.shape) if lower.ndim == 3 else (0, 0, 0)
+    R, m, _ = shape
+    if (torch.compiler.is_compiling() or R == 0 or m == 0 or upper.shape != lower.shape
+            or fixed.ndim != 3 or fixed.shape[:2] != (R, 1) or lower.device.type != "cpu"
+            or fixed.device.type != "cpu"):
+        return None, shape
+    return native_library(), shape
 
 
 def _native_split_mlp_bounds(
@@ -206,17 +225,8 @@ def _native_split_mlp_bounds(
     or ``None`` where it does not apply: no kernel, tensors off the CPU, other shapes than
     ``fixed [R, 1, d_0]`` with boxes ``[R, m, A]``, networks not in float32, or under
     ``torch.compile``."""
-    from torchrl_cpf.modules.native_first_round import native_library
-
-    if torch.compiler.is_compiling():
-        return None
-    library = native_library()
+    library, (R, m, A) = _native_box_inputs(fixed, lower, upper)
     if library is None:
-        return None
-    R, m, A = lower.shape if lower.ndim == 3 else (0, 0, 0)
-    if (R == 0 or m == 0 or upper.shape != lower.shape or fixed.ndim != 3
-            or fixed.shape[:2] != (R, 1) or lower.device.type != "cpu"
-            or fixed.device.type != "cpu"):
         return None
     if fixed_radius is not None and fixed_radius.shape != fixed.shape:
         return None
@@ -227,8 +237,8 @@ def _native_split_mlp_bounds(
     if len(parameters) != len(linears) + 1:
         return None
     ops = tuple(0 if isinstance(layer, nn.ReLU) else layer.out_features for layer in trunk)
-    n0, width_a, width_0, first, ops_array, columns, _ = _native_plan(first_layer, linears,
-                                                                      parameters, ops)
+    n0, width_a, width_0, first, ops_array, columns, finite, _ = _native_plan(
+        first_layer, linears, parameters, ops)
     d0 = fixed.shape[-1]
     if width_0 != d0 or width_a != A:
         return None
@@ -241,7 +251,7 @@ def _native_split_mlp_bounds(
     status = library.cpf_split_mlp_bounds(
         R, m, d0, A, fixed64.data_ptr(), None if radius64 is None else radius64.data_ptr(),
         lower64.data_ptr(), upper64.data_ptr(), n0, *first, len(ops), ops_array, *columns,
-        int(rounding), u, _F32_TINY_EPS, _F32_MAX, low.data_ptr(), high.data_ptr())
+        int(rounding), u, _F32_TINY_EPS, _F32_MAX, finite, low.data_ptr(), high.data_ptr())
     if status != 0:
         raise MemoryError("the native linear-relaxation bounds could not allocate their buffers")
     return low, high
@@ -405,17 +415,8 @@ def native_interval_mlp_bounds(
         ...                       for a, b in zip(bounds, (low, high)))
         True
     """
-    from torchrl_cpf.modules.native_first_round import native_library
-
-    if torch.compiler.is_compiling():
-        return None
-    library = native_library()
+    library, (R, m, A) = _native_box_inputs(fixed, lower, upper)
     if library is None or not layers:
-        return None
-    R, m, A = lower.shape if lower.ndim == 3 else (0, 0, 0)
-    if (R == 0 or m == 0 or upper.shape != lower.shape or fixed.ndim != 3
-            or fixed.shape[:2] != (R, 1) or lower.device.type != "cpu"
-            or fixed.device.type != "cpu"):
         return None
     weights = getattr(first_layer, "weights", None)
     if (weights is None or len(weights) != 2 or getattr(first_layer, "bias", None) is None
@@ -426,8 +427,8 @@ def native_interval_mlp_bounds(
     parameters = [_float64_parameters(first_layer)] + [_float64_parameters(layer)
                                                        for layer in layers]
     widths = tuple(layer.out_features for layer in layers)
-    n0, width_a, d0, first, widths_array, columns, _ = _native_plan(first_layer, list(layers),
-                                                                    parameters, widths)
+    n0, width_a, d0, first, widths_array, columns, finite, _ = _native_plan(
+        first_layer, list(layers), parameters, widths)
     if d0 != fixed.shape[-1] or width_a != A:
         return None
     fixed64 = fixed.to(F64).contiguous()
@@ -438,7 +439,7 @@ def native_interval_mlp_bounds(
         R, m, d0, A, fixed64.data_ptr(), lower64.data_ptr(), upper64.data_ptr(), n0, *first,
         len(layers), widths_array, *columns, int(relu_hidden),
         unit_roundoff(torch.float32, matmul=True), _F32_U, ELEMENTWISE_ULPS, _F32_TINY,
-        _F32_TINY_EPS, _F32_MAX, low.data_ptr(), high.data_ptr())
+        _F32_TINY_EPS, _F32_MAX, finite, low.data_ptr(), high.data_ptr())
     if status != 0:
         raise MemoryError("the native interval bounds could not allocate their buffers")
     return low, high

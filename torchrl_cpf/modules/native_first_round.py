@@ -248,14 +248,14 @@ def _load() -> ctypes.CDLL | None:
     bounds.restype = ctypes.c_int
     bounds.argtypes = [ctypes.c_int64] * 4 + [ctypes.c_void_p] * 4 + [ctypes.c_int64] + [
         ctypes.c_void_p] * 6 + [ctypes.c_int64] + [ctypes.c_void_p] * 5 + [
-        ctypes.c_int, ctypes.c_double, ctypes.c_double, ctypes.c_double, ctypes.c_void_p,
-        ctypes.c_void_p]
+        ctypes.c_int, ctypes.c_double, ctypes.c_double, ctypes.c_double, ctypes.c_int,
+        ctypes.c_void_p, ctypes.c_void_p]
     interval = library.cpf_interval_mlp_bounds
     interval.restype = ctypes.c_int
     interval.argtypes = [ctypes.c_int64] * 4 + [ctypes.c_void_p] * 3 + [ctypes.c_int64] + [
         ctypes.c_void_p] * 6 + [ctypes.c_int64] + [ctypes.c_void_p] * 5 + [
         ctypes.c_int, ctypes.c_double, ctypes.c_double, ctypes.c_int64, ctypes.c_double,
-        ctypes.c_double, ctypes.c_double, ctypes.c_void_p, ctypes.c_void_p]
+        ctypes.c_double, ctypes.c_double, ctypes.c_int, ctypes.c_void_p, ctypes.c_void_p]
     return library
 
 

@@ -31,23 +31,45 @@ static inline Lanes4 splat4(double x) { return (Lanes4){x, x, x, x}; }
 
 /* out[i, :] = X[i, :] @ WT (+ bias) for the rows i of one panel (at most PANEL_ROWS, so that
  * they stay in the cache): 8 output columns by 6 rows per block (12 accumulators), the
- * columns' slice of WT reused from the cache by every block of rows. */
+ * columns' slice of WT reused from the cache by every block of rows. With `skip`, the inputs
+ * k that are zero in every row of a block are left out of its sums (ReLUs off on the whole
+ * box, forms that do not depend on a unit): exact where WT is finite (0 * w = 0). */
+#define PANEL_ROWS 48
+#define PANEL_GROUPS (PANEL_ROWS / 6 + 5)
+
 static void panel_times(const double *restrict X, int64_t rows, int64_t n_in,
                         const double *restrict WT, int64_t n_out, const double *restrict bias,
-                        double *restrict out) {
+                        double *restrict out, int skip, int32_t *restrict active) {
+    const int64_t blocks = rows / 6, groups = blocks + rows % 6;
+    int64_t count[PANEL_GROUPS];
+    for (int64_t g = 0; g < groups; g++) { /* group g: rows 6g..6g+5, then single rows */
+        const int64_t first = g < blocks ? 6 * g : 6 * blocks + (g - blocks);
+        const int64_t size = g < blocks ? 6 : 1;
+        int32_t *list = active + g * n_in;
+        int64_t c = 0;
+        for (int64_t k = 0; k < n_in; k++) {
+            int nonzero = !skip;
+            for (int64_t r = 0; r < size && !nonzero; r++) nonzero = X[(first + r) * n_in + k] != 0.0;
+            if (nonzero) list[c++] = (int32_t)k;
+        }
+        count[g] = c;
+    }
     int64_t o = 0;
     for (; o + 8 <= n_out; o += 8) {
         const Lanes4 b0 = bias ? load4(bias + o) : splat4(0.0);
         const Lanes4 b1 = bias ? load4(bias + o + 4) : splat4(0.0);
-        int64_t i = 0;
-        for (; i + 6 <= rows; i += 6) {
+        for (int64_t g = 0; g < blocks; g++) {
+            const int64_t i = 6 * g;
+            const int32_t *list = active + g * n_in;
             Lanes4 a[6][2];
             for (int r = 0; r < 6; r++) {
                 a[r][0] = b0;
                 a[r][1] = b1;
             }
-            const double *x = X + i * n_in, *wp = WT + o;
-            for (int64_t k = 0; k < n_in; k++, wp += n_out) {
+            const double *x = X + i * n_in;
+            for (int64_t kk = 0; kk < count[g]; kk++) {
+                const int64_t k = list[kk];
+                const double *wp = WT + k * n_out + o;
                 const Lanes4 w0 = load4(wp), w1 = load4(wp + 4);
                 for (int r = 0; r < 6; r++) {
                     const Lanes4 s = splat4(x[r * n_in + k]);
@@ -60,13 +82,16 @@ static void panel_times(const double *restrict X, int64_t rows, int64_t n_in,
                 store4(out + (i + r) * n_out + o + 4, a[r][1]);
             }
         }
-        for (; i < rows; i++) {
+        for (int64_t g = blocks; g < groups; g++) {
+            const int64_t i = 6 * blocks + (g - blocks);
+            const int32_t *list = active + g * n_in;
             Lanes4 a0 = b0, a1 = b1;
-            const double *x = X + i * n_in, *wp = WT + o;
-            for (int64_t k = 0; k < n_in; k++, wp += n_out) {
+            const double *x = X + i * n_in;
+            for (int64_t kk = 0; kk < count[g]; kk++) {
+                const int64_t k = list[kk];
                 const Lanes4 s = splat4(x[k]);
-                a0 += s * load4(wp);
-                a1 += s * load4(wp + 4);
+                a0 += s * load4(WT + k * n_out + o);
+                a1 += s * load4(WT + k * n_out + o + 4);
             }
             store4(out + i * n_out + o, a0);
             store4(out + i * n_out + o + 4, a1);
@@ -74,22 +99,23 @@ static void panel_times(const double *restrict X, int64_t rows, int64_t n_in,
     }
     for (; o < n_out; o++)
         for (int64_t i = 0; i < rows; i++) {
+            const int64_t g = i < 6 * blocks ? i / 6 : blocks + (i - 6 * blocks);
+            const int32_t *list = active + g * n_in;
             double a = bias ? bias[o] : 0.0;
             const double *x = X + i * n_in;
-            for (int64_t k = 0; k < n_in; k++) a += x[k] * WT[k * n_out + o];
+            for (int64_t kk = 0; kk < count[g]; kk++) a += x[list[kk]] * WT[list[kk] * n_out + o];
             out[i * n_out + o] = a;
         }
 }
 
-#define PANEL_ROWS 48
-
-/* out[i, :] = X[i, :] @ WT (+ bias), rows i < rows; X [rows, n_in], WT [n_in, n_out]. */
+/* out[i, :] = X[i, :] @ WT (+ bias), rows i < rows; X [rows, n_in], WT [n_in, n_out];
+ * `active`: scratch of PANEL_GROUPS * n_in indices. */
 static void rows_times(const double *restrict X, int64_t rows, int64_t n_in,
                        const double *restrict WT, int64_t n_out, const double *restrict bias,
-                       double *restrict out) {
+                       double *restrict out, int skip, int32_t *restrict active) {
     for (int64_t p = 0; p < rows; p += PANEL_ROWS)
         panel_times(X + p * n_in, rows - p < PANEL_ROWS ? rows - p : PANEL_ROWS, n_in, WT,
-                    n_out, bias, out + p * n_out);
+                    n_out, bias, out + p * n_out, skip, active);
 }
 
 /* torch.minimum / torch.maximum: NaN if either is NaN. */
@@ -120,8 +146,9 @@ static inline double rounding_error(double size, double g, int64_t terms, double
  * ops[i] = 0 for a ReLU, else the output width of a linear layer whose transposed weights,
  * their absolute values, bias and absolute bias (NULL for none) are the next entries of wt, abs_wt,
  * bias, abs_bias. rounding: carry the float32 network's rounding (u: its products' unit
- * roundoff; tiny_eps = smallest normal * eps and dtype_max of its dtype). Returns 0, or -1 when
- * out of memory. */
+ * roundoff; tiny_eps = smallest normal * eps and dtype_max of its dtype); finite_weights: every
+ * weight and bias is finite, so the products may leave out inputs that are zero (exact then:
+ * 0 * w = 0). Returns 0, or -1 when out of memory. */
 int cpf_split_mlp_bounds(int64_t R, int64_t m, int64_t d0, int64_t A, const double *fixed,
                          const double *fixed_radius, const double *lower, const double *upper,
                          int64_t n0, const double *w0t, const double *abs_w0t, const double *w1t,
@@ -129,7 +156,8 @@ int cpf_split_mlp_bounds(int64_t R, int64_t m, int64_t d0, int64_t A, const doub
                          int64_t num_ops, const int64_t *ops, const double *const *wt,
                          const double *const *abs_wt, const double *const *bias,
                          const double *const *abs_bias, int rounding, double u,
-                         double tiny_eps, double dtype_max, double *low_out, double *high_out) {
+                         double tiny_eps, double dtype_max, int finite_weights,
+                         double *low_out, double *high_out) {
     const int64_t boxes = R * m, P = A + 1;
     int64_t width = n0;
     for (int64_t i = 0; i < num_ops; i++)
@@ -140,9 +168,16 @@ int cpf_split_mlp_bounds(int64_t R, int64_t m, int64_t d0, int64_t A, const doub
      * first layer's per-row parts */
     size_t n_forms = (size_t)boxes * P * width, n_vec = (size_t)boxes * width;
     size_t n_rows = (size_t)boxes * (2 * P + 4) * width;
+    const int64_t d_max = width > d0 ? width : d0;
     double *buf = malloc(sizeof(double) *
                          (2 * n_forms + 3 * n_vec + 2 * n_rows + 3 * (size_t)n0 + 2 * (size_t)d0));
-    if (!buf) return -1;
+    int32_t *active = malloc(sizeof(int32_t) * PANEL_GROUPS * (size_t)d_max);
+    const int skip = finite_weights;
+    if (!buf || !active) {
+        free(buf);
+        free(active);
+        return -1;
+    }
     double *fl = buf, *fu = fl + n_forms, *low = fu + n_forms, *high = low + n_vec;
     double *err = high + n_vec, *xin = err + n_vec, *xout = xin + n_rows;
     double *state = xout + n_rows, *fixed_err = state + n0, *fixed_size = fixed_err + n0;
@@ -152,16 +187,16 @@ int cpf_split_mlp_bounds(int64_t R, int64_t m, int64_t d0, int64_t A, const doub
     const double g_first = gamma_of(d0 + A + 2, u);
     for (int64_t r = 0; r < R; r++) {
         const double *s = fixed + r * d0;
-        rows_times(s, 1, d0, w0t, n0, b0, state);
+        rows_times(s, 1, d0, w0t, n0, b0, state, skip, active);
         if (carry) {
             for (int64_t j = 0; j < n0; j++) fixed_err[j] = 0.0;
             for (int64_t k = 0; k < d0; k++) fmag[k] = fabs(s[k]);
             if (fixed_radius) {
                 for (int64_t k = 0; k < d0; k++) frad[k] = fixed_radius[r * d0 + k];
-                rows_times(frad, 1, d0, abs_w0t, n0, NULL, fixed_err);
+                rows_times(frad, 1, d0, abs_w0t, n0, NULL, fixed_err, skip, active);
                 for (int64_t k = 0; k < d0; k++) fmag[k] += frad[k];
             }
-            rows_times(fmag, 1, d0, abs_w0t, n0, abs_b0, fixed_size);
+            rows_times(fmag, 1, d0, abs_w0t, n0, abs_b0, fixed_size, skip, active);
         }
         for (int64_t j = 0; j < m; j++) {
             const int64_t bx = r * m + j;
@@ -257,8 +292,8 @@ int cpf_split_mlp_bounds(int64_t R, int64_t m, int64_t d0, int64_t A, const doub
             }
         }
         double *ya = xout, *yb = xout + boxes * through_w * n_out;
-        rows_times(xa, boxes * through_w, n_in, W, n_out, NULL, ya);
-        rows_times(xb, boxes * through_abs, n_in, Wa, n_out, NULL, yb);
+        rows_times(xa, boxes * through_w, n_in, W, n_out, NULL, ya, skip, active);
+        rows_times(xb, boxes * through_abs, n_in, Wa, n_out, NULL, yb, skip, active);
         const double g = gamma_of(n_in + 1, u);
         for (int64_t bx = 0; bx < boxes; bx++) {
             double *fL = fl + bx * P * width, *fU = fu + bx * P * width;
@@ -313,6 +348,7 @@ int cpf_split_mlp_bounds(int64_t R, int64_t m, int64_t d0, int64_t A, const doub
             high_out[bx * n_in + n] = h;
         }
     free(buf);
+    free(active);
     return 0;
 }
 
@@ -324,8 +360,8 @@ int cpf_split_mlp_bounds(int64_t R, int64_t m, int64_t d0, int64_t A, const doub
  * output widths widths[i] (transposed weights, absolute values, bias, absolute bias or NULL),
  * each followed by tanh (the last always; the others ReLU when relu_hidden). u_matmul: the
  * products' unit roundoff; u_elem: the dtype's (elementwise functions, ulps of them each);
- * tiny: its smallest normal; tiny_eps = tiny * eps; dtype_max: its largest finite value.
- * Returns 0, or -1 when out of memory. */
+ * tiny: its smallest normal; tiny_eps = tiny * eps; dtype_max: its largest finite value;
+ * finite_weights as in cpf_split_mlp_bounds. Returns 0, or -1 when out of memory. */
 int cpf_interval_mlp_bounds(int64_t R, int64_t m, int64_t d0, int64_t A, const double *fixed,
                             const double *lower, const double *upper, int64_t n0,
                             const double *w0t, const double *abs_w0t, const double *w1t,
@@ -334,15 +370,23 @@ int cpf_interval_mlp_bounds(int64_t R, int64_t m, int64_t d0, int64_t A, const d
                             const double *const *abs_wt, const double *const *bias,
                             const double *const *abs_bias, int relu_hidden, double u_matmul,
                             double u_elem, int64_t ulps, double tiny, double tiny_eps,
-                            double dtype_max, double *low_out, double *high_out) {
+                            double dtype_max, int finite_weights, double *low_out,
+                            double *high_out) {
     const int64_t boxes = R * m;
     int64_t width = n0 > A ? n0 : A;
     for (int64_t i = 0; i < num_layers; i++)
         if (widths[i] > width) width = widths[i];
     /* per box: low, high; the products' inputs (centre | radius, magnitude) and outputs */
     size_t n_vec = (size_t)boxes * width;
+    const int64_t d_max = width > d0 ? width : d0;
     double *buf = malloc(sizeof(double) * (2 * n_vec + 6 * n_vec + 3 * (size_t)n0 + (size_t)d0));
-    if (!buf) return -1;
+    int32_t *active = malloc(sizeof(int32_t) * PANEL_GROUPS * (size_t)d_max);
+    const int skip = finite_weights;
+    if (!buf || !active) {
+        free(buf);
+        free(active);
+        return -1;
+    }
     double *low = buf, *high = low + n_vec, *xw = high + n_vec, *xa = xw + n_vec;
     double *yw = xa + 2 * n_vec, *ya = yw + n_vec, *state = ya + 2 * n_vec;
     double *fixed_size = state + n0;
@@ -352,9 +396,9 @@ int cpf_interval_mlp_bounds(int64_t R, int64_t m, int64_t d0, int64_t A, const d
     for (int64_t r = 0; r < R; r++) {
         const double *s = fixed + r * d0;
         double *mag = fixed_size + n0; /* d0 doubles of scratch */
-        rows_times(s, 1, d0, w0t, n0, b0, state);
+        rows_times(s, 1, d0, w0t, n0, b0, state, skip, active);
         for (int64_t k = 0; k < d0; k++) mag[k] = fabs(s[k]);
-        rows_times(mag, 1, d0, abs_w0t, n0, abs_b0, fixed_size);
+        rows_times(mag, 1, d0, abs_w0t, n0, abs_b0, fixed_size, skip, active);
         for (int64_t j = 0; j < m; j++) {
             const int64_t bx = r * m + j;
             const double *lo = lower + bx * A, *hi = upper + bx * A;
@@ -387,8 +431,8 @@ int cpf_interval_mlp_bounds(int64_t R, int64_t m, int64_t d0, int64_t A, const d
                     ca[n_in + n] = nan_max(fabs(lw[n]), fabs(hg[n]));
                 }
             }
-            rows_times(xw, boxes, n_in, wt[layer], n_out, bias[layer], yw);
-            rows_times(xa, 2 * boxes, n_in, abs_wt[layer], n_out, NULL, ya);
+            rows_times(xw, boxes, n_in, wt[layer], n_out, bias[layer], yw, skip, active);
+            rows_times(xa, 2 * boxes, n_in, abs_wt[layer], n_out, NULL, ya, skip, active);
             const double g = gamma_of(n_in + 1, u_matmul);
             const double *ba = abs_bias[layer];
             for (int64_t bx = 0; bx < boxes; bx++) {
@@ -427,5 +471,6 @@ int cpf_interval_mlp_bounds(int64_t R, int64_t m, int64_t d0, int64_t A, const d
             high_out[bx * n_in + n] = high[bx * width + n];
         }
     free(buf);
+    free(active);
     return 0;
 }
