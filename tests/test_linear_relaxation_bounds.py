@@ -370,3 +370,35 @@ def test_native_bounds_skip_only_exact_zeros():
             assert torch.equal(x.isnan(), y.isnan()) and torch.equal(x.isinf(), y.isinf())
             finite = x.isfinite()
             assert torch.allclose(x[finite], y[finite], rtol=1e-12, atol=1e-15)
+
+
+def test_native_bounds_follow_replaced_weights_and_decline_what_does_not_chain():
+    """Weights replaced by ones of another shape (a stale out_features, a chain that does not
+    fit) and boxes off the CPU: the native path computes as the layers do or leaves them to
+    PyTorch (the review's reproducers: stale widths gave finite, unsound bounds)."""
+    from torchrl_cpf.modules.native_first_round import native_library
+
+    if native_library() is None:
+        pytest.skip("no C compiler: the native kernel is not built")
+    g = torch.Generator().manual_seed(5)
+    first, trunk = random_split_mlp(g, 3, 2, [4], 1)
+    with torch.no_grad():
+        trunk[-1].weight = nn.Parameter(torch.randn(3, 4, generator=g))  # out_features stays 1
+        trunk[-1].bias = nn.Parameter(torch.randn(3, generator=g))
+    fixed, low = torch.randn(2, 1, 3, dtype=torch.float64, generator=g), torch.rand(2, 5, 2) - 0.5
+    high = low + 0.3
+    eager = split_mlp_bounds(first, trunk, fixed, low, high, native=False)
+    auto = split_mlp_bounds(first, trunk, fixed, low, high)
+    assert eager[0].shape == auto[0].shape == (2, 5, 3)
+    assert all(torch.allclose(a, b, rtol=1e-12, atol=1e-15) for a, b in zip(eager, auto))
+    with torch.no_grad():  # a hidden width that no longer chains: PyTorch's error
+        trunk[-1].weight = nn.Parameter(torch.randn(3, 5, generator=g))
+    with pytest.raises(RuntimeError):
+        split_mlp_bounds(first, trunk, fixed, low, high)
+    with pytest.raises(RuntimeError, match="native kernel does not apply"):
+        split_mlp_bounds(first, trunk, fixed, low, high, native=True)
+    first, trunk = random_split_mlp(g, 3, 2, [4], 1)
+    meta = torch.empty(2, 5, 2, device="meta")
+    for lower, upper, radius in ((low, meta, None), (low, high, torch.empty(2, 1, 3, device="meta"))):
+        with pytest.raises(RuntimeError, match="native kernel does not apply"):
+            split_mlp_bounds(first, trunk, fixed, lower, upper, fixed_radius=radius, native=True)

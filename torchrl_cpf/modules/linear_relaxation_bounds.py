@@ -177,16 +177,34 @@ _NATIVE_PLANS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
 def _native_plan(first_layer: nn.Module, linears: list[nn.Linear], parameters: list[dict],
-                 ops: tuple[int, ...]) -> tuple:
+                 ops: tuple[int, ...]) -> tuple | None:
     """``(n0, A, d0, first-layer pointers, ops array, column arrays, finite, tensors kept
     alive)`` for the kernel (``finite``: every weight is finite, so its products may skip zero
-    inputs), cached while the parameter dicts are the same objects."""
+    inputs), cached while the parameter dicts are the same objects; ``None`` where the
+    weights' shapes do not chain as ``ops`` says (the kernel would read past them)."""
     entry = _NATIVE_PLANS.get(first_layer)
     if (entry is not None and entry[1] == ops and len(entry[0]) == len(parameters)
             and all(a is b for a, b in zip(entry[0], parameters))):
         return entry[2]
     first = _transposed(first_layer, parameters[0])
     layers = [_transposed(layer, p) for layer, p in zip(linears, parameters[1:])]
+    # the kernel walks the weights' own shapes (``ops`` comes from them, not from attributes
+    # such as out_features, stale after a weight is replaced by one of another shape): a
+    # chain that does not fit is left to PyTorch, which raises or computes as the layers do
+    n0 = first["b0"].shape[0]
+    widths, previous = [], n0
+    for t in layers:
+        n_in, n_out = t["wt"].shape
+        if n_in != previous or n_out == 0 or (t["bias"] is not None
+                                              and t["bias"].shape != (n_out,)):
+            return None
+        widths.append(n_out)
+        previous = n_out
+    if (first["w0t"].shape[1] != n0 or first["w1t"].shape[1] != n0 or n0 == 0
+            or first["b0"].ndim != 1):
+        return None
+    if [w for w in ops if w] != widths:  # a layer without outputs reads as a ReLU in ops
+        return None
     pointers = ctypes.c_void_p * max(len(layers), 1)
     columns = tuple(pointers(*[None if t[key] is None else t[key].data_ptr() for t in layers])
                     for key in ("wt", "abs_wt", "bias", "abs_bias"))
@@ -194,24 +212,27 @@ def _native_plan(first_layer: nn.Module, linears: list[nn.Linear], parameters: l
                            ("w0t", "abs_w0t", "w1t", "abs_w1t", "b0", "abs_b0"))
     finite = all(bool(torch.isfinite(t).all()) for t in
                  [first["w0t"], first["w1t"]] + [t["wt"] for t in layers])
-    plan = (first["b0"].shape[0], first["w1t"].shape[0], first["w0t"].shape[0], first_pointers,
+    plan = (n0, first["w1t"].shape[0], first["w0t"].shape[0], first_pointers,
             (ctypes.c_int64 * len(ops))(*ops), columns, int(finite), (first, layers))
     _NATIVE_PLANS[first_layer] = (tuple(parameters), ops, plan)
     return plan
 
 
-def _native_box_inputs(fixed: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor
+def _native_box_inputs(fixed: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor,
+                       fixed_radius: torch.Tensor | None = None,
                        ) -> tuple[ctypes.CDLL | None, tuple[int, int, int]]:
     """The native library and the boxes' ``(R, m, A)`` where the kernels take these inputs
-    (``fixed [R, 1, d_0]``, boxes ``[R, m, A]``, on the CPU, not under ``torch.compile``),
-    else ``(None, ...)``."""
+    (``fixed [R, 1, d_0]``, boxes ``[R, m, A]``, ``fixed_radius`` shaped as ``fixed``, all
+    on the CPU, not under ``torch.compile``), else ``(None, ...)``."""
     from torchrl_cpf.modules.native_first_round import native_library
 
     shape = tuple(lower.shape) if lower.ndim == 3 else (0, 0, 0)
     R, m, _ = shape
+    on_cpu = all(t.device.type == "cpu" for t in (fixed, lower, upper, fixed_radius)
+                 if t is not None)
     if (torch.compiler.is_compiling() or R == 0 or m == 0 or upper.shape != lower.shape
-            or fixed.ndim != 3 or fixed.shape[:2] != (R, 1) or lower.device.type != "cpu"
-            or fixed.device.type != "cpu"):
+            or fixed.ndim != 3 or fixed.shape[:2] != (R, 1) or not on_cpu
+            or (fixed_radius is not None and fixed_radius.shape != fixed.shape)):
         return None, shape
     return native_library(), shape
 
@@ -225,10 +246,8 @@ def _native_split_mlp_bounds(
     or ``None`` where it does not apply: no kernel, tensors off the CPU, other shapes than
     ``fixed [R, 1, d_0]`` with boxes ``[R, m, A]``, networks not in float32, or under
     ``torch.compile``."""
-    library, (R, m, A) = _native_box_inputs(fixed, lower, upper)
+    library, (R, m, A) = _native_box_inputs(fixed, lower, upper, fixed_radius)
     if library is None:
-        return None
-    if fixed_radius is not None and fixed_radius.shape != fixed.shape:
         return None
     linears = [layer for layer in trunk if isinstance(layer, nn.Linear)]
     if any(w.dtype != torch.float32 for w in first_layer.weights) or any(
@@ -236,9 +255,11 @@ def _native_split_mlp_bounds(
         return None
     if len(parameters) != len(linears) + 1:
         return None
-    ops = tuple(0 if isinstance(layer, nn.ReLU) else layer.out_features for layer in trunk)
-    n0, width_a, width_0, first, ops_array, columns, finite, _ = _native_plan(
-        first_layer, linears, parameters, ops)
+    ops = tuple(0 if isinstance(layer, nn.ReLU) else layer.weight.shape[0] for layer in trunk)
+    plan = _native_plan(first_layer, linears, parameters, ops)
+    if plan is None:
+        return None
+    n0, width_a, width_0, first, ops_array, columns, finite, _ = plan
     d0 = fixed.shape[-1]
     if width_0 != d0 or width_a != A:
         return None
@@ -426,9 +447,11 @@ def native_interval_mlp_bounds(
         return None
     parameters = [_float64_parameters(first_layer)] + [_float64_parameters(layer)
                                                        for layer in layers]
-    widths = tuple(layer.out_features for layer in layers)
-    n0, width_a, d0, first, widths_array, columns, finite, _ = _native_plan(
-        first_layer, list(layers), parameters, widths)
+    widths = tuple(layer.weight.shape[0] for layer in layers)
+    plan = _native_plan(first_layer, list(layers), parameters, widths)
+    if plan is None:
+        return None
+    n0, width_a, d0, first, widths_array, columns, finite, _ = plan
     if d0 != fixed.shape[-1] or width_a != A:
         return None
     fixed64 = fixed.to(F64).contiguous()
