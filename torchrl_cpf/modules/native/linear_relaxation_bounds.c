@@ -118,6 +118,17 @@ static void rows_times(const double *restrict X, int64_t rows, int64_t n_in,
                     n_out, bias, out + p * n_out, skip, active);
 }
 
+/* A call's scratch: `doubles` values and the products' index lists for inputs of at most
+ * `width`. Returns 0, or -1 (nothing allocated) when out of memory. */
+static int scratch_new(size_t doubles, int64_t width, double **buf, int32_t **active) {
+    *buf = malloc(sizeof(double) * doubles);
+    *active = malloc(sizeof(int32_t) * PANEL_GROUPS * (size_t)(width > 0 ? width : 1));
+    if (*buf && *active) return 0;
+    free(*buf);
+    free(*active);
+    return -1;
+}
+
 /* torch.minimum / torch.maximum: NaN if either is NaN. */
 static inline double nan_min(double a, double b) {
     return (isnan(a) || isnan(b)) ? NAN : (a < b ? a : b);
@@ -168,16 +179,12 @@ int cpf_split_mlp_bounds(int64_t R, int64_t m, int64_t d0, int64_t A, const doub
      * first layer's per-row parts */
     size_t n_forms = (size_t)boxes * P * width, n_vec = (size_t)boxes * width;
     size_t n_rows = (size_t)boxes * (2 * P + 4) * width;
-    const int64_t d_max = width > d0 ? width : d0;
-    double *buf = malloc(sizeof(double) *
-                         (2 * n_forms + 3 * n_vec + 2 * n_rows + 3 * (size_t)n0 + 2 * (size_t)d0));
-    int32_t *active = malloc(sizeof(int32_t) * PANEL_GROUPS * (size_t)d_max);
-    const int skip = finite_weights;
-    if (!buf || !active) {
-        free(buf);
-        free(active);
+    double *buf;
+    int32_t *active;
+    if (scratch_new(2 * n_forms + 3 * n_vec + 2 * n_rows + 3 * (size_t)n0 + 2 * (size_t)d0,
+                    width > d0 ? width : d0, &buf, &active))
         return -1;
-    }
+    const int skip = finite_weights;
     double *fl = buf, *fu = fl + n_forms, *low = fu + n_forms, *high = low + n_vec;
     double *err = high + n_vec, *xin = err + n_vec, *xout = xin + n_rows;
     double *state = xout + n_rows, *fixed_err = state + n0, *fixed_size = fixed_err + n0;
@@ -378,15 +385,12 @@ int cpf_interval_mlp_bounds(int64_t R, int64_t m, int64_t d0, int64_t A, const d
         if (widths[i] > width) width = widths[i];
     /* per box: low, high; the products' inputs (centre | radius, magnitude) and outputs */
     size_t n_vec = (size_t)boxes * width;
-    const int64_t d_max = width > d0 ? width : d0;
-    double *buf = malloc(sizeof(double) * (2 * n_vec + 6 * n_vec + 3 * (size_t)n0 + (size_t)d0));
-    int32_t *active = malloc(sizeof(int32_t) * PANEL_GROUPS * (size_t)d_max);
-    const int skip = finite_weights;
-    if (!buf || !active) {
-        free(buf);
-        free(active);
+    double *buf;
+    int32_t *active;
+    if (scratch_new(2 * n_vec + 6 * n_vec + 3 * (size_t)n0 + (size_t)d0, width > d0 ? width : d0,
+                    &buf, &active))
         return -1;
-    }
+    const int skip = finite_weights;
     double *low = buf, *high = low + n_vec, *xw = high + n_vec, *xa = xw + n_vec;
     double *yw = xa + 2 * n_vec, *ya = yw + n_vec, *state = ya + 2 * n_vec;
     double *fixed_size = state + n0;
