@@ -113,7 +113,7 @@ class BCQPerturbation(nn.Module):
         act_dtype = None if self.activation == "relu" else dtype
         act = torch.relu if self.activation == "relu" else torch.tanh
         bounds = None
-        if native is not False and self.activation in ("relu", "tanh"):
+        if native is not False:  # the constructor allows relu and tanh only
             from torchrl_cpf.modules.linear_relaxation_bounds import native_interval_mlp_bounds
 
             bounds = native_interval_mlp_bounds(

@@ -1391,21 +1391,18 @@ class CPFFilter(TensorDictModuleBase):
         lower bound proves them predicted unsafe, for the flat rows ``part`` (one gather
         through the table of which block holds each candidate; for boxes, any unsafe box that
         holds it); ``None`` where the precheck did not bound every row of ``part``."""
-        if out.precheck_block_unsafe is None:
-            if out.precheck_box_unsafe is None:
-                return None
-            kept_rows, box_unsafe, member = out.precheck_box_unsafe
-            at = self._positions_in(kept_rows, num_rows)[part]
-            if bool((at < 0).any()):
-                return None  # a row the precheck did not bound
-            # a candidate is ruled out by any unsafe box that holds it
-            return (box_unsafe[at].unsqueeze(-1) & member).any(-2)
-        kept_rows, block_unsafe = out.precheck_block_unsafe
-        at = self._positions_in(kept_rows, num_rows)[part]
+        blocks = out.precheck_block_unsafe
+        kept = blocks if blocks is not None else out.precheck_box_unsafe
+        if kept is None:
+            return None
+        at = self._positions_in(kept[0], num_rows)[part]
         if bool((at < 0).any()):
             return None  # a row the precheck did not bound
-        member = self._precheck_block_table(part.device)[2]
-        return block_unsafe[at][:, member]
+        if blocks is not None:
+            return blocks[1][at][:, self._precheck_block_table(part.device)[2]]
+        _, box_unsafe, member = kept
+        # a candidate is ruled out by any unsafe box that holds it
+        return (box_unsafe[at].unsqueeze(-1) & member).any(-2)
 
     # ------------------------------------------------------------------ forward
     @torch.no_grad()

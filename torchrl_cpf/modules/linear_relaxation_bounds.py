@@ -218,6 +218,19 @@ def _native_plan(first_layer: nn.Module, linears: list[nn.Linear], parameters: l
     return plan
 
 
+def _native_network(first_layer: nn.Module, linears: list[nn.Linear], parameters: list[dict],
+                    ops: tuple[int, ...], d0: int, A: int) -> tuple | None:
+    """:func:`_native_plan` for float32 layers whose first layer takes inputs of widths
+    ``(d0, A)``, else ``None``."""
+    if any(w.dtype != torch.float32 for w in first_layer.weights) or any(
+            layer.weight.dtype != torch.float32 for layer in linears):
+        return None
+    plan = _native_plan(first_layer, linears, parameters, ops)
+    if plan is None or plan[2] != d0 or plan[1] != A:
+        return None
+    return plan
+
+
 def _native_box_inputs(fixed: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor,
                        fixed_radius: torch.Tensor | None = None,
                        ) -> tuple[ctypes.CDLL | None, tuple[int, int, int]]:
@@ -250,19 +263,14 @@ def _native_split_mlp_bounds(
     if library is None:
         return None
     linears = [layer for layer in trunk if isinstance(layer, nn.Linear)]
-    if any(w.dtype != torch.float32 for w in first_layer.weights) or any(
-            layer.weight.dtype != torch.float32 for layer in linears):
-        return None
     if len(parameters) != len(linears) + 1:
         return None
     ops = tuple(0 if isinstance(layer, nn.ReLU) else layer.weight.shape[0] for layer in trunk)
-    plan = _native_plan(first_layer, linears, parameters, ops)
+    d0 = fixed.shape[-1]
+    plan = _native_network(first_layer, linears, parameters, ops, d0, A)
     if plan is None:
         return None
-    n0, width_a, width_0, first, ops_array, columns, finite, _ = plan
-    d0 = fixed.shape[-1]
-    if width_0 != d0 or width_a != A:
-        return None
+    n0, _, _, first, ops_array, columns, finite, _ = plan
     n_out = next((w for w in reversed(ops) if w), n0)
     fixed64 = fixed.to(F64).contiguous()
     radius64 = None if fixed_radius is None else fixed_radius.to(F64).contiguous()
@@ -441,19 +449,16 @@ def native_interval_mlp_bounds(
         return None
     weights = getattr(first_layer, "weights", None)
     if (weights is None or len(weights) != 2 or getattr(first_layer, "bias", None) is None
-            or getattr(first_layer, "matmul_dtype", None) is not None
-            or any(w.dtype != torch.float32 for w in weights)
-            or any(layer.weight.dtype != torch.float32 for layer in layers)):
+            or getattr(first_layer, "matmul_dtype", None) is not None):
         return None
     parameters = [_float64_parameters(first_layer)] + [_float64_parameters(layer)
                                                        for layer in layers]
     widths = tuple(layer.weight.shape[0] for layer in layers)
-    plan = _native_plan(first_layer, list(layers), parameters, widths)
+    d0 = fixed.shape[-1]
+    plan = _native_network(first_layer, list(layers), parameters, widths, d0, A)
     if plan is None:
         return None
-    n0, width_a, d0, first, widths_array, columns, finite, _ = plan
-    if d0 != fixed.shape[-1] or width_a != A:
-        return None
+    n0, _, _, first, widths_array, columns, finite, _ = plan
     fixed64 = fixed.to(F64).contiguous()
     lower64, upper64 = lower.to(F64).contiguous(), upper.to(F64).contiguous()
     low = torch.empty(R, m, widths[-1], dtype=F64)

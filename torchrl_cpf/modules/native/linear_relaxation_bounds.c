@@ -158,8 +158,8 @@ static inline double rounding_error(double size, double g, int64_t terms, double
  * their absolute values, bias and absolute bias (NULL for none) are the next entries of wt, abs_wt,
  * bias, abs_bias. rounding: carry the float32 network's rounding (u: its products' unit
  * roundoff; tiny_eps = smallest normal * eps and dtype_max of its dtype); finite_weights: every
- * weight and bias is finite, so the products may leave out inputs that are zero (exact then:
- * 0 * w = 0). Returns 0, or -1 when out of memory. */
+ * weight is finite, so the products may leave out inputs that are zero (exact then: 0 * w = 0;
+ * biases are added, never multiplied). Returns 0, or -1 when out of memory. */
 int cpf_split_mlp_bounds(int64_t R, int64_t m, int64_t d0, int64_t A, const double *fixed,
                          const double *fixed_radius, const double *lower, const double *upper,
                          int64_t n0, const double *w0t, const double *abs_w0t, const double *w1t,
@@ -181,14 +181,14 @@ int cpf_split_mlp_bounds(int64_t R, int64_t m, int64_t d0, int64_t A, const doub
     size_t n_rows = (size_t)boxes * (2 * P + 4) * width;
     double *buf;
     int32_t *active;
-    if (scratch_new(2 * n_forms + 3 * n_vec + 2 * n_rows + 3 * (size_t)n0 + 2 * (size_t)d0,
+    if (scratch_new(2 * n_forms + 3 * n_vec + 2 * n_rows + 3 * (size_t)n0 + (size_t)d0,
                     width > d0 ? width : d0, &buf, &active))
         return -1;
     const int skip = finite_weights;
     double *fl = buf, *fu = fl + n_forms, *low = fu + n_forms, *high = low + n_vec;
     double *err = high + n_vec, *xin = err + n_vec, *xout = xin + n_rows;
     double *state = xout + n_rows, *fixed_err = state + n0, *fixed_size = fixed_err + n0;
-    double *fmag = fixed_size + n0, *frad = fmag + d0;
+    double *fmag = fixed_size + n0;
 
     /* the first layer: exact affine forms, and its error (split_linear_error) */
     const double g_first = gamma_of(d0 + A + 2, u);
@@ -199,11 +199,12 @@ int cpf_split_mlp_bounds(int64_t R, int64_t m, int64_t d0, int64_t A, const doub
             for (int64_t j = 0; j < n0; j++) fixed_err[j] = 0.0;
             for (int64_t k = 0; k < d0; k++) fmag[k] = fabs(s[k]);
             if (fixed_radius) {
-                for (int64_t k = 0; k < d0; k++) frad[k] = fixed_radius[r * d0 + k];
-                rows_times(frad, 1, d0, abs_w0t, n0, NULL, fixed_err, skip, active);
-                for (int64_t k = 0; k < d0; k++) fmag[k] += frad[k];
+                const double *radius = fixed_radius + r * d0;
+                rows_times(radius, 1, d0, abs_w0t, n0, NULL, fixed_err, skip, active);
+                for (int64_t k = 0; k < d0; k++) fmag[k] += radius[k];
             }
-            rows_times(fmag, 1, d0, abs_w0t, n0, abs_b0, fixed_size, skip, active);
+            if (rounding) /* the first layer's rounding needs the state's magnitude */
+                rows_times(fmag, 1, d0, abs_w0t, n0, abs_b0, fixed_size, skip, active);
         }
         for (int64_t j = 0; j < m; j++) {
             const int64_t bx = r * m + j;
