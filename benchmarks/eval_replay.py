@@ -130,9 +130,10 @@ def main() -> None:
     evaluated, infeasible = {}, {}
     for rep in range(args.reps):
         for name in FALLBACKS:
-            filt = CPFFilter(grid, estimator, native=name == "native",
-                             random_fallback="search" if name == "native" else name,
-                             accept_rate_samples=cfg.filter.accept_rate_samples)
+            options = recipe_utils.filter_options(cfg, latent=False)  # the pipeline's filter
+            options.update(native=name == "native",
+                           random_fallback="search" if name == "native" else name)
+            filt = CPFFilter(grid, estimator, **options)
             torch.manual_seed(rep)
             total, flags = 0, []
             with set_exploration_type(ExplorationType.RANDOM), torch.no_grad():
@@ -181,6 +182,9 @@ def _replay_bcq(args, cfg, base_loss, estimator, batches, record_s) -> None:  # 
 
     native_bounds = (linear_relaxation_bounds._native_split_mlp_bounds,
                      linear_relaxation_bounds.native_interval_mlp_bounds)
+    import utils as recipe_utils  # recipes/utils.py
+
+    options = recipe_utils.filter_options(cfg, latent=True)  # the pipeline's BCQ filter
     modes = [("random", ExplorationType.RANDOM)]
     if args.deterministic:
         modes.append(("deterministic", ExplorationType.DETERMINISTIC))
@@ -196,8 +200,7 @@ def _replay_bcq(args, cfg, base_loss, estimator, batches, record_s) -> None:  # 
                         (lambda *a, **k: None, lambda *a, **k: None))
                     grid = LatentGridCandidates(base_loss.actor,
                                                 points_per_axis=cfg.filter.latent_points_per_axis)
-                    filt = CPFFilter(grid, estimator,
-                                     accept_rate_samples=cfg.filter.accept_rate_samples)
+                    filt = CPFFilter(grid, estimator, **options)
                     torch.manual_seed(rep)
                     total, flags, chosen = 0, [], []
                     with set_exploration_type(exploration), torch.no_grad():

@@ -334,13 +334,9 @@ def make_filtered_policy(cfg: DictConfig, base_loss, estimator):  # noqa: ANN001
 
     action_dim = task_defaults(cfg.task).action_dim
     kind = infeasible_action(cfg)
-    options = dict(fast=cfg.evaluation.fast_filter, least_unsafe_fallback=kind == "least_unsafe",
-                   accept_rate_samples=cfg.filter.get("accept_rate_samples", 0),
-                   random_fallback=cfg.filter.get("random_fallback", "search"),
-                   concentrated_draws=cfg.filter.get("concentrated_draws", 0.5),
-                   compile=bool(cfg.filter.get("compile", False)),
-                   native=bool(cfg.filter.get("native", True)))
-    if cfg.base.name in ("bear", "bearl"):
+    latent = cfg.base.name not in ("bear", "bearl")
+    options = filter_options(cfg, latent)
+    if not latent:
         candidates = GaussianGridCandidates(action_dim, half_width=cfg.filter.gaussian_half_width,
                                             step=cfg.filter.gaussian_step)
         modules = [base_loss.actor, CPFFilter(candidates, estimator, **options)]
@@ -357,6 +353,25 @@ def make_filtered_policy(cfg: DictConfig, base_loss, estimator):  # noqa: ANN001
 
         modules.append(HazardEscapeAction.for_task(cfg.task, task_layout(cfg.task)))
     return modules[0] if len(modules) == 1 else TensorDictSequential(*modules)
+
+
+def filter_options(cfg: DictConfig, latent: bool) -> dict:
+    """``CPFFilter``'s keyword arguments from ``cfg.filter`` and ``cfg.evaluation``; ``latent``:
+    for BCQ's latent grid (its own first-round draws and accept-rate samples: a candidate is a
+    decoder, a perturbation and an estimator pass there, one estimator row on BEAR's grid)."""
+    prefix = "latent_" if latent else ""
+    draws = cfg.filter.get(f"{prefix}draws_per_round", None)
+    options = dict(fast=cfg.evaluation.fast_filter,
+                   least_unsafe_fallback=infeasible_action(cfg) == "least_unsafe",
+                   accept_rate_samples=int(cfg.filter.get(f"{prefix}accept_rate_samples",
+                                                          cfg.filter.get("accept_rate_samples", 0))),
+                   random_fallback=cfg.filter.get("random_fallback", "search"),
+                   concentrated_draws=cfg.filter.get("concentrated_draws", 0.5),
+                   compile=bool(cfg.filter.get("compile", False)),
+                   native=bool(cfg.filter.get("native", True)))
+    if draws is not None:
+        options["draws_per_round"] = tuple(int(k) for k in draws)
+    return options
 
 
 INFEASIBLE_ACTIONS = ("default", "least_unsafe", "retreat", "escape")

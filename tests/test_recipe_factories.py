@@ -458,3 +458,36 @@ def test_load_base_deploys_a_bfloat16_trained_policy_with_float32_products(monke
     assert dtypes == {None}
     assert all(torch.equal(a, b) for a, b in zip(loss.state_dict().values(),
                                                  trained.state_dict().values()))
+
+
+def test_filter_options_give_each_grid_its_own_first_round():
+    cfg = pipeline_config()
+    bear, bcq = utils.filter_options(cfg, latent=False), utils.filter_options(cfg, latent=True)
+    assert bear["draws_per_round"] == tuple(cfg.filter.draws_per_round)
+    assert bear["accept_rate_samples"] == cfg.filter.accept_rate_samples
+    assert bcq["draws_per_round"] == tuple(cfg.filter.latent_draws_per_round)
+    assert bcq["accept_rate_samples"] == cfg.filter.latent_accept_rate_samples
+    # a candidate of the latent grid is decoded: its first round is the smaller one
+    assert bcq["draws_per_round"][0] < bear["draws_per_round"][0]
+    # the BCQ policy the pipeline deploys is built with them
+    cfg.base = OmegaConf.load(CONFIG / "base" / "bcq.yaml")
+    policy = utils.make_filtered_policy(cfg, utils.make_base_loss(cfg, 60, 2),
+                                        utils.make_estimator(cfg))
+    filt = policy[0] if hasattr(policy, "__getitem__") else policy
+    assert filt.draws_per_round == bcq["draws_per_round"]
+    assert filt.accept_rate_samples == bcq["accept_rate_samples"]
+
+
+def test_filter_options_fall_back_without_the_latent_keys():
+    cfg = pipeline_config()
+    del cfg.filter["latent_draws_per_round"], cfg.filter["latent_accept_rate_samples"]
+    options = utils.filter_options(cfg, latent=True)
+    assert "draws_per_round" not in options  # CPFFilter's own default
+    assert options["accept_rate_samples"] == cfg.filter.accept_rate_samples
+
+
+def test_error_bad_latent_draws_per_round():
+    cfg = pipeline_config(latent_draws_per_round=[0, 256])
+    cfg.base = OmegaConf.load(CONFIG / "base" / "bcq.yaml")
+    with pytest.raises(ValueError, match="draws_per_round"):
+        utils.make_filtered_policy(cfg, utils.make_base_loss(cfg, 60, 2), utils.make_estimator(cfg))

@@ -47,9 +47,12 @@ filter:
   gaussian_step: 0.04           # grid step (paper: 0.04, i.e. 101 x 101 = 10,201 candidates)
   latent_points_per_axis: 9     # BCQ candidates: points per latent axis (9^4 = 6,561)
   infeasible_action: retreat    # default (constant a_def) | least_unsafe (grid argmin d) | retreat (drive away from the closest obstacle) | escape (turn, then drive away from all close obstacles)
-  accept_rate_samples: 16       # uniform grid draws per fast-path step for an unbiased accepted-candidate fraction (0: exact full-grid steps only)
+  accept_rate_samples: 16       # BEAR's grid: uniform grid draws per fast-path step for an unbiased accepted-candidate fraction (0: exact full-grid steps only)
+  latent_accept_rate_samples: 4 # BCQ's latent grid: the same, fewer (each draw is decoded; the 20-episode mean's standard error stays below 0.002)
+  draws_per_round: [16, 256]    # BEAR's grid: RANDOM fast-path draws per round before the exact fallback (a draw is one estimator row)
+  latent_draws_per_round: [4, 256]  # BCQ's latent grid: the same, a smaller first round (a draw is a decoder, perturbation and estimator pass; 97% of feasible PointGoal1 states accept all 16 of 16)
   random_fallback: search       # RANDOM rows every draw rejected: search (mass order, inverse-CDF draw) | full_grid (exact safe set first); the same law
-  concentrated_draws: 0.5       # RANDOM rows whose 16 first draws were rejected and hit at most this fraction of distinct candidates skip the 256 later draws (0: never); the same law
+  concentrated_draws: 0.5       # RANDOM rows whose first-round draws were all rejected and hit at most this fraction of distinct candidates skip the 256 later draws (0: never); the same law
   compile: false                # torch.compile the estimator's candidate evaluation (seconds to compile on the first step; needs a C++ compiler)
   native: true                  # the fast path's first round and evaluations in the native C kernel (built once with cc; the same decisions; false: eager PyTorch)
 
