@@ -1079,6 +1079,42 @@ def test_latent_grid_law_with_sub_boxes_proven_unsafe_and_the_proof_before_the_l
     assert torch.equal(fast["cpf", "candidate_index"], full["cpf", "candidate_index"])
 
 
+def test_latent_grid_law_and_accept_rate_with_the_pipelines_small_first_round():
+    """The pipeline's BCQ filter (``filter.latent_draws_per_round = [4, 256]``, 4 uniform
+    accept-rate draws): a feasible state with about a third of the mass safe. Rows that
+    reject their 4 first draws try the proof (which fails) before the 256 later draws; the
+    filter still samples eq. (3)'s law (chi-square against the full grid's renormalised
+    masses), and the mean accept-rate estimate is the grid's uniform safe fraction (4
+    standard errors of a binomial mean)."""
+    grid, est, td, d = small_bcq_problem()
+    mass = grid.candidate_log_mass(td, grid.checked_axis_log_mass(td))[0].exp()
+    order = d.sort().values
+    # the bias in the widest gap between two candidates' d in the grid's middle third, so
+    # that no candidate's d + b is within the estimator's float32 rounding of 0
+    third = order.numel() // 3
+    k = third + int((order[third + 1 : 2 * third + 1] - order[third : 2 * third]).argmax())
+    assert float(order[k + 1] - order[k]) > 1e-6
+    est.set_calibration_bias(float(-(order[k] + order[k + 1]) / 2))
+    safe = (d + est.calibration_bias) <= 0
+    assert 0.15 < float(mass[safe].sum()) < 0.85
+    rows = 6_000
+    filt = CPFFilter(grid, est, draws_per_round=(4, 256), accept_rate_samples=4)
+    torch.manual_seed(5)
+    with set_exploration_type(RANDOM):
+        out = filt(td.expand(rows).clone())
+    chosen = out["cpf", "candidate_index"].reshape(-1)
+    assert not out["cpf", "infeasible"].any() and safe[chosen].all()
+    evaluated = out["cpf", "num_evaluated"].reshape(-1)
+    assert (evaluated == 4 + 4).sum() > rows // 2  # most rows decided by the first round
+    assert (evaluated > 4 + 4).sum() > 100  # and some went on past it
+    counts = np.bincount(chosen.numpy(), minlength=grid.num_candidates)
+    assert chi_square_pvalue(counts[safe.numpy()], mass[safe].double().numpy()) > 1e-3
+    rate = out["cpf", "accept_rate"].reshape(-1).double()
+    fraction = float(safe.double().mean())
+    assert torch.isfinite(rate).all()
+    assert abs(float(rate.mean()) - fraction) < 4 * math.sqrt(fraction * (1 - fraction) / (4 * rows))
+
+
 @pytest.mark.parametrize("mode", [RANDOM, DETERMINISTIC])
 def test_latent_grid_proof_starts_from_the_whole_box_while_it_proves(mode):
     """The whole latent box's bound is tried first (RANDOM: right after the first round) while
