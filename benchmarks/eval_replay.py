@@ -21,14 +21,18 @@ All three draw from the same law, so their infeasible rows must agree (checked; 
 kernel's float32 sums may decide a candidate with ``d + b`` within rounding of 0 the other
 way).
 
-With ``base=bcq`` (or ``bcql``) the trained BCQ's latent grid is replayed instead, in two
+With ``base=bcq`` (or ``bcql``) the trained BCQ's latent grid is replayed instead, in three
 configurations of the default filter: ``native`` (the bounds of its infeasibility proofs,
 linear relaxation through the decoder and the estimator and intervals through the
-perturbation, in the native kernel, ``native/linear_relaxation_bounds.c``) and
-``pytorch_bounds`` (the same bounds by PyTorch's operations, as before session 30). Their
-infeasible rows must agree, and so must every DETERMINISTIC decision (``--deterministic``
-replays that mode too); with the same proofs the RANDOM draws, and so its decisions, agree
-as well.
+perturbation, in the native kernel, ``native/linear_relaxation_bounds.c``, and the
+candidates' actions by ``native/bcq_candidate_actions.c``), ``pytorch_bounds`` (the same
+bounds by PyTorch's operations, as before session 30) and ``pytorch_decode`` (the candidates'
+actions by the networks' PyTorch forward, as before session 31). ``native`` and
+``pytorch_bounds`` must agree on the infeasible rows and on every DETERMINISTIC decision
+(``--deterministic`` replays that mode too); with the same proofs the RANDOM draws, and so
+its decisions, agree as well. ``pytorch_decode``'s actions differ in their last float32 bits,
+so the summary reports the share of rows that chose the same candidate and the largest
+difference between the actions.
 
     python benchmarks/eval_replay.py [--episodes 10] [--every 2] [--reps 2] [--threads 1]
 
@@ -58,7 +62,7 @@ from torchrl_cpf.modules.gaussian_grid_candidates import GaussianGridCandidates 
 
 RECIPES = Path(__file__).resolve().parent.parent / "recipes"
 FALLBACKS = ("native", "search", "full_grid")
-BCQ_CONFIGS = ("native", "pytorch_bounds")
+BCQ_CONFIGS = ("native", "pytorch_bounds", "pytorch_decode")
 
 
 def _record(cfg, base_loss, estimator, episodes: int) -> list[TensorDict]:
@@ -189,20 +193,22 @@ def _replay_bcq(args, cfg, base_loss, estimator, batches, record_s) -> None:  # 
     if args.deterministic:
         modes.append(("deterministic", ExplorationType.DETERMINISTIC))
     times = {f"{mode}_{name}": [] for mode, _ in modes for name in BCQ_CONFIGS}
-    evaluated, infeasible, actions = {}, {}, {}
+    evaluated, infeasible, actions, indices = {}, {}, {}, {}
     try:
         for rep in range(args.reps):
             for mode, exploration in modes:
                 for name in BCQ_CONFIGS:
                     (linear_relaxation_bounds._native_split_mlp_bounds,
                      linear_relaxation_bounds.native_interval_mlp_bounds) = (
-                        native_bounds if name == "native" else
+                        native_bounds if name != "pytorch_bounds" else
                         (lambda *a, **k: None, lambda *a, **k: None))
                     grid = LatentGridCandidates(base_loss.actor,
-                                                points_per_axis=cfg.filter.latent_points_per_axis)
+                                                points_per_axis=cfg.filter.latent_points_per_axis,
+                                                native=options["native"]
+                                                and name != "pytorch_decode")
                     filt = CPFFilter(grid, estimator, **options)
                     torch.manual_seed(rep)
-                    total, flags, chosen = 0, [], []
+                    total, flags, chosen, picked = 0, [], [], []
                     with set_exploration_type(exploration), torch.no_grad():
                         begin = time.perf_counter()
                         for batch in batches:
@@ -210,10 +216,12 @@ def _replay_bcq(args, cfg, base_loss, estimator, batches, record_s) -> None:  # 
                             total += int(out["cpf", "num_evaluated"].sum())
                             flags.append(out["cpf", "infeasible"])
                             chosen.append(out["action"])
+                            picked.append(out["cpf", "candidate_index"])
                         times[f"{mode}_{name}"].append(time.perf_counter() - begin)
                     key = f"{mode}_{name}"
                     evaluated[key] = total / sum(b.numel() for b in batches)
                     infeasible[key], actions[key] = torch.cat(flags), torch.cat(chosen)
+                    indices[key] = torch.cat(picked)
     finally:
         (linear_relaxation_bounds._native_split_mlp_bounds,
          linear_relaxation_bounds.native_interval_mlp_bounds) = native_bounds
@@ -228,6 +236,16 @@ def _replay_bcq(args, cfg, base_loss, estimator, batches, record_s) -> None:  # 
         summary[f"{mode}_same_infeasible_rows"] = bool(torch.equal(infeasible[a], infeasible[b]))
         # the same proofs consume the same random numbers: RANDOM's draws agree too
         summary[f"{mode}_same_decisions"] = bool(torch.equal(actions[a], actions[b]))
+        # the candidates' actions by PyTorch's forward: the same networks, other float32 sums
+        c = f"{mode}_pytorch_decode"
+        summary[f"{mode}_pytorch_decode_ms_per_batch"] = per_batch[c]
+        summary[f"{mode}_decode_speedup"] = per_batch[c] / per_batch[a]
+        summary[f"{mode}_decode_same_infeasible_rows"] = bool(torch.equal(infeasible[a],
+                                                                          infeasible[c]))
+        summary[f"{mode}_decode_same_candidates"] = float(
+            (indices[a] == indices[c]).double().mean())  # share of rows choosing the same one
+        summary[f"{mode}_decode_max_action_difference"] = float(
+            (actions[a] - actions[c]).abs().max())
     _print_result(args, batches, infeasible["random_native"], record_s, times, summary)
 
 

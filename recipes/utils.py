@@ -342,7 +342,8 @@ def make_filtered_policy(cfg: DictConfig, base_loss, estimator):  # noqa: ANN001
         modules = [base_loss.actor, CPFFilter(candidates, estimator, **options)]
     else:  # the latent grid reads the observation only
         candidates = LatentGridCandidates(base_loss.actor,
-                                          points_per_axis=cfg.filter.latent_points_per_axis)
+                                          points_per_axis=cfg.filter.latent_points_per_axis,
+                                          native=options["native"])
         modules = [CPFFilter(candidates, estimator, **options)]
     if kind == "retreat":
         from torchrl_cpf.modules.hazard_retreat_action import HazardRetreatAction

@@ -476,6 +476,12 @@ def test_filter_options_give_each_grid_its_own_first_round():
     filt = policy[0] if hasattr(policy, "__getitem__") else policy
     assert filt.draws_per_round == bcq["draws_per_round"]
     assert filt.accept_rate_samples == bcq["accept_rate_samples"]
+    assert filt.candidates.native is True  # filter.native: the kernel for its candidates too
+    cfg.filter.native = False
+    eager = utils.make_filtered_policy(cfg, utils.make_base_loss(cfg, 60, 2),
+                                       utils.make_estimator(cfg))
+    eager = eager[0] if hasattr(eager, "__getitem__") else eager
+    assert eager.candidates.native is False and eager.native is False
 
 
 def test_filter_options_fall_back_without_the_latent_keys():

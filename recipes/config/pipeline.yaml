@@ -54,7 +54,7 @@ filter:
   random_fallback: search       # RANDOM rows every draw rejected: search (mass order, inverse-CDF draw) | full_grid (exact safe set first); the same law
   concentrated_draws: 0.5       # RANDOM rows whose first-round draws were all rejected and hit at most this fraction of distinct candidates skip the 256 later draws (0: never); the same law
   compile: false                # torch.compile the estimator's candidate evaluation (seconds to compile on the first step; needs a C++ compiler)
-  native: true                  # the fast path's first round and evaluations in the native C kernel (built once with cc; the same decisions; false: eager PyTorch)
+  native: true                  # the native C kernels (built once with cc): BEAR's first round and evaluations, BCQ's candidate actions (within float32 rounding of PyTorch's forward); false: eager PyTorch
 
 finetune:
   delta: 0.04             # the threshold fine-tuned for (the penalty depends on delta)

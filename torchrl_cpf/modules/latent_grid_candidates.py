@@ -95,6 +95,10 @@ class LatentGridCandidates(ProductCandidateGrid):
             ``box_splits ** L`` equal sub-boxes of the latent box (default 2: 16 boxes for
             ``L = 4``); 0 gives the perturbation's action range ``[-max_action, max_action]``
             only (see :meth:`grid_action_boxes`).
+        native: compute the candidates' actions by the native kernel where it applies
+            (default; :meth:`points_to_actions`): the same networks in float32, within the
+            last bits of their PyTorch forward, and independent of the other candidates of a
+            call. ``False``: always the networks' own forward.
     """
 
     precheck_before_rounds = True
@@ -110,6 +114,7 @@ class LatentGridCandidates(ProductCandidateGrid):
         broadcast_observation: bool = True,
         interval_bounds: bool = False,
         box_splits: int = 2,
+        native: bool = True,
     ) -> None:
         super().__init__()
         vae = getattr(actor, "vae", None)
@@ -139,6 +144,9 @@ class LatentGridCandidates(ProductCandidateGrid):
         if isinstance(box_splits, bool) or not isinstance(box_splits, int) or box_splits < 0:
             raise ValueError(f"box_splits must be a non-negative int, got {box_splits!r}")
         self.box_splits = box_splits
+        if not isinstance(native, bool):
+            raise TypeError(f"native must be a bool, got {native!r}")
+        self.native = native
         check_optional_positive_int("action_dim", action_dim)
         # Registered as submodules when they are modules (so .to(device) follows the actor).
         self.vae = vae
@@ -202,7 +210,20 @@ class LatentGridCandidates(ProductCandidateGrid):
         return points.expand(self.num_axes, self.points_per_axis)
 
     def points_to_actions(self, tensordict: TensorDictBase, points: torch.Tensor) -> torch.Tensor:
-        """Decode the latent points ``[*B, k, L]`` at the state and perturb the result."""
+        """Decode the latent points ``[*B, k, L]`` at the state and perturb the result: by
+        the native kernel where it applies (``native=True``, a float32 ``ConditionalVAE`` and
+        ``BCQPerturbation`` on the CPU, one batch dimension, no autograd;
+        :func:`~torchrl_cpf.modules.native_bcq_candidates.native_candidate_actions`), else by
+        the networks' own forward."""
+        if self.native and self.broadcast_observation:
+            from torchrl_cpf.modules.native_bcq_candidates import native_candidate_actions
+
+            actions = native_candidate_actions(self.vae, self.perturbation,
+                                               tensordict.get(self.observation_key), points)
+            if actions is not None:
+                if self._action_dim is None:
+                    self._action_dim = int(actions.shape[-1])
+                return actions
         observation = tensordict.get(self.observation_key).unsqueeze(-2)
         if not self.broadcast_observation:
             observation = observation.expand(*points.shape[:-1], observation.shape[-1])
@@ -371,6 +392,6 @@ class LatentGridCandidates(ProductCandidateGrid):
         return (
             f"latent_dim={self.latent_dim}, latent_clip={self.latent_clip}, "
             f"points_per_axis={self.points_per_axis}, num_candidates={self.num_candidates}, "
-            f"fold_tails={self.fold_tails}, box_splits={self.box_splits}"
+            f"fold_tails={self.fold_tails}, box_splits={self.box_splits}, native={self.native}"
         )
 

@@ -128,10 +128,12 @@ from torch import nn
 
 __all__ = ["FirstRound", "GaussianFirstRound", "SWEEP_MAX_CANDIDATES", "native_library"]
 
-# one library from every source: the first round and sweep, and the linear-relaxation bounds
-# (native/linear_relaxation_bounds.c, bound in linear_relaxation_bounds.py)
+# one library from every source: the first round and sweep, the linear-relaxation bounds
+# (native/linear_relaxation_bounds.c, bound in linear_relaxation_bounds.py) and BCQ's candidate
+# actions (native/bcq_candidate_actions.c, bound in native_bcq_candidates.py)
 _SOURCES = (Path(__file__).with_name("native") / "gaussian_first_round.c",
-            Path(__file__).with_name("native") / "linear_relaxation_bounds.c")
+            Path(__file__).with_name("native") / "linear_relaxation_bounds.c",
+            Path(__file__).with_name("native") / "bcq_candidate_actions.c")
 _FLAGS = ["-O3", "-march=native", "-fPIC", "-shared"]
 _CPU_FIELDS = ("flags", "Features", "model name", "vendor_id", "CPU part", "CPU implementer")
 _LIBRARY: ctypes.CDLL | None | bool = False  # False: not tried yet
@@ -256,6 +258,14 @@ def _load() -> ctypes.CDLL | None:
         ctypes.c_void_p] * 6 + [ctypes.c_int64] + [ctypes.c_void_p] * 5 + [
         ctypes.c_int, ctypes.c_double, ctypes.c_double, ctypes.c_int64, ctypes.c_double,
         ctypes.c_double, ctypes.c_double, ctypes.c_int, ctypes.c_void_p, ctypes.c_void_p]
+    candidates = library.cpf_bcq_candidate_actions
+    candidates.restype = ctypes.c_int
+    candidates.argtypes = [ctypes.c_int64] * 5 + [ctypes.c_void_p] * 2 + [ctypes.c_int64] + [
+        ctypes.c_void_p] * 3 + [ctypes.c_int64] + [ctypes.c_void_p] * 4 + [ctypes.c_int64] + [
+        ctypes.c_void_p] * 3 + [ctypes.c_int64] + [ctypes.c_void_p] * 5 + [
+        ctypes.c_int, ctypes.c_float, ctypes.c_float, ctypes.c_void_p]
+    library.cpf_tanh_float.restype = None
+    library.cpf_tanh_float.argtypes = [ctypes.c_int64, ctypes.c_void_p, ctypes.c_void_p]
     return library
 
 

@@ -1,0 +1,170 @@
+"""The native kernel for BCQ's latent-grid candidates (native_bcq_candidates.py): the same
+networks as their PyTorch forward within float32 rounding, independent of the other
+candidates of a call, inside the infeasibility proofs' bounds, tanh within one ulp, and the
+cases it leaves to PyTorch."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+from torch import nn
+
+from torchrl_cpf.modules.bcq_actor import BCQActor
+from torchrl_cpf.modules.bcq_perturbation import BCQPerturbation
+from torchrl_cpf.modules.conditional_vae import ConditionalVAE
+from torchrl_cpf.modules.latent_grid_candidates import LatentGridCandidates
+from torchrl_cpf.modules.native_bcq_candidates import native_candidate_actions, native_tanh
+from torchrl_cpf.modules.native_first_round import native_library
+
+pytestmark = pytest.mark.skipif(native_library() is None, reason="no native kernel")
+
+
+def networks(seed: int = 0, obs: int = 7, action: int = 2, hidden: int = 40,
+             widths=(24, 20), activation: str = "tanh", scale: float = 1.0):
+    torch.manual_seed(seed)
+    vae = ConditionalVAE(obs, action, hidden_size=hidden)
+    xi = BCQPerturbation(obs, action, hidden_sizes=list(widths), activation=activation, phi=0.3)
+    with torch.no_grad():  # trained networks have larger weights than the initialisation
+        for p in list(vae.parameters()) + list(xi.parameters()):
+            p.mul_(scale)
+    return vae, xi
+
+
+def eager(vae, xi, obs, z):
+    with torch.no_grad():
+        o = obs.unsqueeze(-2)
+        return xi(o, vae.decode(o, z))
+
+
+@pytest.mark.parametrize("activation", ["tanh", "relu"])
+@pytest.mark.parametrize("scale", [1.0, 3.0])
+def test_native_actions_match_the_pytorch_forward(activation, scale):
+    vae, xi = networks(activation=activation, scale=scale)
+    obs, z = torch.randn(5, 7) * 2, (torch.rand(5, 37, 4) - 0.5)
+    with torch.no_grad():
+        native = native_candidate_actions(vae, xi, obs, z)
+    reference = eager(vae, xi, obs, z)
+    assert native is not None and native.shape == reference.shape == (5, 37, 2)
+    # float32 sums in another order: a few ulps of the inputs' magnitudes apart
+    assert torch.allclose(native, reference, atol=2e-6, rtol=0)
+    assert (native.abs() <= xi.max_action).all()
+
+
+def test_native_actions_without_biases_and_one_hidden_layer():
+    vae, xi = networks(widths=(16,))
+    for layer in (vae.decoder_hidden, vae.decoder_head, xi.output_layer, *xi.hidden_layers):
+        layer.bias = None
+    vae.decoder_input.bias = None
+    obs, z = torch.randn(3, 7), torch.rand(3, 9, 4) - 0.5
+    with torch.no_grad():
+        native = native_candidate_actions(vae, xi, obs, z)
+    assert native is not None
+    assert torch.allclose(native, eager(vae, xi, obs, z), atol=2e-6, rtol=0)
+
+
+def test_a_candidates_action_does_not_depend_on_the_other_candidates_of_the_call():
+    vae, xi = networks(scale=2.0)
+    obs, z = torch.randn(6, 7), torch.rand(6, 70, 4) - 0.5
+    with torch.no_grad():
+        whole = native_candidate_actions(vae, xi, obs, z)
+        alone = native_candidate_actions(vae, xi, obs[4:5], z[4:5, 33:34])
+        # the same state and points as rows of a call with other states and sizes
+        mixed = native_candidate_actions(vae, xi, obs[[4, 0]],
+                                         torch.stack([z[4, 30:40], z[0, :10]]))
+    assert torch.equal(whole[4, 33], alone[0, 0])
+    assert torch.equal(whole[4, 30:40], mixed[0]) and torch.equal(whole[0, :10], mixed[1])
+
+
+def test_native_actions_lie_in_the_proofs_bounds():
+    """The infeasibility proofs' boxes (decoder and perturbation bounds of each latent
+    sub-box, float32 rounding included) hold the native kernel's actions of every grid
+    point in the box."""
+    vae, xi = networks(scale=2.0)
+    actor = BCQActor(vae, xi, num_samples=1)
+    grid = LatentGridCandidates(actor, points_per_axis=5)
+    td = TensorDict({"observation": torch.randn(4, 7) * 2}, [4])
+    with torch.no_grad():
+        actions = grid.candidate_actions(td).double()  # native: [4, 625, 2]
+        low, high = grid.grid_action_boxes(td, 2, 2)  # [4, 16, 2]
+    member = grid.box_membership(2, torch.float32, torch.device("cpu"))  # [16, 625]
+    inside = (actions.unsqueeze(1) >= low.unsqueeze(2)) & (actions.unsqueeze(1) <= high.unsqueeze(2))
+    assert inside.all(-1)[:, member].all()
+
+
+def test_latent_grid_uses_the_kernel_unless_told_not_to():
+    vae, xi = networks()
+    actor = BCQActor(vae, xi, num_samples=1)
+    td = TensorDict({"observation": torch.randn(3, 7)}, [3])
+    index = torch.randint(81, (3, 12))
+    with torch.no_grad():
+        native = LatentGridCandidates(actor, points_per_axis=3).candidate_actions(td, index)
+        torch_grid = LatentGridCandidates(actor, points_per_axis=3, native=False)
+        plain = torch_grid.candidate_actions(td, index)
+        points = torch_grid.candidate_points(td, index)
+        direct = native_candidate_actions(vae, xi, td["observation"], points)
+    assert torch.equal(plain, eager(vae, xi, td["observation"], points))  # the forward itself
+    assert torch.equal(native, direct)
+    assert torch.allclose(native, plain, atol=2e-6, rtol=0)
+
+
+def test_the_kernel_leaves_other_networks_and_settings_to_pytorch():
+    vae, xi = networks()
+    obs, z = torch.randn(2, 7), torch.rand(2, 5, 4) - 0.5
+    with torch.no_grad():
+        assert native_candidate_actions(vae, xi, obs.double(), z.double()) is None
+        assert native_candidate_actions(vae, xi, obs.unsqueeze(0), z.unsqueeze(0)) is None
+        assert native_candidate_actions(vae, xi, obs[:1], z) is None  # rows differ
+        bf16 = BCQPerturbation(7, 2, hidden_sizes=[8], matmul_dtype=torch.bfloat16)
+        assert native_candidate_actions(vae, bf16, obs, z) is None
+        assert native_candidate_actions(vae, nn.Identity(), obs, z) is None
+    assert native_candidate_actions(vae, xi, obs, z) is None  # autograd: the forward's graph
+
+
+def test_non_finite_weights_are_not_skipped():
+    """With an infinite decoder weight, 0 * inf is NaN in PyTorch: the kernel keeps every
+    input of that layer, so its NaNs are PyTorch's."""
+    vae, xi = networks()
+    with torch.no_grad():
+        vae.decoder_hidden.weight[3, 5] = math.inf
+    obs, z = torch.randn(4, 7) * 3, torch.rand(4, 30, 4) - 0.5
+    with torch.no_grad():
+        native = native_candidate_actions(vae, xi, obs, z)
+    reference = eager(vae, xi, obs, z)
+    assert torch.isnan(reference).any() and torch.equal(torch.isnan(native), torch.isnan(reference))
+    finite = ~torch.isnan(reference)
+    assert torch.allclose(native[finite], reference[finite], atol=2e-6, rtol=0)
+
+
+def ulp_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Distance in float32 steps (monotone integer order of the bit patterns)."""
+    def ordered(x):
+        i = x.view(np.int32).astype(np.int64)
+        return np.where(i < 0, np.int64(-(2**31)) - i, i)
+    return np.abs(ordered(a) - ordered(b))
+
+
+def test_native_tanh_is_within_one_ulp():
+    """Against float64 tanh rounded to float32, on 2,000,000 random bit patterns (every
+    exponent) and the edges of the kernel's branches; the kernel's own check over all 2^32
+    floats found at most 1 ulp as well (docs/decisions.md)."""
+    rng = np.random.default_rng(0)
+    bits = rng.integers(0, 2**32, size=2_000_000, dtype=np.uint64).astype(np.uint32)
+    x = bits.view(np.float32)
+    edges = np.array([0.0, -0.0, 2.0**-10, np.nextafter(2.0**-10, 0), 9.1, 9.0999, 1e-30,
+                      -1e-40, 20.0, -20.0, np.inf, -np.inf, 0.5493, 1.0], dtype=np.float32)
+    x = np.concatenate([x[~np.isnan(x)], edges])
+    got = native_tanh(torch.from_numpy(x)).numpy()
+    reference = np.tanh(x.astype(np.float64)).astype(np.float32)
+    assert ulp_distance(got, reference).max() <= 1
+    assert (np.signbit(got) == np.signbit(x)).all()  # tanh(-0) = -0
+    nan = native_tanh(torch.tensor([math.nan, -math.nan]))
+    assert torch.isnan(nan).all()
+
+
+def test_error_latent_grid_native_must_be_a_bool():
+    vae, xi = networks()
+    with pytest.raises(TypeError, match="native must be a bool, got 'yes'"):
+        LatentGridCandidates(BCQActor(vae, xi, num_samples=1), native="yes")

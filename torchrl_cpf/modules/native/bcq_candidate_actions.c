@@ -1,0 +1,319 @@
+/* BCQ's latent-grid candidates in float32: the actions xi(s, D(s, z)) of ConditionalVAE.decode
+ * followed by BCQPerturbation.forward, for k latent points per state, in one call.
+ *
+ * The decoder is first(s, z) = W0 s + W1 z + b0, ReLU, a hidden Linear, ReLU, a head Linear and
+ * tanh; the perturbation is first(s, a) = P0 s + P1 a + c0, an activation (tanh or ReLU), hidden
+ * Linears each followed by it, an output Linear, tanh, then clamp(a + scale * delta, -max, max).
+ * Each state's parts (W0 s + b0, P0 s + c0) are computed once per state.
+ *
+ * Every product sums its inputs in increasing index order, one float32 accumulator per output
+ * and candidate, and leaves out the inputs that are zero for every candidate of a block of 16
+ * (ReLUs off): exact where the weights are finite (fma(0, w, acc) = acc), so a candidate's
+ * action depends on its state and latent point only, never on the other candidates of the
+ * call. The sums run in another order than PyTorch's, so the actions can differ from the eager
+ * path's in their last bits; the filter's infeasibility proofs bound the float32 networks in
+ * any summation order (Higham's gamma bound) and tanh within ELEMENTWISE_ULPS, and this tanh is
+ * within 1 ulp (cpf_tanh_float, checked over every float32 by the tests' reference).
+ *
+ * Layout: activations are feature-major ([width][m], m candidates padded to CB), in chunks of
+ * CHUNK candidates so that the buffers stay in the cache. */
+#include <math.h>
+#include <stdint.h>
+#include <stdlib.h>
+#include <string.h>
+
+typedef double D4 __attribute__((vector_size(32)));
+typedef int64_t I4 __attribute__((vector_size(32)));
+typedef float F8 __attribute__((vector_size(32)));
+typedef float F4 __attribute__((vector_size(16)));
+
+#define CB 16      /* candidates per block of accumulators */
+#define CHUNK 512  /* candidates per chunk (a multiple of CB) */
+
+/* tanh of 4 values (floats widened to double), computed in double and rounded once to float: |x| < 2^-10 by its series to
+ * x^5 (the next term is below 2^-60 relative), |x| >= 9.1 as 1 (tanh(9.1) rounds to 1 in
+ * float32), otherwise 1 - 2 / (exp(2|x|) + 1) with exp by a Cody-Waite reduction and a degree-12
+ * Taylor polynomial (relative error below 1e-15, so the float result is within 1 ulp of tanh);
+ * the sign is x's (tanh(-0) = -0) and NaN stays NaN. */
+static inline D4 select4(I4 mask, D4 yes, D4 no) { /* mask lanes: -1 or 0 */
+    I4 y, n;
+    memcpy(&y, &yes, sizeof y);
+    memcpy(&n, &no, sizeof n);
+    I4 v = (mask & y) | (~mask & n);
+    D4 out;
+    memcpy(&out, &v, sizeof out);
+    return out;
+}
+
+static inline D4 tanh_d4(const D4 x) {
+    I4 xb;
+    memcpy(&xb, &x, sizeof xb);
+    const I4 sign = xb & (I4){INT64_MIN, INT64_MIN, INT64_MIN, INT64_MIN};
+    const I4 ab = xb & ~sign;
+    D4 a; /* |x|; NaN stays NaN */
+    memcpy(&a, &ab, sizeof a);
+    const D4 cap = {9.1, 9.1, 9.1, 9.1};
+    const I4 below_cap = a < cap; /* false for NaN */
+    const D4 y = 2.0 * select4(below_cap, a, cap);
+    const double LOG2E = 1.4426950408889634, LN2_HI = 6.93147180369123816490e-01,
+                 LN2_LO = 1.90821492927058770002e-10, SHIFT = 6755399441055744.0; /* 1.5 * 2^52 */
+    const D4 shifted = y * LOG2E + SHIFT; /* n = round(y log2 e) in its low mantissa bits */
+    const D4 n = shifted - SHIFT;
+    const D4 r = (y - n * LN2_HI) - n * LN2_LO;
+    D4 p = r * (1.0 / 479001600.0) + 1.0 / 39916800.0;
+    p = p * r + 1.0 / 3628800.0;
+    p = p * r + 1.0 / 362880.0;
+    p = p * r + 1.0 / 40320.0;
+    p = p * r + 1.0 / 5040.0;
+    p = p * r + 1.0 / 720.0;
+    p = p * r + 1.0 / 120.0;
+    p = p * r + 1.0 / 24.0;
+    p = p * r + 1.0 / 6.0;
+    p = p * r + 0.5;
+    p = p * r + 1.0;
+    p = p * r + 1.0;
+    I4 nb, sb;
+    const D4 shift = {SHIFT, SHIFT, SHIFT, SHIFT};
+    memcpy(&nb, &shifted, sizeof nb);
+    memcpy(&sb, &shift, sizeof sb);
+    const I4 bits = (nb - sb + 1023) << 52; /* 2^n (integer operations: AVX2 has no
+                                              * double-to-int64 vector conversion) */
+    D4 two_n;
+    memcpy(&two_n, &bits, sizeof two_n);
+    const D4 t = p * two_n; /* exp(y), y in [0, 18.2] */
+    const D4 big = 1.0 - 2.0 / (t + 1.0);
+    const D4 a2 = a * a;
+    const D4 small = a - a * a2 * (1.0 / 3.0 - a2 * (2.0 / 15.0));
+    const D4 tiny = {0x1p-10, 0x1p-10, 0x1p-10, 0x1p-10};
+    const D4 one = {1.0, 1.0, 1.0, 1.0};
+    D4 mag = select4(a < tiny, small, select4(below_cap, big, one));
+    mag = select4(a != a, a, mag); /* NaN */
+    I4 mb;
+    memcpy(&mb, &mag, sizeof mb);
+    mb |= sign;
+    D4 v;
+    memcpy(&v, &mb, sizeof v);
+    return v;
+}
+
+/* 8 floats at a time: two lanes of 4 doubles each, then one rounding to float */
+static inline void tanh8(const float *restrict in, float *restrict out) {
+    F8 x;
+    memcpy(&x, in, sizeof x);
+    const F4 lo = {x[0], x[1], x[2], x[3]}, hi = {x[4], x[5], x[6], x[7]};
+    const F4 a = __builtin_convertvector(tanh_d4(__builtin_convertvector(lo, D4)), F4);
+    const F4 b = __builtin_convertvector(tanh_d4(__builtin_convertvector(hi, D4)), F4);
+    memcpy(out, &a, sizeof a);
+    memcpy(out + 4, &b, sizeof b);
+}
+
+/* in place over n floats (n a multiple of 8) */
+static void tanh_array(float *v, int64_t n) {
+    for (int64_t i = 0; i < n; i += 8) tanh8(v + i, v + i);
+}
+
+/* tanh of n floats into out (any n); for the tests' reference check. */
+void cpf_tanh_float(int64_t n, const float *in, float *out) {
+    int64_t i = 0;
+    for (; i + 8 <= n; i += 8) tanh8(in + i, out + i);
+    if (i < n) {
+        float a[8] = {0}, b[8];
+        for (int64_t j = i; j < n; j++) a[j - i] = in[j];
+        tanh8(a, b);
+        for (int64_t j = i; j < n; j++) out[j] = b[j - i];
+    }
+}
+
+/* out[j][c] = bias[j] + sum_i w[j][i] in[i][c] over the candidate blocks of m (feature-major,
+ * m a multiple of CB), the inputs zero in a whole block left out when `skip`; then ReLU
+ * (relu = 1, NaN kept). `list`: scratch of n_in indices. */
+static inline F8 load8(const float *p) {
+    F8 v;
+    memcpy(&v, p, sizeof v);
+    return v;
+}
+
+/* Q outputs from j of one block of CB candidates at c0 (2Q accumulators of 8 lanes) */
+#define OUTPUT_GROUP(Q)                                                                     \
+    static inline void outputs_##Q(const float *restrict w, const float *restrict bias,     \
+                                   int64_t n_in, int64_t j, const float *restrict in,       \
+                                   float *restrict out, int64_t m, int64_t c0, int relu,     \
+                                   const int32_t *restrict list, int64_t count) {           \
+        F8 acc[Q][2];                                                                       \
+        for (int q = 0; q < Q; q++) acc[q][0] = acc[q][1] = (F8){0};                        \
+        const float *wj = w + j * n_in;                                                     \
+        for (int64_t kk = 0; kk < count; kk++) {                                            \
+            const int64_t i = list[kk];                                                     \
+            const float *x = in + i * m + c0;                                               \
+            const F8 x0 = load8(x), x1 = load8(x + 8);                                      \
+            for (int q = 0; q < Q; q++) {                                                   \
+                const float a = wj[q * n_in + i];                                           \
+                acc[q][0] += a * x0;                                                        \
+                acc[q][1] += a * x1;                                                        \
+            }                                                                               \
+        }                                                                                   \
+        for (int q = 0; q < Q; q++) {                                                       \
+            const float b = bias ? bias[j + q] : 0.0f;                                      \
+            float v[CB];                                                                    \
+            memcpy(v, &acc[q][0], sizeof acc[q][0]);                                        \
+            memcpy(v + 8, &acc[q][1], sizeof acc[q][1]);                                    \
+            for (int c = 0; c < CB; c++) {                                                  \
+                const float y = v[c] + b;                                                   \
+                out[(j + q) * m + c0 + c] = !relu || y > 0.0f ? y : (y != y ? y : 0.0f);    \
+            }                                                                               \
+        }                                                                                   \
+    }
+OUTPUT_GROUP(6)
+OUTPUT_GROUP(1)
+
+static void linear(const float *restrict w, const float *restrict bias, int64_t n_in,
+                   int64_t n_out, const float *restrict in, float *restrict out, int64_t m,
+                   int relu, int skip, int32_t *restrict list) {
+    for (int64_t c0 = 0; c0 < m; c0 += CB) {
+        int64_t count = 0;
+        for (int64_t i = 0; i < n_in; i++) {
+            const float *x = in + i * m + c0;
+            int nonzero = !skip;
+            for (int c = 0; c < CB && !nonzero; c++) nonzero = x[c] != 0.0f;
+            if (nonzero) list[count++] = (int32_t)i;
+        }
+        int64_t j = 0;
+        for (; j + 6 <= n_out; j += 6) outputs_6(w, bias, n_in, j, in, out, m, c0, relu, list, count);
+        for (; j < n_out; j++) outputs_1(w, bias, n_in, j, in, out, m, c0, relu, list, count);
+    }
+}
+
+/* 1 where the n floats are all finite (inf * 0 and NaN * 0 are NaN) */
+static int all_finite(const float *restrict w, int64_t n) {
+    float acc[8] = {0.0f};
+    int64_t i = 0;
+    for (; i + 8 <= n; i += 8)
+        for (int c = 0; c < 8; c++) acc[c] += w[i + c] * 0.0f;
+    for (; i < n; i++) acc[0] += w[i] * 0.0f;
+    float total = 0.0f;
+    for (int c = 0; c < 8; c++) total += acc[c];
+    return total == 0.0f;
+}
+
+/* part[r][j] = bias[j] + sum_i w[j][i] s[r][i] (each state's part of a first layer): eight
+ * partial sums over i mod 8, then their sum and the tail, a fixed order per state */
+static void state_parts(const float *restrict w, const float *restrict bias, int64_t n_in,
+                        int64_t n_out, const float *restrict s, int64_t R, float *restrict part) {
+    for (int64_t r = 0; r < R; r++)
+        for (int64_t j = 0; j < n_out; j++) {
+            const float *wj = w + j * n_in, *sr = s + r * n_in;
+            F8 acc8 = {0};
+            int64_t i = 0;
+            for (; i + 8 <= n_in; i += 8) acc8 += load8(wj + i) * load8(sr + i);
+            float acc = ((acc8[0] + acc8[1]) + (acc8[2] + acc8[3])) +
+                        ((acc8[4] + acc8[5]) + (acc8[6] + acc8[7]));
+            for (; i < n_in; i++) acc += wj[i] * sr[i];
+            part[r * n_out + j] = acc + (bias ? bias[j] : 0.0f);
+        }
+}
+
+/* out[j][c] = part[row(c)][j] + sum_l w[j][l] x[l][c] for the m candidates of a chunk
+ * starting at candidate `first` (k per state; x feature-major [L][m]); ReLU or tanh after. */
+static void first_layer(const float *restrict w, int64_t L, int64_t n_out,
+                        const float *restrict part, const float *restrict x, float *restrict out,
+                        int64_t m, int64_t count, int64_t first, int64_t k, int act,
+                        int64_t *restrict rows) {
+    for (int64_t c = 0; c < m; c++) rows[c] = (first + (c < count ? c : 0)) / k;
+    for (int64_t j = 0; j < n_out; j++) {
+        const float *wj = w + j * L;
+        float *o = out + j * m;
+        for (int64_t c = 0; c < m; c++) o[c] = part[rows[c] * n_out + j];
+        for (int64_t l = 0; l < L; l++) {
+            const float wl = wj[l];
+            const float *xl = x + l * m;
+            for (int64_t c = 0; c < m; c++) o[c] += wl * xl[c];
+        }
+        if (act == 1)
+            for (int64_t c = 0; c < m; c++) o[c] = o[c] > 0.0f ? o[c] : (o[c] != o[c] ? o[c] : 0.0f);
+        else if (act == 2)
+            tanh_array(o, m);
+    }
+}
+
+/* The actions [R, k, A] of latent points z [R, k, L] at states s [R, O] (see the top). dec_*:
+ * the decoder (w0 [H, O], w1 [H, L], b0 [H], hidden [H2, H] + bias, head [A, H2] + bias);
+ * per_*: the perturbation (p0 [G, O], p1 [G, A], c0 [G], num_hidden layers of widths
+ * per_widths with weights and biases, output [A, G_last] + bias), per_relu: ReLU hidden units
+ * instead of tanh; scale = phi * max_action. A hidden layer's products leave out zero inputs
+ * only where its weights are all finite (checked at every call). Returns 0, or -1 when out of
+ * memory. */
+int cpf_bcq_candidate_actions(int64_t R, int64_t k, int64_t O, int64_t L, int64_t A,
+                              const float *s, const float *z, int64_t H, const float *dec_w0,
+                              const float *dec_w1, const float *dec_b0, int64_t H2,
+                              const float *dec_hidden, const float *dec_hidden_b,
+                              const float *dec_head, const float *dec_head_b, int64_t G,
+                              const float *per_p0, const float *per_p1, const float *per_c0,
+                              int64_t num_hidden, const int64_t *per_widths,
+                              const float *const *per_w, const float *const *per_b,
+                              const float *per_out, const float *per_out_b, int per_relu,
+                              float scale, float max_action, float *actions) {
+    int64_t width = H > H2 ? H : H2;
+    if (G > width) width = G;
+    int64_t last = G;
+    for (int64_t i = 0; i < num_hidden; i++) {
+        if (per_widths[i] > width) width = per_widths[i];
+        last = per_widths[i];
+    }
+    if (A > width) width = A;
+    if (L > width) width = L;
+    const int64_t total = R * k;
+    float *dec_part = malloc(sizeof(float) * (size_t)(R * H + R * G));
+    float *buf = malloc(sizeof(float) * (size_t)(3 * width * CHUNK + 2 * A * CHUNK));
+    int32_t *list = malloc(sizeof(int32_t) * (size_t)width);
+    int64_t *rows = malloc(sizeof(int64_t) * CHUNK);
+    if (!dec_part || !buf || !list || !rows) {
+        free(dec_part);
+        free(buf);
+        free(list);
+        free(rows);
+        return -1;
+    }
+    float *per_part = dec_part + R * H;
+    const int dec_skip = all_finite(dec_hidden, H2 * H);
+    int per_skip = 1;
+    for (int64_t i = 0, n_in = G; i < num_hidden; n_in = per_widths[i], i++)
+        per_skip = per_skip && all_finite(per_w[i], per_widths[i] * n_in);
+    state_parts(dec_w0, dec_b0, O, H, s, R, dec_part);
+    state_parts(per_p0, per_c0, O, G, s, R, per_part);
+    float *x = buf, *h = x + width * CHUNK, *g = h + width * CHUNK, *a = g + width * CHUNK;
+    float *d = a + A * CHUNK;
+    for (int64_t first = 0; first < total; first += CHUNK) {
+        const int64_t count = total - first < CHUNK ? total - first : CHUNK;
+        const int64_t m = (count + CB - 1) / CB * CB;
+        for (int64_t l = 0; l < L; l++) /* the latent points, feature-major, zero padding */
+            for (int64_t c = 0; c < m; c++) x[l * m + c] = c < count ? z[(first + c) * L + l] : 0.0f;
+        first_layer(dec_w1, L, H, dec_part, x, h, m, count, first, k, 1, rows);
+        linear(dec_hidden, dec_hidden_b, H, H2, h, g, m, 1, dec_skip, list);
+        linear(dec_head, dec_head_b, H2, A, g, a, m, 0, 0, list);
+        tanh_array(a, A * m); /* the decoded actions D(s, z) */
+        first_layer(per_p1, A, G, per_part, a, h, m, count, first, k, per_relu ? 1 : 2, rows);
+        float *in = h, *out = g;
+        int64_t n_in = G;
+        for (int64_t i = 0; i < num_hidden; i++) {
+            linear(per_w[i], per_b[i], n_in, per_widths[i], in, out, m, per_relu, per_skip, list);
+            if (!per_relu) tanh_array(out, per_widths[i] * m);
+            float *t = in;
+            in = out;
+            out = t;
+            n_in = per_widths[i];
+        }
+        linear(per_out, per_out_b, last, A, in, d, m, 0, 0, list);
+        tanh_array(d, A * m);
+        for (int64_t c = 0; c < count; c++)
+            for (int64_t l = 0; l < A; l++) {
+                const float v = a[l * m + c] + scale * d[l * m + c];
+                actions[(first + c) * A + l] = v < -max_action ? -max_action
+                                               : (v > max_action ? max_action : v);
+            }
+    }
+    free(dec_part);
+    free(buf);
+    free(list);
+    free(rows);
+    return 0;
+}
