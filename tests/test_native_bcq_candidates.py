@@ -122,6 +122,23 @@ def test_the_kernel_leaves_other_networks_and_settings_to_pytorch():
         assert native_candidate_actions(vae, nn.Identity(), obs, z) is None
     assert native_candidate_actions(vae, xi, obs, z) is None  # autograd: the forward's graph
 
+    class ShiftedVAE(ConditionalVAE):  # a subclass with its own decoding
+        def decode(self, observation, z):
+            return super().decode(observation, z) * 0.5
+
+    shifted = ShiftedVAE(7, 2, hidden_size=40)
+    relu_head = BCQPerturbation(7, 2, hidden_sizes=[8])
+    relu_head.output_layer = type("Doubled", (nn.Linear,), {
+        "forward": lambda self, x: 2 * nn.Linear.forward(self, x)})(8, 2)
+    with torch.no_grad():
+        assert native_candidate_actions(shifted, xi, obs, z) is None
+        assert native_candidate_actions(vae, relu_head, obs, z) is None
+        grid = LatentGridCandidates(BCQActor(shifted, xi, num_samples=1), points_per_axis=3)
+        td = TensorDict({"observation": obs}, [2])
+        index = torch.randint(81, (2, 4))
+        assert torch.equal(grid.candidate_actions(td, index),
+                           eager(shifted, xi, obs, grid.candidate_points(td, index)))
+
 
 def test_non_finite_weights_are_not_skipped():
     """With an infinite decoder weight, 0 * inf is NaN in PyTorch: the kernel keeps every

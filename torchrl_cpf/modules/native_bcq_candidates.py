@@ -40,7 +40,8 @@ def _float32_matmul(module: nn.Module) -> bool:
 
 
 def _linear_fits(layer: Any, n_in: int) -> bool:
-    return (isinstance(layer, nn.Linear) and layer.weight.dtype == _F32
+    return (isinstance(layer, nn.Linear) and type(layer).forward is nn.Linear.forward
+            and layer.weight.dtype == _F32
             and layer.weight.ndim == 2 and layer.weight.shape[1] == n_in
             and layer.weight.shape[0] > 0 and layer.weight.is_contiguous()
             and (layer.bias is None or (layer.bias.dtype == _F32 and layer.bias.is_contiguous()
@@ -48,8 +49,12 @@ def _linear_fits(layer: Any, n_in: int) -> bool:
 
 
 def _split_fits(layer: Any, widths: tuple[int, int]) -> bool:
-    weights = getattr(layer, "weights", None)
-    if weights is None or len(weights) != 2 or not _float32_matmul(layer):
+    from torchrl_cpf.modules.split_input_linear import SplitInputLinear
+
+    if not (isinstance(layer, SplitInputLinear) and type(layer).forward is SplitInputLinear.forward):
+        return False
+    weights = layer.weights
+    if len(weights) != 2 or not _float32_matmul(layer):
         return False
     out = weights[0].shape[0] if weights[0].ndim == 2 else -1
     bias = getattr(layer, "bias", None)
@@ -64,12 +69,17 @@ def _pointer(t: torch.Tensor | None) -> int | None:
 
 
 def _networks_fit(vae: Any, perturbation: Any, obs_dim: int, latent_dim: int) -> bool:
-    """``vae`` and ``perturbation`` are a ConditionalVAE decoder and a BCQPerturbation whose
-    float32 layers chain as the kernel computes them."""
+    """``vae`` and ``perturbation`` are a ConditionalVAE decoder and a BCQPerturbation (their
+    own forward, not a subclass's) whose float32 layers chain as the kernel computes them."""
     from torchrl_cpf.modules.bcq_perturbation import BCQPerturbation
     from torchrl_cpf.modules.conditional_vae import ConditionalVAE
 
     if not (isinstance(vae, ConditionalVAE) and isinstance(perturbation, BCQPerturbation)):
+        return False
+    # a subclass that computes its actions otherwise is left to its own forward
+    if any(getattr(type(vae), name) is not getattr(ConditionalVAE, name)
+           for name in ("decode", "decode_pre_tanh", "_mlp")) or (
+            type(perturbation).forward is not BCQPerturbation.forward):
         return False
     if not (_float32_matmul(vae) and _float32_matmul(perturbation)
             and perturbation.activation in ("tanh", "relu")):
