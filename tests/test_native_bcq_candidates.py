@@ -5,6 +5,7 @@ cases it leaves to PyTorch."""
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -185,3 +186,72 @@ def test_error_latent_grid_native_must_be_a_bool():
     vae, xi = networks()
     with pytest.raises(TypeError, match="native must be a bool, got 'yes'"):
         LatentGridCandidates(BCQActor(vae, xi, num_samples=1), native="yes")
+
+
+def test_modules_that_compute_otherwise_are_left_to_their_forward():
+    """Parametrized weights (each read builds a new tensor), forward hooks, methods replaced
+    on an instance, lazily negated inputs and hand-changed widths: the kernel would not
+    compute what the modules do (a review's reproducers), so the forward runs."""
+    import torch.nn.utils.parametrize as parametrize
+
+    obs, z = torch.randn(3, 7), torch.rand(3, 20, 4) - 0.5
+
+    class Double(nn.Module):
+        def forward(self, w):
+            return 2 * w
+
+    def variants():
+        vae, xi = networks()
+        parametrize.register_parametrization(vae.decoder_hidden, "weight", Double())
+        yield "parametrized", vae, xi
+        vae, xi = networks()
+        xi.register_forward_hook(lambda module, inputs, output: output.clamp(-0.1, 0.1))
+        yield "hook", vae, xi
+        vae, xi = networks()
+        vae.decoder_input.register_forward_pre_hook(lambda module, inputs: tuple(2 * x for x in inputs))
+        yield "pre-hook", vae, xi
+        vae, xi = networks()
+        vae.decode = lambda o, latent: torch.zeros(*latent.shape[:-1], 2)
+        yield "instance method", vae, xi
+
+    for name, vae, xi in variants():
+        with torch.no_grad():
+            assert native_candidate_actions(vae, xi, obs, z) is None, name
+            grid = LatentGridCandidates(BCQActor(vae, xi, num_samples=1), points_per_axis=3)
+            td = TensorDict({"observation": obs}, [3])
+            index = torch.randint(81, (3, 5))
+            assert torch.equal(grid.candidate_actions(td, index),
+                               eager(vae, xi, obs, grid.candidate_points(td, index))), name
+    vae, xi = networks()
+    handle = torch.nn.modules.module.register_module_forward_hook(lambda m, i, o: o)
+    try:
+        with torch.no_grad():
+            assert native_candidate_actions(vae, xi, obs, z) is None
+    finally:
+        handle.remove()
+    with torch.no_grad():
+        assert native_candidate_actions(vae, xi, torch._neg_view(obs), z) is None
+        xi.observation_dim = 6
+        assert native_candidate_actions(vae, xi, obs, z) is None
+        with pytest.raises(ValueError):
+            eager(vae, xi, obs, z)
+
+
+def test_jit_tracing_records_the_forward():
+    """Traced under no_grad with frozen weights, the kernel call would be recorded as an
+    empty output; the forward is traced instead (a review's reproducer)."""
+    vae, xi = networks()
+    for p in list(vae.parameters()) + list(xi.parameters()):
+        p.requires_grad_(False)
+    grid = LatentGridCandidates(BCQActor(vae, xi, num_samples=1), points_per_axis=3)
+
+    def actions(observation, latent):
+        return grid.points_to_actions(TensorDict({"observation": observation}, [3]), latent)
+
+    obs, z = torch.randn(3, 7), torch.rand(3, 6, 4) - 0.5
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the tracer's notes on Python values
+        traced = torch.jit.trace(actions, (obs, z), check_trace=False)
+        other_obs, other_z = torch.randn(3, 7), torch.rand(3, 6, 4) - 0.5
+        assert torch.allclose(traced(other_obs, other_z), eager(vae, xi, other_obs, other_z),
+                              atol=1e-6, rtol=0)

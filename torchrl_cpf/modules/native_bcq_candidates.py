@@ -68,6 +68,35 @@ def _pointer(t: torch.Tensor | None) -> int | None:
     return None if t is None else t.data_ptr()
 
 
+_OWN_METHODS = ("forward", "decode", "decode_pre_tanh", "_mlp")
+
+
+def _plain_modules(modules: list[nn.Module]) -> bool:
+    """No module of the chain computes otherwise than its class says: no forward hooks (its
+    own or global), no instance attribute replacing a method, no parametrized weights (whose
+    every read builds a new tensor)."""
+    from torch.nn.modules import module as torch_module
+    from torch.nn.utils import parametrize
+
+    if (torch_module._global_forward_hooks or torch_module._global_forward_pre_hooks
+            or torch_module._global_forward_hooks_always_called):
+        return False
+    for module in modules:
+        if (module._forward_hooks or module._forward_pre_hooks
+                or any(name in module.__dict__ for name in _OWN_METHODS)
+                or parametrize.is_parametrized(module)):
+            return False
+    return True
+
+
+def _plain_tensor(t: torch.Tensor) -> bool:
+    """A dense CPU tensor whose memory holds its values (not a functorch wrapper, no lazy
+    negation or conjugation bit)."""
+    return (t.device.type == "cpu" and t.layout == torch.strided
+            and not torch._C._functorch.is_functorch_wrapped_tensor(t)
+            and not t.is_neg() and not t.is_conj())
+
+
 def _networks_fit(vae: Any, perturbation: Any, obs_dim: int, latent_dim: int) -> bool:
     """``vae`` and ``perturbation`` are a ConditionalVAE decoder and a BCQPerturbation (their
     own forward, not a subclass's) whose float32 layers chain as the kernel computes them."""
@@ -76,6 +105,9 @@ def _networks_fit(vae: Any, perturbation: Any, obs_dim: int, latent_dim: int) ->
 
     if not (isinstance(vae, ConditionalVAE) and isinstance(perturbation, BCQPerturbation)):
         return False
+    if (vae.observation_dim != obs_dim or vae.latent_dim != latent_dim
+            or perturbation.observation_dim != obs_dim):
+        return False  # the forward raises its own clear error
     # a subclass that computes its actions otherwise is left to its own forward
     if any(getattr(type(vae), name) is not getattr(ConditionalVAE, name)
            for name in ("decode", "decode_pre_tanh", "_mlp")) or (
@@ -99,7 +131,12 @@ def _networks_fit(vae: Any, perturbation: Any, obs_dim: int, latent_dim: int) ->
             return False
         width = layer.weight.shape[0]
     out = perturbation.output_layer
-    return _linear_fits(out, width) and out.weight.shape[0] == action_dim
+    if not (_linear_fits(out, width) and out.weight.shape[0] == action_dim
+            and perturbation.action_dim == action_dim):
+        return False
+    return _plain_modules([vae, perturbation, vae.decoder_input, vae.decoder_hidden,
+                           vae.decoder_head, perturbation.input_layer,
+                           *perturbation.hidden_layers, out])
 
 
 def native_candidate_actions(vae: Any, perturbation: Any, observation: torch.Tensor,
@@ -107,14 +144,17 @@ def native_candidate_actions(vae: Any, perturbation: Any, observation: torch.Ten
     """``perturbation(s, vae.decode(s, z))`` ``[R, k, A]`` for latent points ``points``
     ``[R, k, L]`` at ``observation`` ``[R, O]``, by the native kernel; ``None`` where it does
     not apply: no kernel, other shapes or dtypes than float32, tensors off the CPU, networks
-    other than a float32 ``ConditionalVAE`` and ``BCQPerturbation`` (reduced-precision
-    products included), or under ``torch.compile``."""
+    other than a float32 ``ConditionalVAE`` and ``BCQPerturbation`` computed by their own
+    classes (reduced-precision products, subclasses, forward hooks, methods replaced on an
+    instance and parametrized weights are left to the forward), autograd, or under
+    ``torch.compile``, ``torch.jit`` tracing or functorch transforms."""
     from torchrl_cpf.modules.native_first_round import native_library
 
-    if (torch.compiler.is_compiling() or observation.ndim != 2 or points.ndim != 3
+    if (torch.compiler.is_compiling() or torch.jit.is_tracing() or torch.jit.is_scripting()
+            or observation.ndim != 2 or points.ndim != 3
             or points.shape[0] != observation.shape[0] or observation.dtype != _F32
-            or points.dtype != _F32 or observation.device.type != "cpu"
-            or points.device.type != "cpu" or torch.is_grad_enabled()):
+            or points.dtype != _F32 or not _plain_tensor(observation)
+            or not _plain_tensor(points) or torch.is_grad_enabled()):
         return None
     R, k, L = points.shape
     if R == 0 or k == 0 or not _networks_fit(vae, perturbation, observation.shape[1], L):
@@ -123,7 +163,7 @@ def native_candidate_actions(vae: Any, perturbation: Any, observation: torch.Ten
     if library is None:
         return None
     for module in (vae, perturbation):
-        if any(p.device.type != "cpu" for p in module.parameters()):
+        if not all(_plain_tensor(p) for p in module.parameters()):
             return None
     dec_in, hidden, head = vae.decoder_input, vae.decoder_hidden, vae.decoder_head
     per_in, out = perturbation.input_layer, perturbation.output_layer
