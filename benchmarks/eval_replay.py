@@ -132,12 +132,12 @@ def main() -> None:
                                   step=cfg.filter.gaussian_step)
     times = {name: [] for name in FALLBACKS}
     evaluated, infeasible = {}, {}
+    options = recipe_utils.filter_options(cfg, latent=False)  # the pipeline's filter
     for rep in range(args.reps):
         for name in FALLBACKS:
-            options = recipe_utils.filter_options(cfg, latent=False)  # the pipeline's filter
-            options.update(native=name == "native",
-                           random_fallback="search" if name == "native" else name)
-            filt = CPFFilter(grid, estimator, **options)
+            filt = CPFFilter(grid, estimator, **{**options, "native": name == "native",
+                                                 "random_fallback": "search" if name == "native"
+                                                 else name})
             torch.manual_seed(rep)
             total, flags = 0, []
             with set_exploration_type(ExplorationType.RANDOM), torch.no_grad():
@@ -198,6 +198,7 @@ def _replay_bcq(args, cfg, base_loss, estimator, batches, record_s) -> None:  # 
         for rep in range(args.reps):
             for mode, exploration in modes:
                 for name in BCQ_CONFIGS:
+                    key = f"{mode}_{name}"
                     (linear_relaxation_bounds._native_split_mlp_bounds,
                      linear_relaxation_bounds.native_interval_mlp_bounds) = (
                         native_bounds if name != "pytorch_bounds" else
@@ -217,8 +218,7 @@ def _replay_bcq(args, cfg, base_loss, estimator, batches, record_s) -> None:  # 
                             flags.append(out["cpf", "infeasible"])
                             chosen.append(out["action"])
                             picked.append(out["cpf", "candidate_index"])
-                        times[f"{mode}_{name}"].append(time.perf_counter() - begin)
-                    key = f"{mode}_{name}"
+                        times[key].append(time.perf_counter() - begin)
                     evaluated[key] = total / sum(b.numel() for b in batches)
                     infeasible[key], actions[key] = torch.cat(flags), torch.cat(chosen)
                     indices[key] = torch.cat(picked)

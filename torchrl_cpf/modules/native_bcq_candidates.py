@@ -39,13 +39,18 @@ def _float32_matmul(module: nn.Module) -> bool:
     return getattr(module, "matmul_dtype", None) in (None, _F32)
 
 
+def _dense_float32(t: torch.Tensor | None, shape: tuple[int, ...]) -> bool:
+    """``t`` is a contiguous float32 tensor of ``shape`` (the kernel reads it as such)."""
+    return (t is not None and t.dtype == _F32 and tuple(t.shape) == shape
+            and t.is_contiguous())
+
+
 def _linear_fits(layer: Any, n_in: int) -> bool:
-    return (isinstance(layer, nn.Linear) and type(layer).forward is nn.Linear.forward
-            and layer.weight.dtype == _F32
-            and layer.weight.ndim == 2 and layer.weight.shape[1] == n_in
-            and layer.weight.shape[0] > 0 and layer.weight.is_contiguous()
-            and (layer.bias is None or (layer.bias.dtype == _F32 and layer.bias.is_contiguous()
-                                        and layer.bias.shape == (layer.weight.shape[0],))))
+    if not (isinstance(layer, nn.Linear) and type(layer).forward is nn.Linear.forward):
+        return False
+    out = layer.weight.shape[0] if layer.weight.ndim == 2 else 0
+    return (out > 0 and _dense_float32(layer.weight, (out, n_in))
+            and (layer.bias is None or _dense_float32(layer.bias, (out,))))
 
 
 def _split_fits(layer: Any, widths: tuple[int, int]) -> bool:
@@ -56,12 +61,9 @@ def _split_fits(layer: Any, widths: tuple[int, int]) -> bool:
     weights = layer.weights
     if len(weights) != 2 or not _float32_matmul(layer):
         return False
-    out = weights[0].shape[0] if weights[0].ndim == 2 else -1
-    bias = getattr(layer, "bias", None)
-    return (out > 0 and all(w.dtype == _F32 and w.ndim == 2 and tuple(w.shape) == (out, f)
-                            and w.is_contiguous() for w, f in zip(weights, widths))
-            and (bias is None or (bias.dtype == _F32 and bias.shape == (out,)
-                                  and bias.is_contiguous())))
+    out = weights[0].shape[0] if weights[0].ndim == 2 else 0
+    return (out > 0 and all(_dense_float32(w, (out, f)) for w, f in zip(weights, widths))
+            and (layer.bias is None or _dense_float32(layer.bias, (out,))))
 
 
 def _pointer(t: torch.Tensor | None) -> int | None:

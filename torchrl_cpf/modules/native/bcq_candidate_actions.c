@@ -97,7 +97,8 @@ static inline D4 tanh_d4(const D4 x) {
 }
 
 /* 8 floats at a time: two lanes of 4 doubles each, then one rounding to float */
-static inline void tanh8(const float *restrict in, float *restrict out) {
+/* in and out may be the same: the 8 inputs are read into registers before any write */
+static inline void tanh8(const float *in, float *out) {
     F8 x;
     memcpy(&x, in, sizeof x);
     const F4 lo = {x[0], x[1], x[2], x[3]}, hi = {x[4], x[5], x[6], x[7]};
@@ -124,9 +125,6 @@ void cpf_tanh_float(int64_t n, const float *in, float *out) {
     }
 }
 
-/* out[j][c] = bias[j] + sum_i w[j][i] in[i][c] over the candidate blocks of m (feature-major,
- * m a multiple of CB), the inputs zero in a whole block left out when `skip`; then ReLU
- * (relu = 1, NaN kept). `list`: scratch of n_in indices. */
 static inline F8 load8(const float *p) {
     F8 v;
     memcpy(&v, p, sizeof v);
@@ -166,6 +164,9 @@ static inline F8 load8(const float *p) {
 OUTPUT_GROUP(6)
 OUTPUT_GROUP(1)
 
+/* out[j][c] = bias[j] + sum_i w[j][i] in[i][c] over the candidate blocks of m (feature-major,
+ * m a multiple of CB), the inputs zero in a whole block left out when `skip`; then ReLU
+ * (relu = 1, NaN kept). `list`: scratch of n_in indices. */
 static void linear(const float *restrict w, const float *restrict bias, int64_t n_in,
                    int64_t n_out, const float *restrict in, float *restrict out, int64_t m,
                    int relu, int skip, int32_t *restrict list) {
@@ -212,13 +213,11 @@ static void state_parts(const float *restrict w, const float *restrict bias, int
         }
 }
 
-/* out[j][c] = part[row(c)][j] + sum_l w[j][l] x[l][c] for the m candidates of a chunk
- * starting at candidate `first` (k per state; x feature-major [L][m]); ReLU or tanh after. */
+/* out[j][c] = part[rows[c]][j] + sum_l w[j][l] x[l][c] for the m candidates of a chunk
+ * (rows[c]: candidate c's state; x feature-major [L][m]); ReLU or tanh after. */
 static void first_layer(const float *restrict w, int64_t L, int64_t n_out,
                         const float *restrict part, const float *restrict x, float *restrict out,
-                        int64_t m, int64_t count, int64_t first, int64_t k, int act,
-                        int64_t *restrict rows) {
-    for (int64_t c = 0; c < m; c++) rows[c] = (first + (c < count ? c : 0)) / k;
+                        int64_t m, int act, const int64_t *restrict rows) {
     for (int64_t j = 0; j < n_out; j++) {
         const float *wj = w + j * L;
         float *o = out + j * m;
@@ -287,11 +286,12 @@ int cpf_bcq_candidate_actions(int64_t R, int64_t k, int64_t O, int64_t L, int64_
         const int64_t m = (count + CB - 1) / CB * CB;
         for (int64_t l = 0; l < L; l++) /* the latent points, feature-major, zero padding */
             for (int64_t c = 0; c < m; c++) x[l * m + c] = c < count ? z[(first + c) * L + l] : 0.0f;
-        first_layer(dec_w1, L, H, dec_part, x, h, m, count, first, k, 1, rows);
+        for (int64_t c = 0; c < m; c++) rows[c] = (first + (c < count ? c : 0)) / k; /* states */
+        first_layer(dec_w1, L, H, dec_part, x, h, m, 1, rows);
         linear(dec_hidden, dec_hidden_b, H, H2, h, g, m, 1, dec_skip, list);
         linear(dec_head, dec_head_b, H2, A, g, a, m, 0, 0, list);
         tanh_array(a, A * m); /* the decoded actions D(s, z) */
-        first_layer(per_p1, A, G, per_part, a, h, m, count, first, k, per_relu ? 1 : 2, rows);
+        first_layer(per_p1, A, G, per_part, a, h, m, per_relu ? 1 : 2, rows);
         float *in = h, *out = g;
         int64_t n_in = G;
         for (int64_t i = 0; i < num_hidden; i++) {
