@@ -324,6 +324,16 @@ class LatentGridCandidates(ProductCandidateGrid):
         z_low, z_high = self._latent_sub_boxes(splits, observation.dtype, observation.device)
         lows, highs = [], []
         for start in range(0, observation.shape[0], 64):  # bounds memory: [2, r, m, L+1, width]
+            if self.native:  # both methods' native kernels in one call, where they apply
+                from torchrl_cpf.modules.native_latent_action_boxes import (
+                    native_latent_action_boxes)
+
+                boxes = native_latent_action_boxes(self.vae, self.perturbation,
+                                                   observation[start : start + 64], z_low, z_high)
+                if boxes is not None:
+                    lows.append(boxes[0])
+                    highs.append(boxes[1])
+                    continue
             obs = observation[start : start + 64].unsqueeze(-2)
             shape = (obs.shape[0], *z_low.shape)
             low, high = self.vae.decode_bounds(obs, z_low.expand(shape), z_high.expand(shape))
