@@ -134,7 +134,8 @@ __all__ = ["FirstRound", "GaussianFirstRound", "SWEEP_MAX_CANDIDATES", "native_l
 _SOURCES = (Path(__file__).with_name("native") / "gaussian_first_round.c",
             Path(__file__).with_name("native") / "linear_relaxation_bounds.c",
             Path(__file__).with_name("native") / "bcq_candidate_actions.c",
-            Path(__file__).with_name("native") / "latent_action_boxes.c")
+            Path(__file__).with_name("native") / "latent_action_boxes.c",
+            Path(__file__).with_name("native") / "margin_bounds.c")
 _FLAGS = ["-O3", "-march=native", "-fPIC", "-shared"]
 _CPU_FIELDS = ("flags", "Features", "model name", "vendor_id", "CPU part", "CPU implementer")
 _LIBRARY: ctypes.CDLL | None | bool = False  # False: not tried yet
@@ -270,6 +271,11 @@ def _load() -> ctypes.CDLL | None:
     boxes.argtypes = [ctypes.c_int64] * 5 + [ctypes.c_void_p] * 5 + [
         ctypes.c_int, ctypes.c_double, ctypes.c_double, ctypes.c_int64] + [
         ctypes.c_double] * 5 + [ctypes.c_void_p] * 2
+    margins = library.cpf_margin_bounds
+    margins.restype = ctypes.c_int
+    margins.argtypes = [ctypes.c_int64] * 4 + [ctypes.c_void_p] * 5 + [
+        ctypes.c_int64, ctypes.c_double, ctypes.c_double, ctypes.c_double, ctypes.c_void_p,
+        ctypes.c_double, ctypes.c_double, ctypes.c_int64, ctypes.c_double] + [ctypes.c_void_p] * 2
     library.cpf_tanh_float.restype = None
     library.cpf_tanh_float.argtypes = [ctypes.c_int64, ctypes.c_void_p, ctypes.c_void_p]
     return library

@@ -56,6 +56,7 @@ from torchrl_cpf.modules.interval_bounds import (ELEMENTWISE_ULPS, elementwise_e
                                                  widen)
 from torchrl_cpf.modules.linear_relaxation_bounds import (float64_parameters, split_mlp_bounds,
                                                            supports_linear_relaxation)
+from torchrl_cpf.modules.native_margin_bounds import native_margin_bounds
 from torchrl_cpf.modules.split_input_linear import SplitInputLinear
 
 
@@ -691,6 +692,17 @@ class SafetyMarginEstimator(TensorDictModule):
         # float32 (s - loc) / scale: two roundings (relative, or one subnormal spacing each),
         # and no bound at all where it may overflow
         fixed_radius = rounding_error(normalized.abs(), gamma(2, u), 2, dtype)
+        if (parameters["layers"] is not None and self.output_mode == "max"
+                and dtype == torch.float32 and u == unit_roundoff(dtype)
+                and not torch.compiler.is_compiling()):
+            # the steps below after the trunk, in the trunk's native call (where it applies)
+            bounds = native_margin_bounds(
+                net.first_layer, net.trunk, normalized, fixed_radius, action_low, action_high,
+                parameters["layers"], parameters["u_matmul"],
+                self._current_margins(obs64) if self.residual else None,
+                self._max_change_value)
+            if bounds is not None:
+                return bounds
         if parameters["layers"] is not None:  # linear relaxation
             lower, upper = split_mlp_bounds(
                 net.first_layer, net.trunk, normalized, action_low, action_high,
