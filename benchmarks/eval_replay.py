@@ -21,16 +21,18 @@ All three draw from the same law, so their infeasible rows must agree (checked; 
 kernel's float32 sums may decide a candidate with ``d + b`` within rounding of 0 the other
 way).
 
-With ``base=bcq`` (or ``bcql``) the trained BCQ's latent grid is replayed instead, in three
+With ``base=bcq`` (or ``bcql``) the trained BCQ's latent grid is replayed instead, in four
 configurations of the default filter: ``native`` (the bounds of its infeasibility proofs,
 linear relaxation through the decoder and the estimator and intervals through the
-perturbation, in the native kernel, ``native/linear_relaxation_bounds.c``, and the
-candidates' actions by ``native/bcq_candidate_actions.c``), ``pytorch_bounds`` (the same
-bounds by PyTorch's operations, as before session 30) and ``pytorch_decode`` (the candidates'
-actions by the networks' PyTorch forward, as before session 31). ``native`` and
-``pytorch_bounds`` must agree on the infeasible rows and on every DETERMINISTIC decision
-(``--deterministic`` replays that mode too); with the same proofs the RANDOM draws, and so
-its decisions, agree as well. ``pytorch_decode``'s actions differ in their last float32 bits,
+perturbation, in the native kernel, ``native/linear_relaxation_bounds.c``, with the steps
+between and after those kernels in the same calls, ``native/latent_action_boxes.c`` and
+``native/margin_bounds.c``, and the candidates' actions by ``native/bcq_candidate_actions.c``),
+``unfused`` (the same kernels with those steps in PyTorch, as before session 32),
+``pytorch_bounds`` (the bounds by PyTorch's operations, as before session 30) and
+``pytorch_decode`` (the candidates' actions by the networks' PyTorch forward, as before
+session 31). ``native``, ``unfused`` and ``pytorch_bounds`` must agree on the infeasible rows
+and on every DETERMINISTIC decision (``--deterministic`` replays that mode too); with the same
+proofs the RANDOM draws, and so its decisions, agree as well. ``pytorch_decode``'s actions differ in their last float32 bits,
 so the summary reports the share of rows that chose the same candidate and the largest
 difference between the actions.
 
@@ -62,7 +64,7 @@ from torchrl_cpf.modules.gaussian_grid_candidates import GaussianGridCandidates 
 
 RECIPES = Path(__file__).resolve().parent.parent / "recipes"
 FALLBACKS = ("native", "search", "full_grid")
-BCQ_CONFIGS = ("native", "pytorch_bounds", "pytorch_decode")
+BCQ_CONFIGS = ("native", "unfused", "pytorch_bounds", "pytorch_decode")
 
 
 def _record(cfg, base_loss, estimator, episodes: int) -> list[TensorDict]:
@@ -181,11 +183,23 @@ def _print_result(args, batches, infeasible, record_s, times, summary) -> None: 
 
 def _replay_bcq(args, cfg, base_loss, estimator, batches, record_s) -> None:  # noqa: ANN001
     """BCQ's latent grid: the proofs' bounds in the native kernel against PyTorch's."""
-    from torchrl_cpf.modules import linear_relaxation_bounds
+    from torchrl_cpf.modules import (linear_relaxation_bounds, native_latent_action_boxes,
+                                     safety_margin_estimator)
     from torchrl_cpf.modules.latent_grid_candidates import LatentGridCandidates
 
     native_bounds = (linear_relaxation_bounds._native_split_mlp_bounds,
                      linear_relaxation_bounds.native_interval_mlp_bounds)
+    fused = (native_latent_action_boxes.native_latent_action_boxes,
+             safety_margin_estimator.native_margin_bounds)
+
+    def declined(*args, **kwargs) -> None:  # noqa: ANN002, ANN003
+        return None
+
+    def use(bounds: tuple, steps: tuple) -> None:
+        (linear_relaxation_bounds._native_split_mlp_bounds,
+         linear_relaxation_bounds.native_interval_mlp_bounds) = bounds
+        (native_latent_action_boxes.native_latent_action_boxes,
+         safety_margin_estimator.native_margin_bounds) = steps
     import utils as recipe_utils  # recipes/utils.py
 
     options = recipe_utils.filter_options(cfg, latent=True)  # the pipeline's BCQ filter
@@ -199,10 +213,8 @@ def _replay_bcq(args, cfg, base_loss, estimator, batches, record_s) -> None:  # 
             for mode, exploration in modes:
                 for name in BCQ_CONFIGS:
                     key = f"{mode}_{name}"
-                    (linear_relaxation_bounds._native_split_mlp_bounds,
-                     linear_relaxation_bounds.native_interval_mlp_bounds) = (
-                        native_bounds if name != "pytorch_bounds" else
-                        (lambda *a, **k: None, lambda *a, **k: None))
+                    use(native_bounds if name != "pytorch_bounds" else (declined, declined),
+                        fused if name in ("native", "pytorch_decode") else (declined, declined))
                     grid = LatentGridCandidates(base_loss.actor,
                                                 points_per_axis=cfg.filter.latent_points_per_axis,
                                                 native=options["native"]
@@ -223,8 +235,7 @@ def _replay_bcq(args, cfg, base_loss, estimator, batches, record_s) -> None:  # 
                     infeasible[key], actions[key] = torch.cat(flags), torch.cat(chosen)
                     indices[key] = torch.cat(picked)
     finally:
-        (linear_relaxation_bounds._native_split_mlp_bounds,
-         linear_relaxation_bounds.native_interval_mlp_bounds) = native_bounds
+        use(native_bounds, fused)
     per_batch = {key: 1e3 * min(value) / len(batches) for key, value in times.items()}
     summary = {}
     for mode, _ in modes:
@@ -236,6 +247,13 @@ def _replay_bcq(args, cfg, base_loss, estimator, batches, record_s) -> None:  # 
         summary[f"{mode}_same_infeasible_rows"] = bool(torch.equal(infeasible[a], infeasible[b]))
         # the same proofs consume the same random numbers: RANDOM's draws agree too
         summary[f"{mode}_same_decisions"] = bool(torch.equal(actions[a], actions[b]))
+        # the steps around the bounds kernels in PyTorch (before session 32)
+        u = f"{mode}_unfused"
+        summary[f"{mode}_unfused_ms_per_batch"] = per_batch[u]
+        summary[f"{mode}_fused_speedup"] = per_batch[u] / per_batch[a]
+        summary[f"{mode}_fused_same_infeasible_rows"] = bool(torch.equal(infeasible[a],
+                                                                         infeasible[u]))
+        summary[f"{mode}_fused_same_decisions"] = bool(torch.equal(actions[a], actions[u]))
         # the candidates' actions by PyTorch's forward: the same networks, other float32 sums
         c = f"{mode}_pytorch_decode"
         summary[f"{mode}_pytorch_decode_ms_per_batch"] = per_batch[c]

@@ -98,7 +98,9 @@ class LatentGridCandidates(ProductCandidateGrid):
         native: compute the candidates' actions by the native kernel where it applies
             (default; :meth:`points_to_actions`): the same networks in float32, within the
             last bits of their PyTorch forward, and independent of the other candidates of a
-            call. ``False``: always the networks' own forward.
+            call; and the proof's boxes (:meth:`grid_action_boxes`) in one native call
+            (:func:`~torchrl_cpf.modules.native_latent_action_boxes.native_latent_action_boxes`:
+            the same boxes). ``False``: always the networks' own forward and methods.
     """
 
     precheck_before_rounds = True
