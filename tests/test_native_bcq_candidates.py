@@ -1,6 +1,6 @@
 """The native kernel for BCQ's latent-grid candidates (native_bcq_candidates.py): the same
 networks as their PyTorch forward within float32 rounding, independent of the other
-candidates of a call, inside the infeasibility proofs' bounds, tanh within one ulp, and the
+candidates of a call, inside the infeasibility proofs' bounds, tanh within two ulps, and the
 cases it leaves to PyTorch."""
 from __future__ import annotations
 
@@ -164,19 +164,21 @@ def ulp_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.abs(ordered(a) - ordered(b))
 
 
-def test_native_tanh_is_within_one_ulp():
+def test_native_tanh_is_within_two_ulps():
     """Against float64 tanh rounded to float32, on 2,000,000 random bit patterns (every
-    exponent) and the edges of the kernel's branches; the kernel's own check over all 2^32
-    floats found at most 1 ulp as well (docs/decisions.md)."""
+    exponent) and the edges of the kernel's branches; a check of the built kernel over all
+    2^32 floats found at most 2 ulps as well (docs/decisions.md), inside the proofs'
+    ELEMENTWISE_ULPS."""
     rng = np.random.default_rng(0)
     bits = rng.integers(0, 2**32, size=2_000_000, dtype=np.uint64).astype(np.uint32)
     x = bits.view(np.float32)
-    edges = np.array([0.0, -0.0, 2.0**-10, np.nextafter(2.0**-10, 0), 9.1, 9.0999, 1e-30,
-                      -1e-40, 20.0, -20.0, np.inf, -np.inf, 0.5493, 1.0], dtype=np.float32)
+    edges = np.array([0.0, -0.0, 0.5625, np.nextafter(np.float32(0.5625), np.float32(0)), 9.1,
+                      9.0999, 1e-30, -1e-40, 20.0, -20.0, np.inf, -np.inf, 1.25017297, 1.0,
+                      np.finfo(np.float32).tiny, 1e-45], dtype=np.float32)
     x = np.concatenate([x[~np.isnan(x)], edges])
     got = native_tanh(torch.from_numpy(x)).numpy()
     reference = np.tanh(x.astype(np.float64)).astype(np.float32)
-    assert ulp_distance(got, reference).max() <= 1
+    assert ulp_distance(got, reference).max() <= 2
     assert (np.signbit(got) == np.signbit(x)).all()  # tanh(-0) = -0
     nan = native_tanh(torch.tensor([math.nan, -math.nan]))
     assert torch.isnan(nan).all()

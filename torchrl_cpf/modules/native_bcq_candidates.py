@@ -6,7 +6,7 @@ operations per call, each candidate's 400 x 400 decoder product included althoug
 the decoder's first-layer units are off for a state. The kernel computes the same networks in
 float32 in one call: each state's share of the two first layers once, the products in
 increasing input order with the inputs that are zero in a whole block of 16 candidates left
-out (exact where the weights are finite), and tanh within one ulp
+out (exact where the weights are finite), and tanh in float32 within two ulps
 (:func:`native_tanh`). A candidate's action then depends on its state and latent point only,
 never on the other candidates of the call; against PyTorch's products, whose summation order
 differs, it can differ in its last bits (the filter's infeasibility proofs bound the float32
@@ -194,12 +194,13 @@ def native_candidate_actions(vae: Any, perturbation: Any, observation: torch.Ten
 
 
 def native_tanh(x: torch.Tensor) -> torch.Tensor | None:
-    """The kernel's float32 tanh of ``x`` (within one ulp of tanh), or ``None`` without a
+    """The kernel's float32 tanh of ``x`` (within two ulps of tanh), or ``None`` without a
     kernel; for checking it against a reference.
 
     Examples:
         >>> y = native_tanh(torch.tensor([0.0, 1.0, -20.0]))
-        >>> y is None or y.tolist() == [0.0, float(torch.tanh(torch.tensor(1.0))), -1.0]
+        >>> y is None or (y[0].item(), y[2].item()) == (0.0, -1.0) and abs(
+        ...     y[1].item() - 0.7615941559557649) <= 2 * 2.0**-24  # tanh(1), two ulps
         True
     """
     from torchrl_cpf.modules.native_first_round import native_library

@@ -13,7 +13,7 @@
  * call. The sums run in another order than PyTorch's, so the actions can differ from the eager
  * path's in their last bits; the filter's infeasibility proofs bound the float32 networks in
  * any summation order (Higham's gamma bound) and tanh within ELEMENTWISE_ULPS, and this tanh is
- * within 1 ulp (cpf_tanh_float, checked over every float32 by the tests' reference).
+ * within 2 ulps (cpf_tanh_float, checked over every float32 against float64 tanh).
  *
  * Layout: activations are feature-major ([width][m], m candidates padded to CB), in chunks of
  * CHUNK candidates so that the buffers stay in the cache. */
@@ -22,90 +22,78 @@
 #include <stdlib.h>
 #include <string.h>
 
-typedef double D4 __attribute__((vector_size(32)));
-typedef int64_t I4 __attribute__((vector_size(32)));
 typedef float F8 __attribute__((vector_size(32)));
-typedef float F4 __attribute__((vector_size(16)));
 
 #define CB 16      /* candidates per block of accumulators */
 #define CHUNK 512  /* candidates per chunk (a multiple of CB) */
 
-/* tanh of 4 values (floats widened to double), computed in double and rounded once to float: |x| < 2^-10 by its series to
- * x^5 (the next term is below 2^-60 relative), |x| >= 9.1 as 1 (tanh(9.1) rounds to 1 in
- * float32), otherwise 1 - 2 / (exp(2|x|) + 1) with exp by a Cody-Waite reduction and a degree-12
- * Taylor polynomial (relative error below 1e-15, so the float result is within 1 ulp of tanh);
- * the sign is x's (tanh(-0) = -0) and NaN stays NaN. */
-static inline D4 select4(I4 mask, D4 yes, D4 no) { /* mask lanes: -1 or 0 */
-    I4 y, n;
+/* tanh of 8 floats, in float32: |x| < 0.5625 by x + x^3 P(x^2) (P of degree 4, fitted to
+ * tanh on that interval: relative error 2.8e-9 with its float coefficients), below 9.1 as
+ * (1 - e) / (1 + e) with e = exp(-2|x|) (a Cody-Waite reduction and a degree-7 Taylor
+ * polynomial, 2^n by integer operations), and 1 from 9.1 on (tanh(9.1) rounds to 1). The sign
+ * is x's (tanh(-0) = -0) and NaN stays NaN. Checked against float64 tanh rounded to float32
+ * over all 2^32 float32 values: at most 2 ulps (6 values at 2, 33 million at 1), within the
+ * infeasibility proofs' ELEMENTWISE_ULPS. `in` and `out` may be the same: the 8 inputs are
+ * read into registers before any write. */
+typedef int32_t I8 __attribute__((vector_size(32)));
+
+static inline F8 select8(I8 mask, F8 yes, F8 no) { /* mask lanes: -1 or 0 */
+    I8 y, n;
     memcpy(&y, &yes, sizeof y);
     memcpy(&n, &no, sizeof n);
-    I4 v = (mask & y) | (~mask & n);
-    D4 out;
+    I8 v = (mask & y) | (~mask & n);
+    F8 out;
     memcpy(&out, &v, sizeof out);
     return out;
 }
 
-static inline D4 tanh_d4(const D4 x) {
-    I4 xb;
-    memcpy(&xb, &x, sizeof xb);
-    const I4 sign = xb & (I4){INT64_MIN, INT64_MIN, INT64_MIN, INT64_MIN};
-    const I4 ab = xb & ~sign;
-    D4 a; /* |x|; NaN stays NaN */
-    memcpy(&a, &ab, sizeof a);
-    const D4 cap = {9.1, 9.1, 9.1, 9.1};
-    const I4 below_cap = a < cap; /* false for NaN */
-    const D4 y = 2.0 * select4(below_cap, a, cap);
-    const double LOG2E = 1.4426950408889634, LN2_HI = 6.93147180369123816490e-01,
-                 LN2_LO = 1.90821492927058770002e-10, SHIFT = 6755399441055744.0; /* 1.5 * 2^52 */
-    const D4 shifted = y * LOG2E + SHIFT; /* n = round(y log2 e) in its low mantissa bits */
-    const D4 n = shifted - SHIFT;
-    const D4 r = (y - n * LN2_HI) - n * LN2_LO;
-    D4 p = r * (1.0 / 479001600.0) + 1.0 / 39916800.0;
-    p = p * r + 1.0 / 3628800.0;
-    p = p * r + 1.0 / 362880.0;
-    p = p * r + 1.0 / 40320.0;
-    p = p * r + 1.0 / 5040.0;
-    p = p * r + 1.0 / 720.0;
-    p = p * r + 1.0 / 120.0;
-    p = p * r + 1.0 / 24.0;
-    p = p * r + 1.0 / 6.0;
-    p = p * r + 0.5;
-    p = p * r + 1.0;
-    p = p * r + 1.0;
-    I4 nb, sb;
-    const D4 shift = {SHIFT, SHIFT, SHIFT, SHIFT};
-    memcpy(&nb, &shifted, sizeof nb);
-    memcpy(&sb, &shift, sizeof sb);
-    const I4 bits = (nb - sb + 1023) << 52; /* 2^n (integer operations: AVX2 has no
-                                              * double-to-int64 vector conversion) */
-    D4 two_n;
-    memcpy(&two_n, &bits, sizeof two_n);
-    const D4 t = p * two_n; /* exp(y), y in [0, 18.2] */
-    const D4 big = 1.0 - 2.0 / (t + 1.0);
-    const D4 a2 = a * a;
-    const D4 small = a - a * a2 * (1.0 / 3.0 - a2 * (2.0 / 15.0));
-    const D4 tiny = {0x1p-10, 0x1p-10, 0x1p-10, 0x1p-10};
-    const D4 one = {1.0, 1.0, 1.0, 1.0};
-    D4 mag = select4(a < tiny, small, select4(below_cap, big, one));
-    mag = select4(a != a, a, mag); /* NaN */
-    I4 mb;
-    memcpy(&mb, &mag, sizeof mb);
-    mb |= sign;
-    D4 v;
-    memcpy(&v, &mb, sizeof v);
-    return v;
-}
+static inline F8 splat8(float x) { return (F8){x, x, x, x, x, x, x, x}; }
 
-/* 8 floats at a time: two lanes of 4 doubles each, then one rounding to float */
-/* in and out may be the same: the 8 inputs are read into registers before any write */
 static inline void tanh8(const float *in, float *out) {
     F8 x;
     memcpy(&x, in, sizeof x);
-    const F4 lo = {x[0], x[1], x[2], x[3]}, hi = {x[4], x[5], x[6], x[7]};
-    const F4 a = __builtin_convertvector(tanh_d4(__builtin_convertvector(lo, D4)), F4);
-    const F4 b = __builtin_convertvector(tanh_d4(__builtin_convertvector(hi, D4)), F4);
-    memcpy(out, &a, sizeof a);
-    memcpy(out + 4, &b, sizeof b);
+    I8 xb;
+    memcpy(&xb, &x, sizeof xb);
+    const I8 sign = xb & (I8){INT32_MIN, INT32_MIN, INT32_MIN, INT32_MIN,
+                              INT32_MIN, INT32_MIN, INT32_MIN, INT32_MIN};
+    const I8 ab = xb & ~sign;
+    F8 a; /* |x|; NaN stays NaN */
+    memcpy(&a, &ab, sizeof a);
+    const F8 s = a * a;
+    F8 p = s * -0.006169444881379604f + 0.020999180153012276f;
+    p = p * s + -0.05383512005209923f;
+    p = p * s + 0.1333242654800415f;
+    p = p * s + -0.3333331346511841f;
+    const F8 small = a + (a * s) * p;
+    const I8 below_cap = a < splat8(9.1f); /* false for NaN */
+    const F8 t = -2.0f * select8(below_cap, a, splat8(9.1f));
+    const float SHIFT = 12582912.0f; /* 1.5 * 2^23: n = round(t log2 e) in the low bits */
+    const F8 shifted = t * 1.44269504088896341f + SHIFT;
+    const F8 n = shifted - SHIFT;
+    F8 r = n * -0.693359375f + t; /* ln 2 = 0.693359375 - 2.12194440e-4 */
+    r = n * 2.12194440e-4f + r;
+    F8 q = r * (1.0f / 5040.0f) + (1.0f / 720.0f);
+    q = q * r + (1.0f / 120.0f);
+    q = q * r + (1.0f / 24.0f);
+    q = q * r + (1.0f / 6.0f);
+    q = q * r + 0.5f;
+    q = q * r + 1.0f;
+    q = q * r + 1.0f;
+    I8 nb, sb;
+    const F8 shift = splat8(SHIFT);
+    memcpy(&nb, &shifted, sizeof nb);
+    memcpy(&sb, &shift, sizeof sb);
+    const I8 bits = (nb - sb + 127) << 23; /* 2^n, n in [-27, -1] */
+    F8 two_n;
+    memcpy(&two_n, &bits, sizeof two_n);
+    const F8 e = q * two_n; /* exp(t), t in [-18.2, -1.125] */
+    const F8 big = (1.0f - e) / (1.0f + e);
+    F8 mag = select8(a < splat8(0.5625f), small, select8(below_cap, big, splat8(1.0f)));
+    mag = select8(a != a, a, mag); /* NaN */
+    I8 mb;
+    memcpy(&mb, &mag, sizeof mb);
+    mb |= sign;
+    memcpy(out, &mb, sizeof mb);
 }
 
 /* in place over n floats (n a multiple of 8) */
