@@ -25,8 +25,9 @@ With ``base=bcq`` (or ``bcql``) the trained BCQ's latent grid is replayed instea
 configurations of the default filter: ``native`` (the bounds of its infeasibility proofs,
 linear relaxation through the decoder and the estimator and intervals through the
 perturbation, in the native kernel, ``native/linear_relaxation_bounds.c``, with the steps
-between and after those kernels in the same calls, ``native/latent_action_boxes.c`` and
-``native/margin_bounds.c``, and the candidates' actions by ``native/bcq_candidate_actions.c``),
+between and after those kernels in the same calls, ``cpf_latent_action_boxes`` and
+``cpf_margin_bounds`` in the same file, and the candidates' actions by
+``native/bcq_candidate_actions.c``),
 ``unfused`` (the same kernels with those steps in PyTorch, as before session 32),
 ``pytorch_bounds`` (the bounds by PyTorch's operations, as before session 30) and
 ``pytorch_decode`` (the candidates' actions by the networks' PyTorch forward, as before

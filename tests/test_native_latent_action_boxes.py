@@ -15,19 +15,10 @@ from torchrl_cpf.modules.native_bcq_candidates import native_candidate_actions
 from torchrl_cpf.modules.native_first_round import native_library
 from torchrl_cpf.modules.native_latent_action_boxes import native_latent_action_boxes
 
+from test_native_bcq_candidates import networks  # the same small networks
+
 pytestmark = pytest.mark.skipif(native_library() is None, reason="no native kernel")
 F64 = torch.float64
-
-
-def networks(seed: int = 0, obs: int = 7, action: int = 2, hidden: int = 40,
-             widths=(24, 20), activation: str = "tanh", scale: float = 1.0):
-    torch.manual_seed(seed)
-    vae = ConditionalVAE(obs, action, hidden_size=hidden)
-    xi = BCQPerturbation(obs, action, hidden_sizes=list(widths), activation=activation, phi=0.3)
-    with torch.no_grad():  # trained networks have larger weights than the initialisation
-        for p in list(vae.parameters()) + list(xi.parameters()):
-            p.mul_(scale)
-    return vae, xi
 
 
 def latent_boxes(m: int, L: int = 4, seed: int = 1) -> tuple[torch.Tensor, torch.Tensor]:

@@ -250,6 +250,51 @@ def _native_box_inputs(fixed: torch.Tensor, lower: torch.Tensor, upper: torch.Te
     return native_library(), shape
 
 
+def _split_mlp_plan(first_layer: nn.Module, trunk: nn.Sequential, fixed: torch.Tensor,
+                    lower: torch.Tensor, upper: torch.Tensor, fixed_radius: torch.Tensor | None,
+                    parameters: list[dict]) -> tuple | None:
+    """``(library, (R, m, A), ops, plan)`` for the split-MLP kernel on these inputs, or
+    ``None`` where it does not apply (see :func:`_native_split_mlp_bounds`)."""
+    library, shape = _native_box_inputs(fixed, lower, upper, fixed_radius)
+    if library is None:
+        return None
+    linears = [layer for layer in trunk if isinstance(layer, nn.Linear)]
+    if len(parameters) != len(linears) + 1:
+        return None
+    ops = tuple(0 if isinstance(layer, nn.ReLU) else layer.weight.shape[0] for layer in trunk)
+    plan = _native_network(first_layer, linears, parameters, ops, fixed.shape[-1], shape[2])
+    return None if plan is None else (library, shape, ops, plan)
+
+
+class _NativeNetwork(ctypes.Structure):
+    """``CpfNetwork`` of ``native/linear_relaxation_bounds.c``: a network's arguments to either
+    bounds kernel, for the calls that run a kernel with the steps around it
+    (``native_latent_action_boxes``, ``native_margin_bounds``)."""
+
+    _fields_ = [("n0", ctypes.c_int64)] + [(name, ctypes.c_void_p) for name in (
+        "w0t", "abs_w0t", "w1t", "abs_w1t", "b0", "abs_b0")] + [
+        ("count", ctypes.c_int64), ("shape", ctypes.c_void_p), ("wt", ctypes.c_void_p),
+        ("abs_wt", ctypes.c_void_p), ("bias", ctypes.c_void_p), ("abs_bias", ctypes.c_void_p),
+        ("finite", ctypes.c_int64)]
+
+
+# a plan's struct, per first layer, with the plan it was made from (made again for another)
+_NETWORK_STRUCTS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _network_struct(first_layer: nn.Module, plan: tuple) -> _NativeNetwork:
+    """The :class:`_NativeNetwork` of a :func:`_native_plan` (which keeps its arrays and
+    weights alive), cached with it."""
+    entry = _NETWORK_STRUCTS.get(first_layer)
+    if entry is not None and entry[0] is plan:
+        return entry[1]
+    n0, _, _, first, shape, columns, finite, _ = plan
+    struct = _NativeNetwork(n0, *first, len(shape), ctypes.addressof(shape),
+                            *(ctypes.addressof(c) for c in columns), finite)
+    _NETWORK_STRUCTS[first_layer] = (plan, struct)
+    return struct
+
+
 def _native_split_mlp_bounds(
     first_layer: nn.Module, trunk: nn.Sequential, fixed: torch.Tensor, lower: torch.Tensor,
     upper: torch.Tensor, fixed_radius: torch.Tensor | None, rounding: bool,
@@ -259,17 +304,12 @@ def _native_split_mlp_bounds(
     or ``None`` where it does not apply: no kernel, tensors off the CPU, other shapes than
     ``fixed [R, 1, d_0]`` with boxes ``[R, m, A]``, networks not in float32, or under
     ``torch.compile``."""
-    library, (R, m, A) = _native_box_inputs(fixed, lower, upper, fixed_radius)
-    if library is None:
+    prepared = _split_mlp_plan(first_layer, trunk, fixed, lower, upper, fixed_radius,
+                               parameters)
+    if prepared is None:
         return None
-    linears = [layer for layer in trunk if isinstance(layer, nn.Linear)]
-    if len(parameters) != len(linears) + 1:
-        return None
-    ops = tuple(0 if isinstance(layer, nn.ReLU) else layer.weight.shape[0] for layer in trunk)
+    library, (R, m, A), ops, plan = prepared
     d0 = fixed.shape[-1]
-    plan = _native_network(first_layer, linears, parameters, ops, d0, A)
-    if plan is None:
-        return None
     n0, _, _, first, ops_array, columns, finite, _ = plan
     n_out = next((w for w in reversed(ops) if w), n0)
     fixed64 = fixed.to(F64).contiguous()

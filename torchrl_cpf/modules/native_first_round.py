@@ -133,9 +133,7 @@ __all__ = ["FirstRound", "GaussianFirstRound", "SWEEP_MAX_CANDIDATES", "native_l
 # actions (native/bcq_candidate_actions.c, bound in native_bcq_candidates.py)
 _SOURCES = (Path(__file__).with_name("native") / "gaussian_first_round.c",
             Path(__file__).with_name("native") / "linear_relaxation_bounds.c",
-            Path(__file__).with_name("native") / "bcq_candidate_actions.c",
-            Path(__file__).with_name("native") / "latent_action_boxes.c",
-            Path(__file__).with_name("native") / "margin_bounds.c")
+            Path(__file__).with_name("native") / "bcq_candidate_actions.c")
 _FLAGS = ["-O3", "-march=native", "-fPIC", "-shared"]
 _CPU_FIELDS = ("flags", "Features", "model name", "vendor_id", "CPU part", "CPU implementer")
 _LIBRARY: ctypes.CDLL | None | bool = False  # False: not tried yet

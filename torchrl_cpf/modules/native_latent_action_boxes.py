@@ -1,4 +1,4 @@
-"""BCQ's latent-box action bounds in one native call (``native/latent_action_boxes.c``).
+"""BCQ's latent-box action bounds in one native call (``cpf_latent_action_boxes``).
 
 The infeasibility proof of :class:`~torchrl_cpf.modules.latent_grid_candidates.LatentGridCandidates`
 bounds every candidate's action over boxes of the latent space: the decoder by linear
@@ -26,7 +26,6 @@ Examples:
 from __future__ import annotations
 
 import ctypes
-import weakref
 from typing import Any
 
 import torch
@@ -35,36 +34,12 @@ from torch import nn
 from torchrl_cpf.modules.interval_bounds import ELEMENTWISE_ULPS, unit_roundoff
 from torchrl_cpf.modules.linear_relaxation_bounds import (_F32_MAX, _F32_TINY, _F32_TINY_EPS,
                                                           _F32_U, _float64_parameters,
-                                                          _native_box_inputs, _native_network)
+                                                          _native_box_inputs, _native_network,
+                                                          _network_struct)
 
 __all__ = ["native_latent_action_boxes"]
 
 F64 = torch.float64
-
-
-class _Network(ctypes.Structure):
-    """``CpfNetwork`` of the C file: a network's arguments to either bounds kernel."""
-
-    _fields_ = [("n0", ctypes.c_int64)] + [(name, ctypes.c_void_p) for name in (
-        "w0t", "abs_w0t", "w1t", "abs_w1t", "b0", "abs_b0")] + [
-        ("count", ctypes.c_int64), ("shape", ctypes.c_void_p), ("wt", ctypes.c_void_p),
-        ("abs_wt", ctypes.c_void_p), ("bias", ctypes.c_void_p), ("abs_bias", ctypes.c_void_p),
-        ("finite", ctypes.c_int64)]
-
-
-# a plan's struct, per first layer, with the plan it was made from (made again for another)
-_STRUCTS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
-
-
-def _struct(first_layer: nn.Module, plan: tuple) -> _Network:
-    entry = _STRUCTS.get(first_layer)
-    if entry is not None and entry[0] is plan:
-        return entry[1]
-    n0, _, _, first, shape, columns, finite, _ = plan
-    struct = _Network(n0, *first, len(shape), ctypes.addressof(shape),
-                      *(ctypes.addressof(c) for c in columns), finite)
-    _STRUCTS[first_layer] = (plan, struct)
-    return struct
 
 
 def _own_method(module: Any, name: str, base: type) -> bool:
@@ -124,8 +99,8 @@ def native_latent_action_boxes(vae: Any, perturbation: Any, observation: torch.T
     high = torch.empty_like(low)
     status = library.cpf_latent_action_boxes(
         R, m, d0, L, A, fixed64.data_ptr(), lower64.data_ptr(), upper64.data_ptr(),
-        ctypes.addressof(_struct(first, decoder)),
-        ctypes.addressof(_struct(perturbation.input_layer, moved)),
+        ctypes.addressof(_network_struct(first, decoder)),
+        ctypes.addressof(_network_struct(perturbation.input_layer, moved)),
         int(perturbation.activation == "relu"), unit_roundoff(torch.float32, matmul=True),
         _F32_U, ELEMENTWISE_ULPS, _F32_TINY, _F32_TINY_EPS, _F32_MAX,
         perturbation.phi * perturbation.max_action, perturbation.max_action,

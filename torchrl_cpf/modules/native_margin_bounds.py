@@ -1,4 +1,4 @@
-"""The estimator's interval bounds of ``d`` in one native call (``native/margin_bounds.c``).
+"""The estimator's interval bounds of ``d`` in one native call (``cpf_margin_bounds``).
 
 :meth:`~torchrl_cpf.modules.safety_margin_estimator.SafetyMarginEstimator.unsafe_logit_bounds`
 bounds its trunk over action boxes by linear relaxation in the native kernel, then maps the
@@ -23,43 +23,17 @@ from __future__ import annotations
 
 import ctypes
 import math
-import weakref
 
 import torch
 from torch import nn
 
 from torchrl_cpf.modules.interval_bounds import ELEMENTWISE_ULPS, unit_roundoff
 from torchrl_cpf.modules.linear_relaxation_bounds import (_F32_MAX, _F32_TINY, _F32_TINY_EPS,
-                                                          _native_box_inputs, _native_network)
+                                                          _network_struct, _split_mlp_plan)
 
 __all__ = ["native_margin_bounds"]
 
 F64 = torch.float64
-
-
-class _Trunk(ctypes.Structure):
-    """``CpfTrunk`` of the C file: the trunk's arguments to the split-MLP bounds kernel."""
-
-    _fields_ = [("n0", ctypes.c_int64)] + [(name, ctypes.c_void_p) for name in (
-        "w0t", "abs_w0t", "w1t", "abs_w1t", "b0", "abs_b0")] + [
-        ("count", ctypes.c_int64), ("shape", ctypes.c_void_p), ("wt", ctypes.c_void_p),
-        ("abs_wt", ctypes.c_void_p), ("bias", ctypes.c_void_p), ("abs_bias", ctypes.c_void_p),
-        ("finite", ctypes.c_int64)]
-
-
-# a plan's struct, per first layer, with the plan it was made from (made again for another)
-_STRUCTS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
-
-
-def _struct(first_layer: nn.Module, plan: tuple) -> _Trunk:
-    entry = _STRUCTS.get(first_layer)
-    if entry is not None and entry[0] is plan:
-        return entry[1]
-    n0, _, _, first, shape, columns, finite, _ = plan
-    struct = _Trunk(n0, *first, len(shape), ctypes.addressof(shape),
-                    *(ctypes.addressof(c) for c in columns), finite)
-    _STRUCTS[first_layer] = (plan, struct)
-    return struct
 
 
 def native_margin_bounds(
@@ -75,17 +49,12 @@ def native_margin_bounds(
     :meth:`SafetyMarginEstimator.unchecked_unsafe_logit_bounds` adds it (``current [R, H]``:
     the states' own margins; ``parameters``: the layers' float64 copies). ``None`` where the
     native kernel does not apply (the method then computes them)."""
-    library, (R, m, A) = _native_box_inputs(fixed, lower, upper, fixed_radius)
-    if library is None:
+    prepared = _split_mlp_plan(first_layer, trunk, fixed, lower, upper, fixed_radius,
+                               parameters)
+    if prepared is None:
         return None
-    linears = [layer for layer in trunk if isinstance(layer, nn.Linear)]
-    if len(parameters) != len(linears) + 1:
-        return None
-    ops = tuple(0 if isinstance(layer, nn.ReLU) else layer.weight.shape[0] for layer in trunk)
+    library, (R, m, A), ops, plan = prepared
     d0 = fixed.shape[-1]
-    plan = _native_network(first_layer, linears, parameters, ops, d0, A)
-    if plan is None:
-        return None
     heads = next((w for w in reversed(ops) if w), plan[0])
     if current is not None and (current.shape != (R, heads) or current.dtype != F64):
         return None
@@ -100,7 +69,7 @@ def native_margin_bounds(
     high = torch.empty_like(low)
     status = library.cpf_margin_bounds(
         R, m, d0, A, fixed64.data_ptr(), radius64.data_ptr(), lower64.data_ptr(),
-        upper64.data_ptr(), ctypes.addressof(_struct(first_layer, plan)), heads, u_matmul,
+        upper64.data_ptr(), ctypes.addressof(_network_struct(first_layer, plan)), heads, u_matmul,
         _F32_TINY_EPS, _F32_MAX, None if current64 is None else current64.data_ptr(),
         max_change if bounded else 0.0, unit_roundoff(torch.float32), ELEMENTWISE_ULPS, _F32_TINY,
         low.data_ptr(), high.data_ptr())

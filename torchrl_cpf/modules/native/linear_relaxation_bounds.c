@@ -13,7 +13,12 @@
  * another summation order, which its float64 rounding argument covers.
  *
  * Matrices come transposed ([in, out], row-major), so a product is a sum of rows of W^T scaled
- * by the inputs (rows_times). */
+ * by the inputs (rows_times).
+ *
+ * cpf_interval_mlp_bounds is the interval counterpart (BCQPerturbation.bounds). At the end,
+ * two calls make the Python steps around these kernels in C: cpf_latent_action_boxes (BCQ's
+ * proof boxes, decoder then perturbation) and cpf_margin_bounds (the estimator's d after its
+ * trunk). */
 #include <math.h>
 #include <stdint.h>
 #include <stdlib.h>
@@ -477,5 +482,174 @@ int cpf_interval_mlp_bounds(int64_t R, int64_t m, int64_t d0, int64_t A, const d
         }
     free(buf);
     free(active);
+    return 0;
+}
+
+/* The action boxes of BCQ's latent sub-boxes in one call: the arithmetic of
+ * LatentGridCandidates.grid_action_boxes (ConditionalVAE.decode_bounds, then
+ * BCQPerturbation.bounds) without the Python operations between its two kernels.
+ *
+ * 1. The decoder before its tanh over each latent box: cpf_split_mlp_bounds (linear
+ *    relaxation, the float32 decoder's rounding included).
+ * 2. tanh of both ends, widened by `ulps` units in the last place of float32
+ *    (interval_bounds.monotone_bounds with elementwise_error): the decoded action's box.
+ * 3. tanh(f) of the perturbation network over that box: cpf_interval_mlp_bounds.
+ * 4. a + scale * tanh(f) at both ends, widened by one rounding of the product and one of the
+ *    sum, then clamped to [-max_action, max_action] (BCQPerturbation.bounds).
+ *
+ * Every step keeps the Python functions' float64 operations in their order (NaN propagates as
+ * torch.maximum does, and a NaN or infinite widening makes the whole line), so the boxes are
+ * theirs up to the last bit of libm's tanh against torch's. */
+
+/* A network as the two kernels take it: the split first layer's transposed float64 weights,
+ * then `count` entries of `shape` (split_mlp: ops, 0 for a ReLU; interval: layer widths) and
+ * the linear layers' transposed weights, |weights|, biases and |biases|. */
+typedef struct {
+    int64_t n0;
+    const double *w0t, *abs_w0t, *w1t, *abs_w1t, *b0, *abs_b0;
+    int64_t count;
+    const int64_t *shape;
+    const double *const *wt, *const *abs_wt, *const *bias, *const *abs_bias;
+    int64_t finite;
+} CpfNetwork;
+
+/* interval_bounds.widen's error: NaN and infinities make the whole line. */
+static inline double whole_line(double e) { return (isnan(e) || isinf(e)) ? INFINITY : e; }
+
+/* Boxes [R, m, A] (low_out, high_out) holding the perturbed decoded action of every latent
+ * point of each box [z_low, z_high] ([R, m, L]) at the state fixed [R, d0]. Returns 0, the
+ * kernels' status, or -1 when out of memory. */
+int cpf_latent_action_boxes(int64_t R, int64_t m, int64_t d0, int64_t L, int64_t A,
+                            const double *fixed, const double *z_low, const double *z_high,
+                            const CpfNetwork *decoder, const CpfNetwork *perturbation,
+                            int relu_hidden, double u_matmul, double u_elem, int64_t ulps,
+                            double tiny, double tiny_eps, double dtype_max, double scale,
+                            double max_action, double *low_out, double *high_out) {
+    const size_t n = (size_t)R * (size_t)m * (size_t)A;
+    double *buf = malloc(sizeof(double) * 4 * (n > 0 ? n : 1));
+    if (!buf) return -1;
+    double *dl = buf, *dh = buf + n, *tl = buf + 2 * n, *th = buf + 3 * n;
+    const CpfNetwork *d = decoder, *p = perturbation;
+    int status = cpf_split_mlp_bounds(R, m, d0, L, fixed, NULL, z_low, z_high, d->n0, d->w0t,
+                                      d->abs_w0t, d->w1t, d->abs_w1t, d->b0, d->abs_b0, d->count,
+                                      d->shape, d->wt, d->abs_wt, d->bias, d->abs_bias, 1,
+                                      u_matmul, tiny_eps, dtype_max, (int)d->finite, dl, dh);
+    if (status != 0) {
+        free(buf);
+        return status;
+    }
+    /* the decoder's tanh, ulps of float32 (elementwise_error: 2 ulps u |y| + ulps tiny) */
+    const double elem = 2.0 * (double)ulps * u_elem, elem_tiny = (double)ulps * tiny;
+    for (size_t i = 0; i < n; i++) {
+        const double l = tanh(dl[i]), h = tanh(dh[i]);
+        const double e = whole_line(elem * nan_max(fabs(l), fabs(h)) + elem_tiny);
+        dl[i] = l - e;
+        dh[i] = h + e;
+    }
+    status = cpf_interval_mlp_bounds(R, m, d0, A, fixed, dl, dh, p->n0, p->w0t, p->abs_w0t,
+                                     p->w1t, p->abs_w1t, p->b0, p->abs_b0, p->count, p->shape,
+                                     p->wt, p->abs_wt, p->bias, p->abs_bias, relu_hidden,
+                                     u_matmul, u_elem, ulps, tiny, tiny_eps, dtype_max,
+                                     (int)p->finite, tl, th);
+    if (status != 0) {
+        free(buf);
+        return status;
+    }
+    /* a + scale tanh(f), each end: one rounding of the product and one of the sum (one ulp) */
+    const double one = 2.0 * u_elem;
+    for (size_t i = 0; i < n; i++) {
+        const double sl = scale * tl[i], sh = scale * th[i];
+        double lower = dl[i] + sl, upper = dh[i] + sh;
+        const double e = whole_line((one * nan_max(fabs(lower), fabs(upper)) + tiny) +
+                                    (one * nan_max(fabs(sl), fabs(sh)) + tiny));
+        lower = lower - e;
+        upper = upper + e;
+        /* torch.clamp: NaN stays NaN */
+        lower = lower < -max_action ? -max_action : lower;
+        lower = lower > max_action ? max_action : lower;
+        upper = upper < -max_action ? -max_action : upper;
+        upper = upper > max_action ? max_action : upper;
+        low_out[i] = lower;
+        high_out[i] = upper;
+    }
+    free(buf);
+    return 0;
+}
+
+/* Bounds of the safety-margin estimator's d over action boxes in one call: the arithmetic of
+ * SafetyMarginEstimator.unchecked_unsafe_logit_bounds after its inputs' normalisation, for
+ * linear relaxation and the max over heads.
+ *
+ * 1. The trunk's heads over each box: cpf_split_mlp_bounds (the normalised state within its
+ *    rounding radius, the float32 network's rounding included).
+ * 2. With a residual: the bounded change r tanh(f / r) (the argument's rounding u |f| at most
+ *    2 r, tanh's ulps and the product's), then the state's own margins o_h(s) - m_h added (one
+ *    rounding each), then the sum's rounding (one ulp of float32).
+ * 3. d: the max over heads of both ends (NaN propagates, as torch.max).
+ *
+ * Every step keeps the Python function's float64 operations in their order, and a NaN or
+ * infinite widening makes the whole line (interval_bounds.widen), so the bounds are its own up
+ * to the last bit of libm's tanh against torch's. */
+
+/* lower_out, upper_out [R, m]: bounds of d over the action boxes [lower, upper] ([R, m, A])
+ * at the normalised states fixed [R, d0] (within fixed_radius [R, d0]); `current` [R, H]
+ * (NULL: no residual) and the change's bound `radius` (0: unbounded). Returns 0, the
+ * kernel's status, or -1 when out of memory. */
+int cpf_margin_bounds(int64_t R, int64_t m, int64_t d0, int64_t A, const double *fixed,
+                      const double *fixed_radius, const double *lower, const double *upper,
+                      const CpfNetwork *trunk, int64_t H, double u_matmul, double tiny_eps,
+                      double dtype_max, const double *current, double radius, double u,
+                      int64_t ulps, double tiny, double *lower_out, double *upper_out) {
+    const size_t n = (size_t)R * (size_t)m * (size_t)H;
+    double *buf = malloc(sizeof(double) * 2 * (n > 0 ? n : 1));
+    if (!buf) return -1;
+    double *lo = buf, *hi = buf + n;
+    const CpfNetwork *t = trunk;
+    const int status = cpf_split_mlp_bounds(R, m, d0, A, fixed, fixed_radius, lower, upper, t->n0,
+                                            t->w0t, t->abs_w0t, t->w1t, t->abs_w1t, t->b0,
+                                            t->abs_b0, t->count, t->shape, t->wt, t->abs_wt,
+                                            t->bias, t->abs_bias, 1, u_matmul, tiny_eps,
+                                            dtype_max, (int)t->finite, lo, hi);
+    if (status != 0) {
+        free(buf);
+        return status;
+    }
+    const double elem = 2.0 * (double)ulps * u, elem_tiny = (double)ulps * tiny;
+    const double one = 2.0 * u;
+    for (int64_t r = 0; r < R; r++)
+        for (int64_t j = 0; j < m; j++) {
+            double best_lo = 0.0, best_hi = 0.0;
+            for (int64_t h = 0; h < H; h++) {
+                const size_t i = ((size_t)r * (size_t)m + (size_t)j) * (size_t)H + (size_t)h;
+                double l = lo[i], g = hi[i];
+                if (current) {
+                    if (radius > 0.0) { /* r tanh(f / r), its argument's and its own rounding */
+                        double spread = u * nan_max(fabs(l), fabs(g));
+                        spread = spread > 2.0 * radius ? 2.0 * radius : spread;
+                        l = tanh(l / radius) * radius;
+                        g = tanh(g / radius) * radius;
+                        const double e = whole_line(
+                            (spread + (elem * nan_max(fabs(l), fabs(g)) + elem_tiny)) +
+                            u * radius);
+                        l = l - e;
+                        g = g + e;
+                    }
+                    const double c = current[r * H + h];
+                    l = l + c;
+                    g = g + c;
+                    double e = whole_line(u * fabs(c));
+                    l = l - e;
+                    g = g + e;
+                    e = whole_line(one * nan_max(fabs(l), fabs(g)) + tiny);
+                    l = l - e;
+                    g = g + e;
+                }
+                best_lo = h == 0 ? l : nan_max(best_lo, l);
+                best_hi = h == 0 ? g : nan_max(best_hi, g);
+            }
+            lower_out[r * m + j] = best_lo;
+            upper_out[r * m + j] = best_hi;
+        }
+    free(buf);
     return 0;
 }
