@@ -113,3 +113,20 @@ def test_grid_boxes_are_the_same_with_and_without_the_native_call():
         assert got[0].shape == (5, splits ** 4, 2)
         for a, b in zip(got, want):
             torch.testing.assert_close(a, b, rtol=0, atol=1e-13)
+
+
+def test_networks_sharing_their_first_layer():
+    """A review's reproducer: with one first layer for both networks, the second network's
+    struct replaced the first's in the cache, which freed it before the call (a degenerate,
+    unsound box); both now live through the call."""
+    torch.manual_seed(0)
+    vae = ConditionalVAE(5, 2, hidden_size=16, latent_dim=2)
+    xi = BCQPerturbation(5, 2, hidden_sizes=[16], phi=0.3)
+    xi.input_layer = vae.decoder_input
+    obs = torch.randn(3, 5)
+    z_low = torch.full((2, 2), -0.3, dtype=F64)
+    for _ in range(3):
+        fused = native_latent_action_boxes(vae, xi, obs, z_low, z_low + 0.2)
+        reference = two_methods(vae, xi, obs, z_low, z_low + 0.2)
+        for got, want in zip(fused, reference):
+            torch.testing.assert_close(got, want, rtol=0, atol=1e-13)

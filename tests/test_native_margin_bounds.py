@@ -110,3 +110,24 @@ def test_cases_left_to_the_pytorch_steps():
     assert calls == []
     want = eager_bounds(double, obs.double(), low.double(), high.double())
     assert torch.equal(lower, want[0]) and torch.equal(upper, want[1])
+
+
+def test_replaced_bound_steps_are_left_to_pytorch():
+    """A subclass or an instance that changes the bounded change or the reduction over heads
+    gets its own steps, not the native call's."""
+
+    class Halved(SafetyMarginEstimator):
+        def _bounded_change(self, change):  # noqa: ANN001, ANN202
+            return 0.5 * super()._bounded_change(change)
+
+    torch.manual_seed(0)
+    halved = Halved(12, 2, list(range(8)), hidden_sizes=[32, 24], residual=True, heads="max",
+                    component_sizes=[8], max_change=0.2)
+    obs, low, high = boxes(2, 3)
+    assert native_bounds(halved, obs, low, high)[1] == []
+    est = estimator(**KINDS[1])
+    est.reduce_margins = lambda margins: margins.min(dim=-1).values
+    (lower, upper), calls = native_bounds(est, obs, low, high)
+    assert calls == []
+    want = eager_bounds(est, obs, low, high)
+    assert torch.equal(lower, want[0]) and torch.equal(upper, want[1])

@@ -92,15 +92,17 @@ def native_latent_action_boxes(vae: Any, perturbation: Any, observation: torch.T
         widths, d0, A)
     if decoder is None or moved is None or widths[-1] != A:
         return None
-    # named, so that they live through the call
+    # named, so that they live through the call (the structs too: the cache holds one per
+    # first layer, and the two networks may share theirs)
+    decoder_struct = _network_struct(first, decoder)
+    moved_struct = _network_struct(perturbation.input_layer, moved)
     fixed64 = observation.to(F64).contiguous()
     lower64, upper64 = lower.to(F64).contiguous(), upper.to(F64).contiguous()
     low = torch.empty(R, m, A, dtype=F64)
     high = torch.empty_like(low)
     status = library.cpf_latent_action_boxes(
         R, m, d0, L, A, fixed64.data_ptr(), lower64.data_ptr(), upper64.data_ptr(),
-        ctypes.addressof(_network_struct(first, decoder)),
-        ctypes.addressof(_network_struct(perturbation.input_layer, moved)),
+        ctypes.addressof(decoder_struct), ctypes.addressof(moved_struct),
         int(perturbation.activation == "relu"), unit_roundoff(torch.float32, matmul=True),
         _F32_U, ELEMENTWISE_ULPS, _F32_TINY, _F32_TINY_EPS, _F32_MAX,
         perturbation.phi * perturbation.max_action, perturbation.max_action,

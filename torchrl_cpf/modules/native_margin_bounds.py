@@ -62,6 +62,7 @@ def native_margin_bounds(
     if current is not None and bounded and not max_change > 0:
         return None
     # named, so that they live through the call
+    struct = _network_struct(first_layer, plan)
     fixed64, radius64 = fixed.to(F64).contiguous(), fixed_radius.to(F64).contiguous()
     lower64, upper64 = lower.to(F64).contiguous(), upper.to(F64).contiguous()
     current64 = None if current is None else current.contiguous()
@@ -69,7 +70,7 @@ def native_margin_bounds(
     high = torch.empty_like(low)
     status = library.cpf_margin_bounds(
         R, m, d0, A, fixed64.data_ptr(), radius64.data_ptr(), lower64.data_ptr(),
-        upper64.data_ptr(), ctypes.addressof(_network_struct(first_layer, plan)), heads, u_matmul,
+        upper64.data_ptr(), ctypes.addressof(struct), heads, u_matmul,
         _F32_TINY_EPS, _F32_MAX, None if current64 is None else current64.data_ptr(),
         max_change if bounded else 0.0, unit_roundoff(torch.float32), ELEMENTWISE_ULPS, _F32_TINY,
         low.data_ptr(), high.data_ptr())

@@ -694,7 +694,7 @@ class SafetyMarginEstimator(TensorDictModule):
         fixed_radius = rounding_error(normalized.abs(), gamma(2, u), 2, dtype)
         if (parameters["layers"] is not None and self.output_mode == "max"
                 and dtype == torch.float32 and u == unit_roundoff(dtype)
-                and not torch.compiler.is_compiling()):
+                and not torch.compiler.is_compiling() and self._own_bound_steps()):
             # the steps below after the trunk, in the trunk's native call (where it applies)
             bounds = native_margin_bounds(
                 net.first_layer, net.trunk, normalized, fixed_radius, action_low, action_high,
@@ -739,6 +739,12 @@ class SafetyMarginEstimator(TensorDictModule):
             )
             lower, upper = widen(lower, upper, error)
         return lower, upper
+
+    def _own_bound_steps(self) -> bool:
+        """The steps that the native call makes after the trunk are this class's own: no
+        subclass or instance replaces the bounded change or the reduction over heads."""
+        return all(getattr(type(self), name) is getattr(SafetyMarginEstimator, name)
+                   and name not in vars(self) for name in ("_bounded_change", "reduce_margins"))
 
     def predicted_unsafe(self, logit: torch.Tensor) -> torch.Tensor:
         """``d + calibration_bias > 0``, computed as ``not (d + b <= 0)`` so that a NaN margin
