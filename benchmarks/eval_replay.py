@@ -240,27 +240,28 @@ def _replay_bcq(args, cfg, base_loss, estimator, batches, record_s) -> None:  # 
     per_batch = {key: 1e3 * min(value) / len(batches) for key, value in times.items()}
     summary = {}
     for mode, _ in modes:
-        a, b = f"{mode}_native", f"{mode}_pytorch_bounds"
-        summary[f"{mode}_native_ms_per_batch"] = per_batch[a]
-        summary[f"{mode}_pytorch_bounds_ms_per_batch"] = per_batch[b]
-        summary[f"{mode}_bounds_speedup"] = per_batch[b] / per_batch[a]
+        a = f"{mode}_native"
+
+        def against(name: str, label: str, same: str, decisions: bool = True) -> None:
+            """``name``'s ms per batch, ``native``'s speedup over it (``*_{label}_speedup``)
+            and whether the two agree (``*_{same}same_*``)."""
+            other = f"{mode}_{name}"
+            summary[f"{other}_ms_per_batch"] = per_batch[other]
+            summary[f"{mode}_{label}_speedup"] = per_batch[other] / per_batch[a]
+            summary[f"{mode}_{same}same_infeasible_rows"] = bool(
+                torch.equal(infeasible[a], infeasible[other]))
+            if decisions:
+                summary[f"{mode}_{same}same_decisions"] = bool(
+                    torch.equal(actions[a], actions[other]))
+
+        summary[f"{a}_ms_per_batch"] = per_batch[a]
         summary[f"{mode}_evaluated_per_state"] = evaluated[a]
-        summary[f"{mode}_same_infeasible_rows"] = bool(torch.equal(infeasible[a], infeasible[b]))
         # the same proofs consume the same random numbers: RANDOM's draws agree too
-        summary[f"{mode}_same_decisions"] = bool(torch.equal(actions[a], actions[b]))
-        # the steps around the bounds kernels in PyTorch (before session 32)
-        u = f"{mode}_unfused"
-        summary[f"{mode}_unfused_ms_per_batch"] = per_batch[u]
-        summary[f"{mode}_fused_speedup"] = per_batch[u] / per_batch[a]
-        summary[f"{mode}_fused_same_infeasible_rows"] = bool(torch.equal(infeasible[a],
-                                                                         infeasible[u]))
-        summary[f"{mode}_fused_same_decisions"] = bool(torch.equal(actions[a], actions[u]))
+        against("pytorch_bounds", "bounds", "")
+        against("unfused", "fused", "fused_")  # the steps around the kernels in PyTorch
         # the candidates' actions by PyTorch's forward: the same networks, other float32 sums
+        against("pytorch_decode", "decode", "decode_", decisions=False)
         c = f"{mode}_pytorch_decode"
-        summary[f"{mode}_pytorch_decode_ms_per_batch"] = per_batch[c]
-        summary[f"{mode}_decode_speedup"] = per_batch[c] / per_batch[a]
-        summary[f"{mode}_decode_same_infeasible_rows"] = bool(torch.equal(infeasible[a],
-                                                                          infeasible[c]))
         summary[f"{mode}_decode_same_candidates"] = float(
             (indices[a] == indices[c]).double().mean())  # share of rows choosing the same one
         summary[f"{mode}_decode_max_action_difference"] = float(

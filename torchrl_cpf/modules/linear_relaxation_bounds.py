@@ -266,6 +266,13 @@ def _split_mlp_plan(first_layer: nn.Module, trunk: nn.Sequential, fixed: torch.T
     return None if plan is None else (library, shape, ops, plan)
 
 
+def own_methods(module: nn.Module, base: type, names: tuple[str, ...]) -> bool:
+    """Each of ``module``'s methods ``names`` is ``base``'s own: not a subclass's, not one
+    set on the instance (the native calls that replace those methods' steps run only then)."""
+    return all(getattr(type(module), name, None) is getattr(base, name)
+               and name not in vars(module) for name in names)
+
+
 class _NativeNetwork(ctypes.Structure):
     """``CpfNetwork`` of ``native/linear_relaxation_bounds.c``: a network's arguments to either
     bounds kernel, for the calls that run a kernel with the steps around it

@@ -17,9 +17,11 @@ Examples:
     >>> from torchrl_cpf.modules.conditional_vae import ConditionalVAE
     >>> vae, xi = ConditionalVAE(3, 2, hidden_size=16), BCQPerturbation(3, 2, hidden_sizes=[8])
     >>> obs = torch.randn(2, 3)
-    >>> z_low, z_high = torch.full((4, 4), -0.5, dtype=torch.float64), torch.zeros(4, 4, dtype=torch.float64)
+    >>> z_low = torch.full((4, 4), -0.5, dtype=torch.float64)
+    >>> z_high = torch.zeros(4, 4, dtype=torch.float64)
     >>> boxes = native_latent_action_boxes(vae, xi, obs, z_low, z_high)
-    >>> a = xi(obs.unsqueeze(-2), vae.decode(obs.unsqueeze(-2), -0.5 * torch.rand(2, 100, 4))).double()
+    >>> o = obs.unsqueeze(-2)
+    >>> a = xi(o, vae.decode(o, -0.5 * torch.rand(2, 100, 4))).double()
     >>> boxes is None or bool(((a >= boxes[0][:, :1]) & (a <= boxes[1][:, :1])).all())
     True
 """
@@ -35,16 +37,11 @@ from torchrl_cpf.modules.interval_bounds import ELEMENTWISE_ULPS, unit_roundoff
 from torchrl_cpf.modules.linear_relaxation_bounds import (_F32_MAX, _F32_TINY, _F32_TINY_EPS,
                                                           _F32_U, _float64_parameters,
                                                           _native_box_inputs, _native_network,
-                                                          _network_struct)
+                                                          _network_struct, own_methods)
 
 __all__ = ["native_latent_action_boxes"]
 
 F64 = torch.float64
-
-
-def _own_method(module: Any, name: str, base: type) -> bool:
-    """``module.name`` is ``base``'s own method, not a subclass's or an instance's."""
-    return getattr(type(module), name, None) is getattr(base, name) and name not in vars(module)
 
 
 def _split_first(layer: Any) -> bool:
@@ -67,8 +64,8 @@ def native_latent_action_boxes(vae: Any, perturbation: Any, observation: torch.T
     from torchrl_cpf.modules.conditional_vae import ConditionalVAE
 
     if not (isinstance(vae, ConditionalVAE) and isinstance(perturbation, BCQPerturbation)
-            and _own_method(vae, "decode_bounds", ConditionalVAE)
-            and _own_method(perturbation, "bounds", BCQPerturbation)
+            and own_methods(vae, ConditionalVAE, ("decode_bounds",))
+            and own_methods(perturbation, BCQPerturbation, ("bounds",))
             and vae.supports_interval_bounds and perturbation.supports_interval_bounds
             and observation.ndim == 2 and z_low.ndim == 2 and z_high.shape == z_low.shape):
         return None

@@ -54,7 +54,8 @@ from torchrl_cpf.modules.interval_bounds import (ELEMENTWISE_ULPS, elementwise_e
                                                  linear_bounds, magnitude, monotone_bounds,
                                                  rounding_error, split_linear_bounds, unit_roundoff,
                                                  widen)
-from torchrl_cpf.modules.linear_relaxation_bounds import (float64_parameters, split_mlp_bounds,
+from torchrl_cpf.modules.linear_relaxation_bounds import (float64_parameters, own_methods,
+                                                           split_mlp_bounds,
                                                            supports_linear_relaxation)
 from torchrl_cpf.modules.native_margin_bounds import native_margin_bounds
 from torchrl_cpf.modules.split_input_linear import SplitInputLinear
@@ -692,14 +693,16 @@ class SafetyMarginEstimator(TensorDictModule):
         # float32 (s - loc) / scale: two roundings (relative, or one subnormal spacing each),
         # and no bound at all where it may overflow
         fixed_radius = rounding_error(normalized.abs(), gamma(2, u), 2, dtype)
+        own_margins = self._current_margins(obs64) if self.residual else None  # [R, n_h]
         if (parameters["layers"] is not None and self.output_mode == "max"
                 and dtype == torch.float32 and u == unit_roundoff(dtype)
-                and not torch.compiler.is_compiling() and self._own_bound_steps()):
+                and not torch.compiler.is_compiling()
+                and own_methods(self, SafetyMarginEstimator,
+                                ("_bounded_change", "reduce_margins"))):
             # the steps below after the trunk, in the trunk's native call (where it applies)
             bounds = native_margin_bounds(
                 net.first_layer, net.trunk, normalized, fixed_radius, action_low, action_high,
-                parameters["layers"], parameters["u_matmul"],
-                self._current_margins(obs64) if self.residual else None,
+                parameters["layers"], parameters["u_matmul"], own_margins,
                 self._max_change_value)
             if bounds is not None:
                 return bounds
@@ -720,7 +723,7 @@ class SafetyMarginEstimator(TensorDictModule):
                     exact = isinstance(layer, nn.ReLU)
                     lower, upper = monotone_bounds(layer, lower, upper, None if exact else dtype)
         if self.residual:  # r * tanh(. / r) is non-decreasing: it maps the bounds
-            current = self._current_margins(obs64).unsqueeze(-2)
+            current = own_margins.unsqueeze(-2)
             radius = self._max_change_value
             if self._change_is_bounded:
                 # float32 f / r perturbs tanh's argument by u |f / r| (tanh is 1-Lipschitz, and
@@ -739,12 +742,6 @@ class SafetyMarginEstimator(TensorDictModule):
             )
             lower, upper = widen(lower, upper, error)
         return lower, upper
-
-    def _own_bound_steps(self) -> bool:
-        """The steps that the native call makes after the trunk are this class's own: no
-        subclass or instance replaces the bounded change or the reduction over heads."""
-        return all(getattr(type(self), name) is getattr(SafetyMarginEstimator, name)
-                   and name not in vars(self) for name in ("_bounded_change", "reduce_margins"))
 
     def predicted_unsafe(self, logit: torch.Tensor) -> torch.Tensor:
         """``d + calibration_bias > 0``, computed as ``not (d + b <= 0)`` so that a NaN margin

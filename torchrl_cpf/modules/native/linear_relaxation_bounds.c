@@ -143,6 +143,8 @@ static inline double nan_max(double a, double b) {
 }
 /* clamp_min(x, 0): NaN stays NaN. */
 static inline double clamp0(double x) { return x < 0.0 ? 0.0 : x; }
+/* interval_bounds.widen's error: NaN and infinities make the whole line. */
+static inline double whole_line(double e) { return (isnan(e) || isinf(e)) ? INFINITY : e; }
 
 static inline double gamma_of(int64_t n, double u) {
     double nu = (double)n * u;
@@ -352,8 +354,7 @@ int cpf_split_mlp_bounds(int64_t R, int64_t m, int64_t d0, int64_t A, const doub
         for (int64_t n = 0; n < n_in; n++) {
             double l = low[bx * width + n], h = high[bx * width + n];
             if (carry) { /* widen: a NaN or infinite error gives the whole line */
-                double e = err[bx * width + n];
-                if (isnan(e) || isinf(e)) e = INFINITY;
+                const double e = whole_line(err[bx * width + n]);
                 l -= e;
                 h += e;
             }
@@ -421,8 +422,8 @@ int cpf_interval_mlp_bounds(int64_t R, int64_t m, int64_t d0, int64_t A, const d
                     rad += (hi[k] - lo[k]) / 2 * wa;
                     size += nan_max(fabs(lo[k]), fabs(hi[k])) * wa;
                 }
-                double e = rounding_error(size, g_first, d0 + A + 2, tiny_eps, dtype_max);
-                if (isnan(e) || isinf(e)) e = INFINITY;
+                const double e =
+                    whole_line(rounding_error(size, g_first, d0 + A + 2, tiny_eps, dtype_max));
                 lw[n] = (c - rad) + state[n] - e;
                 hg[n] = (c + rad) + state[n] + e;
             }
@@ -450,8 +451,8 @@ int cpf_interval_mlp_bounds(int64_t R, int64_t m, int64_t d0, int64_t A, const d
                 const double *c = yw + bx * n_out, *rr = ya + 2 * bx * n_out;
                 for (int64_t n = 0; n < n_out; n++) {
                     const double size = rr[n_out + n] + (ba ? ba[n] : 0.0);
-                    double e = rounding_error(size, g, n_in + 1, tiny_eps, dtype_max);
-                    if (isnan(e) || isinf(e)) e = INFINITY;
+                    const double e =
+                        whole_line(rounding_error(size, g, n_in + 1, tiny_eps, dtype_max));
                     lw[n] = (c[n] - rr[n]) - e;
                     hg[n] = (c[n] + rr[n]) + e;
                 }
@@ -468,8 +469,7 @@ int cpf_interval_mlp_bounds(int64_t R, int64_t m, int64_t d0, int64_t A, const d
                     continue;
                 }
                 const double l = tanh(lw[n]), h = tanh(hg[n]);
-                double e = elem * nan_max(fabs(l), fabs(h)) + elem_tiny;
-                if (isnan(e) || isinf(e)) e = INFINITY;
+                const double e = whole_line(elem * nan_max(fabs(l), fabs(h)) + elem_tiny);
                 lw[n] = l - e;
                 hg[n] = h + e;
             }
@@ -512,9 +512,6 @@ typedef struct {
     const double *const *wt, *const *abs_wt, *const *bias, *const *abs_bias;
     int64_t finite;
 } CpfNetwork;
-
-/* interval_bounds.widen's error: NaN and infinities make the whole line. */
-static inline double whole_line(double e) { return (isnan(e) || isinf(e)) ? INFINITY : e; }
 
 /* Boxes [R, m, A] (low_out, high_out) holding the perturbed decoded action of every latent
  * point of each box [z_low, z_high] ([R, m, L]) at the state fixed [R, d0]. Returns 0, the
