@@ -1359,8 +1359,16 @@ static int64_t box_evaluate(Sweep *w, const BoxLevel *b, const double *sp, const
     return num_safe;
 }
 
-typedef double Lanes __attribute__((vector_size(64))); /* 8 doubles: one AVX-512 register */
+/* One vector register of doubles: 8 with AVX-512, else 4 (AVX2's width). A 64-byte vector
+ * on an AVX2 build is not kept in registers: the fold below took 46 us against 3.1 us with
+ * 4 lanes (100 active units, h1 = 128, a scratch benchmark on an AVX2 EPYC). The lanes only
+ * group outputs: every output's sum is the same in either width. */
+#if defined(__AVX512F__)
 #define FOLD_LANES 8
+#else
+#define FOLD_LANES 4
+#endif
+typedef double Lanes __attribute__((vector_size(FOLD_LANES * sizeof(double))));
 #define FOLD_VECTORS 4 /* FOLD_VECTORS * FOLD_LANES outputs per block, in registers */
 
 /* Two axes: L += each active unit's column times sp_k (l0) and times W_a's row k (lg), unit
