@@ -391,6 +391,8 @@ def test_the_one_update_path_adds_as_the_per_quantity_path(where):
         cost = (torch.rand(6, generator=generator) < 0.5).double()
         assert _add_filter_columns(one, td, 6, cost)
         _add_diagnostics(other, td, 6, cost)
+    assert not one.seen[0] and one.sum.abs().sum() == 0  # deferred until read
+    one.flush()
     assert torch.equal(one.sum, other.sum) and torch.equal(one.count, other.count)
     assert one.seen == other.seen == [True] * 5
     partial = TensorDict({"cpf": {"accept_rate": torch.rand(6, 1)}}, [6])

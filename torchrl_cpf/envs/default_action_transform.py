@@ -89,8 +89,7 @@ class DefaultActionTransform(Transform):
         self.infeasible_key = infeasible_key
         self.flag_key = flag_key
         self.fallback_key = fallback_key
-        self.default_action_count = 0
-        self.step_count = 0
+        self._counts = [0, 0]  # default_action_count, step_count
         self._checked_default: torch.Tensor | None = None
 
     # ------------------------------------------------------------------ the default action
@@ -118,15 +117,35 @@ class DefaultActionTransform(Transform):
         return self._checked_default
 
     # ------------------------------------------------------------------ env hooks
-    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+    @property
+    def default_action_count(self) -> int:
+        """Rows (environment steps) whose action was replaced."""
+        return self._counts[0]
+
+    @default_action_count.setter
+    def default_action_count(self, value: int) -> None:
+        self._counts[0] = int(value)
+
+    @property
+    def step_count(self) -> int:
+        """Rows (environment steps) seen."""
+        return self._counts[1]
+
+    @step_count.setter
+    def step_count(self, value: int) -> None:
+        self._counts[1] = int(value)
+
+    def _replaced_action(self, tensordict: TensorDictBase) -> torch.Tensor | None:
+        """The action with the flagged rows replaced (counted); ``None`` where no row is."""
         infeasible = tensordict.get(self.infeasible_key, None)
         action = tensordict.get(self.action_key, None)
         if action is None:
-            return tensordict
+            return None
         rows = action.shape[:-1].numel()
-        self.step_count += rows
+        # the counters sit in a list: nn.Module's __setattr__ costs microseconds a step
+        self._counts[1] += rows
         if infeasible is None:
-            return tensordict
+            return None
         if self._checked_default is None:
             self._checked_default = self._resolve_default(self._action_spec(), action)
         mask = infeasible.to(torch.bool)
@@ -143,13 +162,39 @@ class DefaultActionTransform(Transform):
                     f"DefaultActionTransform: {self.fallback_key!r} has shape "
                     f"{tuple(fallback.shape)}, expected the action's {tuple(action.shape)}"
                 )
+        if not bool(mask.any()):
+            return None
+        if fallback is not None:
             default = fallback.to(device=action.device, dtype=action.dtype)
         else:
             default = self._checked_default.to(device=action.device, dtype=action.dtype)
             default = default.expand_as(action)
-        tensordict.set(self.action_key, torch.where(mask, default, action))
-        self.default_action_count += int(mask.sum())
+        self._counts[0] += int(mask.sum())
+        return torch.where(mask, default, action)
+
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = self._replaced_action(tensordict)
+        if action is not None:
+            tensordict.set(self.action_key, action)
         return tensordict
+
+    def inv(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """The step's input with the flagged rows' actions replaced, the caller's tensordict
+        left unchanged (as :meth:`Transform.inv`, which works on a shallow clone): the
+        tensordict itself where no row is flagged, else a copy of its top level (the nested
+        entries shared: only a top-level action key is set; a nested one takes the clone).
+        This runs at every step, and the clone cost about 40 us of a 10-env step."""
+        if not isinstance(tensordict, TensorDictBase):
+            return super().inv(tensordict)
+        action = self._replaced_action(tensordict)
+        keys = tensordict.keys()
+        if action is None and "_step" not in keys:  # TransformedEnv pops "_step" from it
+            return tensordict
+        copy = (tensordict.select(*keys) if isinstance(self.action_key, str)
+                else tensordict.clone(False))
+        if action is not None:
+            copy.set(self.action_key, action)
+        return copy
 
     def _step(
         self, tensordict: TensorDictBase, next_tensordict: TensorDictBase

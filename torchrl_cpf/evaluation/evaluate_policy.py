@@ -269,13 +269,18 @@ class _Accumulator:
     """Running per-row sums of ``K`` optional per-step quantities (finite values only), added
     together: one ``[B, K]`` update per step instead of one per quantity (each torch call costs
     microseconds, and an evaluation steps thousands of times). A quantity absent at a step is
-    passed as ``None``; ``seen[k]`` says whether quantity ``k`` ever appeared."""
+    passed as ``None``; ``seen[k]`` says whether quantity ``k`` ever appeared. A filtered
+    policy's steps (:meth:`defer`) are kept as they come and added in one update when a row's
+    sums are read (:meth:`pop`) or ``_MAX_PENDING`` steps have gathered."""
+
+    _MAX_PENDING = 1024
 
     def __init__(self, batch: int, quantities: int) -> None:
         self.sum = torch.zeros(batch, quantities, dtype=torch.float64)
         self.count = torch.zeros(batch, quantities, dtype=torch.int64)
         self.seen = [False] * quantities
         self._missing = torch.full((batch, 1), math.nan, dtype=torch.float64)
+        self._pending: list[tuple[torch.Tensor, torch.Tensor]] = []
 
     def add(self, values: list[torch.Tensor | None]) -> None:
         """``values``: per quantity ``[B, k]`` float64 (its mean over ``k`` is added) or
@@ -291,10 +296,25 @@ class _Accumulator:
             columns.append(value if value.shape[-1] == 1 else value.mean(-1, keepdim=True))
         self._accumulate(torch.cat(columns, -1))
 
-    def add_stacked(self, stacked: torch.Tensor) -> None:
-        """Every quantity at once: ``stacked`` ``[B, K]`` float64, one column each."""
+    def defer(self, columns: torch.Tensor, step_cost: torch.Tensor) -> None:
+        """One filtered step, added later: ``columns [B, 4]`` (a new tensor: the accept rate,
+        the accepted mass fraction, the infeasible flag and the default-action flag) and the
+        step's cost ``[B]`` float64 (the infeasible cost is the flag times it)."""
+        self._pending.append((columns, step_cost))
+        if len(self._pending) >= self._MAX_PENDING:
+            self.flush()
+
+    def flush(self) -> None:
+        """Add the deferred steps."""
+        if not self._pending:
+            return
+        columns = torch.stack([c for c, _ in self._pending]).to(torch.float64)  # [T, B, 4]
+        cost = torch.stack([c for _, c in self._pending]).unsqueeze(-1)  # [T, B, 1]
+        self._pending.clear()
+        stacked = torch.cat((columns[..., :3], columns[..., 2:3] * cost, columns[..., 3:]), -1)
         self.seen = [True] * len(self.seen)
-        self._accumulate(stacked)
+        self.sum += stacked.nan_to_num(nan=0.0, posinf=0.0, neginf=0.0).sum(0)
+        self.count += stacked.isfinite().sum(0)
 
     def _accumulate(self, stacked: torch.Tensor) -> None:
         self.sum += stacked.nan_to_num(nan=0.0, posinf=0.0, neginf=0.0)
@@ -302,6 +322,7 @@ class _Accumulator:
 
     def pop(self, row: int) -> tuple[list[float], list[int]]:
         """Row ``row``'s sums and counts (one per quantity), then zeroed."""
+        self.flush()
         total, count = self.sum[row].tolist(), self.count[row].tolist()
         self.sum[row] = 0.0
         self.count[row] = 0
@@ -454,10 +475,9 @@ def _add_filter_columns(diagnostics: _Accumulator, td: TensorDictBase, batch: in
     if any(part is None or part.numel() != batch or part.device.type != "cpu"
            for part in parts):
         return False
-    # the flags as 0/1 beside the statistics: one conversion to float64 (cat promotes)
-    stacked = torch.cat([part.reshape(batch, 1) for part in parts], -1).to(torch.float64)
-    infeasible_cost = stacked[:, 2:3] * step_cost.unsqueeze(-1)
-    diagnostics.add_stacked(torch.cat((stacked[:, :3], infeasible_cost, stacked[:, 3:]), -1))
+    # the flags as 0/1 beside the statistics (cat promotes; a copy, so later writes into the
+    # policy's tensors do not reach it), added with the other pending steps
+    diagnostics.defer(torch.cat([part.reshape(batch, 1) for part in parts], -1), step_cost)
     return True
 
 

@@ -203,8 +203,12 @@ def _write_outputs(tensordict: TensorDictBase, action_key: NestedKey, action: to
     tensordict.set(action_key, action)
     existing = tensordict.get(OUTPUTS, None)
     if existing is None:
-        tensordict.set(OUTPUTS, TensorDict({key[1]: value for key, value in outputs.items()},
-                                           tensordict.batch_size, device=tensordict.device))
+        # the values are the filter's own, shaped [*batch, k] on the tensordict's device: the
+        # unchecked constructor (TensorDict's checks cost about 18 us of a 10-state call;
+        # tensordict is pinned, pyproject.toml)
+        tensordict.set(OUTPUTS, TensorDict._new_unsafe(
+            {key[1]: value for key, value in outputs.items()}, tensordict.batch_size,
+            device=tensordict.device))
     elif isinstance(existing, TensorDictBase):  # into the sub-tensordict: one lookup each
         for key, value in outputs.items():
             existing.set(key[1], value)

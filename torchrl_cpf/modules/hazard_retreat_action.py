@@ -107,11 +107,13 @@ class _Retreat(nn.Module):
         self.register_buffer("drive", drive)  # [action_dim]
         # each bin's retreat: away from it (-drive where it lies ahead),
         # [n_components * n_bins, action_dim]; set again whenever a state dict is loaded
+        # then a row of zeros, the action where nothing is seen (stay)
         self.register_buffer("retreats", self._retreats(), persistent=False)
         self.register_load_state_dict_post_hook(_Retreat._refresh)
 
     def _retreats(self) -> torch.Tensor:
-        return torch.where(self.cos_bins.unsqueeze(-1) > 0, -self.drive, self.drive)
+        retreats = torch.where(self.cos_bins.unsqueeze(-1) > 0, -self.drive, self.drive)
+        return torch.cat((retreats, torch.zeros_like(retreats[:1])))
 
     @staticmethod
     def _refresh(module: _Retreat, incompatible_keys: object) -> None:
@@ -119,12 +121,14 @@ class _Retreat(nn.Module):
 
     def forward(self, observation: torch.Tensor) -> torch.Tensor:
         # this runs at every control step: few operators (each costs microseconds of dispatch)
-        readings = observation.index_select(-1, self.indices)
+        # and the buffers read from the dict (nn.Module's __getattr__ costs about 1 us each)
+        buffers = self.__dict__["_buffers"]
+        readings = observation.index_select(-1, buffers["indices"])
         reading, closest = readings.max(-1)  # the first of equal maxima (NaN: itself)
-        retreats = self.retreats if self.retreats.dtype == observation.dtype else (
-            self.retreats.to(observation.dtype))
-        action = retreats[closest]  # [..., action_dim]
-        return torch.where(reading.unsqueeze(-1) > 0, action, 0.0)  # nothing seen: stay
+        retreats = buffers["retreats"]
+        # nothing seen (every reading 0, or a NaN): the last row, zeros
+        action = retreats[torch.where(reading > 0, closest, retreats.shape[0] - 1)]
+        return action if action.dtype == observation.dtype else action.to(observation.dtype)
 
 
 class HazardRetreatAction(TensorDictModuleBase):
