@@ -102,11 +102,11 @@ def test_without_the_flag_nothing_changes():
     assert not rollout["next", "cpf", "default_action_used"].any()
 
 
-def test_inv_leaves_the_callers_tensordict_unchanged_and_copies_only_when_needed():
-    """``inv`` skips the shallow clone where no row is flagged (the tensordict itself), and
-    otherwise replaces the action in a copy: the caller's action, its nested entries and its
-    other keys stay as they were (as TorchRL's ``Transform.inv``), also with a ``"_step"`` mask
-    (which TransformedEnv pops from what ``inv`` returns) and a nested action key."""
+def test_inv_leaves_the_callers_tensordict_unchanged():
+    """``inv`` works on a copy of every level of the tensordict's structure (as TorchRL's
+    ``Transform.inv``, whose ``TransformedEnv._step`` relies on it), made by ``select``: writes
+    into what it returns, top-level or nested, and in place into its action, never reach the
+    caller, with or without a flagged row, a ``"_step"`` mask, or a nested action key."""
     transform = DefaultActionTransform(torch.tensor([0.0, -1.0]))
     action = torch.tensor([[0.5, -0.5], [0.25, 0.75]])
 
@@ -115,21 +115,22 @@ def test_inv_leaves_the_callers_tensordict_unchanged_and_copies_only_when_needed
                            "cpf": {"infeasible": torch.tensor(flags).reshape(2, 1)},
                            **extra}, [2])
 
-    feasible = root([False, False])
-    assert transform.inv(feasible) is feasible
-    assert torch.equal(feasible["action"], action)
-    flagged = root([False, True])
-    out = transform.inv(flagged)
-    assert out is not flagged and torch.equal(flagged["action"], action)
-    assert torch.equal(out["action"], torch.tensor([[0.5, -0.5], [0.0, -1.0]]))
-    out["cpf", "infeasible"] = torch.ones(2, 1, dtype=torch.bool)  # nested entries shared:
-    assert flagged["cpf", "infeasible"].tolist() == [[True], [True]]  # read, never written
-    with_mask = root([False, False], _step=torch.tensor([True, False]))
-    copy = transform.inv(with_mask)
-    assert copy is not with_mask and "_step" in with_mask.keys()
-    copy.pop("_step")
-    assert "_step" in with_mask.keys()
-    assert transform.default_action_count == 1 and transform.step_count == 6
+    for flags, expected in (([False, False], action),
+                            ([False, True], torch.tensor([[0.5, -0.5], [0.0, -1.0]]))):
+        caller = root(flags, _step=torch.tensor([True, False]))
+        out = transform.inv(caller)
+        assert torch.equal(out["action"], expected)
+        out["scratch"] = torch.ones(2)
+        out["cpf", "scratch"] = torch.ones(2)
+        out["action"].clamp_(-0.1, 0.1)
+        out.pop("_step")
+        assert set(caller.keys(True)) == {"observation", "action", "cpf", ("cpf", "infeasible"),
+                                         "_step"}
+        assert torch.equal(caller["action"], action)
+    assert transform.default_action_count == 1 and transform.step_count == 4
+    twin = transform.clone()  # a shallow copy keeps its own counts
+    twin.reset_counters()
+    assert transform.step_count == 4 and twin.step_count == 0
 
     nested = DefaultActionTransform(torch.tensor([0.0, -1.0]), action_key=("agent", "action"))
     td = TensorDict({"agent": {"action": action.clone()},
@@ -137,8 +138,6 @@ def test_inv_leaves_the_callers_tensordict_unchanged_and_copies_only_when_needed
     out = nested.inv(td)
     assert torch.equal(td["agent", "action"], action)
     assert torch.equal(out["agent", "action"], torch.tensor([[0.0, -1.0], [0.25, 0.75]]))
-    nested.reset_counters()
-    assert nested.default_action_count == 0 and nested.step_count == 0
 
 
 def test_specs_are_consistent():

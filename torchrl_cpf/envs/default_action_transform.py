@@ -50,6 +50,17 @@ INFEASIBLE_KEY = ("cpf", "infeasible")
 DEFAULT_ACTION_USED_KEY = ("cpf", "default_action_used")
 
 
+def _structure_copy(tensordict: TensorDictBase) -> TensorDictBase:
+    """A copy of every level of ``tensordict``'s structure sharing its tensors (what
+    ``clone(recurse=False)`` makes), from ``select``."""
+    copy = tensordict.select(*tensordict.keys())
+    nested = [(key, value) for key, value in copy.items()  # (a tensor: the cheap test first)
+              if not isinstance(value, torch.Tensor) and isinstance(value, TensorDictBase)]
+    for key, value in nested:
+        copy.set(key, _structure_copy(value))
+    return copy
+
+
 class DefaultActionTransform(Transform):
     """Replace ``"action"`` by ``default_action`` in the rows flagged ``("cpf", "infeasible")``.
 
@@ -89,7 +100,8 @@ class DefaultActionTransform(Transform):
         self.infeasible_key = infeasible_key
         self.flag_key = flag_key
         self.fallback_key = fallback_key
-        self._counts = [0, 0]  # default_action_count, step_count
+        self.__dict__["_default_action_count"] = 0
+        self.__dict__["_step_count"] = 0
         self._checked_default: torch.Tensor | None = None
 
     # ------------------------------------------------------------------ the default action
@@ -117,33 +129,35 @@ class DefaultActionTransform(Transform):
         return self._checked_default
 
     # ------------------------------------------------------------------ env hooks
+    # the counters are plain ints in the instance dict: nn.Module's __setattr__ costs
+    # microseconds a step, and a shallow copy (Transform.clone) gets its own
     @property
     def default_action_count(self) -> int:
         """Rows (environment steps) whose action was replaced."""
-        return self._counts[0]
+        return self.__dict__["_default_action_count"]
 
     @default_action_count.setter
     def default_action_count(self, value: int) -> None:
-        self._counts[0] = int(value)
+        self.__dict__["_default_action_count"] = int(value)
 
     @property
     def step_count(self) -> int:
         """Rows (environment steps) seen."""
-        return self._counts[1]
+        return self.__dict__["_step_count"]
 
     @step_count.setter
     def step_count(self, value: int) -> None:
-        self._counts[1] = int(value)
+        self.__dict__["_step_count"] = int(value)
 
     def _replaced_action(self, tensordict: TensorDictBase) -> torch.Tensor | None:
-        """The action with the flagged rows replaced (counted); ``None`` where no row is."""
+        """A new action tensor, the flagged rows replaced (counted); ``None`` without an
+        action or without the flag (nothing to replace)."""
         infeasible = tensordict.get(self.infeasible_key, None)
         action = tensordict.get(self.action_key, None)
         if action is None:
             return None
-        rows = action.shape[:-1].numel()
-        # the counters sit in a list: nn.Module's __setattr__ costs microseconds a step
-        self._counts[1] += rows
+        counts = self.__dict__
+        counts["_step_count"] += action.shape[:-1].numel()
         if infeasible is None:
             return None
         if self._checked_default is None:
@@ -156,20 +170,19 @@ class DefaultActionTransform(Transform):
                 f"to match {self.action_key!r} of shape {tuple(action.shape)}"
             )
         fallback = None if self.fallback_key is None else tensordict.get(self.fallback_key, None)
-        if fallback is not None:
-            if fallback.shape != action.shape:
-                raise ValueError(
-                    f"DefaultActionTransform: {self.fallback_key!r} has shape "
-                    f"{tuple(fallback.shape)}, expected the action's {tuple(action.shape)}"
-                )
-        if not bool(mask.any()):
-            return None
+        if fallback is not None and fallback.shape != action.shape:
+            raise ValueError(
+                f"DefaultActionTransform: {self.fallback_key!r} has shape "
+                f"{tuple(fallback.shape)}, expected the action's {tuple(action.shape)}"
+            )
+        if not bool(mask.any()):  # a copy all the same: the env never gets the policy's tensor
+            return action.clone()
         if fallback is not None:
             default = fallback.to(device=action.device, dtype=action.dtype)
         else:
             default = self._checked_default.to(device=action.device, dtype=action.dtype)
             default = default.expand_as(action)
-        self._counts[0] += int(mask.sum())
+        counts["_default_action_count"] += int(mask.sum())
         return torch.where(mask, default, action)
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -180,21 +193,12 @@ class DefaultActionTransform(Transform):
 
     def inv(self, tensordict: TensorDictBase) -> TensorDictBase:
         """The step's input with the flagged rows' actions replaced, the caller's tensordict
-        left unchanged (as :meth:`Transform.inv`, which works on a shallow clone): the
-        tensordict itself where no row is flagged, else a copy of its top level (the nested
-        entries shared: only a top-level action key is set; a nested one takes the clone).
-        This runs at every step, and the clone cost about 40 us of a 10-env step."""
+        left unchanged: as :meth:`Transform.inv`, on a copy of the tensordict's structure (every
+        level; the tensors shared), made by ``select`` (this runs at every step, and TorchRL's
+        ``clone(recurse=False)`` cost about 40 us of a 10-env step against 25 us)."""
         if not isinstance(tensordict, TensorDictBase):
             return super().inv(tensordict)
-        action = self._replaced_action(tensordict)
-        keys = tensordict.keys()
-        if action is None and "_step" not in keys:  # TransformedEnv pops "_step" from it
-            return tensordict
-        copy = (tensordict.select(*keys) if isinstance(self.action_key, str)
-                else tensordict.clone(False))
-        if action is not None:
-            copy.set(self.action_key, action)
-        return copy
+        return self._inv_call(_structure_copy(tensordict))
 
     def _step(
         self, tensordict: TensorDictBase, next_tensordict: TensorDictBase

@@ -305,7 +305,8 @@ class _Accumulator:
             self.flush()
 
     def flush(self) -> None:
-        """Add the deferred steps."""
+        """Add the deferred steps (summed over the steps at once: the last bits can differ
+        from adding them one by one where the values' float64 sum is inexact)."""
         if not self._pending:
             return
         columns = torch.stack([c for c, _ in self._pending]).to(torch.float64)  # [T, B, 4]
