@@ -105,9 +105,9 @@ class _Retreat(nn.Module):
         self.register_buffer("indices", indices)  # [n_components * n_bins]
         self.register_buffer("cos_bins", cos_bins)  # [n_components * n_bins]
         self.register_buffer("drive", drive)  # [action_dim]
-        # each bin's retreat: away from it (-drive where it lies ahead),
-        # [n_components * n_bins, action_dim]; set again whenever a state dict is loaded
-        # then a row of zeros, the action where nothing is seen (stay)
+        # each bin's retreat: away from it (-drive where it lies ahead), then a row of zeros
+        # (nothing seen: stay), [n_components * n_bins + 1, action_dim]; set again whenever
+        # a state dict is loaded
         self.register_buffer("retreats", self._retreats(), persistent=False)
         self.register_load_state_dict_post_hook(_Retreat._refresh)
 
