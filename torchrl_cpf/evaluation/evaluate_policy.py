@@ -312,14 +312,17 @@ class _Accumulator:
         columns = torch.stack([c for c, _ in self._pending]).to(torch.float64)  # [T, B, 4]
         cost = torch.stack([c for _, c in self._pending]).unsqueeze(-1)  # [T, B, 1]
         self._pending.clear()
-        stacked = torch.cat((columns[..., :3], columns[..., 2:3] * cost, columns[..., 3:]), -1)
         self.seen = [True] * len(self.seen)
-        self.sum += stacked.nan_to_num(nan=0.0, posinf=0.0, neginf=0.0).sum(0)
-        self.count += stacked.isfinite().sum(0)
+        self._accumulate(
+            torch.cat((columns[..., :3], columns[..., 2:3] * cost, columns[..., 3:]), -1))
 
     def _accumulate(self, stacked: torch.Tensor) -> None:
-        self.sum += stacked.nan_to_num(nan=0.0, posinf=0.0, neginf=0.0)
-        self.count += stacked.isfinite()
+        """Add ``stacked`` ``[B, K]``, or ``[T, B, K]`` (``T`` steps at once)."""
+        finite, counted = stacked.nan_to_num(nan=0.0, posinf=0.0, neginf=0.0), stacked.isfinite()
+        if stacked.ndim == 3:
+            finite, counted = finite.sum(0), counted.sum(0)
+        self.sum += finite
+        self.count += counted
 
     def pop(self, row: int) -> tuple[list[float], list[int]]:
         """Row ``row``'s sums and counts (one per quantity), then zeroed."""
