@@ -101,8 +101,12 @@ _FLOAT64_CACHE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 def _read_tensors(layer: nn.Module) -> list[torch.Tensor]:
     """The tensors the bounds read from a layer (weights, then bias)."""
-    weights = list(layer.weights) if hasattr(layer, "weights") else [layer.weight]
-    return [w.detach() for w in weights] + ([] if layer.bias is None else [layer.bias.detach()])
+    if isinstance(layer, nn.Linear):  # (hasattr on a module raises inside: microseconds)
+        weights = [layer.weight]
+    else:
+        weights = list(layer.weights) if hasattr(layer, "weights") else [layer.weight]
+    bias = layer.bias
+    return [w.detach() for w in weights] + ([] if bias is None else [bias.detach()])
 
 
 def float64_parameters(first_layer: nn.Module, trunk: nn.Sequential) -> list[dict]:
@@ -123,17 +127,53 @@ def float64_parameters(first_layer: nn.Module, trunk: nn.Sequential) -> list[dic
     ]
 
 
+_MEMCMP: object = None  # the C library's memcmp through ctypes; False where there is none
+
+
+def _memcmp() -> object:
+    global _MEMCMP
+    if _MEMCMP is None:
+        try:
+            function = ctypes.CDLL(None).memcmp
+            function.argtypes = (ctypes.c_void_p, ctypes.c_void_p, ctypes.c_size_t)
+            function.restype = ctypes.c_int
+            _MEMCMP = function
+        except (AttributeError, OSError, TypeError):  # no C library to look it up in
+            _MEMCMP = False
+    return _MEMCMP
+
+
+def _unchanged(old: torch.Tensor, new: torch.Tensor, compare_bytes: bool = True) -> bool:
+    """``new`` holds what the cache's copy ``old`` holds: the same dtype, device and shape, and
+    the same bytes (``memcmp``, where both are dense CPU tensors whose memory holds their
+    values: about 8x faster here than ``torch.equal``, which is the fallback). Equal bytes
+    make the same float64 copy; a change of only ``-0.0`` to ``0.0`` or of a NaN's payload
+    makes the copy again, which is sound either way. ``compare_bytes=False``: ``torch.equal``
+    only (under ``torch.compile``)."""
+    if not (old.dtype == new.dtype and old.device == new.device and old.shape == new.shape):
+        return False
+    memcmp = _MEMCMP if _MEMCMP is not None else _memcmp()
+    if (memcmp and compare_bytes and new.is_cpu and new.is_contiguous() and old.is_contiguous()
+            and not (new.is_neg() or new.is_conj() or old.is_neg() or old.is_conj())):
+        try:  # a functorch wrapper or a tensor without storage has no data pointer
+            first, second = old.data_ptr(), new.data_ptr()
+        except RuntimeError:
+            return torch.equal(old, new)
+        size = new.numel() * new.element_size()
+        return size == 0 or memcmp(first, second, size) == 0
+    return torch.equal(old, new)
+
+
 def _float64_parameters(layer: nn.Module) -> dict[str, torch.Tensor]:
     """float64 copies of a layer's weights (``w0``, ``w1`` for the split first layer; ``w``
     and ``|w|`` for a linear one) and bias, cached while
-    the layer's tensors are equal to the cached copies (compared elementwise at every call, so
-    any change, in place or not, with or without autograd, is seen)."""
+    the layer's tensors hold what the cached copies hold (their bytes compared at every call,
+    so any change, in place or not, with or without autograd, is seen)."""
     tensors = _read_tensors(layer)
     cached = _FLOAT64_CACHE.get(layer)
+    compare_bytes = not torch.compiler.is_compiling()
     if cached is not None and len(cached[0]) == len(tensors) and all(
-        old.dtype == new.dtype and old.device == new.device and old.shape == new.shape
-        and torch.equal(old, new)
-        for old, new in zip(cached[0], tensors)
+        _unchanged(old, new, compare_bytes) for old, new in zip(cached[0], tensors)
     ):
         return cached[1]
     bias = None if layer.bias is None else layer.bias.detach().to(F64)

@@ -30,8 +30,15 @@ from typing import Any
 
 import torch
 from torch import nn
+from torch.nn.modules import module as torch_module
+from torch.nn.utils import parametrize
+
+from torchrl_cpf.modules.bcq_perturbation import BCQPerturbation
+from torchrl_cpf.modules.conditional_vae import ConditionalVAE
+from torchrl_cpf.modules.split_input_linear import SplitInputLinear
 
 _F32 = torch.float32
+_is_functorch_wrapped = torch._C._functorch.is_functorch_wrapped_tensor
 
 
 def _float32_matmul(module: nn.Module) -> bool:
@@ -39,31 +46,71 @@ def _float32_matmul(module: nn.Module) -> bool:
     return getattr(module, "matmul_dtype", None) in (None, _F32)
 
 
-def _dense_float32(t: torch.Tensor | None, shape: tuple[int, ...]) -> bool:
-    """``t`` is a contiguous float32 tensor of ``shape`` (the kernel reads it as such)."""
-    return (t is not None and t.dtype == _F32 and tuple(t.shape) == shape
-            and t.is_contiguous())
+def _member(module: nn.Module, name: str) -> Any:
+    """``getattr(module, name)``, through the module's dicts of parameters, buffers and
+    submodules where that is where Python's lookup ends (``nn.Module.__getattr__`` costs about
+    a microsecond a call, and this module's checks read some fifty members a call)."""
+    own = module.__dict__
+    if name not in own and not _class_has(type(module), name):
+        for store in ("_parameters", "_buffers", "_modules"):
+            members = own[store]
+            if name in members:
+                return members[name]
+    return getattr(module, name)
 
 
-def _linear_fits(layer: Any, n_in: int) -> bool:
+def _class_has(cls: type, name: str) -> bool:
+    """``hasattr(cls, name)`` by the dicts of its MRO (``hasattr`` raises inside where the
+    name is missing, a microsecond a call)."""
+    for klass in cls.__mro__:
+        if name in klass.__dict__:
+            return True
+    return False
+
+
+def _plain_tensor(t: Any) -> bool:
+    """A dense CPU tensor whose memory holds its values (not a functorch wrapper, no lazy
+    negation or conjugation bit)."""
+    return (isinstance(t, torch.Tensor) and t.is_cpu and t.layout == torch.strided
+            and not t.is_neg() and not t.is_conj()
+            and not _is_functorch_wrapped(t))
+
+
+def _dense_float32(t: Any, shape: tuple[int, ...]) -> bool:
+    """``t`` is a plain contiguous float32 tensor of ``shape`` (the kernel reads it as such)."""
+    return (_plain_tensor(t) and t.dtype == _F32 and t.shape == shape and t.is_contiguous())
+
+
+def _linear_tensors(layer: Any, n_in: int) -> tuple[torch.Tensor, Any] | None:
+    """``(weight [out, n_in], bias [out] or None)`` of an ``nn.Linear`` computed by its own
+    forward, as the kernel reads them; ``None`` otherwise."""
     if not (isinstance(layer, nn.Linear) and type(layer).forward is nn.Linear.forward):
-        return False
-    out = layer.weight.shape[0] if layer.weight.ndim == 2 else 0
-    return (out > 0 and _dense_float32(layer.weight, (out, n_in))
-            and (layer.bias is None or _dense_float32(layer.bias, (out,))))
+        return None
+    weight, bias = _member(layer, "weight"), _member(layer, "bias")
+    out = weight.shape[0] if isinstance(weight, torch.Tensor) and weight.ndim == 2 else 0
+    if out > 0 and _dense_float32(weight, (out, n_in)) and (
+            bias is None or _dense_float32(bias, (out,))):
+        return weight, bias
+    return None
 
 
-def _split_fits(layer: Any, widths: tuple[int, int]) -> bool:
-    from torchrl_cpf.modules.split_input_linear import SplitInputLinear
-
-    if not (isinstance(layer, SplitInputLinear) and type(layer).forward is SplitInputLinear.forward):
-        return False
-    weights = layer.weights
-    if len(weights) != 2 or not _float32_matmul(layer):
-        return False
-    out = weights[0].shape[0] if weights[0].ndim == 2 else 0
-    return (out > 0 and all(_dense_float32(w, (out, f)) for w, f in zip(weights, widths))
-            and (layer.bias is None or _dense_float32(layer.bias, (out,))))
+def _split_tensors(layer: Any, widths: tuple[int, int]
+                   ) -> tuple[torch.Tensor, torch.Tensor, Any] | None:
+    """``(w0 [out, widths[0]], w1 [out, widths[1]], bias or None)`` of a float32
+    ``SplitInputLinear`` computed by its own forward; ``None`` otherwise."""
+    if not (isinstance(layer, SplitInputLinear) and type(layer).forward is SplitInputLinear.forward
+            and _float32_matmul(layer)):
+        return None
+    listed = _member(layer, "weights")
+    if len(listed) != 2 or not _plain_modules([listed]):
+        return None
+    weights = [_member(listed, str(i)) for i in range(2)]  # ParameterList's own items
+    bias = _member(layer, "bias")
+    out = weights[0].shape[0] if isinstance(weights[0], torch.Tensor) and weights[0].ndim == 2 else 0
+    if out > 0 and all(_dense_float32(w, (out, f)) for w, f in zip(weights, widths)) and (
+            bias is None or _dense_float32(bias, (out,))):
+        return weights[0], weights[1], bias
+    return None
 
 
 def _pointer(t: torch.Tensor | None) -> int | None:
@@ -73,72 +120,82 @@ def _pointer(t: torch.Tensor | None) -> int | None:
 _OWN_METHODS = ("forward", "decode", "decode_pre_tanh", "_mlp")
 
 
+def _parametrized(module: nn.Module) -> bool:
+    """``parametrize.is_parametrized(module)``, without its ``getattr`` (which raises inside
+    ``nn.Module.__getattr__`` for a plain module: microseconds) where the module has no member
+    of that name."""
+    name, own = "parametrizations", module.__dict__
+    if (name in own or name in own["_modules"] or name in own["_parameters"]
+            or name in own["_buffers"] or _class_has(type(module), name)):
+        return parametrize.is_parametrized(module)
+    return False
+
+
 def _plain_modules(modules: list[nn.Module]) -> bool:
     """No module of the chain computes otherwise than its class says: no forward hooks (its
     own or global), no instance attribute replacing a method, no parametrized weights (whose
     every read builds a new tensor)."""
-    from torch.nn.modules import module as torch_module
-    from torch.nn.utils import parametrize
-
     if (torch_module._global_forward_hooks or torch_module._global_forward_pre_hooks
             or torch_module._global_forward_hooks_always_called):
         return False
     for module in modules:
         if (module._forward_hooks or module._forward_pre_hooks
                 or any(name in module.__dict__ for name in _OWN_METHODS)
-                or parametrize.is_parametrized(module)):
+                or _parametrized(module)):
             return False
     return True
 
 
-def _plain_tensor(t: torch.Tensor) -> bool:
-    """A dense CPU tensor whose memory holds its values (not a functorch wrapper, no lazy
-    negation or conjugation bit)."""
-    return (t.device.type == "cpu" and t.layout == torch.strided
-            and not torch._C._functorch.is_functorch_wrapped_tensor(t)
-            and not t.is_neg() and not t.is_conj())
-
-
-def _networks_fit(vae: Any, perturbation: Any, obs_dim: int, latent_dim: int) -> bool:
-    """``vae`` and ``perturbation`` are a ConditionalVAE decoder and a BCQPerturbation (their
-    own forward, not a subclass's) whose float32 layers chain as the kernel computes them."""
-    from torchrl_cpf.modules.bcq_perturbation import BCQPerturbation
-    from torchrl_cpf.modules.conditional_vae import ConditionalVAE
-
+def _kernel_tensors(vae: Any, perturbation: Any, obs_dim: int, latent_dim: int
+                    ) -> tuple | None:
+    """The tensors the kernel reads, each read once: ``(decoder first layer (w0, w1, bias),
+    hidden (w, b), head (w, b), perturbation first layer (w0, w1, bias), hidden layers [(w, b)],
+    output (w, b))``, where ``vae`` and ``perturbation`` are a ConditionalVAE decoder and a
+    BCQPerturbation (their own forward, not a subclass's) whose float32 layers chain as the
+    kernel computes them; ``None`` otherwise."""
     if not (isinstance(vae, ConditionalVAE) and isinstance(perturbation, BCQPerturbation)):
-        return False
+        return None
     if (vae.observation_dim != obs_dim or vae.latent_dim != latent_dim
             or perturbation.observation_dim != obs_dim):
-        return False  # the forward raises its own clear error
+        return None  # the forward raises its own clear error
     # a subclass that computes its actions otherwise is left to its own forward
     if any(getattr(type(vae), name) is not getattr(ConditionalVAE, name)
            for name in ("decode", "decode_pre_tanh", "_mlp")) or (
             type(perturbation).forward is not BCQPerturbation.forward):
-        return False
+        return None
     if not (_float32_matmul(vae) and _float32_matmul(perturbation)
             and perturbation.activation in ("tanh", "relu")):
-        return False
-    if not _split_fits(vae.decoder_input, (obs_dim, latent_dim)):
-        return False
-    hidden = vae.decoder_input.weights[0].shape[0]
-    if not (_linear_fits(vae.decoder_hidden, hidden)
-            and _linear_fits(vae.decoder_head, vae.decoder_hidden.weight.shape[0])):
-        return False
-    action_dim = vae.decoder_head.weight.shape[0]
-    if not _split_fits(perturbation.input_layer, (obs_dim, action_dim)):
-        return False
-    width = perturbation.input_layer.weights[0].shape[0]
-    for layer in perturbation.hidden_layers:
-        if not _linear_fits(layer, width):
-            return False
-        width = layer.weight.shape[0]
-    out = perturbation.output_layer
-    if not (_linear_fits(out, width) and out.weight.shape[0] == action_dim
-            and perturbation.action_dim == action_dim):
-        return False
-    return _plain_modules([vae, perturbation, vae.decoder_input, vae.decoder_hidden,
-                           vae.decoder_head, perturbation.input_layer,
-                           *perturbation.hidden_layers, out])
+        return None
+    dec_in, hidden, head = (_member(vae, name) for name in
+                            ("decoder_input", "decoder_hidden", "decoder_head"))
+    per_in, per_hidden, out = (_member(perturbation, name) for name in
+                               ("input_layer", "hidden_layers", "output_layer"))
+    layers = list(per_hidden) if isinstance(per_hidden, nn.ModuleList) else None
+    if layers is None or not _plain_modules([vae, perturbation, dec_in, hidden, head, per_in,
+                                             per_hidden, *layers, out]):
+        return None
+    first = _split_tensors(dec_in, (obs_dim, latent_dim))
+    if first is None:
+        return None
+    middle = _linear_tensors(hidden, first[0].shape[0])
+    top = None if middle is None else _linear_tensors(head, middle[0].shape[0])
+    if top is None:
+        return None
+    action_dim = top[0].shape[0]
+    moved = _split_tensors(per_in, (obs_dim, action_dim))
+    if moved is None:
+        return None
+    width, steps = moved[0].shape[0], []
+    for layer in layers:
+        step = _linear_tensors(layer, width)
+        if step is None:
+            return None
+        steps.append(step)
+        width = step[0].shape[0]
+    last = _linear_tensors(out, width)
+    if last is None or last[0].shape[0] != action_dim or perturbation.action_dim != action_dim:
+        return None
+    return first, middle, top, moved, steps, last
 
 
 def native_candidate_actions(vae: Any, perturbation: Any, observation: torch.Tensor,
@@ -159,33 +216,30 @@ def native_candidate_actions(vae: Any, perturbation: Any, observation: torch.Ten
             or not _plain_tensor(points) or torch.is_grad_enabled()):
         return None
     R, k, L = points.shape
-    if R == 0 or k == 0 or not _networks_fit(vae, perturbation, observation.shape[1], L):
+    if R == 0 or k == 0:
+        return None
+    tensors = _kernel_tensors(vae, perturbation, observation.shape[1], L)
+    if tensors is None:
         return None
     library = native_library()
     if library is None:
         return None
-    for module in (vae, perturbation):
-        if not all(_plain_tensor(p) for p in module.parameters()):
-            return None
-    dec_in, hidden, head = vae.decoder_input, vae.decoder_hidden, vae.decoder_head
-    per_in, out = perturbation.input_layer, perturbation.output_layer
-    layers = list(perturbation.hidden_layers)
-    A = head.weight.shape[0]
-    widths = (ctypes.c_int64 * max(len(layers), 1))(*[layer.weight.shape[0] for layer in layers])
-    pointers = ctypes.c_void_p * max(len(layers), 1)
-    per_w = pointers(*[layer.weight.data_ptr() for layer in layers])
-    per_b = pointers(*[_pointer(layer.bias) for layer in layers])
+    # the tensors read once above are the ones the kernel reads (and they live through it)
+    (w0, w1, b0), (hw, hb), (aw, ab), (p0, p1, c0), steps, (ow, ob) = tensors
+    A = aw.shape[0]
+    widths = (ctypes.c_int64 * max(len(steps), 1))(*[w.shape[0] for w, _ in steps])
+    pointers = ctypes.c_void_p * max(len(steps), 1)
+    per_w = pointers(*[w.data_ptr() for w, _ in steps])
+    per_b = pointers(*[_pointer(b) for _, b in steps])
     s = observation.contiguous()
     z = points.contiguous()
     actions = torch.empty(R, k, A, dtype=_F32)
     status = library.cpf_bcq_candidate_actions(
         R, k, s.shape[1], L, A, s.data_ptr(), z.data_ptr(),
-        dec_in.weights[0].shape[0], dec_in.weights[0].data_ptr(), dec_in.weights[1].data_ptr(),
-        _pointer(dec_in.bias), hidden.weight.shape[0], hidden.weight.data_ptr(),
-        _pointer(hidden.bias), head.weight.data_ptr(), _pointer(head.bias),
-        per_in.weights[0].shape[0], per_in.weights[0].data_ptr(), per_in.weights[1].data_ptr(),
-        _pointer(per_in.bias), len(layers), widths, per_w, per_b, out.weight.data_ptr(),
-        _pointer(out.bias), int(perturbation.activation == "relu"),
+        w0.shape[0], w0.data_ptr(), w1.data_ptr(), _pointer(b0), hw.shape[0], hw.data_ptr(),
+        _pointer(hb), aw.data_ptr(), _pointer(ab),
+        p0.shape[0], p0.data_ptr(), p1.data_ptr(), _pointer(c0), len(steps), widths, per_w,
+        per_b, ow.data_ptr(), _pointer(ob), int(perturbation.activation == "relu"),
         float(perturbation.phi * perturbation.max_action), float(perturbation.max_action),
         actions.data_ptr())
     if status != 0:
