@@ -1,12 +1,15 @@
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 from torch import nn
 
 from torchrl_cpf.modules import linear_relaxation_bounds
 from torchrl_cpf.modules.interval_safe_set import interval_safe_mask
-from torchrl_cpf.modules.linear_relaxation_bounds import split_mlp_bounds, supports_linear_relaxation
+from torchrl_cpf.modules.linear_relaxation_bounds import (float64_parameters, split_mlp_bounds,
+                                                          supports_linear_relaxation)
 from torchrl_cpf.modules.safety_margin_estimator import SafetyMarginEstimator
 from torchrl_cpf.modules.split_input_linear import SplitInputLinear
 
@@ -170,6 +173,46 @@ def test_cached_parameters_follow_every_kind_of_weight_change():
         frozen = estimator(5, "linear")
     obs5 = torch.randn(2, 6)
     frozen.unsafe_logit_bounds(obs5, low[:2], high[:2])  # inference tensors: no crash
+
+
+def test_cache_check_compares_the_tensors_bytes(monkeypatch):
+    """The float64 copies are kept while the weights' bytes are unchanged (memcmp), which is
+    stricter than torch.equal for signed zeros and looser for the same NaN (both sound: equal
+    bytes make the same copy); non-contiguous tensors, and hosts without memcmp, compare with
+    torch.equal."""
+    from torchrl_cpf.modules import linear_relaxation_bounds as lrb
+
+    a = torch.randn(40, 30)
+    assert lrb._unchanged(a.clone(), a)
+    changed = a.clone()
+    changed[7, 3] = torch.nextafter(changed[7, 3], torch.tensor(math.inf))
+    assert not lrb._unchanged(changed, a)
+    zero, negative_zero = torch.zeros(5), torch.zeros(5)
+    negative_zero[2] = -0.0
+    assert torch.equal(zero, negative_zero) and not lrb._unchanged(zero, negative_zero)
+    nan = torch.full((3,), math.nan)
+    assert not torch.equal(nan, nan.clone()) and lrb._unchanged(nan.clone(), nan)
+    assert not lrb._unchanged(a.clone(), a.double())
+    assert not lrb._unchanged(a.clone(), a.reshape(30, 40))
+    assert lrb._unchanged(a.t().clone(), a.t())  # non-contiguous: torch.equal
+    assert lrb._unchanged(torch.empty(0, 3), torch.empty(0, 3))
+    assert lrb._unchanged(zero, negative_zero, compare_bytes=False)  # under torch.compile
+    monkeypatch.setattr(lrb, "_MEMCMP", False)  # no C library: torch.equal
+    assert lrb._unchanged(zero, negative_zero) and not lrb._unchanged(nan.clone(), nan)
+    assert not lrb._unchanged(changed, a)
+
+
+def test_cached_copies_are_kept_while_the_bytes_are_and_made_again_after():
+    layer = nn.Linear(6, 4)
+    with torch.no_grad():
+        layer.weight[1, 2] = math.nan  # torch.equal would miss the cache at every call
+    first = float64_parameters(SplitInputLinear((3, 2), 6), nn.Sequential(nn.ReLU(), layer))[1]
+    again = float64_parameters(SplitInputLinear((3, 2), 6), nn.Sequential(nn.ReLU(), layer))[1]
+    assert again is first
+    with torch.no_grad():
+        layer.weight[0, 0] = -layer.weight[0, 0]
+    changed = float64_parameters(SplitInputLinear((3, 2), 6), nn.Sequential(nn.ReLU(), layer))[1]
+    assert changed is not first and changed["w"][0, 0] == -first["w"][0, 0]
 
 
 @pytest.mark.parametrize("method", ["linear", "interval"])

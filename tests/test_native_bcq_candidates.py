@@ -257,3 +257,49 @@ def test_jit_tracing_records_the_forward():
         other_obs, other_z = torch.randn(3, 7), torch.rand(3, 6, 4) - 0.5
         assert torch.allclose(traced(other_obs, other_z), eager(vae, xi, other_obs, other_z),
                               atol=1e-6, rtol=0)
+
+
+def test_weights_the_kernel_cannot_read_as_checked_are_left_to_the_forward():
+    """The checks read every layer and tensor once, through the modules' own dicts: a
+    parametrized item of the split first layer's ParameterList, a non-contiguous or float64
+    weight, a hidden layer list that is not a ModuleList and a missing layer all fall back to
+    the forward, which gives the eager actions."""
+    import torch.nn.utils.parametrize as parametrize
+
+    class Double(nn.Module):
+        def forward(self, w):
+            return 2 * w
+
+    obs, z = torch.randn(3, 7), torch.rand(3, 20, 4) - 0.5
+
+    def variants():
+        vae, xi = networks()
+        parametrize.register_parametrization(vae.decoder_input.weights, "0", Double())
+        yield "parametrized list item", vae, xi
+        vae, xi = networks()
+        weight = xi.hidden_layers[0].weight.detach()
+        xi.hidden_layers[0].weight = nn.Parameter(weight.t().contiguous().t())
+        yield "non-contiguous weight", vae, xi
+        vae, xi = networks()
+        vae.decoder_head.double()
+        yield "float64 head", vae, xi
+    for name, vae, xi in variants():
+        with torch.no_grad():
+            assert native_candidate_actions(vae, xi, obs, z) is None, name
+            grid = LatentGridCandidates(BCQActor(vae, xi, num_samples=1), points_per_axis=3)
+            td = TensorDict({"observation": obs}, [3])
+            index = torch.randint(81, (3, 5))
+            if name != "float64 head":  # the forward itself mixes dtypes there
+                assert torch.equal(grid.candidate_actions(td, index),
+                                   eager(vae, xi, obs, grid.candidate_points(td, index))), name
+    vae, xi = networks()
+    xi.__dict__["_modules"]["hidden_layers"] = nn.Sequential(*xi.hidden_layers)
+    with torch.no_grad():
+        assert native_candidate_actions(vae, xi, obs, z) is None
+    vae, xi = networks()
+    del vae.decoder_hidden.bias  # a missing bias is None to the forward; here too
+    vae.decoder_hidden.bias = None
+    with torch.no_grad():
+        native = native_candidate_actions(vae, xi, obs, z)
+    assert native is not None and torch.allclose(native, eager(vae, xi, obs, z), atol=2e-6,
+                                                 rtol=0)
