@@ -202,6 +202,25 @@ def test_cache_check_compares_the_tensors_bytes(monkeypatch):
     assert not lrb._unchanged(changed, a)
 
 
+def test_cache_check_of_tensors_without_plain_memory_does_not_read_it():
+    """A wrapper subclass or a zero tensor reports a null data pointer without raising: the
+    check compares them with torch.equal, never memcmp (a review found a crash there)."""
+    from torchrl_cpf.modules import linear_relaxation_bounds as lrb
+
+    zero = torch._efficientzerotensor(2, 3)
+    assert zero.data_ptr() == 0 and lrb._unchanged(torch.zeros(2, 3), zero)
+    layer = nn.Linear(2, 2)
+    layer.weight.data = torch.zeros(2, 2)
+    float64_parameters(SplitInputLinear((3, 2), 2), nn.Sequential(nn.ReLU(), layer))
+    layer.weight.data = torch._efficientzerotensor(2, 2)
+    values = float64_parameters(SplitInputLinear((3, 2), 2), nn.Sequential(nn.ReLU(), layer))[1]
+    assert torch.equal(values["w"], torch.zeros(2, 2, dtype=torch.float64))
+    two_tensor = pytest.importorskip("torch.testing._internal.two_tensor")
+    a = torch.randn(2, 3)
+    wrapped = two_tensor.TwoTensor(a, a.clone())
+    assert wrapped.data_ptr() == 0 and lrb._unchanged(a.clone(), wrapped) is torch.equal(a, wrapped)
+
+
 def test_cached_copies_are_kept_while_the_bytes_are_and_made_again_after():
     layer = nn.Linear(6, 4)
     with torch.no_grad():

@@ -303,3 +303,49 @@ def test_weights_the_kernel_cannot_read_as_checked_are_left_to_the_forward():
         native = native_candidate_actions(vae, xi, obs, z)
     assert native is not None and torch.allclose(native, eager(vae, xi, obs, z), atol=2e-6,
                                                  rtol=0)
+
+
+def test_layers_that_look_their_weights_up_otherwise_are_computed_as_they_do():
+    """A layer class with its own ``__getattr__`` or ``__getattribute__`` (serving another
+    weight than its parameter dict holds), a ParameterList subclass with its own
+    ``__getitem__`` and a plain list of weights: the kernel either computes what the forward
+    does or leaves it to the forward (a review's reproducers)."""
+
+    class Redirect(nn.Linear):
+        def __getattr__(self, name):
+            if name == "weight" and "shadow" in self.__dict__["_buffers"]:
+                return super().__getattr__("shadow")
+            return super().__getattr__(name)
+
+    class RedirectAll(nn.Linear):
+        def __getattribute__(self, name):
+            if name == "weight" and "shadow" in object.__getattribute__(self, "_buffers"):
+                return object.__getattribute__(self, "_buffers")["shadow"]
+            return super().__getattribute__(name)
+
+    class Scaled(nn.ParameterList):
+        def __getitem__(self, i):
+            item = super().__getitem__(i)
+            return item * 2 if isinstance(i, int) else item
+
+    obs, z = torch.randn(2, 7), torch.rand(2, 5, 4) - 0.5
+    for kind in ("getattr", "getattribute", "list subclass", "plain list"):
+        vae, xi = networks()
+        if kind in ("getattr", "getattribute"):
+            old = vae.decoder_hidden
+            layer = (Redirect if kind == "getattr" else RedirectAll)(40, 40)
+            with torch.no_grad():
+                layer.weight.copy_(old.weight)
+                layer.bias.copy_(old.bias)
+            layer.register_buffer("shadow", torch.randn(40, 40))
+            vae.decoder_hidden = layer
+        else:
+            weights = list(vae.decoder_input.weights)
+            del vae.decoder_input.weights
+            vae.decoder_input.weights = Scaled(weights) if kind == "list subclass" else weights
+        with torch.no_grad():
+            native = native_candidate_actions(vae, xi, obs, z)
+        if native is not None:
+            assert torch.allclose(native, eager(vae, xi, obs, z), atol=2e-6, rtol=0), kind
+        if "list" in kind:  # left to the forward (the redirecting layers are read as it does)
+            assert native is None, kind

@@ -145,7 +145,7 @@ def _memcmp() -> object:
 
 def _unchanged(old: torch.Tensor, new: torch.Tensor, compare_bytes: bool = True) -> bool:
     """``new`` holds what the cache's copy ``old`` holds: the same dtype, device and shape, and
-    the same bytes (``memcmp``, where both are dense CPU tensors whose memory holds their
+    the same bytes (``memcmp``, where both are plain dense CPU tensors whose memory holds their
     values: about 8x faster here than ``torch.equal``, which is the fallback). Equal bytes
     make the same float64 copy; a change of only ``-0.0`` to ``0.0`` or of a NaN's payload
     makes the copy again, which is sound either way. ``compare_bytes=False``: ``torch.equal``
@@ -153,14 +153,21 @@ def _unchanged(old: torch.Tensor, new: torch.Tensor, compare_bytes: bool = True)
     if not (old.dtype == new.dtype and old.device == new.device and old.shape == new.shape):
         return False
     memcmp = _MEMCMP if _MEMCMP is not None else _memcmp()
-    if (memcmp and compare_bytes and new.is_cpu and new.is_contiguous() and old.is_contiguous()
-            and not (new.is_neg() or new.is_conj() or old.is_neg() or old.is_conj())):
+    # plain tensors only: a subclass (a fake or wrapper tensor) or a zero tensor may report a
+    # null data pointer without raising
+    if (memcmp and compare_bytes and type(new) is torch.Tensor and type(old) is torch.Tensor
+            and new.is_cpu and new.is_contiguous() and old.is_contiguous()
+            and not (new.is_neg() or new.is_conj() or old.is_neg() or old.is_conj()
+                     or new._is_zerotensor() or old._is_zerotensor())):
+        size = new.numel() * new.element_size()
+        if size == 0:
+            return True
         try:  # a functorch wrapper or a tensor without storage has no data pointer
             first, second = old.data_ptr(), new.data_ptr()
         except RuntimeError:
             return torch.equal(old, new)
-        size = new.numel() * new.element_size()
-        return size == 0 or memcmp(first, second, size) == 0
+        if first and second:
+            return memcmp(first, second, size) == 0
     return torch.equal(old, new)
 
 

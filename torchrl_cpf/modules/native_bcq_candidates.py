@@ -51,12 +51,20 @@ def _member(module: nn.Module, name: str) -> Any:
     submodules where that is where Python's lookup ends (``nn.Module.__getattr__`` costs about
     a microsecond a call, and this module's checks read some fifty members a call)."""
     own = module.__dict__
-    if name not in own and not _class_has(type(module), name):
+    if (_stock_lookup(type(module)) and name not in own
+            and not _class_has(type(module), name)):
         for store in ("_parameters", "_buffers", "_modules"):
             members = own[store]
             if name in members:
                 return members[name]
     return getattr(module, name)
+
+
+def _stock_lookup(cls: type) -> bool:
+    """The class looks attributes up as ``nn.Module`` does (no ``__getattr__`` or
+    ``__getattribute__`` of its own, which could serve other tensors than the dicts hold)."""
+    return (cls.__getattr__ is nn.Module.__getattr__
+            and cls.__getattribute__ is object.__getattribute__)
 
 
 def _class_has(cls: type, name: str) -> bool:
@@ -69,11 +77,16 @@ def _class_has(cls: type, name: str) -> bool:
 
 
 def _plain_tensor(t: Any) -> bool:
-    """A dense CPU tensor whose memory holds its values (not a functorch wrapper, no lazy
-    negation or conjugation bit)."""
-    return (isinstance(t, torch.Tensor) and t.is_cpu and t.layout == torch.strided
-            and not t.is_neg() and not t.is_conj()
+    """A dense CPU tensor whose memory holds its values: a ``torch.Tensor`` or
+    ``nn.Parameter`` itself (a subclass such as a fake or wrapper tensor may report a null
+    data pointer), not a functorch wrapper or a zero tensor, no lazy negation or conjugation
+    bit."""
+    return (type(t) in _PLAIN_TYPES and t.is_cpu and t.layout == torch.strided
+            and not t.is_neg() and not t.is_conj() and not t._is_zerotensor()
             and not _is_functorch_wrapped(t))
+
+
+_PLAIN_TYPES = (torch.Tensor, nn.Parameter)
 
 
 def _dense_float32(t: Any, shape: tuple[int, ...]) -> bool:
@@ -102,7 +115,8 @@ def _split_tensors(layer: Any, widths: tuple[int, int]
             and _float32_matmul(layer)):
         return None
     listed = _member(layer, "weights")
-    if len(listed) != 2 or not _plain_modules([listed]):
+    # ParameterList itself: the forward iterates it, through its __getitem__
+    if type(listed) is not nn.ParameterList or len(listed) != 2 or not _plain_modules([listed]):
         return None
     weights = [_member(listed, str(i)) for i in range(2)]  # ParameterList's own items
     bias = _member(layer, "bias")
@@ -125,8 +139,9 @@ def _parametrized(module: nn.Module) -> bool:
     ``nn.Module.__getattr__`` for a plain module: microseconds) where the module has no member
     of that name."""
     name, own = "parametrizations", module.__dict__
-    if (name in own or name in own["_modules"] or name in own["_parameters"]
-            or name in own["_buffers"] or _class_has(type(module), name)):
+    if (not _stock_lookup(type(module)) or name in own or name in own["_modules"]
+            or name in own["_parameters"] or name in own["_buffers"]
+            or _class_has(type(module), name)):
         return parametrize.is_parametrized(module)
     return False
 
@@ -170,7 +185,7 @@ def _kernel_tensors(vae: Any, perturbation: Any, obs_dim: int, latent_dim: int
                             ("decoder_input", "decoder_hidden", "decoder_head"))
     per_in, per_hidden, out = (_member(perturbation, name) for name in
                                ("input_layer", "hidden_layers", "output_layer"))
-    layers = list(per_hidden) if isinstance(per_hidden, nn.ModuleList) else None
+    layers = list(per_hidden) if type(per_hidden) is nn.ModuleList else None  # its own iteration
     if layers is None or not _plain_modules([vae, perturbation, dec_in, hidden, head, per_in,
                                              per_hidden, *layers, out]):
         return None
