@@ -1392,3 +1392,35 @@ def test_a_pickled_filter_keeps_no_decision_state():
     with set_exploration_type(RANDOM):
         out = copy(td.clone())
     assert out["cpf", "num_evaluated"].min() > 0
+
+
+@pytest.mark.parametrize("native", [True, False])
+def test_outputs_into_a_kept_sub_tensordict_are_those_of_a_fresh_step(native):
+    """A step whose tensordict kept the last step's ``("cpf", ...)`` entries (TorchRL's
+    rollout keeps the root's other entries) gets the outputs a fresh step gets, in the same
+    sub-tensordict object, its other entries kept; a locked one, one with a longer batch size
+    and a non-tensordict entry raise as ``set`` does."""
+    filt = (make_filter if native else eager_filter)(quadrant_estimator(), accept_rate_samples=4)
+    td = states(6, MU, SIGMA, (0.05, -0.1))
+    with set_exploration_type(RANDOM):
+        torch.manual_seed(3)
+        fresh = filt(td.clone())
+        kept = td.clone()
+        kept["cpf"] = TensorDict({"note": torch.ones(6, 1)}, [6])
+        sub = kept["cpf"]
+        torch.manual_seed(3)
+        filt(kept)
+    assert kept["cpf"] is sub and torch.equal(sub["note"], torch.ones(6, 1))
+    assert set(fresh["cpf"].keys()) <= set(sub.keys())
+    for key in fresh["cpf"].keys():
+        assert torch.equal(sub[key], fresh["cpf", key]), key
+    assert torch.equal(kept["action"], fresh["action"])
+    locked = td.clone()
+    locked["cpf"] = TensorDict({}, [6]).lock_()
+    wide = td.clone()
+    wide["cpf"] = TensorDict({}, [6, 3])
+    with set_exploration_type(RANDOM):
+        with pytest.raises(RuntimeError, match="locked"):
+            filt(locked)
+        with pytest.raises(RuntimeError, match="batch dimension mismatch"):
+            filt(wide)

@@ -199,7 +199,7 @@ def _write_outputs(tensordict: TensorDictBase, action_key: NestedKey, action: to
                    outputs: dict[NestedKey, torch.Tensor]) -> None:
     """Write the action and the ``("cpf", name)`` outputs: one sub-tensordict where
     ``tensordict`` has no ``"cpf"`` entry yet (a fresh step: fewer checks than one write per
-    key), else key by key into the one it has."""
+    key), else into the one it has (in one update where ``set`` would only store them)."""
     tensordict.set(action_key, action)
     existing = tensordict.get(OUTPUTS, None)
     if existing is None:
@@ -209,6 +209,13 @@ def _write_outputs(tensordict: TensorDictBase, action_key: NestedKey, action: to
         tensordict.set(OUTPUTS, TensorDict._new_unsafe(
             {key[1]: value for key, value in outputs.items()}, tensordict.batch_size,
             device=tensordict.device))
+    elif (type(existing) is TensorDict and not existing.is_locked
+          and existing.batch_size == tensordict.batch_size
+          and existing.device in (None, action.device) and not torch.compiler.is_compiling()):
+        # a step that kept the last one's outputs (TorchRL's rollout keeps the root's other
+        # entries): what ``set`` would do for these values, which are shaped [*batch, k] on
+        # the sub-tensordict's device, without its checks (about 9 us a key here)
+        existing._tensordict.update({key[1]: value for key, value in outputs.items()})
     elif isinstance(existing, TensorDictBase):  # into the sub-tensordict: one lookup each
         for key, value in outputs.items():
             existing.set(key[1], value)
