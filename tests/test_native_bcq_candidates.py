@@ -40,6 +40,19 @@ def eager(vae, xi, obs, z):
         return xi(o, vae.decode(o, z))
 
 
+def assert_left_to_the_forward(vae, xi, obs, z, name, compare=True):
+    """The kernel declines these networks, and (``compare``) the latent grid's candidates are
+    then exactly the networks' own forward."""
+    with torch.no_grad():
+        assert native_candidate_actions(vae, xi, obs, z) is None, name
+        if compare:
+            grid = LatentGridCandidates(BCQActor(vae, xi, num_samples=1), points_per_axis=3)
+            td = TensorDict({"observation": obs}, [obs.shape[0]])
+            index = torch.randint(81, (obs.shape[0], 5))
+            assert torch.equal(grid.candidate_actions(td, index),
+                               eager(vae, xi, obs, grid.candidate_points(td, index))), name
+
+
 @pytest.mark.parametrize("activation", ["tanh", "relu"])
 @pytest.mark.parametrize("scale", [1.0, 3.0])
 def test_native_actions_match_the_pytorch_forward(activation, scale):
@@ -217,13 +230,7 @@ def test_modules_that_compute_otherwise_are_left_to_their_forward():
         yield "instance method", vae, xi
 
     for name, vae, xi in variants():
-        with torch.no_grad():
-            assert native_candidate_actions(vae, xi, obs, z) is None, name
-            grid = LatentGridCandidates(BCQActor(vae, xi, num_samples=1), points_per_axis=3)
-            td = TensorDict({"observation": obs}, [3])
-            index = torch.randint(81, (3, 5))
-            assert torch.equal(grid.candidate_actions(td, index),
-                               eager(vae, xi, obs, grid.candidate_points(td, index))), name
+        assert_left_to_the_forward(vae, xi, obs, z, name)
     vae, xi = networks()
     handle = torch.nn.modules.module.register_module_forward_hook(lambda m, i, o: o)
     try:
@@ -284,14 +291,8 @@ def test_weights_the_kernel_cannot_read_as_checked_are_left_to_the_forward():
         vae.decoder_head.double()
         yield "float64 head", vae, xi
     for name, vae, xi in variants():
-        with torch.no_grad():
-            assert native_candidate_actions(vae, xi, obs, z) is None, name
-            grid = LatentGridCandidates(BCQActor(vae, xi, num_samples=1), points_per_axis=3)
-            td = TensorDict({"observation": obs}, [3])
-            index = torch.randint(81, (3, 5))
-            if name != "float64 head":  # the forward itself mixes dtypes there
-                assert torch.equal(grid.candidate_actions(td, index),
-                                   eager(vae, xi, obs, grid.candidate_points(td, index))), name
+        # the forward itself mixes dtypes with a float64 head: only the fallback is checked
+        assert_left_to_the_forward(vae, xi, obs, z, name, compare=name != "float64 head")
     vae, xi = networks()
     xi.__dict__["_modules"]["hidden_layers"] = nn.Sequential(*xi.hidden_layers)
     with torch.no_grad():

@@ -35,6 +35,7 @@ from torch.nn.utils import parametrize
 
 from torchrl_cpf.modules.bcq_perturbation import BCQPerturbation
 from torchrl_cpf.modules.conditional_vae import ConditionalVAE
+from torchrl_cpf.modules.linear_relaxation_bounds import own_methods
 from torchrl_cpf.modules.split_input_linear import SplitInputLinear
 
 _F32 = torch.float32
@@ -50,21 +51,28 @@ def _member(module: nn.Module, name: str) -> Any:
     """``getattr(module, name)``, through the module's dicts of parameters, buffers and
     submodules where that is where Python's lookup ends (``nn.Module.__getattr__`` costs about
     a microsecond a call, and this module's checks read some fifty members a call)."""
-    own = module.__dict__
-    if (_stock_lookup(type(module)) and name not in own
-            and not _class_has(type(module), name)):
-        for store in ("_parameters", "_buffers", "_modules"):
+    if _lookup_ends_in_dicts(module, name):
+        own = module.__dict__
+        for store in _STORES:
             members = own[store]
             if name in members:
                 return members[name]
     return getattr(module, name)
 
 
-def _stock_lookup(cls: type) -> bool:
-    """The class looks attributes up as ``nn.Module`` does (no ``__getattr__`` or
-    ``__getattribute__`` of its own, which could serve other tensors than the dicts hold)."""
+_STORES = ("_parameters", "_buffers", "_modules")  # nn.Module.__getattr__'s order
+
+
+def _lookup_ends_in_dicts(module: nn.Module, name: str) -> bool:
+    """Python's lookup of ``module.name`` falls through to ``nn.Module.__getattr__`` (the
+    dicts of parameters, buffers and submodules): the class looks attributes up as
+    ``nn.Module`` does (no ``__getattr__`` or ``__getattribute__`` of its own, which could
+    serve other tensors than the dicts hold), and neither the instance nor its class has the
+    name itself."""
+    cls = type(module)
     return (cls.__getattr__ is nn.Module.__getattr__
-            and cls.__getattribute__ is object.__getattribute__)
+            and cls.__getattribute__ is object.__getattribute__
+            and name not in module.__dict__ and not _class_has(cls, name))
 
 
 def _class_has(cls: type, name: str) -> bool:
@@ -138,12 +146,11 @@ def _parametrized(module: nn.Module) -> bool:
     """``parametrize.is_parametrized(module)``, without its ``getattr`` (which raises inside
     ``nn.Module.__getattr__`` for a plain module: microseconds) where the module has no member
     of that name."""
-    name, own = "parametrizations", module.__dict__
-    if (not _stock_lookup(type(module)) or name in own or name in own["_modules"]
-            or name in own["_parameters"] or name in own["_buffers"]
-            or _class_has(type(module), name)):
-        return parametrize.is_parametrized(module)
-    return False
+    name = "parametrizations"
+    if _lookup_ends_in_dicts(module, name) and not any(
+            name in module.__dict__[store] for store in _STORES):
+        return False  # its getattr would raise: no parametrizations
+    return parametrize.is_parametrized(module)
 
 
 def _plain_modules(modules: list[nn.Module]) -> bool:
@@ -174,9 +181,8 @@ def _kernel_tensors(vae: Any, perturbation: Any, obs_dim: int, latent_dim: int
             or perturbation.observation_dim != obs_dim):
         return None  # the forward raises its own clear error
     # a subclass that computes its actions otherwise is left to its own forward
-    if any(getattr(type(vae), name) is not getattr(ConditionalVAE, name)
-           for name in ("decode", "decode_pre_tanh", "_mlp")) or (
-            type(perturbation).forward is not BCQPerturbation.forward):
+    if not (own_methods(vae, ConditionalVAE, ("decode", "decode_pre_tanh", "_mlp"))
+            and own_methods(perturbation, BCQPerturbation, ("forward",))):
         return None
     if not (_float32_matmul(vae) and _float32_matmul(perturbation)
             and perturbation.activation in ("tanh", "relu")):
