@@ -748,6 +748,51 @@ def test_deterministic_search_breaks_mass_ties_at_chunk_boundaries_by_index(chun
     assert torch.equal(fast["cpf", "infeasible"], full["cpf", "infeasible"])
 
 
+@pytest.mark.parametrize("first, chunk", [(1, 4), (2, 8), (3, 8), (4, 16), (5, 64)])
+def test_deterministic_first_chunk_breaks_mass_ties_by_index_as_the_full_grid(first, chunk):
+    """The PyTorch path evaluates the ``first`` highest masses alone before the rest of the
+    chunk. Means on the grid's points and equal scales: masses tie in groups of 4 and 8, so the
+    head's boundary cuts through tie groups. A row is decided by the head only where a safe
+    member's mass exceeds the next mass outside it; every answer is the full grid's and the
+    brute force's (highest mass, then lowest index)."""
+    g = torch.Generator().manual_seed(first)
+    n = 1500
+    loc = (torch.randint(-2, 3, (n, 2), generator=g) * STEP).float()
+    sigma = torch.rand(n, 1, generator=g) * 1.2 + 0.05
+    threshold = torch.rand(n, 1, generator=g) * 1.6 - 0.5
+    td = TensorDict({"observation": torch.cat([threshold, torch.zeros(n, 2)], -1), "loc": loc,
+                     "scale": sigma.expand(n, 2).clone()}, [n])
+    fast, passes, whole_chunk, full = td.clone(), td.clone(), td.clone(), td.clone()
+    with set_exploration_type(DETERMINISTIC):
+        eager_filter(two_tailed_estimator(), deterministic_chunk=chunk,
+                     deterministic_first_chunk=first)(fast)
+        # passes of 3 rows (the grid's 289 candidates each): some decided by the head alone
+        eager_filter(two_tailed_estimator(), deterministic_chunk=chunk,
+                     deterministic_first_chunk=first, max_pairs_per_pass=289 * 3)(passes)
+        eager_filter(two_tailed_estimator(), deterministic_chunk=chunk,
+                     deterministic_first_chunk=chunk)(whole_chunk)
+        eager_filter(two_tailed_estimator(), fast=False)(full)
+    evaluated = fast["cpf", "num_evaluated"][:, 0]
+    assert (evaluated == first).sum() > 100  # decided by the head
+    assert (evaluated > first).sum() > 100  # the rest of the chunk, and further
+    # where the head decides, the whole chunk decided too; elsewhere both evaluate as much
+    by_head, whole = evaluated == first, whole_chunk["cpf", "num_evaluated"][:, 0]
+    assert (whole[by_head] == chunk).all()
+    assert torch.equal(evaluated[~by_head], whole[~by_head])
+    for key in (("cpf", "candidate_index"), ("cpf", "infeasible")):
+        assert torch.equal(passes[key], full[key])
+        assert torch.equal(fast[key], full[key])
+        assert torch.equal(whole_chunk[key], full[key])
+    torch.testing.assert_close(fast["action"], full["action"])
+    grid = GaussianGridCandidates(2, half_width=HALF_WIDTH, step=STEP)
+    actions = grid.candidate_actions(td).numpy()
+    safe = np.abs(actions[..., 0]) >= threshold.numpy()
+    expected = brute_force_deterministic(grid.candidate_log_mass(td).numpy(), safe)
+    ambiguous = np.abs(np.abs(actions[..., 0]) - threshold.numpy()).min(-1) < 1e-5
+    got = fast["cpf", "candidate_index"][:, 0].numpy()
+    assert (got[~ambiguous] == expected[~ambiguous]).all()
+
+
 def test_deterministic_search_sorting_only_the_open_candidates_breaks_ties_by_index(monkeypatch):
     """Where the precheck and the chunks before it leave at most half of a row's grid open, the
     search sorts only the open candidates (gathered in index order); mass ties still go to the
@@ -935,6 +980,44 @@ def test_latent_grid_random_distribution(fast):
     assert safe[chosen].all()
     counts = np.bincount(chosen, minlength=safe.size)
     assert chi_square_pvalue(counts[safe], mass[safe]) > 1e-3
+
+
+def test_latent_grid_deterministic_first_chunk_decides_at_the_corners():
+    """The clipped prior's end cells hold its tails, so the 16 corners of the 3^4 latent grid
+    tie at the highest mass: a safe corner decides the state with the first 16 candidates (the
+    17th mass is lower), and every decision is the full grid's and the numpy reference's."""
+    torch.manual_seed(3)
+    bcq = StandInBCQActor()
+    grid = LatentGridCandidates(bcq, points_per_axis=3)
+    n = 400
+    observation = torch.rand(n, 3) * 2.4 - 1.2
+    td = TensorDict({"observation": observation}, [n])
+    fast, full = td.clone(), td.clone()
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        CPFFilter(grid, quadrant_estimator())(fast)
+        CPFFilter(grid, quadrant_estimator(), fast=False)(full)
+    assert torch.equal(fast["cpf", "candidate_index"], full["cpf", "candidate_index"])
+    assert torch.equal(fast["cpf", "infeasible"], full["cpf", "infeasible"])
+    # numpy: clipped-prior cell masses, the stand-in decoder, the quadrant rule
+    z = np.array([-0.5, 0.0, 0.5])
+    axis = np.diff(stats.norm.cdf([-np.inf, -0.25, 0.25, np.inf]))
+    latents = np.array(np.meshgrid(z, z, z, z, indexing="ij")).reshape(4, -1).T
+    log_mass = np.log(np.prod(axis[np.searchsorted(z, latents)], axis=-1))
+    obs = observation.numpy()
+    actions = np.clip(np.tanh(2.0 * latents[None, :, :2] + 0.7 * latents[None, :, 2:]
+                              + obs[:, None, 2:3]) + 0.05, -1, 1)
+    safe = (actions[..., 0] <= obs[:, None, 0]) & (actions[..., 1] <= obs[:, None, 1])
+    corner = (np.abs(latents) == 0.5).all(-1)
+    expected = brute_force_deterministic(np.broadcast_to(log_mass, safe.shape), safe)
+    margin = np.minimum(np.abs(actions[..., 0] - obs[:, None, 0]),
+                        np.abs(actions[..., 1] - obs[:, None, 1])).min(-1)
+    clear = margin > 1e-5
+    assert clear.sum() > 300
+    assert (fast["cpf", "candidate_index"][:, 0].numpy()[clear] == expected[clear]).all()
+    by_corner = safe[:, corner].any(-1)
+    assert 50 < by_corner.sum() < n
+    evaluated = fast["cpf", "num_evaluated"][:, 0].numpy()
+    assert (evaluated[by_corner] == 16).all() and (evaluated[~by_corner] > 16).all()
 
 
 @pytest.mark.parametrize("mode", [RANDOM, ExplorationType.DETERMINISTIC])
@@ -1155,6 +1238,9 @@ def test_errors_constructor():
         CPFFilter(GaussianGridCandidates(2), estimator, draws_per_round=(32, 0))
     with pytest.raises(ValueError, match="deterministic_chunk must be"):
         CPFFilter(GaussianGridCandidates(2), estimator, deterministic_chunk=0)
+    for bad in (0, -3, 1.5, True):
+        with pytest.raises(ValueError, match="deterministic_first_chunk must be"):
+            CPFFilter(GaussianGridCandidates(2), estimator, deterministic_first_chunk=bad)
     with pytest.raises(ValueError, match="evaluation_chunk must be a sequence of positive ints"):
         CPFFilter(GaussianGridCandidates(2), estimator, evaluation_chunk=0)
     for bad in (-1, 1.5, True):

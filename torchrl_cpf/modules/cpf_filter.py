@@ -70,7 +70,11 @@ and draws from ``q`` there (the same law, exact statistics).
 *DETERMINISTIC: highest mass first.* Take the set ``T`` of the ``k`` candidates of largest mass
 (``topk``), evaluate them, and let ``m*`` be the largest mass of a safe member of ``T`` and ``v``
 the smallest mass in ``T``. Every candidate outside ``T`` has mass ``<= v``, so if ``m* > v`` the
-safe member of ``T`` with mass ``m*`` and lowest index is the full-grid answer. Otherwise (no safe
+safe member of ``T`` with mass ``m*`` and lowest index is the full-grid answer. Without the native
+first round, ``T``'s ``h`` highest masses (``deterministic_first_chunk``) are evaluated first and
+decide a row where ``m*`` among them exceeds the ``h + 1``-th highest mass (an upper bound on every
+mass outside them, by the same argument); the rest of ``T`` is evaluated only for the rows they
+leave. Otherwise (no safe
 member, or ``m* = v`` where a tie outside ``T`` might have a lower index) the same test runs on the
 ``5k`` highest masses (where the full grid has interval pruning, below). A row still undecided goes
 through the candidates in a stable descending-mass order (mass descending, index ascending:
@@ -356,6 +360,11 @@ class CPFFilter(TensorDictModuleBase):
             10,201 candidates in ``benchmarks/filter_latency.py``). The RANDOM search after
             rejected draws evaluates the ``4k`` and ``16k`` highest masses, then the rest
             (``4k``, ``8k``, ``16k`` for policies far narrower than the grid).
+        deterministic_first_chunk: DETERMINISTIC fast path without the native first round
+            (BCQ's latent grid; any grid with ``native=False``): the ``h`` highest masses of
+            the first chunk are evaluated alone first (default 16), the rest of the chunk only
+            for the rows they leave. A row is decided by them where a safe one's mass exceeds
+            the ``h + 1``-th highest. ``h >= k``: the whole chunk at once.
         max_pairs_per_pass: memory bound, (state, candidate) pairs per batch of rows
             (default 65,536).
         evaluation_chunk: (state, candidate) pairs per estimator call (default 2,048; a row's
@@ -443,6 +452,7 @@ class CPFFilter(TensorDictModuleBase):
         draws_per_round: Sequence[int] = (16, 256),
         concentrated_draws: float = 0.5,
         deterministic_chunk: int = 64,
+        deterministic_first_chunk: int = 16,
         max_pairs_per_pass: int = 65_536,
         evaluation_chunk: int = 2_048,
         default_interaction_type: ExplorationType = ExplorationType.DETERMINISTIC,
@@ -515,6 +525,9 @@ class CPFFilter(TensorDictModuleBase):
         self.concentrated_draws = float(concentrated_draws)
         (self.deterministic_chunk,) = _check_int_sequence(
             "deterministic_chunk", [deterministic_chunk], False
+        )
+        (self.deterministic_first_chunk,) = _check_int_sequence(
+            "deterministic_first_chunk", [deterministic_first_chunk], False
         )
         (self.max_pairs_per_pass,) = _check_int_sequence(
             "max_pairs_per_pass", [max_pairs_per_pass], False
@@ -1063,17 +1076,59 @@ class CPFFilter(TensorDictModuleBase):
 
     @staticmethod
     def _top_decisions(
-        top_lm: torch.Tensor, top_index: torch.Tensor, safe: torch.Tensor, n: int
+        top_lm: torch.Tensor, top_index: torch.Tensor, safe: torch.Tensor, n: int,
+        outside: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """For the ``k`` highest masses ``top_lm`` ``[r, k]`` (descending) at ``top_index`` and
         their ``safe`` mask: ``done`` (the full-grid answer is among them: a safe member's mass
-        exceeds the smallest, so no candidate outside ties with it), the ``chosen`` flat index
-        (the safe member of largest mass, ties: lowest index) and its ``position`` ``[r]``."""
+        exceeds every mass outside them, so no candidate outside ties with it; ``outside [r]``
+        bounds those masses, default the smallest member's), the ``chosen`` flat index (the
+        safe member of largest mass, ties: lowest index) and its ``position`` ``[r]``."""
         best = top_lm.masked_fill(~safe, float("-inf")).max(dim=-1).values
         is_best = safe & (top_lm == best.unsqueeze(-1))
         chosen, position = torch.where(is_best, top_index, torch.full_like(top_index, n)).min(-1)
-        done = (best > float("-inf")) & (best > top_lm[:, -1])
+        done = (best > float("-inf")) & (best > (top_lm[:, -1] if outside is None else outside))
         return done, chosen, position
+
+    def _head_of_chunk(
+        self, out: _Decisions, rows: torch.Tensor, whole: bool, sub: TensorDictBase,
+        observation: torch.Tensor, log_mass: torch.Tensor, top_lm: torch.Tensor,
+        top_index: torch.Tensor,
+    ) -> tuple[torch.Tensor, ...] | None:
+        """DETERMINISTIC, eager path: the ``h = deterministic_first_chunk`` highest masses of
+        the chunk ``top_lm``/``top_index`` ``[r, k]`` (``h < k``) of the flat ``rows`` (``sub``,
+        ``observation``, ``log_mass`` theirs) first. A row is decided by them where a safe one's
+        mass exceeds the ``h + 1``-th highest, ``top_lm[:, h]``: every mass outside them is at
+        most that, so the full-grid answer is among them (:meth:`_top_decisions`); those rows
+        are written to ``out``. Returns ``None`` where that is every row, else the other rows'
+        ``(rows, sub, observation, log_mass, top_lm, top_index, actions, safe)``, the rest of
+        their chunk evaluated after the head's (which are reused)."""
+        head = self.deterministic_first_chunk
+        index = top_index[:, :head]
+        actions = self.candidates.candidate_actions(sub, index)
+        safe = self._safe(observation, actions)
+        done, chosen, position = self._top_decisions(top_lm[:, :head], index, safe,
+                                                     self.candidates.num_candidates,
+                                                     top_lm[:, head])
+        if whole and bool(done.all()):  # every row decided by the head: no index puts
+            out.num_evaluated += head
+            out.index.copy_(chosen)
+            picked = position.reshape(-1, 1, 1).expand(-1, 1, actions.shape[-1])
+            out.action.copy_(actions.gather(1, picked).squeeze(1).to(out.action.dtype))
+            return None
+        out.num_evaluated[rows] += head
+        if bool(done.any()):
+            self._store_top(out, rows, done, chosen, position, actions)
+            keep = (~done).nonzero().squeeze(-1)
+            if keep.numel() == 0:  # a pass of rows that is not the whole batch, all decided
+                return None
+            rows, sub, observation = rows[keep], _take(sub, keep), _take(observation, keep)
+            log_mass, top_lm, top_index = log_mass[keep], top_lm[keep], top_index[keep]
+            actions, safe = actions[keep], safe[keep]
+        rest = self.candidates.candidate_actions(sub, top_index[:, head:])
+        safe = torch.cat([safe, self._safe(observation, rest)], dim=-1)
+        actions = torch.cat([actions, rest.to(actions.dtype)], dim=-2)
+        return rows, sub, observation, log_mass, top_lm, top_index, actions, safe
 
     @staticmethod
     def _store_top(out: _Decisions, rows: torch.Tensor, done: torch.Tensor, chosen: torch.Tensor,
@@ -1098,15 +1153,24 @@ class CPFFilter(TensorDictModuleBase):
         sub = _take(flat, rows)
         observation = sub.get(self.observation_key)
         log_mass = self.candidates.candidate_log_mass(sub, _take(axis_log_mass, rows))  # [r, n]
+        head = self.deterministic_first_chunk if first_round is None else k
         if first_round is not None:  # the native round: the k highest masses, descending
             top_index = _take(first_round.candidates, rows)
             top_lm = log_mass.gather(-1, top_index)
             safe = _take(first_round.safe, rows)
+            actions = self.candidates.candidate_actions(sub, top_index)
         else:
             top_lm, top_index = log_mass.topk(k, dim=-1)  # sorted descending
-        actions = self.candidates.candidate_actions(sub, top_index)
-        if first_round is None:
-            safe = self._safe(observation, actions)
+            if head < k:  # the chunk's ``head`` highest masses alone first
+                left = self._head_of_chunk(out, rows, whole, sub, observation, log_mass, top_lm,
+                                           top_index)
+                if left is None:
+                    return
+                rows, sub, observation, log_mass, top_lm, top_index, actions, safe = left
+                whole = False
+            else:
+                actions = self.candidates.candidate_actions(sub, top_index)
+                safe = self._safe(observation, actions)
         done, chosen, position = self._top_decisions(top_lm, top_index, safe, n)
         if whole and bool(done.all()):  # every row decided by the first chunk: no index puts
             out.num_evaluated += k
@@ -1114,7 +1178,7 @@ class CPFFilter(TensorDictModuleBase):
             picked = position.reshape(-1, 1, 1).expand(-1, 1, actions.shape[-1])
             out.action.copy_(actions.gather(1, picked).squeeze(1).to(out.action.dtype))
             return
-        out.num_evaluated[rows] += k
+        out.num_evaluated[rows] += k - head if head < k else k
         self._store_top(out, rows, done, chosen, position, actions)
         remaining = (~done).nonzero().squeeze(-1)  # local row positions
         tested_index, tested_safe = top_index[remaining], safe[remaining]  # the last chunk's
@@ -1726,6 +1790,7 @@ class CPFFilter(TensorDictModuleBase):
             f"fast={self.fast}, draws_per_round={self.draws_per_round}, "
             f"concentrated_draws={self.concentrated_draws}, "
             f"deterministic_chunk={self.deterministic_chunk}, "
+            f"deterministic_first_chunk={self.deterministic_first_chunk}, "
             f"default_interaction_type={self.default_interaction_type.value!r}, "
             f"least_unsafe_fallback={self.least_unsafe_fallback}, "
             f"interval_pruning={self.interval_pruning}, "
