@@ -1020,6 +1020,44 @@ def test_latent_grid_deterministic_first_chunk_decides_at_the_corners():
     assert (evaluated[by_corner] == 16).all() and (evaluated[~by_corner] > 16).all()
 
 
+@pytest.mark.parametrize("first", [16, 40])
+@pytest.mark.parametrize("options", [
+    dict(max_pairs_per_pass=81 * 7),  # passes of 7 states
+    dict(least_unsafe_fallback=True),
+    dict(accept_rate_samples=4),
+])
+def test_latent_grid_deterministic_first_chunk_with_real_bcq_networks(first, options):
+    """Small real BCQ networks (decoder and perturbation), a residual estimator whose bias
+    leaves about half the states infeasible, heads of 16 and 40 with the filter's other
+    options: every decision is the full grid's."""
+    from torchrl_cpf.modules.bcq_actor import BCQActor
+    from torchrl_cpf.modules.bcq_perturbation import BCQPerturbation
+    from torchrl_cpf.modules.conditional_vae import ConditionalVAE
+
+    torch.manual_seed(2)
+    actor = BCQActor(ConditionalVAE(6, 2, hidden_size=32), BCQPerturbation(6, 2, hidden_sizes=[32]),
+                     num_samples=1)
+    est = SafetyMarginEstimator(6, 2, [3, 4, 5], margins=0.5, hidden_sizes=[32, 32],
+                                residual=True)
+    grid = LatentGridCandidates(actor, points_per_axis=3)
+    td = TensorDict({"observation": torch.randn(60, 6)}, [60])
+    with torch.no_grad():
+        d = est.unsafe_logit_for_candidates(td["observation"], grid.candidate_actions(td))
+    est.set_calibration_bias(-float(d.amin(-1).median()))
+    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+        fast = CPFFilter(grid, est, deterministic_first_chunk=first, **options)(td.clone())
+        full = CPFFilter(grid, est, fast=False, **options)(td.clone())
+    infeasible = full["cpf", "infeasible"][:, 0]
+    assert 10 < int(infeasible.sum()) < 50
+    assert torch.equal(fast["cpf", "infeasible"], full["cpf", "infeasible"])
+    assert torch.equal(fast["cpf", "candidate_index"], full["cpf", "candidate_index"])
+    torch.testing.assert_close(fast["action"], full["action"])  # decoder rounding by batch
+    if options.get("least_unsafe_fallback"):
+        torch.testing.assert_close(fast["cpf", "least_unsafe_action"],
+                                   full["cpf", "least_unsafe_action"])
+    assert (fast["cpf", "num_evaluated"][:, 0][~infeasible] < 64).any()  # decided by the head
+
+
 @pytest.mark.parametrize("mode", [RANDOM, ExplorationType.DETERMINISTIC])
 def test_latent_grid_precheck_proves_infeasible_states_from_decoder_bounds(mode):
     """A BCQ state whose every candidate is rejected by a small margin: the fast path proves it
@@ -1478,6 +1516,23 @@ def test_a_pickled_filter_keeps_no_decision_state():
     with set_exploration_type(RANDOM):
         out = copy(td.clone())
     assert out["cpf", "num_evaluated"].min() > 0
+
+
+def test_a_filter_pickled_before_deterministic_first_chunk_decides_as_the_full_grid():
+    """A filter pickled before ``deterministic_first_chunk`` existed (simulated: the attribute
+    removed) evaluates its first chunk at once, as it was built to, with the same decisions."""
+    import pickle
+
+    grid = LatentGridCandidates(StandInBCQActor(), points_per_axis=3)
+    old = pickle.loads(pickle.dumps(CPFFilter(grid, quadrant_estimator())))
+    del old.__dict__["deterministic_first_chunk"]
+    assert "deterministic_chunk=64, deterministic_first_chunk=None" in old.extra_repr()
+    observation = torch.rand(50, 3, generator=torch.Generator().manual_seed(0)) * 2.4 - 1.2
+    td = TensorDict({"observation": observation}, [50])
+    with set_exploration_type(DETERMINISTIC):
+        got, full = old(td.clone()), CPFFilter(grid, quadrant_estimator(), fast=False)(td.clone())
+    assert torch.equal(got["cpf", "candidate_index"], full["cpf", "candidate_index"])
+    assert (got["cpf", "num_evaluated"] >= 64).all()  # the whole first chunk
 
 
 @pytest.mark.parametrize("native", [True, False])

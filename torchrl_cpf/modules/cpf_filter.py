@@ -1153,7 +1153,8 @@ class CPFFilter(TensorDictModuleBase):
         sub = _take(flat, rows)
         observation = sub.get(self.observation_key)
         log_mass = self.candidates.candidate_log_mass(sub, _take(axis_log_mass, rows))  # [r, n]
-        head = self.deterministic_first_chunk if first_round is None else k
+        # a filter pickled before deterministic_first_chunk existed: the whole chunk at once
+        head = getattr(self, "deterministic_first_chunk", k) if first_round is None else k
         if first_round is not None:  # the native round: the k highest masses, descending
             top_index = _take(first_round.candidates, rows)
             top_lm = log_mass.gather(-1, top_index)
@@ -1790,7 +1791,7 @@ class CPFFilter(TensorDictModuleBase):
             f"fast={self.fast}, draws_per_round={self.draws_per_round}, "
             f"concentrated_draws={self.concentrated_draws}, "
             f"deterministic_chunk={self.deterministic_chunk}, "
-            f"deterministic_first_chunk={self.deterministic_first_chunk}, "
+            f"deterministic_first_chunk={getattr(self, 'deterministic_first_chunk', None)}, "
             f"default_interaction_type={self.default_interaction_type.value!r}, "
             f"least_unsafe_fallback={self.least_unsafe_fallback}, "
             f"interval_pruning={self.interval_pruning}, "
