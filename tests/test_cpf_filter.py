@@ -727,18 +727,24 @@ def test_deterministic_fast_equals_full_grid_and_brute_force(chunk):
     assert full["cpf", "infeasible"].any() and (~full["cpf", "infeasible"]).any()
 
 
+def tied_mass_states(n: int, seed: int, low: float, span: float) -> TensorDict:
+    """``n`` states of the 2-d grid with means on the grid's own points and equal scales, so
+    that masses tie in groups of 4 and 8, and thresholds ``s_0`` uniform in ``[low, low +
+    span)`` (observation ``[s_0, 0, 0]``, for :func:`two_tailed_estimator` and the like)."""
+    g = torch.Generator().manual_seed(seed)
+    loc = (torch.randint(-2, 3, (n, 2), generator=g) * STEP).float()
+    sigma = torch.rand(n, 1, generator=g) * 1.2 + 0.05
+    threshold = torch.rand(n, 1, generator=g) * span + low
+    return TensorDict({"observation": torch.cat([threshold, torch.zeros(n, 2)], -1), "loc": loc,
+                       "scale": sigma.expand(n, 2).clone()}, [n])
+
+
 @pytest.mark.parametrize("chunk", [1, 2, 3])
 def test_deterministic_search_breaks_mass_ties_at_chunk_boundaries_by_index(chunk):
     """Means on the grid's own points and equal scales: masses tie in groups of 4 and 8, and
     the chunk boundaries of the highest-mass phases and of the search cut through tie groups;
     the answer is still the full grid's (highest mass, then lowest index)."""
-    g = torch.Generator().manual_seed(0)
-    n = 2000
-    loc = (torch.randint(-2, 3, (n, 2), generator=g) * STEP).float()
-    sigma = torch.rand(n, 1, generator=g) * 1.2 + 0.05
-    threshold = torch.rand(n, 1, generator=g) * 1.6 - 0.5
-    td = TensorDict({"observation": torch.cat([threshold, torch.zeros(n, 2)], -1), "loc": loc,
-                     "scale": sigma.expand(n, 2).clone()}, [n])
+    td = tied_mass_states(2000, seed=0, low=-0.5, span=1.6)
     fast, full = td.clone(), td.clone()
     with set_exploration_type(DETERMINISTIC):
         make_filter(two_tailed_estimator(), deterministic_chunk=chunk)(fast)
@@ -755,13 +761,8 @@ def test_deterministic_first_chunk_breaks_mass_ties_by_index_as_the_full_grid(fi
     head's boundary cuts through tie groups. A row is decided by the head only where a safe
     member's mass exceeds the next mass outside it; every answer is the full grid's and the
     brute force's (highest mass, then lowest index)."""
-    g = torch.Generator().manual_seed(first)
-    n = 1500
-    loc = (torch.randint(-2, 3, (n, 2), generator=g) * STEP).float()
-    sigma = torch.rand(n, 1, generator=g) * 1.2 + 0.05
-    threshold = torch.rand(n, 1, generator=g) * 1.6 - 0.5
-    td = TensorDict({"observation": torch.cat([threshold, torch.zeros(n, 2)], -1), "loc": loc,
-                     "scale": sigma.expand(n, 2).clone()}, [n])
+    td = tied_mass_states(1500, seed=first, low=-0.5, span=1.6)
+    threshold = td["observation"][:, :1]
     fast, passes, whole_chunk, full = td.clone(), td.clone(), td.clone(), td.clone()
     with set_exploration_type(DETERMINISTIC):
         eager_filter(two_tailed_estimator(), deterministic_chunk=chunk,
@@ -797,13 +798,8 @@ def test_deterministic_search_sorting_only_the_open_candidates_breaks_ties_by_in
     """Where the precheck and the chunks before it leave at most half of a row's grid open, the
     search sorts only the open candidates (gathered in index order); mass ties still go to the
     lowest index, as on the full grid. One state per call, means on grid points (ties)."""
-    g = torch.Generator().manual_seed(1)
     n = 400
-    loc = (torch.randint(-2, 3, (n, 2), generator=g) * STEP).float()
-    sigma = torch.rand(n, 1, generator=g) * 1.2 + 0.05
-    threshold = torch.rand(n, 1, generator=g) * 0.3 + 0.6
-    td = TensorDict({"observation": torch.cat([threshold, torch.zeros(n, 2)], -1), "loc": loc,
-                     "scale": sigma.expand(n, 2).clone()}, [n])
+    td = tied_mass_states(n, seed=1, low=0.6, span=0.3)
     # z = s_0 - |a_x|, s_0 - |a_y|: safe iff |a_x| >= s_0 - b and |a_y| >= s_0 - b, four corners
     # (mass ties between them where the mean is the grid's centre); the precheck proves every
     # block inside either band unsafe

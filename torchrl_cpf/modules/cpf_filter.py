@@ -1111,10 +1111,7 @@ class CPFFilter(TensorDictModuleBase):
                                                      self.candidates.num_candidates,
                                                      top_lm[:, head])
         if whole and bool(done.all()):  # every row decided by the head: no index puts
-            out.num_evaluated += head
-            out.index.copy_(chosen)
-            picked = position.reshape(-1, 1, 1).expand(-1, 1, actions.shape[-1])
-            out.action.copy_(actions.gather(1, picked).squeeze(1).to(out.action.dtype))
+            self._store_every_row(out, head, chosen, position, actions)
             return None
         out.num_evaluated[rows] += head
         if bool(done.any()):
@@ -1129,6 +1126,16 @@ class CPFFilter(TensorDictModuleBase):
         safe = torch.cat([safe, self._safe(observation, rest)], dim=-1)
         actions = torch.cat([actions, rest.to(actions.dtype)], dim=-2)
         return rows, sub, observation, log_mass, top_lm, top_index, actions, safe
+
+    @staticmethod
+    def _store_every_row(out: _Decisions, evaluated: int, chosen: torch.Tensor,
+                         position: torch.Tensor, actions: torch.Tensor) -> None:
+        """Write the decisions of every row of the batch (``rows`` 0..N-1, all decided after
+        ``evaluated`` evaluations each), with whole-tensor copies instead of index puts."""
+        out.num_evaluated += evaluated
+        out.index.copy_(chosen)
+        picked = position.reshape(-1, 1, 1).expand(-1, 1, actions.shape[-1])
+        out.action.copy_(actions.gather(1, picked).squeeze(1).to(out.action.dtype))
 
     @staticmethod
     def _store_top(out: _Decisions, rows: torch.Tensor, done: torch.Tensor, chosen: torch.Tensor,
@@ -1174,10 +1181,7 @@ class CPFFilter(TensorDictModuleBase):
                 safe = self._safe(observation, actions)
         done, chosen, position = self._top_decisions(top_lm, top_index, safe, n)
         if whole and bool(done.all()):  # every row decided by the first chunk: no index puts
-            out.num_evaluated += k
-            out.index.copy_(chosen)
-            picked = position.reshape(-1, 1, 1).expand(-1, 1, actions.shape[-1])
-            out.action.copy_(actions.gather(1, picked).squeeze(1).to(out.action.dtype))
+            self._store_every_row(out, k, chosen, position, actions)
             return
         out.num_evaluated[rows] += k - head if head < k else k
         self._store_top(out, rows, done, chosen, position, actions)
