@@ -1065,3 +1065,25 @@ def test_an_out_of_range_safety_index_raises_as_the_eager_path():
     for filt in (CPFFilter(g, est), CPFFilter(g, est, fast=False)):
         with pytest.raises((IndexError, RuntimeError)):
             filt(td.clone())
+
+
+def test_the_kernel_follows_an_in_place_change_of_the_grid_offsets():
+    """The squashed points' table uses the grid's kept float32 offsets: after an in-place write
+    to ``offsets`` the native decisions are the full grid's at the new points."""
+    est = estimator()
+    g = grid()
+    td = states(6, seed=21)
+    est.set_calibration_bias(bias_for_safe_mass(est, g, td, 0.4))
+    filt = CPFFilter(g, est)
+    with set_exploration_type(DETERMINISTIC):
+        before = filt(td.clone())["action"]
+    with torch.no_grad():
+        g.offsets.mul_(0.5)  # the same number of points, half as far apart
+    assert_decides_as_full_grid(est, g, td, native=filt)
+    with set_exploration_type(DETERMINISTIC):
+        after = filt(td.clone())
+        full = CPFFilter(g, est, fast=False)(td.clone())
+    feasible = ~full["cpf", "infeasible"].squeeze(-1)
+    assert feasible.any()
+    assert torch.equal(after["action"][feasible], full["action"][feasible])
+    assert not torch.equal(after["action"], before)

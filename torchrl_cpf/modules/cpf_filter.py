@@ -1637,7 +1637,8 @@ class CPFFilter(TensorDictModuleBase):
                 return value.reshape(*batch, 1)
             action = result.action.reshape(*batch, result.action.shape[-1])
         if result.swept is None:  # a grid too large to sweep, every row decided by the round
-            infeasible, grid_evaluated = torch.zeros(2, rows, dtype=torch.bool)
+            infeasible = torch.zeros(rows, dtype=torch.bool)
+            grid_evaluated = torch.zeros(rows, dtype=torch.bool)
         else:
             infeasible, grid_evaluated = result.infeasible, result.swept
         accept_rate = (torch.full((rows,), float("nan"), dtype=torch.float32)

@@ -620,7 +620,8 @@ class GaussianFirstRound:
         prepared = self._prepared(observation, kernel_current)
         if prepared is None:
             return None
-        table = self.grid.squashed(self.grid.axis_points_of_loc(loc.contiguous())).contiguous()
+        points = self.grid.axis_points_of_loc(loc.contiguous())  # a new tensor [R, D, P]
+        table = points.tanh_() if self.grid.squash == "tanh" else points.contiguous()
         return (*prepared, table)
 
     def predicted_safe(self, observation: torch.Tensor, actions: torch.Tensor
@@ -803,7 +804,9 @@ class GaussianFirstRound:
         grid, rows = self.grid, observation.shape[0]
         loc, scale = loc.contiguous(), scale.contiguous()
         uniforms = torch.rand(rows, grid.num_axes, k, dtype=torch.float64) if random else None
-        index, evaluated = torch.empty(2, rows, dtype=torch.int64)  # the kernel sets both
+        # one tensor each: unpacking torch.empty(2, rows) iterates in Python (microseconds)
+        index = torch.empty(rows, dtype=torch.int64)  # the kernel sets both
+        evaluated = torch.empty(rows, dtype=torch.int64)
         candidates = torch.empty(rows, k, dtype=torch.int64)
         safe = torch.empty(rows, k, dtype=torch.bool)
         decided = torch.empty(rows, dtype=torch.bool)
@@ -811,11 +814,14 @@ class GaussianFirstRound:
         if accept_rate_samples:  # as the eager filter's uniform draws
             uniform = torch.randint(grid.num_candidates, (rows, accept_rate_samples))
         action = torch.empty(rows, grid.action_dim, dtype=torch.float32)
-        fraction, safe_mass, alpha = torch.empty(3, rows, dtype=torch.float32)
+        fraction = torch.empty(rows, dtype=torch.float32)
+        safe_mass = torch.empty(rows, dtype=torch.float32)
+        alpha = torch.empty(rows, dtype=torch.float32)
         sweep = sweep and grid.num_candidates <= SWEEP_MAX_CANDIDATES
         swept = infeasible = sweep_uniforms = None
         if sweep:  # the sweep's draws: one per left row, in row order
-            swept, infeasible = torch.empty(2, rows, dtype=torch.bool)
+            swept = torch.empty(rows, dtype=torch.bool)
+            infeasible = torch.empty(rows, dtype=torch.bool)
             sweep_uniforms = torch.rand(rows, dtype=torch.float64) if random else None
             if keep_action is not None and (keep_action.dtype != torch.float32
                                             or keep_action.device.type != "cpu"

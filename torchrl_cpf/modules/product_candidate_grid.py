@@ -190,7 +190,8 @@ class ProductCandidateGrid(TensorDictModuleBase, abc.ABC):
 
     def __getstate__(self) -> dict:
         state = dict(super().__getstate__())
-        for cache in ("_index_powers_cache", "_axis_index_cache"):  # rebuilt on first use
+        # rebuilt on first use
+        for cache in ("_index_powers_cache", "_axis_index_cache", "_offsets_cache"):
             state.pop(cache, None)
         return state
 
