@@ -269,27 +269,7 @@ def test_pickled_and_copied_grids_rebuild_their_index_caches():
     index = torch.randint(0, grid.num_candidates, (3, 9))
     actions = grid.candidate_actions(td, index)  # fills the caches
     assert "_axis_index_cache" in grid.__dict__
-    grid.offsets_as(torch.float32)
-    assert "_offsets_cache" in grid.__dict__
     for other in (pickle.loads(pickle.dumps(grid)), copy.deepcopy(grid)):
         assert "_axis_index_cache" not in other.__dict__
-        assert "_offsets_cache" not in other.__dict__
         assert "_index_powers_cache" not in other.__dict__
         assert torch.equal(other.candidate_actions(td, index), actions)
-
-
-def test_converted_offsets_follow_in_place_changes_and_replacements():
-    grid = GaussianGridCandidates(2, half_width=1.0, step=0.5)
-    loc = torch.tensor([[0.25, -0.5]])
-    first = grid.offsets_as(torch.float32)
-    assert grid.offsets_as(torch.float32) is first  # kept between calls
-    assert grid.offsets_as(torch.float64) is grid.offsets
-    with torch.no_grad():
-        grid.offsets[0] = -0.75  # an in-place write bumps the version
-    assert grid.offsets_as(torch.float32).tolist() == [-0.75, -0.5, 0.0, 0.5, 1.0]
-    grid.offsets = torch.linspace(-2.0, 2.0, 5, dtype=torch.float64)  # a replaced buffer
-    expected = loc.unsqueeze(-1) + torch.linspace(-2.0, 2.0, 5)
-    assert torch.equal(grid.axis_points_of_loc(loc), expected)
-    with torch.inference_mode():  # an inference tensor has no version: converted each call
-        grid.offsets = torch.linspace(-1.0, 1.0, 5, dtype=torch.float64)
-    assert grid.offsets_as(torch.float32).tolist() == [-1.0, -0.5, 0.0, 0.5, 1.0]

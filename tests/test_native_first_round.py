@@ -1068,8 +1068,9 @@ def test_an_out_of_range_safety_index_raises_as_the_eager_path():
 
 
 def test_the_kernel_follows_an_in_place_change_of_the_grid_offsets():
-    """The squashed points' table uses the grid's kept float32 offsets: after an in-place write
-    to ``offsets`` the native decisions are the full grid's at the new points."""
+    """The squashed points' table is built from the grid's offsets at every call: after an
+    in-place write to ``offsets`` (``.data`` too, which moves no version counter) the native
+    decisions are the full grid's at the new points."""
     est = estimator()
     g = grid()
     td = states(6, seed=21)
@@ -1077,8 +1078,7 @@ def test_the_kernel_follows_an_in_place_change_of_the_grid_offsets():
     filt = CPFFilter(g, est)
     with set_exploration_type(DETERMINISTIC):
         before = filt(td.clone())["action"]
-    with torch.no_grad():
-        g.offsets.mul_(0.5)  # the same number of points, half as far apart
+    g.offsets.data.mul_(0.5)  # the same number of points, half as far apart
     assert_decides_as_full_grid(est, g, td, native=filt)
     with set_exploration_type(DETERMINISTIC):
         after = filt(td.clone())

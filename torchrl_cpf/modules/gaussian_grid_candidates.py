@@ -154,38 +154,7 @@ class GaussianGridCandidates(ProductCandidateGrid):
 
     def axis_points_of_loc(self, loc: torch.Tensor) -> torch.Tensor:
         """:meth:`axis_points` from the ``loc`` tensor ``[*B, D]`` itself."""
-        return loc.unsqueeze(-1) + self.offsets_as(loc.dtype)
-
-    def offsets_as(self, dtype: torch.dtype) -> torch.Tensor:
-        """``offsets.to(dtype)``, kept between calls while ``offsets`` is the same tensor with
-        the same version (the conversion was a tenth of a one-state filter decision); do not
-        modify the result in place.
-
-        Examples:
-            >>> import torch
-            >>> grid = GaussianGridCandidates(2, half_width=1.0, step=0.5)
-            >>> grid.offsets_as(torch.float32).tolist()
-            [-1.0, -0.5, 0.0, 0.5, 1.0]
-            >>> with torch.no_grad():
-            ...     grid.offsets.mul_(2.0)  # an in-place change is seen
-            >>> grid.offsets_as(torch.float32).tolist()
-            [-2.0, -1.0, 0.0, 1.0, 2.0]
-        """
-        offsets = self.offsets
-        if dtype == offsets.dtype:
-            return offsets
-        try:
-            version = offsets._version
-        except RuntimeError:  # an inference tensor has no version counter: convert each time
-            return offsets.to(dtype)
-        cached = self.__dict__.get("_offsets_cache")  # (offsets, version, dtype, converted)
-        if (cached is not None and cached[0] is offsets and cached[1] == version
-                and cached[2] == dtype and cached[3].device == offsets.device):
-            return cached[3]
-        converted = offsets.to(dtype)
-        # through __dict__: not a buffer (a state_dict entry) and no nn.Module __setattr__
-        self.__dict__["_offsets_cache"] = (offsets, version, dtype, converted)
-        return converted
+        return loc.unsqueeze(-1) + self.offsets.to(loc.dtype)
 
     def points_to_actions(self, tensordict: TensorDictBase, points: torch.Tensor) -> torch.Tensor:
         """Squash the pre-squash grid points: ``tanh(x)`` (or ``x`` when ``squash=None``)."""

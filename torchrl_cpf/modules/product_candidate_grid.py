@@ -190,8 +190,7 @@ class ProductCandidateGrid(TensorDictModuleBase, abc.ABC):
 
     def __getstate__(self) -> dict:
         state = dict(super().__getstate__())
-        # rebuilt on first use
-        for cache in ("_index_powers_cache", "_axis_index_cache", "_offsets_cache"):
+        for cache in ("_index_powers_cache", "_axis_index_cache"):  # rebuilt on first use
             state.pop(cache, None)
         return state
 
