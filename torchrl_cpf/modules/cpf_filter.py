@@ -184,6 +184,7 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torchrl.envs.utils import ExplorationType, exploration_type
 
+from torchrl_cpf.modules.forward_hook_check import first_hooked_module, hooked_module_names
 from torchrl_cpf.modules.interval_safe_set import block_mask, grid_blocks, interval_safe_mask
 from torchrl_cpf.modules.product_candidate_grid import ProductCandidateGrid
 
@@ -439,6 +440,10 @@ class CPFFilter(TensorDictModuleBase):
             action. ``DefaultActionTransform(fallback_key=...)`` uses it instead of a constant
             default action (default ``False``; see ``docs/decisions.md``).
         observation_key, action_key: entries read / written.
+
+    A forward hook, pre-hook or replaced ``forward`` on a module of the estimator or of the
+    grid's networks raises a ``ValueError`` at the call: the filter computes those networks
+    through their layers and would not run it (:mod:`~torchrl_cpf.modules.forward_hook_check`).
 
     See the module docstring for the outputs.
     """
@@ -1495,6 +1500,7 @@ class CPFFilter(TensorDictModuleBase):
         or use it in autograd as before. A custom estimator or grid must therefore not need
         autograd inside its evaluation (``torch.enable_grad()`` there fails under inference
         mode); the project's own never do."""
+        self._check_networks_unhooked()
         batch = tensordict.batch_size
         mode = exploration_type()
         if mode is None:
@@ -1552,6 +1558,29 @@ class CPFFilter(TensorDictModuleBase):
             outputs[LEAST_UNSAFE_ACTION_KEY] = shaped(out.least_unsafe_action)
         _write_outputs(tensordict, self.action_key, shaped(action), outputs)
         return tensordict
+
+    def _check_networks_unhooked(self) -> None:
+        """The clear error for a forward hook, pre-hook or replaced ``forward`` on the
+        estimator's or the grid's networks (:mod:`~torchrl_cpf.modules.forward_hook_check`:
+        the filter's evaluations, bounds and kernels compute their layers directly, so its
+        decisions would not be the hooked network's). The filter's own hooks are fine."""
+        modules = self.__dict__["_modules"]
+        estimator, grid = modules.get("estimator"), modules.get("candidates")
+        children = [*(() if estimator is None else estimator.__dict__.get("_modules", {}).values()),
+                    *(() if grid is None else grid.__dict__.get("_modules", {}).values())]
+        if first_hooked_module(children) is None:
+            return
+        named = [(f"{name}.{child_name}", child) for name in ("estimator", "candidates")
+                 if (root := modules.get(name)) is not None
+                 for child_name, child in root.named_children()]
+        raise ValueError(
+            f"CPFFilter: {', '.join(hooked_module_names(named))} has a forward hook, a forward "
+            "pre-hook or a replaced forward. The filter evaluates the estimator's and the grid's "
+            "networks through their layers (shared per-state parts, interval bounds, native "
+            "kernels) and never runs such hooks, so its decisions would differ from the network "
+            "the calibration evaluated. Remove the hook (to observe activations, hook a copy of "
+            "the network); hooks on the CPFFilter itself are fine."
+        )
 
     def _native_kernel(self) -> Any:
         """The native kernels for this grid and estimator (``GaussianFirstRound``, built on
