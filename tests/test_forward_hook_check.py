@@ -11,7 +11,7 @@ from torch.nn.modules import module as torch_module
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_cpf.modules.cpf_filter import CPFFilter
-from torchrl_cpf.modules.forward_hook_check import (GLOBAL_HOOKS, first_hooked_module,
+from torchrl_cpf.modules.forward_hook_check import (filter_network_parts, first_hooked_module,
                                                     hooked_module_names)
 from torchrl_cpf.modules.gaussian_grid_candidates import GaussianGridCandidates
 from torchrl_cpf.modules.safety_margin_estimator import SafetyMarginEstimator
@@ -33,25 +33,26 @@ def shift(module, args, output):  # noqa: ANN001, ANN201
 
 def test_first_hooked_module_finds_each_kind_of_override():
     net = nn.Sequential(nn.Linear(2, 3), nn.ReLU(), nn.Sequential(nn.Linear(3, 1)))
-    assert first_hooked_module([net]) is None
+    parts = [(("net",), net, frozenset({"forward", "decode"}), True)]
+    assert first_hooked_module(parts) is None
     handle = net[2][0].register_forward_hook(shift)
-    assert first_hooked_module([net]) is net[2][0]
-    assert hooked_module_names([("net", net)]) == ["net.2.0"]
+    assert first_hooked_module(parts) is net[2][0]
+    assert hooked_module_names(parts) == ["net.2.0"]
     handle.remove()
     handle = net[0].register_forward_pre_hook(lambda module, args: None)
-    assert first_hooked_module([net]) is net[0]
+    assert first_hooked_module(parts) is net[0]
     handle.remove()
     net[1].forward = lambda x: x  # an instance attribute replacing the class's forward
-    assert first_hooked_module([net]) is net[1]
+    assert first_hooked_module(parts) is net[1]
     del net[1].forward
-    assert first_hooked_module([net]) is None
-    handle = torch_module.register_module_forward_hook(lambda module, args, output: None)
-    try:
-        assert first_hooked_module([net]) is True
-        assert hooked_module_names([("net", net)]) == [GLOBAL_HOOKS]
-    finally:
-        handle.remove()
-    assert first_hooked_module([net]) is None
+    net.decode = lambda x: x  # one of the root's own methods
+    assert first_hooked_module(parts) is net
+    assert hooked_module_names(parts) == ["net"]
+    del net.decode
+    net[0].decode = lambda x: x  # below the root only forward counts
+    assert first_hooked_module(parts) is None
+    net[2].append(net)  # a cycle ends the walk
+    assert first_hooked_module(parts) is None
 
 
 @pytest.mark.parametrize("where", ["trunk", "first_layer", "pre_hook", "replaced_forward"])
@@ -88,7 +89,11 @@ def test_a_hooked_estimator_raises_the_clear_error_on_every_path(where, native):
     assert torch.equal(fast_out["cpf", "candidate_index"], full["cpf", "candidate_index"])
 
 
-def test_a_global_module_hook_raises_and_the_filters_own_hook_does_not():
+def test_global_module_hooks_and_the_filters_own_hooks_are_fine():
+    """Global hooks are profilers' and trackers' (FlopCounterMode, ModuleTracker): they observe
+    every module and run on the filter's module calls as before."""
+    from torch.utils.flop_counter import FlopCounterMode
+
     est, grid, td = bear_problem()
     filt = CPFFilter(grid, est)
     seen = []
@@ -99,13 +104,37 @@ def test_a_global_module_hook_raises_and_the_filters_own_hook_does_not():
     handle.remove()
     handle = torch_module.register_module_forward_hook(lambda module, args, output: None)
     try:
-        with set_exploration_type(ExplorationType.RANDOM), pytest.raises(
-                ValueError, match="global module forward hook"):
+        with set_exploration_type(ExplorationType.RANDOM):
             filt(td.clone())
     finally:
         handle.remove()
-    with set_exploration_type(ExplorationType.RANDOM):
+    with FlopCounterMode(display=False), set_exploration_type(ExplorationType.DETERMINISTIC):
         filt(td.clone())
+
+
+def test_an_instance_override_of_the_candidate_evaluation_raises():
+    """Replacing ``forward_candidates`` on the network made the native and eager paths
+    disagree (the native kernel reads the weights)."""
+    est, grid, td = bear_problem()
+    original = est.module.forward_candidates
+    est.module.forward_candidates = lambda observation, actions: original(observation, actions) - 5
+    with set_exploration_type(ExplorationType.RANDOM), pytest.raises(
+            ValueError, match=r"estimator\.module has a forward hook"):
+        CPFFilter(grid, est)(td.clone())
+    del est.module.forward_candidates
+    with set_exploration_type(ExplorationType.RANDOM):
+        CPFFilter(grid, est)(td.clone())
+
+
+def test_the_message_names_every_hooked_module():
+    est, grid, td = bear_problem()
+    handles = [est.module.trunk[0].register_forward_pre_hook(lambda module, args: None),
+               est.module.trunk[2].register_forward_hook(shift)]
+    with pytest.raises(ValueError, match=r"estimator\.module\.trunk\.0, "
+                                         r"estimator\.module\.trunk\.2 have a forward hook"):
+        CPFFilter(grid, est)(td.clone())
+    for handle in handles:
+        handle.remove()
 
 
 def test_a_hooked_bcq_decoder_raises_the_clear_error():
@@ -121,11 +150,23 @@ def test_a_hooked_bcq_decoder_raises_the_clear_error():
     grid = LatentGridCandidates(actor, points_per_axis=3)
     td = TensorDict({"observation": torch.rand(3, 5)}, [3])
     filt = CPFFilter(grid, est)
-    handle = actor.vae.decoder_input.register_forward_hook(shift)
-    with set_exploration_type(ExplorationType.RANDOM), pytest.raises(
-            ValueError, match="candidates.vae.decoder_input"):
+    for module, name in ((actor.vae.decoder_input, "candidates.vae.decoder_input"),
+                         (actor.perturbation.output_layer,
+                          "candidates.perturbation.output_layer")):
+        handle = module.register_forward_hook(shift)
+        with set_exploration_type(ExplorationType.RANDOM), pytest.raises(ValueError, match=name):
+            filt(td.clone())
+        handle.remove()
+    # the encoder, which the filter never runs, and the VAE's own forward (the actor and the
+    # filter call decode) may carry hooks
+    handles = [actor.vae.encoder_hidden.register_forward_hook(lambda m, a, out: out * 0),
+               actor.vae.register_forward_hook(lambda m, a, out: None)]
+    assert [part[0] for part in filter_network_parts(est, grid)][:2] == [
+        ("estimator", "module"), ("candidates", "vae")]
+    with set_exploration_type(ExplorationType.RANDOM):
         filt(td.clone())
-    handle.remove()
+    for handle in handles:
+        handle.remove()
     with set_exploration_type(ExplorationType.RANDOM):
         out = filt(td.clone())
     assert out["action"].shape == (3, 2)

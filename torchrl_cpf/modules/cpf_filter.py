@@ -184,7 +184,8 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torchrl.envs.utils import ExplorationType, exploration_type
 
-from torchrl_cpf.modules.forward_hook_check import first_hooked_module, hooked_module_names
+from torchrl_cpf.modules.forward_hook_check import (filter_network_parts, first_hooked_module,
+                                                    hooked_module_names)
 from torchrl_cpf.modules.interval_safe_set import block_mask, grid_blocks, interval_safe_mask
 from torchrl_cpf.modules.product_candidate_grid import ProductCandidateGrid
 
@@ -441,9 +442,10 @@ class CPFFilter(TensorDictModuleBase):
             default action (default ``False``; see ``docs/decisions.md``).
         observation_key, action_key: entries read / written.
 
-    A forward hook, pre-hook or replaced ``forward`` on a module of the estimator or of the
-    grid's networks raises a ``ValueError`` at the call: the filter computes those networks
-    through their layers and would not run it (:mod:`~torchrl_cpf.modules.forward_hook_check`).
+    A forward hook, pre-hook or replaced method on a module the filter evaluates (the
+    estimator's network, a latent grid's decoder and perturbation) raises a ``ValueError`` at
+    the call: the filter computes those networks through their layers and would not run it
+    (:mod:`~torchrl_cpf.modules.forward_hook_check`).
 
     See the module docstring for the outputs.
     """
@@ -1560,26 +1562,24 @@ class CPFFilter(TensorDictModuleBase):
         return tensordict
 
     def _check_networks_unhooked(self) -> None:
-        """The clear error for a forward hook, pre-hook or replaced ``forward`` on the
-        estimator's or the grid's networks (:mod:`~torchrl_cpf.modules.forward_hook_check`:
-        the filter's evaluations, bounds and kernels compute their layers directly, so its
-        decisions would not be the hooked network's). The filter's own hooks are fine."""
+        """The clear error for a forward hook, pre-hook or replaced method on the networks the
+        filter evaluates (:mod:`~torchrl_cpf.modules.forward_hook_check`: its evaluations,
+        bounds and kernels compute their layers directly, so its decisions would not be the
+        hooked network's). The filter's own hooks, and global module hooks, are fine."""
         modules = self.__dict__["_modules"]
-        estimator, grid = modules.get("estimator"), modules.get("candidates")
-        children = [*(() if estimator is None else estimator.__dict__.get("_modules", {}).values()),
-                    *(() if grid is None else grid.__dict__.get("_modules", {}).values())]
-        if first_hooked_module(children) is None:
+        parts = filter_network_parts(modules.get("estimator"), modules.get("candidates"))
+        if first_hooked_module(parts) is None:
             return
-        named = [(f"{name}.{child_name}", child) for name in ("estimator", "candidates")
-                 if (root := modules.get(name)) is not None
-                 for child_name, child in root.named_children()]
+        names = hooked_module_names(parts)
         raise ValueError(
-            f"CPFFilter: {', '.join(hooked_module_names(named))} has a forward hook, a forward "
-            "pre-hook or a replaced forward. The filter evaluates the estimator's and the grid's "
-            "networks through their layers (shared per-state parts, interval bounds, native "
-            "kernels) and never runs such hooks, so its decisions would differ from the network "
-            "the calibration evaluated. Remove the hook (to observe activations, hook a copy of "
-            "the network); hooks on the CPFFilter itself are fine."
+            f"CPFFilter: {', '.join(names)} {'has' if len(names) == 1 else 'have'} a forward "
+            "hook, a forward pre-hook or an instance attribute replacing a method the filter "
+            "computes. The filter evaluates the estimator's and the grid's networks through "
+            "their layers (shared per-state parts, interval bounds, native kernels) and never "
+            "runs such hooks, so its decisions would differ from the network the calibration "
+            "evaluated. Remove it (to observe activations, hook a copy of the network; for "
+            "weight normalisation use torch.nn.utils.parametrizations); hooks on the CPFFilter "
+            "itself are fine."
         )
 
     def _native_kernel(self) -> Any:

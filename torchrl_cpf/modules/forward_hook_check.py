@@ -1,23 +1,27 @@
 """Which of a filter's networks would compute otherwise than their layers say.
 
 :class:`~torchrl_cpf.modules.cpf_filter.CPFFilter` evaluates its estimator and a latent grid's
-BCQ networks through their layers' arithmetic: the per-state part of a first layer applied
-once to many candidates, interval and linear-relaxation bounds from the weights, and the
-native kernels that read the weights directly. None of these runs a forward hook, a forward
-pre-hook or an instance attribute that replaces a module's ``forward``, while the calibration
-(``predict_margins``) and training call the modules and run some of them. A hook that changes an
-output would then make the filter's decisions differ from the network that was calibrated, and
-its paths (native, eager, full grid) differ from each other. :func:`first_hooked_module` finds
-such a module (or a global hook of ``torch.nn.modules.module``) so that the filter can say so.
+BCQ decoder and perturbation through their layers' arithmetic: the per-state part of a first
+layer applied once to many candidates, interval and linear-relaxation bounds from the weights,
+and native kernels that read the weights directly. None of these runs a forward hook, a forward
+pre-hook or an instance attribute that replaces one of the methods they stand for, while the
+calibration (``predict_margins``) and training call the modules and run some of them. A hook
+that changes an output would then make the filter's decisions differ from the network that was
+calibrated, and its paths (native, eager, full grid) differ from each other.
+:func:`filter_network_parts` lists what the filter evaluates (the VAE's encoder, which it never
+runs, is left out), and :func:`first_hooked_module` finds a module among them that has such a
+hook. Global module hooks (``register_module_forward_hook``: profilers and trackers such as
+``FlopCounterMode``) are not counted: they observe every module.
 
 Examples:
     >>> import torch
     >>> from torch import nn
     >>> net = nn.Sequential(nn.Linear(2, 3), nn.ReLU(), nn.Linear(3, 1))
-    >>> first_hooked_module([net]) is None
+    >>> parts = [(("net",), net, frozenset({"forward"}), True)]
+    >>> first_hooked_module(parts) is None
     True
     >>> handle = net[2].register_forward_hook(lambda module, args, output: output * 2)
-    >>> hooked_module_names([("net", net)])
+    >>> hooked_module_names(parts)
     ['net.2']
     >>> handle.remove()
 """
@@ -26,58 +30,100 @@ from __future__ import annotations
 from collections.abc import Iterable
 
 from torch import nn
-from torch.nn.modules import module as _torch_module
 
-__all__ = ["GLOBAL_HOOKS", "first_hooked_module", "global_forward_hooks", "hooked_module_names"]
+__all__ = ["ESTIMATOR_METHODS", "filter_network_parts", "first_hooked_module",
+           "hooked_module_names"]
 
-#: What :func:`hooked_module_names` reports for a hook registered for every module.
-GLOBAL_HOOKS = "a global module forward hook (torch.nn.modules.module.register_module_forward_hook)"
-
-
-def global_forward_hooks() -> bool:
-    """A forward hook or pre-hook is registered for every module (torch's global hooks)."""
-    return bool(_torch_module._global_forward_hooks or _torch_module._global_forward_pre_hooks
-                or _torch_module._global_forward_hooks_always_called)
-
-
+#: The estimator network's methods the filter's paths stand for (``_SplitInputMLP``).
+ESTIMATOR_METHODS = ("forward", "forward_candidates", "state_part", "candidates_from_state_part",
+                     "normalize")
+#: The latent grid's VAE methods the decoding stands for (the VAE itself is not walked: the
+#: filter never runs its encoder).
+DECODER_METHODS = ("decode", "decode_pre_tanh", "_mlp", "decode_bounds")
+DECODER_LAYERS = ("decoder_input", "decoder_hidden", "decoder_head")
+#: The perturbation's methods (its candidates and its bounds).
+PERTURBATION_METHODS = ("forward", "bounds")
+_FORWARD = ("forward",)
 _NO_CHILDREN: dict = {}
+_MAX_MODULES = 100_000
+
+#: ``(name, module, methods, walk)``: the name as a tuple of its dotted parts; with ``walk``
+#: the module's hooks and every module below it (their hooks and ``forward``) are checked,
+#: else only the instance attributes named ``methods`` (a module whose own forward the filter
+#: never calls, such as the VAE).
+Part = tuple[tuple[str, ...], nn.Module, frozenset, bool]
+_ESTIMATOR = frozenset(ESTIMATOR_METHODS)
+_DECODER = frozenset(DECODER_METHODS)
+_PERTURBATION = frozenset(PERTURBATION_METHODS)
+_FORWARD_ONLY = frozenset(_FORWARD)
 
 
-def _own_hooks(module: nn.Module) -> bool:
-    state = module.__dict__
-    return bool(state.get("_forward_hooks") or state.get("_forward_pre_hooks")
-                or "forward" in state or "__call__" in state)
+def filter_network_parts(estimator: nn.Module | None, candidates: nn.Module | None
+                         ) -> list[Part]:
+    """What a filter with this estimator and grid evaluates through its layers: the
+    estimator's network (its ``module``; the estimator's own children for other estimators)
+    and the grid's networks (a BCQ VAE's decoder layers and the VAE's decoding methods, the
+    perturbation; every child for other grids)."""
+    parts: list[Part] = []
+    if estimator is not None:
+        children = estimator.__dict__.get("_modules", _NO_CHILDREN)
+        network = children.get("module")
+        if network is not None:
+            parts.append((("estimator", "module"), network, _ESTIMATOR, True))
+        else:
+            parts.extend((("estimator", name), child, _FORWARD_ONLY, True)
+                         for name, child in children.items() if child is not None)
+    if candidates is not None:
+        for name, child in candidates.__dict__.get("_modules", _NO_CHILDREN).items():
+            if child is None:
+                continue
+            layers = child.__dict__.get("_modules", _NO_CHILDREN)
+            if name == "vae" and all(layers.get(layer) is not None for layer in DECODER_LAYERS):
+                parts.append((("candidates", "vae"), child, _DECODER, False))
+                parts.extend((("candidates", "vae", layer), layers[layer], _FORWARD_ONLY, True)
+                             for layer in DECODER_LAYERS)
+            elif name == "perturbation":
+                parts.append((("candidates", "perturbation"), child, _PERTURBATION, True))
+            else:
+                parts.append((("candidates", name), child, _FORWARD_ONLY, True))
+    return parts
 
 
-def first_hooked_module(roots: Iterable[nn.Module]) -> nn.Module | bool | None:
-    """The first module in the trees under ``roots`` (the roots included) with a forward hook,
-    a forward pre-hook or an instance attribute ``forward``/``__call__``; ``True`` where a
-    global module hook is registered; ``None`` where every module computes as its class.
-    (Read from the instance dicts: an ``nn.Module`` attribute lookup costs about a microsecond,
-    and the filter walks its networks at every call.)"""
-    if (_torch_module._global_forward_hooks or _torch_module._global_forward_pre_hooks
-            or _torch_module._global_forward_hooks_always_called):
-        return True
-    stack = list(roots)
-    pop, extend = stack.pop, stack.extend
-    while stack:
-        module = pop()
-        if module is None:  # a child registered as None
-            continue
-        state = module.__dict__
-        if (state.get("_forward_hooks") or state.get("_forward_pre_hooks")
-                or "forward" in state or "__call__" in state):
+def _hooked(state: dict, methods: frozenset, hooks: bool = True) -> bool:
+    return bool((hooks and (state.get("_forward_hooks") or state.get("_forward_pre_hooks")))
+                or not methods.isdisjoint(state))
+
+
+def first_hooked_module(parts: Iterable[Part]) -> nn.Module | None:
+    """The first module of ``parts`` (see :data:`Part`) with a forward hook, a forward
+    pre-hook or an instance attribute replacing one of the part's ``methods`` (``forward``
+    below a part), or ``None``. Read from the instance dicts: an ``nn.Module`` attribute
+    lookup costs about a microsecond, and the filter checks at every call."""
+    budget = _MAX_MODULES  # a module graph with a cycle ends the walk instead of hanging
+    for _, module, methods, walk in parts:
+        if _hooked(module.__dict__, methods, hooks=walk):
             return module
-        extend(state.get("_modules", _NO_CHILDREN).values())
+        if not walk:
+            continue
+        stack = list(module.__dict__.get("_modules", _NO_CHILDREN).values())
+        pop, extend = stack.pop, stack.extend
+        while stack and budget:
+            budget -= 1
+            child = pop()
+            if child is None:  # a child registered as None
+                continue
+            state = child.__dict__
+            if state.get("_forward_hooks") or state.get("_forward_pre_hooks") or "forward" in state:
+                return child
+            extend(state.get("_modules", _NO_CHILDREN).values())
     return None
 
 
-def hooked_module_names(named_roots: Iterable[tuple[str, nn.Module]]) -> list[str]:
-    """The dotted names of every module that :func:`first_hooked_module` would report, under
-    ``(name, root)`` pairs, and :data:`GLOBAL_HOOKS` first where a global hook is registered."""
-    names = [GLOBAL_HOOKS] if global_forward_hooks() else []
-    for prefix, root in named_roots:
-        for name, module in root.named_modules():
-            if _own_hooks(module):
-                names.append(".".join(part for part in (prefix, name) if part))
+def hooked_module_names(parts: Iterable[Part]) -> list[str]:
+    """The dotted names of every module that :func:`first_hooked_module` would report."""
+    names = []
+    for prefix, module, methods, walk in parts:
+        for name, child in module.named_modules() if walk else [("", module)]:
+            if _hooked(child.__dict__, methods if child is module else _FORWARD_ONLY, walk):
+                names.append(".".join(piece for piece in (*prefix, name) if piece))
     return names
