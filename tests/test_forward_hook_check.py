@@ -170,3 +170,35 @@ def test_a_hooked_bcq_decoder_raises_the_clear_error():
     with set_exploration_type(ExplorationType.RANDOM):
         out = filt(td.clone())
     assert out["action"].shape == (3, 2)
+
+
+def test_a_layer_subclass_with_its_own_forward_raises_and_one_without_does_not():
+    """A Linear subclass that shifted its output by -5 in the estimator's trunk: the default
+    full grid's interval pruning (bounds from the weights) found 3 of these 6 states
+    infeasible that the plain evaluation of every candidate finds feasible."""
+    from torchrl_cpf.modules.forward_hook_check import layer_class_departs
+
+    class Shifted(nn.Linear):
+        def forward(self, x):  # noqa: ANN001, ANN201
+            return super().forward(x) - 5.0
+
+    class Tagged(nn.Linear):  # the stock forward: fine
+        pass
+
+    assert layer_class_departs(Shifted) and not layer_class_departs(Tagged)
+    est, grid, td = bear_problem()
+    last = est.module.trunk[-1]
+    for cls, raises in ((Shifted, True), (Tagged, False)):
+        layer = cls(last.in_features, last.out_features)
+        layer.load_state_dict(last.state_dict())
+        est.module.trunk[-1] = layer
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            if raises:
+                with pytest.raises(ValueError, match=r"estimator\.module\.trunk\.3 has .*layer "
+                                                     r"class with its own forward"):
+                    CPFFilter(grid, est, fast=False)(td.clone())
+            else:
+                pruned = CPFFilter(grid, est, fast=False)(td.clone())
+                plain = CPFFilter(grid, est, fast=False, interval_pruning=False)(td.clone())
+                assert torch.equal(pruned["cpf", "candidate_index"],
+                                   plain["cpf", "candidate_index"])

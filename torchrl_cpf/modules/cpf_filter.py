@@ -1573,13 +1573,14 @@ class CPFFilter(TensorDictModuleBase):
         names = hooked_module_names(parts)
         raise ValueError(
             f"CPFFilter: {', '.join(names)} {'has' if len(names) == 1 else 'have'} a forward "
-            "hook, a forward pre-hook or an instance attribute replacing a method the filter "
-            "computes. The filter evaluates the estimator's and the grid's networks through "
-            "their layers (shared per-state parts, interval bounds, native kernels) and never "
-            "runs such hooks, so its decisions would differ from the network the calibration "
-            "evaluated. Remove it (to observe activations, hook a copy of the network; for "
-            "weight normalisation use torch.nn.utils.parametrizations); hooks on the CPFFilter "
-            "itself are fine."
+            "hook, a forward pre-hook, an instance attribute replacing a method the filter "
+            "computes, or a layer class with its own forward (e.g. a Linear subclass). The "
+            "filter evaluates the estimator's and the grid's networks through their layers "
+            "(shared per-state parts, interval bounds, native kernels) and never runs such "
+            "code, so its decisions would differ from the network the calibration evaluated. "
+            "Remove it (to observe activations, hook a copy of the network; for weight "
+            "normalisation use torch.nn.utils.parametrizations); hooks on the CPFFilter itself "
+            "are fine."
         )
 
     def _native_kernel(self) -> Any:

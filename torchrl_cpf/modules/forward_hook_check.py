@@ -32,7 +32,7 @@ from collections.abc import Iterable
 from torch import nn
 
 __all__ = ["ESTIMATOR_METHODS", "filter_network_parts", "first_hooked_module",
-           "hooked_module_names"]
+           "hooked_module_names", "layer_class_departs"]
 
 #: The estimator network's methods the filter's paths stand for (``_SplitInputMLP``).
 ESTIMATOR_METHODS = ("forward", "forward_candidates", "state_part", "candidates_from_state_part",
@@ -89,6 +89,42 @@ def filter_network_parts(estimator: nn.Module | None, candidates: nn.Module | No
     return parts
 
 
+# the layer classes whose arithmetic the filter's bounds and kernels reproduce; a subclass
+# with another ``forward`` computes something they do not see (a verdict per class)
+_LAYER_CLASSES: tuple[type, ...] | None = None
+_CLASS_DEPARTS: dict[type, bool] = {}
+
+
+def _layer_classes() -> tuple[type, ...]:
+    global _LAYER_CLASSES
+    if _LAYER_CLASSES is None:  # imported here: those modules import the filter's helpers
+        from torchrl_cpf.modules.safety_margin_estimator import _MONOTONE_ACTIVATIONS
+        from torchrl_cpf.modules.split_input_linear import SplitInputLinear
+
+        _LAYER_CLASSES = (nn.Linear, SplitInputLinear, nn.Sequential, *_MONOTONE_ACTIVATIONS)
+    return _LAYER_CLASSES
+
+
+def layer_class_departs(cls: type) -> bool:
+    """``cls`` derives from a layer class whose arithmetic the filter reproduces (``Linear``,
+    ``SplitInputLinear``, ``Sequential``, the monotone activations) with another ``forward``
+    (e.g. a LoRA- or QAT-style ``Linear``).
+
+    Examples:
+        >>> class Shifted(nn.Linear):
+        ...     def forward(self, x):
+        ...         return super().forward(x) - 1.0
+        >>> layer_class_departs(Shifted), layer_class_departs(nn.Linear)
+        (True, False)
+    """
+    verdict = _CLASS_DEPARTS.get(cls)
+    if verdict is None:
+        verdict = any(issubclass(cls, base) and cls.forward is not base.forward
+                      for base in _layer_classes())
+        _CLASS_DEPARTS[cls] = verdict
+    return verdict
+
+
 def _hooked(state: dict, methods: frozenset, hooks: bool = True) -> bool:
     return bool((hooks and (state.get("_forward_hooks") or state.get("_forward_pre_hooks")))
                 or not methods.isdisjoint(state))
@@ -113,7 +149,9 @@ def first_hooked_module(parts: Iterable[Part]) -> nn.Module | None:
             if child is None:  # a child registered as None
                 continue
             state = child.__dict__
-            if state.get("_forward_hooks") or state.get("_forward_pre_hooks") or "forward" in state:
+            if (state.get("_forward_hooks") or state.get("_forward_pre_hooks")
+                    or "forward" in state or _CLASS_DEPARTS.get(type(child)) is not False
+                    and layer_class_departs(type(child))):
                 return child
             extend(state.get("_modules", _NO_CHILDREN).values())
     return None
@@ -124,6 +162,7 @@ def hooked_module_names(parts: Iterable[Part]) -> list[str]:
     names = []
     for prefix, module, methods, walk in parts:
         for name, child in module.named_modules() if walk else [("", module)]:
-            if _hooked(child.__dict__, methods if child is module else _FORWARD_ONLY, walk):
+            if _hooked(child.__dict__, methods if child is module else _FORWARD_ONLY, walk) or (
+                    child is not module and layer_class_departs(type(child))):
                 names.append(".".join(piece for piece in (*prefix, name) if piece))
     return names
