@@ -280,3 +280,41 @@ def test_grid_action_boxes_fall_back_to_the_action_range():
 def test_error_bad_box_splits(bad):
     with pytest.raises(ValueError, match="box_splits must be a non-negative int"):
         LatentGridCandidates(StandInBCQActor(), box_splits=bad)
+
+
+def test_subclasses_with_their_own_decoding_need_their_own_bounds():
+    """The inherited bounds bound the stock decoding: a subclass that decodes otherwise gets
+    no bounds (the filter then evaluates the candidates) unless it brings its own; the
+    perturbation likewise. The latent grid's proofs follow."""
+    from torchrl_cpf.modules.bcq_actor import BCQActor
+    from torchrl_cpf.modules.bcq_perturbation import BCQPerturbation
+    from torchrl_cpf.modules.conditional_vae import ConditionalVAE
+
+    class Halved(ConditionalVAE):
+        def decode(self, observation, z):  # noqa: ANN001, ANN201
+            return super().decode(observation, z) * 0.5
+
+    class HalvedWithBounds(Halved):
+        def decode_bounds(self, *args, **kwargs):  # noqa: ANN002, ANN003, ANN201
+            low, high = super().decode_bounds(*args, **kwargs)
+            return low * 0.5, high * 0.5
+
+    class OwnBoundsOnly(ConditionalVAE):
+        def decode_bounds(self, *args, **kwargs):  # noqa: ANN002, ANN003, ANN201
+            return super().decode_bounds(*args, **kwargs)
+
+    class Doubled(BCQPerturbation):
+        def forward(self, observation, action):  # noqa: ANN001, ANN201
+            return super().forward(observation, action) * 2
+
+    assert ConditionalVAE(6, 2).supports_interval_bounds
+    assert not Halved(6, 2).supports_interval_bounds
+    assert HalvedWithBounds(6, 2).supports_interval_bounds
+    assert OwnBoundsOnly(6, 2).supports_interval_bounds
+    assert BCQPerturbation(6, 2).supports_interval_bounds
+    assert not Doubled(6, 2).supports_interval_bounds
+    assert not ConditionalVAE(6, 2, matmul_dtype=torch.bfloat16).supports_interval_bounds
+    perturbation = BCQPerturbation(6, 2, hidden_sizes=[16])
+    stock = LatentGridCandidates(BCQActor(ConditionalVAE(6, 2), perturbation, num_samples=1))
+    halved = LatentGridCandidates(BCQActor(Halved(6, 2), perturbation, num_samples=1))
+    assert stock._decoder_bounds_apply() and not halved._decoder_bounds_apply()

@@ -81,8 +81,11 @@ class BCQPerturbation(nn.Module):
 
     @property
     def supports_interval_bounds(self) -> bool:
-        """:meth:`bounds` applies: full-precision products only."""
-        return self.matmul_dtype is None
+        """:meth:`bounds` applies: full-precision products only, and the forward it bounds is
+        this class's (a subclass with its own ``forward`` needs its own ``bounds``)."""
+        cls = type(self)
+        return self.matmul_dtype is None and (
+            cls.forward is BCQPerturbation.forward or cls.bounds is not BCQPerturbation.bounds)
 
     @torch.no_grad()
     def bounds(

@@ -113,8 +113,22 @@ class ConditionalVAE(nn.Module):
     @property
     def supports_interval_bounds(self) -> bool:
         """:meth:`decode_bounds` applies: full-precision products only (bf16 rounding is not
-        bounded by float64 interval arithmetic)."""
-        return self.matmul_dtype is None
+        bounded by float64 interval arithmetic), and the decoding it bounds is this class's (a
+        subclass with its own ``decode``, ``decode_pre_tanh`` or ``_mlp`` needs its own
+        ``decode_bounds``: the inherited one bounds another function).
+
+        Examples:
+            >>> class Halved(ConditionalVAE):
+            ...     def decode(self, observation, z):
+            ...         return super().decode(observation, z) * 0.5
+            >>> ConditionalVAE(3, 2).supports_interval_bounds, Halved(3, 2).supports_interval_bounds
+            (True, False)
+        """
+        cls = type(self)
+        decoding_is_ours = all(getattr(cls, name) is getattr(ConditionalVAE, name)
+                               for name in ("decode", "decode_pre_tanh", "_mlp"))
+        return self.matmul_dtype is None and (
+            decoding_is_ours or cls.decode_bounds is not ConditionalVAE.decode_bounds)
 
     @torch.no_grad()
     def decode_bounds(
