@@ -13,6 +13,11 @@ from torchrl_cpf.modules.split_input_linear import SplitInputLinear
 from torchrl_cpf.utils.argument_checks import check_ordered_bounds, check_positive_int
 
 
+#: The methods that decode (what ``decode_bounds`` bounds, the native candidates replace, and
+#: the filter's network check guards).
+DECODING_METHODS = ("decode", "decode_pre_tanh", "_mlp")
+
+
 class ConditionalVAE(nn.Module):
     """A VAE of the behaviour policy ``p(a | s)`` (Fujimoto et al., BCQ; OSRL's ``VAE``).
 
@@ -126,7 +131,7 @@ class ConditionalVAE(nn.Module):
         """
         cls = type(self)
         decoding_is_ours = all(getattr(cls, name) is getattr(ConditionalVAE, name)
-                               for name in ("decode", "decode_pre_tanh", "_mlp"))
+                               for name in DECODING_METHODS)
         return self.matmul_dtype is None and (
             decoding_is_ours or cls.decode_bounds is not ConditionalVAE.decode_bounds)
 

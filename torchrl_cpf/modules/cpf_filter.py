@@ -442,9 +442,10 @@ class CPFFilter(TensorDictModuleBase):
             default action (default ``False``; see ``docs/decisions.md``).
         observation_key, action_key: entries read / written.
 
-    A forward hook, pre-hook or replaced method on a module the filter evaluates (the
-    estimator's network, a latent grid's decoder and perturbation) raises a ``ValueError`` at
-    the call: the filter computes those networks through their layers and would not run it
+    A forward hook, pre-hook, replaced method or layer class with its own forward (a
+    ``Linear`` subclass) on a module the filter evaluates (the estimator's network, a latent
+    grid's decoder and perturbation) raises a ``ValueError`` at the call: the filter computes
+    those networks through their layers and would not run it
     (:mod:`~torchrl_cpf.modules.forward_hook_check`).
 
     See the module docstring for the outputs.
@@ -1562,8 +1563,8 @@ class CPFFilter(TensorDictModuleBase):
         return tensordict
 
     def _check_networks_unhooked(self) -> None:
-        """The clear error for a forward hook, pre-hook or replaced method on the networks the
-        filter evaluates (:mod:`~torchrl_cpf.modules.forward_hook_check`: its evaluations,
+        """The clear error for a forward hook, pre-hook, replaced method or layer class with
+        its own forward on the networks the filter evaluates (:mod:`~torchrl_cpf.modules.forward_hook_check`: its evaluations,
         bounds and kernels compute their layers directly, so its decisions would not be the
         hooked network's). The filter's own hooks, and global module hooks, are fine."""
         modules = self.__dict__["_modules"]

@@ -31,31 +31,29 @@ from collections.abc import Iterable
 
 from torch import nn
 
-__all__ = ["ESTIMATOR_METHODS", "filter_network_parts", "first_hooked_module",
-           "hooked_module_names", "layer_class_departs"]
+from torchrl_cpf.modules.conditional_vae import DECODING_METHODS
+
+__all__ = ["DECODER_METHODS", "ESTIMATOR_METHODS", "PERTURBATION_METHODS", "filter_network_parts",
+           "first_hooked_module", "hooked_module_names", "layer_class_departs"]
 
 #: The estimator network's methods the filter's paths stand for (``_SplitInputMLP``).
-ESTIMATOR_METHODS = ("forward", "forward_candidates", "state_part", "candidates_from_state_part",
-                     "normalize")
+ESTIMATOR_METHODS = frozenset({"forward", "forward_candidates", "state_part",
+                               "candidates_from_state_part", "normalize"})
 #: The latent grid's VAE methods the decoding stands for (the VAE itself is not walked: the
 #: filter never runs its encoder).
-DECODER_METHODS = ("decode", "decode_pre_tanh", "_mlp", "decode_bounds")
+DECODER_METHODS = frozenset({*DECODING_METHODS, "decode_bounds"})
 DECODER_LAYERS = ("decoder_input", "decoder_hidden", "decoder_head")
 #: The perturbation's methods (its candidates and its bounds).
-PERTURBATION_METHODS = ("forward", "bounds")
-_FORWARD = ("forward",)
+PERTURBATION_METHODS = frozenset({"forward", "bounds"})
+_FORWARD_ONLY = frozenset({"forward"})
 _NO_CHILDREN: dict = {}
 _MAX_MODULES = 100_000
 
-#: ``(name, module, methods, walk)``: the name as a tuple of its dotted parts; with ``walk``
-#: the module's hooks and every module below it (their hooks and ``forward``) are checked,
-#: else only the instance attributes named ``methods`` (a module whose own forward the filter
-#: never calls, such as the VAE).
+#: ``(name, module, methods, walk)``: the name as a tuple of its dotted parts. The instance
+#: attributes named ``methods`` are checked on ``module``; with ``walk`` also its hooks, and
+#: every module below it (its hooks, an instance ``forward``, a layer class with its own
+#: forward); without, ``module``'s own forward is never called by the filter (the VAE).
 Part = tuple[tuple[str, ...], nn.Module, frozenset, bool]
-_ESTIMATOR = frozenset(ESTIMATOR_METHODS)
-_DECODER = frozenset(DECODER_METHODS)
-_PERTURBATION = frozenset(PERTURBATION_METHODS)
-_FORWARD_ONLY = frozenset(_FORWARD)
 
 
 def filter_network_parts(estimator: nn.Module | None, candidates: nn.Module | None
@@ -69,7 +67,7 @@ def filter_network_parts(estimator: nn.Module | None, candidates: nn.Module | No
         children = estimator.__dict__.get("_modules", _NO_CHILDREN)
         network = children.get("module")
         if network is not None:
-            parts.append((("estimator", "module"), network, _ESTIMATOR, True))
+            parts.append((("estimator", "module"), network, ESTIMATOR_METHODS, True))
         else:
             parts.extend((("estimator", name), child, _FORWARD_ONLY, True)
                          for name, child in children.items() if child is not None)
@@ -79,11 +77,11 @@ def filter_network_parts(estimator: nn.Module | None, candidates: nn.Module | No
                 continue
             layers = child.__dict__.get("_modules", _NO_CHILDREN)
             if name == "vae" and all(layers.get(layer) is not None for layer in DECODER_LAYERS):
-                parts.append((("candidates", "vae"), child, _DECODER, False))
+                parts.append((("candidates", "vae"), child, DECODER_METHODS, False))
                 parts.extend((("candidates", "vae", layer), layers[layer], _FORWARD_ONLY, True)
                              for layer in DECODER_LAYERS)
             elif name == "perturbation":
-                parts.append((("candidates", "perturbation"), child, _PERTURBATION, True))
+                parts.append((("candidates", "perturbation"), child, PERTURBATION_METHODS, True))
             else:
                 parts.append((("candidates", name), child, _FORWARD_ONLY, True))
     return parts

@@ -15,7 +15,7 @@ networks in any summation order and tanh within ``ELEMENTWISE_ULPS``, so they ho
 Examples:
     >>> import torch
     >>> from torchrl_cpf.modules.bcq_perturbation import BCQPerturbation
-    >>> from torchrl_cpf.modules.conditional_vae import ConditionalVAE
+    >>> from torchrl_cpf.modules.conditional_vae import DECODING_METHODS, ConditionalVAE
     >>> vae, xi = ConditionalVAE(3, 2, hidden_size=16), BCQPerturbation(3, 2, hidden_sizes=[8])
     >>> obs, z = torch.randn(2, 3), torch.rand(2, 5, 4) - 0.5
     >>> actions = native_candidate_actions(vae, xi, obs, z)
@@ -34,7 +34,7 @@ from torch.nn.modules import module as torch_module
 from torch.nn.utils import parametrize
 
 from torchrl_cpf.modules.bcq_perturbation import BCQPerturbation
-from torchrl_cpf.modules.conditional_vae import ConditionalVAE
+from torchrl_cpf.modules.conditional_vae import DECODING_METHODS, ConditionalVAE
 from torchrl_cpf.modules.linear_relaxation_bounds import own_methods
 from torchrl_cpf.modules.split_input_linear import SplitInputLinear
 
@@ -139,7 +139,7 @@ def _pointer(t: torch.Tensor | None) -> int | None:
     return None if t is None else t.data_ptr()
 
 
-_OWN_METHODS = ("forward", "decode", "decode_pre_tanh", "_mlp")
+_OWN_METHODS = ("forward", *DECODING_METHODS)
 
 
 def _parametrized(module: nn.Module) -> bool:
@@ -181,7 +181,7 @@ def _kernel_tensors(vae: Any, perturbation: Any, obs_dim: int, latent_dim: int
             or perturbation.observation_dim != obs_dim):
         return None  # the forward raises its own clear error
     # a subclass that computes its actions otherwise is left to its own forward
-    if not (own_methods(vae, ConditionalVAE, ("decode", "decode_pre_tanh", "_mlp"))
+    if not (own_methods(vae, ConditionalVAE, DECODING_METHODS)
             and own_methods(perturbation, BCQPerturbation, ("forward",))):
         return None
     if not (_float32_matmul(vae) and _float32_matmul(perturbation)
