@@ -17,3 +17,14 @@ def one_thread() -> Iterator[None]:
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(threads)
+
+
+def on_threads(threads: int, function, *args):  # noqa: ANN001, ANN002, ANN201
+    """``function(*args)`` with ``threads`` torch intra-op threads (the native kernels split
+    their calls over as many), the previous count restored after."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        return function(*args)
+    finally:
+        torch.set_num_threads(previous)

@@ -18,7 +18,9 @@ from torchrl_cpf.modules.bcq_perturbation import BCQPerturbation
 from torchrl_cpf.modules.conditional_vae import ConditionalVAE
 from torchrl_cpf.modules.latent_grid_candidates import LatentGridCandidates
 from torchrl_cpf.modules.native_bcq_candidates import native_candidate_actions, native_tanh
-from torchrl_cpf.modules.native_first_round import native_library
+from torchrl_cpf.modules.native_first_round import native_library, native_threads
+
+from conftest import on_threads
 
 pytestmark = pytest.mark.skipif(native_library() is None, reason="no native kernel")
 
@@ -90,6 +92,19 @@ def test_a_candidates_action_does_not_depend_on_the_other_candidates_of_the_call
                                          torch.stack([z[4, 30:40], z[0, :10]]))
     assert torch.equal(whole[4, 33], alone[0, 0])
     assert torch.equal(whole[4, 30:40], mixed[0]) and torch.equal(whole[0, :10], mixed[1])
+
+
+@pytest.mark.parametrize("rows,k", [(1, 1), (1, 100), (3, 77), (10, 130), (2, 1100), (40, 3)])
+def test_the_actions_are_the_same_on_any_number_of_threads(rows, k):
+    """A call's candidates split into parts on up to torch's thread count (one state's
+    candidates too): the actions are those of one thread, bit for bit."""
+    vae, xi = networks(scale=2.0)
+    obs, z = torch.randn(rows, 7), torch.rand(rows, k, 4) - 0.5
+    with torch.no_grad():
+        one = on_threads(1, native_candidate_actions, vae, xi, obs, z)
+        for threads in (2, 3, 8):
+            assert on_threads(threads, native_threads) == threads
+            assert torch.equal(on_threads(threads, native_candidate_actions, vae, xi, obs, z), one)
 
 
 def test_native_actions_lie_in_the_proofs_bounds():

@@ -24,6 +24,8 @@ from torchrl_cpf.modules.gaussian_grid_candidates import GaussianGridCandidates
 from torchrl_cpf.modules.native_first_round import GaussianFirstRound, native_library
 from torchrl_cpf.modules.safety_margin_estimator import SafetyMarginEstimator
 
+from conftest import on_threads
+
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 OBS_DIM = 6
@@ -1087,3 +1089,38 @@ def test_the_kernel_follows_an_in_place_change_of_the_grid_offsets():
     assert feasible.any()
     assert torch.equal(after["action"][feasible], full["action"][feasible])
     assert not torch.equal(after["action"], before)
+
+
+@needs_kernel
+@pytest.mark.parametrize("rows,m", [(1, 300), (3, 50), (30, 64), (40, 7)])
+def test_predicted_safe_is_the_same_on_any_number_of_threads(rows, m):
+    """The kernel's estimator evaluations split their rows into parts on up to torch's thread
+    count: the decisions are those of one thread, and the estimator's own."""
+    est = estimator()
+    kernel = GaussianFirstRound(grid(), est)
+    g = torch.Generator().manual_seed(rows)
+    s = torch.rand(rows, OBS_DIM, generator=g) * 4 - 2
+    a = torch.rand(rows, m, 2, generator=g) * 2 - 1
+    one = on_threads(1, kernel.predicted_safe, s, a)
+    assert one is not None
+    with torch.no_grad():
+        assert torch.equal(one, ~est.predicted_unsafe_for_candidates(s, a))
+    for threads in (2, 3, 8):
+        assert torch.equal(on_threads(threads, kernel.predicted_safe, s, a), one)
+
+
+@needs_kernel
+def test_a_compiler_without_openmp_builds_the_posix_thread_kernels(monkeypatch, tmp_path):
+    """Where the compiler rejects the OpenMP flag the library is built without it (its parts
+    on POSIX threads of their own), and its split calls decide as one thread does."""
+    monkeypatch.setattr(native_module, "_LIBRARY", False)
+    monkeypatch.setenv("TORCHRL_CPF_NATIVE_DIR", str(tmp_path))
+    monkeypatch.setattr(native_module, "_OPENMP_FLAGS", ["-fno-such-option-for-cpf"])
+    assert native_library() is not None
+    (built,) = tmp_path.glob("*.so")
+    assert b"libgomp" not in built.read_bytes()  # no OpenMP runtime linked
+    kernel = GaussianFirstRound(grid(), estimator())
+    g = torch.Generator().manual_seed(0)
+    s, a = torch.rand(12, OBS_DIM, generator=g) * 4 - 2, torch.rand(12, 40, 2, generator=g) * 2 - 1
+    one = on_threads(1, kernel.predicted_safe, s, a)
+    assert one is not None and torch.equal(on_threads(3, kernel.predicted_safe, s, a), one)

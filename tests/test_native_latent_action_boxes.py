@@ -15,6 +15,7 @@ from torchrl_cpf.modules.native_bcq_candidates import native_candidate_actions
 from torchrl_cpf.modules.native_first_round import native_library
 from torchrl_cpf.modules.native_latent_action_boxes import native_latent_action_boxes
 
+from conftest import on_threads
 from test_native_bcq_candidates import networks  # the same small networks
 
 pytestmark = pytest.mark.skipif(native_library() is None, reason="no native kernel")
@@ -47,6 +48,19 @@ def test_boxes_are_the_two_methods_boxes(activation, scale, rows, boxes):
     for got, want in zip(fused, reference):  # libm's tanh against torch's: the last bits
         torch.testing.assert_close(got, want, rtol=0, atol=1e-13)
     assert bool((fused[0] <= fused[1]).all())
+
+
+@pytest.mark.parametrize("rows,boxes", [(1, 1), (1, 16), (2, 1), (3, 16), (7, 5)])
+def test_boxes_are_the_same_on_any_number_of_threads(rows, boxes):
+    """A call's boxes split into parts on up to torch's thread count, across and within
+    states: the boxes are those of one thread, bit for bit."""
+    vae, xi = networks(scale=4.0)
+    obs = torch.randn(rows, 7) * 2
+    z_low, z_high = latent_boxes(boxes)
+    one = on_threads(1, native_latent_action_boxes, vae, xi, obs, z_low, z_high)
+    for threads in (2, 3, 8):
+        split = on_threads(threads, native_latent_action_boxes, vae, xi, obs, z_low, z_high)
+        assert torch.equal(split[0], one[0]) and torch.equal(split[1], one[1])
 
 
 def test_boxes_hold_every_decoded_and_perturbed_action():

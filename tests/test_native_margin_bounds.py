@@ -10,6 +10,8 @@ import torchrl_cpf.modules.safety_margin_estimator as estimator_module
 from torchrl_cpf.modules.native_first_round import native_library
 from torchrl_cpf.modules.safety_margin_estimator import SafetyMarginEstimator
 
+from conftest import on_threads
+
 pytestmark = pytest.mark.skipif(native_library() is None, reason="no native kernel")
 
 
@@ -75,6 +77,21 @@ def test_bounds_are_the_pytorch_steps_bounds(kind, rows, m):
     torch.testing.assert_close(lower, want_lower, rtol=0, atol=1e-13)
     torch.testing.assert_close(upper, want_upper, rtol=0, atol=1e-13)
     assert bool((lower <= upper).all())
+
+
+@pytest.mark.parametrize("kind", KINDS[::2])
+@pytest.mark.parametrize("rows,m", [(1, 1), (1, 9), (4, 16), (3, 70)])
+def test_bounds_are_the_same_on_any_number_of_threads(kind, rows, m):
+    """A call's boxes split into parts on up to torch's thread count, across and within
+    states: the bounds are those of one thread, bit for bit."""
+    est = estimator(**kind)
+    obs, low, high = boxes(rows, m)
+    (one, calls) = on_threads(1, native_bounds, est, obs, low, high)
+    assert calls == [True]
+    for threads in (2, 3, 8):
+        (split, calls) = on_threads(threads, native_bounds, est, obs, low, high)
+        assert calls == [True]
+        assert torch.equal(split[0], one[0]) and torch.equal(split[1], one[1])
 
 
 def test_bounds_hold_every_d_the_estimator_computes():

@@ -254,8 +254,9 @@ _COARSE_PAYS = 1.0 / 3.0
 _COARSE_MEMORY = 0.9
 _COARSE_RETRY = 16
 _COARSE_MIN_ROWS = 4.0  # the counts judge only from this many rows (decayed) on
-#: With more than one torch thread, the native kernel (one thread) evaluates at most this many
-#: (state, candidate) pairs per call; larger calls take torch's threaded matrix products.
+#: With more than one torch thread, the native kernel evaluates at most this many (state,
+#: candidate) pairs per call (it splits a call's states over the threads, never one state's
+#: candidates); larger calls take torch's threaded matrix products.
 _NATIVE_PAIRS_WITH_THREADS = 4096
 #: How the RANDOM fast path decides the rows that every round of draws rejected.
 RANDOM_FALLBACKS = ("search", "full_grid")

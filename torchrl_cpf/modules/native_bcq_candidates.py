@@ -228,7 +228,7 @@ def native_candidate_actions(vae: Any, perturbation: Any, observation: torch.Ten
     classes (reduced-precision products, subclasses, forward hooks, methods replaced on an
     instance and parametrized weights are left to the forward), autograd, or under
     ``torch.compile``, ``torch.jit`` tracing or functorch transforms."""
-    from torchrl_cpf.modules.native_first_round import native_library
+    from torchrl_cpf.modules.native_first_round import native_library, native_threads
 
     if (torch.compiler.is_compiling() or torch.jit.is_tracing() or torch.jit.is_scripting()
             or observation.ndim != 2 or points.ndim != 3
@@ -262,7 +262,7 @@ def native_candidate_actions(vae: Any, perturbation: Any, observation: torch.Ten
         p0.shape[0], p0.data_ptr(), p1.data_ptr(), _pointer(c0), len(steps), widths, per_w,
         per_b, ow.data_ptr(), _pointer(ob), int(perturbation.activation == "relu"),
         float(perturbation.phi * perturbation.max_action), float(perturbation.max_action),
-        actions.data_ptr())
+        native_threads(), actions.data_ptr())
     if status != 0:
         raise MemoryError("the native BCQ candidate kernel could not allocate its buffers")
     return actions

@@ -78,8 +78,8 @@ sets up its own for the call.
 
 The library (this source and ``native/linear_relaxation_bounds.c``, the native
 :func:`~torchrl_cpf.modules.linear_relaxation_bounds.split_mlp_bounds`) is compiled once per
-machine with the C compiler (``cc``, ``-O3 -march=native``) into ``$TORCHRL_CPF_NATIVE_DIR`` (default ``~/.cache/torchrl_cpf``), in
-about a second; without a compiler, or with ``TORCHRL_CPF_NATIVE=0``, :func:`native_library`
+machine with the C compiler (``cc``, ``-O3 -march=native``, with OpenMP where it has it) into
+``$TORCHRL_CPF_NATIVE_DIR`` (default ``~/.cache/torchrl_cpf``), in a few seconds; without a compiler, or with ``TORCHRL_CPF_NATIVE=0``, :func:`native_library`
 returns ``None`` and the filter stays on its eager path (the same decisions).
 
 Examples:
@@ -126,15 +126,23 @@ from pathlib import Path
 import torch
 from torch import nn
 
-__all__ = ["FirstRound", "GaussianFirstRound", "SWEEP_MAX_CANDIDATES", "native_library"]
+__all__ = ["FirstRound", "GaussianFirstRound", "SWEEP_MAX_CANDIDATES", "native_library",
+           "native_threads"]
 
 # one library from every source: the first round and sweep, the linear-relaxation bounds
-# (native/linear_relaxation_bounds.c, bound in linear_relaxation_bounds.py) and BCQ's candidate
-# actions (native/bcq_candidate_actions.c, bound in native_bcq_candidates.py)
-_SOURCES = (Path(__file__).with_name("native") / "gaussian_first_round.c",
-            Path(__file__).with_name("native") / "linear_relaxation_bounds.c",
-            Path(__file__).with_name("native") / "bcq_candidate_actions.c")
-_FLAGS = ["-O3", "-march=native", "-fPIC", "-shared"]
+# (native/linear_relaxation_bounds.c, bound in linear_relaxation_bounds.py), BCQ's candidate
+# actions (native/bcq_candidate_actions.c, bound in native_bcq_candidates.py) and the parts
+# that those kernels' calls run on threads (native/parallel_parts.c and its header)
+_NATIVE = Path(__file__).with_name("native")
+_SOURCES = (_NATIVE / "gaussian_first_round.c", _NATIVE / "linear_relaxation_bounds.c",
+            _NATIVE / "bcq_candidate_actions.c", _NATIVE / "parallel_parts.c")
+_HEADERS = (_NATIVE / "parallel_parts.h",)
+_FLAGS = ["-O3", "-march=native", "-fPIC", "-shared", "-pthread"]
+# the kernels' parts on the process's OpenMP threads: torch's own pool (the same libgomp.so.1,
+# loaded once), so that they never compete with torch's spinning workers for the cores (POSIX
+# threads of their own did, and on two torch threads made the BCQ filter 10% slower, not
+# faster); a compiler without OpenMP builds the POSIX-thread version instead
+_OPENMP_FLAGS = ["-fopenmp"]
 _CPU_FIELDS = ("flags", "Features", "model name", "vendor_id", "CPU part", "CPU implementer")
 _LIBRARY: ctypes.CDLL | None | bool = False  # False: not tried yet
 # the filter sweeps grids of at most this many candidates (the paper's BEAR grid has 10,201):
@@ -173,8 +181,8 @@ def _machine_key(compiler: str) -> str:
         pass
     version = subprocess.run([compiler, "--version"], check=True, capture_output=True,
                              text=True).stdout
-    text = "\n".join([compiler, version, " ".join(_FLAGS), *cpu])
-    sources = b"".join(source.read_bytes() for source in _SOURCES)
+    text = "\n".join([compiler, version, " ".join([*_FLAGS, *_OPENMP_FLAGS]), *cpu])
+    sources = b"".join(source.read_bytes() for source in (*_SOURCES, *_HEADERS))
     return hashlib.sha256(sources + text.encode()).hexdigest()[:16]
 
 
@@ -182,9 +190,26 @@ def _build(compiler: str, target: Path) -> None:
     target.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=target.parent) as scratch:
         built = Path(scratch) / target.name
-        subprocess.run([compiler, *_FLAGS, *map(str, _SOURCES), "-o", str(built), "-lm"],
-                       check=True, capture_output=True, text=True)
+        command = [compiler, *_FLAGS, *map(str, _SOURCES), "-o", str(built), "-lm"]
+        try:
+            subprocess.run([*command, *_OPENMP_FLAGS], check=True, capture_output=True,
+                           text=True)
+        except subprocess.CalledProcessError:  # no OpenMP: the parts on POSIX threads
+            subprocess.run(command, check=True, capture_output=True, text=True)
         os.replace(built, target)  # atomic: concurrent builders leave one complete library
+
+
+def native_threads() -> int:
+    """How many threads a call of the kernels that split their work (BCQ's candidate actions,
+    the latent and margin bounds) may use: torch's intra-op thread count
+    (``torch.set_num_threads``, the recipes' ``threads``), so that the filter keeps to the
+    cores that the rest of the process is given. Their results do not depend on it.
+
+    Examples:
+        >>> native_threads() == torch.get_num_threads()
+        True
+    """
+    return torch.get_num_threads()
 
 
 def native_library() -> ctypes.CDLL | None:
@@ -231,7 +256,7 @@ def _load() -> ctypes.CDLL | None:
     safe.restype = ctypes.c_int
     safe.argtypes = [ctypes.c_int64, ctypes.c_int64, ctypes.POINTER(_Estimator),
                      ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int64, ctypes.c_void_p,
-                     ctypes.c_void_p]
+                     ctypes.c_int64, ctypes.c_void_p]
     grid_safe = library.cpf_grid_predicted_safe
     grid_safe.restype = ctypes.c_int
     grid_safe.argtypes = [ctypes.c_int64, ctypes.c_int64, ctypes.POINTER(_Estimator)] + [
@@ -263,17 +288,18 @@ def _load() -> ctypes.CDLL | None:
     candidates.argtypes = [ctypes.c_int64] * 5 + [ctypes.c_void_p] * 2 + [ctypes.c_int64] + [
         ctypes.c_void_p] * 3 + [ctypes.c_int64] + [ctypes.c_void_p] * 4 + [ctypes.c_int64] + [
         ctypes.c_void_p] * 3 + [ctypes.c_int64] + [ctypes.c_void_p] * 5 + [
-        ctypes.c_int, ctypes.c_float, ctypes.c_float, ctypes.c_void_p]
+        ctypes.c_int, ctypes.c_float, ctypes.c_float, ctypes.c_int64, ctypes.c_void_p]
     boxes = library.cpf_latent_action_boxes
     boxes.restype = ctypes.c_int
     boxes.argtypes = [ctypes.c_int64] * 5 + [ctypes.c_void_p] * 5 + [
         ctypes.c_int, ctypes.c_double, ctypes.c_double, ctypes.c_int64] + [
-        ctypes.c_double] * 5 + [ctypes.c_void_p] * 2
+        ctypes.c_double] * 5 + [ctypes.c_int64] + [ctypes.c_void_p] * 2
     margins = library.cpf_margin_bounds
     margins.restype = ctypes.c_int
     margins.argtypes = [ctypes.c_int64] * 4 + [ctypes.c_void_p] * 5 + [
         ctypes.c_int64, ctypes.c_double, ctypes.c_double, ctypes.c_double, ctypes.c_void_p,
-        ctypes.c_double, ctypes.c_double, ctypes.c_int64, ctypes.c_double] + [ctypes.c_void_p] * 2
+        ctypes.c_double, ctypes.c_double, ctypes.c_int64, ctypes.c_double, ctypes.c_int64] + [
+        ctypes.c_void_p] * 2
     library.cpf_tanh_float.restype = None
     library.cpf_tanh_float.argtypes = [ctypes.c_int64, ctypes.c_void_p, ctypes.c_void_p]
     return library
@@ -660,7 +686,7 @@ class GaussianFirstRound:
         status = native_library().cpf_predicted_safe(
             actions.shape[0], actions.shape[1], ctypes.byref(struct), observation.data_ptr(),
             _pointer(current), 0 if current is None else current.shape[-1], actions.data_ptr(),
-            safe.data_ptr())
+            native_threads(), safe.data_ptr())
         del keep
         return safe if status == 0 else None
 

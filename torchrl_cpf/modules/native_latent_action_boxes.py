@@ -34,6 +34,7 @@ import torch
 from torch import nn
 
 from torchrl_cpf.modules.interval_bounds import ELEMENTWISE_ULPS, unit_roundoff
+from torchrl_cpf.modules.native_first_round import native_threads
 from torchrl_cpf.modules.linear_relaxation_bounds import (_F32_MAX, _F32_TINY, _F32_TINY_EPS,
                                                           _F32_U, _float64_parameters,
                                                           _native_box_inputs, _native_network,
@@ -102,7 +103,7 @@ def native_latent_action_boxes(vae: Any, perturbation: Any, observation: torch.T
         ctypes.addressof(decoder_struct), ctypes.addressof(moved_struct),
         int(perturbation.activation == "relu"), unit_roundoff(torch.float32, matmul=True),
         _F32_U, ELEMENTWISE_ULPS, _F32_TINY, _F32_TINY_EPS, _F32_MAX,
-        perturbation.phi * perturbation.max_action, perturbation.max_action,
+        perturbation.phi * perturbation.max_action, perturbation.max_action, native_threads(),
         low.data_ptr(), high.data_ptr())
     if status != 0:
         raise MemoryError("the native latent action boxes could not allocate their buffers")

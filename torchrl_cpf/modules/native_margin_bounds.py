@@ -28,6 +28,7 @@ import torch
 from torch import nn
 
 from torchrl_cpf.modules.interval_bounds import ELEMENTWISE_ULPS, unit_roundoff
+from torchrl_cpf.modules.native_first_round import native_threads
 from torchrl_cpf.modules.linear_relaxation_bounds import (_F32_MAX, _F32_TINY, _F32_TINY_EPS,
                                                           _network_struct, _split_mlp_plan)
 
@@ -73,7 +74,7 @@ def native_margin_bounds(
         upper64.data_ptr(), ctypes.addressof(struct), heads, u_matmul,
         _F32_TINY_EPS, _F32_MAX, None if current64 is None else current64.data_ptr(),
         max_change if bounded else 0.0, unit_roundoff(torch.float32), ELEMENTWISE_ULPS, _F32_TINY,
-        low.data_ptr(), high.data_ptr())
+        native_threads(), low.data_ptr(), high.data_ptr())
     if status != 0:
         raise MemoryError("the native margin bounds could not allocate their buffers")
     return low, high

@@ -16,16 +16,21 @@
  * within 2 ulps (cpf_tanh_float, checked over every float32 against float64 tanh).
  *
  * Layout: activations are feature-major ([width][m], m candidates padded to CB), in chunks of
- * CHUNK candidates so that the buffers stay in the cache. */
+ * CHUNK candidates so that the buffers stay in the cache. A call's candidates are split into
+ * parts on threads (parallel_parts.c) at multiples of CB: the blocks are those of one part,
+ * so the actions do not depend on the number of threads. */
 #include <math.h>
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
 
+#include "parallel_parts.h"
+
 typedef float F8 __attribute__((vector_size(32)));
 
 #define CB 16      /* candidates per block of accumulators */
 #define CHUNK 512  /* candidates per chunk (a multiple of CB) */
+#define PART_CANDIDATES 16 /* the fewest candidates of a call's part on a thread of its own */
 
 /* tanh of 8 floats, in float32: |x| < 0.5625 by x + x^3 P(x^2) (P of degree 4, fitted to
  * tanh on that interval: relative error 2.8e-9 with its float coefficients), below 9.1 as
@@ -222,13 +227,81 @@ static void first_layer(const float *restrict w, int64_t L, int64_t n_out,
     }
 }
 
+/* One call's inputs (cpf_bcq_candidate_actions), shared read-only by its parts. */
+typedef struct {
+    int64_t k, O, L, A, H, H2, G, num_hidden, width, last;
+    const float *z, *dec_w1, *dec_hidden, *dec_hidden_b, *dec_head, *dec_head_b, *per_p1;
+    const int64_t *per_widths;
+    const float *const *per_w, *const *per_b;
+    const float *per_out, *per_out_b, *dec_part, *per_part;
+    int per_relu, dec_skip, per_skip;
+    float scale, max_action;
+    float *actions;
+} CandidateCall;
+
+/* The candidates [begin, end) of the flat R * k (begin a multiple of CB: the blocks of 16
+ * are those of a call in one part), in chunks of CHUNK with their own scratch. */
+static int candidate_part(void *context, int64_t begin, int64_t end) {
+    const CandidateCall *cc = context;
+    const int64_t k = cc->k, L = cc->L, A = cc->A, H = cc->H, G = cc->G, width = cc->width;
+    float *buf = malloc(sizeof(float) * (size_t)(3 * width * CHUNK + 2 * A * CHUNK));
+    int32_t *list = malloc(sizeof(int32_t) * (size_t)width);
+    int64_t *rows = malloc(sizeof(int64_t) * CHUNK);
+    if (!buf || !list || !rows) {
+        free(buf);
+        free(list);
+        free(rows);
+        return -1;
+    }
+    float *x = buf, *h = x + width * CHUNK, *g = h + width * CHUNK, *a = g + width * CHUNK;
+    float *d = a + A * CHUNK;
+    for (int64_t first = begin; first < end; first += CHUNK) {
+        const int64_t count = end - first < CHUNK ? end - first : CHUNK;
+        const int64_t m = (count + CB - 1) / CB * CB;
+        for (int64_t l = 0; l < L; l++) /* the latent points, feature-major, zero padding */
+            for (int64_t c = 0; c < m; c++)
+                x[l * m + c] = c < count ? cc->z[(first + c) * L + l] : 0.0f;
+        for (int64_t c = 0; c < m; c++) rows[c] = (first + (c < count ? c : 0)) / k; /* states */
+        first_layer(cc->dec_w1, L, H, cc->dec_part, x, h, m, 1, rows);
+        linear(cc->dec_hidden, cc->dec_hidden_b, H, cc->H2, h, g, m, 1, cc->dec_skip, list);
+        linear(cc->dec_head, cc->dec_head_b, cc->H2, A, g, a, m, 0, 0, list);
+        tanh_array(a, A * m); /* the decoded actions D(s, z) */
+        first_layer(cc->per_p1, A, G, cc->per_part, a, h, m, cc->per_relu ? 1 : 2, rows);
+        float *in = h, *out = g;
+        int64_t n_in = G;
+        for (int64_t i = 0; i < cc->num_hidden; i++) {
+            const int64_t w_i = cc->per_widths[i];
+            linear(cc->per_w[i], cc->per_b[i], n_in, w_i, in, out, m, cc->per_relu, cc->per_skip,
+                   list);
+            if (!cc->per_relu) tanh_array(out, w_i * m);
+            float *t = in;
+            in = out;
+            out = t;
+            n_in = w_i;
+        }
+        linear(cc->per_out, cc->per_out_b, cc->last, A, in, d, m, 0, 0, list);
+        tanh_array(d, A * m);
+        for (int64_t c = 0; c < count; c++)
+            for (int64_t l = 0; l < A; l++) {
+                const float v = a[l * m + c] + cc->scale * d[l * m + c];
+                cc->actions[(first + c) * A + l] = v < -cc->max_action ? -cc->max_action
+                                                   : (v > cc->max_action ? cc->max_action : v);
+            }
+    }
+    free(buf);
+    free(list);
+    free(rows);
+    return 0;
+}
+
 /* The actions [R, k, A] of latent points z [R, k, L] at states s [R, O] (see the top). dec_*:
  * the decoder (w0 [H, O], w1 [H, L], b0 [H], hidden [H2, H] + bias, head [A, H2] + bias);
  * per_*: the perturbation (p0 [G, O], p1 [G, A], c0 [G], num_hidden layers of widths
  * per_widths with weights and biases, output [A, G_last] + bias), per_relu: ReLU hidden units
  * instead of tanh; scale = phi * max_action. A hidden layer's products leave out zero inputs
- * only where its weights are all finite (checked at every call). Returns 0, or -1 when out of
- * memory. */
+ * only where its weights are all finite (checked at every call). The candidates are split
+ * into at most `threads` parts of at least PART_CANDIDATES (cpf_run_parts; the same actions
+ * for any number). Returns 0, or -1 when out of memory. */
 int cpf_bcq_candidate_actions(int64_t R, int64_t k, int64_t O, int64_t L, int64_t A,
                               const float *s, const float *z, int64_t H, const float *dec_w0,
                               const float *dec_w1, const float *dec_b0, int64_t H2,
@@ -238,7 +311,7 @@ int cpf_bcq_candidate_actions(int64_t R, int64_t k, int64_t O, int64_t L, int64_
                               int64_t num_hidden, const int64_t *per_widths,
                               const float *const *per_w, const float *const *per_b,
                               const float *per_out, const float *per_out_b, int per_relu,
-                              float scale, float max_action, float *actions) {
+                              float scale, float max_action, int64_t threads, float *actions) {
     int64_t width = H > H2 ? H : H2;
     if (G > width) width = G;
     int64_t last = G;
@@ -248,60 +321,20 @@ int cpf_bcq_candidate_actions(int64_t R, int64_t k, int64_t O, int64_t L, int64_
     }
     if (A > width) width = A;
     if (L > width) width = L;
-    const int64_t total = R * k;
     float *dec_part = malloc(sizeof(float) * (size_t)(R * H + R * G));
-    float *buf = malloc(sizeof(float) * (size_t)(3 * width * CHUNK + 2 * A * CHUNK));
-    int32_t *list = malloc(sizeof(int32_t) * (size_t)width);
-    int64_t *rows = malloc(sizeof(int64_t) * CHUNK);
-    if (!dec_part || !buf || !list || !rows) {
-        free(dec_part);
-        free(buf);
-        free(list);
-        free(rows);
-        return -1;
-    }
+    if (!dec_part) return -1;
     float *per_part = dec_part + R * H;
-    const int dec_skip = all_finite(dec_hidden, H2 * H);
     int per_skip = 1;
     for (int64_t i = 0, n_in = G; i < num_hidden; n_in = per_widths[i], i++)
         per_skip = per_skip && all_finite(per_w[i], per_widths[i] * n_in);
     state_parts(dec_w0, dec_b0, O, H, s, R, dec_part);
     state_parts(per_p0, per_c0, O, G, s, R, per_part);
-    float *x = buf, *h = x + width * CHUNK, *g = h + width * CHUNK, *a = g + width * CHUNK;
-    float *d = a + A * CHUNK;
-    for (int64_t first = 0; first < total; first += CHUNK) {
-        const int64_t count = total - first < CHUNK ? total - first : CHUNK;
-        const int64_t m = (count + CB - 1) / CB * CB;
-        for (int64_t l = 0; l < L; l++) /* the latent points, feature-major, zero padding */
-            for (int64_t c = 0; c < m; c++) x[l * m + c] = c < count ? z[(first + c) * L + l] : 0.0f;
-        for (int64_t c = 0; c < m; c++) rows[c] = (first + (c < count ? c : 0)) / k; /* states */
-        first_layer(dec_w1, L, H, dec_part, x, h, m, 1, rows);
-        linear(dec_hidden, dec_hidden_b, H, H2, h, g, m, 1, dec_skip, list);
-        linear(dec_head, dec_head_b, H2, A, g, a, m, 0, 0, list);
-        tanh_array(a, A * m); /* the decoded actions D(s, z) */
-        first_layer(per_p1, A, G, per_part, a, h, m, per_relu ? 1 : 2, rows);
-        float *in = h, *out = g;
-        int64_t n_in = G;
-        for (int64_t i = 0; i < num_hidden; i++) {
-            linear(per_w[i], per_b[i], n_in, per_widths[i], in, out, m, per_relu, per_skip, list);
-            if (!per_relu) tanh_array(out, per_widths[i] * m);
-            float *t = in;
-            in = out;
-            out = t;
-            n_in = per_widths[i];
-        }
-        linear(per_out, per_out_b, last, A, in, d, m, 0, 0, list);
-        tanh_array(d, A * m);
-        for (int64_t c = 0; c < count; c++)
-            for (int64_t l = 0; l < A; l++) {
-                const float v = a[l * m + c] + scale * d[l * m + c];
-                actions[(first + c) * A + l] = v < -max_action ? -max_action
-                                               : (v > max_action ? max_action : v);
-            }
-    }
+    const CandidateCall call = {
+        k, O, L, A, H, H2, G, num_hidden, width, last, z, dec_w1, dec_hidden, dec_hidden_b,
+        dec_head, dec_head_b, per_p1, per_widths, per_w, per_b, per_out, per_out_b, dec_part,
+        per_part, per_relu, all_finite(dec_hidden, H2 * H), per_skip, scale, max_action, actions};
+    const int status = cpf_run_parts(threads, R * k, PART_CANDIDATES, CB, candidate_part,
+                                     (void *)&call);
     free(dec_part);
-    free(buf);
-    free(list);
-    free(rows);
-    return 0;
+    return status;
 }

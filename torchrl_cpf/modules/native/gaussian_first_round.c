@@ -26,6 +26,8 @@
 #include <stdlib.h>
 #include <string.h>
 
+#include "parallel_parts.h"
+
 typedef struct {
     int64_t obs_dim, action_dim, num_layers; /* num_layers: trunk Linear layers */
     const int64_t *widths; /* [num_layers + 1]: widths[0] = first hidden, last = heads */
@@ -36,6 +38,7 @@ typedef struct {
 } Estimator;
 
 #define BLOCK 16 /* candidates per vector of accumulators (one AVX-512 register) */
+#define PART_PAIRS 128 /* the fewest candidates of a call's part on a thread of its own */
 
 /* out[j][c] = act(b[j] + sum_i w[j][i] in[i][c]) for feature-major activations with m a
  * multiple of BLOCK: BLOCK candidates by 4 outputs of accumulators per pass over the inputs
@@ -694,33 +697,52 @@ int cpf_gaussian_first_round(
     return status == 1 && swept ? 4 : status;
 }
 
-/* d + b <= 0 of m candidates per state (actions [rows, m, A]) into out_safe [rows, m]; the
- * estimator as in the first round, BLOCK * 16 candidates per pass. Returns 0, or -1 for a
- * non-finite observation (the caller's eager path raises the clear error). */
-int cpf_predicted_safe(int64_t rows, int64_t m, const Estimator *e, const float *observation,
-                       const float *current, int64_t num_current, const float *actions,
-                       unsigned char *out_safe) {
-    if (current_fits(e, current, num_current) != 0) return 2;
-    const int64_t A = e->action_dim, width = max_width(e), pass = BLOCK * 16;
+/* One cpf_predicted_safe call's inputs, shared read-only by its parts. */
+typedef struct {
+    int64_t m, num_current;
+    const Estimator *e;
+    const float *observation, *current, *actions;
+    unsigned char *out_safe;
+} SafeCall;
+
+/* The rows [begin, end) of a cpf_predicted_safe call, with their own scratch. */
+static int predicted_safe_rows(void *context, int64_t begin, int64_t end) {
+    const SafeCall *c = context;
+    const Estimator *e = c->e;
+    const int64_t A = e->action_dim, width = max_width(e), pass = BLOCK * 16, m = c->m;
     float *work = (float *)malloc(sizeof(float) * (size_t)(2 * width * pass));
     float *scratch = (float *)malloc(sizeof(float) * (size_t)(e->obs_dim + e->widths[0]));
     float *logit = (float *)malloc(sizeof(float) * (size_t)pass);
     int status = (!work || !scratch || !logit) ? -1 : 0;
-    for (int64_t r = 0; r < rows && status == 0; ++r) {
-        const float *obs = observation + r * e->obs_dim;
+    for (int64_t r = begin; r < end && status == 0; ++r) {
+        const float *obs = c->observation + r * e->obs_dim;
         for (int64_t i = 0; i < e->obs_dim; ++i)
             if (!isfinite(obs[i])) status = -1;
         if (status) break;
         state_part_of(e, obs, scratch, scratch + e->obs_dim);
-        const float *row_current = current ? current + r * num_current : NULL;
+        const float *row_current = c->current ? c->current + r * c->num_current : NULL;
         for (int64_t start = 0; start < m; start += pass) {
             const int64_t count = m - start < pass ? m - start : pass;
-            evaluate(e, scratch + e->obs_dim, row_current, actions + (r * m + start) * A, count,
-                     logit, out_safe + r * m + start, work, width);
+            evaluate(e, scratch + e->obs_dim, row_current, c->actions + (r * m + start) * A,
+                     count, logit, c->out_safe + r * m + start, work, width);
         }
     }
     free(work); free(scratch); free(logit);
     return status;
+}
+
+/* d + b <= 0 of m candidates per state (actions [rows, m, A]) into out_safe [rows, m]; the
+ * estimator as in the first round, BLOCK * 16 candidates per pass; the rows in at most
+ * `threads` parts of at least PART_PAIRS candidates (the same decisions for any number).
+ * Returns 0, or -1 for a non-finite observation (the caller's eager path raises the clear
+ * error). */
+int cpf_predicted_safe(int64_t rows, int64_t m, const Estimator *e, const float *observation,
+                       const float *current, int64_t num_current, const float *actions,
+                       int64_t threads, unsigned char *out_safe) {
+    if (current_fits(e, current, num_current) != 0) return 2;
+    const SafeCall call = {m, num_current, e, observation, current, actions, out_safe};
+    const int64_t min_rows = m > 0 ? (PART_PAIRS + m - 1) / m : 1;
+    return cpf_run_parts(threads, rows, min_rows, 1, predicted_safe_rows, (void *)&call);
 }
 
 #define LANES 8 /* float64 partial sums per reduction (one AVX-512 register) */

@@ -18,11 +18,15 @@
  * cpf_interval_mlp_bounds is the interval counterpart (BCQPerturbation.bounds). At the end,
  * two calls make the Python steps around these kernels in C: cpf_latent_action_boxes (BCQ's
  * proof boxes, decoder then perturbation) and cpf_margin_bounds (the estimator's d after its
- * trunk). */
+ * trunk). These two split a call's boxes into parts on threads (parallel_parts.c): a box's
+ * bounds depend on its state and box only (a product's skipped inputs are exact zeros), so
+ * they do not depend on the number of threads. */
 #include <math.h>
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
+
+#include "parallel_parts.h"
 
 typedef double Lanes4 __attribute__((vector_size(32))); /* 4 doubles: one AVX2 register */
 
@@ -40,6 +44,7 @@ static inline Lanes4 splat4(double x) { return (Lanes4){x, x, x, x}; }
  * k that are zero in every row of a block are left out of its sums (ReLUs off on the whole
  * box, forms that do not depend on a unit): exact where WT is finite (0 * w = 0). */
 #define PANEL_ROWS 48
+#define PART_BOXES 2 /* the fewest boxes of a call's part on a thread of its own */
 #define PANEL_GROUPS (PANEL_ROWS / 6 + 5)
 
 static void panel_times(const double *restrict X, int64_t rows, int64_t n_in,
@@ -516,12 +521,12 @@ typedef struct {
 /* Boxes [R, m, A] (low_out, high_out) holding the perturbed decoded action of every latent
  * point of each box [z_low, z_high] ([R, m, L]) at the state fixed [R, d0]. Returns 0, the
  * kernels' status, or -1 when out of memory. */
-int cpf_latent_action_boxes(int64_t R, int64_t m, int64_t d0, int64_t L, int64_t A,
+static int latent_action_boxes(int64_t R, int64_t m, int64_t d0, int64_t L, int64_t A,
                             const double *fixed, const double *z_low, const double *z_high,
                             const CpfNetwork *decoder, const CpfNetwork *perturbation,
                             int relu_hidden, double u_matmul, double u_elem, int64_t ulps,
-                            double tiny, double tiny_eps, double dtype_max, double scale,
-                            double max_action, double *low_out, double *high_out) {
+                             double tiny, double tiny_eps, double dtype_max, double scale,
+                             double max_action, double *low_out, double *high_out) {
     const size_t n = (size_t)R * (size_t)m * (size_t)A;
     double *buf = malloc(sizeof(double) * 4 * (n > 0 ? n : 1));
     if (!buf) return -1;
@@ -573,6 +578,79 @@ int cpf_latent_action_boxes(int64_t R, int64_t m, int64_t d0, int64_t L, int64_t
     return 0;
 }
 
+/* A call's boxes [begin, end) of the flat R * m in at most three calls of `run` (the rest of a
+ * first state's boxes, whole states, the start of a last state's): a state's part of the first
+ * layer is computed once per call, and each box's bounds depend on its state and box only. */
+static int box_segments(int64_t m, int64_t begin, int64_t end,
+                        int (*run)(const void *call, int64_t r, int64_t states, int64_t j,
+                                   int64_t boxes),
+                        const void *call) {
+    int64_t r = begin / m, j = begin % m;
+    int status = 0;
+    if (j > 0 && status == 0) { /* the rest of the first state's boxes */
+        const int64_t stop = end - r * m < m ? end - r * m : m;
+        status = run(call, r, 1, j, stop - j);
+        r++;
+        j = 0;
+    }
+    const int64_t whole = end / m - r; /* states whose boxes all lie in [r m, end) */
+    if (whole > 0 && status == 0) {
+        status = run(call, r, whole, 0, m);
+        r += whole;
+    }
+    if (r * m < end && status == 0) status = run(call, r, 1, 0, end - r * m);
+    return status;
+}
+
+/* One cpf_latent_action_boxes call's inputs, shared read-only by its parts. */
+typedef struct {
+    int64_t m, d0, L, A;
+    const double *fixed, *z_low, *z_high;
+    const CpfNetwork *decoder, *perturbation;
+    int relu_hidden;
+    double u_matmul, u_elem;
+    int64_t ulps;
+    double tiny, tiny_eps, dtype_max, scale, max_action;
+    double *low_out, *high_out;
+} LatentBoxCall;
+
+/* states [r, r + states), boxes [j, j + boxes) of each */
+static int latent_box_run(const void *context, int64_t r, int64_t states, int64_t j,
+                          int64_t boxes) {
+    const LatentBoxCall *c = context;
+    const int64_t first = r * c->m + j;
+    return latent_action_boxes(states, boxes, c->d0, c->L, c->A, c->fixed + r * c->d0,
+                               c->z_low + first * c->L, c->z_high + first * c->L, c->decoder,
+                               c->perturbation, c->relu_hidden, c->u_matmul, c->u_elem, c->ulps,
+                               c->tiny, c->tiny_eps, c->dtype_max, c->scale, c->max_action,
+                               c->low_out + first * c->A, c->high_out + first * c->A);
+}
+
+static int latent_box_part(void *context, int64_t begin, int64_t end) {
+    return box_segments(((const LatentBoxCall *)context)->m, begin, end, latent_box_run, context);
+}
+
+/* Boxes [R, m, A] (low_out, high_out) holding the perturbed decoded action of every latent
+ * point of each box [z_low, z_high] ([R, m, L]) at the state fixed [R, d0], in at most
+ * `threads` parts of at least PART_BOXES boxes (the same boxes for any number). Returns 0, the
+ * kernels' status, or -1 when out of memory. */
+int cpf_latent_action_boxes(int64_t R, int64_t m, int64_t d0, int64_t L, int64_t A,
+                            const double *fixed, const double *z_low, const double *z_high,
+                            const CpfNetwork *decoder, const CpfNetwork *perturbation,
+                            int relu_hidden, double u_matmul, double u_elem, int64_t ulps,
+                            double tiny, double tiny_eps, double dtype_max, double scale,
+                            double max_action, int64_t threads, double *low_out,
+                            double *high_out) {
+    if (R <= 0 || m <= 0)
+        return latent_action_boxes(R, m, d0, L, A, fixed, z_low, z_high, decoder, perturbation,
+                                   relu_hidden, u_matmul, u_elem, ulps, tiny, tiny_eps,
+                                   dtype_max, scale, max_action, low_out, high_out);
+    const LatentBoxCall call = {m, d0, L, A, fixed, z_low, z_high, decoder, perturbation,
+                                relu_hidden, u_matmul, u_elem, ulps, tiny, tiny_eps, dtype_max,
+                                scale, max_action, low_out, high_out};
+    return cpf_run_parts(threads, R * m, PART_BOXES, 1, latent_box_part, (void *)&call);
+}
+
 /* Bounds of the safety-margin estimator's d over action boxes in one call: the arithmetic of
  * SafetyMarginEstimator.unchecked_unsafe_logit_bounds after its inputs' normalisation, for
  * linear relaxation and the max over heads.
@@ -592,11 +670,11 @@ int cpf_latent_action_boxes(int64_t R, int64_t m, int64_t d0, int64_t L, int64_t
  * at the normalised states fixed [R, d0] (within fixed_radius [R, d0]); `current` [R, H]
  * (NULL: no residual) and the change's bound `radius` (0: unbounded). Returns 0, the
  * kernel's status, or -1 when out of memory. */
-int cpf_margin_bounds(int64_t R, int64_t m, int64_t d0, int64_t A, const double *fixed,
-                      const double *fixed_radius, const double *lower, const double *upper,
-                      const CpfNetwork *trunk, int64_t H, double u_matmul, double tiny_eps,
-                      double dtype_max, const double *current, double radius, double u,
-                      int64_t ulps, double tiny, double *lower_out, double *upper_out) {
+static int margin_bounds(int64_t R, int64_t m, int64_t d0, int64_t A, const double *fixed,
+                         const double *fixed_radius, const double *lower, const double *upper,
+                         const CpfNetwork *trunk, int64_t H, double u_matmul, double tiny_eps,
+                         double dtype_max, const double *current, double radius, double u,
+                         int64_t ulps, double tiny, double *lower_out, double *upper_out) {
     const size_t n = (size_t)R * (size_t)m * (size_t)H;
     double *buf = malloc(sizeof(double) * 2 * (n > 0 ? n : 1));
     if (!buf) return -1;
@@ -649,4 +727,56 @@ int cpf_margin_bounds(int64_t R, int64_t m, int64_t d0, int64_t A, const double 
         }
     free(buf);
     return 0;
+}
+
+/* One cpf_margin_bounds call's inputs, shared read-only by its parts. */
+typedef struct {
+    int64_t m, d0, A;
+    const double *fixed, *fixed_radius, *lower, *upper;
+    const CpfNetwork *trunk;
+    int64_t H;
+    double u_matmul, tiny_eps, dtype_max;
+    const double *current;
+    double radius, u;
+    int64_t ulps;
+    double tiny;
+    double *lower_out, *upper_out;
+} MarginBoundCall;
+
+static int margin_bound_run(const void *context, int64_t r, int64_t states, int64_t j,
+                            int64_t boxes) {
+    const MarginBoundCall *c = context;
+    const int64_t first = r * c->m + j;
+    return margin_bounds(states, boxes, c->d0, c->A, c->fixed + r * c->d0,
+                         c->fixed_radius ? c->fixed_radius + r * c->d0 : NULL,
+                         c->lower + first * c->A, c->upper + first * c->A, c->trunk, c->H,
+                         c->u_matmul, c->tiny_eps, c->dtype_max,
+                         c->current ? c->current + r * c->H : NULL, c->radius, c->u, c->ulps,
+                         c->tiny, c->lower_out + first, c->upper_out + first);
+}
+
+static int margin_bound_part(void *context, int64_t begin, int64_t end) {
+    return box_segments(((const MarginBoundCall *)context)->m, begin, end, margin_bound_run,
+                        context);
+}
+
+/* lower_out, upper_out [R, m]: bounds of d over the action boxes [lower, upper] ([R, m, A])
+ * at the normalised states fixed [R, d0] (within fixed_radius [R, d0]); `current` [R, H]
+ * (NULL: no residual) and the change's bound `radius` (0: unbounded); in at most `threads`
+ * parts of at least PART_BOXES boxes (the same bounds for any number). Returns 0, the
+ * kernel's status, or -1 when out of memory. */
+int cpf_margin_bounds(int64_t R, int64_t m, int64_t d0, int64_t A, const double *fixed,
+                      const double *fixed_radius, const double *lower, const double *upper,
+                      const CpfNetwork *trunk, int64_t H, double u_matmul, double tiny_eps,
+                      double dtype_max, const double *current, double radius, double u,
+                      int64_t ulps, double tiny, int64_t threads, double *lower_out,
+                      double *upper_out) {
+    if (R <= 0 || m <= 0)
+        return margin_bounds(R, m, d0, A, fixed, fixed_radius, lower, upper, trunk, H, u_matmul,
+                             tiny_eps, dtype_max, current, radius, u, ulps, tiny, lower_out,
+                             upper_out);
+    const MarginBoundCall call = {m, d0, A, fixed, fixed_radius, lower, upper, trunk, H,
+                                  u_matmul, tiny_eps, dtype_max, current, radius, u, ulps, tiny,
+                                  lower_out, upper_out};
+    return cpf_run_parts(threads, R * m, PART_BOXES, 1, margin_bound_part, (void *)&call);
 }
