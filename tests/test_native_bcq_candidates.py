@@ -5,6 +5,9 @@ cases it leaves to PyTorch."""
 from __future__ import annotations
 
 import math
+import os
+import subprocess
+import sys
 import warnings
 
 import numpy as np
@@ -105,6 +108,43 @@ def test_the_actions_are_the_same_on_any_number_of_threads(rows, k):
         for threads in (2, 3, 8):
             assert on_threads(threads, native_threads) == threads
             assert torch.equal(on_threads(threads, native_candidate_actions, vae, xi, obs, z), one)
+
+
+_SPLIT_CALLS_SCRIPT = """
+import os, torch
+from torchrl_cpf.modules.bcq_perturbation import BCQPerturbation
+from torchrl_cpf.modules.conditional_vae import ConditionalVAE
+from torchrl_cpf.modules.native_bcq_candidates import native_candidate_actions
+torch.manual_seed(0)
+vae, xi = ConditionalVAE(7, 2, hidden_size=48), BCQPerturbation(7, 2, hidden_sizes=[32])
+obs, z = torch.randn(4, 7), torch.rand(4, 64, 4) - 0.5
+with torch.no_grad():
+    torch.set_num_threads(1)
+    one = native_candidate_actions(vae, xi, obs, z)
+    torch.set_num_threads(2)
+    assert torch.equal(native_candidate_actions(vae, xi, obs, z), one)  # a parallel region ran
+    pid = os.fork()
+    if pid == 0:  # libgomp's threads are the parent's: the parts run on this thread
+        os._exit(0 if torch.equal(native_candidate_actions(vae, xi, obs, z), one) else 3)
+    assert os.waitpid(pid, 0)[1] == 0
+print("same")
+"""
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="needs fork")
+@pytest.mark.parametrize("thread_limit", [None, "1"])
+def test_split_calls_in_a_forked_child_and_with_fewer_openmp_threads(thread_limit):
+    """After a split call, a forked child's calls run their parts on its one thread (a new
+    OpenMP region there can hang); with fewer OpenMP threads than parts (OMP_THREAD_LIMIT),
+    the parts no thread took run after the region. The same actions in both, within a
+    timeout."""
+    env = dict(os.environ)
+    env.pop("OMP_THREAD_LIMIT", None)
+    if thread_limit is not None:
+        env["OMP_THREAD_LIMIT"] = thread_limit
+    done = subprocess.run([sys.executable, "-c", _SPLIT_CALLS_SCRIPT], env=env, timeout=120,
+                          capture_output=True, text=True)
+    assert done.returncode == 0 and done.stdout.strip() == "same", done.stderr[-2000:]
 
 
 def test_native_actions_lie_in_the_proofs_bounds():

@@ -1092,7 +1092,7 @@ def test_the_kernel_follows_an_in_place_change_of_the_grid_offsets():
 
 
 @needs_kernel
-@pytest.mark.parametrize("rows,m", [(1, 300), (3, 50), (30, 64), (40, 7)])
+@pytest.mark.parametrize("rows,m", [(2, 300), (6, 50), (30, 64), (40, 7)])
 def test_predicted_safe_is_the_same_on_any_number_of_threads(rows, m):
     """The kernel's estimator evaluations split their rows into parts on up to torch's thread
     count: the decisions are those of one thread, and the estimator's own."""
@@ -1116,7 +1116,9 @@ def test_a_compiler_without_openmp_builds_the_posix_thread_kernels(monkeypatch, 
     monkeypatch.setattr(native_module, "_LIBRARY", False)
     monkeypatch.setenv("TORCHRL_CPF_NATIVE_DIR", str(tmp_path))
     monkeypatch.setattr(native_module, "_OPENMP_FLAGS", ["-fno-such-option-for-cpf"])
-    assert native_library() is not None
+    with pytest.warns(UserWarning, match="without OpenMP"):
+        library = native_library()
+    assert library is not None and library.cpf_parallel_parts_backend() == 0
     (built,) = tmp_path.glob("*.so")
     assert b"libgomp" not in built.read_bytes()  # no OpenMP runtime linked
     kernel = GaussianFirstRound(grid(), estimator())

@@ -50,7 +50,7 @@ def test_boxes_are_the_two_methods_boxes(activation, scale, rows, boxes):
     assert bool((fused[0] <= fused[1]).all())
 
 
-@pytest.mark.parametrize("rows,boxes", [(1, 1), (1, 16), (2, 1), (3, 16), (7, 5)])
+@pytest.mark.parametrize("rows,boxes", [(1, 1), (1, 16), (4, 1), (3, 16), (7, 5)])
 def test_boxes_are_the_same_on_any_number_of_threads(rows, boxes):
     """A call's boxes split into parts on up to torch's thread count, across and within
     states: the boxes are those of one thread, bit for bit."""

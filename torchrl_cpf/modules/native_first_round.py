@@ -194,14 +194,21 @@ def _build(compiler: str, target: Path) -> None:
         try:
             subprocess.run([*command, *_OPENMP_FLAGS], check=True, capture_output=True,
                            text=True)
-        except subprocess.CalledProcessError:  # no OpenMP: the parts on POSIX threads
+        except subprocess.CalledProcessError as error:  # no OpenMP: POSIX threads
             subprocess.run(command, check=True, capture_output=True, text=True)
+            detail = (error.stderr or "").strip().splitlines()[-1:] or [str(error)]
+            warnings.warn(f"torchrl_cpf: the C compiler built the native kernels without OpenMP "
+                          f"({detail[0]}); they split their calls on threads of their own, which "
+                          "compete with torch's OpenMP threads for the cores (slower on more "
+                          f"than one torch thread). Delete {target} to build it again",
+                          stacklevel=4)
         os.replace(built, target)  # atomic: concurrent builders leave one complete library
 
 
 def native_threads() -> int:
     """How many threads a call of the kernels that split their work (BCQ's candidate actions,
-    the latent and margin bounds) may use: torch's intra-op thread count
+    the latent and margin bounds, the estimator's evaluations) may use: torch's intra-op thread
+    count
     (``torch.set_num_threads``, the recipes' ``threads``), so that the filter keeps to the
     cores that the rest of the process is given. Their results do not depend on it.
 
@@ -300,6 +307,8 @@ def _load() -> ctypes.CDLL | None:
         ctypes.c_int64, ctypes.c_double, ctypes.c_double, ctypes.c_double, ctypes.c_void_p,
         ctypes.c_double, ctypes.c_double, ctypes.c_int64, ctypes.c_double, ctypes.c_int64] + [
         ctypes.c_void_p] * 2
+    library.cpf_parallel_parts_backend.restype = ctypes.c_int
+    library.cpf_parallel_parts_backend.argtypes = []
     library.cpf_tanh_float.restype = None
     library.cpf_tanh_float.argtypes = [ctypes.c_int64, ctypes.c_void_p, ctypes.c_void_p]
     return library

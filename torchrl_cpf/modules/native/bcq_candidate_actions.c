@@ -244,17 +244,18 @@ typedef struct {
 static int candidate_part(void *context, int64_t begin, int64_t end) {
     const CandidateCall *cc = context;
     const int64_t k = cc->k, L = cc->L, A = cc->A, H = cc->H, G = cc->G, width = cc->width;
-    float *buf = malloc(sizeof(float) * (size_t)(3 * width * CHUNK + 2 * A * CHUNK));
+    const int64_t size = end - begin < CHUNK ? (end - begin + CB - 1) / CB * CB : CHUNK;
+    float *buf = malloc(sizeof(float) * (size_t)(3 * width * size + 2 * A * size));
     int32_t *list = malloc(sizeof(int32_t) * (size_t)width);
-    int64_t *rows = malloc(sizeof(int64_t) * CHUNK);
+    int64_t *rows = malloc(sizeof(int64_t) * (size_t)size);
     if (!buf || !list || !rows) {
         free(buf);
         free(list);
         free(rows);
         return -1;
     }
-    float *x = buf, *h = x + width * CHUNK, *g = h + width * CHUNK, *a = g + width * CHUNK;
-    float *d = a + A * CHUNK;
+    float *x = buf, *h = x + width * size, *g = h + width * size, *a = g + width * size;
+    float *d = a + A * size;
     for (int64_t first = begin; first < end; first += CHUNK) {
         const int64_t count = end - first < CHUNK ? end - first : CHUNK;
         const int64_t m = (count + CB - 1) / CB * CB;

@@ -10,4 +10,7 @@ typedef int (*CpfPartFunction)(void *context, int64_t begin, int64_t end);
 int cpf_run_parts(int64_t threads, int64_t items, int64_t min_items, int64_t align,
                   CpfPartFunction function, void *context);
 
+/* 1 where the parts run on OpenMP threads, 0 on POSIX threads of their own. */
+int cpf_parallel_parts_backend(void);
+
 #endif
