@@ -79,7 +79,8 @@ sets up its own for the call.
 The library (this source and ``native/linear_relaxation_bounds.c``, the native
 :func:`~torchrl_cpf.modules.linear_relaxation_bounds.split_mlp_bounds`) is compiled once per
 machine with the C compiler (``cc``, ``-O3 -march=native``, with OpenMP where it has it) into
-``$TORCHRL_CPF_NATIVE_DIR`` (default ``~/.cache/torchrl_cpf``), in a few seconds; without a compiler, or with ``TORCHRL_CPF_NATIVE=0``, :func:`native_library`
+``$TORCHRL_CPF_NATIVE_DIR`` (default ``~/.cache/torchrl_cpf``), in a few seconds; without a
+compiler, or with ``TORCHRL_CPF_NATIVE=0``, :func:`native_library`
 returns ``None`` and the filter stays on its eager path (the same decisions).
 
 Examples:
@@ -208,9 +209,8 @@ def _build(compiler: str, target: Path) -> None:
 def native_threads() -> int:
     """How many threads a call of the kernels that split their work (BCQ's candidate actions,
     the latent and margin bounds, the estimator's evaluations) may use: torch's intra-op thread
-    count
-    (``torch.set_num_threads``, the recipes' ``threads``), so that the filter keeps to the
-    cores that the rest of the process is given. Their results do not depend on it.
+    count (``torch.set_num_threads``, the recipes' ``threads``), so that the filter keeps to
+    the cores that the rest of the process is given. Their results do not depend on it.
 
     Examples:
         >>> native_threads() == torch.get_num_threads()

@@ -522,9 +522,9 @@ typedef struct {
  * point of each box [z_low, z_high] ([R, m, L]) at the state fixed [R, d0]. Returns 0, the
  * kernels' status, or -1 when out of memory. */
 static int latent_action_boxes(int64_t R, int64_t m, int64_t d0, int64_t L, int64_t A,
-                            const double *fixed, const double *z_low, const double *z_high,
-                            const CpfNetwork *decoder, const CpfNetwork *perturbation,
-                            int relu_hidden, double u_matmul, double u_elem, int64_t ulps,
+                             const double *fixed, const double *z_low, const double *z_high,
+                             const CpfNetwork *decoder, const CpfNetwork *perturbation,
+                             int relu_hidden, double u_matmul, double u_elem, int64_t ulps,
                              double tiny, double tiny_eps, double dtype_max, double scale,
                              double max_action, double *low_out, double *high_out) {
     const size_t n = (size_t)R * (size_t)m * (size_t)A;
